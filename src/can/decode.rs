@@ -1,0 +1,203 @@
+//! Vectorised signal decoding: frames are grouped by message id, their payloads laid out in one
+//! padded buffer, and each signal is extracted over the whole column with one shift and mask per
+//! frame, never through per-frame maps.
+
+use super::dbc::{Database, Endian, MessageLayout, Mux, RawKind, SignalLayout, big_endian_linear};
+
+/// Column views of a batch of frames (see [`super::frames_schema`]).
+#[derive(Debug, Clone, Copy)]
+pub struct FrameView<'a> {
+    /// Frame times, ns since the epoch.
+    pub time_ns: &'a [i64],
+    /// Bus numbers.
+    pub bus: &'a [u8],
+    /// Frame ids.
+    pub id: &'a [u32],
+    /// Payload offsets into `data` (len = frames + 1).
+    pub offsets: &'a [i32],
+    /// Concatenated payload bytes.
+    pub data: &'a [u8],
+}
+
+impl FrameView<'_> {
+    /// Number of frames.
+    pub fn len(&self) -> usize {
+        self.id.len()
+    }
+    /// Whether there are no frames.
+    pub fn is_empty(&self) -> bool {
+        self.id.is_empty()
+    }
+    /// Payload of frame `i`.
+    #[inline]
+    pub fn payload(&self, i: usize) -> &[u8] {
+        &self.data[self.offsets[i] as usize..self.offsets[i + 1] as usize]
+    }
+}
+
+/// The decoded values of one signal over a message's frames.
+#[derive(Debug, Clone, Default)]
+pub struct SignalColumn {
+    /// Physical values (`raw * factor + offset`); meaningless where not `valid`.
+    pub values: Vec<f64>,
+    /// Whether each frame carries the signal (long enough, multiplexor matching).
+    pub valid: Vec<bool>,
+}
+
+/// All signals of one message decoded over the frames that carry it.
+#[derive(Debug, Clone)]
+pub struct MessageColumns {
+    /// Index of the message in the database.
+    pub message: usize,
+    /// Row indices (into the frame batch) of this message's frames, ascending.
+    pub rows: Vec<u32>,
+    /// One column per signal, in DBC order.
+    pub signals: Vec<SignalColumn>,
+}
+
+const WINDOW: usize = 16;
+
+/// Row indices of each known message in the batch, optionally restricted to some buses.
+pub fn group_by_message(
+    db: &Database,
+    frames: &FrameView<'_>,
+    buses: Option<&[u8]>,
+) -> Vec<(usize, Vec<u32>)> {
+    // Dense lookup for standard ids keeps the hot loop free of hashing.
+    let mut dense = vec![u32::MAX; 2048];
+    for (i, m) in db.messages.iter().enumerate() {
+        if m.id < 2048 {
+            dense[m.id as usize] = i as u32;
+        }
+    }
+    let mut rows: Vec<Vec<u32>> = vec![Vec::new(); db.messages.len()];
+    for (r, &id) in frames.id.iter().enumerate() {
+        let m = if id < 2048 {
+            dense[id as usize]
+        } else {
+            db.index_of(id).map_or(u32::MAX, |i| i as u32)
+        };
+        if m != u32::MAX && buses.is_none_or(|b| b.contains(&frames.bus[r])) {
+            rows[m as usize].push(r as u32);
+        }
+    }
+    rows.into_iter()
+        .enumerate()
+        .filter(|(_, r)| !r.is_empty())
+        .collect()
+}
+
+/// Decodes every signal of `message` for the given frame rows.
+pub fn decode_message(
+    msg: &MessageLayout,
+    message: usize,
+    frames: &FrameView<'_>,
+    rows: Vec<u32>,
+) -> MessageColumns {
+    let n = rows.len();
+    let max_b0 = msg
+        .signals
+        .iter()
+        .map(|s| s.byte_span().0)
+        .max()
+        .unwrap_or(0);
+    let mut max_len = 0usize;
+    let mut lens = Vec::with_capacity(n);
+    for &r in &rows {
+        let l = frames.payload(r as usize).len();
+        max_len = max_len.max(l);
+        lens.push(l as u8);
+    }
+    let stride = max_len.max(max_b0 + WINDOW);
+    let mut buf = vec![0u8; stride * n];
+    for (k, &r) in rows.iter().enumerate() {
+        let p = frames.payload(r as usize);
+        buf[k * stride..k * stride + p.len()].copy_from_slice(p);
+    }
+    let mut cols: Vec<SignalColumn> = Vec::with_capacity(msg.signals.len());
+    let mut raws: Vec<u64> = vec![0; n];
+    let mut switch_raw: Option<Vec<u64>> = None;
+    if let Some(si) = msg.switch {
+        extract_raw(&msg.signals[si], &buf, stride, &mut raws);
+        switch_raw = Some(raws.clone());
+    }
+    for s in &msg.signals {
+        extract_raw(s, &buf, stride, &mut raws);
+        let need = s.byte_span().1 + 1;
+        let mut valid: Vec<bool> = lens.iter().map(|&l| l as usize >= need).collect();
+        if let (Mux::When(v), Some(sw)) = (s.mux, switch_raw.as_ref()) {
+            for (ok, &x) in valid.iter_mut().zip(sw) {
+                *ok &= x == v;
+            }
+        } else if let (Mux::When(_), None) = (s.mux, switch_raw.as_ref()) {
+            valid.iter_mut().for_each(|v| *v = false);
+        }
+        let values = physical(s, &raws);
+        cols.push(SignalColumn { values, valid });
+    }
+    MessageColumns {
+        message,
+        rows,
+        signals: cols,
+    }
+}
+
+/// Extracts the raw (unscaled, not sign-extended) bits of `s` from every payload in `buf`.
+#[inline]
+fn extract_raw(s: &SignalLayout, buf: &[u8], stride: usize, out: &mut [u64]) {
+    let (b0, _) = s.byte_span();
+    let mask: u128 = if s.size == 64 {
+        u64::MAX as u128
+    } else {
+        (1u128 << s.size) - 1
+    };
+    match s.endian {
+        Endian::Little => {
+            let shift = s.start_bit as usize - 8 * b0;
+            for (o, chunk) in out.iter_mut().zip(buf.chunks_exact(stride)) {
+                let w = u128::from_le_bytes(chunk[b0..b0 + WINDOW].try_into().expect("window"));
+                *o = ((w >> shift) & mask) as u64;
+            }
+        }
+        Endian::Big => {
+            let lsb = big_endian_linear(s.start_bit) as usize + s.size as usize - 1;
+            let shift = 127 - (lsb - 8 * b0);
+            for (o, chunk) in out.iter_mut().zip(buf.chunks_exact(stride)) {
+                let w = u128::from_be_bytes(chunk[b0..b0 + WINDOW].try_into().expect("window"));
+                *o = ((w >> shift) & mask) as u64;
+            }
+        }
+    }
+}
+
+/// Raw bits to physical values.
+#[inline]
+fn physical(s: &SignalLayout, raws: &[u64]) -> Vec<f64> {
+    let (f, o) = (s.factor, s.offset);
+    match s.kind {
+        RawKind::Unsigned => raws.iter().map(|&r| r as f64 * f + o).collect(),
+        RawKind::Signed => {
+            let sh = 64 - s.size;
+            raws.iter()
+                .map(|&r| (((r << sh) as i64) >> sh) as f64 * f + o)
+                .collect()
+        }
+        RawKind::Float32 => raws
+            .iter()
+            .map(|&r| f32::from_bits(r as u32) as f64 * f + o)
+            .collect(),
+        RawKind::Float64 => raws.iter().map(|&r| f64::from_bits(r) * f + o).collect(),
+    }
+}
+
+/// Decodes every known message of a frame batch.
+pub fn decode_all(
+    db: &Database,
+    frames: &FrameView<'_>,
+    buses: Option<&[u8]>,
+) -> Vec<MessageColumns> {
+    group_by_message(db, frames, buses)
+        .into_iter()
+        .map(|(m, rows)| decode_message(&db.messages[m], m, frames, rows))
+        .collect()
+}

@@ -1,0 +1,155 @@
+//! CAN: DBC loading, log readers, vectorised signal decoding and the tables built from it.
+
+pub mod dbc;
+pub mod decode;
+pub mod kinematics;
+pub mod reader;
+
+use std::sync::{Arc, OnceLock};
+
+use arrow::array::{
+    Array, ArrayRef, AsArray, DictionaryArray, Float64Array, Int32Array, StringArray,
+    TimestampNanosecondArray, UInt8Array, UInt32Array,
+};
+use arrow::datatypes::{
+    DataType, Field, Int32Type, Schema, SchemaRef, TimeUnit, TimestampNanosecondType, UInt8Type,
+    UInt32Type,
+};
+use arrow::record_batch::RecordBatch;
+
+use dbc::Database;
+use decode::{FrameView, MessageColumns};
+
+/// `timestamp[ns, UTC]`, the type of every absolute time column.
+pub fn time_type() -> DataType {
+    DataType::Timestamp(TimeUnit::Nanosecond, Some("UTC".into()))
+}
+
+fn dict_type() -> DataType {
+    DataType::Dictionary(Box::new(DataType::Int32), Box::new(DataType::Utf8))
+}
+
+/// Schema of raw frame batches: `time, bus, message_id, data`.
+pub fn frames_schema() -> SchemaRef {
+    static S: OnceLock<SchemaRef> = OnceLock::new();
+    S.get_or_init(|| {
+        Arc::new(Schema::new(vec![
+            Field::new("time", time_type(), false),
+            Field::new("bus", DataType::UInt8, false),
+            Field::new("message_id", DataType::UInt32, false),
+            Field::new("data", DataType::Binary, false),
+        ]))
+    })
+    .clone()
+}
+
+/// Schema of the long decoded-signals table.
+pub fn signals_schema() -> SchemaRef {
+    static S: OnceLock<SchemaRef> = OnceLock::new();
+    S.get_or_init(|| {
+        Arc::new(Schema::new(vec![
+            Field::new("time", time_type(), false),
+            Field::new("bus", DataType::UInt8, false),
+            Field::new("message_id", DataType::UInt32, false),
+            Field::new("message", dict_type(), false),
+            Field::new("signal", dict_type(), false),
+            Field::new("value", DataType::Float64, false),
+        ]))
+    })
+    .clone()
+}
+
+/// Borrows the columns of a frames batch.
+pub fn frame_view(batch: &RecordBatch) -> FrameView<'_> {
+    let data = batch.column(3).as_binary::<i32>();
+    FrameView {
+        time_ns: batch
+            .column(0)
+            .as_primitive::<TimestampNanosecondType>()
+            .values(),
+        bus: batch.column(1).as_primitive::<UInt8Type>().values(),
+        id: batch.column(2).as_primitive::<UInt32Type>().values(),
+        offsets: data.value_offsets(),
+        data: data.value_data(),
+    }
+}
+
+/// Builds the long signals table of decoded messages. Rows are grouped by message, then by
+/// signal in DBC order, each group in frame order; absent signals (short frames, other
+/// multiplexor values) have no row.
+pub struct SignalTable {
+    message_names: ArrayRef,
+    signal_names: ArrayRef,
+    signal_base: Vec<i32>,
+}
+
+impl SignalTable {
+    /// Prepares the dictionaries for `db`.
+    pub fn new(db: &Database) -> Self {
+        let message_names: ArrayRef = Arc::new(StringArray::from_iter_values(
+            db.messages.iter().map(|m| m.name.as_str()),
+        ));
+        let mut base = Vec::with_capacity(db.messages.len());
+        let mut names = Vec::new();
+        for m in &db.messages {
+            base.push(names.len() as i32);
+            names.extend(m.signals.iter().map(|s| s.name.as_str()));
+        }
+        Self {
+            message_names,
+            signal_names: Arc::new(StringArray::from_iter_values(names)),
+            signal_base: base,
+        }
+    }
+
+    /// One record batch of all present signal values.
+    pub fn build(&self, frames: &FrameView<'_>, decoded: &[MessageColumns]) -> RecordBatch {
+        let total: usize = decoded
+            .iter()
+            .flat_map(|m| m.signals.iter())
+            .map(|s| s.valid.iter().filter(|v| **v).count())
+            .sum();
+        let mut time = Vec::with_capacity(total);
+        let mut bus = Vec::with_capacity(total);
+        let mut id = Vec::with_capacity(total);
+        let mut msg = Vec::with_capacity(total);
+        let mut sig = Vec::with_capacity(total);
+        let mut value = Vec::with_capacity(total);
+        for m in decoded {
+            for (si, col) in m.signals.iter().enumerate() {
+                let sig_key = self.signal_base[m.message] + si as i32;
+                for ((&r, &v), &ok) in m.rows.iter().zip(&col.values).zip(&col.valid) {
+                    if ok {
+                        let r = r as usize;
+                        time.push(frames.time_ns[r]);
+                        bus.push(frames.bus[r]);
+                        id.push(frames.id[r]);
+                        msg.push(m.message as i32);
+                        sig.push(sig_key);
+                        value.push(v);
+                    }
+                }
+            }
+        }
+        let dict = |keys: Vec<i32>, values: &ArrayRef| -> ArrayRef {
+            Arc::new(
+                DictionaryArray::<Int32Type>::try_new(Int32Array::from(keys), values.clone())
+                    .expect("dictionary keys in range"),
+            )
+        };
+        let cols: Vec<ArrayRef> = vec![
+            Arc::new(TimestampNanosecondArray::from(time).with_timezone("UTC")),
+            Arc::new(UInt8Array::from(bus)),
+            Arc::new(UInt32Array::from(id)),
+            dict(msg, &self.message_names),
+            dict(sig, &self.signal_names),
+            Arc::new(Float64Array::from(value)),
+        ];
+        RecordBatch::try_new(signals_schema(), cols).expect("signals schema")
+    }
+}
+
+/// Number of non-null values in an array (helper for reports).
+pub fn non_null(a: &dyn Array) -> usize {
+    a.len() - a.null_count()
+}

@@ -1,0 +1,9 @@
+#![doc = include_str!("../README.md")]
+
+pub mod can;
+pub mod config;
+pub mod drive;
+pub mod engine;
+pub mod schema;
+pub mod sinks;
+pub mod stages;

@@ -1,0 +1,207 @@
+//! The `dashflow` command line: parse arguments, call the library, map errors to exit codes
+//! (0 ok, 1 runtime failure, 2 bad pipeline or usage).
+
+use std::io::Write;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::Context;
+use clap::{Parser, Subcommand};
+
+use dashflow::can::dbc::Database;
+use dashflow::can::reader::{LogFormat, LogReader};
+use dashflow::can::{SignalTable, decode, frame_view};
+use dashflow::engine::{self, RunOptions};
+
+#[derive(Parser)]
+#[command(
+    name = "dashflow",
+    version,
+    about = "Turn recorded drives (dashcam video + CAN logs) into Parquet datasets"
+)]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Parse and validate a pipeline file; list every problem (exit 2 if any).
+    Validate {
+        /// The pipeline YAML.
+        pipeline: PathBuf,
+    },
+    /// Run a pipeline.
+    Run {
+        /// The pipeline YAML.
+        pipeline: PathBuf,
+        /// Worker threads in this process (default: the number of cores).
+        #[arg(short, long)]
+        workers: Option<usize>,
+        /// Processes in the cluster (each runs this same command with its own --process).
+        #[arg(short = 'n', long, default_value_t = 1)]
+        processes: usize,
+        /// This process's index in the cluster, from 0.
+        #[arg(short, long, default_value_t = 0)]
+        process: usize,
+        /// File with one `host:port` line per process, in process order (default: localhost ports from 2101).
+        #[arg(long)]
+        hostfile: Option<PathBuf>,
+    },
+    /// Print the contract of a table schema (what schemas/<table>.json holds).
+    Schema {
+        /// Table: can_frames, can_signals, kinematics or quarantine.
+        table: String,
+    },
+    /// Measure reading + decoding of one CAN log on one core (frames/s), for scripts/compare_cantools.py.
+    BenchDecode {
+        /// DBC file.
+        #[arg(long)]
+        dbc: PathBuf,
+        /// CAN log (strym CSV or candump).
+        log: PathBuf,
+        /// Passes over the file; the best is reported.
+        #[arg(long, default_value_t = 5)]
+        repeat: usize,
+    },
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match real_main(cli) {
+        Ok(code) => code,
+        Err(e) => {
+            if is_broken_pipe(&e) {
+                return ExitCode::SUCCESS;
+            }
+            eprintln!("error: {e:#}");
+            ExitCode::from(1)
+        }
+    }
+}
+
+fn is_broken_pipe(e: &anyhow::Error) -> bool {
+    e.chain().any(|c| {
+        c.downcast_ref::<std::io::Error>()
+            .is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe)
+    })
+}
+
+fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
+    match cli.cmd {
+        Cmd::Validate { pipeline } => match dashflow::config::load(&pipeline) {
+            Ok(p) => {
+                println!(
+                    "{}: ok ({} stages: {})",
+                    pipeline.display(),
+                    p.stages.len(),
+                    p.stages
+                        .iter()
+                        .map(|s| s.id.as_str())
+                        .collect::<Vec<_>>()
+                        .join(" -> ")
+                );
+                Ok(ExitCode::SUCCESS)
+            }
+            Err(d) => {
+                eprintln!("{d}");
+                Ok(ExitCode::from(2))
+            }
+        },
+        Cmd::Run {
+            pipeline,
+            workers,
+            processes,
+            process,
+            hostfile,
+        } => {
+            let p = match dashflow::config::load(&pipeline) {
+                Ok(p) => p,
+                Err(d) => {
+                    eprintln!("{d}");
+                    return Ok(ExitCode::from(2));
+                }
+            };
+            if processes == 0 || process >= processes {
+                eprintln!("error: --process {process} must be below --processes {processes}");
+                return Ok(ExitCode::from(2));
+            }
+            let hosts = match (&hostfile, processes) {
+                (_, 1) => Vec::new(),
+                (Some(f), _) => {
+                    let text = std::fs::read_to_string(f)
+                        .with_context(|| format!("reading host file {}", f.display()))?;
+                    let hosts: Vec<String> = text
+                        .lines()
+                        .map(str::trim)
+                        .filter(|l| !l.is_empty() && !l.starts_with('#'))
+                        .map(String::from)
+                        .collect();
+                    if hosts.len() != processes {
+                        eprintln!(
+                            "error: host file {} lists {} hosts for --processes {processes}",
+                            f.display(),
+                            hosts.len()
+                        );
+                        return Ok(ExitCode::from(2));
+                    }
+                    hosts
+                }
+                (None, n) => (0..n).map(|i| format!("127.0.0.1:{}", 2101 + i)).collect(),
+            };
+            let workers = workers
+                .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+            let opts = RunOptions {
+                workers,
+                processes,
+                process,
+                hosts,
+            };
+            let summary = engine::run(Arc::new(p), &opts).context("run failed")?;
+            if process == 0 {
+                println!("{summary}");
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Cmd::Schema { table } => match dashflow::schema::table_schema(&table) {
+            Some(s) => {
+                std::io::stdout()
+                    .write_all(dashflow::schema::contract_json(&table, &s).as_bytes())?;
+                Ok(ExitCode::SUCCESS)
+            }
+            None => {
+                eprintln!(
+                    "error: unknown table `{table}`; tables: {}",
+                    dashflow::schema::TABLES.join(", ")
+                );
+                Ok(ExitCode::from(2))
+            }
+        },
+        Cmd::BenchDecode { dbc, log, repeat } => {
+            let db = Database::load(&dbc)?;
+            let table = SignalTable::new(&db);
+            let mut best = f64::INFINITY;
+            let (mut frames, mut values) = (0u64, 0usize);
+            for _ in 0..repeat.max(1) {
+                let t = Instant::now();
+                let mut r = LogReader::open(&log, LogFormat::Auto, 1 << 17)?;
+                let (mut f, mut v) = (0u64, 0usize);
+                while let Some(b) = r.next_batch()? {
+                    let view = frame_view(&b);
+                    let decoded = decode::decode_all(&db, &view, None);
+                    v += table.build(&view, &decoded).num_rows();
+                    f += b.num_rows() as u64;
+                }
+                best = best.min(t.elapsed().as_secs_f64());
+                (frames, values) = (f, v);
+            }
+            println!(
+                "frames={frames} values={values} seconds={best:.6} frames_per_s={:.0}",
+                frames as f64 / best
+            );
+            Ok(ExitCode::SUCCESS)
+        }
+    }
+}

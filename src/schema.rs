@@ -1,0 +1,94 @@
+//! Table schemas and their contract files in `schemas/`: each written table's Arrow schema,
+//! rendered in the type names pyarrow prints, so both Rust and Python tests can hold a written
+//! file against the same contract.
+
+use std::sync::{Arc, OnceLock};
+
+use arrow::datatypes::{DataType, Field, Schema, SchemaRef, TimeUnit};
+
+use crate::can::{frames_schema, kinematics::kinematics_schema, signals_schema};
+
+/// Schema of the quarantine table: one row per bad file or bad part of a drive.
+pub fn quarantine_schema() -> SchemaRef {
+    static S: OnceLock<SchemaRef> = OnceLock::new();
+    S.get_or_init(|| {
+        Arc::new(Schema::new(vec![
+            Field::new("file", DataType::Utf8, true),
+            Field::new("stage", DataType::Utf8, false),
+            Field::new("reason", DataType::Utf8, false),
+            Field::new("message", DataType::Utf8, false),
+            Field::new("bad_lines", DataType::UInt64, true),
+        ]))
+    })
+    .clone()
+}
+
+/// Table kinds with a contract file, and their schemas.
+pub fn table_schema(table: &str) -> Option<SchemaRef> {
+    Some(match table {
+        "can_frames" => frames_schema(),
+        "can_signals" => signals_schema(),
+        "kinematics" => kinematics_schema(),
+        "quarantine" => quarantine_schema(),
+        _ => return None,
+    })
+}
+
+/// All table kinds with a contract.
+pub const TABLES: &[&str] = &["can_frames", "can_signals", "kinematics", "quarantine"];
+
+/// The pyarrow name of an Arrow type (`timestamp[ns, tz=UTC]`, `dictionary<values=string, ...>`).
+pub fn type_name(t: &DataType) -> String {
+    match t {
+        DataType::Boolean => "bool".into(),
+        DataType::Int8 => "int8".into(),
+        DataType::Int16 => "int16".into(),
+        DataType::Int32 => "int32".into(),
+        DataType::Int64 => "int64".into(),
+        DataType::UInt8 => "uint8".into(),
+        DataType::UInt16 => "uint16".into(),
+        DataType::UInt32 => "uint32".into(),
+        DataType::UInt64 => "uint64".into(),
+        DataType::Float32 => "float".into(),
+        DataType::Float64 => "double".into(),
+        DataType::Utf8 => "string".into(),
+        DataType::LargeUtf8 => "large_string".into(),
+        DataType::Binary => "binary".into(),
+        DataType::Timestamp(unit, tz) => {
+            let u = match unit {
+                TimeUnit::Second => "s",
+                TimeUnit::Millisecond => "ms",
+                TimeUnit::Microsecond => "us",
+                TimeUnit::Nanosecond => "ns",
+            };
+            match tz {
+                Some(tz) => format!("timestamp[{u}, tz={tz}]"),
+                None => format!("timestamp[{u}]"),
+            }
+        }
+        DataType::Dictionary(k, v) => format!(
+            "dictionary<values={}, indices={}, ordered=0>",
+            type_name(v),
+            type_name(k)
+        ),
+        DataType::FixedSizeBinary(n) => format!("fixed_size_binary[{n}]"),
+        DataType::FixedSizeList(f, n) => format!(
+            "fixed_size_list<{}: {}>[{n}]",
+            f.name(),
+            type_name(f.data_type())
+        ),
+        DataType::List(f) => format!("list<{}: {}>", f.name(), type_name(f.data_type())),
+        other => format!("{other:?}"),
+    }
+}
+
+/// The contract JSON of a schema (what `schemas/<table>.json` holds).
+pub fn contract_json(table: &str, schema: &Schema) -> String {
+    let fields: Vec<serde_json::Value> = schema
+        .fields()
+        .iter()
+        .map(|f| serde_json::json!({"name": f.name(), "type": type_name(f.data_type()), "nullable": f.is_nullable()}))
+        .collect();
+    let v = serde_json::json!({"table": table, "fields": fields});
+    serde_json::to_string_pretty(&v).expect("json") + "\n"
+}

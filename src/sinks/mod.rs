@@ -1,0 +1,3 @@
+//! Output sinks.
+
+pub mod parquet;

@@ -1,0 +1,306 @@
+//! `can_decode`: decodes frames through a DBC into the long signals table and, from a mapping
+//! in the pipeline, the kinematics table.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use arrow::record_batch::RecordBatch;
+use serde::Deserialize;
+
+use super::StageSpec;
+use crate::can::dbc::Database;
+use crate::can::decode::decode_all;
+use crate::can::kinematics::{self, KinematicsMap, LeadRule, NUMERIC_COLUMNS, SignalSource};
+use crate::can::{SignalTable, frame_view};
+use crate::config::de::{list, suggest};
+use crate::config::yaml::Node;
+use crate::config::{Ctx, stage_config};
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawSpec {
+    dbc: PathBuf,
+    #[serde(default)]
+    buses: Option<Vec<u8>>,
+    #[serde(default)]
+    kinematics: Option<RawKinematics>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawKinematics {
+    #[serde(default)]
+    buses: Option<Vec<u8>>,
+    #[serde(default)]
+    speed_kmh: Option<RawColumn>,
+    #[serde(default)]
+    yaw_rate_dps: Option<RawColumn>,
+    #[serde(default)]
+    lead_distance_m: Option<RawColumn>,
+    #[serde(default)]
+    lead_rel_speed_kmh: Option<RawColumn>,
+    #[serde(default)]
+    lead_present: Option<RawLead>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawColumn {
+    message: String,
+    signal: String,
+    /// The unit the signal is in (default: the DBC's); converted to the column's unit.
+    #[serde(default)]
+    unit: Option<String>,
+    /// Extra factor applied after unit conversion (for example -1 to flip a sign convention).
+    #[serde(default = "one")]
+    scale: f64,
+    #[serde(default)]
+    offset: f64,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawLead {
+    message: String,
+    signal: String,
+    no_lead_at_least: f64,
+}
+
+fn one() -> f64 {
+    1.0
+}
+
+/// Validated `can_decode` configuration.
+#[derive(Debug, Clone)]
+pub struct CanDecodeSpec {
+    /// The DBC file.
+    pub dbc_path: PathBuf,
+    /// The loaded DBC.
+    pub db: Arc<Database>,
+    /// Buses to decode (default: all).
+    pub buses: Option<Vec<u8>>,
+    /// The kinematics mapping and the buses it reads.
+    pub kinematics: Option<(KinematicsMap, Option<Vec<u8>>)>,
+}
+
+pub(crate) fn parse(node: &Node, ctx: &mut Ctx<'_>, _up: Option<&StageSpec>) -> Option<StageSpec> {
+    let raw: RawSpec = stage_config(node, ctx.problems)?;
+    let dbc_pos = node.get("dbc").map_or(node.pos, |(_, v)| v.pos);
+    let path = ctx.resolve(&raw.dbc);
+    if !ctx.problems.require_path(dbc_pos, "DBC file", &path, false) {
+        return None;
+    }
+    let loaded = ctx.dbc_cache.entry(path.clone()).or_insert_with(|| {
+        Database::load(&path)
+            .map(Arc::new)
+            .map_err(|e| e.to_string())
+    });
+    let db = match loaded {
+        Ok(db) => db.clone(),
+        Err(e) => {
+            let e = e.clone();
+            ctx.problems.at(dbc_pos, e);
+            return None;
+        }
+    };
+    let kinematics = match &raw.kinematics {
+        None => None,
+        Some(k) => Some((
+            resolve_kinematics(k, node.get("kinematics").map(|(_, v)| v), &db, ctx)?,
+            k.buses.clone(),
+        )),
+    };
+    Some(StageSpec::CanDecode(CanDecodeSpec {
+        dbc_path: path,
+        db,
+        buses: raw.buses,
+        kinematics,
+    }))
+}
+
+fn locate<'a>(node: Option<&'a Node>, key: &str) -> Option<&'a Node> {
+    node?.get(key).map(|(_, v)| v)
+}
+
+fn find_signal(
+    db: &Database,
+    message: &str,
+    signal: &str,
+    at: &Node,
+    ctx: &mut Ctx<'_>,
+) -> Option<(usize, usize)> {
+    let pos_of = |k: &str| locate(Some(at), k).map_or(at.pos, |n| n.pos);
+    let Some(mi) = db.messages.iter().position(|m| m.name == message) else {
+        let hint = suggest(message, db.messages.iter().map(|m| m.name.as_str()))
+            .map(|s| format!(", did you mean `{s}`?"))
+            .unwrap_or_default();
+        ctx.problems.at(
+            pos_of("message"),
+            format!("message `{message}` is not in the DBC{hint}"),
+        );
+        return None;
+    };
+    let m = &db.messages[mi];
+    let Some(si) = m.signals.iter().position(|s| s.name == signal) else {
+        let names: Vec<&str> = m.signals.iter().map(|s| s.name.as_str()).collect();
+        let hint = match suggest(signal, names.iter().copied()) {
+            Some(s) => format!(", did you mean `{s}`?"),
+            None => format!("; it has {}", list(&names)),
+        };
+        ctx.problems.at(
+            pos_of("signal"),
+            format!("message `{message}` has no signal `{signal}`{hint}"),
+        );
+        return None;
+    };
+    Some((mi, si))
+}
+
+fn resolve_kinematics(
+    k: &RawKinematics,
+    node: Option<&Node>,
+    db: &Database,
+    ctx: &mut Ctx<'_>,
+) -> Option<KinematicsMap> {
+    let mut map = KinematicsMap::default();
+    let mut ok = true;
+    let cols = [
+        &k.speed_kmh,
+        &k.yaw_rate_dps,
+        &k.lead_distance_m,
+        &k.lead_rel_speed_kmh,
+    ];
+    for (ci, (name, col)) in NUMERIC_COLUMNS.iter().zip(cols).enumerate() {
+        let Some(col) = col else { continue };
+        let at = locate(node, name).expect("key present");
+        let Some((mi, si)) = find_signal(db, &col.message, &col.signal, at, ctx) else {
+            ok = false;
+            continue;
+        };
+        let dbc_unit = db.messages[mi].signals[si].unit.clone();
+        let from = col.unit.clone().unwrap_or(dbc_unit);
+        let to = kinematics::column_unit(name);
+        let factor = match kinematics::unit_factor(&from, to) {
+            Some(f) => f,
+            None => {
+                let pos = locate(Some(at), "unit").map_or(at.pos, |n| n.pos);
+                let said = if col.unit.is_some() {
+                    "declared"
+                } else {
+                    "the DBC's"
+                };
+                ctx.problems.at(pos, format!("cannot convert {said} unit `{from}` of `{}.{}` to {to} for `{name}`; declare the signal's `unit:` (for example km/h, m/s, mph, deg/s, rad/s, m)", col.message, col.signal));
+                ok = false;
+                continue;
+            }
+        };
+        map.columns[ci] = Some(SignalSource {
+            message: mi,
+            signal: si,
+            scale: factor * col.scale,
+            offset: col.offset,
+        });
+    }
+    if let Some(l) = &k.lead_present {
+        let at = locate(node, "lead_present").expect("key present");
+        match find_signal(db, &l.message, &l.signal, at, ctx) {
+            Some((mi, si)) => {
+                map.lead = Some(LeadRule {
+                    message: mi,
+                    signal: si,
+                    no_lead_at_least: l.no_lead_at_least,
+                })
+            }
+            None => ok = false,
+        }
+    }
+    if ok && map.columns.iter().all(Option::is_none) && map.lead.is_none() {
+        ctx.problems.at(
+            node.map_or(Default::default(), |n| n.pos),
+            format!(
+                "`kinematics` maps no column; give any of {}, `lead_present`",
+                list(&NUMERIC_COLUMNS)
+            ),
+        );
+        ok = false;
+    }
+    ok.then_some(map)
+}
+
+/// The runtime decoder of one worker.
+pub struct CanDecoder {
+    spec: CanDecodeSpec,
+    table: SignalTable,
+    lead_state: HashMap<Arc<str>, Option<bool>>,
+}
+
+impl CanDecoder {
+    /// Builds the decoder.
+    pub fn new(spec: CanDecodeSpec) -> Self {
+        let table = SignalTable::new(&spec.db);
+        Self {
+            spec,
+            table,
+            lead_state: HashMap::new(),
+        }
+    }
+
+    /// Decodes one frame batch of `drive`; returns (port, batch) pairs (port 0 signals, 1 kinematics).
+    pub fn process(&mut self, drive: &Arc<str>, frames: &RecordBatch) -> Vec<(usize, RecordBatch)> {
+        let view = frame_view(frames);
+        let decoded = decode_all(&self.spec.db, &view, self.spec.buses.as_deref());
+        let mut out = vec![(0, self.table.build(&view, &decoded))];
+        if let Some((map, buses)) = &self.spec.kinematics {
+            let state = self.lead_state.entry(drive.clone()).or_default();
+            let kin = match buses {
+                None => kinematics::build(map, &view, &decoded, state),
+                Some(b) => {
+                    let only: Vec<_> = decoded
+                        .iter()
+                        .filter_map(|m| {
+                            let keep: Vec<usize> = (0..m.rows.len())
+                                .filter(|&k| b.contains(&view.bus[m.rows[k] as usize]))
+                                .collect();
+                            (!keep.is_empty()).then(|| subset(m, &keep))
+                        })
+                        .collect();
+                    kinematics::build(map, &view, &only, state)
+                }
+            };
+            out.push((1, kin));
+        }
+        out
+    }
+
+    /// Forgets per-drive state once a drive is complete.
+    pub fn finish_drive(&mut self, drive: &str) {
+        self.lead_state.remove(drive);
+    }
+}
+
+fn subset(
+    m: &crate::can::decode::MessageColumns,
+    keep: &[usize],
+) -> crate::can::decode::MessageColumns {
+    crate::can::decode::MessageColumns {
+        message: m.message,
+        rows: keep.iter().map(|&k| m.rows[k]).collect(),
+        signals: m
+            .signals
+            .iter()
+            .map(|s| crate::can::decode::SignalColumn {
+                values: keep.iter().map(|&k| s.values[k]).collect(),
+                valid: keep.iter().map(|&k| s.valid[k]).collect(),
+            })
+            .collect(),
+    }
+}
+
+/// Signal counts by message name, for reports.
+pub fn describe(db: &Database) -> BTreeMap<String, usize> {
+    db.messages
+        .iter()
+        .map(|m| (m.name.clone(), m.signals.len()))
+        .collect()
+}

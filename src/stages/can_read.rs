@@ -1,0 +1,68 @@
+//! `can_read`: streams each drive's CAN logs (strym CSV or candump) as batches of raw frames.
+
+use std::path::PathBuf;
+
+use serde::Deserialize;
+
+use super::StageSpec;
+use crate::can::reader::LogFormat;
+use crate::config::yaml::Node;
+use crate::config::{Ctx, stage_config};
+
+/// `can_read` configuration.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CanReadSpec {
+    /// Globs of the CAN logs in a drive folder (default: the `drives.can` globs).
+    #[serde(default)]
+    pub files: Vec<String>,
+    /// Log format, or `auto` to detect per file.
+    #[serde(default = "auto")]
+    pub format: LogFormat,
+    /// Frames per batch.
+    #[serde(default = "default_batch_rows")]
+    pub batch_rows: usize,
+}
+
+fn auto() -> LogFormat {
+    LogFormat::Auto
+}
+fn default_batch_rows() -> usize {
+    1 << 17
+}
+
+pub(crate) fn parse(node: &Node, ctx: &mut Ctx<'_>, _up: Option<&StageSpec>) -> Option<StageSpec> {
+    let spec: CanReadSpec = stage_config(node, ctx.problems)?;
+    let mut ok = true;
+    for g in &spec.files {
+        if let Err(e) = globset::Glob::new(g) {
+            ctx.problems.at(
+                node.get("files").map_or(node.pos, |(k, _)| k.pos),
+                format!("bad glob `{g}`: {e}"),
+            );
+            ok = false;
+        }
+    }
+    if spec.batch_rows == 0 {
+        ctx.problems.at(
+            node.get("batch_rows").map_or(node.pos, |(_, v)| v.pos),
+            "`batch_rows` must be at least 1",
+        );
+        ok = false;
+    }
+    ok.then_some(StageSpec::CanRead(spec))
+}
+
+impl CanReadSpec {
+    /// The globs to use given the pipeline's drive defaults.
+    pub fn globs<'a>(&'a self, defaults: &'a [String]) -> &'a [String] {
+        if self.files.is_empty() {
+            defaults
+        } else {
+            &self.files
+        }
+    }
+}
+
+/// Paths are kept for reports.
+pub type FileList = Vec<PathBuf>;
