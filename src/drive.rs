@@ -45,16 +45,11 @@ pub fn discover_spec(spec: &DrivesSpec) -> std::io::Result<(Vec<DriveTask>, Vec<
             let can = globset(&spec.can).map_err(std::io::Error::other)?;
             let tasks = files(&spec.path, &can)?
                 .into_iter()
-                .filter(|p| {
-                    include.is_empty() || p.file_name().is_some_and(|n| include.is_match(n))
-                })
+                .filter(|p| include.is_empty() || p.file_name().is_some_and(|n| include.is_match(n)))
                 .enumerate()
                 .map(|(i, p)| DriveTask {
                     seq: i as u64,
-                    id: p
-                        .file_stem()
-                        .map(|s| s.to_string_lossy().into_owned())
-                        .unwrap_or_default(),
+                    id: p.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default(),
                     dir: p,
                 })
                 .collect();
@@ -64,29 +59,19 @@ pub fn discover_spec(spec: &DrivesSpec) -> std::io::Result<(Vec<DriveTask>, Vec<
 }
 
 /// Lists the drive folders under `root` in name order.
-pub fn discover(
-    root: &Path,
-    include: &[String],
-    metadata: &str,
-) -> std::io::Result<(Vec<DriveTask>, Vec<String>)> {
+pub fn discover(root: &Path, include: &[String], metadata: &str) -> std::io::Result<(Vec<DriveTask>, Vec<String>)> {
     let include = globset(include).map_err(std::io::Error::other)?;
     let mut dirs: Vec<PathBuf> = std::fs::read_dir(root)?
         .filter_map(|e| e.ok())
         .map(|e| e.path())
         .filter(|p| p.is_dir())
-        .filter(|p| {
-            !p.file_name()
-                .is_some_and(|n| n.to_string_lossy().starts_with('.'))
-        })
+        .filter(|p| !p.file_name().is_some_and(|n| n.to_string_lossy().starts_with('.')))
         .collect();
     dirs.sort();
     let mut warnings = Vec::new();
     let mut tasks = Vec::new();
     for dir in dirs {
-        let name = dir
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_default();
+        let name = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
         if !include.is_empty() && !include.is_match(&name) {
             continue;
         }
@@ -95,21 +80,14 @@ pub fn discover(
             Ok(text) => match serde_json::from_str::<DriveMeta>(&text) {
                 Ok(m) => m,
                 Err(e) => {
-                    warnings.push(format!(
-                        "{}: bad drive metadata ({e}); using the folder name",
-                        meta_path.display()
-                    ));
+                    warnings.push(format!("{}: bad drive metadata ({e}); using the folder name", meta_path.display()));
                     DriveMeta::default()
                 }
             },
             Err(_) => DriveMeta::default(),
         };
         let id = meta.id.unwrap_or(name);
-        tasks.push(DriveTask {
-            seq: tasks.len() as u64,
-            id,
-            dir,
-        });
+        tasks.push(DriveTask { seq: tasks.len() as u64, id, dir });
     }
     Ok((tasks, warnings))
 }

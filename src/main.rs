@@ -16,11 +16,7 @@ use dashflow::can::{SignalTable, decode, frame_view};
 use dashflow::engine::{self, RunOptions};
 
 #[derive(Parser)]
-#[command(
-    name = "dashflow",
-    version,
-    about = "Turn recorded drives (dashcam video + CAN logs) into Parquet datasets"
-)]
+#[command(name = "dashflow", version, about = "Turn recorded drives (dashcam video + CAN logs) into Parquet datasets")]
 struct Cli {
     #[command(subcommand)]
     cmd: Cmd,
@@ -83,10 +79,7 @@ fn main() -> ExitCode {
 }
 
 fn is_broken_pipe(e: &anyhow::Error) -> bool {
-    e.chain().any(|c| {
-        c.downcast_ref::<std::io::Error>()
-            .is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe)
-    })
+    e.chain().any(|c| c.downcast_ref::<std::io::Error>().is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe))
 }
 
 fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
@@ -97,11 +90,7 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
                     "{}: ok ({} stages: {})",
                     pipeline.display(),
                     p.stages.len(),
-                    p.stages
-                        .iter()
-                        .map(|s| s.id.as_str())
-                        .collect::<Vec<_>>()
-                        .join(" -> ")
+                    p.stages.iter().map(|s| s.id.as_str()).collect::<Vec<_>>().join(" -> ")
                 );
                 Ok(ExitCode::SUCCESS)
             }
@@ -110,13 +99,7 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
                 Ok(ExitCode::from(2))
             }
         },
-        Cmd::Run {
-            pipeline,
-            workers,
-            processes,
-            process,
-            hostfile,
-        } => {
+        Cmd::Run { pipeline, workers, processes, process, hostfile } => {
             let p = match dashflow::config::load(&pipeline) {
                 Ok(p) => p,
                 Err(d) => {
@@ -131,8 +114,8 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
             let hosts = match (&hostfile, processes) {
                 (_, 1) => Vec::new(),
                 (Some(f), _) => {
-                    let text = std::fs::read_to_string(f)
-                        .with_context(|| format!("reading host file {}", f.display()))?;
+                    let text =
+                        std::fs::read_to_string(f).with_context(|| format!("reading host file {}", f.display()))?;
                     let hosts: Vec<String> = text
                         .lines()
                         .map(str::trim)
@@ -151,14 +134,8 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
                 }
                 (None, n) => (0..n).map(|i| format!("127.0.0.1:{}", 2101 + i)).collect(),
             };
-            let workers = workers
-                .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-            let opts = RunOptions {
-                workers,
-                processes,
-                process,
-                hosts,
-            };
+            let workers = workers.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+            let opts = RunOptions { workers, processes, process, hosts };
             let summary = engine::run(Arc::new(p), &opts).context("run failed")?;
             if process == 0 {
                 println!("{summary}");
@@ -167,15 +144,11 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
         }
         Cmd::Schema { table } => match dashflow::schema::table_schema(&table) {
             Some(s) => {
-                std::io::stdout()
-                    .write_all(dashflow::schema::contract_json(&table, &s).as_bytes())?;
+                std::io::stdout().write_all(dashflow::schema::contract_json(&table, &s).as_bytes())?;
                 Ok(ExitCode::SUCCESS)
             }
             None => {
-                eprintln!(
-                    "error: unknown table `{table}`; tables: {}",
-                    dashflow::schema::TABLES.join(", ")
-                );
+                eprintln!("error: unknown table `{table}`; tables: {}", dashflow::schema::TABLES.join(", "));
                 Ok(ExitCode::from(2))
             }
         },
@@ -197,10 +170,7 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
                 best = best.min(t.elapsed().as_secs_f64());
                 (frames, values) = (f, v);
             }
-            println!(
-                "frames={frames} values={values} seconds={best:.6} frames_per_s={:.0}",
-                frames as f64 / best
-            );
+            println!("frames={frames} values={values} seconds={best:.6} frames_per_s={:.0}", frames as f64 / best);
             Ok(ExitCode::SUCCESS)
         }
     }

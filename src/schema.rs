@@ -66,17 +66,11 @@ pub fn type_name(t: &DataType) -> String {
                 None => format!("timestamp[{u}]"),
             }
         }
-        DataType::Dictionary(k, v) => format!(
-            "dictionary<values={}, indices={}, ordered=0>",
-            type_name(v),
-            type_name(k)
-        ),
+        DataType::Dictionary(k, v) => {
+            format!("dictionary<values={}, indices={}, ordered=0>", type_name(v), type_name(k))
+        }
         DataType::FixedSizeBinary(n) => format!("fixed_size_binary[{n}]"),
-        DataType::FixedSizeList(f, n) => format!(
-            "fixed_size_list<{}: {}>[{n}]",
-            f.name(),
-            type_name(f.data_type())
-        ),
+        DataType::FixedSizeList(f, n) => format!("fixed_size_list<{}: {}>[{n}]", f.name(), type_name(f.data_type())),
         DataType::List(f) => format!("list<{}: {}>", f.name(), type_name(f.data_type())),
         other => format!("{other:?}"),
     }
@@ -89,6 +83,6 @@ pub fn contract_json(table: &str, schema: &Schema) -> String {
         .iter()
         .map(|f| serde_json::json!({"name": f.name(), "type": type_name(f.data_type()), "nullable": f.is_nullable()}))
         .collect();
-    let v = serde_json::json!({"table": table, "fields": fields});
+    let v = serde_json::json!({"table": table, "partitioning": {"hive": ["drive"]}, "fields": fields});
     serde_json::to_string_pretty(&v).expect("json") + "\n"
 }

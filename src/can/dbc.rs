@@ -122,9 +122,7 @@ impl SignalLayout {
         }
         let (_, last) = self.byte_span();
         if last >= 64 {
-            return Err(format!(
-                "ends in byte {last}, past the 64-byte CAN-FD maximum"
-            ));
+            return Err(format!("ends in byte {last}, past the 64-byte CAN-FD maximum"));
         }
         if self.endian == Endian::Big && big_endian_linear(self.start_bit) + self.size > 512 {
             return Err("runs past the end of a 64-byte payload".into());
@@ -172,10 +170,7 @@ pub struct Database {
 impl Database {
     /// Loads and compiles a DBC file.
     pub fn load(path: &Path) -> Result<Self, DbcLoadError> {
-        let bytes = std::fs::read(path).map_err(|source| DbcLoadError::Io {
-            path: path.into(),
-            source,
-        })?;
+        let bytes = std::fs::read(path).map_err(|source| DbcLoadError::Io { path: path.into(), source })?;
         // DBC files are commonly cp1252; bytes above 0x7f only ever appear in comments and units.
         let text: String = match String::from_utf8(bytes) {
             Ok(s) => s,
@@ -198,12 +193,7 @@ impl Database {
                 }
                 other => (0, 0, other.to_string()),
             };
-            DbcLoadError::Parse {
-                path: path.into(),
-                line,
-                column,
-                message,
-            }
+            DbcLoadError::Parse { path: path.into(), line, column, message }
         })?;
         if dbc.messages.is_empty() {
             return Err(DbcLoadError::Parse {
@@ -216,12 +206,7 @@ impl Database {
         let float_kinds: HashMap<(u32, &str), SignalExtendedValueType> = dbc
             .signal_extended_value_type_list
             .iter()
-            .map(|v| {
-                (
-                    (v.message_id.raw() & 0x1FFF_FFFF, v.signal_name.as_str()),
-                    v.signal_extended_value_type,
-                )
-            })
+            .map(|v| ((v.message_id.raw() & 0x1FFF_FFFF, v.signal_name.as_str()), v.signal_extended_value_type))
             .collect();
         let mut messages = Vec::with_capacity(dbc.messages.len());
         let mut by_id = HashMap::new();
@@ -285,60 +270,29 @@ impl Database {
                 ));
             }
             if by_id.insert(id, messages.len()).is_some() {
-                warnings.push(format!(
-                    "message id {id} ({}) is defined twice; the last one is used",
-                    m.name
-                ));
+                warnings.push(format!("message id {id} ({}) is defined twice; the last one is used", m.name));
             }
-            messages.push(MessageLayout {
-                id,
-                extended,
-                name: m.name.clone(),
-                size: m.size as usize,
-                signals,
-                switch,
-            });
+            messages.push(MessageLayout { id, extended, name: m.name.clone(), size: m.size as usize, signals, switch });
         }
         // Value tables for signals that do not exist (strym's rav4 files have `VAL_ 295 GEAR`)
         // are harmless to decoding; say so rather than refuse the file.
         for vd in &dbc.value_descriptions {
-            if let can_dbc::ValueDescription::Signal {
-                message_id, name, ..
-            } = vd
-            {
+            if let can_dbc::ValueDescription::Signal { message_id, name, .. } = vd {
                 let id = message_id.raw() & 0x1FFF_FFFF;
-                let known = by_id.get(&id).is_some_and(|&i| {
-                    messages[i]
-                        .signals
-                        .iter()
-                        .any(|s: &SignalLayout| &s.name == name)
-                });
+                let known =
+                    by_id.get(&id).is_some_and(|&i| messages[i].signals.iter().any(|s: &SignalLayout| &s.name == name));
                 if !known {
-                    warnings.push(format!(
-                        "VAL_ {id} {name}: value table for a signal the message lacks, ignored"
-                    ));
+                    warnings.push(format!("VAL_ {id} {name}: value table for a signal the message lacks, ignored"));
                 }
             }
         }
-        Ok(Self {
-            messages,
-            by_id,
-            warnings,
-        })
+        Ok(Self { messages, by_id, warnings })
     }
 
     /// Builds a database from layouts directly (tests, generators).
     pub fn from_messages(messages: Vec<MessageLayout>) -> Self {
-        let by_id = messages
-            .iter()
-            .enumerate()
-            .map(|(i, m)| (m.id, i))
-            .collect();
-        Self {
-            messages,
-            by_id,
-            warnings: Vec::new(),
-        }
+        let by_id = messages.iter().enumerate().map(|(i, m)| (m.id, i)).collect();
+        Self { messages, by_id, warnings: Vec::new() }
     }
 
     /// Index of the message with this frame id.
@@ -381,16 +335,9 @@ fn tolerate(text: &str) -> (String, Vec<String>) {
             // `(1, 0)[0|255]` -> `(1,0) [0|255]`
             if let (Some(open), Some(close)) = (l.find('('), l.find(')')) {
                 if open < close {
-                    let inner: String = l[open + 1..close]
-                        .chars()
-                        .filter(|c| !c.is_whitespace())
-                        .collect();
+                    let inner: String = l[open + 1..close].chars().filter(|c| !c.is_whitespace()).collect();
                     let rest = l[close + 1..].to_string();
-                    let rest = if rest.starts_with('[') {
-                        format!(" {rest}")
-                    } else {
-                        rest
-                    };
+                    let rest = if rest.starts_with('[') { format!(" {rest}") } else { rest };
                     l = format!("{}({inner}){rest}", &l[..open]);
                 }
             }
@@ -436,19 +383,13 @@ VAL_ 295 GEAR 0 "P" 1 "R" ;
         assert_eq!(dsu.size, 7);
         assert_eq!(dsu.signals[1].kind, RawKind::Signed);
         assert_eq!(dsu.signals[0].factor, 1.0);
-        assert!(
-            db.warnings.iter().any(|w| w.contains("VAL_ 295 GEAR")),
-            "{:?}",
-            db.warnings
-        );
+        assert!(db.warnings.iter().any(|w| w.contains("VAL_ 295 GEAR")), "{:?}", db.warnings);
     }
 
     #[test]
     fn parse_error_names_line() {
         let bad = "VERSION \"\"\n\nBO_ 12 X: 8 XXX\n SG_ A : 0|8@1+ (1,0) [0|1] \"\" XXX\n garbage here\n";
-        let err = Database::parse(bad, Path::new("bad.dbc"))
-            .unwrap_err()
-            .to_string();
+        let err = Database::parse(bad, Path::new("bad.dbc")).unwrap_err().to_string();
         assert!(err.starts_with("bad.dbc:"), "{err}");
     }
 

@@ -58,11 +58,7 @@ pub struct MessageColumns {
 const WINDOW: usize = 16;
 
 /// Row indices of each known message in the batch, optionally restricted to some buses.
-pub fn group_by_message(
-    db: &Database,
-    frames: &FrameView<'_>,
-    buses: Option<&[u8]>,
-) -> Vec<(usize, Vec<u32>)> {
+pub fn group_by_message(db: &Database, frames: &FrameView<'_>, buses: Option<&[u8]>) -> Vec<(usize, Vec<u32>)> {
     // Dense lookup for standard ids keeps the hot loop free of hashing.
     let mut dense = vec![u32::MAX; 2048];
     for (i, m) in db.messages.iter().enumerate() {
@@ -72,35 +68,18 @@ pub fn group_by_message(
     }
     let mut rows: Vec<Vec<u32>> = vec![Vec::new(); db.messages.len()];
     for (r, &id) in frames.id.iter().enumerate() {
-        let m = if id < 2048 {
-            dense[id as usize]
-        } else {
-            db.index_of(id).map_or(u32::MAX, |i| i as u32)
-        };
+        let m = if id < 2048 { dense[id as usize] } else { db.index_of(id).map_or(u32::MAX, |i| i as u32) };
         if m != u32::MAX && buses.is_none_or(|b| b.contains(&frames.bus[r])) {
             rows[m as usize].push(r as u32);
         }
     }
-    rows.into_iter()
-        .enumerate()
-        .filter(|(_, r)| !r.is_empty())
-        .collect()
+    rows.into_iter().enumerate().filter(|(_, r)| !r.is_empty()).collect()
 }
 
 /// Decodes every signal of `message` for the given frame rows.
-pub fn decode_message(
-    msg: &MessageLayout,
-    message: usize,
-    frames: &FrameView<'_>,
-    rows: Vec<u32>,
-) -> MessageColumns {
+pub fn decode_message(msg: &MessageLayout, message: usize, frames: &FrameView<'_>, rows: Vec<u32>) -> MessageColumns {
     let n = rows.len();
-    let max_b0 = msg
-        .signals
-        .iter()
-        .map(|s| s.byte_span().0)
-        .max()
-        .unwrap_or(0);
+    let max_b0 = msg.signals.iter().map(|s| s.byte_span().0).max().unwrap_or(0);
     let mut max_len = 0usize;
     let mut lens = Vec::with_capacity(n);
     for &r in &rows {
@@ -135,22 +114,14 @@ pub fn decode_message(
         let values = physical(s, &raws);
         cols.push(SignalColumn { values, valid });
     }
-    MessageColumns {
-        message,
-        rows,
-        signals: cols,
-    }
+    MessageColumns { message, rows, signals: cols }
 }
 
 /// Extracts the raw (unscaled, not sign-extended) bits of `s` from every payload in `buf`.
 #[inline]
 fn extract_raw(s: &SignalLayout, buf: &[u8], stride: usize, out: &mut [u64]) {
     let (b0, _) = s.byte_span();
-    let mask: u128 = if s.size == 64 {
-        u64::MAX as u128
-    } else {
-        (1u128 << s.size) - 1
-    };
+    let mask: u128 = if s.size == 64 { u64::MAX as u128 } else { (1u128 << s.size) - 1 };
     match s.endian {
         Endian::Little => {
             let shift = s.start_bit as usize - 8 * b0;
@@ -178,24 +149,15 @@ fn physical(s: &SignalLayout, raws: &[u64]) -> Vec<f64> {
         RawKind::Unsigned => raws.iter().map(|&r| r as f64 * f + o).collect(),
         RawKind::Signed => {
             let sh = 64 - s.size;
-            raws.iter()
-                .map(|&r| (((r << sh) as i64) >> sh) as f64 * f + o)
-                .collect()
+            raws.iter().map(|&r| (((r << sh) as i64) >> sh) as f64 * f + o).collect()
         }
-        RawKind::Float32 => raws
-            .iter()
-            .map(|&r| f32::from_bits(r as u32) as f64 * f + o)
-            .collect(),
+        RawKind::Float32 => raws.iter().map(|&r| f32::from_bits(r as u32) as f64 * f + o).collect(),
         RawKind::Float64 => raws.iter().map(|&r| f64::from_bits(r) * f + o).collect(),
     }
 }
 
 /// Decodes every known message of a frame batch.
-pub fn decode_all(
-    db: &Database,
-    frames: &FrameView<'_>,
-    buses: Option<&[u8]>,
-) -> Vec<MessageColumns> {
+pub fn decode_all(db: &Database, frames: &FrameView<'_>, buses: Option<&[u8]>) -> Vec<MessageColumns> {
     group_by_message(db, frames, buses)
         .into_iter()
         .map(|(m, rows)| decode_message(&db.messages[m], m, frames, rows))

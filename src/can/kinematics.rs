@@ -11,12 +11,7 @@ use super::decode::{FrameView, MessageColumns};
 use super::time_type;
 
 /// The numeric kinematics columns, in schema order.
-pub const NUMERIC_COLUMNS: [&str; 4] = [
-    "speed_kmh",
-    "yaw_rate_dps",
-    "lead_distance_m",
-    "lead_rel_speed_kmh",
-];
+pub const NUMERIC_COLUMNS: [&str; 4] = ["speed_kmh", "yaw_rate_dps", "lead_distance_m", "lead_rel_speed_kmh"];
 
 /// Schema of the kinematics table.
 pub fn kinematics_schema() -> SchemaRef {
@@ -70,8 +65,7 @@ pub struct KinematicsMap {
 
 impl KinematicsMap {
     fn touches(&self, message: usize) -> bool {
-        self.columns.iter().flatten().any(|c| c.message == message)
-            || self.lead.is_some_and(|l| l.message == message)
+        self.columns.iter().flatten().any(|c| c.message == message) || self.lead.is_some_and(|l| l.message == message)
     }
 }
 
@@ -92,11 +86,7 @@ pub fn build(
     let mut rows: Vec<Row> = Vec::new();
     for m in decoded.iter().filter(|m| map.touches(m.message)) {
         for (k, &frame) in m.rows.iter().enumerate() {
-            let mut row = Row {
-                frame,
-                v: [None; 4],
-                lead: None,
-            };
+            let mut row = Row { frame, v: [None; 4], lead: None };
             let mut any = false;
             for (ci, src) in map.columns.iter().enumerate() {
                 if let Some(src) = src.filter(|s| s.message == m.message) {

@@ -8,12 +8,11 @@ pub mod reader;
 use std::sync::{Arc, OnceLock};
 
 use arrow::array::{
-    Array, ArrayRef, AsArray, DictionaryArray, Float64Array, Int32Array, StringArray,
-    TimestampNanosecondArray, UInt8Array, UInt32Array,
+    Array, ArrayRef, AsArray, DictionaryArray, Float64Array, Int32Array, StringArray, TimestampNanosecondArray,
+    UInt8Array, UInt32Array,
 };
 use arrow::datatypes::{
-    DataType, Field, Int32Type, Schema, SchemaRef, TimeUnit, TimestampNanosecondType, UInt8Type,
-    UInt32Type,
+    DataType, Field, Int32Type, Schema, SchemaRef, TimeUnit, TimestampNanosecondType, UInt8Type, UInt32Type,
 };
 use arrow::record_batch::RecordBatch;
 
@@ -63,10 +62,7 @@ pub fn signals_schema() -> SchemaRef {
 pub fn frame_view(batch: &RecordBatch) -> FrameView<'_> {
     let data = batch.column(3).as_binary::<i32>();
     FrameView {
-        time_ns: batch
-            .column(0)
-            .as_primitive::<TimestampNanosecondType>()
-            .values(),
+        time_ns: batch.column(0).as_primitive::<TimestampNanosecondType>().values(),
         bus: batch.column(1).as_primitive::<UInt8Type>().values(),
         id: batch.column(2).as_primitive::<UInt32Type>().values(),
         offsets: data.value_offsets(),
@@ -86,29 +82,21 @@ pub struct SignalTable {
 impl SignalTable {
     /// Prepares the dictionaries for `db`.
     pub fn new(db: &Database) -> Self {
-        let message_names: ArrayRef = Arc::new(StringArray::from_iter_values(
-            db.messages.iter().map(|m| m.name.as_str()),
-        ));
+        let message_names: ArrayRef =
+            Arc::new(StringArray::from_iter_values(db.messages.iter().map(|m| m.name.as_str())));
         let mut base = Vec::with_capacity(db.messages.len());
         let mut names = Vec::new();
         for m in &db.messages {
             base.push(names.len() as i32);
             names.extend(m.signals.iter().map(|s| s.name.as_str()));
         }
-        Self {
-            message_names,
-            signal_names: Arc::new(StringArray::from_iter_values(names)),
-            signal_base: base,
-        }
+        Self { message_names, signal_names: Arc::new(StringArray::from_iter_values(names)), signal_base: base }
     }
 
     /// One record batch of all present signal values.
     pub fn build(&self, frames: &FrameView<'_>, decoded: &[MessageColumns]) -> RecordBatch {
-        let total: usize = decoded
-            .iter()
-            .flat_map(|m| m.signals.iter())
-            .map(|s| s.valid.iter().filter(|v| **v).count())
-            .sum();
+        let total: usize =
+            decoded.iter().flat_map(|m| m.signals.iter()).map(|s| s.valid.iter().filter(|v| **v).count()).sum();
         let mut time = Vec::with_capacity(total);
         let mut bus = Vec::with_capacity(total);
         let mut id = Vec::with_capacity(total);

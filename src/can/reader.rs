@@ -116,21 +116,9 @@ impl ReadReport {
 
     /// One-line description of the skipped lines, e.g. `3 malformed lines (line 7: non-hex payload, ...)`.
     pub fn bad_summary(&self) -> String {
-        let first: Vec<String> = self
-            .first_bad
-            .iter()
-            .map(|(l, w)| format!("line {l}: {w}"))
-            .collect();
-        let more = if self.bad_lines > self.first_bad.len() as u64 {
-            ", ..."
-        } else {
-            ""
-        };
-        format!(
-            "{} malformed lines skipped ({}{more})",
-            self.bad_lines,
-            first.join(", ")
-        )
+        let first: Vec<String> = self.first_bad.iter().map(|(l, w)| format!("line {l}: {w}")).collect();
+        let more = if self.bad_lines > self.first_bad.len() as u64 { ", ..." } else { "" };
+        format!("{} malformed lines skipped ({}{more})", self.bad_lines, first.join(", "))
     }
 }
 
@@ -189,32 +177,18 @@ pub struct LogReader {
 
 #[derive(Debug, Clone, Copy)]
 enum Parsed {
-    Strym {
-        cols: usize,
-        time: usize,
-        bus: usize,
-        id: usize,
-        msg: usize,
-        len: Option<usize>,
-    },
+    Strym { cols: usize, time: usize, bus: usize, id: usize, msg: usize, len: Option<usize> },
     Candump,
 }
 
 impl LogReader {
     /// Opens `path`, detecting or checking its format from the first line.
     pub fn open(path: &Path, format: LogFormat, batch_rows: usize) -> Result<Self, ReadError> {
-        let io = |source| ReadError::Io {
-            path: path.into(),
-            source,
-        };
+        let io = |source| ReadError::Io { path: path.into(), source };
         let file = File::open(path).map_err(io)?;
-        let mut input: BufReader<Box<dyn Read + Send>> =
-            BufReader::with_capacity(1 << 20, Box::new(file));
+        let mut input: BufReader<Box<dyn Read + Send>> = BufReader::with_capacity(1 << 20, Box::new(file));
         let head = input.fill_buf().map_err(io)?;
-        let not = |why: String| ReadError::NotACanLog {
-            path: path.into(),
-            why,
-        };
+        let not = |why: String| ReadError::NotACanLog { path: path.into(), why };
         if head.is_empty() {
             return Err(not("the file is empty".into()));
         }
@@ -222,29 +196,17 @@ impl LogReader {
             return Err(not("binary content".into()));
         }
         let first_end = head.iter().position(|&b| b == b'\n').unwrap_or(head.len());
-        let first = String::from_utf8_lossy(&head[..first_end])
-            .trim()
-            .to_string();
+        let first = String::from_utf8_lossy(&head[..first_end]).trim().to_string();
         let shown: String = first.chars().take(60).collect();
         let detected = if first.starts_with('(') {
             Parsed::Candump
         } else {
             let names: Vec<&str> = first.split(',').map(str::trim).collect();
             let find = |n: &str| names.iter().position(|c| c.eq_ignore_ascii_case(n));
-            match (
-                find("Time"),
-                find("Bus"),
-                find("MessageID"),
-                find("Message"),
-            ) {
-                (Some(time), Some(bus), Some(id), Some(msg)) => Parsed::Strym {
-                    cols: names.len(),
-                    time,
-                    bus,
-                    id,
-                    msg,
-                    len: find("MessageLength"),
-                },
+            match (find("Time"), find("Bus"), find("MessageID"), find("Message")) {
+                (Some(time), Some(bus), Some(id), Some(msg)) => {
+                    Parsed::Strym { cols: names.len(), time, bus, id, msg, len: find("MessageLength") }
+                }
                 _ => {
                     return Err(not(format!(
                         "first line `{shown}` is neither a strym CSV header (Time,Bus,MessageID,Message,MessageLength) nor a candump frame"
@@ -269,10 +231,7 @@ impl LogReader {
             line_no: 0,
             line: Vec::with_capacity(256),
             builder: FrameBuilder::with_capacity(batch_rows.clamp(1, 1 << 16)),
-            report: ReadReport {
-                path: path.into(),
-                ..Default::default()
-            },
+            report: ReadReport { path: path.into(), ..Default::default() },
             done: false,
             ifaces: Vec::new(),
         };
@@ -304,10 +263,7 @@ impl LogReader {
             let n = self
                 .input
                 .read_until(b'\n', &mut self.line)
-                .map_err(|source| ReadError::Io {
-                    path: self.path.clone(),
-                    source,
-                })?;
+                .map_err(|source| ReadError::Io { path: self.path.clone(), source })?;
             if n == 0 {
                 self.done = true;
                 break;
@@ -322,14 +278,9 @@ impl LogReader {
             }
             self.report.lines += 1;
             let res = match self.format {
-                Parsed::Strym {
-                    cols,
-                    time,
-                    bus,
-                    id,
-                    msg,
-                    len,
-                } => parse_strym(l, cols, time, bus, id, msg, len, &mut self.builder),
+                Parsed::Strym { cols, time, bus, id, msg, len } => {
+                    parse_strym(l, cols, time, bus, id, msg, len, &mut self.builder)
+                }
                 Parsed::Candump => parse_candump(l, &mut self.ifaces, &mut self.builder),
             };
             match res {
@@ -472,17 +423,11 @@ fn parse_strym(
         return Err(BadLine::ColumnCount);
     }
     let t = parse_seconds_ns(trim(fields[time])).ok_or(BadLine::Time)?;
-    let bus_v = parse_uint(fields[bus])
-        .filter(|&v| v <= 255)
-        .ok_or(BadLine::Number)?;
-    let id_v = parse_uint(fields[id])
-        .filter(|&v| v <= 0x1FFF_FFFF)
-        .ok_or(BadLine::Number)?;
+    let bus_v = parse_uint(fields[bus]).filter(|&v| v <= 255).ok_or(BadLine::Number)?;
+    let id_v = parse_uint(fields[id]).filter(|&v| v <= 0x1FFF_FFFF).ok_or(BadLine::Number)?;
     let hex = trim(fields[msg]);
     if let Some(li) = len {
-        let l = parse_uint(fields[li])
-            .filter(|&v| v <= 64)
-            .ok_or(BadLine::Number)?;
+        let l = parse_uint(fields[li]).filter(|&v| v <= 64).ok_or(BadLine::Number)?;
         if hex.len() as u64 > 2 * l {
             return Err(BadLine::LongerThanLength);
         }
@@ -498,29 +443,17 @@ fn parse_strym(
 }
 
 #[inline]
-fn parse_candump(
-    line: &[u8],
-    ifaces: &mut Vec<Vec<u8>>,
-    b: &mut FrameBuilder,
-) -> Result<bool, BadLine> {
+fn parse_candump(line: &[u8], ifaces: &mut Vec<Vec<u8>>, b: &mut FrameBuilder) -> Result<bool, BadLine> {
     let line = trim(line);
-    let close = line
-        .iter()
-        .position(|&c| c == b')')
-        .ok_or(BadLine::Syntax)?;
+    let close = line.iter().position(|&c| c == b')').ok_or(BadLine::Syntax)?;
     if line.first() != Some(&b'(') {
         return Err(BadLine::Syntax);
     }
     let t = parse_seconds_ns(&line[1..close]).ok_or(BadLine::Time)?;
-    let mut parts = line[close + 1..]
-        .split(|&c| c == b' ' || c == b'\t')
-        .filter(|p| !p.is_empty());
+    let mut parts = line[close + 1..].split(|&c| c == b' ' || c == b'\t').filter(|p| !p.is_empty());
     let iface = parts.next().ok_or(BadLine::Syntax)?;
     let frame = parts.next().ok_or(BadLine::Syntax)?;
-    let hash = frame
-        .iter()
-        .position(|&c| c == b'#')
-        .ok_or(BadLine::Syntax)?;
+    let hash = frame.iter().position(|&c| c == b'#').ok_or(BadLine::Syntax)?;
     let id_hex = &frame[..hash];
     let id_v = parse_hex_u64(id_hex).ok_or(BadLine::Number)?;
     if id_v > 0x1FFF_FFFF {
@@ -551,11 +484,7 @@ fn parse_candump(
 
 /// `can0` -> 0, `vcan3` -> 3; interfaces without a number get numbers in order of appearance.
 fn interface_bus(iface: &[u8], seen: &mut Vec<Vec<u8>>) -> u8 {
-    let digits = iface
-        .iter()
-        .rev()
-        .take_while(|c| c.is_ascii_digit())
-        .count();
+    let digits = iface.iter().rev().take_while(|c| c.is_ascii_digit()).count();
     if digits > 0 {
         if let Some(v) = parse_uint(&iface[iface.len() - digits..]).filter(|&v| v <= 255) {
             return v as u8;
@@ -587,10 +516,7 @@ mod tests {
 
     #[test]
     fn seconds_are_exact() {
-        assert_eq!(
-            parse_seconds_ns(b"1580765471.6766222"),
-            Some(1_580_765_471_676_622_200)
-        );
+        assert_eq!(parse_seconds_ns(b"1580765471.6766222"), Some(1_580_765_471_676_622_200));
         assert_eq!(parse_seconds_ns(b"12"), Some(12_000_000_000));
         assert_eq!(parse_seconds_ns(b"1.5e3"), None);
     }
@@ -631,18 +557,8 @@ mod tests {
         assert_eq!(rep.frames, 3);
         assert_eq!(rep.first_bad, vec![(4, "non-hex payload")]);
         let b = arrow::compute::concat_batches(&frames_schema(), &batches).unwrap();
-        assert_eq!(
-            b.column(2)
-                .as_primitive::<arrow::datatypes::UInt32Type>()
-                .values(),
-            &[0x2C1, 0x1234_5678, 0x123]
-        );
-        assert_eq!(
-            b.column(1)
-                .as_primitive::<arrow::datatypes::UInt8Type>()
-                .values(),
-            &[0, 1, 2]
-        );
+        assert_eq!(b.column(2).as_primitive::<arrow::datatypes::UInt32Type>().values(), &[0x2C1, 0x1234_5678, 0x123]);
+        assert_eq!(b.column(1).as_primitive::<arrow::datatypes::UInt8Type>().values(), &[0, 1, 2]);
         assert_eq!(b.column(3).as_binary::<i32>().value(1), &[0xAA, 0xBB]);
     }
 
@@ -650,9 +566,7 @@ mod tests {
     fn garbage_is_not_a_can_log() {
         let mut f = tempfile::NamedTempFile::new().unwrap();
         f.write_all(b"hello,world\n1,2\n").unwrap();
-        let err = LogReader::open(f.path(), LogFormat::Auto, 10)
-            .err()
-            .unwrap();
+        let err = LogReader::open(f.path(), LogFormat::Auto, 10).err().unwrap();
         assert_eq!(err.code(), "not_a_can_log");
         assert!(err.to_string().contains("hello,world"), "{err}");
     }

@@ -45,20 +45,12 @@ pub fn suggest<'a>(word: &str, candidates: impl IntoIterator<Item = &'a str>) ->
 
 /// Formats a list of names as `` `a`, `b`, `c` ``.
 pub fn list(names: &[&str]) -> String {
-    names
-        .iter()
-        .map(|n| format!("`{n}`"))
-        .collect::<Vec<_>>()
-        .join(", ")
+    names.iter().map(|n| format!("`{n}`")).collect::<Vec<_>>().join(", ")
 }
 
 impl de::Error for DeError {
     fn custom<T: fmt::Display>(msg: T) -> Self {
-        DeError {
-            message: msg.to_string(),
-            pos: None,
-            unknown_key: None,
-        }
+        DeError { message: msg.to_string(), pos: None, unknown_key: None }
     }
     fn unknown_field(field: &str, expected: &'static [&'static str]) -> Self {
         let message = match suggest(field, expected.iter().copied()) {
@@ -66,32 +58,17 @@ impl de::Error for DeError {
             None if expected.is_empty() => format!("unknown key `{field}`: this takes no keys"),
             None => format!("unknown key `{field}`; expected one of {}", list(expected)),
         };
-        DeError {
-            message,
-            pos: None,
-            unknown_key: Some(field.to_string()),
-        }
+        DeError { message, pos: None, unknown_key: Some(field.to_string()) }
     }
     fn unknown_variant(variant: &str, expected: &'static [&'static str]) -> Self {
         let message = match suggest(variant, expected.iter().copied()) {
             Some(s) => format!("unknown value `{variant}`, did you mean `{s}`?"),
-            None => format!(
-                "unknown value `{variant}`; expected one of {}",
-                list(expected)
-            ),
+            None => format!("unknown value `{variant}`; expected one of {}", list(expected)),
         };
-        DeError {
-            message,
-            pos: None,
-            unknown_key: None,
-        }
+        DeError { message, pos: None, unknown_key: None }
     }
     fn missing_field(field: &'static str) -> Self {
-        DeError {
-            message: format!("missing key `{field}`"),
-            pos: None,
-            unknown_key: None,
-        }
+        DeError { message: format!("missing key `{field}`"), pos: None, unknown_key: None }
     }
     fn invalid_type(unexp: de::Unexpected<'_>, exp: &dyn de::Expected) -> Self {
         Self::custom(format_args!("expected {exp}, found {unexp}"))
@@ -111,17 +88,12 @@ pub fn from_map_without<'de, T: de::Deserialize<'de>>(
     match &node.kind {
         NodeKind::Map(entries) => {
             let access = MapAccess {
-                iter: entries
-                    .iter()
-                    .filter(move |(k, _)| !skip.iter().any(|s| k.as_str() == Some(s))),
+                iter: entries.iter().filter(move |(k, _)| !skip.iter().any(|s| k.as_str() == Some(s))),
                 value: None,
             };
             T::deserialize(MapDe(access)).map_err(|e: DeError| e.at(node.pos))
         }
-        _ => Err(
-            DeError::custom(format_args!("expected a mapping, found {}", node.shape()))
-                .at(node.pos),
-        ),
+        _ => Err(DeError::custom(format_args!("expected a mapping, found {}", node.shape())).at(node.pos)),
     }
 }
 
@@ -144,17 +116,12 @@ impl NodeDe<'_> {
     fn scalar(&self) -> Result<&str, DeError> {
         match &self.0.kind {
             NodeKind::Scalar { value, .. } => Ok(value),
-            _ => Err(DeError::custom(format_args!(
-                "expected a value, found {}",
-                self.0.shape()
-            ))),
+            _ => Err(DeError::custom(format_args!("expected a value, found {}", self.0.shape()))),
         }
     }
     fn number<T: std::str::FromStr>(&self, what: &str) -> Result<T, DeError> {
         let s = self.scalar()?;
-        s.trim()
-            .parse::<T>()
-            .map_err(|_| DeError::custom(format_args!("expected {what}, found `{s}`")))
+        s.trim().parse::<T>().map_err(|_| DeError::custom(format_args!("expected {what}, found `{s}`")))
     }
 }
 
@@ -188,15 +155,9 @@ impl<'de> de::Deserializer<'de> for NodeDe<'de> {
                     visitor.visit_str(value)
                 }
             }
-            NodeKind::Scalar {
-                value,
-                plain: false,
-            } => visitor.visit_str(value),
+            NodeKind::Scalar { value, plain: false } => visitor.visit_str(value),
             NodeKind::Seq(items) => visitor.visit_seq(SeqAccess(items.iter())),
-            NodeKind::Map(entries) => visitor.visit_map(MapAccess {
-                iter: entries.iter(),
-                value: None,
-            }),
+            NodeKind::Map(entries) => visitor.visit_map(MapAccess { iter: entries.iter(), value: None }),
         };
         r.map_err(|e: DeError| e.at(pos))
     }
@@ -218,9 +179,7 @@ impl<'de> de::Deserializer<'de> for NodeDe<'de> {
         match self.scalar()? {
             "true" | "yes" | "on" => visitor.visit_bool(true),
             "false" | "no" | "off" => visitor.visit_bool(false),
-            other => Err(DeError::custom(format_args!(
-                "expected true or false, found `{other}`"
-            ))),
+            other => Err(DeError::custom(format_args!("expected true or false, found `{other}`"))),
         }
         .map_err(|e: DeError| e.at(self.0.pos))
     }
@@ -237,11 +196,7 @@ impl<'de> de::Deserializer<'de> for NodeDe<'de> {
     }
 
     fn deserialize_option<V: Visitor<'de>>(self, visitor: V) -> Result<V::Value, DeError> {
-        if self.0.is_null() {
-            visitor.visit_none()
-        } else {
-            visitor.visit_some(self)
-        }
+        if self.0.is_null() { visitor.visit_none() } else { visitor.visit_some(self) }
     }
 
     fn deserialize_enum<V: Visitor<'de>>(
@@ -253,40 +208,27 @@ impl<'de> de::Deserializer<'de> for NodeDe<'de> {
         let pos = self.0.pos;
         match &self.0.kind {
             NodeKind::Scalar { value, .. } => visitor
-                .visit_enum(IntoDeserializer::<DeError>::into_deserializer(
-                    value.as_str(),
-                ))
+                .visit_enum(IntoDeserializer::<DeError>::into_deserializer(value.as_str()))
                 .map_err(|e: DeError| e.at(pos)),
-            NodeKind::Map(entries) if entries.len() == 1 => visitor
-                .visit_enum(EnumAccess(&entries[0]))
-                .map_err(|e: DeError| e.at(pos)),
-            _ => Err(
-                DeError::custom(format_args!("expected a name, found {}", self.0.shape())).at(pos),
-            ),
+            NodeKind::Map(entries) if entries.len() == 1 => {
+                visitor.visit_enum(EnumAccess(&entries[0])).map_err(|e: DeError| e.at(pos))
+            }
+            _ => Err(DeError::custom(format_args!("expected a name, found {}", self.0.shape())).at(pos)),
         }
     }
 
-    fn deserialize_newtype_struct<V: Visitor<'de>>(
-        self,
-        _name: &'static str,
-        visitor: V,
-    ) -> Result<V::Value, DeError> {
+    fn deserialize_newtype_struct<V: Visitor<'de>>(self, _name: &'static str, visitor: V) -> Result<V::Value, DeError> {
         visitor.visit_newtype_struct(self)
     }
 
     fn deserialize_seq<V: Visitor<'de>>(self, visitor: V) -> Result<V::Value, DeError> {
         match &self.0.kind {
-            NodeKind::Seq(items) => visitor
-                .visit_seq(SeqAccess(items.iter()))
-                .map_err(|e: DeError| e.at(self.0.pos)),
+            NodeKind::Seq(items) => visitor.visit_seq(SeqAccess(items.iter())).map_err(|e: DeError| e.at(self.0.pos)),
             // A single value where a list is expected is a list of one.
-            NodeKind::Scalar { .. } if !self.0.is_null() => visitor
-                .visit_seq(SeqAccess(std::slice::from_ref(self.0).iter()))
-                .map_err(|e: DeError| e.at(self.0.pos)),
-            _ => Err(
-                DeError::custom(format_args!("expected a list, found {}", self.0.shape()))
-                    .at(self.0.pos),
-            ),
+            NodeKind::Scalar { .. } if !self.0.is_null() => {
+                visitor.visit_seq(SeqAccess(std::slice::from_ref(self.0).iter())).map_err(|e: DeError| e.at(self.0.pos))
+            }
+            _ => Err(DeError::custom(format_args!("expected a list, found {}", self.0.shape())).at(self.0.pos)),
         }
     }
 
@@ -298,15 +240,9 @@ impl<'de> de::Deserializer<'de> for NodeDe<'de> {
     ) -> Result<V::Value, DeError> {
         match &self.0.kind {
             NodeKind::Map(entries) => visitor
-                .visit_map(MapAccess {
-                    iter: entries.iter(),
-                    value: None,
-                })
+                .visit_map(MapAccess { iter: entries.iter(), value: None })
                 .map_err(|e: DeError| e.at(self.0.pos)),
-            _ => Err(
-                DeError::custom(format_args!("expected a mapping, found {}", self.0.shape()))
-                    .at(self.0.pos),
-            ),
+            _ => Err(DeError::custom(format_args!("expected a mapping, found {}", self.0.shape())).at(self.0.pos)),
         }
     }
 
@@ -319,15 +255,9 @@ struct SeqAccess<'a>(std::slice::Iter<'a, Node>);
 
 impl<'de> de::SeqAccess<'de> for SeqAccess<'de> {
     type Error = DeError;
-    fn next_element_seed<T: DeserializeSeed<'de>>(
-        &mut self,
-        seed: T,
-    ) -> Result<Option<T::Value>, DeError> {
+    fn next_element_seed<T: DeserializeSeed<'de>>(&mut self, seed: T) -> Result<Option<T::Value>, DeError> {
         match self.0.next() {
-            Some(n) => seed
-                .deserialize(NodeDe(n))
-                .map(Some)
-                .map_err(|e| e.at(n.pos)),
+            Some(n) => seed.deserialize(NodeDe(n)).map(Some).map_err(|e| e.at(n.pos)),
             None => Ok(None),
         }
     }
@@ -340,16 +270,11 @@ struct MapAccess<'a, I> {
 
 impl<'de, I: Iterator<Item = &'de (Node, Node)>> de::MapAccess<'de> for MapAccess<'de, I> {
     type Error = DeError;
-    fn next_key_seed<K: DeserializeSeed<'de>>(
-        &mut self,
-        seed: K,
-    ) -> Result<Option<K::Value>, DeError> {
+    fn next_key_seed<K: DeserializeSeed<'de>>(&mut self, seed: K) -> Result<Option<K::Value>, DeError> {
         match self.iter.next() {
             Some((k, v)) => {
                 self.value = Some(v);
-                seed.deserialize(NodeDe(k))
-                    .map(Some)
-                    .map_err(|e| e.at(k.pos))
+                seed.deserialize(NodeDe(k)).map(Some).map_err(|e| e.at(k.pos))
             }
             None => Ok(None),
         }
@@ -365,10 +290,7 @@ struct EnumAccess<'a>(&'a (Node, Node));
 impl<'de> de::EnumAccess<'de> for EnumAccess<'de> {
     type Error = DeError;
     type Variant = NodeDe<'de>;
-    fn variant_seed<V: DeserializeSeed<'de>>(
-        self,
-        seed: V,
-    ) -> Result<(V::Value, Self::Variant), DeError> {
+    fn variant_seed<V: DeserializeSeed<'de>>(self, seed: V) -> Result<(V::Value, Self::Variant), DeError> {
         let (k, v) = self.0;
         let tag = seed.deserialize(NodeDe(k)).map_err(|e| e.at(k.pos))?;
         Ok((tag, NodeDe(v)))
@@ -386,11 +308,7 @@ impl<'de> de::VariantAccess<'de> for NodeDe<'de> {
     fn tuple_variant<V: Visitor<'de>>(self, _len: usize, visitor: V) -> Result<V::Value, DeError> {
         de::Deserializer::deserialize_seq(self, visitor)
     }
-    fn struct_variant<V: Visitor<'de>>(
-        self,
-        fields: &'static [&'static str],
-        visitor: V,
-    ) -> Result<V::Value, DeError> {
+    fn struct_variant<V: Visitor<'de>>(self, fields: &'static [&'static str], visitor: V) -> Result<V::Value, DeError> {
         de::Deserializer::deserialize_struct(self, "", fields, visitor)
     }
 }

@@ -8,7 +8,7 @@ use yaml_rust2::parser::{Event, MarkedEventReceiver, Parser};
 use yaml_rust2::scanner::{Marker, TScalarStyle};
 
 /// A 1-based line and column in the pipeline file.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Default)]
 pub struct Pos {
     /// Line, from 1.
     pub line: usize,
@@ -25,10 +25,7 @@ impl fmt::Display for Pos {
 impl From<Marker> for Pos {
     fn from(m: Marker) -> Self {
         // yaml-rust2 counts columns from 0.
-        Pos {
-            line: m.line(),
-            col: m.col() + 1,
-        }
+        Pos { line: m.line(), col: m.col() + 1 }
     }
 }
 
@@ -81,10 +78,7 @@ impl Node {
 
     /// The value under `key` in a mapping, with the key node.
     pub fn get(&self, key: &str) -> Option<(&Node, &Node)> {
-        self.entries()?
-            .iter()
-            .find(|(k, _)| k.as_str() == Some(key))
-            .map(|(k, v)| (k, v))
+        self.entries()?.iter().find(|(k, _)| k.as_str() == Some(key)).map(|(k, v)| (k, v))
     }
 
     /// A word for the node's shape, for messages.
@@ -111,10 +105,7 @@ pub struct SyntaxError {
 pub fn parse(text: &str) -> Result<Option<Node>, SyntaxError> {
     let mut b = Builder::default();
     let mut parser = Parser::new_from_str(text);
-    parser.load(&mut b, false).map_err(|e| SyntaxError {
-        pos: (*e.marker()).into(),
-        message: e.info().to_string(),
-    })?;
+    parser.load(&mut b, false).map_err(|e| SyntaxError { pos: (*e.marker()).into(), message: e.info().to_string() })?;
     if let Some(e) = b.error {
         return Err(e);
     }
@@ -154,30 +145,14 @@ impl MarkedEventReceiver for Builder {
         match ev {
             Event::Scalar(value, style, anchor, _) => {
                 let plain = style == TScalarStyle::Plain;
-                self.push_value(
-                    Node {
-                        pos,
-                        kind: NodeKind::Scalar { value, plain },
-                    },
-                    anchor,
-                );
+                self.push_value(Node { pos, kind: NodeKind::Scalar { value, plain } }, anchor);
             }
-            Event::SequenceStart(anchor, _) => self.stack.push((
-                Node {
-                    pos,
-                    kind: NodeKind::Seq(Vec::new()),
-                },
-                None,
-                anchor,
-            )),
-            Event::MappingStart(anchor, _) => self.stack.push((
-                Node {
-                    pos,
-                    kind: NodeKind::Map(Vec::new()),
-                },
-                None,
-                anchor,
-            )),
+            Event::SequenceStart(anchor, _) => {
+                self.stack.push((Node { pos, kind: NodeKind::Seq(Vec::new()) }, None, anchor))
+            }
+            Event::MappingStart(anchor, _) => {
+                self.stack.push((Node { pos, kind: NodeKind::Map(Vec::new()) }, None, anchor))
+            }
             Event::SequenceEnd | Event::MappingEnd => {
                 if let Some((node, _, anchor)) = self.stack.pop() {
                     self.push_value(node, anchor);
@@ -189,10 +164,7 @@ impl MarkedEventReceiver for Builder {
                     self.push_value(n, 0);
                 }
                 None => {
-                    self.error.get_or_insert(SyntaxError {
-                        pos,
-                        message: "alias to an unknown anchor".into(),
-                    });
+                    self.error.get_or_insert(SyntaxError { pos, message: "alias to an unknown anchor".into() });
                 }
             },
             _ => {}
@@ -202,11 +174,7 @@ impl MarkedEventReceiver for Builder {
 
 /// Expands `${VAR}` and `${VAR:-default}` in every scalar, using `lookup`. Returns the names of
 /// variables that were unset and had no default, with their positions.
-pub fn expand_env(
-    node: &mut Node,
-    lookup: &dyn Fn(&str) -> Option<String>,
-    missing: &mut Vec<(Pos, String)>,
-) {
+pub fn expand_env(node: &mut Node, lookup: &dyn Fn(&str) -> Option<String>, missing: &mut Vec<(Pos, String)>) {
     match &mut node.kind {
         NodeKind::Scalar { value, .. } => {
             if value.contains("${") {
@@ -241,12 +209,8 @@ pub fn expand_env(
                 *value = out;
             }
         }
-        NodeKind::Seq(items) => items
-            .iter_mut()
-            .for_each(|n| expand_env(n, lookup, missing)),
-        NodeKind::Map(entries) => entries
-            .iter_mut()
-            .for_each(|(_, v)| expand_env(v, lookup, missing)),
+        NodeKind::Seq(items) => items.iter_mut().for_each(|n| expand_env(n, lookup, missing)),
+        NodeKind::Map(entries) => entries.iter_mut().for_each(|(_, v)| expand_env(v, lookup, missing)),
     }
 }
 
@@ -259,23 +223,15 @@ mod tests {
         let n = parse("a: 1\nb:\n  - x\n  - {c: 2}\n").unwrap().unwrap();
         let (k, v) = n.get("b").unwrap();
         assert_eq!(k.pos, Pos { line: 2, col: 1 });
-        let NodeKind::Seq(items) = &v.kind else {
-            panic!()
-        };
+        let NodeKind::Seq(items) = &v.kind else { panic!() };
         assert_eq!(items[0].pos, Pos { line: 3, col: 5 });
     }
 
     #[test]
     fn env_expansion() {
-        let mut n = parse("a: ${HOME_X}/d\nb: ${NOPE:-fallback}\nc: ${NOPE}\n")
-            .unwrap()
-            .unwrap();
+        let mut n = parse("a: ${HOME_X}/d\nb: ${NOPE:-fallback}\nc: ${NOPE}\n").unwrap().unwrap();
         let mut missing = Vec::new();
-        expand_env(
-            &mut n,
-            &|k| (k == "HOME_X").then(|| "/h".to_string()),
-            &mut missing,
-        );
+        expand_env(&mut n, &|k| (k == "HOME_X").then(|| "/h".to_string()), &mut missing);
         assert_eq!(n.get("a").unwrap().1.as_str(), Some("/h/d"));
         assert_eq!(n.get("b").unwrap().1.as_str(), Some("fallback"));
         assert_eq!(missing, vec![(Pos { line: 3, col: 4 }, "NOPE".to_string())]);

@@ -73,12 +73,7 @@ pub struct RunOptions {
 
 impl Default for RunOptions {
     fn default() -> Self {
-        Self {
-            workers: 1,
-            processes: 1,
-            process: 0,
-            hosts: Vec::new(),
-        }
+        Self { workers: 1, processes: 1, process: 0, hosts: Vec::new() }
     }
 }
 
@@ -100,11 +95,27 @@ pub struct Summary {
 impl Summary {
     /// Rows written over all tables.
     pub fn rows_written(&self) -> i64 {
-        self.stats
-            .iter()
-            .filter(|(k, _)| k.starts_with("rows/"))
-            .map(|(_, v)| *v)
-            .sum()
+        self.stats.iter().filter(|(k, _)| k.starts_with("rows/")).map(|(_, v)| *v).sum()
+    }
+}
+
+impl Summary {
+    /// The summary as JSON (written to `OUT/_dashflow_summary.json`).
+    pub fn to_json(&self) -> serde_json::Value {
+        let rows: BTreeMap<&str, i64> =
+            self.stats.iter().filter_map(|(k, v)| Some((k.strip_prefix("rows/")?, *v))).collect();
+        let files: BTreeMap<&str, i64> =
+            self.stats.iter().filter_map(|(k, v)| Some((k.strip_prefix("files/")?, *v))).collect();
+        serde_json::json!({
+            "drives": self.drives,
+            "rows": rows,
+            "files": files,
+            "frames": self.stats.get("frames").copied().unwrap_or(0),
+            "bad_lines": self.stats.get("bad_lines").copied().unwrap_or(0),
+            "issues": self.issues,
+            "wall_s": self.wall.as_secs_f64(),
+            "rows_per_s": if self.wall.as_secs_f64() > 0.0 { self.rows_written() as f64 / self.wall.as_secs_f64() } else { 0.0 },
+        })
     }
 }
 
@@ -118,44 +129,20 @@ impl std::fmt::Display for Summary {
                 writeln!(f, "rows:        {t}: {v} ({files} files)")?;
             }
         }
-        writeln!(
-            f,
-            "frames read: {}",
-            self.stats.get("frames").copied().unwrap_or(0)
-        )?;
-        writeln!(
-            f,
-            "bad lines:   {}",
-            self.stats.get("bad_lines").copied().unwrap_or(0)
-        )?;
+        writeln!(f, "frames read: {}", self.stats.get("frames").copied().unwrap_or(0))?;
+        writeln!(f, "bad lines:   {}", self.stats.get("bad_lines").copied().unwrap_or(0))?;
         writeln!(f, "quarantined: {}", self.issues.len())?;
         for i in self.issues.iter().take(20) {
-            let file = i
-                .file
-                .as_deref()
-                .map(|p| format!(" {p}"))
-                .unwrap_or_default();
-            writeln!(
-                f,
-                "  drive {}{file}: [{}] {}: {}",
-                i.drive, i.stage, i.reason, i.message
-            )?;
+            let file = i.file.as_deref().map(|p| format!(" {p}")).unwrap_or_default();
+            writeln!(f, "  drive {}{file}: [{}] {}: {}", i.drive, i.stage, i.reason, i.message)?;
         }
         if self.issues.len() > 20 {
-            writeln!(
-                f,
-                "  ... {} more in the quarantine table",
-                self.issues.len() - 20
-            )?;
+            writeln!(f, "  ... {} more in the quarantine table", self.issues.len() - 20)?;
         }
         for w in &self.warnings {
             writeln!(f, "warning: {w}")?;
         }
-        let rate = if secs > 0.0 {
-            self.rows_written() as f64 / secs
-        } else {
-            0.0
-        };
+        let rate = if secs > 0.0 { self.rows_written() as f64 / secs } else { 0.0 };
         write!(f, "wall time:   {secs:.3} s ({rate:.0} rows/s written)")
     }
 }
@@ -185,18 +172,15 @@ pub enum EngineError {
 pub fn run(pipeline: Arc<Pipeline>, opts: &RunOptions) -> Result<Summary, EngineError> {
     let start = Instant::now();
     let (tasks, warnings) = if opts.process == 0 {
-        drive::discover_spec(&pipeline.drives).map_err(|source| EngineError::Discover {
-            path: pipeline.drives.path.clone(),
-            source,
-        })?
+        drive::discover_spec(&pipeline.drives)
+            .map_err(|source| EngineError::Discover { path: pipeline.drives.path.clone(), source })?
     } else {
         (Vec::new(), Vec::new())
     };
-    std::fs::create_dir_all(&pipeline.output).map_err(|source| EngineError::Discover {
-        path: pipeline.output.clone(),
-        source,
-    })?;
+    std::fs::create_dir_all(&pipeline.output)
+        .map_err(|source| EngineError::Discover { path: pipeline.output.clone(), source })?;
     let n_drives = tasks.len() as u64;
+    let pipeline_output = pipeline.output.clone();
     let tasks = Arc::new(Mutex::new(Some(tasks)));
     let stats: Arc<Mutex<BTreeMap<(String, i64), i64>>> = Arc::default();
     let issues: Arc<Mutex<Vec<Issue>>> = Arc::default();
@@ -212,10 +196,7 @@ pub fn run(pipeline: Arc<Pipeline>, opts: &RunOptions) -> Result<Summary, Engine
             zerocopy: false,
         }
     };
-    let config = timely::Config {
-        communication,
-        worker: timely::WorkerConfig::default(),
-    };
+    let config = timely::Config { communication, worker: timely::WorkerConfig::default() };
     let (stats_w, issues_w) = (stats.clone(), issues.clone());
     let guards = timely::execute(config, move |worker| {
         let mut input: InputHandleVec<u64, DriveTask> = InputHandleVec::new();
@@ -223,9 +204,7 @@ pub fn run(pipeline: Arc<Pipeline>, opts: &RunOptions) -> Result<Summary, Engine
         let (stats_w, issues_w) = (stats_w.clone(), issues_w.clone());
         let is_leader = worker.index() == 0;
         let probe = worker.dataflow::<u64, _, _>(|scope| {
-            let drives = scope
-                .input_from(&mut input)
-                .exchange(|t: &DriveTask| stable_hash(&t.id));
+            let drives = scope.input_from(&mut input).exchange(|t: &DriveTask| stable_hash(&t.id));
             let mut outputs: Vec<timely::dataflow::StreamVec<'_, u64, Item>> = Vec::new();
             let mut side: Vec<timely::dataflow::StreamVec<'_, u64, Item>> = Vec::new();
             for decl in &pipeline.stages {
@@ -237,17 +216,12 @@ pub fn run(pipeline: Arc<Pipeline>, opts: &RunOptions) -> Result<Summary, Engine
                     })
                 });
                 let out = match &decl.spec {
-                    StageSpec::CanRead(spec) => operators::can_read(
-                        drives.clone(),
-                        &decl.id,
-                        spec.clone(),
-                        &pipeline.drives.can,
-                    ),
-                    StageSpec::CanDecode(spec) => operators::can_decode(
-                        upstream.expect("validated input"),
-                        &decl.id,
-                        spec.clone(),
-                    ),
+                    StageSpec::CanRead(spec) => {
+                        operators::can_read(drives.clone(), &decl.id, spec.clone(), &pipeline.drives.can)
+                    }
+                    StageSpec::CanDecode(spec) => {
+                        operators::can_decode(upstream.expect("validated input"), &decl.id, spec.clone())
+                    }
                     StageSpec::ParquetSink(spec) => operators::parquet_sink(
                         upstream.expect("validated input"),
                         &decl.id,
@@ -295,31 +269,21 @@ pub fn run(pipeline: Arc<Pipeline>, opts: &RunOptions) -> Result<Summary, Engine
                     Item::Stat(k, n) if n != 0 => Some((k, n)),
                     _ => None,
                 })
-                .unary(
-                    timely::dataflow::channels::pact::Pipeline,
-                    "StatDiffs",
-                    |_, _| {
-                        move |input, output| {
-                            input.for_each(|cap, data| {
-                                let t = *cap.least().expect("one time");
-                                output
-                                    .session(&cap)
-                                    .give_iterator(data.drain(..).map(|(k, n)| (k, t, n as isize)));
-                            });
-                        }
-                    },
-                )
+                .unary(timely::dataflow::channels::pact::Pipeline, "StatDiffs", |_, _| {
+                    move |input, output| {
+                        input.for_each(|cap, data| {
+                            let t = *cap.least().expect("one time");
+                            output.session(&cap).give_iterator(data.drain(..).map(|(k, n)| (k, t, n as isize)));
+                        });
+                    }
+                })
                 .as_collection()
                 .count_total();
             let probe = counted
                 .inner
                 .exchange(|_| 0)
                 .inspect(move |((k, total), _t, diff)| {
-                    *stats_w
-                        .lock()
-                        .expect("stats")
-                        .entry((k.clone(), *total as i64))
-                        .or_default() += *diff as i64;
+                    *stats_w.lock().expect("stats").entry((k.clone(), *total as i64)).or_default() += *diff as i64;
                 })
                 .probe();
             probe.0
@@ -342,12 +306,7 @@ pub fn run(pipeline: Arc<Pipeline>, opts: &RunOptions) -> Result<Summary, Engine
     for r in guards.join() {
         r.map_err(EngineError::Worker)?;
     }
-    let mut summary = Summary {
-        drives: n_drives,
-        wall: Duration::ZERO,
-        warnings,
-        ..Default::default()
-    };
+    let mut summary = Summary { drives: n_drives, wall: Duration::ZERO, warnings, ..Default::default() };
     for ((k, total), net) in stats.lock().expect("stats").iter() {
         if *net > 0 {
             summary.stats.insert(k.clone(), *total);
@@ -357,6 +316,11 @@ pub fn run(pipeline: Arc<Pipeline>, opts: &RunOptions) -> Result<Summary, Engine
     issues.sort_by(|a, b| (&a.drive, &a.file, &a.stage).cmp(&(&b.drive, &b.file, &b.stage)));
     summary.issues = issues;
     summary.wall = start.elapsed();
+    if opts.process == 0 {
+        let path = pipeline_output.join("_dashflow_summary.json");
+        let json = serde_json::to_string_pretty(&summary.to_json()).expect("json");
+        std::fs::write(&path, json + "\n").map_err(|source| EngineError::Discover { path, source })?;
+    }
     Ok(summary)
 }
 

@@ -91,12 +91,7 @@ pub fn can_read<'s>(
                         ));
                     }
                     output.session(&cap).give(Item::Stat("drives".into(), 1));
-                    pending.push_back(DriveRead {
-                        cap,
-                        drive,
-                        files: files.into(),
-                        reader: None,
-                    });
+                    pending.push_back(DriveRead { cap, drive, files: files.into(), reader: None });
                 }
             });
             let mut budget = BATCHES_PER_ACTIVATION;
@@ -112,14 +107,7 @@ pub fn can_read<'s>(
                     match LogReader::open(&path, spec.format, spec.batch_rows) {
                         Ok(r) => cur.reader = Some(r),
                         Err(e) => {
-                            let item = issue(
-                                &cur.drive,
-                                Some(&path),
-                                &stage,
-                                e.code(),
-                                e.to_string(),
-                                None,
-                            );
+                            let item = issue(&cur.drive, Some(&path), &stage, e.code(), e.to_string(), None);
                             output.session(&cur.cap).give(item);
                             continue;
                         }
@@ -128,11 +116,7 @@ pub fn can_read<'s>(
                 let reader = cur.reader.as_mut().expect("reader");
                 match reader.next_batch() {
                     Ok(Some(batch)) => {
-                        output.session(&cur.cap).give(Item::Batch {
-                            drive: cur.drive.clone(),
-                            port: 0,
-                            batch,
-                        });
+                        output.session(&cur.cap).give(Item::Batch { drive: cur.drive.clone(), port: 0, batch });
                         budget -= 1;
                     }
                     Ok(None) => finish_file(cur, &stage, output, None),
@@ -185,11 +169,7 @@ fn finish_file(
 }
 
 /// `can_decode` as an operator.
-pub fn can_decode<'s>(
-    input: StreamVec<'s, u64, Item>,
-    id: &str,
-    spec: CanDecodeSpec,
-) -> StreamVec<'s, u64, Item> {
+pub fn can_decode<'s>(input: StreamVec<'s, u64, Item>, id: &str, spec: CanDecodeSpec) -> StreamVec<'s, u64, Item> {
     let mut decoder = CanDecoder::new(spec);
     let mut open: Vec<(u64, Arc<str>)> = Vec::new();
     input.unary_frontier(Pipeline, &format!("can_decode:{id}"), move |_cap, _info| {
@@ -202,11 +182,7 @@ pub fn can_decode<'s>(
                             open.push((time_of(&cap), drive.clone()));
                         }
                         for (port, b) in decoder.process(&drive, &batch) {
-                            s.give(Item::Batch {
-                                drive: drive.clone(),
-                                port,
-                                batch: b,
-                            });
+                            s.give(Item::Batch { drive: drive.clone(), port, batch: b });
                         }
                     }
                 }
@@ -223,86 +199,63 @@ pub fn can_decode<'s>(
 }
 
 /// `parquet_sink` as an operator: writes as batches arrive, commits on the frontier.
-pub fn parquet_sink<'s>(
-    input: StreamVec<'s, u64, Item>,
-    id: &str,
-    layout: Layout,
-) -> StreamVec<'s, u64, Item> {
+pub fn parquet_sink<'s>(input: StreamVec<'s, u64, Item>, id: &str, layout: Layout) -> StreamVec<'s, u64, Item> {
     let stage = id.to_string();
     let table = layout.table.clone();
     let mut writers: HashMap<u64, (Capability<u64>, Arc<str>, DriveWriter, bool)> = HashMap::new();
-    input.unary_frontier(
-        Pipeline,
-        &format!("parquet_sink:{id}"),
-        move |_cap, _info| {
-            move |(input, frontier), output| {
-                input.for_each(|cap, data| {
-                    for item in data.drain(..) {
-                        if let Item::Batch { drive, batch, .. } = item {
-                            let t = time_of(&cap);
-                            let entry = writers.entry(t).or_insert_with(|| {
-                                (
-                                    cap.retain_least(output.output_index())
-                                        .expect("a drive's data has one time"),
-                                    drive.clone(),
-                                    DriveWriter::new(layout.clone(), &drive),
-                                    false,
-                                )
-                            });
-                            if entry.3 {
-                                continue;
-                            }
-                            if let Err(e) = entry.2.write(&batch) {
-                                entry.3 = true;
-                                output.session(&entry.0).give(issue(
-                                    &drive,
-                                    None,
-                                    &stage,
-                                    "write_failed",
-                                    e.to_string(),
-                                    None,
-                                ));
-                            }
+    input.unary_frontier(Pipeline, &format!("parquet_sink:{id}"), move |_cap, _info| {
+        move |(input, frontier), output| {
+            input.for_each(|cap, data| {
+                for item in data.drain(..) {
+                    if let Item::Batch { drive, batch, .. } = item {
+                        let t = time_of(&cap);
+                        let entry = writers.entry(t).or_insert_with(|| {
+                            (
+                                cap.retain_least(output.output_index()).expect("a drive's data has one time"),
+                                drive.clone(),
+                                DriveWriter::new(layout.clone(), &drive),
+                                false,
+                            )
+                        });
+                        if entry.3 {
+                            continue;
                         }
-                    }
-                });
-                let done: Vec<u64> = writers
-                    .keys()
-                    .copied()
-                    .filter(|t| !frontier.less_equal(t))
-                    .collect();
-                for t in done {
-                    let (cap, drive, w, failed) = writers.remove(&t).expect("present");
-                    let mut s = output.session(&cap);
-                    if failed {
-                        w.abort();
-                        continue;
-                    }
-                    match w.commit() {
-                        Ok((rows, files)) => {
-                            s.give(Item::Stat(format!("rows/{table}"), rows as i64));
-                            s.give(Item::Stat(format!("files/{table}"), files as i64));
+                        if let Err(e) = entry.2.write(&batch) {
+                            entry.3 = true;
+                            output.session(&entry.0).give(issue(
+                                &drive,
+                                None,
+                                &stage,
+                                "write_failed",
+                                e.to_string(),
+                                None,
+                            ));
                         }
-                        Err(e) => s.give(issue(
-                            &drive,
-                            None,
-                            &stage,
-                            "commit_failed",
-                            e.to_string(),
-                            None,
-                        )),
                     }
                 }
+            });
+            let done: Vec<u64> = writers.keys().copied().filter(|t| !frontier.less_equal(t)).collect();
+            for t in done {
+                let (cap, drive, w, failed) = writers.remove(&t).expect("present");
+                let mut s = output.session(&cap);
+                if failed {
+                    w.abort();
+                    continue;
+                }
+                match w.commit() {
+                    Ok((rows, files)) => {
+                        s.give(Item::Stat(format!("rows/{table}"), rows as i64));
+                        s.give(Item::Stat(format!("files/{table}"), files as i64));
+                    }
+                    Err(e) => s.give(issue(&drive, None, &stage, "commit_failed", e.to_string(), None)),
+                }
             }
-        },
-    )
+        }
+    })
 }
 
 /// Writes the run's issues into the `quarantine` table, one partition per drive.
-pub fn quarantine_sink<'s>(
-    input: StreamVec<'s, u64, Item>,
-    layout: Layout,
-) -> StreamVec<'s, u64, Item> {
+pub fn quarantine_sink<'s>(input: StreamVec<'s, u64, Item>, layout: Layout) -> StreamVec<'s, u64, Item> {
     let mut pending: HashMap<u64, (Capability<u64>, Vec<Arc<Issue>>)> = HashMap::new();
     input.unary_frontier(Pipeline, "quarantine", move |_cap, _info| {
         move |(input, frontier), output| {
@@ -313,8 +266,7 @@ pub fn quarantine_sink<'s>(
                             .entry(time_of(&cap))
                             .or_insert_with(|| {
                                 (
-                                    cap.retain_least(output.output_index())
-                                        .expect("a drive's data has one time"),
+                                    cap.retain_least(output.output_index()).expect("a drive's data has one time"),
                                     Vec::new(),
                                 )
                             })
@@ -323,11 +275,7 @@ pub fn quarantine_sink<'s>(
                     }
                 }
             });
-            let done: Vec<u64> = pending
-                .keys()
-                .copied()
-                .filter(|t| !frontier.less_equal(t))
-                .collect();
+            let done: Vec<u64> = pending.keys().copied().filter(|t| !frontier.less_equal(t)).collect();
             for t in done {
                 let (cap, issues) = pending.remove(&t).expect("present");
                 let batch = issues_batch(&issues);
@@ -340,10 +288,7 @@ pub fn quarantine_sink<'s>(
                         s.give(Item::Stat("files/quarantine".into(), files as i64));
                     }
                     // Reported, not re-quarantined: the summary still lists every issue.
-                    Err(e) => eprintln!(
-                        "error: cannot write quarantine rows of drive {}: {e}",
-                        issues[0].drive
-                    ),
+                    Err(e) => eprintln!("error: cannot write quarantine rows of drive {}: {e}", issues[0].drive),
                 }
             }
         }
@@ -352,25 +297,13 @@ pub fn quarantine_sink<'s>(
 
 fn issues_batch(issues: &[Arc<Issue>]) -> RecordBatch {
     let mut sorted: Vec<&Issue> = issues.iter().map(|i| i.as_ref()).collect();
-    sorted.sort_by(|a, b| {
-        (&a.file, &a.stage, &a.reason, &a.message).cmp(&(&b.file, &b.stage, &b.reason, &b.message))
-    });
+    sorted.sort_by(|a, b| (&a.file, &a.stage, &a.reason, &a.message).cmp(&(&b.file, &b.stage, &b.reason, &b.message)));
     let cols: Vec<ArrayRef> = vec![
-        Arc::new(StringArray::from(
-            sorted.iter().map(|i| i.file.clone()).collect::<Vec<_>>(),
-        )),
-        Arc::new(StringArray::from_iter_values(
-            sorted.iter().map(|i| i.stage.as_str()),
-        )),
-        Arc::new(StringArray::from_iter_values(
-            sorted.iter().map(|i| i.reason.as_str()),
-        )),
-        Arc::new(StringArray::from_iter_values(
-            sorted.iter().map(|i| i.message.as_str()),
-        )),
-        Arc::new(UInt64Array::from(
-            sorted.iter().map(|i| i.bad_lines).collect::<Vec<_>>(),
-        )),
+        Arc::new(StringArray::from(sorted.iter().map(|i| i.file.clone()).collect::<Vec<_>>())),
+        Arc::new(StringArray::from_iter_values(sorted.iter().map(|i| i.stage.as_str()))),
+        Arc::new(StringArray::from_iter_values(sorted.iter().map(|i| i.reason.as_str()))),
+        Arc::new(StringArray::from_iter_values(sorted.iter().map(|i| i.message.as_str()))),
+        Arc::new(UInt64Array::from(sorted.iter().map(|i| i.bad_lines).collect::<Vec<_>>())),
     ];
     RecordBatch::try_new(quarantine_schema(), cols).expect("quarantine schema")
 }

@@ -62,24 +62,12 @@ pub struct DriveWriter {
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> SinkError + '_ {
-    move |source| SinkError::Io {
-        path: path.to_path_buf(),
-        source,
-    }
+    move |source| SinkError::Io { path: path.to_path_buf(), source }
 }
 
 /// Makes a drive id safe as a single path component.
 pub fn partition_value(drive: &str) -> String {
-    drive
-        .chars()
-        .map(|c| {
-            if c.is_ascii_alphanumeric() || "-_.".contains(c) {
-                c
-            } else {
-                '_'
-            }
-        })
-        .collect()
+    drive.chars().map(|c| if c.is_ascii_alphanumeric() || "-_.".contains(c) { c } else { '_' }).collect()
 }
 
 impl DriveWriter {
@@ -90,24 +78,12 @@ impl DriveWriter {
             partition_value(drive),
             std::process::id()
         ));
-        Self {
-            layout,
-            drive: drive.into(),
-            tmp,
-            writer: None,
-            part: 0,
-            rows_in_file: 0,
-            rows: 0,
-            files: 0,
-        }
+        Self { layout, drive: drive.into(), tmp, writer: None, part: 0, rows_in_file: 0, rows: 0, files: 0 }
     }
 
     /// The final folder of this drive.
     pub fn final_dir(&self) -> PathBuf {
-        self.layout
-            .root
-            .join(&self.layout.table)
-            .join(format!("drive={}", partition_value(&self.drive)))
+        self.layout.root.join(&self.layout.table).join(format!("drive={}", partition_value(&self.drive)))
     }
 
     /// Rows written so far.
@@ -125,9 +101,7 @@ impl DriveWriter {
         let path = self.tmp.join(format!("part-{:05}.parquet", self.part));
         let file = File::create(&path).map_err(io(&path))?;
         let props = WriterProperties::builder()
-            .set_compression(Compression::ZSTD(
-                ZstdLevel::try_new(self.layout.zstd_level).unwrap_or_default(),
-            ))
+            .set_compression(Compression::ZSTD(ZstdLevel::try_new(self.layout.zstd_level).unwrap_or_default()))
             .set_max_row_group_row_count(Some(self.layout.row_group_rows))
             .set_key_value_metadata(Some(vec![
                 KeyValue::new("dashflow.table".into(), self.layout.table.clone()),
@@ -154,11 +128,7 @@ impl DriveWriter {
             let n = room.min(batch.num_rows() - offset);
             let slice = batch.slice(offset, n);
             let path = self.tmp.clone();
-            self.writer
-                .as_mut()
-                .expect("open")
-                .write(&slice)
-                .map_err(|source| SinkError::Parquet { path, source })?;
+            self.writer.as_mut().expect("open").write(&slice).map_err(|source| SinkError::Parquet { path, source })?;
             self.rows_in_file += n;
             self.rows += n as u64;
             offset += n;
@@ -172,10 +142,7 @@ impl DriveWriter {
     fn close_file(&mut self) -> Result<(), SinkError> {
         if let Some(w) = self.writer.take() {
             let path = self.tmp.clone();
-            let file = w.into_inner().map_err(|source| SinkError::Parquet {
-                path: path.clone(),
-                source,
-            })?;
+            let file = w.into_inner().map_err(|source| SinkError::Parquet { path: path.clone(), source })?;
             file.sync_all().map_err(io(&path))?;
         }
         Ok(())
@@ -186,11 +153,7 @@ impl DriveWriter {
     pub fn commit(mut self) -> Result<(u64, usize), SinkError> {
         self.close_file()?;
         let dest = self.final_dir();
-        let old = dest.with_file_name(format!(
-            ".drive={}.old-{}",
-            partition_value(&self.drive),
-            std::process::id()
-        ));
+        let old = dest.with_file_name(format!(".drive={}.old-{}", partition_value(&self.drive), std::process::id()));
         if dest.exists() {
             fs::rename(&dest, &old).map_err(io(&dest))?;
         }

@@ -91,11 +91,10 @@ pub(crate) fn parse(node: &Node, ctx: &mut Ctx<'_>, _up: Option<&StageSpec>) -> 
     if !ctx.problems.require_path(dbc_pos, "DBC file", &path, false) {
         return None;
     }
-    let loaded = ctx.dbc_cache.entry(path.clone()).or_insert_with(|| {
-        Database::load(&path)
-            .map(Arc::new)
-            .map_err(|e| e.to_string())
-    });
+    let loaded = ctx
+        .dbc_cache
+        .entry(path.clone())
+        .or_insert_with(|| Database::load(&path).map(Arc::new).map_err(|e| e.to_string()));
     let db = match loaded {
         Ok(db) => db.clone(),
         Err(e) => {
@@ -106,39 +105,22 @@ pub(crate) fn parse(node: &Node, ctx: &mut Ctx<'_>, _up: Option<&StageSpec>) -> 
     };
     let kinematics = match &raw.kinematics {
         None => None,
-        Some(k) => Some((
-            resolve_kinematics(k, node.get("kinematics").map(|(_, v)| v), &db, ctx)?,
-            k.buses.clone(),
-        )),
+        Some(k) => Some((resolve_kinematics(k, node.get("kinematics").map(|(_, v)| v), &db, ctx)?, k.buses.clone())),
     };
-    Some(StageSpec::CanDecode(CanDecodeSpec {
-        dbc_path: path,
-        db,
-        buses: raw.buses,
-        kinematics,
-    }))
+    Some(StageSpec::CanDecode(CanDecodeSpec { dbc_path: path, db, buses: raw.buses, kinematics }))
 }
 
 fn locate<'a>(node: Option<&'a Node>, key: &str) -> Option<&'a Node> {
     node?.get(key).map(|(_, v)| v)
 }
 
-fn find_signal(
-    db: &Database,
-    message: &str,
-    signal: &str,
-    at: &Node,
-    ctx: &mut Ctx<'_>,
-) -> Option<(usize, usize)> {
+fn find_signal(db: &Database, message: &str, signal: &str, at: &Node, ctx: &mut Ctx<'_>) -> Option<(usize, usize)> {
     let pos_of = |k: &str| locate(Some(at), k).map_or(at.pos, |n| n.pos);
     let Some(mi) = db.messages.iter().position(|m| m.name == message) else {
         let hint = suggest(message, db.messages.iter().map(|m| m.name.as_str()))
             .map(|s| format!(", did you mean `{s}`?"))
             .unwrap_or_default();
-        ctx.problems.at(
-            pos_of("message"),
-            format!("message `{message}` is not in the DBC{hint}"),
-        );
+        ctx.problems.at(pos_of("message"), format!("message `{message}` is not in the DBC{hint}"));
         return None;
     };
     let m = &db.messages[mi];
@@ -148,10 +130,7 @@ fn find_signal(
             Some(s) => format!(", did you mean `{s}`?"),
             None => format!("; it has {}", list(&names)),
         };
-        ctx.problems.at(
-            pos_of("signal"),
-            format!("message `{message}` has no signal `{signal}`{hint}"),
-        );
+        ctx.problems.at(pos_of("signal"), format!("message `{message}` has no signal `{signal}`{hint}"));
         return None;
     };
     Some((mi, si))
@@ -165,12 +144,7 @@ fn resolve_kinematics(
 ) -> Option<KinematicsMap> {
     let mut map = KinematicsMap::default();
     let mut ok = true;
-    let cols = [
-        &k.speed_kmh,
-        &k.yaw_rate_dps,
-        &k.lead_distance_m,
-        &k.lead_rel_speed_kmh,
-    ];
+    let cols = [&k.speed_kmh, &k.yaw_rate_dps, &k.lead_distance_m, &k.lead_rel_speed_kmh];
     for (ci, (name, col)) in NUMERIC_COLUMNS.iter().zip(cols).enumerate() {
         let Some(col) = col else { continue };
         let at = locate(node, name).expect("key present");
@@ -185,32 +159,19 @@ fn resolve_kinematics(
             Some(f) => f,
             None => {
                 let pos = locate(Some(at), "unit").map_or(at.pos, |n| n.pos);
-                let said = if col.unit.is_some() {
-                    "declared"
-                } else {
-                    "the DBC's"
-                };
+                let said = if col.unit.is_some() { "declared" } else { "the DBC's" };
                 ctx.problems.at(pos, format!("cannot convert {said} unit `{from}` of `{}.{}` to {to} for `{name}`; declare the signal's `unit:` (for example km/h, m/s, mph, deg/s, rad/s, m)", col.message, col.signal));
                 ok = false;
                 continue;
             }
         };
-        map.columns[ci] = Some(SignalSource {
-            message: mi,
-            signal: si,
-            scale: factor * col.scale,
-            offset: col.offset,
-        });
+        map.columns[ci] = Some(SignalSource { message: mi, signal: si, scale: factor * col.scale, offset: col.offset });
     }
     if let Some(l) = &k.lead_present {
         let at = locate(node, "lead_present").expect("key present");
         match find_signal(db, &l.message, &l.signal, at, ctx) {
             Some((mi, si)) => {
-                map.lead = Some(LeadRule {
-                    message: mi,
-                    signal: si,
-                    no_lead_at_least: l.no_lead_at_least,
-                })
+                map.lead = Some(LeadRule { message: mi, signal: si, no_lead_at_least: l.no_lead_at_least })
             }
             None => ok = false,
         }
@@ -218,10 +179,7 @@ fn resolve_kinematics(
     if ok && map.columns.iter().all(Option::is_none) && map.lead.is_none() {
         ctx.problems.at(
             node.map_or(Default::default(), |n| n.pos),
-            format!(
-                "`kinematics` maps no column; give any of {}, `lead_present`",
-                list(&NUMERIC_COLUMNS)
-            ),
+            format!("`kinematics` maps no column; give any of {}, `lead_present`", list(&NUMERIC_COLUMNS)),
         );
         ok = false;
     }
@@ -239,11 +197,7 @@ impl CanDecoder {
     /// Builds the decoder.
     pub fn new(spec: CanDecodeSpec) -> Self {
         let table = SignalTable::new(&spec.db);
-        Self {
-            spec,
-            table,
-            lead_state: HashMap::new(),
-        }
+        Self { spec, table, lead_state: HashMap::new() }
     }
 
     /// Decodes one frame batch of `drive`; returns (port, batch) pairs (port 0 signals, 1 kinematics).
@@ -259,9 +213,8 @@ impl CanDecoder {
                     let only: Vec<_> = decoded
                         .iter()
                         .filter_map(|m| {
-                            let keep: Vec<usize> = (0..m.rows.len())
-                                .filter(|&k| b.contains(&view.bus[m.rows[k] as usize]))
-                                .collect();
+                            let keep: Vec<usize> =
+                                (0..m.rows.len()).filter(|&k| b.contains(&view.bus[m.rows[k] as usize])).collect();
                             (!keep.is_empty()).then(|| subset(m, &keep))
                         })
                         .collect();
@@ -279,10 +232,7 @@ impl CanDecoder {
     }
 }
 
-fn subset(
-    m: &crate::can::decode::MessageColumns,
-    keep: &[usize],
-) -> crate::can::decode::MessageColumns {
+fn subset(m: &crate::can::decode::MessageColumns, keep: &[usize]) -> crate::can::decode::MessageColumns {
     crate::can::decode::MessageColumns {
         message: m.message,
         rows: keep.iter().map(|&k| m.rows[k]).collect(),
@@ -299,8 +249,5 @@ fn subset(
 
 /// Signal counts by message name, for reports.
 pub fn describe(db: &Database) -> BTreeMap<String, usize> {
-    db.messages
-        .iter()
-        .map(|m| (m.name.clone(), m.signals.len()))
-        .collect()
+    db.messages.iter().map(|m| (m.name.clone(), m.signals.len())).collect()
 }

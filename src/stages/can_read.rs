@@ -36,18 +36,12 @@ pub(crate) fn parse(node: &Node, ctx: &mut Ctx<'_>, _up: Option<&StageSpec>) -> 
     let mut ok = true;
     for g in &spec.files {
         if let Err(e) = globset::Glob::new(g) {
-            ctx.problems.at(
-                node.get("files").map_or(node.pos, |(k, _)| k.pos),
-                format!("bad glob `{g}`: {e}"),
-            );
+            ctx.problems.at(node.get("files").map_or(node.pos, |(k, _)| k.pos), format!("bad glob `{g}`: {e}"));
             ok = false;
         }
     }
     if spec.batch_rows == 0 {
-        ctx.problems.at(
-            node.get("batch_rows").map_or(node.pos, |(_, v)| v.pos),
-            "`batch_rows` must be at least 1",
-        );
+        ctx.problems.at(node.get("batch_rows").map_or(node.pos, |(_, v)| v.pos), "`batch_rows` must be at least 1");
         ok = false;
     }
     ok.then_some(StageSpec::CanRead(spec))
@@ -56,11 +50,7 @@ pub(crate) fn parse(node: &Node, ctx: &mut Ctx<'_>, _up: Option<&StageSpec>) -> 
 impl CanReadSpec {
     /// The globs to use given the pipeline's drive defaults.
     pub fn globs<'a>(&'a self, defaults: &'a [String]) -> &'a [String] {
-        if self.files.is_empty() {
-            defaults
-        } else {
-            &self.files
-        }
+        if self.files.is_empty() { defaults } else { &self.files }
     }
 }
 

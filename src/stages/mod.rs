@@ -45,20 +45,11 @@ impl StageSpec {
     /// The stage's output ports; the first is the default.
     pub fn ports(&self) -> Vec<Port> {
         match self {
-            StageSpec::CanRead(_) => vec![Port {
-                name: "frames",
-                table: "can_frames",
-            }],
+            StageSpec::CanRead(_) => vec![Port { name: "frames", table: "can_frames" }],
             StageSpec::CanDecode(d) => {
-                let mut p = vec![Port {
-                    name: "signals",
-                    table: "can_signals",
-                }];
+                let mut p = vec![Port { name: "signals", table: "can_signals" }];
                 if d.kinematics.is_some() {
-                    p.push(Port {
-                        name: "kinematics",
-                        table: "kinematics",
-                    });
+                    p.push(Port { name: "kinematics", table: "kinematics" });
                 }
                 p
             }
@@ -75,24 +66,9 @@ impl StageSpec {
 /// Every stage kind, in the order `dashflow validate` lists them.
 pub fn registry() -> &'static [StageKind] {
     static KINDS: [StageKind; 3] = [
-        StageKind {
-            name: "can_read",
-            takes_input: false,
-            accepts: None,
-            parse: can_read::parse,
-        },
-        StageKind {
-            name: "can_decode",
-            takes_input: true,
-            accepts: Some(&["can_frames"]),
-            parse: can_decode::parse,
-        },
-        StageKind {
-            name: "parquet_sink",
-            takes_input: true,
-            accepts: None,
-            parse: parquet_sink::parse,
-        },
+        StageKind { name: "can_read", takes_input: false, accepts: None, parse: can_read::parse },
+        StageKind { name: "can_decode", takes_input: true, accepts: Some(&["can_frames"]), parse: can_decode::parse },
+        StageKind { name: "parquet_sink", takes_input: true, accepts: None, parse: parquet_sink::parse },
     ];
     &KINDS
 }

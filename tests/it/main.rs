@@ -1,1 +1,7 @@
+//! Integration tests: one binary, one module per concern.
 
+mod common;
+mod config_errors;
+mod decode_oracle;
+mod reference;
+mod run;

@@ -1,0 +1,5 @@
+drives:
+  path: ../../pipelines/demo/drives
+stages:
+  - id: read
+    type: [can_read

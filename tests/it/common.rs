@@ -1,0 +1,58 @@
+//! Helpers shared by the integration tests.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+/// The crate root.
+pub fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// `../shared/data`, or `None` (with a note) when this checkout has no shared folder.
+pub fn shared_data() -> Option<PathBuf> {
+    let p = std::env::var_os("DASHFLOW_DATA").map(PathBuf::from).unwrap_or_else(|| root().join("../shared/data"));
+    if p.join("can").is_dir() {
+        Some(p)
+    } else {
+        eprintln!("skipping: no shared data folder at {} (set DASHFLOW_DATA)", p.display());
+        None
+    }
+}
+
+/// The `dashflow` binary built for these tests.
+pub fn dashflow() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_dashflow"))
+}
+
+/// Runs a command, panicking with its output if it fails.
+pub fn ok(cmd: &mut Command) -> String {
+    let out = cmd.output().expect("spawn");
+    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success(), "{cmd:?} failed ({}):\n{text}", out.status);
+    text
+}
+
+/// Every file under `dir` (relative path, bytes), sorted, skipping the run summary.
+pub fn tree(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
+    fn walk(base: &Path, dir: &Path, out: &mut Vec<(PathBuf, Vec<u8>)>) {
+        for e in std::fs::read_dir(dir).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                walk(base, &p, out);
+            } else if p.file_name().unwrap() != "_dashflow_summary.json" {
+                out.push((p.strip_prefix(base).unwrap().to_path_buf(), std::fs::read(&p).unwrap()));
+            }
+        }
+    }
+    let mut out = Vec::new();
+    walk(dir, dir, &mut out);
+    out.sort();
+    out
+}
+
+/// Writes a pipeline file into `dir` and returns its path.
+pub fn write_pipeline(dir: &Path, name: &str, text: &str) -> PathBuf {
+    let p = dir.join(name);
+    std::fs::write(&p, text).unwrap();
+    p
+}

@@ -1,0 +1,141 @@
+//! Whole runs of the binary: the demo, read back by pyarrow; independence from the number of
+//! workers and processes; bad input quarantined while the rest is committed; reruns.
+
+use std::path::Path;
+
+use crate::common::{dashflow, ok, root, shared_data, tree, write_pipeline};
+
+fn demo_pipeline(dir: &Path) -> std::path::PathBuf {
+    let demo = root().join("pipelines/demo");
+    let text = std::fs::read_to_string(root().join("pipelines/demo.yaml"))
+        .unwrap()
+        .replace("path: demo/drives", &format!("path: {}", demo.join("drives").display()))
+        .replace("dbc: demo/dashflow_demo.dbc", &format!("dbc: {}", demo.join("dashflow_demo.dbc").display()));
+    write_pipeline(dir, "demo.yaml", &text)
+}
+
+fn pyarrow_check(out: &Path) -> String {
+    ok(std::process::Command::new("python3")
+        .arg(root().join("tests/py/check_dataset.py"))
+        .arg(out)
+        .arg(root().join("schemas")))
+}
+
+fn summary(out: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(out.join("_dashflow_summary.json")).unwrap()).unwrap()
+}
+
+#[test]
+fn demo_reads_back_in_pyarrow_with_contract_schemas() {
+    let tmp = tempfile::tempdir().unwrap();
+    let p = demo_pipeline(tmp.path());
+    let out = tmp.path().join("out");
+    let text = ok(dashflow().arg("run").arg(&p).args(["--workers", "2"]).env("DASHFLOW_OUT", &out));
+    assert!(text.contains("drives:      3"), "{text}");
+    let s = summary(&out);
+    assert_eq!(s["rows"]["kinematics"], 11700, "{s}");
+    assert_eq!(s["bad_lines"], 4);
+    let checked = pyarrow_check(&out);
+    for t in ["can_signals", "kinematics", "quarantine"] {
+        assert!(checked.contains(&format!("{t}: ")), "{checked}");
+    }
+}
+
+#[test]
+fn bad_input_is_quarantined_and_the_rest_committed() {
+    let tmp = tempfile::tempdir().unwrap();
+    let p = demo_pipeline(tmp.path());
+    let out = tmp.path().join("out");
+    ok(dashflow().arg("run").arg(&p).env("DASHFLOW_OUT", &out));
+    let issues = summary(&out)["issues"].as_array().unwrap().clone();
+    let reasons: Vec<(&str, &str)> =
+        issues.iter().map(|i| (i["drive"].as_str().unwrap(), i["reason"].as_str().unwrap())).collect();
+    assert_eq!(reasons, vec![("drive_c", "malformed_lines"), ("drive_c", "not_a_can_log")]);
+    let malformed = &issues[0];
+    assert_eq!(malformed["bad_lines"], 4);
+    assert_eq!(
+        malformed["message"],
+        "4 malformed lines skipped (line 13: non-hex payload, line 24: wrong column count, line 35: unparsable time, line 46: payload longer than its length field)"
+    );
+    // drive_c's good lines are still decoded and committed, as are the other drives.
+    for d in ["drive_a", "drive_b", "drive_c"] {
+        assert!(out.join(format!("kinematics/drive={d}/part-00000.parquet")).is_file(), "{d}");
+    }
+    assert!(out.join("quarantine/drive=drive_c/part-00000.parquet").is_file());
+    // No temporary folders are left behind.
+    let leftovers: Vec<_> = tree(&out).into_iter().filter(|(p, _)| p.to_string_lossy().contains(".tmp-")).collect();
+    assert!(leftovers.is_empty(), "{leftovers:?}");
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+#[test]
+fn output_does_not_depend_on_workers_or_processes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let p = demo_pipeline(tmp.path());
+    let run = |name: &str, workers: &str| {
+        let out = tmp.path().join(name);
+        ok(dashflow().arg("run").arg(&p).args(["--workers", workers]).env("DASHFLOW_OUT", &out));
+        tree(&out)
+    };
+    let one = run("w1", "1");
+    let two = run("w2", "2");
+    // Two processes of one worker each, talking over loopback.
+    let out = tmp.path().join("p2");
+    let hosts = tmp.path().join("hosts");
+    std::fs::write(&hosts, format!("127.0.0.1:{}\n127.0.0.1:{}\n", free_port(), free_port())).unwrap();
+    let spawn = |i: &str| {
+        dashflow()
+            .arg("run")
+            .arg(&p)
+            .args(["--workers", "1", "--processes", "2", "--process", i, "--hostfile"])
+            .arg(&hosts)
+            .env("DASHFLOW_OUT", &out)
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap()
+    };
+    let (a, b) = (spawn("0"), spawn("1"));
+    for c in [a, b] {
+        let o = c.wait_with_output().unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    }
+    let procs = tree(&out);
+    assert!(one.len() >= 7, "{:?}", one.iter().map(|f| &f.0).collect::<Vec<_>>());
+    // Byte-identical files, not just equal tables.
+    assert!(one == two, "1 vs 2 workers differ");
+    assert!(one == procs, "1 worker vs 2 processes differ");
+}
+
+#[test]
+fn rerun_replaces_a_drive_atomically() {
+    let tmp = tempfile::tempdir().unwrap();
+    let p = demo_pipeline(tmp.path());
+    let out = tmp.path().join("out");
+    ok(dashflow().arg("run").arg(&p).env("DASHFLOW_OUT", &out));
+    let first = tree(&out);
+    // A stale extra part from an older run must not survive the rerun.
+    std::fs::write(out.join("kinematics/drive=drive_a/part-00009.parquet"), b"stale").unwrap();
+    ok(dashflow().arg("run").arg(&p).env("DASHFLOW_OUT", &out));
+    assert!(first == tree(&out));
+}
+
+#[test]
+fn shipped_rav4_pipeline_runs_on_the_real_logs() {
+    let Some(data) = shared_data() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("out");
+    let text = ok(dashflow()
+        .arg("run")
+        .arg(root().join("pipelines/rav4_can.yaml"))
+        .env("DASHFLOW_DATA", &data)
+        .env("DASHFLOW_OUT", &out));
+    assert!(text.contains("drives:      2"), "{text}");
+    let s = summary(&out);
+    // cantools decodes 206448 + 127350 values from these logs (../shared/data/reference).
+    assert_eq!(s["rows"]["can_signals"], 206_448 + 127_350, "{s}");
+    pyarrow_check(&out);
+}
