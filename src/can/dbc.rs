@@ -333,8 +333,10 @@ fn tolerate(text: &str) -> (String, Vec<String>) {
             }
         } else if trimmed.starts_with("SG_ ") {
             // `(1, 0)[0|255]` -> `(1,0) [0|255]`
-            if let (Some(open), Some(close)) = (l.find('('), l.find(')')) {
-                if open < close {
+            if let (Some(open), Some(close)) = (l.find('('), l.find(')'))
+                && open < close
+            {
+                {
                     let inner: String = l[open + 1..close].chars().filter(|c| !c.is_whitespace()).collect();
                     let rest = l[close + 1..].to_string();
                     let rest = if rest.starts_with('[') { format!(" {rest}") } else { rest };

@@ -103,20 +103,34 @@ impl SignalTable {
         let mut msg = Vec::with_capacity(total);
         let mut sig = Vec::with_capacity(total);
         let mut value = Vec::with_capacity(total);
+        let (mut m_time, mut m_bus) = (Vec::new(), Vec::new());
         for m in decoded {
+            // Times and buses of the message's frames, gathered once and copied per signal.
+            m_time.clear();
+            m_bus.clear();
+            m_time.extend(m.rows.iter().map(|&r| frames.time_ns[r as usize]));
+            m_bus.extend(m.rows.iter().map(|&r| frames.bus[r as usize]));
+            let frame_id = frames.id[m.rows[0] as usize];
             for (si, col) in m.signals.iter().enumerate() {
                 let sig_key = self.signal_base[m.message] + si as i32;
-                for ((&r, &v), &ok) in m.rows.iter().zip(&col.values).zip(&col.valid) {
-                    if ok {
-                        let r = r as usize;
-                        time.push(frames.time_ns[r]);
-                        bus.push(frames.bus[r]);
-                        id.push(frames.id[r]);
-                        msg.push(m.message as i32);
-                        sig.push(sig_key);
-                        value.push(v);
+                let before = value.len();
+                if col.valid.iter().all(|v| *v) {
+                    time.extend_from_slice(&m_time);
+                    bus.extend_from_slice(&m_bus);
+                    value.extend_from_slice(&col.values);
+                } else {
+                    for (k, &ok) in col.valid.iter().enumerate() {
+                        if ok {
+                            time.push(m_time[k]);
+                            bus.push(m_bus[k]);
+                            value.push(col.values[k]);
+                        }
                     }
                 }
+                let n = value.len() - before;
+                id.resize(id.len() + n, frame_id);
+                msg.resize(msg.len() + n, m.message as i32);
+                sig.resize(sig.len() + n, sig_key);
             }
         }
         let dict = |keys: Vec<i32>, values: &ArrayRef| -> ArrayRef {

@@ -3,7 +3,7 @@
 //! are skipped, counted and the first few reported by line number.
 
 use std::fs::File;
-use std::io::{BufRead, BufReader, Read};
+use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -164,30 +164,55 @@ impl FrameBuilder {
 /// Streams a CAN log file as batches of frames (schema [`frames_schema`]).
 pub struct LogReader {
     path: PathBuf,
-    input: BufReader<Box<dyn Read + Send>>,
+    input: Box<dyn Read + Send>,
+    /// Read buffer: `buf[pos..len]` is unparsed input.
+    buf: Vec<u8>,
+    pos: usize,
+    len: usize,
+    eof: bool,
     format: Parsed,
     batch_rows: usize,
     line_no: u64,
-    line: Vec<u8>,
     builder: FrameBuilder,
     report: ReadReport,
     done: bool,
     ifaces: Vec<Vec<u8>>,
 }
 
+const CHUNK: usize = 1 << 20;
+
 #[derive(Debug, Clone, Copy)]
 enum Parsed {
-    Strym { cols: usize, time: usize, bus: usize, id: usize, msg: usize, len: Option<usize> },
+    Strym([Col; 8], usize),
     Candump,
 }
 
 impl LogReader {
     /// Opens `path`, detecting or checking its format from the first line.
     pub fn open(path: &Path, format: LogFormat, batch_rows: usize) -> Result<Self, ReadError> {
-        let io = |source| ReadError::Io { path: path.into(), source };
-        let file = File::open(path).map_err(io)?;
-        let mut input: BufReader<Box<dyn Read + Send>> = BufReader::with_capacity(1 << 20, Box::new(file));
-        let head = input.fill_buf().map_err(io)?;
+        let file = File::open(path).map_err(|source| ReadError::Io { path: path.into(), source })?;
+        Self::from_reader(path, Box::new(file), format, batch_rows)
+    }
+
+    /// Reads a log from any byte stream; `path` names it in reports.
+    pub fn from_reader(path: &Path, input: Box<dyn Read + Send>, format: LogFormat, batch_rows: usize) -> Result<Self, ReadError> {
+        let mut r = Self {
+            path: path.into(),
+            input,
+            buf: vec![0; CHUNK],
+            pos: 0,
+            len: 0,
+            eof: false,
+            format: Parsed::Candump,
+            batch_rows: batch_rows.max(1),
+            line_no: 0,
+            builder: FrameBuilder::with_capacity(batch_rows.clamp(1, 1 << 16)),
+            report: ReadReport { path: path.into(), ..Default::default() },
+            done: false,
+            ifaces: Vec::new(),
+        };
+        r.fill()?;
+        let head = &r.buf[..r.len];
         let not = |why: String| ReadError::NotACanLog { path: path.into(), why };
         if head.is_empty() {
             return Err(not("the file is empty".into()));
@@ -195,7 +220,7 @@ impl LogReader {
         if head.iter().take(4096).any(|&b| b == 0) {
             return Err(not("binary content".into()));
         }
-        let first_end = head.iter().position(|&b| b == b'\n').unwrap_or(head.len());
+        let first_end = memchr::memchr(b'\n', head).unwrap_or(head.len());
         let first = String::from_utf8_lossy(&head[..first_end]).trim().to_string();
         let shown: String = first.chars().take(60).collect();
         let detected = if first.starts_with('(') {
@@ -205,7 +230,22 @@ impl LogReader {
             let find = |n: &str| names.iter().position(|c| c.eq_ignore_ascii_case(n));
             match (find("Time"), find("Bus"), find("MessageID"), find("Message")) {
                 (Some(time), Some(bus), Some(id), Some(msg)) => {
-                    Parsed::Strym { cols: names.len(), time, bus, id, msg, len: find("MessageLength") }
+                    let len = find("MessageLength");
+                    if names.len() > 8 {
+                        return Err(not(format!("a strym CSV has at most 8 columns; `{shown}` has {}", names.len())));
+                    }
+                    let mut cols = [Col::Skip; 8];
+                    for (k, c) in cols.iter_mut().enumerate().take(names.len()) {
+                        *c = match k {
+                            _ if k == time => Col::Time,
+                            _ if k == bus => Col::Bus,
+                            _ if k == id => Col::Id,
+                            _ if k == msg => Col::Msg,
+                            _ if Some(k) == len => Col::Len,
+                            _ => Col::Skip,
+                        };
+                    }
+                    Parsed::Strym(cols, names.len())
                 }
                 _ => {
                     return Err(not(format!(
@@ -215,29 +255,15 @@ impl LogReader {
             }
         };
         match (format, detected) {
-            (LogFormat::StrymCsv, Parsed::Candump) => {
-                return Err(not("expected strym CSV, found a candump log".into()));
-            }
-            (LogFormat::Candump, Parsed::Strym { .. }) => {
+            (LogFormat::StrymCsv, Parsed::Candump) => return Err(not("expected strym CSV, found a candump log".into())),
+            (LogFormat::Candump, Parsed::Strym(..)) => {
                 return Err(not("expected a candump log, found a CSV header".into()));
             }
             _ => {}
         }
-        let mut r = Self {
-            path: path.into(),
-            input,
-            format: detected,
-            batch_rows: batch_rows.max(1),
-            line_no: 0,
-            line: Vec::with_capacity(256),
-            builder: FrameBuilder::with_capacity(batch_rows.clamp(1, 1 << 16)),
-            report: ReadReport { path: path.into(), ..Default::default() },
-            done: false,
-            ifaces: Vec::new(),
-        };
-        if let Parsed::Strym { .. } = detected {
-            r.line.clear();
-            r.input.read_until(b'\n', &mut r.line).map_err(io)?;
+        r.format = detected;
+        if let Parsed::Strym(..) = detected {
+            r.pos = (first_end + 1).min(r.len);
             r.line_no = 1;
         }
         Ok(r)
@@ -253,34 +279,72 @@ impl LogReader {
         &self.path
     }
 
+    /// Moves unparsed bytes to the front and reads more; grows the buffer for very long lines.
+    fn fill(&mut self) -> Result<(), ReadError> {
+        self.buf.copy_within(self.pos..self.len, 0);
+        self.len -= self.pos;
+        self.pos = 0;
+        if self.len == self.buf.len() {
+            self.buf.resize(self.buf.len() * 2, 0);
+        }
+        while !self.eof && self.len < self.buf.len() {
+            match self.input.read(&mut self.buf[self.len..]) {
+                Ok(0) => self.eof = true,
+                Ok(n) => {
+                    self.len += n;
+                    if self.len >= CHUNK / 2 {
+                        break;
+                    }
+                }
+                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+                Err(source) => return Err(ReadError::Io { path: self.path.clone(), source }),
+            }
+        }
+        Ok(())
+    }
+
+    /// The next line as a range of `buf`, without its line ending.
+    #[inline]
+    fn next_line(&mut self) -> Result<Option<(usize, usize)>, ReadError> {
+        loop {
+            if let Some(i) = memchr::memchr(b'\n', &self.buf[self.pos..self.len]) {
+                let (s, e) = (self.pos, self.pos + i);
+                self.pos = e + 1;
+                return Ok(Some((s, e)));
+            }
+            if self.eof {
+                if self.pos < self.len {
+                    let s = self.pos;
+                    self.pos = self.len;
+                    return Ok(Some((s, self.len)));
+                }
+                return Ok(None);
+            }
+            self.fill()?;
+        }
+    }
+
     /// Reads the next batch; `Ok(None)` at the end of the file.
     pub fn next_batch(&mut self) -> Result<Option<RecordBatch>, ReadError> {
         if self.done {
             return Ok(None);
         }
         while self.builder.len() < self.batch_rows {
-            self.line.clear();
-            let n = self
-                .input
-                .read_until(b'\n', &mut self.line)
-                .map_err(|source| ReadError::Io { path: self.path.clone(), source })?;
-            if n == 0 {
+            let Some((s, mut e)) = self.next_line()? else {
                 self.done = true;
                 break;
-            }
+            };
             self.line_no += 1;
-            let mut l: &[u8] = &self.line;
-            while let [rest @ .., b'\n' | b'\r'] = l {
-                l = rest;
+            while e > s && matches!(self.buf[e - 1], b'\r' | b' ' | b'\t') {
+                e -= 1;
             }
-            if l.is_empty() {
+            if e == s {
                 continue;
             }
             self.report.lines += 1;
+            let l = &self.buf[s..e];
             let res = match self.format {
-                Parsed::Strym { cols, time, bus, id, msg, len } => {
-                    parse_strym(l, cols, time, bus, id, msg, len, &mut self.builder)
-                }
+                Parsed::Strym(cols, n) => parse_strym(l, &cols[..n], &mut self.builder),
                 Parsed::Candump => parse_candump(l, &mut self.ifaces, &mut self.builder),
             };
             match res {
@@ -380,66 +444,181 @@ fn trim(mut s: &[u8]) -> &[u8] {
     s
 }
 
+/// Nibble values of hex digits; 0x10 marks a byte that is not one.
+const HEX: [u8; 256] = {
+    let mut t = [0x10u8; 256];
+    let mut i = 0;
+    while i < 10 {
+        t[b'0' as usize + i] = i as u8;
+        i += 1;
+    }
+    let mut i = 0;
+    while i < 6 {
+        t[b'a' as usize + i] = 10 + i as u8;
+        t[b'A' as usize + i] = 10 + i as u8;
+        i += 1;
+    }
+    t
+};
+
 /// Appends hex bytes to `out`; `false` if not hex or too long.
 #[inline]
 fn push_hex(hex: &[u8], out: &mut Vec<u8>) -> bool {
-    if hex.len() % 2 != 0 || hex.len() > 128 {
+    if !hex.len().is_multiple_of(2) || hex.len() > 128 {
         return false;
     }
-    let start = out.len();
-    for pair in hex.chunks_exact(2) {
-        match (hex_val(pair[0]), hex_val(pair[1])) {
-            (Some(h), Some(l)) => out.push(h << 4 | l),
-            _ => {
-                out.truncate(start);
-                return false;
-            }
-        }
+    let mut bytes = [0u8; 64];
+    let n = hex.len() / 2;
+    let mut bad = 0u8;
+    for (o, p) in bytes[..n].iter_mut().zip(hex.chunks_exact(2)) {
+        let (h, l) = (HEX[p[0] as usize], HEX[p[1] as usize]);
+        bad |= h | l;
+        *o = (h << 4) | (l & 0x0F);
     }
+    if bad & 0x10 != 0 {
+        return false;
+    }
+    out.extend_from_slice(&bytes[..n]);
     true
 }
 
-#[allow(clippy::too_many_arguments)]
-#[inline]
-fn parse_strym(
-    line: &[u8],
-    cols: usize,
-    time: usize,
-    bus: usize,
-    id: usize,
-    msg: usize,
-    len: Option<usize>,
-    b: &mut FrameBuilder,
-) -> Result<bool, BadLine> {
-    let mut fields: [&[u8]; 8] = [&[]; 8];
-    let mut n = 0;
-    for f in line.split(|&c| c == b',') {
-        if n < fields.len() {
-            fields[n] = f;
+const POW10: [i64; 10] = [1, 10, 100, 1_000, 10_000, 100_000, 1_000_000, 10_000_000, 100_000_000, 1_000_000_000];
+
+/// What a strym CSV column holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Col {
+    Time,
+    Bus,
+    Id,
+    Msg,
+    Len,
+    Skip,
+}
+
+/// Parses unsigned decimal digits at `line[*i..]`; stops at the first non-digit.
+#[inline(always)]
+fn digits(line: &[u8], i: &mut usize) -> Option<u64> {
+    let start = *i;
+    let mut v: u64 = 0;
+    while let Some(&c) = line.get(*i) {
+        let d = c.wrapping_sub(b'0');
+        if d > 9 {
+            break;
         }
-        n += 1;
+        v = v.wrapping_mul(10).wrapping_add(d as u64);
+        *i += 1;
     }
-    if n != cols || n > fields.len() {
+    (*i > start && *i - start <= 19).then_some(v)
+}
+
+/// Skips spaces, then requires a field end (`,` or end of line).
+#[inline(always)]
+fn field_end(line: &[u8], i: &mut usize) -> bool {
+    while line.get(*i) == Some(&b' ') {
+        *i += 1;
+    }
+    matches!(line.get(*i), None | Some(b','))
+}
+
+/// One pass over a strym CSV line, field by field, without splitting it first.
+#[inline]
+fn parse_strym_fields(line: &[u8], cols: &[Col], b: &mut FrameBuilder) -> Result<(), BadLine> {
+    let mut i = 0;
+    let (mut t, mut bus, mut id, mut len) = (0i64, 0u64, 0u64, None);
+    let mut hex: &[u8] = &[];
+    for (k, col) in cols.iter().enumerate() {
+        if k > 0 {
+            if line.get(i) != Some(&b',') {
+                return Err(BadLine::ColumnCount);
+            }
+            i += 1;
+        }
+        while line.get(i) == Some(&b' ') {
+            i += 1;
+        }
+        match col {
+            Col::Time => {
+                let start = i;
+                let secs = digits(line, &mut i).ok_or(BadLine::Time)?;
+                let mut ns = 0i64;
+                if line.get(i) == Some(&b'.') {
+                    i += 1;
+                    let f0 = i;
+                    while let Some(&c) = line.get(i) {
+                        let d = c.wrapping_sub(b'0');
+                        if d > 9 {
+                            break;
+                        }
+                        // Digits past nanoseconds are dropped (truncated, like the exact parser).
+                        if i - f0 < 9 {
+                            ns = ns * 10 + d as i64;
+                        }
+                        i += 1;
+                    }
+                    let n = i - f0;
+                    if n == 0 || n > 18 {
+                        return Err(BadLine::Time);
+                    }
+                    ns *= POW10[9 - n.min(9)];
+                }
+                if i - start > 30 || secs > 99_999_999_999 || !field_end(line, &mut i) {
+                    return Err(BadLine::Time);
+                }
+                t = secs as i64 * 1_000_000_000 + ns;
+            }
+            Col::Bus | Col::Id | Col::Len => {
+                let v = if line[i..].starts_with(b"0x") || line[i..].starts_with(b"0X") {
+                    let start = i + 2;
+                    i = start;
+                    while line.get(i).is_some_and(|c| c.is_ascii_hexdigit()) {
+                        i += 1;
+                    }
+                    parse_hex_u64(&line[start..i])
+                } else {
+                    digits(line, &mut i)
+                };
+                let v = v.filter(|_| field_end(line, &mut i)).ok_or(BadLine::Number)?;
+                match col {
+                    Col::Bus => bus = v,
+                    Col::Id => id = v,
+                    _ => len = Some(v),
+                }
+            }
+            Col::Msg => {
+                let start = i;
+                i += memchr::memchr(b',', &line[i..]).unwrap_or(line.len() - i);
+                hex = trim(&line[start..i]);
+            }
+            Col::Skip => i += memchr::memchr(b',', &line[i..]).unwrap_or(line.len() - i),
+        }
+    }
+    if i != line.len() {
         return Err(BadLine::ColumnCount);
     }
-    let t = parse_seconds_ns(trim(fields[time])).ok_or(BadLine::Time)?;
-    let bus_v = parse_uint(fields[bus]).filter(|&v| v <= 255).ok_or(BadLine::Number)?;
-    let id_v = parse_uint(fields[id]).filter(|&v| v <= 0x1FFF_FFFF).ok_or(BadLine::Number)?;
-    let hex = trim(fields[msg]);
-    if let Some(li) = len {
-        let l = parse_uint(fields[li]).filter(|&v| v <= 64).ok_or(BadLine::Number)?;
-        if hex.len() as u64 > 2 * l {
-            return Err(BadLine::LongerThanLength);
-        }
+    if bus > 255 || id > 0x1FFF_FFFF || len.is_some_and(|l| l > 64) {
+        return Err(BadLine::Number);
+    }
+    if len.is_some_and(|l| hex.len() as u64 > 2 * l) {
+        return Err(BadLine::LongerThanLength);
     }
     if !push_hex(hex, &mut b.data) {
         return Err(BadLine::Payload);
     }
     b.time.push(t);
-    b.bus.push(bus_v as u8);
-    b.id.push(id_v as u32);
+    b.bus.push(bus as u8);
+    b.id.push(id as u32);
     b.offsets.push(b.data.len() as i32);
-    Ok(true)
+    Ok(())
+}
+
+#[inline]
+fn parse_strym(line: &[u8], cols: &[Col], b: &mut FrameBuilder) -> Result<bool, BadLine> {
+    match parse_strym_fields(line, cols, b) {
+        Ok(()) => Ok(true),
+        // A line with the wrong number of fields says so, whatever field it failed in.
+        Err(_) if memchr::memchr_iter(b',', line).count() + 1 != cols.len() => Err(BadLine::ColumnCount),
+        Err(e) => Err(e),
+    }
 }
 
 #[inline]
@@ -485,10 +664,10 @@ fn parse_candump(line: &[u8], ifaces: &mut Vec<Vec<u8>>, b: &mut FrameBuilder) -
 /// `can0` -> 0, `vcan3` -> 3; interfaces without a number get numbers in order of appearance.
 fn interface_bus(iface: &[u8], seen: &mut Vec<Vec<u8>>) -> u8 {
     let digits = iface.iter().rev().take_while(|c| c.is_ascii_digit()).count();
-    if digits > 0 {
-        if let Some(v) = parse_uint(&iface[iface.len() - digits..]).filter(|&v| v <= 255) {
-            return v as u8;
-        }
+    if digits > 0
+        && let Some(v) = parse_uint(&iface[iface.len() - digits..]).filter(|&v| v <= 255)
+    {
+        return v as u8;
     }
     if let Some(p) = seen.iter().position(|s| s == iface) {
         return p as u8;

@@ -365,11 +365,11 @@ fn validate_stages(items: &[Node], ctx: &mut Ctx<'_>) -> Vec<StageDecl> {
     // Two sinks writing one table would overwrite each other.
     let mut tables: HashMap<&str, &str> = HashMap::new();
     for s in &out {
-        if let StageSpec::ParquetSink(sink) = &s.spec {
-            if let Some(prev) = tables.insert(sink.table.as_str(), s.id.as_str()) {
-                ctx.problems.stage = Some(s.id.clone());
-                ctx.problems.at(s.pos, format!("table `{}` is already written by stage `{prev}`", sink.table));
-            }
+        if let StageSpec::ParquetSink(sink) = &s.spec
+            && let Some(prev) = tables.insert(sink.table.as_str(), s.id.as_str())
+        {
+            ctx.problems.stage = Some(s.id.clone());
+            ctx.problems.at(s.pos, format!("table `{}` is already written by stage `{prev}`", sink.table));
         }
     }
     ctx.problems.stage = None;
@@ -497,8 +497,10 @@ fn resolve_input(
         problems.at(pos, format!("stage `{sid}` writes a table and has no output to read"));
         return None;
     };
-    if let Some(accepts) = kind.accepts {
-        if !accepts.contains(&produced) {
+    if let Some(accepts) = kind.accepts
+        && !accepts.contains(&produced)
+    {
+        {
             problems.at(
                 pos,
                 format!("a `{}` stage reads {}, but `{text}` produces {produced}", kind.name, accepts.join(" or ")),

@@ -220,7 +220,7 @@ pub fn run(pipeline: Arc<Pipeline>, opts: &RunOptions) -> Result<Summary, Engine
                         operators::can_read(drives.clone(), &decl.id, spec.clone(), &pipeline.drives.can)
                     }
                     StageSpec::CanDecode(spec) => {
-                        operators::can_decode(upstream.expect("validated input"), &decl.id, spec.clone())
+                        operators::can_decode(upstream.expect("validated input"), &decl.id, (**spec).clone())
                     }
                     StageSpec::ParquetSink(spec) => operators::parquet_sink(
                         upstream.expect("validated input"),

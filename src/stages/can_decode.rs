@@ -107,7 +107,7 @@ pub(crate) fn parse(node: &Node, ctx: &mut Ctx<'_>, _up: Option<&StageSpec>) -> 
         None => None,
         Some(k) => Some((resolve_kinematics(k, node.get("kinematics").map(|(_, v)| v), &db, ctx)?, k.buses.clone())),
     };
-    Some(StageSpec::CanDecode(CanDecodeSpec { dbc_path: path, db, buses: raw.buses, kinematics }))
+    Some(StageSpec::CanDecode(Box::new(CanDecodeSpec { dbc_path: path, db, buses: raw.buses, kinematics })))
 }
 
 fn locate<'a>(node: Option<&'a Node>, key: &str) -> Option<&'a Node> {

@@ -36,7 +36,7 @@ pub enum StageSpec {
     /// Reads CAN logs.
     CanRead(can_read::CanReadSpec),
     /// Decodes CAN frames through a DBC.
-    CanDecode(can_decode::CanDecodeSpec),
+    CanDecode(Box<can_decode::CanDecodeSpec>),
     /// Writes a Parquet dataset.
     ParquetSink(parquet_sink::SinkSpec),
 }

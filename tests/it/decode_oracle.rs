@@ -26,7 +26,7 @@ fn naive_raw(s: &SignalLayout, payload: &[u8]) -> Option<u64> {
             let mut pos = s.start_bit;
             for _ in 0..s.size {
                 raw = (raw << 1) | bit(pos)?;
-                pos = if pos % 8 == 0 { pos + 15 } else { pos - 1 };
+                pos = if pos.is_multiple_of(8) { pos + 15 } else { pos - 1 };
             }
         }
     }

@@ -46,8 +46,8 @@ fn ours(dbc: &Database, log: &std::path::Path) -> Groups {
         let names = sig.values().as_string::<i32>();
         let keys = sig.normalized_keys();
         let val = out.column(5).as_primitive::<Float64Type>();
-        for i in 0..out.num_rows() {
-            g.entry((id.value(i), names.value(keys[i]).to_string()))
+        for (i, &key) in keys.iter().enumerate() {
+            g.entry((id.value(i), names.value(key).to_string()))
                 .or_default()
                 .push(((time.value(i) as f64 / 1e3).round() as i64, val.value(i)));
         }
