@@ -195,7 +195,12 @@ impl LogReader {
     }
 
     /// Reads a log from any byte stream; `path` names it in reports.
-    pub fn from_reader(path: &Path, input: Box<dyn Read + Send>, format: LogFormat, batch_rows: usize) -> Result<Self, ReadError> {
+    pub fn from_reader(
+        path: &Path,
+        input: Box<dyn Read + Send>,
+        format: LogFormat,
+        batch_rows: usize,
+    ) -> Result<Self, ReadError> {
         let mut r = Self {
             path: path.into(),
             input,
@@ -255,7 +260,9 @@ impl LogReader {
             }
         };
         match (format, detected) {
-            (LogFormat::StrymCsv, Parsed::Candump) => return Err(not("expected strym CSV, found a candump log".into())),
+            (LogFormat::StrymCsv, Parsed::Candump) => {
+                return Err(not("expected strym CSV, found a candump log".into()));
+            }
             (LogFormat::Candump, Parsed::Strym(..)) => {
                 return Err(not("expected a candump log, found a CSV header".into()));
             }
@@ -722,8 +729,9 @@ mod tests {
                 (6, "payload longer than its length field")
             ]
         );
-        let last = batches.last().unwrap();
-        assert_eq!(last.column(3).as_binary::<i32>().value(0), &[0x00, 0x11]);
+        let all = arrow::compute::concat_batches(&frames_schema(), &batches).unwrap();
+        assert_eq!(all.column(3).as_binary::<i32>().value(1), &[0x00, 0x11]);
+        assert_eq!(all.column(2).as_primitive::<arrow::datatypes::UInt32Type>().values(), &[180, 36]);
     }
 
     #[test]

@@ -1,0 +1,26 @@
+#!/usr/bin/env bash
+# Installs what dashflow needs on Debian 12 with Rust already installed. Idempotent: a second
+# run only checks. Debian packages: a C toolchain and pkg-config (zstd is built from source by
+# its crate). Python tools for the tests: pyarrow (independent Parquet reader), numpy,
+# cantools (independent CAN decoder for the comparison script and demo-data generator).
+set -euo pipefail
+
+need_apt=()
+for pkg in build-essential pkg-config python3 python3-pip; do
+  dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q "install ok installed" || need_apt+=("$pkg")
+done
+if [ ${#need_apt[@]} -gt 0 ]; then
+  SUDO=""; [ "$(id -u)" -eq 0 ] || SUDO="sudo"
+  $SUDO apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${need_apt[@]}"
+fi
+
+py=python3
+if ! $py -c "import pyarrow, numpy, cantools" 2>/dev/null; then
+  # Debian's system Python refuses pip installs without this flag (PEP 668); a pyenv or venv
+  # Python ignores it.
+  $py -m pip install --quiet --disable-pip-version-check --break-system-packages \
+    "pyarrow>=15" "numpy>=1.24" "cantools==45.1.0" 2>/dev/null \
+  || $py -m pip install --quiet --disable-pip-version-check "pyarrow>=15" "numpy>=1.24" "cantools==45.1.0"
+fi
+$py -c "import pyarrow, cantools; print('setup ok: pyarrow', pyarrow.__version__, '/ cantools', cantools.__version__)"
