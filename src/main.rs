@@ -15,6 +15,11 @@ use dashflow::can::reader::{LogFormat, LogReader};
 use dashflow::can::{SignalTable, decode, frame_view};
 use dashflow::engine::{self, RunOptions};
 
+// Batches are allocated and freed at a high rate; mimalloc keeps freed pages instead of returning
+// them to the kernel, which with glibc costs a page fault per page of every new batch.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 #[derive(Parser)]
 #[command(name = "dashflow", version, about = "Turn recorded drives (dashcam video + CAN logs) into Parquet datasets")]
 struct Cli {

@@ -38,10 +38,24 @@ impl FrameView<'_> {
 /// The decoded values of one signal over a message's frames.
 #[derive(Debug, Clone, Default)]
 pub struct SignalColumn {
-    /// Physical values (`raw * factor + offset`); meaningless where not `valid`.
+    /// Physical values (`raw * factor + offset`); meaningless where not valid.
     pub values: Vec<f64>,
-    /// Whether each frame carries the signal (long enough, multiplexor matching).
-    pub valid: Vec<bool>,
+    /// Whether each frame carries the signal (long enough, multiplexor matching); `None` when
+    /// every frame does, the common case, which then costs nothing.
+    pub valid: Option<Vec<bool>>,
+}
+
+impl SignalColumn {
+    /// Whether frame `k` carries the signal.
+    #[inline]
+    pub fn is_valid(&self, k: usize) -> bool {
+        self.valid.as_ref().is_none_or(|v| v[k])
+    }
+
+    /// Number of frames that carry the signal.
+    pub fn count(&self) -> usize {
+        self.valid.as_ref().map_or(self.values.len(), |v| v.iter().filter(|x| **x).count())
+    }
 }
 
 /// All signals of one message decoded over the frames that carry it.
@@ -80,11 +94,12 @@ pub fn group_by_message(db: &Database, frames: &FrameView<'_>, buses: Option<&[u
 pub fn decode_message(msg: &MessageLayout, message: usize, frames: &FrameView<'_>, rows: Vec<u32>) -> MessageColumns {
     let n = rows.len();
     let max_b0 = msg.signals.iter().map(|s| s.byte_span().0).max().unwrap_or(0);
-    let mut max_len = 0usize;
+    let (mut max_len, mut min_len) = (0usize, usize::MAX);
     let mut lens = Vec::with_capacity(n);
     for &r in &rows {
         let l = frames.payload(r as usize).len();
         max_len = max_len.max(l);
+        min_len = min_len.min(l);
         lens.push(l as u8);
     }
     let stride = max_len.max(max_b0 + WINDOW);
@@ -103,14 +118,14 @@ pub fn decode_message(msg: &MessageLayout, message: usize, frames: &FrameView<'_
     for s in &msg.signals {
         extract_raw(s, &buf, stride, &mut raws);
         let need = s.byte_span().1 + 1;
-        let mut valid: Vec<bool> = lens.iter().map(|&l| l as usize >= need).collect();
-        if let (Mux::When(v), Some(sw)) = (s.mux, switch_raw.as_ref()) {
-            for (ok, &x) in valid.iter_mut().zip(sw) {
-                *ok &= x == v;
+        let valid = match (s.mux, switch_raw.as_ref()) {
+            (Mux::When(v), Some(sw)) => {
+                Some(lens.iter().zip(sw).map(|(&l, &x)| l as usize >= need && x == v).collect())
             }
-        } else if let (Mux::When(_), None) = (s.mux, switch_raw.as_ref()) {
-            valid.iter_mut().for_each(|v| *v = false);
-        }
+            (Mux::When(_), None) => Some(vec![false; n]),
+            _ if min_len >= need => None,
+            _ => Some(lens.iter().map(|&l| l as usize >= need).collect()),
+        };
         let values = physical(s, &raws);
         cols.push(SignalColumn { values, valid });
     }

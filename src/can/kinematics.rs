@@ -91,7 +91,7 @@ pub fn build(
             for (ci, src) in map.columns.iter().enumerate() {
                 if let Some(src) = src.filter(|s| s.message == m.message) {
                     let col = &m.signals[src.signal];
-                    if col.valid[k] {
+                    if col.is_valid(k) {
                         row.v[ci] = Some(col.values[k] * src.scale + src.offset);
                         any = true;
                     }
@@ -99,7 +99,7 @@ pub fn build(
             }
             if let Some(l) = map.lead.filter(|l| l.message == m.message) {
                 let col = &m.signals[l.signal];
-                if col.valid[k] {
+                if col.is_valid(k) {
                     row.lead = Some(col.values[k] < l.no_lead_at_least);
                     any = true;
                 }

@@ -95,8 +95,7 @@ impl SignalTable {
 
     /// One record batch of all present signal values.
     pub fn build(&self, frames: &FrameView<'_>, decoded: &[MessageColumns]) -> RecordBatch {
-        let total: usize =
-            decoded.iter().flat_map(|m| m.signals.iter()).map(|s| s.valid.iter().filter(|v| **v).count()).sum();
+        let total: usize = decoded.iter().flat_map(|m| m.signals.iter()).map(|s| s.count()).sum();
         let mut time = Vec::with_capacity(total);
         let mut bus = Vec::with_capacity(total);
         let mut id = Vec::with_capacity(total);
@@ -114,18 +113,18 @@ impl SignalTable {
             for (si, col) in m.signals.iter().enumerate() {
                 let sig_key = self.signal_base[m.message] + si as i32;
                 let before = value.len();
-                if col.valid.iter().all(|v| *v) {
-                    time.extend_from_slice(&m_time);
-                    bus.extend_from_slice(&m_bus);
-                    value.extend_from_slice(&col.values);
-                } else {
-                    for (k, &ok) in col.valid.iter().enumerate() {
+                if let Some(valid) = &col.valid {
+                    for (k, &ok) in valid.iter().enumerate() {
                         if ok {
                             time.push(m_time[k]);
                             bus.push(m_bus[k]);
                             value.push(col.values[k]);
                         }
                     }
+                } else {
+                    time.extend_from_slice(&m_time);
+                    bus.extend_from_slice(&m_bus);
+                    value.extend_from_slice(&col.values);
                 }
                 let n = value.len() - before;
                 id.resize(id.len() + n, frame_id);

@@ -485,7 +485,12 @@ fn push_hex(hex: &[u8], out: &mut Vec<u8>) -> bool {
     if bad & 0x10 != 0 {
         return false;
     }
-    out.extend_from_slice(&bytes[..n]);
+    // A fixed-size copy for classic frames compiles to one store instead of a memmove call.
+    if n == 8 {
+        out.extend_from_slice(&bytes[..8]);
+    } else {
+        out.extend_from_slice(&bytes[..n]);
+    }
     true
 }
 
@@ -502,7 +507,55 @@ enum Col {
     Skip,
 }
 
-/// Parses unsigned decimal digits at `line[*i..]`; stops at the first non-digit.
+/// Up to 8 leading decimal digits of an 8-byte little-endian window: (value, digit count).
+/// SWAR: all eight bytes are classified and combined with three multiplications.
+#[inline(always)]
+fn swar8(w: u64) -> (u64, usize) {
+    let d = w.wrapping_sub(0x3030_3030_3030_3030);
+    let non_digit = (d.wrapping_add(0x7676_7676_7676_7676) | d) & 0x8080_8080_8080_8080;
+    let n = (non_digit.trailing_zeros() / 8) as usize;
+    if n == 0 {
+        return (0, 0);
+    }
+    // Left-align the n digits so the missing ones read as leading zeros.
+    let mut v = if n == 8 { d } else { d << (8 * (8 - n)) };
+    v = (v.wrapping_mul(10)).wrapping_add(v >> 8);
+    v = ((v & 0x0000_00FF_0000_00FF).wrapping_mul(100 + (1_000_000 << 32))
+        + ((v >> 16) & 0x0000_00FF_0000_00FF).wrapping_mul(1 + (10_000 << 32)))
+        >> 32;
+    (v, n)
+}
+
+/// A run of decimal digits at `line[*i..]`: (value, count), using 8-byte windows where the line
+/// is long enough. Values of more than 19 digits are not meaningful (callers reject them).
+#[inline(always)]
+fn digit_run(line: &[u8], i: &mut usize) -> (u64, usize) {
+    let start = *i;
+    let mut v: u64 = 0;
+    while *i + 8 <= line.len() {
+        let w = u64::from_le_bytes(line[*i..*i + 8].try_into().expect("8 bytes"));
+        let (x, n) = swar8(w);
+        v = v.wrapping_mul(POW10U[n]).wrapping_add(x);
+        *i += n;
+        if n < 8 {
+            return (v, *i - start);
+        }
+    }
+    while let Some(&c) = line.get(*i) {
+        let d = c.wrapping_sub(b'0');
+        if d > 9 {
+            break;
+        }
+        v = v.wrapping_mul(10).wrapping_add(d as u64);
+        *i += 1;
+    }
+    (v, *i - start)
+}
+
+const POW10U: [u64; 9] = [1, 10, 100, 1_000, 10_000, 100_000, 1_000_000, 10_000_000, 100_000_000];
+
+/// Parses unsigned decimal digits at `line[*i..]`; stops at the first non-digit. Scalar: bus,
+/// id and length fields are a few digits, where a SWAR window costs more than it saves.
 #[inline(always)]
 fn digits(line: &[u8], i: &mut usize) -> Option<u64> {
     let start = *i;
@@ -546,27 +599,21 @@ fn parse_strym_fields(line: &[u8], cols: &[Col], b: &mut FrameBuilder) -> Result
         match col {
             Col::Time => {
                 let start = i;
-                let secs = digits(line, &mut i).ok_or(BadLine::Time)?;
+                let (secs, n) = digit_run(line, &mut i);
+                if n == 0 || n > 19 {
+                    return Err(BadLine::Time);
+                }
                 let mut ns = 0i64;
                 if line.get(i) == Some(&b'.') {
                     i += 1;
                     let f0 = i;
-                    while let Some(&c) = line.get(i) {
-                        let d = c.wrapping_sub(b'0');
-                        if d > 9 {
-                            break;
-                        }
-                        // Digits past nanoseconds are dropped (truncated, like the exact parser).
-                        if i - f0 < 9 {
-                            ns = ns * 10 + d as i64;
-                        }
-                        i += 1;
-                    }
-                    let n = i - f0;
+                    let (frac, n) = digit_run(line, &mut i);
                     if n == 0 || n > 18 {
                         return Err(BadLine::Time);
                     }
-                    ns *= POW10[9 - n.min(9)];
+                    // Digits past nanoseconds are dropped (truncated, like the exact parser).
+                    ns = if n <= 9 { frac as i64 * POW10[9 - n] } else { (frac / 10u64.pow((n - 9) as u32)) as i64 };
+                    let _ = f0;
                 }
                 if i - start > 30 || secs > 99_999_999_999 || !field_end(line, &mut i) {
                     return Err(BadLine::Time);
@@ -592,8 +639,11 @@ fn parse_strym_fields(line: &[u8], cols: &[Col], b: &mut FrameBuilder) -> Result
                 }
             }
             Col::Msg => {
+                // A payload is at most 128 characters: a plain scan beats a memchr call.
                 let start = i;
-                i += memchr::memchr(b',', &line[i..]).unwrap_or(line.len() - i);
+                while i < line.len() && line[i] != b',' {
+                    i += 1;
+                }
                 hex = trim(&line[start..i]);
             }
             Col::Skip => i += memchr::memchr(b',', &line[i..]).unwrap_or(line.len() - i),

@@ -241,7 +241,7 @@ fn subset(m: &crate::can::decode::MessageColumns, keep: &[usize]) -> crate::can:
             .iter()
             .map(|s| crate::can::decode::SignalColumn {
                 values: keep.iter().map(|&k| s.values[k]).collect(),
-                valid: keep.iter().map(|&k| s.valid[k]).collect(),
+                valid: s.valid.as_ref().map(|v| keep.iter().map(|&k| v[k]).collect()),
             })
             .collect(),
     }

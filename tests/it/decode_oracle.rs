@@ -124,10 +124,10 @@ proptest! {
         for (i, p) in payloads.iter().enumerate() {
             match naive_value(&sig, p) {
                 Some(want) => {
-                    prop_assert!(col.valid[i], "frame {} should decode", i);
+                    prop_assert!(col.is_valid(i), "frame {} should decode", i);
                     prop_assert!(same(col.values[i], want), "frame {}: {} != {} for {:?} payload {:02x?}", i, col.values[i], want, sig, p);
                 }
-                None => prop_assert!(!col.valid[i], "frame {} is too short for {:?}", i, sig),
+                None => prop_assert!(!col.is_valid(i), "frame {} is too short for {:?}", i, sig),
             }
         }
     }
@@ -172,7 +172,9 @@ fn multiplexing_fd_and_short_frames() {
     let view = frame_view(&batch);
     let d = decode::decode_all(&db, &view, None);
     let s = &d[0].signals;
-    assert_eq!((s[1].valid.clone(), s[1].values[0]), (vec![true, false], 0x1234 as f64));
-    assert_eq!((s[2].valid.clone(), s[2].values[1]), (vec![false, true], 0x5678 as f64));
-    assert_eq!((s[3].valid.clone(), s[3].values[0]), (vec![true, false], 0xABCD as f64));
+    assert_eq!((s[1].valid.clone(), s[1].values[0]), (Some(vec![true, false]), 0x1234 as f64));
+    assert_eq!((s[2].valid.clone(), s[2].values[1]), (Some(vec![false, true]), 0x5678 as f64));
+    assert_eq!((s[3].valid.clone(), s[3].values[0]), (Some(vec![true, false]), 0xABCD as f64));
+    // The switch itself is in every frame: no validity vector at all.
+    assert_eq!(s[0].valid, None);
 }
