@@ -164,7 +164,7 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
             let (mut frames, mut values) = (0u64, 0usize);
             for _ in 0..repeat.max(1) {
                 let t = Instant::now();
-                let mut r = LogReader::open(&log, LogFormat::Auto, 1 << 17)?;
+                let mut r = LogReader::open(&log, LogFormat::Auto, dashflow::stages::can_read::DEFAULT_BATCH_ROWS)?;
                 let (mut f, mut v) = (0u64, 0usize);
                 while let Some(b) = r.next_batch()? {
                     let view = frame_view(&b);

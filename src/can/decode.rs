@@ -106,7 +106,13 @@ pub fn decode_message(msg: &MessageLayout, message: usize, frames: &FrameView<'_
     let mut buf = vec![0u8; stride * n];
     for (k, &r) in rows.iter().enumerate() {
         let p = frames.payload(r as usize);
-        buf[k * stride..k * stride + p.len()].copy_from_slice(p);
+        let dst = &mut buf[k * stride..];
+        // Classic frames: a fixed 8-byte copy instead of a memmove call per frame.
+        if let Ok(p8) = <[u8; 8]>::try_from(p) {
+            dst[..8].copy_from_slice(&p8);
+        } else {
+            dst[..p.len()].copy_from_slice(p);
+        }
     }
     let mut cols: Vec<SignalColumn> = Vec::with_capacity(msg.signals.len());
     let mut raws: Vec<u64> = vec![0; n];

@@ -336,7 +336,20 @@ impl LogReader {
         if self.done {
             return Ok(None);
         }
+        let canonical = matches!(self.format, Parsed::Strym(c, 5) if c[..5] == CANONICAL);
         while self.builder.len() < self.batch_rows {
+            if canonical {
+                if self.len - self.pos < FAST_WINDOW && !self.eof {
+                    self.fill()?;
+                }
+                if let Some(k) = fast_strym(&self.buf[self.pos..self.len], &mut self.builder) {
+                    self.pos += k;
+                    self.line_no += 1;
+                    self.report.lines += 1;
+                    self.report.frames += 1;
+                    continue;
+                }
+            }
             let Some((s, mut e)) = self.next_line()? else {
                 self.done = true;
                 break;
@@ -374,7 +387,7 @@ pub fn parse_seconds_ns(s: &[u8]) -> Option<i64> {
         Some(p) => (&s[..p], &s[p + 1..]),
         None => (s, &[][..]),
     };
-    if int.is_empty() || int.len() > 11 || frac.len() > 18 {
+    if int.is_empty() || int.len() > 10 || frac.len() > 18 {
         return None;
     }
     let mut secs: i64 = 0;
@@ -396,8 +409,11 @@ pub fn parse_seconds_ns(s: &[u8]) -> Option<i64> {
     for _ in frac.len()..9 {
         ns *= 10;
     }
-    Some(secs * 1_000_000_000 + ns)
+    (secs <= MAX_SECS as i64).then_some(secs * 1_000_000_000 + ns)
 }
+
+/// Latest time a log may carry (year 2255): nanoseconds since the epoch must fit an i64.
+const MAX_SECS: u64 = 9_000_000_000;
 
 #[inline]
 fn parse_uint(s: &[u8]) -> Option<u64> {
@@ -495,6 +511,89 @@ fn push_hex(hex: &[u8], out: &mut Vec<u8>) -> bool {
 }
 
 const POW10: [i64; 10] = [1, 10, 100, 1_000, 10_000, 100_000, 1_000_000, 10_000_000, 100_000_000, 1_000_000_000];
+
+/// The column order libpanda writes, which gets a fast path.
+const CANONICAL: [Col; 5] = [Col::Time, Col::Bus, Col::Id, Col::Msg, Col::Len];
+
+/// Bytes kept in the buffer ahead of the fast path, longer than any well-formed line.
+const FAST_WINDOW: usize = 256;
+
+/// A small unsigned number (up to `max_digits`) followed by `sep`.
+#[inline(always)]
+fn small_uint(s: &[u8], i: &mut usize, max_digits: usize, sep: u8) -> Option<u64> {
+    let start = *i;
+    let mut v = 0u64;
+    while let Some(&c) = s.get(*i) {
+        let d = c.wrapping_sub(b'0');
+        if d > 9 {
+            break;
+        }
+        v = v.wrapping_mul(10).wrapping_add(d as u64);
+        *i += 1;
+    }
+    let n = *i - start;
+    if n == 0 || n > max_digits || s.get(*i) != Some(&sep) {
+        return None;
+    }
+    *i += 1;
+    Some(v)
+}
+
+/// Fast path for a well-formed line in libpanda's own column order
+/// (`1580765471.6766222,0,37,00000fff2000005b,8\n`). Returns the bytes consumed, newline
+/// included, after appending the frame; `None` (having appended nothing) sends the line to the
+/// general parser, which accepts and rejects exactly what this accepts and more.
+#[inline]
+fn fast_strym(s: &[u8], b: &mut FrameBuilder) -> Option<usize> {
+    let mut i = 0;
+    let (secs, n) = digit_run(s, &mut i);
+    if n == 0 || n > 10 || secs > MAX_SECS || s.get(i) != Some(&b'.') {
+        return None;
+    }
+    i += 1;
+    let (frac, nf) = digit_run(s, &mut i);
+    if nf == 0 || nf > 9 || s.get(i) != Some(&b',') {
+        return None;
+    }
+    i += 1;
+    let bus = small_uint(s, &mut i, 3, b',')?;
+    let id = small_uint(s, &mut i, 9, b',')?;
+    let h0 = i;
+    if s.get(h0 + 16) == Some(&b',') {
+        // Classic 8-byte frames: no scan (a comma inside would fail the hex check below).
+        i = h0 + 16;
+    } else {
+        while i < s.len() && s[i] != b',' && s[i] != b'\n' {
+            i += 1;
+        }
+    }
+    let hex = &s[h0..i];
+    if s.get(i) != Some(&b',') {
+        return None;
+    }
+    i += 1;
+    // libpanda writes CRLF line ends.
+    let len = if let Some(v) = small_uint(s, &mut i, 2, b'\r') {
+        if s.get(i) != Some(&b'\n') {
+            return None;
+        }
+        i += 1;
+        v
+    } else {
+        small_uint(s, &mut i, 2, b'\n')?
+    };
+    if bus > 255 || id > 0x1FFF_FFFF || len > 64 || hex.len() as u64 > 2 * len {
+        return None;
+    }
+    if !push_hex(hex, &mut b.data) {
+        return None;
+    }
+    b.time.push(secs as i64 * 1_000_000_000 + frac as i64 * POW10[9 - nf]);
+    b.bus.push(bus as u8);
+    b.id.push(id as u32);
+    b.offsets.push(b.data.len() as i32);
+    Some(i)
+}
 
 /// What a strym CSV column holds.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -615,7 +714,7 @@ fn parse_strym_fields(line: &[u8], cols: &[Col], b: &mut FrameBuilder) -> Result
                     ns = if n <= 9 { frac as i64 * POW10[9 - n] } else { (frac / 10u64.pow((n - 9) as u32)) as i64 };
                     let _ = f0;
                 }
-                if i - start > 30 || secs > 99_999_999_999 || !field_end(line, &mut i) {
+                if i - start > 30 || secs > MAX_SECS || !field_end(line, &mut i) {
                     return Err(BadLine::Time);
                 }
                 t = secs as i64 * 1_000_000_000 + ns;
@@ -797,6 +896,52 @@ mod tests {
         assert_eq!(b.column(2).as_primitive::<arrow::datatypes::UInt32Type>().values(), &[0x2C1, 0x1234_5678, 0x123]);
         assert_eq!(b.column(1).as_primitive::<arrow::datatypes::UInt8Type>().values(), &[0, 1, 2]);
         assert_eq!(b.column(3).as_binary::<i32>().value(1), &[0xAA, 0xBB]);
+    }
+
+    /// The fast path and the general parser agree on every line: mutations of a good line
+    /// (each byte replaced, dropped or doubled) either both fail or give the same frame.
+    #[test]
+    fn fast_path_agrees_with_general_parser() {
+        let good = b"1580765471.6766222,0,37,00000fff2000005b,8";
+        let mut variants: Vec<Vec<u8>> =
+            vec![good.to_vec(), b"12.5,255,2047,,0".to_vec(), b"1.123456789,1,1,ab,1".to_vec()];
+        for i in 0..good.len() {
+            for c in [b'0', b'9', b',', b'.', b'a', b'G', b' ', b'\r', b'x'] {
+                let mut v = good.to_vec();
+                v[i] = c;
+                variants.push(v);
+            }
+            let mut v = good.to_vec();
+            v.remove(i);
+            variants.push(v);
+            let mut v = good.to_vec();
+            v.insert(i, good[i]);
+            variants.push(v);
+        }
+        for v in variants {
+            let mut fast = FrameBuilder::with_capacity(4);
+            let mut line = v.clone();
+            line.push(b'\n');
+            let f = fast_strym(&line, &mut fast);
+            let mut slow = FrameBuilder::with_capacity(4);
+            let mut trimmed: &[u8] = &v;
+            while let [rest @ .., b'\r' | b' ' | b'\t'] = trimmed {
+                trimmed = rest;
+            }
+            let g = parse_strym(trimmed, &CANONICAL, &mut slow);
+            let text = String::from_utf8_lossy(&v);
+            if let Some(k) = f {
+                assert_eq!(k, line.len(), "{text}");
+                assert_eq!(g, Ok(true), "fast accepted what the general parser refuses: {text}");
+                assert_eq!(
+                    (fast.time, fast.bus, fast.id, fast.data),
+                    (slow.time, slow.bus, slow.id, slow.data),
+                    "{text}"
+                );
+            } else {
+                assert!(fast.len() == 0 && fast.data.is_empty(), "fast path left a partial frame: {text}");
+            }
+        }
     }
 
     #[test]

@@ -27,8 +27,12 @@ pub struct CanReadSpec {
 fn auto() -> LogFormat {
     LogFormat::Auto
 }
+/// Frames per batch: small enough that a batch and its decoded values stay in cache (measured
+/// with `dashflow bench-decode`: 16k frames beat 4k and 128k).
+pub const DEFAULT_BATCH_ROWS: usize = 1 << 14;
+
 fn default_batch_rows() -> usize {
-    1 << 17
+    DEFAULT_BATCH_ROWS
 }
 
 pub(crate) fn parse(node: &Node, ctx: &mut Ctx<'_>, _up: Option<&StageSpec>) -> Option<StageSpec> {
