@@ -12,7 +12,7 @@ use dashflow::can::reader::{LogFormat, LogReader};
 use dashflow::can::{SignalTable, decode, frame_view};
 
 fn read_all(log: &Path) -> Vec<arrow::record_batch::RecordBatch> {
-    let mut r = LogReader::open(log, LogFormat::Auto, 1 << 17).expect("log");
+    let mut r = LogReader::open(log, LogFormat::Auto, dashflow::stages::can_read::DEFAULT_BATCH_ROWS).expect("log");
     let mut out = Vec::new();
     while let Some(b) = r.next_batch().expect("batch") {
         out.push(b);

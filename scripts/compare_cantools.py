@@ -6,7 +6,9 @@ Defaults: the real RAV4 log and strym DBC of ../shared/data (or the demo drive w
 absent). Both sides read every line of the strym CSV and decode every frame whose id the DBC
 knows, all signals, on all buses, into (time, bus, id, signal, value) rows; each is timed over
 the whole file, best of N, pinned to CPU 0. frames/s = lines in the file / seconds.
-Prints both rates and the ratio (target: dashflow >= 100x cantools).
+Two measurements: read + decode (text to values), and the decode step alone on frames already
+parsed (cantools' `Message.decode` against dashflow's decode + signals table). Prints both
+rates and ratios (target: dashflow >= 100x cantools).
 """
 import argparse, os, re, subprocess, sys, tempfile, time
 
@@ -31,6 +33,32 @@ def cantools_decode(dbc, log):
         f.write("\n".join(keep))
     db = cantools.database.load_file(f.name, strict=False)
     by_id = {m.frame_id: m for m in db.messages}
+    # Decode step alone, on frames already parsed (what `dashflow bench-decode` reports as decode).
+    frames = []
+    with open(log) as f:
+        header = f.readline().strip().split(",")
+        it, ib, im, id_ = header.index("Time"), header.index("Bus"), header.index("MessageID"), header.index("Message")
+        for line in f:
+            p = line.strip().split(",")
+            if len(p) == len(header):
+                try:
+                    frames.append((float(p[it]), int(p[ib]), int(p[im]), bytes.fromhex(p[id_])))
+                except ValueError:
+                    pass
+    t0 = time.perf_counter()
+    rows = []
+    for t, bus, fid, data in frames:
+        m = by_id.get(fid)
+        if m is None:
+            continue
+        try:
+            vals = m.decode(data, decode_choices=False, scaling=True, allow_truncated=True)
+        except Exception:
+            continue
+        for s, v in vals.items():
+            rows.append((t, bus, fid, s, v))
+    decode_s = time.perf_counter() - t0
+    del rows
     t0 = time.perf_counter()
     lines = values = 0
     rows = []
@@ -53,7 +81,7 @@ def cantools_decode(dbc, log):
             for s, v in vals.items():
                 rows.append((t, bus, m.frame_id, s, v))
             values += len(vals)
-    return lines, values, time.perf_counter() - t0
+    return lines, values, time.perf_counter() - t0, decode_s
 
 
 def main():
@@ -78,18 +106,19 @@ def main():
     ours_s, ours_values = float(kv["seconds"]), int(kv["values"])
     if pin:
         os.sched_setaffinity(0, {0})
-    best = None
+    best = best_dec = None
     for _ in range(max(1, a.repeat // 2)):
-        lines, values, s = cantools_decode(a.dbc, a.log)
+        lines, values, s, d = cantools_decode(a.dbc, a.log)
         best = s if best is None else min(best, s)
+        best_dec = d if best_dec is None else min(best_dec, d)
     if values != ours_values:
         print(f"warning: cantools decoded {values} values, dashflow {ours_values}", file=sys.stderr)
-    ours = lines / ours_s
-    theirs = lines / best
+    ours_dec = float(kv["decode_seconds"])
     print(f"log: {a.log} ({lines} frames, {values} signal values)")
-    print(f"cantools: {theirs:12.0f} frames/s ({best:.3f} s)")
-    print(f"dashflow: {ours:12.0f} frames/s ({ours_s:.4f} s)")
-    print(f"ratio:    {ours / theirs:12.1f}x (target 100x)")
+    print("                    read + decode            decode step only")
+    print(f"cantools: {lines / best:14.0f} frames/s ({best:.3f} s) {lines / best_dec:14.0f} frames/s ({best_dec:.3f} s)")
+    print(f"dashflow: {lines / ours_s:14.0f} frames/s ({ours_s:.4f} s){lines / ours_dec:14.0f} frames/s ({ours_dec:.4f} s)")
+    print(f"ratio:    {best / ours_s:14.1f}x                 {best_dec / ours_dec:14.1f}x   (target 100x)")
 
 
 if __name__ == "__main__":

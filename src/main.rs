@@ -175,7 +175,26 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
                 best = best.min(t.elapsed().as_secs_f64());
                 (frames, values) = (f, v);
             }
-            println!("frames={frames} values={values} seconds={best:.6} frames_per_s={:.0}", frames as f64 / best);
+            // The decode step alone, on frames already read: the part cantools' `decode` does.
+            let mut r = LogReader::open(&log, LogFormat::Auto, dashflow::stages::can_read::DEFAULT_BATCH_ROWS)?;
+            let mut batches = Vec::new();
+            while let Some(b) = r.next_batch()? {
+                batches.push(b);
+            }
+            let mut best_decode = f64::INFINITY;
+            for _ in 0..repeat.max(1) {
+                let t = Instant::now();
+                for b in &batches {
+                    let view = frame_view(b);
+                    std::hint::black_box(table.build(&view, &decode::decode_all(&db, &view, None)));
+                }
+                best_decode = best_decode.min(t.elapsed().as_secs_f64());
+            }
+            println!(
+                "frames={frames} values={values} seconds={best:.6} frames_per_s={:.0} decode_seconds={best_decode:.6} decode_frames_per_s={:.0}",
+                frames as f64 / best,
+                frames as f64 / best_decode
+            );
             Ok(ExitCode::SUCCESS)
         }
     }

@@ -179,7 +179,7 @@ pub struct LogReader {
     ifaces: Vec<Vec<u8>>,
 }
 
-const CHUNK: usize = 1 << 20;
+const CHUNK: usize = 1 << 18;
 
 #[derive(Debug, Clone, Copy)]
 enum Parsed {
@@ -484,9 +484,57 @@ const HEX: [u8; 256] = {
     t
 };
 
+/// Per byte of `x` (all below 0x80): 0x80 where the byte is in `lo..=hi`, else 0.
+#[inline(always)]
+fn bytes_in_range(x: u64, lo: u8, hi: u8) -> u64 {
+    const ONES: u64 = 0x0101_0101_0101_0101;
+    let ge = x.wrapping_add(ONES * (0x80 - lo) as u64);
+    let gt = x.wrapping_add(ONES * (0x7F - hi) as u64);
+    ge & !gt & (ONES * 0x80)
+}
+
+/// Eight hex characters (little-endian word) to four bytes, or `None` if any is not hex. SWAR:
+/// classify all eight at once, then fold nibble pairs into bytes.
+#[inline(always)]
+fn hex8(w: u64) -> Option<u32> {
+    const ONES: u64 = 0x0101_0101_0101_0101;
+    if w & (ONES * 0x80) != 0 {
+        return None;
+    }
+    let digit = bytes_in_range(w, b'0', b'9');
+    let alpha = bytes_in_range(w | (ONES * 0x20), b'a', b'f');
+    if digit | alpha != ONES * 0x80 {
+        return None;
+    }
+    let nib = (w & (ONES * 0x0F)) + (alpha >> 7) * 9;
+    let t = ((nib & 0x000F_000F_000F_000F) << 4) | ((nib & 0x0F00_0F00_0F00_0F00) >> 8);
+    let t = (t | (t >> 8)) & 0x0000_FFFF_0000_FFFF;
+    Some((t | (t >> 16)) as u32)
+}
+
+/// Sixteen hex characters to eight bytes.
+#[inline(always)]
+fn hex16(s: &[u8]) -> Option<[u8; 8]> {
+    let a = hex8(u64::from_le_bytes(s[..8].try_into().ok()?))?;
+    let b = hex8(u64::from_le_bytes(s[8..16].try_into().ok()?))?;
+    let mut out = [0u8; 8];
+    out[..4].copy_from_slice(&a.to_le_bytes());
+    out[4..].copy_from_slice(&b.to_le_bytes());
+    Some(out)
+}
+
 /// Appends hex bytes to `out`; `false` if not hex or too long.
 #[inline]
 fn push_hex(hex: &[u8], out: &mut Vec<u8>) -> bool {
+    if hex.len() == 16 {
+        return match hex16(hex) {
+            Some(b) => {
+                out.extend_from_slice(&b);
+                true
+            }
+            None => false,
+        };
+    }
     if !hex.len().is_multiple_of(2) || hex.len() > 128 {
         return false;
     }
@@ -896,6 +944,20 @@ mod tests {
         assert_eq!(b.column(2).as_primitive::<arrow::datatypes::UInt32Type>().values(), &[0x2C1, 0x1234_5678, 0x123]);
         assert_eq!(b.column(1).as_primitive::<arrow::datatypes::UInt8Type>().values(), &[0, 1, 2]);
         assert_eq!(b.column(3).as_binary::<i32>().value(1), &[0xAA, 0xBB]);
+    }
+
+    /// SWAR hex decoding equals the table decoder for every byte value at every position.
+    #[test]
+    fn hex16_equals_table_decoding() {
+        let good = *b"00112233aAbBcCfF";
+        for pos in 0..16 {
+            for c in 0..=255u8 {
+                let mut s = good;
+                s[pos] = c;
+                let table: Option<Vec<u8>> = s.chunks(2).map(|p| Some(hex_val(p[0])? << 4 | hex_val(p[1])?)).collect();
+                assert_eq!(hex16(&s).map(|b| b.to_vec()), table, "{pos} {c:#x}");
+            }
+        }
     }
 
     /// The fast path and the general parser agree on every line: mutations of a good line

@@ -139,3 +139,41 @@ fn shipped_rav4_pipeline_runs_on_the_real_logs() {
     assert_eq!(s["rows"]["can_signals"], 206_448 + 127_350, "{s}");
     pyarrow_check(&out);
 }
+
+/// The 252 sentinel: `lead_present = false` with null distance and relative speed; a lead car
+/// gives both values, relative speed converted from m/s to km/h.
+#[test]
+fn no_lead_sentinel_gives_nulls_and_lead_values_are_converted() {
+    use arrow::array::{Array, AsArray};
+    use arrow::datatypes::Float64Type;
+    let tmp = tempfile::tempdir().unwrap();
+    let p = demo_pipeline(tmp.path());
+    let out = tmp.path().join("out");
+    ok(dashflow().arg("run").arg(&p).env("DASHFLOW_OUT", &out));
+    let file = std::fs::File::open(out.join("kinematics/drive=drive_a/part-00000.parquet")).unwrap();
+    let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file).unwrap().build().unwrap();
+    let (mut with_lead, mut without) = (0, 0);
+    for b in reader {
+        let b = b.unwrap();
+        let present = b.column_by_name("lead_present").unwrap().as_boolean();
+        let dist = b.column_by_name("lead_distance_m").unwrap().as_primitive::<Float64Type>();
+        let rel = b.column_by_name("lead_rel_speed_kmh").unwrap().as_primitive::<Float64Type>();
+        for i in 0..b.num_rows() {
+            if present.is_null(i) {
+                // Rows of other messages carry no lead columns.
+                assert!(dist.is_null(i) && rel.is_null(i));
+            } else if present.value(i) {
+                with_lead += 1;
+                assert!((0.0..=60.0).contains(&dist.value(i)), "{}", dist.value(i));
+                // scripts/make_demo_drives.py closes in at 1.6 m/s; REL_SPEED's step is 0.01785 m/s.
+                assert!((rel.value(i) + 1.6 * 3.6).abs() <= 0.01785 * 3.6, "{}", rel.value(i));
+            } else {
+                without += 1;
+                assert!(dist.is_null(i) && rel.is_null(i), "row {i}: no lead car but values");
+            }
+        }
+    }
+    // 10 Hz DSU_CRUISE over 40 s, a lead car from 8 s to 32 s.
+    assert!((235..=245).contains(&with_lead), "{with_lead}");
+    assert!((155..=165).contains(&without), "{without}");
+}
