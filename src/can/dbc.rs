@@ -163,6 +163,8 @@ pub struct Database {
     /// Messages in DBC order.
     pub messages: Vec<MessageLayout>,
     by_id: HashMap<u32, usize>,
+    /// Message index + 1 by standard (11-bit) id, 0 for unknown: the decoder's hot lookup.
+    dense: Vec<u32>,
     /// Things the loader tolerated (one line each), for the run report.
     pub warnings: Vec<String>,
 }
@@ -286,13 +288,24 @@ impl Database {
                 }
             }
         }
-        Ok(Self { messages, by_id, warnings })
+        let dense = dense_index(&messages);
+        Ok(Self { messages, by_id, dense, warnings })
     }
 
     /// Builds a database from layouts directly (tests, generators).
     pub fn from_messages(messages: Vec<MessageLayout>) -> Self {
         let by_id = messages.iter().enumerate().map(|(i, m)| (m.id, i)).collect();
-        Self { messages, by_id, warnings: Vec::new() }
+        let dense = dense_index(&messages);
+        Self { messages, by_id, dense, warnings: Vec::new() }
+    }
+
+    /// Index of the message with this frame id, or `u32::MAX`; no hashing for standard ids.
+    #[inline]
+    pub fn index_of_raw(&self, id: u32) -> u32 {
+        match self.dense.get(id as usize) {
+            Some(&d) => d.wrapping_sub(1),
+            None => self.by_id.get(&id).map_or(u32::MAX, |&i| i as u32),
+        }
     }
 
     /// Index of the message with this frame id.
@@ -305,6 +318,16 @@ impl Database {
     pub fn message_by_name(&self, name: &str) -> Option<&MessageLayout> {
         self.messages.iter().find(|m| m.name == name)
     }
+}
+
+fn dense_index(messages: &[MessageLayout]) -> Vec<u32> {
+    let mut dense = vec![0u32; 2048];
+    for (i, m) in messages.iter().enumerate() {
+        if m.id < 2048 {
+            dense[m.id as usize] = i as u32 + 1;
+        }
+    }
+    dense
 }
 
 mod pest_line_col {

@@ -73,17 +73,10 @@ const WINDOW: usize = 16;
 
 /// Row indices of each known message in the batch, optionally restricted to some buses.
 pub fn group_by_message(db: &Database, frames: &FrameView<'_>, buses: Option<&[u8]>) -> Vec<(usize, Vec<u32>)> {
-    // Dense lookup for standard ids keeps the hot loop free of hashing.
-    let mut dense = vec![u32::MAX; 2048];
-    for (i, m) in db.messages.iter().enumerate() {
-        if m.id < 2048 {
-            dense[m.id as usize] = i as u32;
-        }
-    }
     let mut rows: Vec<Vec<u32>> = vec![Vec::new(); db.messages.len()];
-    for (r, &id) in frames.id.iter().enumerate() {
-        let m = if id < 2048 { dense[id as usize] } else { db.index_of(id).map_or(u32::MAX, |i| i as u32) };
-        if m != u32::MAX && buses.is_none_or(|b| b.contains(&frames.bus[r])) {
+    for (r, (&id, bus)) in frames.id.iter().zip(frames.bus).enumerate() {
+        let m = db.index_of_raw(id);
+        if m != u32::MAX && buses.is_none_or(|b| b.contains(bus)) {
             rows[m as usize].push(r as u32);
         }
     }
@@ -102,27 +95,43 @@ pub fn decode_message(msg: &MessageLayout, message: usize, frames: &FrameView<'_
         min_len = min_len.min(l);
         lens.push(l as u8);
     }
-    let stride = max_len.max(max_b0 + WINDOW);
-    let mut buf = vec![0u8; stride * n];
-    for (k, &r) in rows.iter().enumerate() {
-        let p = frames.payload(r as usize);
-        let dst = &mut buf[k * stride..];
-        // Classic frames: a fixed 8-byte copy instead of a memmove call per frame.
-        if let Ok(p8) = <[u8; 8]>::try_from(p) {
-            dst[..8].copy_from_slice(&p8);
-        } else {
-            dst[..p.len()].copy_from_slice(p);
+    let classic = max_len <= 8 && msg.signals.iter().all(|s| s.byte_span().1 < 8);
+    let payloads = if classic {
+        // Classic CAN: one 64-bit word per frame (zero-padded), in both byte orders the
+        // message's signals use; every signal is then one shift and mask over a word column.
+        let word = |r: &u32| {
+            let p = frames.payload(*r as usize);
+            let mut w = [0u8; 8];
+            w[..p.len()].copy_from_slice(p);
+            w
+        };
+        let has = |e: Endian| msg.signals.iter().any(|s| s.endian == e);
+        Payloads::Words {
+            be: if has(Endian::Big) { rows.iter().map(|r| u64::from_be_bytes(word(r))).collect() } else { Vec::new() },
+            le: if has(Endian::Little) {
+                rows.iter().map(|r| u64::from_le_bytes(word(r))).collect()
+            } else {
+                Vec::new()
+            },
         }
-    }
+    } else {
+        let stride = max_len.max(max_b0 + WINDOW);
+        let mut buf = vec![0u8; stride * n];
+        for (k, &r) in rows.iter().enumerate() {
+            let p = frames.payload(r as usize);
+            buf[k * stride..k * stride + p.len()].copy_from_slice(p);
+        }
+        Payloads::Padded { buf, stride }
+    };
     let mut cols: Vec<SignalColumn> = Vec::with_capacity(msg.signals.len());
     let mut raws: Vec<u64> = vec![0; n];
     let mut switch_raw: Option<Vec<u64>> = None;
     if let Some(si) = msg.switch {
-        extract_raw(&msg.signals[si], &buf, stride, &mut raws);
+        extract_raw(&msg.signals[si], &payloads, &mut raws);
         switch_raw = Some(raws.clone());
     }
     for s in &msg.signals {
-        extract_raw(s, &buf, stride, &mut raws);
+        extract_raw(s, &payloads, &mut raws);
         let need = s.byte_span().1 + 1;
         let valid = match (s.mux, switch_raw.as_ref()) {
             (Mux::When(v), Some(sw)) => {
@@ -138,25 +147,48 @@ pub fn decode_message(msg: &MessageLayout, message: usize, frames: &FrameView<'_
     MessageColumns { message, rows, signals: cols }
 }
 
-/// Extracts the raw (unscaled, not sign-extended) bits of `s` from every payload in `buf`.
+/// A message's payloads laid out for extraction.
+enum Payloads {
+    /// Classic frames (at most 8 bytes): one word per frame, big- and/or little-endian.
+    Words { be: Vec<u64>, le: Vec<u64> },
+    /// CAN-FD: zero-padded payloads at a fixed stride, read through 16-byte windows.
+    Padded { buf: Vec<u8>, stride: usize },
+}
+
+/// Extracts the raw (unscaled, not sign-extended) bits of `s` from every payload.
 #[inline]
-fn extract_raw(s: &SignalLayout, buf: &[u8], stride: usize, out: &mut [u64]) {
+fn extract_raw(s: &SignalLayout, payloads: &Payloads, out: &mut [u64]) {
     let (b0, _) = s.byte_span();
-    let mask: u128 = if s.size == 64 { u64::MAX as u128 } else { (1u128 << s.size) - 1 };
-    match s.endian {
-        Endian::Little => {
-            let shift = s.start_bit as usize - 8 * b0;
-            for (o, chunk) in out.iter_mut().zip(buf.chunks_exact(stride)) {
-                let w = u128::from_le_bytes(chunk[b0..b0 + WINDOW].try_into().expect("window"));
-                *o = ((w >> shift) & mask) as u64;
+    let mask128: u128 = if s.size == 64 { u64::MAX as u128 } else { (1u128 << s.size) - 1 };
+    let mask = mask128 as u64;
+    match (payloads, s.endian) {
+        (Payloads::Words { le, .. }, Endian::Little) => {
+            let shift = s.start_bit;
+            for (o, &w) in out.iter_mut().zip(le) {
+                *o = (w >> shift) & mask;
             }
         }
-        Endian::Big => {
+        (Payloads::Words { be, .. }, Endian::Big) => {
+            // Bit 0 of the linear numbering is the word's most significant bit.
+            let lsb = big_endian_linear(s.start_bit) + s.size - 1;
+            let shift = 63 - lsb;
+            for (o, &w) in out.iter_mut().zip(be) {
+                *o = (w >> shift) & mask;
+            }
+        }
+        (Payloads::Padded { buf, stride }, Endian::Little) => {
+            let shift = s.start_bit as usize - 8 * b0;
+            for (o, chunk) in out.iter_mut().zip(buf.chunks_exact(*stride)) {
+                let w = u128::from_le_bytes(chunk[b0..b0 + WINDOW].try_into().expect("window"));
+                *o = ((w >> shift) & mask128) as u64;
+            }
+        }
+        (Payloads::Padded { buf, stride }, Endian::Big) => {
             let lsb = big_endian_linear(s.start_bit) as usize + s.size as usize - 1;
             let shift = 127 - (lsb - 8 * b0);
-            for (o, chunk) in out.iter_mut().zip(buf.chunks_exact(stride)) {
+            for (o, chunk) in out.iter_mut().zip(buf.chunks_exact(*stride)) {
                 let w = u128::from_be_bytes(chunk[b0..b0 + WINDOW].try_into().expect("window"));
-                *o = ((w >> shift) & mask) as u64;
+                *o = ((w >> shift) & mask128) as u64;
             }
         }
     }

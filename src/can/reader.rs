@@ -605,7 +605,18 @@ fn fast_strym(s: &[u8], b: &mut FrameBuilder) -> Option<usize> {
     }
     i += 1;
     let bus = small_uint(s, &mut i, 3, b',')?;
-    let id = small_uint(s, &mut i, 9, b',')?;
+    // Ids have 1 to 4 digits, varying line to line: a loop would mispredict its exit, the SWAR
+    // window does not branch on the count.
+    let id = if i + 8 <= s.len() {
+        let (v, n) = swar8(u64::from_le_bytes(s[i..i + 8].try_into().expect("8 bytes")));
+        if n == 0 || n == 8 || s[i + n] != b',' {
+            return None;
+        }
+        i += n + 1;
+        v
+    } else {
+        small_uint(s, &mut i, 9, b',')?
+    };
     let h0 = i;
     if s.get(h0 + 16) == Some(&b',') {
         // Classic 8-byte frames: no scan (a comma inside would fail the hex check below).
