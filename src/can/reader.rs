@@ -342,11 +342,25 @@ impl LogReader {
                 if self.len - self.pos < FAST_WINDOW && !self.eof {
                     self.fill()?;
                 }
-                if let Some(k) = fast_strym(&self.buf[self.pos..self.len], &mut self.builder) {
-                    self.pos += k;
-                    self.line_no += 1;
-                    self.report.lines += 1;
-                    self.report.frames += 1;
+                // A tight loop over the buffer while lines are well formed, with counters in
+                // registers; the first line it cannot take goes to the general parser below.
+                let room = self.batch_rows - self.builder.len();
+                let end = if self.eof { self.len } else { self.len - FAST_WINDOW.min(self.len) };
+                let (mut pos, mut n) = (self.pos, 0u64);
+                while pos < end.max(self.pos + 1) && (n as usize) < room {
+                    match fast_strym(&self.buf[pos..self.len], &mut self.builder) {
+                        Some(k) => {
+                            pos += k;
+                            n += 1;
+                        }
+                        None => break,
+                    }
+                }
+                self.pos = pos;
+                self.line_no += n;
+                self.report.lines += n;
+                self.report.frames += n;
+                if n > 0 {
                     continue;
                 }
             }
@@ -593,17 +607,27 @@ fn small_uint(s: &[u8], i: &mut usize, max_digits: usize, sep: u8) -> Option<u64
 /// general parser, which accepts and rejects exactly what this accepts and more.
 #[inline]
 fn fast_strym(s: &[u8], b: &mut FrameBuilder) -> Option<usize> {
-    let mut i = 0;
-    let (secs, n) = digit_run(s, &mut i);
-    if n == 0 || n > 10 || secs > MAX_SECS || s.get(i) != Some(&b'.') {
+    if s.len() < 40 {
         return None;
     }
-    i += 1;
-    let (frac, nf) = digit_run(s, &mut i);
-    if nf == 0 || nf > 9 || s.get(i) != Some(&b',') {
+    let word = |at: usize| u64::from_le_bytes(s[at..at + 8].try_into().expect("8 bytes"));
+    // Seconds: 8 digits, then up to 2 more (epoch seconds have 10 until 2286).
+    let (hi, n1) = swar8(word(0));
+    if n1 != 8 {
         return None;
     }
-    i += 1;
+    let (lo, n2) = swar8(word(8));
+    if n2 > 2 || s[8 + n2] != b'.' {
+        return None;
+    }
+    let secs = hi * POW10U[n2] + lo;
+    let mut i = 9 + n2;
+    // Fraction: 1 to 8 digits in one window (9 go to the general parser).
+    let (frac, nf) = swar8(word(i));
+    if nf == 0 || nf == 8 || secs > MAX_SECS || s[i + nf] != b',' {
+        return None;
+    }
+    i += nf + 1;
     let bus = small_uint(s, &mut i, 3, b',')?;
     // Ids have 1 to 4 digits, varying line to line: a loop would mispredict its exit, the SWAR
     // window does not branch on the count.
