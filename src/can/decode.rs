@@ -101,9 +101,12 @@ pub fn decode_message(msg: &MessageLayout, message: usize, frames: &FrameView<'_
         // message's signals use; every signal is then one shift and mask over a word column.
         let word = |r: &u32| {
             let p = frames.payload(*r as usize);
-            let mut w = [0u8; 8];
-            w[..p.len()].copy_from_slice(p);
-            w
+            // Full 8-byte frames (nearly all) without a variable-length copy.
+            <[u8; 8]>::try_from(p).unwrap_or_else(|_| {
+                let mut w = [0u8; 8];
+                w[..p.len()].copy_from_slice(p);
+                w
+            })
         };
         let has = |e: Endian| msg.signals.iter().any(|s| s.endian == e);
         Payloads::Words {
@@ -131,7 +134,6 @@ pub fn decode_message(msg: &MessageLayout, message: usize, frames: &FrameView<'_
         switch_raw = Some(raws.clone());
     }
     for s in &msg.signals {
-        extract_raw(s, &payloads, &mut raws);
         let need = s.byte_span().1 + 1;
         let valid = match (s.mux, switch_raw.as_ref()) {
             (Mux::When(v), Some(sw)) => {
@@ -141,7 +143,14 @@ pub fn decode_message(msg: &MessageLayout, message: usize, frames: &FrameView<'_
             _ if min_len >= need => None,
             _ => Some(lens.iter().map(|&l| l as usize >= need).collect()),
         };
-        let values = physical(s, &raws);
+        let values = match word_column(s, &payloads) {
+            // Classic frames: extraction and scaling in one pass over the words.
+            Some((words, shift, mask)) => physical_iter(s, words.iter().map(|&w| (w >> shift) & mask)),
+            None => {
+                extract_raw(s, &payloads, &mut raws);
+                physical_iter(s, raws.iter().copied())
+            }
+        };
         cols.push(SignalColumn { values, valid });
     }
     MessageColumns { message, rows, signals: cols }
@@ -196,16 +205,29 @@ fn extract_raw(s: &SignalLayout, payloads: &Payloads, out: &mut [u64]) {
 
 /// Raw bits to physical values.
 #[inline]
-fn physical(s: &SignalLayout, raws: &[u64]) -> Vec<f64> {
+fn physical_iter(s: &SignalLayout, raws: impl ExactSizeIterator<Item = u64>) -> Vec<f64> {
     let (f, o) = (s.factor, s.offset);
     match s.kind {
-        RawKind::Unsigned => raws.iter().map(|&r| r as f64 * f + o).collect(),
+        RawKind::Unsigned => raws.map(|r| r as f64 * f + o).collect(),
         RawKind::Signed => {
             let sh = 64 - s.size;
-            raws.iter().map(|&r| (((r << sh) as i64) >> sh) as f64 * f + o).collect()
+            raws.map(|r| (((r << sh) as i64) >> sh) as f64 * f + o).collect()
         }
-        RawKind::Float32 => raws.iter().map(|&r| f32::from_bits(r as u32) as f64 * f + o).collect(),
-        RawKind::Float64 => raws.iter().map(|&r| f64::from_bits(r) * f + o).collect(),
+        RawKind::Float32 => raws.map(|r| f32::from_bits(r as u32) as f64 * f + o).collect(),
+        RawKind::Float64 => raws.map(|r| f64::from_bits(r) * f + o).collect(),
+    }
+}
+
+/// For classic frames: the word column a signal reads, its shift and its mask.
+#[inline]
+fn word_column<'a>(s: &SignalLayout, payloads: &'a Payloads) -> Option<(&'a [u64], u32, u64)> {
+    let mask = if s.size == 64 { u64::MAX } else { (1u64 << s.size) - 1 };
+    match (payloads, s.endian) {
+        (Payloads::Words { le, .. }, Endian::Little) => Some((le, s.start_bit, mask)),
+        (Payloads::Words { be, .. }, Endian::Big) => {
+            Some((be, 63 - (big_endian_linear(s.start_bit) + s.size - 1), mask))
+        }
+        _ => None,
     }
 }
 

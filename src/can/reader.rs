@@ -668,7 +668,9 @@ fn fast_strym(s: &[u8], b: &mut FrameBuilder) -> Option<usize> {
     if bus > 255 || id > 0x1FFF_FFFF || len > 64 || hex.len() as u64 > 2 * len {
         return None;
     }
-    if !push_hex(hex, &mut b.data) {
+    if hex.len() == 16 {
+        b.data.extend_from_slice(&hex16(hex)?);
+    } else if !push_hex(hex, &mut b.data) {
         return None;
     }
     b.time.push(secs as i64 * 1_000_000_000 + frac as i64 * POW10[9 - nf]);
