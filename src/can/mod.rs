@@ -8,8 +8,8 @@ pub mod reader;
 use std::sync::{Arc, OnceLock};
 
 use arrow::array::{
-    Array, ArrayRef, AsArray, DictionaryArray, Float64Array, Int32Array, StringArray, TimestampNanosecondArray,
-    UInt8Array, UInt32Array,
+    ArrayRef, AsArray, DictionaryArray, Float64Array, Int32Array, StringArray, TimestampNanosecondArray, UInt8Array,
+    UInt32Array,
 };
 use arrow::datatypes::{
     DataType, Field, Int32Type, Schema, SchemaRef, TimeUnit, TimestampNanosecondType, UInt8Type, UInt32Type,
@@ -148,9 +148,4 @@ impl SignalTable {
         ];
         RecordBatch::try_new(signals_schema(), cols).expect("signals schema")
     }
-}
-
-/// Number of non-null values in an array (helper for reports).
-pub fn non_null(a: &dyn Array) -> usize {
-    a.len() - a.null_count()
 }

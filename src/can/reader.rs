@@ -397,33 +397,29 @@ impl LogReader {
 /// Parses decimal seconds (`1580765471.6766222`) to integer nanoseconds, exactly.
 #[inline]
 pub fn parse_seconds_ns(s: &[u8]) -> Option<i64> {
-    let (int, frac) = match s.iter().position(|&b| b == b'.') {
-        Some(p) => (&s[..p], &s[p + 1..]),
-        None => (s, &[][..]),
-    };
-    if int.is_empty() || int.len() > 10 || frac.len() > 18 {
+    let mut i = 0;
+    let t = seconds_at(s, &mut i)?;
+    (i == s.len()).then_some(t)
+}
+
+/// Decimal seconds at `line[*i..]` to nanoseconds: digits, optionally `.` and 1 to 18 more
+/// (truncated to nanoseconds). The one time parser behind every log format.
+#[inline]
+fn seconds_at(line: &[u8], i: &mut usize) -> Option<i64> {
+    let (secs, n) = digit_run(line, i);
+    if n == 0 || n > 19 || secs > MAX_SECS {
         return None;
     }
-    let mut secs: i64 = 0;
-    for &b in int {
-        if !b.is_ascii_digit() {
+    let mut ns = 0i64;
+    if line.get(*i) == Some(&b'.') {
+        *i += 1;
+        let (frac, n) = digit_run(line, i);
+        if n == 0 || n > 18 {
             return None;
         }
-        secs = secs * 10 + (b - b'0') as i64;
+        ns = if n <= 9 { frac as i64 * POW10[9 - n] } else { (frac / 10u64.pow((n - 9) as u32)) as i64 };
     }
-    let mut ns: i64 = 0;
-    for (i, &b) in frac.iter().enumerate() {
-        if !b.is_ascii_digit() {
-            return None;
-        }
-        if i < 9 {
-            ns = ns * 10 + (b - b'0') as i64;
-        }
-    }
-    for _ in frac.len()..9 {
-        ns *= 10;
-    }
-    (secs <= MAX_SECS as i64).then_some(secs * 1_000_000_000 + ns)
+    Some(secs as i64 * 1_000_000_000 + ns)
 }
 
 /// Latest time a log may carry (year 2255): nanoseconds since the epoch must fit an i64.
@@ -435,17 +431,9 @@ fn parse_uint(s: &[u8]) -> Option<u64> {
     if let Some(hex) = s.strip_prefix(b"0x").or_else(|| s.strip_prefix(b"0X")) {
         return parse_hex_u64(hex);
     }
-    if s.is_empty() || s.len() > 19 {
-        return None;
-    }
-    let mut v: u64 = 0;
-    for &b in s {
-        if !b.is_ascii_digit() {
-            return None;
-        }
-        v = v * 10 + (b - b'0') as u64;
-    }
-    Some(v)
+    let mut i = 0;
+    let v = digits(s, &mut i)?;
+    (i == s.len()).then_some(v)
 }
 
 #[inline]
@@ -584,17 +572,8 @@ const FAST_WINDOW: usize = 256;
 #[inline(always)]
 fn small_uint(s: &[u8], i: &mut usize, max_digits: usize, sep: u8) -> Option<u64> {
     let start = *i;
-    let mut v = 0u64;
-    while let Some(&c) = s.get(*i) {
-        let d = c.wrapping_sub(b'0');
-        if d > 9 {
-            break;
-        }
-        v = v.wrapping_mul(10).wrapping_add(d as u64);
-        *i += 1;
-    }
-    let n = *i - start;
-    if n == 0 || n > max_digits || s.get(*i) != Some(&sep) {
+    let v = digits(s, i)?;
+    if *i - start > max_digits || s.get(*i) != Some(&sep) {
         return None;
     }
     *i += 1;
@@ -782,27 +761,7 @@ fn parse_strym_fields(line: &[u8], cols: &[Col], b: &mut FrameBuilder) -> Result
         }
         match col {
             Col::Time => {
-                let start = i;
-                let (secs, n) = digit_run(line, &mut i);
-                if n == 0 || n > 19 {
-                    return Err(BadLine::Time);
-                }
-                let mut ns = 0i64;
-                if line.get(i) == Some(&b'.') {
-                    i += 1;
-                    let f0 = i;
-                    let (frac, n) = digit_run(line, &mut i);
-                    if n == 0 || n > 18 {
-                        return Err(BadLine::Time);
-                    }
-                    // Digits past nanoseconds are dropped (truncated, like the exact parser).
-                    ns = if n <= 9 { frac as i64 * POW10[9 - n] } else { (frac / 10u64.pow((n - 9) as u32)) as i64 };
-                    let _ = f0;
-                }
-                if i - start > 30 || secs > MAX_SECS || !field_end(line, &mut i) {
-                    return Err(BadLine::Time);
-                }
-                t = secs as i64 * 1_000_000_000 + ns;
+                t = seconds_at(line, &mut i).filter(|_| field_end(line, &mut i)).ok_or(BadLine::Time)?;
             }
             Col::Bus | Col::Id | Col::Len => {
                 let v = if line[i..].starts_with(b"0x") || line[i..].starts_with(b"0X") {

@@ -159,6 +159,14 @@ pub enum EngineError {
         /// The error.
         source: std::io::Error,
     },
+    /// The output folder or the run summary could not be written.
+    #[error("cannot write {path}: {source}")]
+    Output {
+        /// The path.
+        path: PathBuf,
+        /// The error.
+        source: std::io::Error,
+    },
     /// Timely could not start (bad host file, port in use, ...).
     #[error("cannot start workers: {0}")]
     Start(String),
@@ -178,7 +186,7 @@ pub fn run(pipeline: Arc<Pipeline>, opts: &RunOptions) -> Result<Summary, Engine
         (Vec::new(), Vec::new())
     };
     std::fs::create_dir_all(&pipeline.output)
-        .map_err(|source| EngineError::Discover { path: pipeline.output.clone(), source })?;
+        .map_err(|source| EngineError::Output { path: pipeline.output.clone(), source })?;
     let n_drives = tasks.len() as u64;
     let pipeline_output = pipeline.output.clone();
     let tasks = Arc::new(Mutex::new(Some(tasks)));
@@ -319,7 +327,7 @@ pub fn run(pipeline: Arc<Pipeline>, opts: &RunOptions) -> Result<Summary, Engine
     if opts.process == 0 {
         let path = pipeline_output.join("_dashflow_summary.json");
         let json = serde_json::to_string_pretty(&summary.to_json()).expect("json");
-        std::fs::write(&path, json + "\n").map_err(|source| EngineError::Discover { path, source })?;
+        std::fs::write(&path, json + "\n").map_err(|source| EngineError::Output { path, source })?;
     }
     Ok(summary)
 }

@@ -1,7 +1,7 @@
 //! `can_decode`: decodes frames through a DBC into the long signals table and, from a mapping
 //! in the pipeline, the kinematics table.
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::Arc;
 
@@ -245,9 +245,4 @@ fn subset(m: &crate::can::decode::MessageColumns, keep: &[usize]) -> crate::can:
             })
             .collect(),
     }
-}
-
-/// Signal counts by message name, for reports.
-pub fn describe(db: &Database) -> BTreeMap<String, usize> {
-    db.messages.iter().map(|m| (m.name.clone(), m.signals.len())).collect()
 }

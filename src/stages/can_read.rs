@@ -1,7 +1,5 @@
 //! `can_read`: streams each drive's CAN logs (strym CSV or candump) as batches of raw frames.
 
-use std::path::PathBuf;
-
 use serde::Deserialize;
 
 use super::StageSpec;
@@ -57,6 +55,3 @@ impl CanReadSpec {
         if self.files.is_empty() { defaults } else { &self.files }
     }
 }
-
-/// Paths are kept for reports.
-pub type FileList = Vec<PathBuf>;
