@@ -191,7 +191,13 @@ impl Database {
                         pest_line_col::Pos((l, c)) => (l, c),
                         pest_line_col::Span((l, c), _) => (l, c),
                     };
-                    (line, column, p.variant.message().to_string())
+                    let text: String =
+                        text.lines().nth(line.saturating_sub(1)).unwrap_or("").trim().chars().take(60).collect();
+                    let what = match p.variant.message().as_ref() {
+                        "expected file" => "not a DBC statement (VERSION, NS_, BU_, BO_, SG_, ...)".to_string(),
+                        m => format!("the parser {m}"),
+                    };
+                    (line, column, format!("{what}, at `{text}`"))
                 }
                 other => (0, 0, other.to_string()),
             };

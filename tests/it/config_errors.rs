@@ -36,6 +36,7 @@ snapshots!(
     yaml_syntax,
     unset_variable,
     several_problems,
+    wrong_dbc,
 );
 
 #[test]
