@@ -7,3 +7,4 @@ pub mod engine;
 pub mod schema;
 pub mod sinks;
 pub mod stages;
+pub mod video;

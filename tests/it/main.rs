@@ -5,3 +5,4 @@ mod config_errors;
 mod decode_oracle;
 mod reference;
 mod run;
+mod video;

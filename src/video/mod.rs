@@ -1,0 +1,373 @@
+//! Video decoding with GStreamer: any container and codec the installed plugins can demux and
+//! decode becomes RGB frames of a fixed size at a fixed rate, timed by presentation timestamps.
+//!
+//! Output time `k` is exactly `k / fps` after the first decoded frame; it is filled with the
+//! latest decoded frame whose timestamp is at or before it, so variable frame rates and dropped
+//! frames never shift the output clock. The last output time is at or before the last frame.
+
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+use std::time::{Duration, Instant};
+
+use gstreamer as gst;
+use gstreamer::prelude::*;
+use gstreamer_app as gst_app;
+
+/// How to decode.
+#[derive(Debug, Clone, PartialEq)]
+pub struct VideoOptions {
+    /// Output rate numerator (frames per second = num / den).
+    pub fps_num: u64,
+    /// Output rate denominator.
+    pub fps_den: u64,
+    /// Output width.
+    pub width: u32,
+    /// Output height.
+    pub height: u32,
+    /// Decoder threads (0: the decoder's default).
+    pub threads: u32,
+    /// Decoded frames queued ahead of the consumer (appsink `max-buffers`): the memory bound.
+    pub max_buffers: u32,
+    /// A decoder that produces nothing for this long is stopped.
+    pub stall_timeout: Duration,
+}
+
+impl Default for VideoOptions {
+    fn default() -> Self {
+        Self {
+            fps_num: 5,
+            fps_den: 1,
+            width: 256,
+            height: 256,
+            threads: 0,
+            max_buffers: 4,
+            stall_timeout: Duration::from_secs(30),
+        }
+    }
+}
+
+/// Why a file could not be (fully) decoded.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{path}: {message}")]
+pub struct VideoError {
+    /// The file.
+    pub path: PathBuf,
+    /// Reason code for the quarantine table.
+    pub code: &'static str,
+    /// What happened.
+    pub message: String,
+}
+
+/// One output frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Frame {
+    /// Output index from 0.
+    pub index: u64,
+    /// Output time from the first frame, ns (`index / fps`).
+    pub pts_ns: i64,
+    /// Timestamp of the decoded frame used, from the file start, ns.
+    pub source_pts_ns: i64,
+    /// RGB bytes, `height * width * 3`.
+    pub pixels: Vec<u8>,
+}
+
+fn init() -> Result<(), String> {
+    static INIT: OnceLock<Result<(), String>> = OnceLock::new();
+    INIT.get_or_init(|| gst::init().map_err(|e| e.to_string())).clone()
+}
+
+/// Streams the frames of one video file.
+pub struct VideoReader {
+    path: PathBuf,
+    opts: VideoOptions,
+    pipeline: gst::Pipeline,
+    sink: gst_app::AppSink,
+    first_pts: Option<i64>,
+    last: Option<(i64, Vec<u8>)>,
+    next_index: u64,
+    ready: std::collections::VecDeque<Frame>,
+    eos: bool,
+    error: Option<VideoError>,
+    /// Decoded frames seen.
+    pub decoded: u64,
+}
+
+impl VideoReader {
+    /// Starts decoding `path`.
+    pub fn open(path: &Path, opts: &VideoOptions) -> Result<Self, VideoError> {
+        let fail = |code, message: String| VideoError { path: path.into(), code, message };
+        init().map_err(|e| fail("gstreamer_init", e))?;
+        let meta = std::fs::metadata(path).map_err(|e| fail("io_error", e.to_string()))?;
+        if meta.len() == 0 {
+            return Err(fail("empty_file", "the file is empty".into()));
+        }
+        let pipeline = gst::Pipeline::new();
+        let make = |name: &str| {
+            gst::ElementFactory::make(name).build().map_err(|_| {
+                fail("missing_plugin", format!("GStreamer element `{name}` is missing ({})", package_for(name)))
+            })
+        };
+        let src = make("filesrc")?;
+        src.set_property("location", path.to_string_lossy().as_ref());
+        let decode = make("decodebin")?;
+        let convert = make("videoconvert")?;
+        let scale = make("videoscale")?;
+        let caps = gst::Caps::builder("video/x-raw")
+            .field("format", "RGB")
+            .field("width", opts.width as i32)
+            .field("height", opts.height as i32)
+            .field("pixel-aspect-ratio", gst::Fraction::new(1, 1))
+            .build();
+        let filter = make("capsfilter")?;
+        filter.set_property("caps", &caps);
+        let sink = gst_app::AppSink::builder().sync(false).max_buffers(opts.max_buffers.max(1)).drop(false).build();
+        pipeline
+            .add_many([&src, &decode, &convert, &scale, &filter, sink.upcast_ref()])
+            .map_err(|e| fail("pipeline", e.to_string()))?;
+        src.link(&decode).map_err(|e| fail("pipeline", e.to_string()))?;
+        gst::Element::link_many([&convert, &scale, &filter, sink.upcast_ref()])
+            .map_err(|e| fail("pipeline", e.to_string()))?;
+        let threads = opts.threads;
+        decode.connect("deep-element-added", false, move |args| {
+            // Decoder threads: libav decoders call it max-threads, others n-threads.
+            if let Some(el) = args.get(2).and_then(|v| v.get::<gst::Element>().ok())
+                && threads > 0
+            {
+                if el.find_property("max-threads").is_some() {
+                    el.set_property_from_str("max-threads", &threads.to_string());
+                } else if el.find_property("n-threads").is_some() {
+                    el.set_property_from_str("n-threads", &threads.to_string());
+                }
+            }
+            None
+        });
+        // Only the first video stream is linked; audio (which may come first) and further video
+        // streams stay unlinked, which demuxers accept while one stream flows.
+        let convert_weak = convert.downgrade();
+        decode.connect_pad_added(move |_, pad| {
+            let Some(convert) = convert_weak.upgrade() else { return };
+            let is_video = pad
+                .current_caps()
+                .or_else(|| Some(pad.query_caps(None)))
+                .and_then(|c| c.structure(0).map(|s| s.name().starts_with("video/")))
+                .unwrap_or(false);
+            let sinkpad = convert.static_pad("sink").expect("videoconvert has a sink pad");
+            if is_video && !sinkpad.is_linked() {
+                let _ = pad.link(&sinkpad);
+            }
+        });
+        // Wait for preroll (the first frame at the sink, or a failure) so that files that
+        // cannot be played fail here, with the bus's reason.
+        let started = pipeline.set_state(gst::State::Playing).is_ok()
+            && pipeline.state(gst::ClockTime::from_nseconds(opts.stall_timeout.as_nanos() as u64)).0.is_ok();
+        if !started {
+            let why = bus_error_wait(&pipeline, Duration::from_secs(1))
+                .unwrap_or_else(|| ("decode_error", "the pipeline could not start decoding".into()));
+            let _ = pipeline.set_state(gst::State::Null);
+            return Err(fail(why.0, why.1));
+        }
+        Ok(Self {
+            path: path.into(),
+            opts: opts.clone(),
+            pipeline,
+            sink,
+            first_pts: None,
+            last: None,
+            next_index: 0,
+            ready: Default::default(),
+            eos: false,
+            error: None,
+            decoded: 0,
+        })
+    }
+
+    fn out_time(&self, k: u64) -> i64 {
+        (k as u128 * 1_000_000_000u128 * self.opts.fps_den as u128 / self.opts.fps_num.max(1) as u128) as i64
+    }
+
+    /// Emits every output time before `until` (relative ns), filled with the last frame.
+    fn emit_until(&mut self, until: i64, inclusive: bool) {
+        let Some((src_pts, pixels)) = self.last.as_ref() else { return };
+        loop {
+            let t = self.out_time(self.next_index);
+            if t < until || (inclusive && t == until) {
+                self.ready.push_back(Frame {
+                    index: self.next_index,
+                    pts_ns: t,
+                    source_pts_ns: *src_pts,
+                    pixels: pixels.clone(),
+                });
+                self.next_index += 1;
+            } else {
+                break;
+            }
+        }
+    }
+
+    /// The next output frame; `None` at the end of the file or at a fault. After `None`,
+    /// [`Self::take_error`] says whether the file ended with a fault: every frame returned
+    /// before it is good (a truncated file keeps what was decoded).
+    pub fn next_frame(&mut self) -> Option<Frame> {
+        let mut waited = Instant::now();
+        loop {
+            if let Some(f) = self.ready.pop_front() {
+                return Some(f);
+            }
+            if self.eos {
+                return None;
+            }
+            if let Some((code, message)) = bus_error(&self.pipeline) {
+                self.finish(Some((code, message)));
+                continue;
+            }
+            match self.sink.try_pull_sample(gst::ClockTime::from_mseconds(100)) {
+                Some(sample) => {
+                    waited = Instant::now();
+                    let Some(buffer) = sample.buffer() else { continue };
+                    let Some(pts) = buffer.pts() else { continue };
+                    let pts = pts.nseconds() as i64;
+                    let Ok(map) = buffer.map_readable() else { continue };
+                    let (w, h) = (self.opts.width as usize, self.opts.height as usize);
+                    let pixels = if map.len() == w * h * 3 {
+                        map.as_slice().to_vec()
+                    } else {
+                        strip_stride(map.as_slice(), w, h)
+                    };
+                    self.decoded += 1;
+                    let first = *self.first_pts.get_or_insert(pts);
+                    let rel = pts - first;
+                    self.emit_until(rel, false);
+                    self.last = Some((rel, pixels));
+                }
+                None if self.sink.is_eos() => self.finish(None),
+                None if waited.elapsed() > self.opts.stall_timeout => {
+                    let why = format!("no frame for {:?}: the decoder was stopped", self.opts.stall_timeout);
+                    self.finish(Some(("stalled", why)));
+                }
+                None => {}
+            }
+        }
+    }
+
+    /// The fault the file ended with, if any (once).
+    pub fn take_error(&mut self) -> Option<VideoError> {
+        self.error.take()
+    }
+
+    fn finish(&mut self, fault: Option<(&'static str, String)>) {
+        self.eos = true;
+        if let Some((rel, _)) = &self.last {
+            let rel = *rel;
+            self.emit_until(rel, true);
+        }
+        let _ = self.pipeline.set_state(gst::State::Null);
+        self.error = fault.map(|(code, message)| VideoError { path: self.path.clone(), code, message });
+        if self.error.is_none() && self.decoded == 0 {
+            self.error = Some(VideoError {
+                path: self.path.clone(),
+                code: "no_video",
+                message: "no video frames in the file".into(),
+            });
+        }
+    }
+}
+
+impl Drop for VideoReader {
+    fn drop(&mut self) {
+        let _ = self.pipeline.set_state(gst::State::Null);
+    }
+}
+
+/// Copies rows out of a buffer whose rows are padded to a stride.
+fn strip_stride(data: &[u8], width: usize, height: usize) -> Vec<u8> {
+    let row = width * 3;
+    let stride = data.len().checked_div(height).unwrap_or(row);
+    let mut out = Vec::with_capacity(row * height);
+    for y in 0..height {
+        out.extend_from_slice(&data[y * stride..y * stride + row.min(stride)]);
+    }
+    out
+}
+
+/// Like [`bus_error`], waiting up to `wait` for the error to arrive.
+fn bus_error_wait(pipeline: &gst::Pipeline, wait: Duration) -> Option<(&'static str, String)> {
+    let t = Instant::now();
+    loop {
+        if let Some(e) = bus_error(pipeline) {
+            return Some(e);
+        }
+        if t.elapsed() > wait {
+            return None;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+/// The first error on the pipeline's bus, classified.
+fn bus_error(pipeline: &gst::Pipeline) -> Option<(&'static str, String)> {
+    let bus = pipeline.bus()?;
+    while let Some(msg) = bus.pop_filtered(&[gst::MessageType::Error, gst::MessageType::Element]) {
+        match msg.view() {
+            gst::MessageView::Error(e) => {
+                let text = e.error().to_string();
+                let debug = e.debug().map(|d| d.to_string()).unwrap_or_default();
+                return Some(classify(&text, &debug));
+            }
+            gst::MessageView::Element(el) => {
+                if let Some(s) = el.structure()
+                    && s.name() == "missing-plugin"
+                {
+                    let detail = s.get::<String>("name").unwrap_or_default();
+                    let caps = s.get::<gst::Caps>("detail").map(|c| c.to_string()).unwrap_or_default();
+                    return Some((
+                        "missing_plugin",
+                        format!("no GStreamer plugin for {detail} {caps}: install {}", package_for(&caps)),
+                    ));
+                }
+            }
+            _ => {}
+        }
+    }
+    None
+}
+
+fn classify(text: &str, debug: &str) -> (&'static str, String) {
+    let lower = format!("{text} {debug}").to_lowercase();
+    let code = if lower.contains("moov")
+        || lower.contains("incomplete")
+        || lower.contains("truncat")
+        || lower.contains("no playable streams")
+        || lower.contains("no known streams")
+    {
+        // qtdemux's words for an MP4/MOV whose index was never written (a power cut).
+        "truncated"
+    } else if lower.contains("could not determine type") || lower.contains("text file") {
+        "not_a_video"
+    } else if lower.contains("missing") && lower.contains("plug") || lower.contains("no decoder") {
+        "missing_plugin"
+    } else {
+        "decode_error"
+    };
+    let hint = if code == "missing_plugin" { format!(" (install {})", package_for(&lower)) } else { String::new() };
+    (code, format!("{text}{hint}"))
+}
+
+/// The Debian package that brings a GStreamer element or a decoder for a caps string.
+pub fn package_for(what: &str) -> &'static str {
+    let w = what.to_lowercase();
+    if w.contains("h264") || w.contains("h265") || w.contains("hevc") || w.contains("mpeg") || w.contains("av1") {
+        "gstreamer1.0-libav"
+    } else if w.contains("decodebin") || w.contains("videoconvert") || w.contains("videoscale") || w.contains("theora")
+    {
+        "gstreamer1.0-plugins-base"
+    } else if w.contains("jpeg")
+        || w.contains("matroska")
+        || w.contains("qtdemux")
+        || w.contains("vp8")
+        || w.contains("vp9")
+    {
+        "gstreamer1.0-plugins-good"
+    } else {
+        "gstreamer1.0-plugins-good, gstreamer1.0-plugins-bad and gstreamer1.0-libav"
+    }
+}

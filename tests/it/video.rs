@@ -1,0 +1,98 @@
+//! The GStreamer video reader on the real highway clip and on files made with GStreamer here.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use dashflow::video::{VideoOptions, VideoReader};
+
+use crate::common::shared_data;
+
+fn decode_all(path: &Path) -> (Vec<dashflow::video::Frame>, Option<dashflow::video::VideoError>) {
+    let mut r = match VideoReader::open(path, &VideoOptions::default()) {
+        Ok(r) => r,
+        Err(e) => return (Vec::new(), Some(e)),
+    };
+    let mut frames = Vec::new();
+    while let Some(f) = r.next_frame() {
+        frames.push(f);
+    }
+    (frames, r.take_error())
+}
+
+/// Encodes a test pattern with gst-launch-1.0 (from Debian's gstreamer1.0-tools).
+fn make_video(dir: &Path, name: &str, encoder: &str, seconds: u32, fps: u32) -> PathBuf {
+    let out = dir.join(name);
+    let frames = seconds * fps;
+    let desc = format!(
+        "videotestsrc num-buffers={frames} pattern=ball ! video/x-raw,width=320,height=240,framerate={fps}/1 ! videoconvert ! {encoder} filesink location={}",
+        out.display()
+    );
+    let st = Command::new("gst-launch-1.0")
+        .arg("-q")
+        .args(desc.split(' '))
+        .status()
+        .expect("gst-launch-1.0 (gstreamer1.0-tools)");
+    assert!(st.success(), "{desc}");
+    out
+}
+
+#[test]
+fn highway_clip_gives_45_frames_every_200_ms() {
+    let Some(data) = shared_data() else { return };
+    let (frames, err) = decode_all(&data.join("video/highway_960x540_25fps_audio-first.mp4"));
+    assert_eq!(err, None);
+    assert_eq!(frames.len(), 45);
+    for (k, f) in frames.iter().enumerate() {
+        assert_eq!(f.index, k as u64);
+        assert_eq!(f.pts_ns, k as i64 * 200_000_000);
+        assert!(f.source_pts_ns <= f.pts_ns && f.pts_ns - f.source_pts_ns < 40_000_000, "{k}: {}", f.source_pts_ns);
+        assert_eq!(f.pixels.len(), 256 * 256 * 3);
+    }
+    // Real footage, not a blank frame.
+    let mean = frames[10].pixels.iter().map(|&p| p as f64).sum::<f64>() / frames[10].pixels.len() as f64;
+    assert!((30.0..220.0).contains(&mean), "{mean}");
+}
+
+#[test]
+fn h265_mp4_and_mjpeg_mkv_decode() {
+    let tmp = tempfile::tempdir().unwrap();
+    let h265 = make_video(tmp.path(), "a.mp4", "x265enc ! h265parse ! mp4mux !", 3, 25);
+    let mjpeg = make_video(tmp.path(), "b.mkv", "jpegenc ! matroskamux !", 3, 10);
+    for p in [h265, mjpeg] {
+        let (frames, err) = decode_all(&p);
+        assert_eq!(err, None, "{}", p.display());
+        // 3 s: last frame at 2.96 s (25 fps) or 2.9 s (10 fps) -> outputs 0, 0.2, ..., 2.8.
+        assert_eq!(frames.len(), 15, "{}", p.display());
+    }
+}
+
+#[test]
+fn damaged_files_are_reported_and_keep_what_decoded() {
+    let tmp = tempfile::tempdir().unwrap();
+    let good = make_video(tmp.path(), "good.mkv", "jpegenc ! matroskamux !", 4, 10);
+    // Cut mid-stream, as a power cut would.
+    let bytes = std::fs::read(&good).unwrap();
+    let cut = tmp.path().join("cut.mkv");
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+    let (frames, _err) = decode_all(&cut);
+    assert!(!frames.is_empty() && frames.len() < 20, "{}", frames.len());
+    // An MP4 without its moov atom (written last by mp4mux) cannot be played at all.
+    let mp4 = make_video(tmp.path(), "good.mp4", "x265enc ! h265parse ! mp4mux !", 2, 25);
+    let bytes = std::fs::read(&mp4).unwrap();
+    let nomoov = tmp.path().join("nomoov.mp4");
+    std::fs::write(&nomoov, &bytes[..bytes.len() * 2 / 3]).unwrap();
+    let (frames, err) = decode_all(&nomoov);
+    assert!(frames.is_empty());
+    let err = err.expect("an error");
+    assert_eq!(err.code, "truncated", "{err:?}");
+    // Not a video at all, and an empty file.
+    let junk = tmp.path().join("junk.mp4");
+    std::fs::write(&junk, b"this is not a video file, just text\n".repeat(100)).unwrap();
+    let (frames, err) = decode_all(&junk);
+    assert!(frames.is_empty());
+    let err = err.expect("an error");
+    assert_eq!(err.code, "not_a_video", "{err:?}");
+    let empty = tmp.path().join("empty.mp4");
+    std::fs::write(&empty, b"").unwrap();
+    assert_eq!(decode_all(&empty).1.expect("an error").code, "empty_file");
+}
