@@ -42,8 +42,9 @@ pub fn discover_spec(spec: &DrivesSpec) -> std::io::Result<(Vec<DriveTask>, Vec<
         DriveLayout::Folders => discover(&spec.path, &spec.include, &spec.metadata),
         DriveLayout::Files => {
             let include = globset(&spec.include).map_err(std::io::Error::other)?;
-            let can = globset(&spec.can).map_err(std::io::Error::other)?;
-            let tasks = files(&spec.path, &can)?
+            let all: Vec<String> = spec.can.iter().chain(&spec.video).cloned().collect();
+            let globs = globset(&all).map_err(std::io::Error::other)?;
+            let tasks = files(&spec.path, &globs)?
                 .into_iter()
                 .filter(|p| include.is_empty() || p.file_name().is_some_and(|n| include.is_match(n)))
                 .enumerate()
@@ -96,7 +97,8 @@ pub fn discover(root: &Path, include: &[String], metadata: &str) -> std::io::Res
 /// its own only file.
 pub fn files(dir: &Path, globs: &GlobSet) -> std::io::Result<Vec<PathBuf>> {
     if dir.is_file() {
-        return Ok(vec![dir.to_path_buf()]);
+        let matches = dir.file_name().is_some_and(|n| globs.is_match(n));
+        return Ok(if matches { vec![dir.to_path_buf()] } else { Vec::new() });
     }
     let mut out: Vec<PathBuf> = std::fs::read_dir(dir)?
         .filter_map(|e| e.ok())

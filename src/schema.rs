@@ -30,12 +30,13 @@ pub fn table_schema(table: &str) -> Option<SchemaRef> {
         "can_signals" => signals_schema(),
         "kinematics" => kinematics_schema(),
         "quarantine" => quarantine_schema(),
+        "video_frames" => crate::stages::video_decode::default_frames_schema(),
         _ => return None,
     })
 }
 
 /// All table kinds with a contract.
-pub const TABLES: &[&str] = &["can_frames", "can_signals", "kinematics", "quarantine"];
+pub const TABLES: &[&str] = &["can_frames", "can_signals", "kinematics", "quarantine", "video_frames"];
 
 /// The pyarrow name of an Arrow type (`timestamp[ns, tz=UTC]`, `dictionary<values=string, ...>`).
 pub fn type_name(t: &DataType) -> String {
@@ -76,12 +77,28 @@ pub fn type_name(t: &DataType) -> String {
     }
 }
 
+/// The pyarrow name of a field's type, extension types included.
+pub fn field_type_name(f: &Field) -> String {
+    let md = f.metadata();
+    match (md.get("ARROW:extension:name").map(String::as_str), md.get("ARROW:extension:metadata"), f.data_type()) {
+        (Some("arrow.fixed_shape_tensor"), Some(meta), DataType::FixedSizeList(item, _)) => {
+            let shape = serde_json::from_str::<serde_json::Value>(meta)
+                .ok()
+                .and_then(|v| v.get("shape").cloned())
+                .map(|s| s.to_string())
+                .unwrap_or_default();
+            format!("extension<arrow.fixed_shape_tensor[value_type={}, shape={shape}]>", type_name(item.data_type()))
+        }
+        _ => type_name(f.data_type()),
+    }
+}
+
 /// The contract JSON of a schema (what `schemas/<table>.json` holds).
 pub fn contract_json(table: &str, schema: &Schema) -> String {
     let fields: Vec<serde_json::Value> = schema
         .fields()
         .iter()
-        .map(|f| serde_json::json!({"name": f.name(), "type": type_name(f.data_type()), "nullable": f.is_nullable()}))
+        .map(|f| serde_json::json!({"name": f.name(), "type": field_type_name(f), "nullable": f.is_nullable()}))
         .collect();
     let v = serde_json::json!({"table": table, "partitioning": {"hive": ["drive"]}, "fields": fields});
     serde_json::to_string_pretty(&v).expect("json") + "\n"

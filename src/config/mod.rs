@@ -124,8 +124,8 @@ pub struct DrivesSpec {
     /// Only drives whose folder (or file) name matches one of these globs (default: all).
     #[serde(default)]
     pub include: Vec<String>,
-    /// `folders`: one subfolder per drive (default); `files`: every CAN log directly in `path`
-    /// is a drive of its own, named by the file's stem.
+    /// `folders`: one subfolder per drive (default); `files`: every CAN log or video directly
+    /// in `path` is a drive of its own, named by the file's stem.
     #[serde(default)]
     pub layout: DriveLayout,
 }

@@ -3,7 +3,7 @@
 //! one timestamp, and when the frontier passes it the sinks commit that drive's files.
 //! Run statistics are kept as a differential collection that updates as drives complete.
 
-mod operators;
+pub mod operators;
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -224,9 +224,20 @@ pub fn run(pipeline: Arc<Pipeline>, opts: &RunOptions) -> Result<Summary, Engine
                     })
                 });
                 let out = match &decl.spec {
-                    StageSpec::CanRead(spec) => {
-                        operators::can_read(drives.clone(), &decl.id, spec.clone(), &pipeline.drives.can)
-                    }
+                    StageSpec::CanRead(spec) => operators::source(
+                        drives.clone(),
+                        &decl.id,
+                        "can_log",
+                        spec.globs(&pipeline.drives.can),
+                        spec.opener(),
+                    ),
+                    StageSpec::VideoDecode(spec) => operators::source(
+                        drives.clone(),
+                        &decl.id,
+                        "video",
+                        spec.globs(&pipeline.drives.video),
+                        spec.opener(&pipeline.drives.metadata),
+                    ),
                     StageSpec::CanDecode(spec) => {
                         operators::can_decode(upstream.expect("validated input"), &decl.id, (**spec).clone())
                     }

@@ -3,6 +3,7 @@
 //! they arrive and commit a drive when the input frontier passes its timestamp.
 
 use std::collections::{HashMap, VecDeque};
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use arrow::array::{ArrayRef, StringArray, UInt64Array};
@@ -13,26 +14,37 @@ use timely::dataflow::operators::generic::Operator;
 use timely::dataflow::operators::{Capability, InputCapability};
 
 use super::{Issue, Item};
-use crate::can::reader::{LogReader, ReadError};
 use crate::drive::{self, DriveTask};
 use crate::schema::quarantine_schema;
 use crate::sinks::parquet::{DriveWriter, Layout};
 use crate::stages::can_decode::{CanDecodeSpec, CanDecoder};
-use crate::stages::can_read::CanReadSpec;
 
 /// Batches a source emits per activation before yielding to downstream operators.
 const BATCHES_PER_ACTIVATION: usize = 4;
 
+/// One file of a drive being read by a source stage.
+pub trait FileSource {
+    /// The next batch of rows; `None` at the end of the file (or at a fault it reports in
+    /// [`FileSource::finish`]).
+    fn next_batch(&mut self) -> Option<RecordBatch>;
+    /// Statistics and issues of the file, once it is done.
+    fn finish(self: Box<Self>, drive: &Arc<str>, stage: &str) -> Vec<Item>;
+}
+
+/// Opens a file for a source stage, or says why it cannot be read (a quarantine row).
+pub type Opener = Box<dyn Fn(&Path) -> Result<Box<dyn FileSource>, (&'static str, String)>>;
+
 struct DriveRead {
     cap: Capability<u64>,
     drive: Arc<str>,
-    files: VecDeque<std::path::PathBuf>,
-    reader: Option<LogReader>,
+    files: VecDeque<PathBuf>,
+    current: Option<Box<dyn FileSource>>,
 }
 
-fn issue(
+/// Builds a quarantine item.
+pub fn issue(
     drive: &Arc<str>,
-    file: Option<&std::path::Path>,
+    file: Option<&Path>,
     stage: &str,
     reason: &str,
     message: String,
@@ -48,17 +60,21 @@ fn issue(
     }))
 }
 
-/// `can_read` as a source operator over the drives routed to this worker.
-pub fn can_read<'s>(
+/// A source stage as an operator over the drives routed to this worker: the drive's files
+/// matching `globs`, in name order, each read batch by batch. At most
+/// `BATCHES_PER_ACTIVATION` batches leave per activation before the operator reschedules
+/// itself, so downstream operators drain them first and memory stays bounded.
+pub fn source<'s>(
     drives: StreamVec<'s, u64, DriveTask>,
     id: &str,
-    spec: CanReadSpec,
-    default_globs: &[String],
+    what: &'static str,
+    globs: &[String],
+    open: Opener,
 ) -> StreamVec<'s, u64, Item> {
     let stage = id.to_string();
-    let globs = drive::globset(spec.globs(default_globs)).expect("validated globs");
+    let globs = drive::globset(globs).expect("validated globs");
     let scope = drives.scope();
-    drives.unary_frontier(Pipeline, &format!("can_read:{id}"), move |_cap, info| {
+    drives.unary_frontier(Pipeline, &format!("source:{id}"), move |_cap, info| {
         let activator = scope.activator_for(info.address.clone());
         let mut pending: VecDeque<DriveRead> = VecDeque::new();
         move |(input, _frontier), output| {
@@ -81,46 +97,44 @@ pub fn can_read<'s>(
                         }
                     };
                     if files.is_empty() {
+                        let why = format!("no {what} matches the stage's globs");
                         output.session(&cap).give(issue(
                             &drive,
                             Some(&task.dir),
                             &stage,
-                            "no_can_files",
-                            "no CAN log matches the drive's globs".into(),
+                            &format!("no_{what}_files"),
+                            why,
                             None,
                         ));
                     }
-                    output.session(&cap).give(Item::Stat("drives".into(), 1));
-                    pending.push_back(DriveRead { cap, drive, files: files.into(), reader: None });
+                    pending.push_back(DriveRead { cap, drive, files: files.into(), current: None });
                 }
             });
             let mut budget = BATCHES_PER_ACTIVATION;
             while budget > 0 {
-                let Some(cur) = pending.front_mut() else {
-                    break;
-                };
-                if cur.reader.is_none() {
+                let Some(cur) = pending.front_mut() else { break };
+                if cur.current.is_none() {
                     let Some(path) = cur.files.pop_front() else {
                         pending.pop_front();
                         continue;
                     };
-                    match LogReader::open(&path, spec.format, spec.batch_rows) {
-                        Ok(r) => cur.reader = Some(r),
-                        Err(e) => {
-                            let item = issue(&cur.drive, Some(&path), &stage, e.code(), e.to_string(), None);
-                            output.session(&cur.cap).give(item);
+                    match open(&path) {
+                        Ok(r) => cur.current = Some(r),
+                        Err((code, message)) => {
+                            output.session(&cur.cap).give(issue(&cur.drive, Some(&path), &stage, code, message, None));
                             continue;
                         }
                     }
                 }
-                let reader = cur.reader.as_mut().expect("reader");
-                match reader.next_batch() {
-                    Ok(Some(batch)) => {
+                match cur.current.as_mut().expect("open file").next_batch() {
+                    Some(batch) => {
                         output.session(&cur.cap).give(Item::Batch { drive: cur.drive.clone(), port: 0, batch });
                         budget -= 1;
                     }
-                    Ok(None) => finish_file(cur, &stage, output, None),
-                    Err(e) => finish_file(cur, &stage, output, Some(e)),
+                    None => {
+                        let items = cur.current.take().expect("open file").finish(&cur.drive, &stage);
+                        output.session(&cur.cap).give_iterator(items.into_iter());
+                    }
                 }
             }
             if !pending.is_empty() {
@@ -128,44 +142,6 @@ pub fn can_read<'s>(
             }
         }
     })
-}
-
-fn finish_file(
-    cur: &mut DriveRead,
-    stage: &str,
-    output: &mut timely::dataflow::operators::generic::OutputBuilderSession<
-        '_,
-        u64,
-        timely::container::CapacityContainerBuilder<Vec<Item>>,
-    >,
-    err: Option<ReadError>,
-) {
-    let reader = cur.reader.take().expect("reader");
-    let rep = reader.report();
-    let mut s = output.session(&cur.cap);
-    s.give(Item::Stat("frames".into(), rep.frames as i64));
-    s.give(Item::Stat("files/can_logs".into(), 1));
-    if rep.bad_lines > 0 {
-        s.give(Item::Stat("bad_lines".into(), rep.bad_lines as i64));
-        s.give(issue(
-            &cur.drive,
-            Some(reader.path()),
-            stage,
-            "malformed_lines",
-            rep.bad_summary(),
-            Some(rep.bad_lines),
-        ));
-    }
-    if let Some(e) = err {
-        s.give(issue(
-            &cur.drive,
-            Some(reader.path()),
-            stage,
-            e.code(),
-            format!("{e} (frames before it are kept)"),
-            None,
-        ));
-    }
 }
 
 /// `can_decode` as an operator.

@@ -1,11 +1,17 @@
 //! `can_read`: streams each drive's CAN logs (strym CSV or candump) as batches of raw frames.
 
+use std::path::Path;
+use std::sync::Arc;
+
+use arrow::record_batch::RecordBatch;
 use serde::Deserialize;
 
 use super::StageSpec;
-use crate::can::reader::LogFormat;
+use crate::can::reader::{LogFormat, LogReader, ReadError};
 use crate::config::yaml::Node;
 use crate::config::{Ctx, stage_config};
+use crate::engine::Item;
+use crate::engine::operators::{FileSource, Opener, issue};
 
 /// `can_read` configuration.
 #[derive(Debug, Clone, Deserialize)]
@@ -53,5 +59,48 @@ impl CanReadSpec {
     /// The globs to use given the pipeline's drive defaults.
     pub fn globs<'a>(&'a self, defaults: &'a [String]) -> &'a [String] {
         if self.files.is_empty() { defaults } else { &self.files }
+    }
+}
+
+/// A CAN log being read.
+struct CanFile {
+    reader: LogReader,
+    error: Option<ReadError>,
+}
+
+impl FileSource for CanFile {
+    fn next_batch(&mut self) -> Option<RecordBatch> {
+        match self.reader.next_batch() {
+            Ok(b) => b,
+            Err(e) => {
+                self.error = Some(e);
+                None
+            }
+        }
+    }
+
+    fn finish(self: Box<Self>, drive: &Arc<str>, stage: &str) -> Vec<Item> {
+        let rep = self.reader.report();
+        let path = self.reader.path();
+        let mut items = vec![Item::Stat("frames".into(), rep.frames as i64), Item::Stat("files/can_logs".into(), 1)];
+        if rep.bad_lines > 0 {
+            items.push(Item::Stat("bad_lines".into(), rep.bad_lines as i64));
+            items.push(issue(drive, Some(path), stage, "malformed_lines", rep.bad_summary(), Some(rep.bad_lines)));
+        }
+        if let Some(e) = self.error {
+            items.push(issue(drive, Some(path), stage, e.code(), format!("{e} (frames before it are kept)"), None));
+        }
+        items
+    }
+}
+
+impl CanReadSpec {
+    /// Opens each CAN log of a drive.
+    pub fn opener(&self) -> Opener {
+        let (format, batch_rows) = (self.format, self.batch_rows);
+        Box::new(move |path: &Path| match LogReader::open(path, format, batch_rows) {
+            Ok(reader) => Ok(Box::new(CanFile { reader, error: None }) as Box<dyn FileSource>),
+            Err(e) => Err((e.code(), e.to_string())),
+        })
     }
 }

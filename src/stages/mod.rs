@@ -4,6 +4,7 @@
 pub mod can_decode;
 pub mod can_read;
 pub mod parquet_sink;
+pub mod video_decode;
 
 use crate::config::Ctx;
 use crate::config::yaml::Node;
@@ -39,6 +40,8 @@ pub enum StageSpec {
     CanDecode(Box<can_decode::CanDecodeSpec>),
     /// Writes a Parquet dataset.
     ParquetSink(parquet_sink::SinkSpec),
+    /// Decodes video files into frames.
+    VideoDecode(video_decode::VideoDecodeSpec),
 }
 
 impl StageSpec {
@@ -54,6 +57,7 @@ impl StageSpec {
                 p
             }
             StageSpec::ParquetSink(_) => Vec::new(),
+            StageSpec::VideoDecode(_) => vec![Port { name: "frames", table: "video_frames" }],
         }
     }
 
@@ -65,8 +69,9 @@ impl StageSpec {
 
 /// Every stage kind, in the order `dashflow validate` lists them.
 pub fn registry() -> &'static [StageKind] {
-    static KINDS: [StageKind; 3] = [
+    static KINDS: [StageKind; 4] = [
         StageKind { name: "can_read", takes_input: false, accepts: None, parse: can_read::parse },
+        StageKind { name: "video_decode", takes_input: false, accepts: None, parse: video_decode::parse },
         StageKind { name: "can_decode", takes_input: true, accepts: Some(&["can_frames"]), parse: can_decode::parse },
         StageKind { name: "parquet_sink", takes_input: true, accepts: None, parse: parquet_sink::parse },
     ];

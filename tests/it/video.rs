@@ -96,3 +96,83 @@ fn damaged_files_are_reported_and_keep_what_decoded() {
     std::fs::write(&empty, b"").unwrap();
     assert_eq!(decode_all(&empty).1.expect("an error").code, "empty_file");
 }
+
+fn video_pipeline(dir: &Path, drives: &Path, layout: &str) -> PathBuf {
+    crate::common::write_pipeline(
+        dir,
+        "video.yaml",
+        &format!(
+            "drives:\n  path: {}\n  layout: {layout}\n  can: []\noutput:\n  path: {}\nstages:\n  - id: frames\n    type: video_decode\n  - id: sink\n    type: parquet_sink\n    table: video_frames\n",
+            drives.display(),
+            dir.join("out").display()
+        ),
+    )
+}
+
+/// The shipped pipeline's decode of the highway clip against ffmpeg's decode of the same source
+/// frames (tests/py/psnr_vs_ffmpeg.py says how the reference is made), read back by pyarrow.
+#[test]
+fn highway_frames_match_ffmpeg_and_read_back_in_pyarrow() {
+    let Some(data) = shared_data() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("out");
+    let root = crate::common::root();
+    crate::common::ok(
+        crate::common::dashflow()
+            .arg("run")
+            .arg(root.join("pipelines/highway_video.yaml"))
+            .env("DASHFLOW_DATA", &data)
+            .env("DASHFLOW_OUT", &out),
+    );
+    let text = crate::common::ok(
+        Command::new("python3")
+            .arg(root.join("tests/py/psnr_vs_ffmpeg.py"))
+            .arg(out.join("video_frames"))
+            .arg(data.join("video/highway_960x540_25fps_audio-first.mp4")),
+    );
+    assert!(text.contains("dashflow 45 frames, ffmpeg 45 frames"), "{text}");
+    crate::common::ok(
+        Command::new("python3").arg(root.join("tests/py/check_dataset.py")).arg(&out).arg(root.join("schemas")),
+    );
+}
+
+/// Bad videos of a drive are quarantined with their reason while the good file of the same
+/// drive, and the other drives, are committed.
+#[test]
+fn bad_videos_are_quarantined_and_good_ones_committed() {
+    let tmp = tempfile::tempdir().unwrap();
+    let drives = tmp.path().join("drives");
+    let (a, b) = (drives.join("drive_a"), drives.join("drive_b"));
+    std::fs::create_dir_all(&a).unwrap();
+    std::fs::create_dir_all(&b).unwrap();
+    make_video(&a, "front_2020-02-03_14-31-11.mp4", "x265enc ! h265parse ! mp4mux !", 2, 25);
+    let good = make_video(&b, "cam_2020-02-03_15-00-00.mkv", "jpegenc ! matroskamux !", 2, 10);
+    let bytes = std::fs::read(&good).unwrap();
+    std::fs::write(b.join("cam_2020-02-03_15-01-00.mp4"), &bytes[..0]).unwrap();
+    std::fs::write(b.join("notes.mp4"), b"not a video\n".repeat(50)).unwrap();
+    let p = video_pipeline(tmp.path(), &drives, "folders");
+    crate::common::ok(crate::common::dashflow().arg("run").arg(&p));
+    let out = tmp.path().join("out");
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("_dashflow_summary.json")).unwrap()).unwrap();
+    let reasons: Vec<&str> =
+        summary["issues"].as_array().unwrap().iter().map(|i| i["reason"].as_str().unwrap()).collect();
+    assert_eq!(reasons, vec!["empty_file", "not_a_video"], "{summary}");
+    // 2 s at 5 fps: outputs at 0.0 .. 1.8 s (the last frame is at 1.96 s or 1.9 s).
+    assert_eq!(summary["rows"]["video_frames"], 20, "{summary}");
+    assert!(out.join("video_frames/drive=drive_a/part-00000.parquet").is_file());
+    assert!(out.join("video_frames/drive=drive_b/part-00000.parquet").is_file());
+    assert!(out.join("quarantine/drive=drive_b/part-00000.parquet").is_file());
+    // Absolute times: the file name's start time plus the presentation time (the encoder's
+    // first frame is not at 0: times are multiples of 1/fps from the first frame).
+    let file = std::fs::File::open(out.join("video_frames/drive=drive_a/part-00000.parquet")).unwrap();
+    let mut r = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file).unwrap().build().unwrap();
+    let batch = r.next().unwrap().unwrap();
+    use arrow::array::AsArray;
+    let time = batch.column_by_name("time").unwrap().as_primitive::<arrow::datatypes::TimestampNanosecondType>();
+    let pts = batch.column_by_name("pts_ns").unwrap().as_primitive::<arrow::datatypes::Int64Type>();
+    assert_eq!(pts.value(1) - pts.value(0), 200_000_000);
+    for i in 0..batch.num_rows() {
+        assert_eq!(time.value(i), 1_580_740_271_000_000_000 + pts.value(i));
+    }
+}
