@@ -56,6 +56,20 @@ enum Cmd {
         /// Table: can_frames, can_signals, kinematics or quarantine.
         table: String,
     },
+    /// Measure decoding one video to 256 x 256 RGB at 5 fps (output frames/s), for scripts/compare_ffmpeg.py.
+    BenchVideo {
+        /// The video file.
+        video: PathBuf,
+        /// Decoder threads (0: the decoder's default).
+        #[arg(long, default_value_t = 0)]
+        threads: u32,
+        /// Output frames per second.
+        #[arg(long, default_value_t = 5)]
+        fps: u64,
+        /// Output size (square).
+        #[arg(long, default_value_t = 256)]
+        size: u32,
+    },
     /// Measure reading + decoding of one CAN log on one core (frames/s), for scripts/compare_cantools.py.
     BenchDecode {
         /// DBC file.
@@ -157,6 +171,28 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
                 Ok(ExitCode::from(2))
             }
         },
+        Cmd::BenchVideo { video, threads, fps, size } => {
+            let opts = dashflow::video::VideoOptions {
+                fps_num: fps,
+                threads,
+                width: size,
+                height: size,
+                ..Default::default()
+            };
+            let t = Instant::now();
+            let mut r = dashflow::video::VideoReader::open(&video, &opts)?;
+            let mut frames = 0u64;
+            while let Some(f) = r.next_frame() {
+                std::hint::black_box(&f.pixels);
+                frames += 1;
+            }
+            if let Some(e) = r.take_error() {
+                anyhow::bail!(e);
+            }
+            let s = t.elapsed().as_secs_f64();
+            println!("frames={frames} decoded={} seconds={s:.4} frames_per_s={:.1}", r.decoded, frames as f64 / s);
+            Ok(ExitCode::SUCCESS)
+        }
         Cmd::BenchDecode { dbc, log, repeat } => {
             let db = Database::load(&dbc)?;
             let table = SignalTable::new(&db);

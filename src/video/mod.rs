@@ -130,7 +130,9 @@ impl VideoReader {
             .add_many([&src, &decode, &convert, &scale, &filter, sink.upcast_ref()])
             .map_err(|e| fail("pipeline", e.to_string()))?;
         src.link(&decode).map_err(|e| fail("pipeline", e.to_string()))?;
-        gst::Element::link_many([&convert, &scale, &filter, sink.upcast_ref()])
+        // Scale first, in the decoder's YUV, then convert the small frame to RGB: converting a
+        // full 1080p frame before scaling costs more than the decode.
+        gst::Element::link_many([&scale, &convert, &filter, sink.upcast_ref()])
             .map_err(|e| fail("pipeline", e.to_string()))?;
         let threads = opts.threads;
         decode.connect("deep-element-added", false, move |args| {
@@ -148,15 +150,42 @@ impl VideoReader {
         });
         // Only the first video stream is linked; audio (which may come first) and further video
         // streams stay unlinked, which demuxers accept while one stream flows.
-        let convert_weak = convert.downgrade();
+        // Frames no output time falls on are dropped before scaling and conversion: a frame
+        // is kept when an output time lies within [pts, pts + duration), which on a constant
+        // frame rate is exactly "the latest frame at or before". A frame without a duration is
+        // always kept. (On a variable frame rate with gaps longer than a frame's stated
+        // duration, a gap's output times show the frame before; see docs/ARCHITECTURE.md.)
+        let (fps_num, fps_den) = (opts.fps_num.max(1), opts.fps_den.max(1));
+        let gate = std::sync::Mutex::new((None::<u64>, 0u64));
+        scale.static_pad("sink").expect("videoscale has a sink pad").add_probe(
+            gst::PadProbeType::BUFFER,
+            move |_, info| {
+                let Some(buf) = info.buffer() else { return gst::PadProbeReturn::Ok };
+                let (Some(pts), Some(dur)) = (buf.pts(), buf.duration()) else { return gst::PadProbeReturn::Ok };
+                let mut g = gate.lock().expect("gate");
+                let first = *g.0.get_or_insert(pts.nseconds());
+                let end = (pts.nseconds().saturating_sub(first) + dur.nseconds()) as u128;
+                let out_time = |k: u64| k as u128 * 1_000_000_000 * fps_den as u128 / fps_num as u128;
+                if out_time(g.1) >= end && pts.nseconds() != first {
+                    // Consume the buffer here (dropping it unrefs it) and tell GStreamer so.
+                    info.data = None;
+                    return gst::PadProbeReturn::Handled;
+                }
+                while out_time(g.1) < end {
+                    g.1 += 1;
+                }
+                gst::PadProbeReturn::Ok
+            },
+        );
+        let head_weak = scale.downgrade();
         decode.connect_pad_added(move |_, pad| {
-            let Some(convert) = convert_weak.upgrade() else { return };
+            let Some(head) = head_weak.upgrade() else { return };
             let is_video = pad
                 .current_caps()
                 .or_else(|| Some(pad.query_caps(None)))
                 .and_then(|c| c.structure(0).map(|s| s.name().starts_with("video/")))
                 .unwrap_or(false);
-            let sinkpad = convert.static_pad("sink").expect("videoconvert has a sink pad");
+            let sinkpad = head.static_pad("sink").expect("videoscale has a sink pad");
             if is_video && !sinkpad.is_linked() {
                 let _ = pad.link(&sinkpad);
             }

@@ -1,0 +1,53 @@
+#!/usr/bin/env python3
+"""Peak memory of `dashflow run` decoding a 1-minute and a 10-minute 720p video.
+
+usage: scripts/bench_video_memory.py [--short S] [--long L]
+Makes the two H.264 files (GStreamer's openh264enc) under target/bench-videos, runs a pipeline
+that decodes each into the frames table, and reports each run's peak resident memory (from
+/usr/bin/time) and the ratio long/short (target: within 1.2, memory must not grow with length).
+"""
+import argparse, os, re, subprocess, tempfile
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def make(path, seconds):
+    if os.path.exists(path):
+        return
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    desc = (f"videotestsrc num-buffers={seconds * 25} pattern=ball ! video/x-raw,width=1280,height=720,framerate=25/1 "
+            f"! videoconvert ! openh264enc bitrate=3000000 ! h264parse ! mp4mux ! filesink location={path}")
+    subprocess.run(["gst-launch-1.0", "-q"] + desc.split(" "), check=True, stderr=subprocess.DEVNULL)
+
+
+def peak_kb(video, tmp):
+    drives = os.path.join(tmp, "drives-" + os.path.basename(video))
+    os.makedirs(os.path.join(drives, "d"), exist_ok=True)
+    link = os.path.join(drives, "d", os.path.basename(video))
+    if not os.path.exists(link):
+        os.symlink(video, link)
+    p = os.path.join(tmp, "p.yaml")
+    open(p, "w").write(f"drives:\n  path: {drives}\n  can: []\noutput:\n  path: {tmp}/out\nstages:\n"
+                       "  - id: frames\n    type: video_decode\n  - id: sink\n    type: parquet_sink\n    table: video_frames\n")
+    r = subprocess.run(["/usr/bin/time", "-v", os.path.join(ROOT, "target", "release", "dashflow"), "run", p, "--workers", "1"],
+                       capture_output=True, text=True, check=True)
+    return int(re.search(r"Maximum resident set size \(kbytes\): (\d+)", r.stderr).group(1))
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--short", type=int, default=60)
+    ap.add_argument("--long", type=int, default=600)
+    a = ap.parse_args()
+    d = os.path.join(ROOT, "target", "bench-videos")
+    short, long_ = os.path.join(d, f"h264_720p_{a.short}s.mp4"), os.path.join(d, f"h264_720p_{a.long}s.mp4")
+    make(short, a.short)
+    make(long_, a.long)
+    subprocess.run(["cargo", "build", "--release", "--locked", "-q"], cwd=ROOT, check=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        s, l = peak_kb(short, tmp), peak_kb(long_, tmp)
+    print(f"peak RSS: {a.short} s: {s / 1024:.1f} MiB, {a.long} s: {l / 1024:.1f} MiB, ratio {l / s:.2f} (target <= 1.20)")
+
+
+if __name__ == "__main__":
+    main()
