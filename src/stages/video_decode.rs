@@ -19,7 +19,7 @@ use crate::config::yaml::Node;
 use crate::config::{Ctx, stage_config};
 use crate::engine::Item;
 use crate::engine::operators::{FileSource, Opener, issue};
-use crate::video::{VideoError, VideoOptions, VideoReader};
+use crate::video::{Resize, VideoError, VideoOptions, VideoReader};
 
 /// `video_decode` configuration.
 #[derive(Debug, Clone, Deserialize)]
@@ -49,6 +49,9 @@ pub struct VideoDecodeSpec {
     /// Seconds without a decoded frame after which a stuck decoder is stopped.
     #[serde(default = "default_stall")]
     pub stall_timeout_s: u64,
+    /// `stretch` (default, like the paper), `letterbox` or `center_crop`.
+    #[serde(default)]
+    pub resize: Resize,
 }
 
 fn default_fps() -> u32 {
@@ -258,6 +261,7 @@ impl VideoDecodeSpec {
             threads: self.threads,
             max_buffers: self.queue_frames,
             stall_timeout: Duration::from_secs(self.stall_timeout_s),
+            resize: self.resize,
         }
     }
 

@@ -30,6 +30,21 @@ pub struct VideoOptions {
     pub max_buffers: u32,
     /// A decoder that produces nothing for this long is stopped.
     pub stall_timeout: Duration,
+    /// How the frame is fitted to the output size.
+    pub resize: Resize,
+}
+
+/// How a frame is fitted to the output size.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Resize {
+    /// Stretched to the output size, like the paper's square frames.
+    #[default]
+    Stretch,
+    /// Scaled to fit inside, keeping the aspect ratio, with black borders.
+    Letterbox,
+    /// The centre cut to the output aspect ratio, then scaled.
+    CenterCrop,
 }
 
 impl Default for VideoOptions {
@@ -42,6 +57,7 @@ impl Default for VideoOptions {
             threads: 0,
             max_buffers: 4,
             stall_timeout: Duration::from_secs(30),
+            resize: Resize::Stretch,
         }
     }
 }
@@ -112,8 +128,8 @@ impl VideoReader {
         let decode = make("decodebin")?;
         let convert = make("videoconvert")?;
         let scale = make("videoscale")?;
-        // Stretch to the output size like the paper (videoscale would letterbox by default).
-        scale.set_property("add-borders", false);
+        // videoscale letterboxes when asked to keep the display aspect ratio, else stretches.
+        scale.set_property("add-borders", opts.resize == Resize::Letterbox);
         // Multi-tap bilinear: area-aware when shrinking (41.8 dB against ffmpeg's bilinear on the
         // shared highway clip, where plain bilinear gives 37.4 dB).
         scale.set_property_from_str("method", "bilinear2");
@@ -129,6 +145,16 @@ impl VideoReader {
         pipeline
             .add_many([&src, &decode, &convert, &scale, &filter, sink.upcast_ref()])
             .map_err(|e| fail("pipeline", e.to_string()))?;
+        // Centre crop: cut to the output aspect ratio before scaling.
+        let crop = if opts.resize == Resize::CenterCrop {
+            let c = make("aspectratiocrop")?;
+            c.set_property("aspect-ratio", gst::Fraction::new(opts.width as i32, opts.height as i32));
+            pipeline.add(&c).map_err(|e| fail("pipeline", e.to_string()))?;
+            c.link(&scale).map_err(|e| fail("pipeline", e.to_string()))?;
+            Some(c)
+        } else {
+            None
+        };
         src.link(&decode).map_err(|e| fail("pipeline", e.to_string()))?;
         // Scale first, in the decoder's YUV, then convert the small frame to RGB: converting a
         // full 1080p frame before scaling costs more than the decode.
@@ -177,7 +203,7 @@ impl VideoReader {
                 gst::PadProbeReturn::Ok
             },
         );
-        let head_weak = scale.downgrade();
+        let head_weak = crop.as_ref().unwrap_or(&scale).downgrade();
         decode.connect_pad_added(move |_, pad| {
             let Some(head) = head_weak.upgrade() else { return };
             let is_video = pad
@@ -185,7 +211,7 @@ impl VideoReader {
                 .or_else(|| Some(pad.query_caps(None)))
                 .and_then(|c| c.structure(0).map(|s| s.name().starts_with("video/")))
                 .unwrap_or(false);
-            let sinkpad = head.static_pad("sink").expect("videoscale has a sink pad");
+            let sinkpad = head.static_pad("sink").expect("the first element has a sink pad");
             if is_video && !sinkpad.is_linked() {
                 let _ = pad.link(&sinkpad);
             }

@@ -53,6 +53,34 @@ fn highway_clip_gives_45_frames_every_200_ms() {
     assert!((30.0..220.0).contains(&mean), "{mean}");
 }
 
+/// Letterbox keeps the 16:9 picture whole between black bands; centre crop and stretch fill the
+/// frame.
+#[test]
+fn letterbox_and_center_crop() {
+    let Some(data) = shared_data() else { return };
+    let clip = data.join("video/highway_960x540_25fps_audio-first.mp4");
+    let first = |resize| {
+        let opts = VideoOptions { resize, ..Default::default() };
+        let mut r = VideoReader::open(&clip, &opts).unwrap();
+        r.next_frame().unwrap().pixels
+    };
+    let row_mean =
+        |p: &[u8], y: usize| p[y * 256 * 3..(y + 1) * 256 * 3].iter().map(|&v| v as f64).sum::<f64>() / 768.0;
+    let boxed = first(dashflow::video::Resize::Letterbox);
+    // 960x540 in 256x256: a 144-row picture, 56 black rows above and below.
+    assert!(
+        row_mean(&boxed, 10) < 20.0 && row_mean(&boxed, 245) < 20.0,
+        "{} {}",
+        row_mean(&boxed, 10),
+        row_mean(&boxed, 245)
+    );
+    assert!(row_mean(&boxed, 128) > 40.0);
+    for resize in [dashflow::video::Resize::CenterCrop, dashflow::video::Resize::Stretch] {
+        let p = first(resize);
+        assert!(row_mean(&p, 10) > 40.0, "{resize:?}: {}", row_mean(&p, 10));
+    }
+}
+
 #[test]
 fn h265_mp4_and_mjpeg_mkv_decode() {
     let tmp = tempfile::tempdir().unwrap();
