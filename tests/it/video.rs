@@ -86,7 +86,8 @@ fn h265_mp4_and_mjpeg_mkv_decode() {
     let tmp = tempfile::tempdir().unwrap();
     let h265 = make_video(tmp.path(), "a.mp4", "x265enc ! h265parse ! mp4mux !", 3, 25);
     let mjpeg = make_video(tmp.path(), "b.mkv", "jpegenc ! matroskamux !", 3, 10);
-    for p in [h265, mjpeg] {
+    let ts = make_video(tmp.path(), "c.ts", "x265enc ! h265parse ! mpegtsmux !", 3, 25);
+    for p in [h265, mjpeg, ts] {
         let (frames, err) = decode_all(&p);
         assert_eq!(err, None, "{}", p.display());
         // 3 s: last frame at 2.96 s (25 fps) or 2.9 s (10 fps) -> outputs 0, 0.2, ..., 2.8.
@@ -203,4 +204,23 @@ fn bad_videos_are_quarantined_and_good_ones_committed() {
     for i in 0..batch.num_rows() {
         assert_eq!(time.value(i), 1_580_740_271_000_000_000 + pts.value(i));
     }
+}
+
+/// A codec whose decoder is not installed is quarantined with the Debian package to install.
+/// (The decoders are hidden from this run with GST_PLUGIN_FEATURE_RANK.)
+#[test]
+fn missing_decoder_names_the_debian_package() {
+    let tmp = tempfile::tempdir().unwrap();
+    let drives = tmp.path().join("drives");
+    std::fs::create_dir_all(drives.join("d")).unwrap();
+    make_video(&drives.join("d"), "a.mp4", "x265enc ! h265parse ! mp4mux !", 1, 25);
+    let p = video_pipeline(tmp.path(), &drives, "folders");
+    crate::common::ok(
+        crate::common::dashflow().arg("run").arg(&p).env("GST_PLUGIN_FEATURE_RANK", "avdec_h265:NONE,libde265dec:NONE"),
+    );
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(tmp.path().join("out/_dashflow_summary.json")).unwrap()).unwrap();
+    let issue = &summary["issues"][0];
+    assert_eq!(issue["reason"], "missing_plugin", "{summary}");
+    assert!(issue["message"].as_str().unwrap().contains("install gstreamer1.0-libav"), "{summary}");
 }
