@@ -31,12 +31,16 @@ pub fn table_schema(table: &str) -> Option<SchemaRef> {
         "kinematics" => kinematics_schema(),
         "quarantine" => quarantine_schema(),
         "video_frames" => crate::stages::video_decode::default_frames_schema(),
+        "video_frames_encoded" => {
+            crate::stages::video_decode::encoded_frames_schema(256, 256, crate::video::Encoding::Jpeg)
+        }
         _ => return None,
     })
 }
 
 /// All table kinds with a contract.
-pub const TABLES: &[&str] = &["can_frames", "can_signals", "kinematics", "quarantine", "video_frames"];
+pub const TABLES: &[&str] =
+    &["can_frames", "can_signals", "kinematics", "quarantine", "video_frames", "video_frames_encoded"];
 
 /// The pyarrow name of an Arrow type (`timestamp[ns, tz=UTC]`, `dictionary<values=string, ...>`).
 pub fn type_name(t: &DataType) -> String {

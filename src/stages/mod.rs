@@ -57,6 +57,9 @@ impl StageSpec {
                 p
             }
             StageSpec::ParquetSink(_) => Vec::new(),
+            StageSpec::VideoDecode(v) if v.encoding != crate::video::Encoding::Tensor => {
+                vec![Port { name: "frames", table: "video_frames_encoded" }]
+            }
             StageSpec::VideoDecode(_) => vec![Port { name: "frames", table: "video_frames" }],
         }
     }

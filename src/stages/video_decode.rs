@@ -7,7 +7,8 @@ use std::sync::{Arc, OnceLock};
 use std::time::Duration;
 
 use arrow::array::{
-    ArrayRef, FixedSizeListArray, Int64Array, StringArray, TimestampNanosecondArray, UInt8Array, UInt64Array,
+    ArrayRef, BinaryArray, FixedSizeListArray, Int64Array, StringArray, TimestampNanosecondArray, UInt8Array,
+    UInt64Array,
 };
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use arrow::record_batch::RecordBatch;
@@ -19,7 +20,7 @@ use crate::config::yaml::Node;
 use crate::config::{Ctx, stage_config};
 use crate::engine::Item;
 use crate::engine::operators::{FileSource, Opener, issue};
-use crate::video::{Resize, VideoError, VideoOptions, VideoReader};
+use crate::video::{Encoding, Resize, VideoError, VideoOptions, VideoReader};
 
 /// `video_decode` configuration.
 #[derive(Debug, Clone, Deserialize)]
@@ -52,6 +53,10 @@ pub struct VideoDecodeSpec {
     /// `stretch` (default, like the paper), `letterbox` or `center_crop`.
     #[serde(default)]
     pub resize: Resize,
+    /// `tensor` (default: raw RGB as `arrow.fixed_shape_tensor`), `jpeg` or `png` (an `image`
+    /// binary column instead).
+    #[serde(default)]
+    pub encoding: Encoding,
 }
 
 fn default_fps() -> u32 {
@@ -93,6 +98,28 @@ pub(crate) fn parse(node: &Node, ctx: &mut Ctx<'_>, _up: Option<&StageSpec>) -> 
         }
     }
     ok.then_some(StageSpec::VideoDecode(spec))
+}
+
+/// Schema of the frames table of encoded images: `image` (binary) instead of `pixels`, with the
+/// format and shape in the field's metadata.
+pub fn encoded_frames_schema(height: u32, width: u32, encoding: Encoding) -> SchemaRef {
+    let format = if encoding == Encoding::Png { "png" } else { "jpeg" };
+    let image = Field::new("image", DataType::Binary, false).with_metadata(HashMap::from([
+        ("dashflow.image_format".to_string(), format.to_string()),
+        ("dashflow.shape".to_string(), format!("[{height},{width},3]")),
+    ]));
+    let base = frames_schema(height, width);
+    let mut fields: Vec<Field> = base.fields()[..5].iter().map(|f| f.as_ref().clone()).collect();
+    fields.push(image);
+    Arc::new(Schema::new(fields))
+}
+
+/// The frames schema for a spec.
+pub fn schema_for(height: u32, width: u32, encoding: Encoding) -> SchemaRef {
+    match encoding {
+        Encoding::Tensor => frames_schema(height, width),
+        _ => encoded_frames_schema(height, width, encoding),
+    }
 }
 
 /// Schema of the frames table for `height x width` RGB frames: the pixels are Arrow's canonical
@@ -212,8 +239,13 @@ impl FileSource for VideoFile {
         }
         self.frames += frames.len() as u64;
         let n = frames.len();
-        let pixels: Vec<u8> = frames.iter().flat_map(|f| f.pixels.iter().copied()).collect();
-        let DataType::FixedSizeList(item, size) = self.schema.field(5).data_type().clone() else { unreachable!() };
+        let image: ArrayRef = match self.schema.field(5).data_type().clone() {
+            DataType::FixedSizeList(item, size) => {
+                let pixels: Vec<u8> = frames.iter().flat_map(|f| f.pixels.iter().copied()).collect();
+                Arc::new(FixedSizeListArray::new(item, size, Arc::new(UInt8Array::from(pixels)), None))
+            }
+            _ => Arc::new(BinaryArray::from_iter_values(frames.iter().map(|f| f.pixels.as_slice()))),
+        };
         let cols: Vec<ArrayRef> = vec![
             Arc::new(StringArray::from(vec![self.file.as_str(); n])),
             Arc::new(UInt64Array::from_iter_values(frames.iter().map(|f| f.index))),
@@ -225,7 +257,7 @@ impl FileSource for VideoFile {
                 )
                 .with_timezone("UTC"),
             ),
-            Arc::new(FixedSizeListArray::new(item, size, Arc::new(UInt8Array::from(pixels)), None)),
+            image,
         ];
         Some(RecordBatch::try_new(self.schema.clone(), cols).expect("frames schema"))
     }
@@ -262,13 +294,14 @@ impl VideoDecodeSpec {
             max_buffers: self.queue_frames,
             stall_timeout: Duration::from_secs(self.stall_timeout_s),
             resize: self.resize,
+            encoding: self.encoding,
         }
     }
 
     /// Opens each video of a drive.
     pub fn opener(&self, metadata_file: &str) -> Opener {
         let (opts, batch_frames) = (self.options(), self.batch_frames);
-        let schema = frames_schema(self.height, self.width);
+        let schema = schema_for(self.height, self.width, self.encoding);
         let metadata_file = metadata_file.to_string();
         Box::new(move |path: &Path| match VideoReader::open(path, &opts) {
             Ok(reader) => Ok(Box::new(VideoFile {

@@ -32,6 +32,21 @@ pub struct VideoOptions {
     pub stall_timeout: Duration,
     /// How the frame is fitted to the output size.
     pub resize: Resize,
+    /// Raw RGB, or each frame encoded as an image.
+    pub encoding: Encoding,
+}
+
+/// How frames are stored.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Encoding {
+    /// Raw RGB bytes, `height * width * 3`.
+    #[default]
+    Tensor,
+    /// JPEG (GStreamer's jpegenc, quality 90).
+    Jpeg,
+    /// PNG (GStreamer's pngenc), lossless.
+    Png,
 }
 
 /// How a frame is fitted to the output size.
@@ -58,6 +73,7 @@ impl Default for VideoOptions {
             max_buffers: 4,
             stall_timeout: Duration::from_secs(30),
             resize: Resize::Stretch,
+            encoding: Encoding::Tensor,
         }
     }
 }
@@ -83,7 +99,8 @@ pub struct Frame {
     pub pts_ns: i64,
     /// Presentation time of the decoded frame shown (the latest at or before `pts_ns`), ns.
     pub source_pts_ns: i64,
-    /// RGB bytes, `height * width * 3`.
+    /// RGB bytes (`height * width * 3`), or the encoded image with [`Encoding::Jpeg`] or
+    /// [`Encoding::Png`].
     pub pixels: Vec<u8>,
 }
 
@@ -158,8 +175,22 @@ impl VideoReader {
         src.link(&decode).map_err(|e| fail("pipeline", e.to_string()))?;
         // Scale first, in the decoder's YUV, then convert the small frame to RGB: converting a
         // full 1080p frame before scaling costs more than the decode.
-        gst::Element::link_many([&scale, &convert, &filter, sink.upcast_ref()])
-            .map_err(|e| fail("pipeline", e.to_string()))?;
+        let encoder = match opts.encoding {
+            Encoding::Tensor => None,
+            Encoding::Jpeg => {
+                let e = make("jpegenc")?;
+                e.set_property("quality", 90i32);
+                Some(e)
+            }
+            Encoding::Png => Some(make("pngenc")?),
+        };
+        if let Some(e) = &encoder {
+            pipeline.add(e).map_err(|e| fail("pipeline", e.to_string()))?;
+            gst::Element::link_many([&scale, &convert, &filter, e, sink.upcast_ref()])
+        } else {
+            gst::Element::link_many([&scale, &convert, &filter, sink.upcast_ref()])
+        }
+        .map_err(|e| fail("pipeline", e.to_string()))?;
         let threads = opts.threads;
         decode.connect("deep-element-added", false, move |args| {
             // Decoder threads: libav decoders call it max-threads, others n-threads.
@@ -289,7 +320,7 @@ impl VideoReader {
                     let pts = pts.nseconds() as i64;
                     let Ok(map) = buffer.map_readable() else { continue };
                     let (w, h) = (self.opts.width as usize, self.opts.height as usize);
-                    let pixels = if map.len() == w * h * 3 {
+                    let pixels = if map.len() == w * h * 3 || self.opts.encoding != Encoding::Tensor {
                         map.as_slice().to_vec()
                     } else {
                         strip_stride(map.as_slice(), w, h)

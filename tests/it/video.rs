@@ -224,3 +224,45 @@ fn missing_decoder_names_the_debian_package() {
     assert_eq!(issue["reason"], "missing_plugin", "{summary}");
     assert!(issue["message"].as_str().unwrap().contains("install gstreamer1.0-libav"), "{summary}");
 }
+
+/// `encoding: jpeg` and `png` store each frame as an image, at the same times as the tensors.
+#[test]
+fn frames_as_jpeg_or_png_images() {
+    use arrow::array::AsArray;
+    let tmp = tempfile::tempdir().unwrap();
+    let drives = tmp.path().join("drives");
+    std::fs::create_dir_all(drives.join("d")).unwrap();
+    make_video(&drives.join("d"), "a.mkv", "jpegenc ! matroskamux !", 2, 10);
+    for (encoding, magic) in [("jpeg", &b"\xFF\xD8\xFF"[..]), ("png", &b"\x89PNG"[..])] {
+        let out = tmp.path().join(format!("out-{encoding}"));
+        let p = crate::common::write_pipeline(
+            tmp.path(),
+            "enc.yaml",
+            &format!(
+                "drives:\n  path: {}\n  can: []\noutput:\n  path: {}\nstages:\n  - id: frames\n    type: video_decode\n    encoding: {encoding}\n  - id: sink\n    type: parquet_sink\n    table: video_frames_encoded\n",
+                drives.display(),
+                out.display()
+            ),
+        );
+        crate::common::ok(crate::common::dashflow().arg("run").arg(&p));
+        let root = crate::common::root();
+        crate::common::ok(
+            Command::new("python3").arg(root.join("tests/py/check_dataset.py")).arg(&out).arg(root.join("schemas")),
+        );
+        let file = std::fs::File::open(out.join("video_frames_encoded/drive=d/part-00000.parquet")).unwrap();
+        let batches: Vec<_> = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
+            .unwrap()
+            .build()
+            .unwrap()
+            .map(|b| b.unwrap())
+            .collect();
+        let rows: usize = batches.iter().map(|b| b.num_rows()).sum();
+        assert_eq!(rows, 10, "{encoding}");
+        for b in &batches {
+            let images = b.column_by_name("image").unwrap().as_binary::<i32>();
+            for i in 0..b.num_rows() {
+                assert!(images.value(i).starts_with(magic), "{encoding} row {i}");
+            }
+        }
+    }
+}
