@@ -57,6 +57,9 @@ pub struct VideoDecodeSpec {
     /// binary column instead).
     #[serde(default)]
     pub encoding: Encoding,
+    /// Which video stream of files with several, from 0 (default: the first).
+    #[serde(default)]
+    pub video_stream: u32,
 }
 
 fn default_fps() -> u32 {
@@ -295,6 +298,7 @@ impl VideoDecodeSpec {
             stall_timeout: Duration::from_secs(self.stall_timeout_s),
             resize: self.resize,
             encoding: self.encoding,
+            video_stream: self.video_stream,
         }
     }
 

@@ -34,6 +34,8 @@ pub struct VideoOptions {
     pub resize: Resize,
     /// Raw RGB, or each frame encoded as an image.
     pub encoding: Encoding,
+    /// Which video stream of a file with several (0: the first).
+    pub video_stream: u32,
 }
 
 /// How frames are stored.
@@ -74,6 +76,7 @@ impl Default for VideoOptions {
             stall_timeout: Duration::from_secs(30),
             resize: Resize::Stretch,
             encoding: Encoding::Tensor,
+            video_stream: 0,
         }
     }
 }
@@ -235,6 +238,9 @@ impl VideoReader {
             },
         );
         let head_weak = crop.as_ref().unwrap_or(&scale).downgrade();
+        // decodebin exposes a file's streams together, in the demuxer's order: the n-th video
+        // pad is the n-th video stream.
+        let (wanted, seen) = (opts.video_stream, std::sync::atomic::AtomicU32::new(0));
         decode.connect_pad_added(move |_, pad| {
             let Some(head) = head_weak.upgrade() else { return };
             let is_video = pad
@@ -242,8 +248,11 @@ impl VideoReader {
                 .or_else(|| Some(pad.query_caps(None)))
                 .and_then(|c| c.structure(0).map(|s| s.name().starts_with("video/")))
                 .unwrap_or(false);
+            if !is_video || seen.fetch_add(1, std::sync::atomic::Ordering::SeqCst) != wanted {
+                return;
+            }
             let sinkpad = head.static_pad("sink").expect("the first element has a sink pad");
-            if is_video && !sinkpad.is_linked() {
+            if !sinkpad.is_linked() {
                 let _ = pad.link(&sinkpad);
             }
         });

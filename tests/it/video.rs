@@ -266,3 +266,26 @@ fn frames_as_jpeg_or_png_images() {
         }
     }
 }
+
+/// A file with two video streams gives the first unless `video_stream` says otherwise.
+#[test]
+fn second_video_stream_on_request() {
+    let tmp = tempfile::tempdir().unwrap();
+    let path = tmp.path().join("two.mkv");
+    let desc = format!(
+        "matroskamux name=m ! filesink location={} \
+         videotestsrc num-buffers=20 pattern=black ! video/x-raw,width=320,height=240,framerate=10/1 ! jpegenc ! m. \
+         videotestsrc num-buffers=20 pattern=white ! video/x-raw,width=320,height=240,framerate=10/1 ! jpegenc ! m.",
+        path.display()
+    );
+    let st = Command::new("gst-launch-1.0").arg("-q").args(desc.split_whitespace()).status().unwrap();
+    assert!(st.success());
+    let mean = |video_stream| {
+        let opts = VideoOptions { video_stream, ..Default::default() };
+        let mut r = VideoReader::open(&path, &opts).unwrap();
+        let f = r.next_frame().unwrap();
+        f.pixels.iter().map(|&p| p as f64).sum::<f64>() / f.pixels.len() as f64
+    };
+    assert!(mean(0) < 20.0, "{}", mean(0));
+    assert!(mean(1) > 200.0, "{}", mean(1));
+}
