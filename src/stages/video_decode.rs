@@ -154,7 +154,8 @@ pub fn default_frames_schema() -> SchemaRef {
 
 /// Start time of a video file, ns since the epoch: from the drive's metadata file
 /// (`{"video_start": {"file.mp4": 1580740271.5}}`, epoch seconds), else from a date and time in
-/// the file name (`..._2020-02-03_14-31-11.mp4`, `20200203T143111`, taken as UTC).
+/// the file name (`..._2020-02-03_14-31-11.mp4`, `20200203T143111`, taken as UTC). Without
+/// either, the container's creation time is used (see `VideoFile::next_batch`).
 pub fn file_start_ns(path: &Path, metadata_file: &str) -> Option<i64> {
     let name = path.file_name()?.to_string_lossy().into_owned();
     let meta = path.parent().map(|d| d.join(metadata_file));
@@ -241,6 +242,9 @@ impl FileSource for VideoFile {
             return None;
         }
         self.frames += frames.len() as u64;
+        if self.start_ns.is_none() {
+            self.start_ns = self.reader.created_ns();
+        }
         let n = frames.len();
         let image: ArrayRef = match self.schema.field(5).data_type().clone() {
             DataType::FixedSizeList(item, size) => {

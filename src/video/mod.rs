@@ -124,6 +124,7 @@ pub struct VideoReader {
     ready: std::collections::VecDeque<Frame>,
     eos: bool,
     error: Option<VideoError>,
+    created_ns: Option<i64>,
     /// Decoded frames seen.
     pub decoded: u64,
 }
@@ -277,6 +278,7 @@ impl VideoReader {
             ready: Default::default(),
             eos: false,
             error: None,
+            created_ns: None,
             decoded: 0,
         })
     }
@@ -317,7 +319,7 @@ impl VideoReader {
             if self.eos {
                 return None;
             }
-            if let Some((code, message)) = bus_error(&self.pipeline) {
+            if let Some((code, message)) = drain_bus(&self.pipeline, &mut self.created_ns) {
                 self.finish(Some((code, message)));
                 continue;
             }
@@ -348,6 +350,12 @@ impl VideoReader {
                 None => {}
             }
         }
+    }
+
+    /// The container's creation time (ns since the epoch), once the file's tags have been read:
+    /// available after the first frame.
+    pub fn created_ns(&self) -> Option<i64> {
+        self.created_ns
     }
 
     /// The fault the file ended with, if any (once).
@@ -406,9 +414,23 @@ fn bus_error_wait(pipeline: &gst::Pipeline, wait: Duration) -> Option<(&'static 
 
 /// The first error on the pipeline's bus, classified.
 fn bus_error(pipeline: &gst::Pipeline) -> Option<(&'static str, String)> {
+    drain_bus(pipeline, &mut None)
+}
+
+/// Reads the bus: returns the first error, classified; records a container creation time
+/// (the `datetime` tag, for example an MP4's `creation_time`) in `created_ns`.
+fn drain_bus(pipeline: &gst::Pipeline, created_ns: &mut Option<i64>) -> Option<(&'static str, String)> {
     let bus = pipeline.bus()?;
-    while let Some(msg) = bus.pop_filtered(&[gst::MessageType::Error, gst::MessageType::Element]) {
+    while let Some(msg) = bus.pop_filtered(&[gst::MessageType::Error, gst::MessageType::Element, gst::MessageType::Tag])
+    {
         match msg.view() {
+            gst::MessageView::Tag(t) => {
+                if let Some(dt) = t.tags().get::<gst::tags::DateTime>()
+                    && let Ok(g) = dt.get().to_g_date_time()
+                {
+                    created_ns.get_or_insert(g.to_unix() * 1_000_000_000 + g.microsecond() as i64 * 1000);
+                }
+            }
             gst::MessageView::Error(e) => {
                 let text = e.error().to_string();
                 let debug = e.debug().map(|d| d.to_string()).unwrap_or_default();

@@ -160,6 +160,19 @@ fn highway_frames_match_ffmpeg_and_read_back_in_pyarrow() {
             .arg(data.join("video/highway_960x540_25fps_audio-first.mp4")),
     );
     assert!(text.contains("dashflow 45 frames, ffmpeg 45 frames"), "{text}");
+    // No metadata and no date in the name: the MP4's creation_time, 2016-08-28 21:16:08 UTC.
+    use arrow::array::AsArray;
+    let file = std::fs::read_dir(out.join("video_frames")).unwrap().next().unwrap().unwrap().path();
+    let file = std::fs::File::open(file.join("part-00000.parquet")).unwrap();
+    let batch = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
+        .unwrap()
+        .build()
+        .unwrap()
+        .next()
+        .unwrap()
+        .unwrap();
+    let time = batch.column_by_name("time").unwrap().as_primitive::<arrow::datatypes::TimestampNanosecondType>();
+    assert_eq!(time.value(2), 1_472_418_968_000_000_000 + 400_000_000);
     crate::common::ok(
         Command::new("python3").arg(root.join("tests/py/check_dataset.py")).arg(&out).arg(root.join("schemas")),
     );
