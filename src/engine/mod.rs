@@ -230,6 +230,7 @@ pub fn run(pipeline: Arc<Pipeline>, opts: &RunOptions) -> Result<Summary, Engine
                         "can_log",
                         spec.globs(&pipeline.drives.can),
                         spec.opener(),
+                        None,
                     ),
                     StageSpec::VideoDecode(spec) => operators::source(
                         drives.clone(),
@@ -237,6 +238,7 @@ pub fn run(pipeline: Arc<Pipeline>, opts: &RunOptions) -> Result<Summary, Engine
                         "video",
                         spec.globs(&pipeline.drives.video),
                         spec.opener(&pipeline.drives.metadata),
+                        Some(crate::stages::video_decode::start_order(&pipeline.drives.metadata)),
                     ),
                     StageSpec::CanDecode(spec) => {
                         operators::can_decode(upstream.expect("validated input"), &decl.id, (**spec).clone())

@@ -34,6 +34,9 @@ pub trait FileSource {
 /// Opens a file for a source stage, or says why it cannot be read (a quarantine row).
 pub type Opener = Box<dyn Fn(&Path) -> Result<Box<dyn FileSource>, (&'static str, String)>>;
 
+/// Puts a drive's files (found in name order) in the order a source reads them.
+pub type Order = Box<dyn Fn(&mut Vec<PathBuf>)>;
+
 struct DriveRead {
     cap: Capability<u64>,
     drive: Arc<str>,
@@ -70,6 +73,7 @@ pub fn source<'s>(
     what: &'static str,
     globs: &[String],
     open: Opener,
+    order: Option<Order>,
 ) -> StreamVec<'s, u64, Item> {
     let stage = id.to_string();
     let globs = drive::globset(globs).expect("validated globs");
@@ -83,7 +87,12 @@ pub fn source<'s>(
                     let cap = cap.delayed(&task.seq, output.output_index());
                     let drive: Arc<str> = task.id.as_str().into();
                     let files = match drive::files(&task.dir, &globs) {
-                        Ok(f) => f,
+                        Ok(mut f) => {
+                            if let Some(order) = &order {
+                                order(&mut f);
+                            }
+                            f
+                        }
                         Err(e) => {
                             output.session(&cap).give(issue(
                                 &drive,

@@ -168,6 +168,15 @@ pub fn file_start_ns(path: &Path, metadata_file: &str) -> Option<i64> {
     start_from_name(&name)
 }
 
+/// Orders a drive's videos by start time (metadata, then file name); files without one keep
+/// their name order after those with one.
+pub fn start_order(metadata_file: &str) -> crate::engine::operators::Order {
+    let metadata_file = metadata_file.to_string();
+    Box::new(move |files: &mut Vec<std::path::PathBuf>| {
+        files.sort_by_cached_key(|p| (file_start_ns(p, &metadata_file).unwrap_or(i64::MAX), p.clone()));
+    })
+}
+
 /// A `YYYY MM DD HH MM SS` run in a file name (any single separators, or none).
 pub fn start_from_name(name: &str) -> Option<i64> {
     let bytes = name.as_bytes();
