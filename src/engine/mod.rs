@@ -111,6 +111,7 @@ impl Summary {
             "rows": rows,
             "files": files,
             "frames": self.stats.get("frames").copied().unwrap_or(0),
+            "video_frames": self.stats.get("video_frames").copied().unwrap_or(0),
             "bad_lines": self.stats.get("bad_lines").copied().unwrap_or(0),
             "issues": self.issues,
             "wall_s": self.wall.as_secs_f64(),
@@ -129,8 +130,14 @@ impl std::fmt::Display for Summary {
                 writeln!(f, "rows:        {t}: {v} ({files} files)")?;
             }
         }
-        writeln!(f, "frames read: {}", self.stats.get("frames").copied().unwrap_or(0))?;
-        writeln!(f, "bad lines:   {}", self.stats.get("bad_lines").copied().unwrap_or(0))?;
+        let stat = |k: &str| self.stats.get(k).copied().unwrap_or(0);
+        if stat("files/can_logs") > 0 {
+            writeln!(f, "CAN frames:  {} from {} logs", stat("frames"), stat("files/can_logs"))?;
+            writeln!(f, "bad lines:   {}", stat("bad_lines"))?;
+        }
+        if stat("files/videos") > 0 {
+            writeln!(f, "video:       {} frames out from {} files", stat("video_frames"), stat("files/videos"))?;
+        }
         writeln!(f, "quarantined: {}", self.issues.len())?;
         for i in self.issues.iter().take(20) {
             let file = i.file.as_deref().map(|p| format!(" {p}")).unwrap_or_default();
