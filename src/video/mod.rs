@@ -138,6 +138,14 @@ impl VideoReader {
         if meta.len() == 0 {
             return Err(fail("empty_file", "the file is empty".into()));
         }
+        // An MP4/MOV cut by a power loss has no `moov` index (muxers write it last); qtdemux
+        // does not always say so, so look for it here.
+        if let Some(false) = iso_bmff_has_moov(path) {
+            return Err(fail(
+                "truncated",
+                "MP4/MOV file without its `moov` index (cut off before the recording was closed)".into(),
+            ));
+        }
         let pipeline = gst::Pipeline::new();
         let make = |name: &str| {
             gst::ElementFactory::make(name).build().map_err(|_| {
@@ -259,11 +267,22 @@ impl VideoReader {
         });
         // Wait for preroll (the first frame at the sink, or a failure) so that files that
         // cannot be played fail here, with the bus's reason.
-        let started = pipeline.set_state(gst::State::Playing).is_ok()
-            && pipeline.state(gst::ClockTime::from_nseconds(opts.stall_timeout.as_nanos() as u64)).0.is_ok();
+        let wait = gst::ClockTime::from_nseconds(opts.stall_timeout.as_nanos() as u64);
+        let state = match pipeline.set_state(gst::State::Playing) {
+            Ok(_) => pipeline.state(wait).0,
+            Err(e) => Err(e),
+        };
+        // `Async` after the wait: the pipeline neither prerolled nor failed in time.
+        let (started, timed_out) = match state {
+            Ok(gst::StateChangeSuccess::Async) => (false, true),
+            Ok(_) => (true, false),
+            Err(_) => (false, false),
+        };
         if !started {
-            let why = bus_error_wait(&pipeline, Duration::from_secs(1))
-                .unwrap_or_else(|| ("decode_error", "the pipeline could not start decoding".into()));
+            let stuck = ("stalled", format!("no frame within {:?}: the decoder was stopped", opts.stall_timeout));
+            let why = bus_error_wait(&pipeline, Duration::from_secs(1)).unwrap_or_else(|| {
+                if timed_out { stuck } else { ("decode_error", "the pipeline could not start decoding".into()) }
+            });
             let _ = pipeline.set_state(gst::State::Null);
             return Err(fail(why.0, why.1));
         }
@@ -385,6 +404,42 @@ impl Drop for VideoReader {
     fn drop(&mut self) {
         let _ = self.pipeline.set_state(gst::State::Null);
     }
+}
+
+/// For an ISO base media file (MP4, MOV: starts with an `ftyp` box), whether a top-level `moov`
+/// box is present; `None` for other files.
+fn iso_bmff_has_moov(path: &Path) -> Option<bool> {
+    use std::io::{Read, Seek, SeekFrom};
+    let mut f = std::fs::File::open(path).ok()?;
+    let len = f.metadata().ok()?.len();
+    let mut pos = 0u64;
+    let mut first = true;
+    while pos + 8 <= len {
+        f.seek(SeekFrom::Start(pos)).ok()?;
+        let mut h = [0u8; 16];
+        f.read_exact(&mut h[..8]).ok()?;
+        let kind = &h[4..8];
+        if first && kind != b"ftyp" {
+            return None;
+        }
+        first = false;
+        if kind == b"moov" {
+            return Some(true);
+        }
+        let size = match u32::from_be_bytes(h[..4].try_into().ok()?) as u64 {
+            0 => return Some(false),
+            1 => {
+                f.read_exact(&mut h[8..16]).ok()?;
+                u64::from_be_bytes(h[8..16].try_into().ok()?)
+            }
+            s => s,
+        };
+        if size < 8 {
+            return Some(false);
+        }
+        pos += size;
+    }
+    Some(false)
 }
 
 /// Copies rows out of a buffer whose rows are padded to a stride.
