@@ -2,6 +2,7 @@
 
 pub mod dbc;
 pub mod decode;
+pub mod encode;
 pub mod kinematics;
 pub mod reader;
 

@@ -178,3 +178,33 @@ fn multiplexing_fd_and_short_frames() {
     // The switch itself is in every frame: no validity vector at all.
     assert_eq!(s[0].valid, None);
 }
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(1000))]
+
+    /// Encoding then decoding gives the value back within half a quantisation step (for values
+    /// in range), and leaves the other bits of the payload alone.
+    #[test]
+    fn encode_then_decode_round_trips((sig, len) in layout(), seed in any::<u64>(), x in 0.0f64..1.0) {
+        prop_assume!(matches!(sig.kind, RawKind::Unsigned | RawKind::Signed));
+        let mut rng = seed;
+        let mut payload: Vec<u8> = (0..len).map(|_| { rng = rng.wrapping_mul(6364136223846793005).wrapping_add(1); (rng >> 56) as u8 }).collect();
+        let before = payload.clone();
+        let (lo, hi) = match sig.kind {
+            RawKind::Unsigned => (0.0, ((1u128 << sig.size) - 1) as f64),
+            _ => (-((1u128 << (sig.size - 1)) as f64), ((1u128 << (sig.size - 1)) - 1) as f64),
+        };
+        // A value inside the representable range, away from the f64 precision limit.
+        let raw = (lo + (hi - lo) * x).round().clamp(-9.0e15, 9.0e15);
+        let value = raw * sig.factor + sig.offset;
+        dashflow::can::encode::put(&sig, value, &mut payload);
+        let back = naive_value(&sig, &payload).unwrap();
+        prop_assert!((back - value).abs() <= sig.factor.abs() * 0.5 + value.abs() * 1e-12, "{} vs {} for {:?}", back, value, sig);
+        // Bits outside the signal are untouched: clear the signal in both and compare.
+        let mut a = before.clone();
+        let mut b = payload.clone();
+        dashflow::can::encode::put_raw(&sig, 0, &mut a);
+        dashflow::can::encode::put_raw(&sig, 0, &mut b);
+        prop_assert_eq!(a, b);
+    }
+}
