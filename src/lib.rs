@@ -7,4 +7,5 @@ pub mod engine;
 pub mod schema;
 pub mod sinks;
 pub mod stages;
+pub mod synth;
 pub mod video;

@@ -51,6 +51,27 @@ enum Cmd {
         #[arg(long)]
         hostfile: Option<PathBuf>,
     },
+    /// Generate drives with known ground truth (CAN logs encoded through a DBC, true kinematics
+    /// and events as Parquet). The rendered video of the same drives is not generated yet.
+    Synth {
+        /// Output folder (one subfolder per drive).
+        out: PathBuf,
+        /// Number of drives.
+        #[arg(long, default_value_t = 2)]
+        drives: usize,
+        /// Minutes per drive.
+        #[arg(long, default_value_t = 1.0)]
+        minutes: f64,
+        /// Seed: the same seed writes the same bytes.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// DBC to encode through (default: the project's own, with the RAV4 layouts).
+        #[arg(long)]
+        dbc: Option<PathBuf>,
+        /// Inject malformed lines, and cut the last drive's log mid-line.
+        #[arg(long)]
+        faults: bool,
+    },
     /// Print the contract of a table schema (what schemas/<table>.json holds).
     Schema {
         /// Table: can_frames, can_signals, kinematics or quarantine.
@@ -159,6 +180,12 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
             if process == 0 {
                 println!("{summary}");
             }
+            Ok(ExitCode::SUCCESS)
+        }
+        Cmd::Synth { out, drives, minutes, seed, dbc, faults } => {
+            let cfg = dashflow::synth::SynthConfig { drives, minutes, seed, dbc, faults };
+            let dirs = dashflow::synth::generate(&out, &cfg)?;
+            println!("{} drives in {} (DBC: {})", dirs.len(), out.display(), out.join("dashflow_synth.dbc").display());
             Ok(ExitCode::SUCCESS)
         }
         Cmd::Schema { table } => match dashflow::schema::table_schema(&table) {

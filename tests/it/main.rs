@@ -5,4 +5,5 @@ mod config_errors;
 mod decode_oracle;
 mod reference;
 mod run;
+mod synth;
 mod video;

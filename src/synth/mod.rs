@@ -1,0 +1,365 @@
+//! Generated drives with known ground truth (CAN side): a scripted trajectory, CAN frames
+//! encoded through a DBC at the real RAV4 logs' message rates and habits, and the true
+//! kinematics and events as Parquet. Deterministic from the seed: two runs write the same bytes.
+//!
+//! Not yet: the rendered dashcam video of the same drive (see the closing note of the session
+//! that added this module).
+
+use std::fmt::Write as _;
+use std::fs::File;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use arrow::array::{ArrayRef, BooleanArray, Float64Array, StringArray, TimestampNanosecondArray};
+use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use arrow::record_batch::RecordBatch;
+use parquet::arrow::ArrowWriter;
+
+use crate::can::dbc::{Database, DbcLoadError, MessageLayout};
+use crate::can::encode;
+use crate::can::time_type;
+
+/// The project's own DBC with the RAV4 layouts of the five signals.
+pub const DEFAULT_DBC: &str = include_str!("../../pipelines/demo/dashflow_demo.dbc");
+
+/// What to generate.
+#[derive(Debug, Clone)]
+pub struct SynthConfig {
+    /// Number of drives.
+    pub drives: usize,
+    /// Minutes per drive.
+    pub minutes: f64,
+    /// Seed of everything random.
+    pub seed: u64,
+    /// A DBC to encode through (default: [`DEFAULT_DBC`]); it must define SPEED.SPEED,
+    /// KINEMATICS.YAW_RATE and DSU_CRUISE.LEAD_DISTANCE / REL_SPEED like the RAV4's.
+    pub dbc: Option<PathBuf>,
+    /// Inject faults: malformed lines in every log, and the last drive's log cut mid-line.
+    pub faults: bool,
+}
+
+/// Errors while generating.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum SynthError {
+    /// Writing failed.
+    #[error("{path}: {source}")]
+    Io {
+        /// The path.
+        path: PathBuf,
+        /// The error.
+        source: std::io::Error,
+    },
+    /// The DBC could not be used.
+    #[error(transparent)]
+    Dbc(#[from] DbcLoadError),
+    /// The DBC lacks a message or signal the generator writes.
+    #[error("the DBC has no {0}")]
+    Missing(String),
+    /// Parquet failure.
+    #[error(transparent)]
+    Parquet(#[from] parquet::errors::ParquetError),
+}
+
+/// splitmix64: small, fast and fully determined by the seed.
+#[derive(Debug, Clone)]
+pub struct Rng(u64);
+
+impl Rng {
+    /// A generator from a seed.
+    pub fn new(seed: u64) -> Self {
+        Self(seed)
+    }
+    /// The next 64 random bits.
+    pub fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+    /// Uniform in [0, 1).
+    pub fn f64(&mut self) -> f64 {
+        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
+    }
+    /// Uniform in [lo, hi).
+    pub fn range(&mut self, lo: f64, hi: f64) -> f64 {
+        lo + (hi - lo) * self.f64()
+    }
+}
+
+/// A scripted event of a drive.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Event {
+    /// `stop`, `hard_brake`, `left_turn`, `right_turn`, `lane_change_left`, `lane_change_right`,
+    /// `lead_appears`, `lead_closes_in`, `overtake`, `lead_disappears`.
+    pub kind: &'static str,
+    /// Start, seconds from the drive start.
+    pub start_s: f64,
+    /// End, seconds from the drive start.
+    pub end_s: f64,
+}
+
+/// The true kinematics at one instant.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Truth {
+    /// km/h.
+    pub speed_kmh: f64,
+    /// deg/s, positive is a right turn.
+    pub yaw_rate_dps: f64,
+    /// Lead car distance in m, `None` without a lead car.
+    pub lead_distance_m: Option<f64>,
+    /// Lead relative speed in km/h (lead minus ego), `None` without a lead car.
+    pub lead_rel_speed_kmh: Option<f64>,
+}
+
+/// A drive's script: a list of events and the trajectory they make.
+#[derive(Debug, Clone)]
+pub struct Trajectory {
+    /// Length in seconds.
+    pub seconds: f64,
+    /// Events in time order.
+    pub events: Vec<Event>,
+    cruise_kmh: f64,
+}
+
+fn smooth(x: f64) -> f64 {
+    let x = x.clamp(0.0, 1.0);
+    x * x * (3.0 - 2.0 * x)
+}
+
+impl Trajectory {
+    /// A random script of `seconds`: cruising broken by stops, hard braking, turns, lane
+    /// changes, and a lead car that appears, follows, closes in, is overtaken and disappears.
+    pub fn new(seconds: f64, rng: &mut Rng) -> Self {
+        let mut events = Vec::new();
+        let mut t = rng.range(3.0, 8.0);
+        let kinds = ["stop", "hard_brake", "left_turn", "right_turn", "lane_change_left", "lane_change_right", "lead"];
+        while t < seconds - 10.0 {
+            let kind = kinds[(rng.next_u64() % kinds.len() as u64) as usize];
+            let len = match kind {
+                "stop" => rng.range(8.0, 14.0),
+                "hard_brake" => rng.range(2.0, 3.0),
+                "left_turn" | "right_turn" => rng.range(4.0, 7.0),
+                "lane_change_left" | "lane_change_right" => rng.range(3.0, 5.0),
+                _ => rng.range(12.0, 20.0),
+            };
+            let end = (t + len).min(seconds - 1.0);
+            if kind == "lead" {
+                let q = (end - t) / 4.0;
+                events.push(Event { kind: "lead_appears", start_s: t, end_s: t + q });
+                events.push(Event { kind: "lead_closes_in", start_s: t + q, end_s: t + 2.0 * q });
+                events.push(Event { kind: "overtake", start_s: t + 2.0 * q, end_s: t + 3.0 * q });
+                events.push(Event { kind: "lead_disappears", start_s: t + 3.0 * q, end_s: end });
+            } else {
+                events.push(Event { kind, start_s: t, end_s: end });
+            }
+            t = end + rng.range(2.0, 6.0);
+        }
+        Self { seconds, events, cruise_kmh: rng.range(70.0, 110.0) }
+    }
+
+    /// The truth at `t` seconds from the start.
+    pub fn at(&self, t: f64) -> Truth {
+        let mut speed = self.cruise_kmh;
+        let mut yaw = 0.0;
+        let mut lead = None;
+        for e in &self.events {
+            if t < e.start_s || t > e.end_s {
+                continue;
+            }
+            let u = (t - e.start_s) / (e.end_s - e.start_s);
+            match e.kind {
+                // Slow to a standstill, wait, pull away.
+                "stop" => speed *= 1.0 - smooth((u / 0.35).min(1.0)) + smooth(((u - 0.65) / 0.35).max(0.0)),
+                "hard_brake" => speed *= 1.0 - 0.6 * smooth(u * 2.0) + 0.6 * smooth(u * 2.0 - 1.0),
+                "left_turn" => yaw = -18.0 * (std::f64::consts::PI * u).sin(),
+                "right_turn" => yaw = 18.0 * (std::f64::consts::PI * u).sin(),
+                "lane_change_left" => yaw = -4.0 * (2.0 * std::f64::consts::PI * u).sin(),
+                "lane_change_right" => yaw = 4.0 * (2.0 * std::f64::consts::PI * u).sin(),
+                "lead_appears" => lead = Some((80.0 - 30.0 * u, -2.0)),
+                "lead_closes_in" => lead = Some((50.0 - 35.0 * u, -8.0)),
+                "overtake" => lead = Some((15.0 + 10.0 * u, 6.0)),
+                "lead_disappears" => lead = Some((25.0 + 60.0 * u, 12.0)),
+                _ => {}
+            }
+        }
+        Truth {
+            speed_kmh: speed.max(0.0),
+            yaw_rate_dps: yaw,
+            lead_distance_m: lead.map(|l| l.0),
+            lead_rel_speed_kmh: lead.map(|l| l.1),
+        }
+    }
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> SynthError + '_ {
+    move |source| SynthError::Io { path: path.to_path_buf(), source }
+}
+
+fn message<'a>(db: &'a Database, name: &str, signals: &[&str]) -> Result<(&'a MessageLayout, Vec<usize>), SynthError> {
+    let m = db.message_by_name(name).ok_or_else(|| SynthError::Missing(format!("message {name}")))?;
+    let idx = signals
+        .iter()
+        .map(|s| {
+            m.signals.iter().position(|x| x.name == *s).ok_or_else(|| SynthError::Missing(format!("signal {name}.{s}")))
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    Ok((m, idx))
+}
+
+/// The interface's read period: frame times are multiples of it, and the ground truth is
+/// sampled on the same grid.
+const READ_S: f64 = 0.002;
+const READ_NS: i64 = 2_000_000;
+
+/// Message rates of the real RAV4 logs (frames per second): SPEED, KINEMATICS, DSU_CRUISE.
+pub const RATES_HZ: [f64; 3] = [10.4, 13.3, 2.1];
+
+/// Writes `cfg.drives` drive folders under `out`. Returns the drive folders.
+pub fn generate(out: &Path, cfg: &SynthConfig) -> Result<Vec<PathBuf>, SynthError> {
+    std::fs::create_dir_all(out).map_err(io(out))?;
+    let dbc_path = out.join("dashflow_synth.dbc");
+    let db = match &cfg.dbc {
+        Some(p) => {
+            std::fs::copy(p, &dbc_path).map_err(io(&dbc_path))?;
+            Database::load(p)?
+        }
+        None => {
+            std::fs::write(&dbc_path, DEFAULT_DBC).map_err(io(&dbc_path))?;
+            Database::parse(DEFAULT_DBC, &dbc_path)?
+        }
+    };
+    let speed = message(&db, "SPEED", &["SPEED"])?;
+    let kin = message(&db, "KINEMATICS", &["YAW_RATE"])?;
+    let dsu = message(&db, "DSU_CRUISE", &["LEAD_DISTANCE", "REL_SPEED"])?;
+    let mut rng = Rng::new(cfg.seed);
+    let mut dirs = Vec::new();
+    for d in 0..cfg.drives {
+        let dir = out.join(format!("drive_{d:03}"));
+        std::fs::create_dir_all(&dir).map_err(io(&dir))?;
+        let seconds = cfg.minutes * 60.0;
+        let traj = Trajectory::new(seconds, &mut rng);
+        // The CAN clock (ns since the epoch): a fixed day per drive plus a whole number of
+        // microseconds, so every logged time is exact in the log's 6 decimals.
+        let t0_ns = (1_580_765_471 + d as i64 * 86_400) * 1_000_000_000 + (rng.next_u64() % 1_000_000) as i64 * 1000;
+        // Frames: (read index, bus, id, payload). Each message at its rate with jitter; reads
+        // of the USB interface (every 2 ms) group frames under one timestamp.
+        let mut frames: Vec<(i64, u8, u32, Vec<u8>)> = Vec::new();
+        let gaps: Vec<(f64, f64)> = (0..(seconds / 60.0).ceil() as usize)
+            .map(|_| {
+                let s = rng.range(5.0, seconds.max(6.0) - 1.0);
+                (s, s + rng.range(0.3, 1.5))
+            })
+            .collect();
+        for (mi, (m, sig)) in [&speed, &kin, &dsu].iter().enumerate() {
+            let period = 1.0 / RATES_HZ[mi];
+            let mut t = rng.range(0.0, period);
+            while t < seconds {
+                let ri = (t / READ_S).ceil() as i64;
+                let read = ri as f64 * READ_S;
+                if !gaps.iter().any(|&(a, b)| read >= a && read < b) {
+                    let truth = traj.at(read);
+                    let mut p = vec![0u8; m.size];
+                    match mi {
+                        0 => encode::put(&m.signals[sig[0]], truth.speed_kmh, &mut p),
+                        1 => encode::put(&m.signals[sig[0]], truth.yaw_rate_dps, &mut p),
+                        _ => {
+                            encode::put(&m.signals[sig[0]], truth.lead_distance_m.unwrap_or(252.0), &mut p);
+                            encode::put(&m.signals[sig[1]], truth.lead_rel_speed_kmh.unwrap_or(0.0) / 3.6, &mut p);
+                        }
+                    }
+                    frames.push((ri, 0, m.id, p));
+                }
+                t += period * rng.range(0.9, 1.1);
+            }
+        }
+        // Background traffic the DBC does not know, on bus 1.
+        let mut t = 0.0;
+        while t < seconds {
+            frames.push(((t / READ_S).ceil() as i64, 1, 0x2C1, (0..8).map(|_| rng.next_u64() as u8).collect()));
+            t += 0.05;
+        }
+        frames.sort_by(|a, b| a.0.cmp(&b.0).then(a.2.cmp(&b.2)));
+        let mut text = String::new();
+        let csv = d % 2 == 0;
+        if csv {
+            text.push_str("Time,Bus,MessageID,Message,MessageLength\r\n");
+        }
+        for (i, (ri, bus, id, p)) in frames.iter().enumerate() {
+            let hex: String = p.iter().map(|b| format!("{b:02x}")).collect();
+            let ns = t0_ns + ri * READ_NS;
+            let time = format!("{}.{:06}", ns / 1_000_000_000, ns % 1_000_000_000 / 1000);
+            if csv {
+                let _ = write!(text, "{time},{bus},{id},{hex},{}\r\n", p.len());
+            } else {
+                let _ = writeln!(text, "({time}) can{bus} {id:03X}#{}", hex.to_uppercase());
+            }
+            if cfg.faults && i % 997 == 500 {
+                text.push_str(if csv { "1580765471.5,0,180,zz,8\r\n" } else { "(1580765471.5) can0 0B4#ZZ\n" });
+            }
+        }
+        if cfg.faults && d + 1 == cfg.drives {
+            let cut = text.len() * 2 / 3;
+            text.truncate(cut);
+        }
+        let log = dir.join(if csv { "can.csv" } else { "can.log" });
+        std::fs::write(&log, text).map_err(io(&log))?;
+        write_truth(&dir, &traj, t0_ns)?;
+        dirs.push(dir);
+    }
+    Ok(dirs)
+}
+
+/// Schema of `ground_truth.parquet`.
+pub fn truth_schema() -> SchemaRef {
+    Arc::new(Schema::new(vec![
+        Field::new("time", time_type(), false),
+        Field::new("speed_kmh", DataType::Float64, false),
+        Field::new("yaw_rate_dps", DataType::Float64, false),
+        Field::new("lead_present", DataType::Boolean, false),
+        Field::new("lead_distance_m", DataType::Float64, true),
+        Field::new("lead_rel_speed_kmh", DataType::Float64, true),
+    ]))
+}
+
+/// The truth on the CAN log's 2 ms grid (500 Hz), so every frame's time has a truth row.
+fn write_truth(dir: &Path, traj: &Trajectory, t0_ns: i64) -> Result<(), SynthError> {
+    let n = (traj.seconds / READ_S) as usize + 1;
+    let rows: Vec<Truth> = (0..n).map(|i| traj.at(i as f64 * READ_S)).collect();
+    let cols: Vec<ArrayRef> = vec![
+        Arc::new(
+            TimestampNanosecondArray::from_iter_values((0..n).map(|i| t0_ns + i as i64 * READ_NS)).with_timezone("UTC"),
+        ),
+        Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.speed_kmh))),
+        Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.yaw_rate_dps))),
+        Arc::new(BooleanArray::from(rows.iter().map(|r| r.lead_distance_m.is_some()).collect::<Vec<_>>())),
+        Arc::new(Float64Array::from(rows.iter().map(|r| r.lead_distance_m).collect::<Vec<_>>())),
+        Arc::new(Float64Array::from(rows.iter().map(|r| r.lead_rel_speed_kmh).collect::<Vec<_>>())),
+    ];
+    write_parquet(
+        &dir.join("ground_truth.parquet"),
+        RecordBatch::try_new(truth_schema(), cols).expect("truth schema"),
+    )?;
+    let ev = &traj.events;
+    let schema = Arc::new(Schema::new(vec![
+        Field::new("event", DataType::Utf8, false),
+        Field::new("start", time_type(), false),
+        Field::new("end", time_type(), false),
+    ]));
+    let ns = |s: f64| t0_ns + (s * 1e9).round() as i64;
+    let cols: Vec<ArrayRef> = vec![
+        Arc::new(StringArray::from_iter_values(ev.iter().map(|e| e.kind))),
+        Arc::new(TimestampNanosecondArray::from_iter_values(ev.iter().map(|e| ns(e.start_s))).with_timezone("UTC")),
+        Arc::new(TimestampNanosecondArray::from_iter_values(ev.iter().map(|e| ns(e.end_s))).with_timezone("UTC")),
+    ];
+    write_parquet(&dir.join("events.parquet"), RecordBatch::try_new(schema, cols).expect("events schema"))
+}
+
+fn write_parquet(path: &Path, batch: RecordBatch) -> Result<(), SynthError> {
+    let file = File::create(path).map_err(io(path))?;
+    let mut w = ArrowWriter::try_new(file, batch.schema(), None)?;
+    w.write(&batch)?;
+    w.close()?;
+    Ok(())
+}
