@@ -8,16 +8,9 @@ that decodes each into the frames table, and reports each run's peak resident me
 """
 import argparse, os, re, subprocess, tempfile
 
+import bench_videos
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-def make(path, seconds):
-    if os.path.exists(path):
-        return
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    desc = (f"videotestsrc num-buffers={seconds * 25} pattern=ball ! video/x-raw,width=1280,height=720,framerate=25/1 "
-            f"! videoconvert ! openh264enc bitrate=3000000 ! h264parse ! mp4mux ! filesink location={path}")
-    subprocess.run(["gst-launch-1.0", "-q"] + desc.split(" "), check=True, stderr=subprocess.DEVNULL)
 
 
 def peak_kb(video, tmp):
@@ -39,10 +32,7 @@ def main():
     ap.add_argument("--short", type=int, default=60)
     ap.add_argument("--long", type=int, default=600)
     a = ap.parse_args()
-    d = os.path.join(ROOT, "target", "bench-videos")
-    short, long_ = os.path.join(d, f"h264_720p_{a.short}s.mp4"), os.path.join(d, f"h264_720p_{a.long}s.mp4")
-    make(short, a.short)
-    make(long_, a.long)
+    short, long_ = bench_videos.path(1280, 720, a.short), bench_videos.path(1280, 720, a.long)
     subprocess.run(["cargo", "build", "--release", "--locked", "-q"], cwd=ROOT, check=True)
     with tempfile.TemporaryDirectory() as tmp:
         s, l = peak_kb(short, tmp), peak_kb(long_, tmp)

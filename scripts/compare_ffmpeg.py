@@ -11,16 +11,9 @@ the caller), best of 3 each, and prints output frames per second and the ratio d
 """
 import argparse, os, re, subprocess, time
 
+import bench_videos
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-def make(path, w, h, seconds):
-    if os.path.exists(path):
-        return
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    desc = (f"videotestsrc num-buffers={seconds * 25} pattern=ball ! video/x-raw,width={w},height={h},framerate=25/1 "
-            f"! videoconvert ! openh264enc bitrate={w * h * 4} ! h264parse ! mp4mux ! filesink location={path}")
-    subprocess.run(["gst-launch-1.0", "-q"] + desc.split(" "), check=True, stderr=subprocess.DEVNULL)
 
 
 def best(cmd, n=3):
@@ -42,10 +35,7 @@ def main():
     a = ap.parse_args()
     files = a.files
     if not files:
-        d = os.path.join(ROOT, "target", "bench-videos")
-        files = [os.path.join(d, f"h264_720p_{a.seconds}s.mp4"), os.path.join(d, f"h264_1080p_{a.seconds}s.mp4")]
-        make(files[0], 1280, 720, a.seconds)
-        make(files[1], 1920, 1080, a.seconds)
+        files = [bench_videos.path(1280, 720, a.seconds), bench_videos.path(1920, 1080, a.seconds)]
     subprocess.run(["cargo", "build", "--release", "--locked", "-q"], cwd=ROOT, check=True)
     exe = os.path.join(ROOT, "target", "release", "dashflow")
     print(f"threads: {a.threads}")

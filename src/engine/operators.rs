@@ -64,7 +64,7 @@ pub fn issue(
 }
 
 /// A source stage as an operator over the drives routed to this worker: the drive's files
-/// matching `globs`, in name order, each read batch by batch. At most
+/// matching `globs`, in name order or the order `order` puts them in, each read batch by batch. At most
 /// `BATCHES_PER_ACTIVATION` batches leave per activation before the operator reschedules
 /// itself, so downstream operators drain them first and memory stays bounded.
 pub fn source<'s>(

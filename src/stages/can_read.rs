@@ -58,7 +58,7 @@ pub(crate) fn parse(node: &Node, ctx: &mut Ctx<'_>, _up: Option<&StageSpec>) -> 
 impl CanReadSpec {
     /// The globs to use given the pipeline's drive defaults.
     pub fn globs<'a>(&'a self, defaults: &'a [String]) -> &'a [String] {
-        if self.files.is_empty() { defaults } else { &self.files }
+        super::globs_or(&self.files, defaults)
     }
 }
 

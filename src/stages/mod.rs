@@ -70,6 +70,11 @@ impl StageSpec {
     }
 }
 
+/// A source stage's own file globs, or the pipeline's `drives` defaults when it gives none.
+pub fn globs_or<'a>(own: &'a [String], defaults: &'a [String]) -> &'a [String] {
+    if own.is_empty() { defaults } else { own }
+}
+
 /// Every stage kind, in the order `dashflow validate` lists them.
 pub fn registry() -> &'static [StageKind] {
     static KINDS: [StageKind; 4] = [

@@ -296,7 +296,7 @@ impl FileSource for VideoFile {
 impl VideoDecodeSpec {
     /// The globs to use given the pipeline's drive defaults.
     pub fn globs<'a>(&'a self, defaults: &'a [String]) -> &'a [String] {
-        if self.files.is_empty() { defaults } else { &self.files }
+        super::globs_or(&self.files, defaults)
     }
 
     /// Decoder options.
