@@ -51,8 +51,9 @@ enum Cmd {
         #[arg(long)]
         hostfile: Option<PathBuf>,
     },
-    /// Generate drives with known ground truth (CAN logs encoded through a DBC, true kinematics
-    /// and events as Parquet). The rendered video of the same drives is not generated yet.
+    /// Generate drives with known ground truth: dashcam video (H.264 MP4 files) and CAN logs
+    /// (encoded through a DBC) of the same scripted drives, the true kinematics and events as
+    /// Parquet, and synth.json with the clocks and files of each drive.
     Synth {
         /// Output folder (one subfolder per drive).
         out: PathBuf,
@@ -68,9 +69,31 @@ enum Cmd {
         /// DBC to encode through (default: the project's own, with the RAV4 layouts).
         #[arg(long)]
         dbc: Option<PathBuf>,
-        /// Inject malformed lines, and cut the last drive's log mid-line.
+        /// Inject faults: malformed CAN lines, a power cut on the last drive (CAN log and last
+        /// video file cut short), a missing video file on the first drive.
         #[arg(long)]
         faults: bool,
+        /// CAN log formats: alternate (CSV for even drives, candump for odd), csv, candump, both.
+        #[arg(long, value_enum, default_value_t = dashflow::synth::CanFormat::Alternate)]
+        can_format: dashflow::synth::CanFormat,
+        /// Write no video.
+        #[arg(long)]
+        no_video: bool,
+        /// Video width, pixels.
+        #[arg(long, default_value_t = 1280)]
+        width: usize,
+        /// Video height, pixels.
+        #[arg(long, default_value_t = 720)]
+        height: usize,
+        /// Video frames per second.
+        #[arg(long, default_value_t = 30)]
+        fps: u32,
+        /// Seconds per video file.
+        #[arg(long, default_value_t = 60)]
+        file_seconds: u32,
+        /// Video files encoded at once (default: one per core).
+        #[arg(long, default_value_t = 0)]
+        threads: usize,
     },
     /// Print the contract of a table schema (what schemas/<table>.json holds).
     Schema {
@@ -182,10 +205,32 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
-        Cmd::Synth { out, drives, minutes, seed, dbc, faults } => {
-            let cfg = dashflow::synth::SynthConfig { drives, minutes, seed, dbc, faults };
+        Cmd::Synth {
+            out,
+            drives,
+            minutes,
+            seed,
+            dbc,
+            faults,
+            can_format,
+            no_video,
+            width,
+            height,
+            fps,
+            file_seconds,
+            threads,
+        } => {
+            let video = (!no_video).then_some(dashflow::synth::VideoSpec { width, height, fps, file_seconds });
+            let cfg = dashflow::synth::SynthConfig { drives, minutes, seed, dbc, faults, video, can_format, threads };
+            let started = std::time::Instant::now();
             let dirs = dashflow::synth::generate(&out, &cfg)?;
-            println!("{} drives in {} (DBC: {})", dirs.len(), out.display(), out.join("dashflow_synth.dbc").display());
+            println!(
+                "{} drives in {} in {:.1} s (DBC: {})",
+                dirs.len(),
+                out.display(),
+                started.elapsed().as_secs_f64(),
+                out.join("dashflow_synth.dbc").display()
+            );
             Ok(ExitCode::SUCCESS)
         }
         Cmd::Schema { table } => match dashflow::schema::table_schema(&table) {

@@ -1,9 +1,22 @@
-//! Generated drives with known ground truth (CAN side): a scripted trajectory, CAN frames
-//! encoded through a DBC at the real RAV4 logs' message rates and habits, and the true
-//! kinematics and events as Parquet. Deterministic from the seed: two runs write the same bytes.
+//! Generated drives with known ground truth: a scripted trajectory; CAN frames encoded through a
+//! DBC at the real RAV4 logs' message rates and habits; the dashcam view of the same drive
+//! rendered and encoded as H.264 MP4 files named after their start time on the camera's clock;
+//! the true kinematics and events as Parquet, and `synth.json` with the clocks and the files.
+//! Deterministic from the seed: two runs write the same bytes.
 //!
-//! Not yet: the rendered dashcam video of the same drive (see the closing note of the session
-//! that added this module).
+//! Each drive folder holds:
+//! - `can.csv` (libpanda CSV) and/or `can.log` (candump), see [`CanFormat`];
+//! - `front_YYYY-MM-DD_HH-MM-SS.mp4`, one per [`VideoSpec::file_seconds`];
+//! - `ground_truth.parquet` (the truth on the CAN clock's 2 ms grid), `events.parquet`;
+//! - `synth.json`: the CAN clock's start, the camera clock's offset from it (camera time = CAN
+//!   time + `camera_offset_ns`), and each video file's start, first frame and frame count.
+//!
+//! Frame `i` of the drive (counting across files, burned into its top-left corner, see
+//! [`render`]) shows the truth at CAN time `video_start_ns + i * 1e9 / fps - camera_offset_ns`
+//! (integer ns, rounded down).
+
+pub mod render;
+pub mod video;
 
 use std::fmt::Write as _;
 use std::fs::File;
@@ -18,6 +31,7 @@ use parquet::arrow::ArrowWriter;
 use crate::can::dbc::{Database, DbcLoadError, MessageLayout};
 use crate::can::encode;
 use crate::can::time_type;
+pub use video::VideoSpec;
 
 /// The project's own DBC with the RAV4 layouts of the five signals.
 pub const DEFAULT_DBC: &str = include_str!("../../pipelines/demo/dashflow_demo.dbc");
@@ -34,8 +48,45 @@ pub struct SynthConfig {
     /// A DBC to encode through (default: [`DEFAULT_DBC`]); it must define SPEED.SPEED,
     /// KINEMATICS.YAW_RATE and DSU_CRUISE.LEAD_DISTANCE / REL_SPEED like the RAV4's.
     pub dbc: Option<PathBuf>,
-    /// Inject faults: malformed lines in every log, and the last drive's log cut mid-line.
+    /// Inject faults: malformed lines in every log; a power cut on the last drive (its CAN log
+    /// cut mid-line, its last video file cut before the `moov` index); the first drive's second
+    /// video file (or only one) missing.
     pub faults: bool,
+    /// The dashcam video; `None` writes none.
+    pub video: Option<VideoSpec>,
+    /// Which CAN log formats each drive gets.
+    pub can_format: CanFormat,
+    /// Files encoded at once (0: one per core).
+    pub threads: usize,
+}
+
+impl Default for SynthConfig {
+    fn default() -> Self {
+        Self {
+            drives: 2,
+            minutes: 1.0,
+            seed: 1,
+            dbc: None,
+            faults: false,
+            video: Some(VideoSpec::default()),
+            can_format: CanFormat::Alternate,
+            threads: 0,
+        }
+    }
+}
+
+/// CAN log formats of the generated drives.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum CanFormat {
+    /// libpanda CSV for even drives, candump for odd ones.
+    #[default]
+    Alternate,
+    /// libpanda CSV (`can.csv`) only.
+    Csv,
+    /// candump (`can.log`) only.
+    Candump,
+    /// Both, with the same frames.
+    Both,
 }
 
 /// Errors while generating.
@@ -59,6 +110,17 @@ pub enum SynthError {
     /// Parquet failure.
     #[error(transparent)]
     Parquet(#[from] parquet::errors::ParquetError),
+    /// Encoding a video file failed.
+    #[error("{path}: {message}")]
+    Video {
+        /// The video file.
+        path: PathBuf,
+        /// What went wrong.
+        message: String,
+    },
+    /// The configuration cannot be generated.
+    #[error("{0}")]
+    Config(String),
 }
 
 /// splitmix64: small, fast and fully determined by the seed.
@@ -233,8 +295,23 @@ pub fn generate(out: &Path, cfg: &SynthConfig) -> Result<Vec<PathBuf>, SynthErro
     let speed = message(&db, "SPEED", &["SPEED"])?;
     let kin = message(&db, "KINEMATICS", &["YAW_RATE"])?;
     let dsu = message(&db, "DSU_CRUISE", &["LEAD_DISTANCE", "REL_SPEED"])?;
+    if let Some(v) = &cfg.video
+        && (v.width < 16
+            || v.height < 16
+            || !v.width.is_multiple_of(2)
+            || !v.height.is_multiple_of(2)
+            || v.fps == 0
+            || v.file_seconds == 0)
+    {
+        return Err(SynthError::Config(format!(
+            "video {}x{} at {} fps in {} s files: sizes must be even and at least 16, rates and lengths positive",
+            v.width, v.height, v.fps, v.file_seconds
+        )));
+    }
     let mut rng = Rng::new(cfg.seed);
     let mut dirs = Vec::new();
+    let mut jobs = Vec::new();
+    let mut truncated = Vec::new();
     for d in 0..cfg.drives {
         let dir = out.join(format!("drive_{d:03}"));
         std::fs::create_dir_all(&dir).map_err(io(&dir))?;
@@ -281,34 +358,204 @@ pub fn generate(out: &Path, cfg: &SynthConfig) -> Result<Vec<PathBuf>, SynthErro
             t += 0.05;
         }
         frames.sort_by(|a, b| a.0.cmp(&b.0).then(a.2.cmp(&b.2)));
-        let mut text = String::new();
-        let csv = d % 2 == 0;
-        if csv {
-            text.push_str("Time,Bus,MessageID,Message,MessageLength\r\n");
+        let power_cut = cfg.faults && d + 1 == cfg.drives;
+        let formats: &[bool] = match cfg.can_format {
+            CanFormat::Alternate => &[d % 2 == 0],
+            CanFormat::Csv => &[true],
+            CanFormat::Candump => &[false],
+            CanFormat::Both => &[true, false],
+        };
+        for &csv in formats {
+            write_can(&dir, csv, &frames, t0_ns, cfg.faults, power_cut)?;
         }
-        for (i, (ri, bus, id, p)) in frames.iter().enumerate() {
-            let hex: String = p.iter().map(|b| format!("{b:02x}")).collect();
-            let ns = t0_ns + ri * READ_NS;
-            let time = format!("{}.{:06}", ns / 1_000_000_000, ns % 1_000_000_000 / 1000);
-            if csv {
-                let _ = write!(text, "{time},{bus},{id},{hex},{}\r\n", p.len());
-            } else {
-                let _ = writeln!(text, "({time}) can{bus} {id:03X}#{}", hex.to_uppercase());
-            }
-            if cfg.faults && i % 997 == 500 {
-                text.push_str(if csv { "1580765471.5,0,180,zz,8\r\n" } else { "(1580765471.5) can0 0B4#ZZ\n" });
-            }
-        }
-        if cfg.faults && d + 1 == cfg.drives {
-            let cut = text.len() * 2 / 3;
-            text.truncate(cut);
-        }
-        let log = dir.join(if csv { "can.csv" } else { "can.log" });
-        std::fs::write(&log, text).map_err(io(&log))?;
         write_truth(&dir, &traj, t0_ns)?;
+        // The camera's clock runs off the CAN clock by up to 2.5 s; recording starts on a whole
+        // second of it, so the file names carry exact start times.
+        let camera_offset_ns = (rng.next_u64() % 5_001) as i64 * 1_000_000 - 2_500_000_000;
+        let mut record = serde_json::json!({
+            "drive": dir.file_name().map(|n| n.to_string_lossy().into_owned()),
+            "can_start_ns": t0_ns,
+            "seconds": seconds,
+            "camera_offset_ns": camera_offset_ns,
+        });
+        if let Some(spec) = &cfg.video {
+            let (files, info) = plan_video(&dir, &traj, t0_ns, camera_offset_ns, spec, cfg.faults && d == 0)?;
+            record["video"] = info;
+            if power_cut && let Some(last) = files.last() {
+                truncated.push(last.path.clone());
+            }
+            jobs.extend(files.into_iter().map(|f| (f, spec.clone())));
+        }
+        let path = dir.join("synth.json");
+        let text = serde_json::to_string_pretty(&record).expect("json") + "\n";
+        std::fs::write(&path, text).map_err(io(&path))?;
         dirs.push(dir);
     }
+    encode_all(&jobs, cfg.threads)?;
+    // The power cut: the recorder never wrote the index at the end of its last file.
+    for path in truncated {
+        let len = std::fs::metadata(&path).map_err(io(&path))?.len();
+        std::fs::OpenOptions::new().write(true).open(&path).and_then(|f| f.set_len(len * 2 / 3)).map_err(io(&path))?;
+    }
     Ok(dirs)
+}
+
+/// Writes one CAN log, as libpanda CSV or candump.
+fn write_can(
+    dir: &Path,
+    csv: bool,
+    frames: &[(i64, u8, u32, Vec<u8>)],
+    t0_ns: i64,
+    faults: bool,
+    cut: bool,
+) -> Result<(), SynthError> {
+    let mut text = String::with_capacity(frames.len() * 48);
+    if csv {
+        text.push_str("Time,Bus,MessageID,Message,MessageLength\r\n");
+    }
+    let mut hex = String::with_capacity(16);
+    for (i, (ri, bus, id, p)) in frames.iter().enumerate() {
+        hex.clear();
+        for b in p {
+            let _ = if csv { write!(hex, "{b:02x}") } else { write!(hex, "{b:02X}") };
+        }
+        let ns = t0_ns + ri * READ_NS;
+        let (s, us) = (ns / 1_000_000_000, ns % 1_000_000_000 / 1000);
+        if csv {
+            let _ = write!(text, "{s}.{us:06},{bus},{id},{hex},{}\r\n", p.len());
+        } else {
+            let _ = writeln!(text, "({s}.{us:06}) can{bus} {id:03X}#{hex}");
+        }
+        if faults && i % 997 == 500 {
+            text.push_str(if csv { "1580765471.5,0,180,zz,8\r\n" } else { "(1580765471.5) can0 0B4#ZZ\n" });
+        }
+    }
+    if cut {
+        let cut = text.len() * 2 / 3;
+        text.truncate(cut);
+    }
+    let log = dir.join(if csv { "can.csv" } else { "can.log" });
+    std::fs::write(&log, text).map_err(io(&log))
+}
+
+/// Distance travelled (m) and heading (rad) on a 10 ms grid from the drive start, integrated
+/// with the trapezoid rule from the truth.
+struct Odometry {
+    distance: Vec<f64>,
+    heading: Vec<f64>,
+}
+
+const ODO_S: f64 = 0.01;
+
+impl Odometry {
+    fn new(traj: &Trajectory) -> Self {
+        let n = (traj.seconds / ODO_S).ceil() as usize + 2;
+        let (mut distance, mut heading) = (Vec::with_capacity(n), Vec::with_capacity(n));
+        let (mut s, mut h) = (0.0, 0.0);
+        let mut prev = traj.at(0.0);
+        for i in 0..n {
+            if i > 0 {
+                let now = traj.at(i as f64 * ODO_S);
+                s += 0.5 * (prev.speed_kmh + now.speed_kmh) / 3.6 * ODO_S;
+                h += 0.5 * (prev.yaw_rate_dps + now.yaw_rate_dps).to_radians() * ODO_S;
+                prev = now;
+            }
+            distance.push(s);
+            heading.push(h);
+        }
+        Self { distance, heading }
+    }
+
+    fn at(&self, t: f64) -> (f64, f64) {
+        let x = (t / ODO_S).clamp(0.0, (self.distance.len() - 1) as f64);
+        let i = (x as usize).min(self.distance.len() - 2);
+        let u = x - i as f64;
+        let lerp = |v: &[f64]| v[i] + (v[i + 1] - v[i]) * u;
+        (lerp(&self.distance), lerp(&self.heading))
+    }
+}
+
+/// The video files of one drive and what each frame shows; `missing` leaves one file out (the
+/// second, or the only one) as a fault.
+fn plan_video(
+    dir: &Path,
+    traj: &Trajectory,
+    t0_ns: i64,
+    camera_offset_ns: i64,
+    spec: &VideoSpec,
+    missing: bool,
+) -> Result<(Vec<video::FileJob>, serde_json::Value), SynthError> {
+    let start_s = (t0_ns + camera_offset_ns).div_euclid(1_000_000_000) + 1;
+    // Drive time (s from the CAN clock's start) of the first frame, in [0, 1] s.
+    let first_ns = start_s * 1_000_000_000 - camera_offset_ns - t0_ns;
+    let total = ((traj.seconds - first_ns as f64 / 1e9) * spec.fps as f64).floor().max(0.0) as u64;
+    let per_file = spec.file_seconds as u64 * spec.fps as u64;
+    let odo = Odometry::new(traj);
+    let count = total.div_ceil(per_file);
+    let skip = missing.then_some(u64::from(count >= 2));
+    let (mut jobs, mut files) = (Vec::new(), Vec::new());
+    for k in 0..count {
+        let (a, b) = (k * per_file, ((k + 1) * per_file).min(total));
+        let file_start = start_s + (k * spec.file_seconds as u64) as i64;
+        let name = format!("front_{}.mp4", video::stamp(file_start));
+        files.push(serde_json::json!({
+            "file": name,
+            "start_ns": file_start * 1_000_000_000,
+            "first_frame": a,
+            "frames": b - a,
+            "missing": skip == Some(k),
+        }));
+        if skip == Some(k) {
+            continue;
+        }
+        let views = (a..b)
+            .map(|i| {
+                let t = (first_ns + video::pts_ns(i, spec.fps) as i64) as f64 / 1e9;
+                let truth = traj.at(t);
+                let (distance_m, heading_rad) = odo.at(t);
+                render::View {
+                    distance_m,
+                    heading_rad,
+                    speed_ms: truth.speed_kmh / 3.6,
+                    yaw_rate_rads: truth.yaw_rate_dps.to_radians(),
+                    lead_m: truth.lead_distance_m,
+                    counter: i as u32,
+                }
+            })
+            .collect();
+        jobs.push(video::FileJob { path: dir.join(&name), start_s: file_start, views });
+    }
+    let info = serde_json::json!({
+        "width": spec.width,
+        "height": spec.height,
+        "fps": spec.fps,
+        "start_ns": start_s * 1_000_000_000,
+        "frames": total,
+        "files": files,
+    });
+    Ok((jobs, info))
+}
+
+/// Encodes the files on `threads` threads (0: one per core); the first failure is returned.
+fn encode_all(jobs: &[(video::FileJob, VideoSpec)], threads: usize) -> Result<(), SynthError> {
+    use std::sync::Mutex;
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    let threads = if threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { threads };
+    let next = AtomicUsize::new(0);
+    let failure = Mutex::new(None);
+    std::thread::scope(|s| {
+        for _ in 0..threads.min(jobs.len()) {
+            s.spawn(|| {
+                while let Some((job, spec)) = jobs.get(next.fetch_add(1, Ordering::Relaxed)) {
+                    if let Err(e) = video::encode(job, spec) {
+                        failure.lock().expect("failure").get_or_insert(e);
+                        break;
+                    }
+                }
+            });
+        }
+    });
+    failure.into_inner().expect("failure").map_or(Ok(()), Err)
 }
 
 /// Schema of `ground_truth.parquet`.

@@ -107,7 +107,7 @@ pub struct Frame {
     pub pixels: Vec<u8>,
 }
 
-fn init() -> Result<(), String> {
+pub(crate) fn init() -> Result<(), String> {
     static INIT: OnceLock<Result<(), String>> = OnceLock::new();
     INIT.get_or_init(|| gst::init().map_err(|e| e.to_string())).clone()
 }

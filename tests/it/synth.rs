@@ -1,12 +1,14 @@
-//! Generated drives: the CAN stage decodes them back to their ground truth, and the same seed
-//! writes the same bytes.
+//! Generated drives: the CAN stage decodes them back to their ground truth, the video stage
+//! decodes their files to the expected frames at the expected times, and the same seed writes
+//! the same bytes.
 
 use std::collections::HashMap;
 use std::path::Path;
 
 use arrow::array::{Array, AsArray};
 use arrow::datatypes::{Float64Type, TimestampNanosecondType};
-use dashflow::synth::{SynthConfig, generate};
+use dashflow::synth::render::Renderer;
+use dashflow::synth::{SynthConfig, VideoSpec, generate};
 
 use crate::common::{dashflow, ok, tree, write_pipeline};
 
@@ -24,7 +26,7 @@ fn batches(path: &Path) -> Vec<arrow::record_batch::RecordBatch> {
 fn can_stage_decodes_generated_drives_to_their_truth() {
     let tmp = tempfile::tempdir().unwrap();
     let drives = tmp.path().join("drives");
-    generate(&drives, &SynthConfig { drives: 2, minutes: 1.0, seed: 5, dbc: None, faults: false }).unwrap();
+    generate(&drives, &SynthConfig { drives: 2, minutes: 1.0, seed: 6, video: None, ..Default::default() }).unwrap();
     let p = write_pipeline(
         tmp.path(),
         "synth.yaml",
@@ -83,14 +85,15 @@ fn can_stage_decodes_generated_drives_to_their_truth() {
         assert!(speeds > 500, "{drive}: {speeds}");
         all_leads += leads;
     }
-    // Seed 5 scripts a lead car in these two minutes.
+    // Seed 6 scripts three lead cars in these two minutes.
     assert!(all_leads > 10, "{all_leads}");
 }
 
 #[test]
 fn same_seed_same_bytes() {
     let tmp = tempfile::tempdir().unwrap();
-    let cfg = SynthConfig { drives: 2, minutes: 0.5, seed: 11, dbc: None, faults: true };
+    let cfg =
+        SynthConfig { drives: 2, minutes: 0.5, seed: 11, faults: true, video: Some(small()), ..Default::default() };
     generate(&tmp.path().join("a"), &cfg).unwrap();
     generate(&tmp.path().join("b"), &cfg).unwrap();
     let (a, b) = (tree(&tmp.path().join("a")), tree(&tmp.path().join("b")));
@@ -98,4 +101,92 @@ fn same_seed_same_bytes() {
     assert!(a == b);
     generate(&tmp.path().join("c"), &SynthConfig { seed: 12, ..cfg }).unwrap();
     assert!(tree(&tmp.path().join("c")) != a);
+}
+
+/// A small, fast video for tests: 320 x 180 at 30 fps in 10 s files.
+fn small() -> VideoSpec {
+    VideoSpec { width: 320, height: 180, fps: 30, file_seconds: 10 }
+}
+
+fn parquet_parts(dir: &Path) -> Vec<arrow::record_batch::RecordBatch> {
+    let mut parts: Vec<_> = std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().path()).collect();
+    parts.sort();
+    parts.iter().flat_map(|p| batches(p)).collect()
+}
+
+/// The video stage decodes generated files to the frames and times `synth.json` promises: each
+/// output row at `k / 5 s` of its file shows (by the frame number burned into its corner)
+/// source frame `first_frame + 6 k`, and its absolute time is the file name's start plus that.
+/// A missing file leaves a gap, and the power-cut file without its index is quarantined while
+/// the other files are committed.
+#[test]
+fn video_stage_decodes_generated_files_to_the_expected_frames() {
+    let tmp = tempfile::tempdir().unwrap();
+    let drives = tmp.path().join("drives");
+    let cfg =
+        SynthConfig { drives: 2, minutes: 0.5, seed: 3, faults: true, video: Some(small()), ..Default::default() };
+    generate(&drives, &cfg).unwrap();
+    let p = write_pipeline(
+        tmp.path(),
+        "frames.yaml",
+        &format!(
+            "drives:\n  path: {}\n  can: []\noutput:\n  path: {}\nstages:\n  - id: frames\n    type: video_decode\n  - id: sink\n    type: parquet_sink\n    table: video_frames\n",
+            drives.display(),
+            tmp.path().join("out").display()
+        ),
+    );
+    ok(dashflow().arg("run").arg(&p));
+    let out = tmp.path().join("out");
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("_dashflow_summary.json")).unwrap()).unwrap();
+    let issues = summary["issues"].as_array().unwrap();
+    assert_eq!(issues.len(), 1, "{summary}");
+    assert_eq!(issues[0]["reason"], "truncated", "{summary}");
+    let mut checked = 0;
+    for drive in ["drive_000", "drive_001"] {
+        let meta: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(drives.join(drive).join("synth.json")).unwrap()).unwrap();
+        let files = meta["video"]["files"].as_array().unwrap();
+        assert_eq!(files.len(), 3, "{meta}");
+        // (file, k) -> (pts, time, counter) from the decoded rows.
+        let mut got: HashMap<(String, u64), (i64, i64, Option<u32>)> = HashMap::new();
+        for b in parquet_parts(&out.join(format!("video_frames/drive={drive}"))) {
+            let file = b.column_by_name("source_file").unwrap().as_string::<i32>().clone();
+            let index = b.column_by_name("frame_index").unwrap().as_primitive::<arrow::datatypes::UInt64Type>().clone();
+            let pts = b.column_by_name("pts_ns").unwrap().as_primitive::<arrow::datatypes::Int64Type>().clone();
+            let time = b.column_by_name("time").unwrap().as_primitive::<TimestampNanosecondType>().clone();
+            let pixels = b.column_by_name("pixels").unwrap().as_fixed_size_list().clone();
+            for i in 0..b.num_rows() {
+                let rgb = pixels.value(i);
+                let rgb = rgb.as_primitive::<arrow::datatypes::UInt8Type>().values();
+                let name = Path::new(file.value(i)).file_name().unwrap().to_string_lossy().into_owned();
+                let counter = Renderer::read_counter(rgb, 256, 256);
+                got.insert((name, index.value(i)), (pts.value(i), time.value(i), counter));
+            }
+        }
+        let mut expected_rows = 0;
+        for (n, f) in files.iter().enumerate() {
+            let name = f["file"].as_str().unwrap();
+            let frames = f["frames"].as_u64().unwrap();
+            let (first, start) = (f["first_frame"].as_u64().unwrap(), f["start_ns"].as_i64().unwrap());
+            let lost = f["missing"].as_bool().unwrap() || (drive == "drive_001" && n == 2);
+            assert_eq!(lost, (drive, n) == ("drive_000", 1) || (drive, n) == ("drive_001", 2), "{drive} {name}");
+            assert!(!lost || !got.keys().any(|(g, _)| g == name), "{drive}: rows from the lost file {name}");
+            if lost {
+                continue;
+            }
+            // Output k at k * 200 ms shows source frame 6 k (30 fps), while 6 k < frames.
+            for k in 0..frames.div_ceil(6) {
+                let (pts, time, counter) =
+                    got.get(&(name.to_string(), k)).unwrap_or_else(|| panic!("{drive}: {name} has no frame {k}"));
+                assert_eq!(*pts, k as i64 * 200_000_000, "{drive} {name} {k}");
+                assert_eq!(*time, start + pts, "{drive} {name} {k}");
+                assert_eq!(*counter, Some((first + 6 * k) as u32), "{drive} {name} frame {k}");
+                expected_rows += 1;
+                checked += 1;
+            }
+        }
+        assert_eq!(got.len(), expected_rows, "{drive}: rows beyond the expected ones");
+    }
+    assert!(checked > 150, "{checked}");
 }
