@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
 # The main job on the shipped demo: set up, build, run pipelines/demo.yaml (three generated
-# drives, one with bad input), and print where the dataset went.
+# drives, one with bad input), then generate two drives with dashcam video and CAN logs
+# (`dashflow synth`, with faults) and run pipelines/synth_drives.yaml on them, and print where
+# the datasets went. Arguments go to both runs (for example --workers 2).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh
@@ -8,3 +10,6 @@ cargo build --release --locked
 ./target/release/dashflow validate pipelines/demo.yaml
 ./target/release/dashflow run pipelines/demo.yaml "$@"
 echo "dataset: $(pwd)/out/demo (read it with pyarrow.dataset.dataset('out/demo/kinematics', partitioning='hive'))"
+./target/release/dashflow synth out/synth --drives 2 --minutes 2 --seed 1 --faults
+./target/release/dashflow run pipelines/synth_drives.yaml "$@"
+echo "dataset: $(pwd)/out/synth_dataset (truth beside each drive in out/synth/drive_*/)"

@@ -75,6 +75,8 @@ pub enum BadLine {
     LongerThanLength,
     /// Not `(time) iface id#data`.
     Syntax,
+    /// The file's last line has no line end: the file was cut off while it was written.
+    CutOff,
 }
 
 impl BadLine {
@@ -87,6 +89,7 @@ impl BadLine {
             BadLine::Payload => "non-hex payload",
             BadLine::LongerThanLength => "payload longer than its length field",
             BadLine::Syntax => "not a candump frame",
+            BadLine::CutOff => "last line cut off (no line end)",
         }
     }
 }
@@ -310,20 +313,20 @@ impl LogReader {
         Ok(())
     }
 
-    /// The next line as a range of `buf`, without its line ending.
+    /// The next line as a range of `buf`, without its line ending, and whether it had one.
     #[inline]
-    fn next_line(&mut self) -> Result<Option<(usize, usize)>, ReadError> {
+    fn next_line(&mut self) -> Result<Option<(usize, usize, bool)>, ReadError> {
         loop {
             if let Some(i) = memchr::memchr(b'\n', &self.buf[self.pos..self.len]) {
                 let (s, e) = (self.pos, self.pos + i);
                 self.pos = e + 1;
-                return Ok(Some((s, e)));
+                return Ok(Some((s, e, true)));
             }
             if self.eof {
                 if self.pos < self.len {
                     let s = self.pos;
                     self.pos = self.len;
-                    return Ok(Some((s, self.len)));
+                    return Ok(Some((s, self.len, false)));
                 }
                 return Ok(None);
             }
@@ -364,7 +367,7 @@ impl LogReader {
                     continue;
                 }
             }
-            let Some((s, mut e)) = self.next_line()? else {
+            let Some((s, mut e, terminated)) = self.next_line()? else {
                 self.done = true;
                 break;
             };
@@ -376,6 +379,12 @@ impl LogReader {
                 continue;
             }
             self.report.lines += 1;
+            if !terminated {
+                // Loggers end every line; a last line without an end was cut off mid-write (a
+                // power cut), and may look like a valid, shorter frame: it is not trusted.
+                self.report.bad(self.line_no, BadLine::CutOff);
+                continue;
+            }
             let l = &self.buf[s..e];
             let res = match self.format {
                 Parsed::Strym(cols, n) => parse_strym(l, &cols[..n], &mut self.builder),
@@ -898,6 +907,17 @@ mod tests {
         assert_eq!(parse_seconds_ns(b"1580765471.6766222"), Some(1_580_765_471_676_622_200));
         assert_eq!(parse_seconds_ns(b"12"), Some(12_000_000_000));
         assert_eq!(parse_seconds_ns(b"1.5e3"), None);
+    }
+
+    #[test]
+    fn a_last_line_cut_off_is_not_trusted() {
+        // A power cut mid-payload leaves what would parse as a shorter frame.
+        let (batches, rep) = read_all("(1.0) can0 0B4#0011223344556677\n(1.1) can0 0B4#001122");
+        assert_eq!(batches.iter().map(|b| b.num_rows()).sum::<usize>(), 1);
+        assert_eq!(rep.first_bad, vec![(2, "last line cut off (no line end)")]);
+        let (batches, rep) =
+            read_all("Time,Bus,MessageID,Message,MessageLength\r\n1.0,0,180,0011,2\r\n1.1,0,180,0011,2");
+        assert_eq!((batches.iter().map(|b| b.num_rows()).sum::<usize>(), rep.bad_lines), (1, 1));
     }
 
     #[test]

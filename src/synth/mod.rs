@@ -431,8 +431,11 @@ fn write_can(
         }
     }
     if cut {
-        let cut = text.len() * 2 / 3;
-        text.truncate(cut);
+        // Mid-way through a line two thirds into the file, as a power cut leaves it.
+        let at = text.len() * 2 / 3;
+        let start = text[..at].rfind('\n').map_or(0, |i| i + 1);
+        let end = text[at..].find('\n').map_or(text.len(), |i| at + i);
+        text.truncate(start + (end - start) / 2);
     }
     let log = dir.join(if csv { "can.csv" } else { "can.log" });
     std::fs::write(&log, text).map_err(io(&log))

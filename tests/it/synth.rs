@@ -8,7 +8,7 @@ use std::path::Path;
 use arrow::array::{Array, AsArray};
 use arrow::datatypes::{Float64Type, TimestampNanosecondType};
 use dashflow::synth::render::Renderer;
-use dashflow::synth::{SynthConfig, VideoSpec, generate};
+use dashflow::synth::{CanFormat, SynthConfig, VideoSpec, generate};
 
 use crate::common::{dashflow, ok, tree, write_pipeline};
 
@@ -24,9 +24,26 @@ fn batches(path: &Path) -> Vec<arrow::record_batch::RecordBatch> {
 
 #[test]
 fn can_stage_decodes_generated_drives_to_their_truth() {
+    decodes_to_truth(None, CanFormat::Alternate);
+}
+
+/// The same through the real RAV4 DBC of the shared data folder, with both log formats per drive.
+#[test]
+fn real_rav4_dbc_round_trip_with_both_log_formats() {
+    let Some(data) = crate::common::shared_data() else { return };
+    decodes_to_truth(Some(data.join("dbc/strym_toyota_rav4_2019.dbc")), CanFormat::Both);
+}
+
+fn decodes_to_truth(dbc: Option<std::path::PathBuf>, can_format: CanFormat) {
     let tmp = tempfile::tempdir().unwrap();
     let drives = tmp.path().join("drives");
-    generate(&drives, &SynthConfig { drives: 2, minutes: 1.0, seed: 6, video: None, ..Default::default() }).unwrap();
+    let cfg = SynthConfig { drives: 2, minutes: 1.0, seed: 6, video: None, dbc, can_format, ..Default::default() };
+    generate(&drives, &cfg).unwrap();
+    if can_format == CanFormat::Both {
+        for d in ["drive_000", "drive_001"] {
+            assert!(drives.join(d).join("can.csv").is_file() && drives.join(d).join("can.log").is_file());
+        }
+    }
     let p = write_pipeline(
         tmp.path(),
         "synth.yaml",
@@ -130,7 +147,7 @@ fn video_stage_decodes_generated_files_to_the_expected_frames() {
         tmp.path(),
         "frames.yaml",
         &format!(
-            "drives:\n  path: {}\n  can: []\noutput:\n  path: {}\nstages:\n  - id: frames\n    type: video_decode\n  - id: sink\n    type: parquet_sink\n    table: video_frames\n",
+            "drives:\n  path: {}\noutput:\n  path: {}\nstages:\n  - id: frames\n    type: video_decode\n  - id: sink\n    type: parquet_sink\n    table: video_frames\n  - id: can\n    type: can_read\n  - id: can_sink\n    type: parquet_sink\n    input: can\n    table: can_frames\n",
             drives.display(),
             tmp.path().join("out").display()
         ),
@@ -139,9 +156,25 @@ fn video_stage_decodes_generated_files_to_the_expected_frames() {
     let out = tmp.path().join("out");
     let summary: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("_dashflow_summary.json")).unwrap()).unwrap();
-    let issues = summary["issues"].as_array().unwrap();
-    assert_eq!(issues.len(), 1, "{summary}");
-    assert_eq!(issues[0]["reason"], "truncated", "{summary}");
+    // Malformed CAN lines in both drives; the power cut of the last drive ends its CAN log
+    // mid-line and its last video before the index.
+    let issues: Vec<(String, String, String)> = summary["issues"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|i| {
+            let f = i["file"].as_str().unwrap();
+            let name = Path::new(f).file_name().unwrap().to_string_lossy().into_owned();
+            (name, i["reason"].as_str().unwrap().to_string(), i["message"].as_str().unwrap().to_string())
+        })
+        .collect();
+    assert_eq!(issues.len(), 3, "{summary}");
+    assert!(issues.iter().any(|(f, r, _)| f == "can.csv" && r == "malformed_lines"), "{issues:?}");
+    assert!(
+        issues.iter().any(|(f, r, m)| f == "can.log" && r == "malformed_lines" && m.contains("last line cut off")),
+        "{issues:?}"
+    );
+    assert!(issues.iter().any(|(f, r, _)| f.ends_with(".mp4") && r == "truncated"), "{issues:?}");
     let mut checked = 0;
     for drive in ["drive_000", "drive_001"] {
         let meta: serde_json::Value =
