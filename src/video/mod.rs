@@ -112,8 +112,8 @@ pub(crate) fn init() -> Result<(), String> {
     INIT.get_or_init(|| gst::init().map_err(|e| e.to_string())).clone()
 }
 
-/// Streams the frames of one video file.
-pub struct VideoReader {
+/// One decoding pipeline over a file, or over one chunk of it.
+struct Segment {
     path: PathBuf,
     opts: VideoOptions,
     pipeline: gst::Pipeline,
@@ -122,6 +122,8 @@ pub struct VideoReader {
     last: Option<(i64, Vec<u8>)>,
     next_index: u64,
     ready: std::collections::VecDeque<Frame>,
+    /// Output indices from this one on belong to the next chunk.
+    end_index: Option<u64>,
     eos: bool,
     error: Option<VideoError>,
     created_ns: Option<i64>,
@@ -129,9 +131,18 @@ pub struct VideoReader {
     pub decoded: u64,
 }
 
-impl VideoReader {
-    /// Starts decoding `path`.
-    pub fn open(path: &Path, opts: &VideoOptions) -> Result<Self, VideoError> {
+/// A chunk of a file: output indices `k0..k1` (`k1` `None`: to the end) of the grid that starts
+/// at the file's first frame, presentation time `first_pts` (ns).
+#[derive(Debug, Clone, Copy)]
+struct Chunk {
+    first_pts: i64,
+    k0: u64,
+    k1: Option<u64>,
+}
+
+impl Segment {
+    /// Builds the pipeline for `path` and waits for preroll, in PAUSED; [`Self::play`] starts it.
+    fn open(path: &Path, opts: &VideoOptions, chunk: Option<Chunk>) -> Result<Self, VideoError> {
         let fail = |code, message: String| VideoError { path: path.into(), code, message };
         init().map_err(|e| fail("gstreamer_init", e))?;
         let meta = std::fs::metadata(path).map_err(|e| fail("io_error", e.to_string()))?;
@@ -225,7 +236,7 @@ impl VideoReader {
         // always kept. (On a variable frame rate with gaps longer than a frame's stated
         // duration, a gap's output times show the frame before; see docs/ARCHITECTURE.md.)
         let (fps_num, fps_den) = (opts.fps_num.max(1), opts.fps_den.max(1));
-        let gate = std::sync::Mutex::new((None::<u64>, 0u64));
+        let gate = std::sync::Mutex::new(chunk.map_or((None::<u64>, 0u64), |c| (Some(c.first_pts as u64), c.k0)));
         scale.static_pad("sink").expect("videoscale has a sink pad").add_probe(
             gst::PadProbeType::BUFFER,
             move |_, info| {
@@ -268,7 +279,7 @@ impl VideoReader {
         // Wait for preroll (the first frame at the sink, or a failure) so that files that
         // cannot be played fail here, with the bus's reason.
         let wait = gst::ClockTime::from_nseconds(opts.stall_timeout.as_nanos() as u64);
-        let state = match pipeline.set_state(gst::State::Playing) {
+        let state = match pipeline.set_state(gst::State::Paused) {
             Ok(_) => pipeline.state(wait).0,
             Err(e) => Err(e),
         };
@@ -291,15 +302,55 @@ impl VideoReader {
             opts: opts.clone(),
             pipeline,
             sink,
-            first_pts: None,
+            first_pts: chunk.map(|c| c.first_pts),
             last: None,
-            next_index: 0,
+            next_index: chunk.map_or(0, |c| c.k0),
+            end_index: chunk.and_then(|c| c.k1),
             ready: Default::default(),
             eos: false,
             error: None,
             created_ns: None,
             decoded: 0,
         })
+    }
+
+    /// Starts streaming after [`Self::open`] (and [`Self::seek_chunk`]).
+    fn play(&mut self) {
+        if self.pipeline.set_state(gst::State::Playing).is_err() {
+            let why = bus_error_wait(&self.pipeline, Duration::from_secs(1))
+                .unwrap_or(("decode_error", "the pipeline could not start decoding".into()));
+            self.finish(Some(why));
+        }
+    }
+
+    /// Presentation time (ns) and stream time (ns) of the prerolled first frame, and the
+    /// stream's duration (ns) if known.
+    fn preroll_times(&self) -> Option<(i64, i64, Option<i64>)> {
+        let sample = self.sink.pull_preroll().ok()?;
+        let pts = sample.buffer()?.pts()?;
+        let segment = sample.segment()?.downcast_ref::<gst::ClockTime>()?;
+        let stream = segment.to_stream_time(pts)?;
+        let duration = self.pipeline.query_duration::<gst::ClockTime>().map(|d| d.nseconds() as i64);
+        Some((pts.nseconds() as i64, stream.nseconds() as i64, duration))
+    }
+
+    /// Seeks to `chunk` (exact: from the key frame before it, frames before its start are
+    /// decoded but not output), `stream_offset` converting presentation to stream time.
+    fn seek_chunk(&mut self, chunk: Chunk, stream_offset: i64) -> bool {
+        let at = |k: u64| {
+            let t = chunk.first_pts + self.out_time(k) + stream_offset;
+            gst::ClockTime::from_nseconds(t.max(0) as u64)
+        };
+        // Past the chunk's end by half a second: frames come out of the demuxer in decode
+        // order, so a picture shown just before the end may come after one shown after it.
+        let stop = chunk.k1.map(|k| at(k) + gst::ClockTime::from_mseconds(500));
+        let start = at(chunk.k0);
+        self.end_index = chunk.k1;
+        let flags = gst::SeekFlags::FLUSH | gst::SeekFlags::ACCURATE;
+        let ok = self.pipeline.seek(1.0, flags, gst::SeekType::Set, start, gst::SeekType::Set, stop).is_ok();
+        // The seek is asynchronous in PAUSED: wait for the new preroll.
+        let wait = gst::ClockTime::from_nseconds(self.opts.stall_timeout.as_nanos() as u64);
+        ok && matches!(self.pipeline.state(wait).0, Ok(gst::StateChangeSuccess::Success))
     }
 
     fn out_time(&self, k: u64) -> i64 {
@@ -310,7 +361,7 @@ impl VideoReader {
     fn emit_until(&mut self, until: i64, inclusive: bool) {
         let Some((src_pts, pixels)) = self.last.as_ref() else { return };
         let first = self.first_pts.unwrap_or(0);
-        loop {
+        while self.end_index.is_none_or(|end| self.next_index < end) {
             let t = self.out_time(self.next_index);
             if t < until || (inclusive && t == until) {
                 self.ready.push_back(Frame {
@@ -326,10 +377,8 @@ impl VideoReader {
         }
     }
 
-    /// The next output frame; `None` at the end of the file or at a fault. After `None`,
-    /// [`Self::take_error`] says whether the file ended with a fault: every frame returned
-    /// before it is good (a truncated file keeps what was decoded).
-    pub fn next_frame(&mut self) -> Option<Frame> {
+    /// The next output frame; `None` at the end of the segment or at a fault.
+    fn next_frame(&mut self) -> Option<Frame> {
         let mut waited = Instant::now();
         loop {
             if let Some(f) = self.ready.pop_front() {
@@ -360,6 +409,10 @@ impl VideoReader {
                     let rel = pts - first;
                     self.emit_until(rel, false);
                     self.last = Some((rel, pixels));
+                    if self.end_index == Some(self.next_index) {
+                        // The rest belongs to the next chunk.
+                        self.finish(None);
+                    }
                 }
                 None if self.sink.is_eos() => self.finish(None),
                 None if waited.elapsed() > self.opts.stall_timeout => {
@@ -369,17 +422,6 @@ impl VideoReader {
                 None => {}
             }
         }
-    }
-
-    /// The container's creation time (ns since the epoch), once the file's tags have been read:
-    /// available after the first frame.
-    pub fn created_ns(&self) -> Option<i64> {
-        self.created_ns
-    }
-
-    /// The fault the file ended with, if any (once).
-    pub fn take_error(&mut self) -> Option<VideoError> {
-        self.error.take()
     }
 
     fn finish(&mut self, fault: Option<(&'static str, String)>) {
@@ -400,9 +442,158 @@ impl VideoReader {
     }
 }
 
-impl Drop for VideoReader {
+impl Drop for Segment {
     fn drop(&mut self) {
         let _ = self.pipeline.set_state(gst::State::Null);
+    }
+}
+
+/// Chunks decoded at once are at least this long (they restart at a key frame, which costs up
+/// to a GOP each) and at most [`MAX_CHUNK_S`] (each is queued whole: the memory bound).
+const MIN_CHUNK_S: i64 = 10;
+const MAX_CHUNK_S: i64 = 30;
+
+/// Streams the frames of one video file.
+///
+/// With `threads >= 2` an MP4/MOV file of at least two minimum chunks is decoded as
+/// consecutive chunks by `threads` pipelines at once, each with a single-threaded decoder and
+/// each seeking exactly to its chunk; the frames come out in order and equal a sequential
+/// decode (a test compares them). Independent chunks scale across cores better than a
+/// decoder's frame threads, which GStreamer serialises with copying every picture out.
+/// Other files, and `threads` below 2, use one pipeline with the decoder's own threads.
+pub struct VideoReader {
+    path: PathBuf,
+    opts: VideoOptions,
+    segments: std::collections::VecDeque<Result<Segment, VideoError>>,
+    /// Chunks not opened yet: (next chunk, chunks, output frames per chunk, first pts,
+    /// stream offset).
+    plan: Option<(u64, u64, u64, i64, i64)>,
+    error: Option<VideoError>,
+    created_ns: Option<i64>,
+    /// Decoded frames seen.
+    pub decoded: u64,
+}
+
+impl VideoReader {
+    /// Starts decoding `path`.
+    pub fn open(path: &Path, opts: &VideoOptions) -> Result<Self, VideoError> {
+        let parallel = opts.threads >= 2 && iso_bmff_has_moov(path) == Some(true);
+        let single = VideoOptions { threads: if parallel { 1 } else { opts.threads }, ..opts.clone() };
+        let mut first = Segment::open(path, &single, None)?;
+        let mut reader = Self {
+            path: path.into(),
+            opts: opts.clone(),
+            segments: Default::default(),
+            plan: None,
+            error: None,
+            created_ns: None,
+            decoded: 0,
+        };
+        let times = if parallel { first.preroll_times() } else { None };
+        let period = 1e9 * opts.fps_den.max(1) as f64 / opts.fps_num.max(1) as f64;
+        if let Some((pts, stream, Some(duration))) = times
+            && duration >= 2 * MIN_CHUNK_S * 1_000_000_000
+        {
+            let threads = opts.threads as i64;
+            let chunk_s = (duration / 1_000_000_000 / threads).clamp(MIN_CHUNK_S, MAX_CHUNK_S);
+            let per_chunk = ((chunk_s as f64 * 1e9) / period).round().max(1.0) as u64;
+            // An estimate: the last chunk runs to the end of the file whatever its length.
+            let chunks = (duration as f64 / period / per_chunk as f64).round().max(1.0) as u64;
+            let offset = stream - pts;
+            let c0 = Chunk { first_pts: pts, k0: 0, k1: (chunks > 1).then_some(per_chunk) };
+            if chunks > 1 && !first.seek_chunk(c0, offset) {
+                // Fall back to decoding the file in one piece.
+                drop(first);
+                first = Segment::open(path, opts, None)?;
+            } else {
+                reader.plan = Some((1, chunks, per_chunk, pts, offset));
+            }
+        }
+        first.play();
+        reader.segments.push_back(Ok(first));
+        while reader.segments.len() < opts.threads.max(1) as usize && reader.open_next_chunk() {}
+        Ok(reader)
+    }
+
+    /// Opens the next chunk of the plan (it decodes ahead into its queue); false when none is left.
+    fn open_next_chunk(&mut self) -> bool {
+        let Some((next, chunks, per_chunk, first_pts, offset)) = self.plan else { return false };
+        if next >= chunks {
+            return false;
+        }
+        self.plan = Some((next + 1, chunks, per_chunk, first_pts, offset));
+        let chunk = Chunk {
+            first_pts,
+            k0: next * per_chunk,
+            k1: (next + 1 < chunks).then_some((next + 1) * per_chunk),
+        };
+        let opts = VideoOptions {
+            threads: 1,
+            max_buffers: self.opts.max_buffers.max(per_chunk as u32 + 2),
+            ..self.opts.clone()
+        };
+        let segment = Segment::open(&self.path, &opts, Some(chunk)).and_then(|mut s| {
+            if !s.seek_chunk(chunk, offset) {
+                return Err(VideoError {
+                    path: self.path.clone(),
+                    code: "decode_error",
+                    message: format!("could not seek to output frame {}", chunk.k0),
+                });
+            }
+            s.play();
+            Ok(s)
+        });
+        self.segments.push_back(segment);
+        true
+    }
+
+    /// The next output frame; `None` at the end of the file or at a fault. After `None`,
+    /// [`Self::take_error`] says whether the file ended with a fault: every frame returned
+    /// before it is good (a truncated file keeps what was decoded).
+    pub fn next_frame(&mut self) -> Option<Frame> {
+        loop {
+            let segment = match self.segments.front_mut()? {
+                Ok(s) => s,
+                Err(e) => {
+                    self.error = Some(e.clone());
+                    self.segments.clear();
+                    return None;
+                }
+            };
+            if let Some(f) = segment.next_frame() {
+                return Some(f);
+            }
+            self.created_ns = self.created_ns.or(segment.created_ns);
+            self.decoded += segment.decoded;
+            let error = segment.error.take();
+            self.segments.pop_front();
+            if let Some(e) = error {
+                // A fault ends the file: what came before it is kept.
+                self.segments.clear();
+                self.plan = None;
+                if e.code != "no_video" || self.decoded == 0 {
+                    self.error = Some(e);
+                }
+                return None;
+            }
+            self.open_next_chunk();
+        }
+    }
+
+    /// The container's creation time (ns since the epoch), once the file's tags have been read:
+    /// available after the first frame.
+    pub fn created_ns(&self) -> Option<i64> {
+        self.created_ns.or_else(|| self.segments.front().and_then(|s| s.as_ref().ok()).and_then(|s| s.created_ns))
+    }
+
+    /// The fault the file ended with, if any (once).
+    pub fn take_error(&mut self) -> Option<VideoError> {
+        self.error.take()
+    }
+
+    /// Decoded frames seen so far.
+    pub fn decoded(&self) -> u64 {
+        self.decoded + self.segments.iter().filter_map(|s| s.as_ref().ok()).map(|s| s.decoded).sum::<u64>()
     }
 }
 

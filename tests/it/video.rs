@@ -319,3 +319,43 @@ fn videos_in_start_time_order() {
     let names: Vec<_> = files.iter().map(|p| p.file_name().unwrap().to_str().unwrap().to_string()).collect();
     assert_eq!(names, vec!["b.mp4", "a.mp4", "c_2001-01-01_00-00-00.mp4", "0.mp4"]);
 }
+
+fn decode_with(path: &Path, threads: u32) -> (Vec<dashflow::video::Frame>, Option<dashflow::video::VideoError>) {
+    let mut r = VideoReader::open(path, &VideoOptions { threads, ..Default::default() }).unwrap();
+    let mut frames = Vec::new();
+    while let Some(f) = r.next_frame() {
+        frames.push(f);
+    }
+    (frames, r.take_error())
+}
+
+/// With two or more threads an MP4 is decoded as chunks by parallel pipelines that each seek
+/// to their chunk; the frames must be exactly those of one pipeline decoding it all: H.264
+/// without B-frames (openh264) and H.265 with B-frames and open GOPs (x265's defaults), whose
+/// decode order differs from presentation order at every chunk boundary.
+#[test]
+fn parallel_chunks_equal_a_sequential_decode() {
+    let tmp = tempfile::tempdir().unwrap();
+    for (name, enc, fps) in [
+        ("h264.mp4", "openh264enc gop-size=40 ! h264parse ! mp4mux !", 25),
+        ("h265.mp4", "x265enc key-int-max=48 ! h265parse ! mp4mux !", 30),
+    ] {
+        let path = make_video(tmp.path(), name, enc, 47, fps);
+        let (one, e1) = decode_with(&path, 1);
+        assert!(e1.is_none(), "{name}: {e1:?}");
+        assert_eq!(one.len(), 47 * 5, "{name}");
+        for threads in [2, 3] {
+            let (many, e) = decode_with(&path, threads);
+            assert!(e.is_none(), "{name} {threads}: {e:?}");
+            assert_eq!(many.len(), one.len(), "{name} {threads} threads");
+            for (a, b) in one.iter().zip(&many) {
+                assert_eq!(
+                    (a.index, a.pts_ns, a.source_pts_ns),
+                    (b.index, b.pts_ns, b.source_pts_ns),
+                    "{name} {threads} threads"
+                );
+                assert!(a.pixels == b.pixels, "{name} {threads} threads: pixels of frame {}", a.index);
+            }
+        }
+    }
+}
