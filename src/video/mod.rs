@@ -6,7 +6,7 @@
 //! frames never shift the output clock. The last output time is at or before the last frame.
 
 use std::path::{Path, PathBuf};
-use std::sync::OnceLock;
+use std::sync::{Arc, OnceLock};
 use std::time::{Duration, Instant};
 
 use gstreamer as gst;
@@ -124,6 +124,10 @@ struct Segment {
     ready: std::collections::VecDeque<Frame>,
     /// Output indices from this one on belong to the next chunk.
     end_index: Option<u64>,
+    /// The pre-scaler probe's state: the grid's origin and the next output index.
+    gate: Arc<std::sync::Mutex<(Option<u64>, u64)>>,
+    /// The segment stopped at its chunk's end (not at the end of the file): it can be reused.
+    chunk_done: bool,
     eos: bool,
     error: Option<VideoError>,
     created_ns: Option<i64>,
@@ -236,13 +240,14 @@ impl Segment {
         // always kept. (On a variable frame rate with gaps longer than a frame's stated
         // duration, a gap's output times show the frame before; see docs/ARCHITECTURE.md.)
         let (fps_num, fps_den) = (opts.fps_num.max(1), opts.fps_den.max(1));
-        let gate = std::sync::Mutex::new(chunk.map_or((None::<u64>, 0u64), |c| (Some(c.first_pts as u64), c.k0)));
+        let gate = Arc::new(std::sync::Mutex::new(chunk.map_or((None, 0), |c| (Some(c.first_pts as u64), c.k0))));
+        let probe_gate = gate.clone();
         scale.static_pad("sink").expect("videoscale has a sink pad").add_probe(
             gst::PadProbeType::BUFFER,
             move |_, info| {
                 let Some(buf) = info.buffer() else { return gst::PadProbeReturn::Ok };
                 let (Some(pts), Some(dur)) = (buf.pts(), buf.duration()) else { return gst::PadProbeReturn::Ok };
-                let mut g = gate.lock().expect("gate");
+                let mut g = probe_gate.lock().expect("gate");
                 let first = *g.0.get_or_insert(pts.nseconds());
                 let end = (pts.nseconds().saturating_sub(first) + dur.nseconds()) as u128;
                 let out_time = |k: u64| k as u128 * 1_000_000_000 * fps_den as u128 / fps_num as u128;
@@ -306,6 +311,8 @@ impl Segment {
             last: None,
             next_index: chunk.map_or(0, |c| c.k0),
             end_index: chunk.and_then(|c| c.k1),
+            gate,
+            chunk_done: false,
             ready: Default::default(),
             eos: false,
             error: None,
@@ -351,6 +358,25 @@ impl Segment {
         // The seek is asynchronous in PAUSED: wait for the new preroll.
         let wait = gst::ClockTime::from_nseconds(self.opts.stall_timeout.as_nanos() as u64);
         ok && matches!(self.pipeline.state(wait).0, Ok(gst::StateChangeSuccess::Success))
+    }
+
+    /// Reuses a segment that finished its chunk for another chunk of the same file (cheaper
+    /// than a new pipeline, and memory stays put).
+    fn restart(&mut self, chunk: Chunk, stream_offset: i64) -> bool {
+        *self.gate.lock().expect("gate") = (Some(chunk.first_pts as u64), chunk.k0);
+        self.first_pts = Some(chunk.first_pts);
+        self.next_index = chunk.k0;
+        self.last = None;
+        self.ready.clear();
+        self.eos = false;
+        self.chunk_done = false;
+        self.error = None;
+        self.decoded = 0;
+        if !self.seek_chunk(chunk, stream_offset) {
+            return false;
+        }
+        self.play();
+        true
     }
 
     fn out_time(&self, k: u64) -> i64 {
@@ -410,8 +436,10 @@ impl Segment {
                     self.emit_until(rel, false);
                     self.last = Some((rel, pixels));
                     if self.end_index == Some(self.next_index) {
-                        // The rest belongs to the next chunk.
-                        self.finish(None);
+                        // The rest belongs to the next chunk: pause, to be reused.
+                        self.eos = true;
+                        self.chunk_done = true;
+                        let _ = self.pipeline.set_state(gst::State::Paused);
                     }
                 }
                 None if self.sink.is_eos() => self.finish(None),
@@ -511,12 +539,13 @@ impl VideoReader {
         }
         first.play();
         reader.segments.push_back(Ok(first));
-        while reader.segments.len() < opts.threads.max(1) as usize && reader.open_next_chunk() {}
+        while reader.segments.len() < opts.threads.max(1) as usize && reader.open_next_chunk(None) {}
         Ok(reader)
     }
 
-    /// Opens the next chunk of the plan (it decodes ahead into its queue); false when none is left.
-    fn open_next_chunk(&mut self) -> bool {
+    /// Opens the next chunk of the plan (it decodes ahead into its queue), in `reuse` if given;
+    /// false when none is left.
+    fn open_next_chunk(&mut self, reuse: Option<Segment>) -> bool {
         let Some((next, chunks, per_chunk, first_pts, offset)) = self.plan else { return false };
         if next >= chunks {
             return false;
@@ -532,6 +561,12 @@ impl VideoReader {
             max_buffers: self.opts.max_buffers.max(per_chunk as u32 + 2),
             ..self.opts.clone()
         };
+        if let Some(mut s) = reuse
+            && s.restart(chunk, offset)
+        {
+            self.segments.push_back(Ok(s));
+            return true;
+        }
         let segment = Segment::open(&self.path, &opts, Some(chunk)).and_then(|mut s| {
             if !s.seek_chunk(chunk, offset) {
                 return Err(VideoError {
@@ -566,7 +601,7 @@ impl VideoReader {
             self.created_ns = self.created_ns.or(segment.created_ns);
             self.decoded += segment.decoded;
             let error = segment.error.take();
-            self.segments.pop_front();
+            let done = self.segments.pop_front().and_then(|s| s.ok()).filter(|s| s.chunk_done);
             if let Some(e) = error {
                 // A fault ends the file: what came before it is kept.
                 self.segments.clear();
@@ -576,7 +611,7 @@ impl VideoReader {
                 }
                 return None;
             }
-            self.open_next_chunk();
+            self.open_next_chunk(done);
         }
     }
 
