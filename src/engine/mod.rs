@@ -223,10 +223,14 @@ pub fn run(pipeline: Arc<Pipeline>, opts: &RunOptions) -> Result<Summary, Engine
             let mut outputs: Vec<timely::dataflow::StreamVec<'_, u64, Item>> = Vec::new();
             let mut side: Vec<timely::dataflow::StreamVec<'_, u64, Item>> = Vec::new();
             for decl in &pipeline.stages {
+                // A sink also sees its upstream stage's issues about files, to flag the rows of
+                // files that ended in a fault.
+                let sink = matches!(decl.spec, StageSpec::ParquetSink(_));
                 let upstream = decl.input.as_ref().map(|r| {
                     let port = r.port;
                     outputs[r.stage].clone().flat_map(move |it| match &it {
                         Item::Batch { port: p, .. } if *p == port => Some(it),
+                        Item::Issue(i) if sink && i.file.is_some() => Some(it),
                         _ => None,
                     })
                 });

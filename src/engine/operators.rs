@@ -188,10 +188,23 @@ pub fn parquet_sink<'s>(input: StreamVec<'s, u64, Item>, id: &str, layout: Layou
     let stage = id.to_string();
     let table = layout.table.clone();
     let mut writers: HashMap<u64, (Capability<u64>, Arc<str>, DriveWriter, bool)> = HashMap::new();
+    // Per drive: source files the upstream stage reported a fault for, with the reason.
+    let mut faults: HashMap<u64, HashMap<String, String>> = HashMap::new();
     input.unary_frontier(Pipeline, &format!("parquet_sink:{id}"), move |_cap, _info| {
         move |(input, frontier), output| {
             input.for_each(|cap, data| {
                 for item in data.drain(..) {
+                    if let Item::Issue(i) = &item
+                        && let Some(file) = &i.file
+                    {
+                        // Tables name source files by path or by file name.
+                        let of_drive = faults.entry(time_of(&cap)).or_default();
+                        of_drive.insert(file.clone(), i.reason.clone());
+                        if let Some(name) = Path::new(file).file_name() {
+                            of_drive.insert(name.to_string_lossy().into_owned(), i.reason.clone());
+                        }
+                        continue;
+                    }
                     if let Item::Batch { drive, batch, .. } = item {
                         let t = time_of(&cap);
                         let entry = writers.entry(t).or_insert_with(|| {
@@ -220,10 +233,16 @@ pub fn parquet_sink<'s>(input: StreamVec<'s, u64, Item>, id: &str, layout: Layou
                 }
             });
             let done: Vec<u64> = writers.keys().copied().filter(|t| !frontier.less_equal(t)).collect();
+            faults.retain(|t, _| frontier.less_equal(t) || writers.contains_key(t));
             for t in done {
-                let (cap, drive, w, failed) = writers.remove(&t).expect("present");
+                let (cap, drive, mut w, failed) = writers.remove(&t).expect("present");
                 let mut s = output.session(&cap);
                 if failed {
+                    w.abort();
+                    continue;
+                }
+                if let Err(e) = w.flag_faulted_files(&faults.remove(&t).unwrap_or_default()) {
+                    s.give(issue(&drive, None, &stage, "write_failed", e.to_string(), None));
                     w.abort();
                     continue;
                 }

@@ -100,20 +100,80 @@ impl DriveWriter {
         }
         let path = self.tmp.join(format!("part-{:05}.parquet", self.part));
         let file = File::create(&path).map_err(io(&path))?;
-        let props = WriterProperties::builder()
+        let w = ArrowWriter::try_new(file, batch.schema(), Some(self.props()))
+            .map_err(|source| SinkError::Parquet { path, source })?;
+        self.writer = Some(w);
+        self.part += 1;
+        self.files += 1;
+        self.rows_in_file = 0;
+        Ok(())
+    }
+
+    fn props(&self) -> WriterProperties {
+        WriterProperties::builder()
             .set_compression(Compression::ZSTD(ZstdLevel::try_new(self.layout.zstd_level).unwrap_or_default()))
             .set_max_row_group_row_count(Some(self.layout.row_group_rows))
             .set_key_value_metadata(Some(vec![
                 KeyValue::new("dashflow.table".into(), self.layout.table.clone()),
                 KeyValue::new("dashflow.drive".into(), self.drive.clone()),
             ]))
-            .build();
-        let w = ArrowWriter::try_new(file, batch.schema(), Some(props))
-            .map_err(|source| SinkError::Parquet { path, source })?;
-        self.writer = Some(w);
-        self.part += 1;
-        self.files += 1;
-        self.rows_in_file = 0;
+            .build()
+    }
+
+    /// Flags the rows of source files that ended in a fault: in a table with `source_file` and
+    /// `file_fault` columns, rows whose `source_file` is a key of `faults` get its value (the
+    /// reason code) in `file_fault`. Rows are written before a file's fault is known, so the
+    /// drive's uncommitted part files that hold such rows are rewritten here, before commit.
+    pub fn flag_faulted_files(&mut self, faults: &std::collections::HashMap<String, String>) -> Result<(), SinkError> {
+        use arrow::array::{Array, AsArray, StringArray};
+        self.close_file()?;
+        if faults.is_empty() || self.files == 0 {
+            return Ok(());
+        }
+        for part in 0..self.part {
+            let path = self.tmp.join(format!("part-{part:05}.parquet"));
+            let pq = |source| SinkError::Parquet { path: path.clone(), source };
+            let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(
+                File::open(&path).map_err(io(&path))?,
+            )
+            .map_err(pq)?;
+            let schema = reader.schema().clone();
+            let (Ok(src), Ok(flag)) = (schema.index_of("source_file"), schema.index_of("file_fault")) else {
+                return Ok(());
+            };
+            let batches: Vec<RecordBatch> =
+                reader.build().map_err(pq)?.collect::<Result<_, _>>().map_err(|e| pq(e.into()))?;
+            let touched = batches.iter().any(|b| {
+                let files = b.column(src).as_string::<i32>();
+                (0..b.num_rows()).any(|i| faults.contains_key(files.value(i)))
+            });
+            if !touched {
+                continue;
+            }
+            let new_path = path.with_extension("parquet.flagged");
+            let pqn = |source| SinkError::Parquet { path: new_path.clone(), source };
+            let file = File::create(&new_path).map_err(io(&new_path))?;
+            let mut w = ArrowWriter::try_new(file, schema.clone(), Some(self.props())).map_err(pqn)?;
+            for b in batches {
+                let files = b.column(src).as_string::<i32>();
+                let old = b.column(flag).as_string::<i32>();
+                let marked: StringArray = (0..b.num_rows())
+                    .map(|i| {
+                        faults
+                            .get(files.value(i))
+                            .map(String::as_str)
+                            .or_else(|| (!old.is_null(i)).then(|| old.value(i)))
+                    })
+                    .collect();
+                let mut cols = b.columns().to_vec();
+                cols[flag] = std::sync::Arc::new(marked);
+                let b = RecordBatch::try_new(schema.clone(), cols).map_err(|e| pqn(e.into()))?;
+                w.write(&b).map_err(pqn)?;
+            }
+            let file = w.into_inner().map_err(pqn)?;
+            file.sync_all().map_err(io(&new_path))?;
+            fs::rename(&new_path, &path).map_err(io(&new_path))?;
+        }
         Ok(())
     }
 

@@ -114,6 +114,7 @@ pub fn encoded_frames_schema(height: u32, width: u32, encoding: Encoding) -> Sch
     let base = frames_schema(height, width);
     let mut fields: Vec<Field> = base.fields()[..5].iter().map(|f| f.as_ref().clone()).collect();
     fields.push(image);
+    fields.push(file_fault_field());
     Arc::new(Schema::new(fields))
 }
 
@@ -143,7 +144,15 @@ pub fn frames_schema(height: u32, width: u32) -> SchemaRef {
         Field::new("decoded_pts_ns", DataType::Int64, false),
         Field::new("time", time_type(), true),
         pixels,
+        file_fault_field(),
     ]))
+}
+
+/// `file_fault`: null, or the reason code of the fault the frame's source file ended with
+/// (the frames decoded before a mid-stream fault are kept and flagged; the sink fills it in
+/// when the drive is committed).
+fn file_fault_field() -> Field {
+    Field::new("file_fault", DataType::Utf8, true)
 }
 
 /// The contract schema (default 256 x 256).
@@ -274,6 +283,7 @@ impl FileSource for VideoFile {
                 .with_timezone("UTC"),
             ),
             image,
+            arrow::array::new_null_array(&DataType::Utf8, n),
         ];
         Some(RecordBatch::try_new(self.schema.clone(), cols).expect("frames schema"))
     }

@@ -131,6 +131,8 @@ struct Segment {
     eos: bool,
     error: Option<VideoError>,
     created_ns: Option<i64>,
+    /// The container's duration (ns), as its header states it.
+    duration_ns: Option<i64>,
     /// Decoded frames seen.
     pub decoded: u64,
 }
@@ -302,6 +304,7 @@ impl Segment {
             let _ = pipeline.set_state(gst::State::Null);
             return Err(fail(why.0, why.1));
         }
+        let duration_ns = pipeline.query_duration::<gst::ClockTime>().map(|d| d.nseconds() as i64);
         Ok(Self {
             path: path.into(),
             opts: opts.clone(),
@@ -317,6 +320,7 @@ impl Segment {
             eos: false,
             error: None,
             created_ns: None,
+            duration_ns,
             decoded: 0,
         })
     }
@@ -459,6 +463,21 @@ impl Segment {
             self.emit_until(rel, true);
         }
         let _ = self.pipeline.set_state(gst::State::Null);
+        // A stream that ends well before the duration its container states was cut off (a
+        // file cut in transfer, or a recorder's index written ahead of its data); tolerance
+        // for an audio track that outlasts the video: a second, and 5 %.
+        let last_end = self.last.as_ref().map(|(rel, _)| self.first_pts.unwrap_or(0) + rel);
+        let fault = fault.or_else(|| match (self.duration_ns, last_end) {
+            (Some(d), Some(end)) if d - end > (d / 20).max(1_000_000_000) => Some((
+                "truncated",
+                format!(
+                    "the video ends at {:.2} s of the {:.2} s the container states (the file was cut off)",
+                    end as f64 / 1e9,
+                    d as f64 / 1e9
+                ),
+            )),
+            _ => None,
+        });
         self.error = fault.map(|(code, message)| VideoError { path: self.path.clone(), code, message });
         if self.error.is_none() && self.decoded == 0 {
             self.error = Some(VideoError {
@@ -551,11 +570,8 @@ impl VideoReader {
             return false;
         }
         self.plan = Some((next + 1, chunks, per_chunk, first_pts, offset));
-        let chunk = Chunk {
-            first_pts,
-            k0: next * per_chunk,
-            k1: (next + 1 < chunks).then_some((next + 1) * per_chunk),
-        };
+        let chunk =
+            Chunk { first_pts, k0: next * per_chunk, k1: (next + 1 < chunks).then_some((next + 1) * per_chunk) };
         let opts = VideoOptions {
             threads: 1,
             max_buffers: self.opts.max_buffers.max(per_chunk as u32 + 2),

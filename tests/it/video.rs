@@ -103,8 +103,10 @@ fn damaged_files_are_reported_and_keep_what_decoded() {
     let bytes = std::fs::read(&good).unwrap();
     let cut = tmp.path().join("cut.mkv");
     std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
-    let (frames, _err) = decode_all(&cut);
+    let (frames, err) = decode_all(&cut);
     assert!(!frames.is_empty() && frames.len() < 20, "{}", frames.len());
+    // The stream ends well before the duration in the file's header.
+    assert_eq!(err.expect("a fault").code, "truncated");
     // An MP4 without its moov atom (written last by mp4mux) cannot be played at all.
     let mp4 = make_video(tmp.path(), "good.mp4", "x265enc ! h265parse ! mp4mux !", 2, 25);
     let bytes = std::fs::read(&mp4).unwrap();
@@ -358,4 +360,48 @@ fn parallel_chunks_equal_a_sequential_decode() {
             }
         }
     }
+}
+
+/// Frames decoded before a mid-stream fault are kept and flagged: their `file_fault` holds the
+/// reason the file's quarantine row gives, while the frames of the drive's good file have none.
+#[test]
+fn frames_before_a_mid_stream_fault_are_flagged() {
+    use arrow::array::{Array, AsArray};
+    let tmp = tempfile::tempdir().unwrap();
+    let drives = tmp.path().join("drives");
+    let d = drives.join("drive_a");
+    std::fs::create_dir_all(&d).unwrap();
+    let good = make_video(&d, "cam_2020-02-03_15-00-00.mkv", "jpegenc ! matroskamux !", 4, 10);
+    let bytes = std::fs::read(&good).unwrap();
+    std::fs::write(d.join("cam_2020-02-03_15-00-04.mkv"), &bytes[..bytes.len() / 2]).unwrap();
+    let p = video_pipeline(tmp.path(), &drives, "folders");
+    crate::common::ok(crate::common::dashflow().arg("run").arg(&p));
+    let out = tmp.path().join("out");
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("_dashflow_summary.json")).unwrap()).unwrap();
+    let issues = summary["issues"].as_array().unwrap();
+    assert_eq!(issues.len(), 1, "{summary}");
+    let reason = issues[0]["reason"].as_str().unwrap();
+    let (mut flagged, mut clean) = (0, 0);
+    let dir = out.join("video_frames/drive=drive_a");
+    for part in std::fs::read_dir(&dir).unwrap() {
+        let f = std::fs::File::open(part.unwrap().path()).unwrap();
+        let r = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(f).unwrap().build().unwrap();
+        for b in r {
+            let b = b.unwrap();
+            let files = b.column_by_name("source_file").unwrap().as_string::<i32>().clone();
+            let fault = b.column_by_name("file_fault").unwrap().as_string::<i32>().clone();
+            for i in 0..b.num_rows() {
+                if files.value(i).ends_with("15-00-04.mkv") {
+                    assert_eq!(fault.value(i), reason);
+                    flagged += 1;
+                } else {
+                    assert!(fault.is_null(i), "a good file's frame is flagged");
+                    clean += 1;
+                }
+            }
+        }
+    }
+    assert_eq!(clean, 20);
+    assert!(flagged > 0 && flagged < 20, "{flagged}");
 }
