@@ -511,7 +511,7 @@ const MAX_CHUNK_S: i64 = 30;
 pub struct VideoReader {
     path: PathBuf,
     opts: VideoOptions,
-    segments: std::collections::VecDeque<Result<Segment, VideoError>>,
+    segments: std::collections::VecDeque<Slot>,
     /// Chunks not opened yet: (next chunk, chunks, output frames per chunk, first pts,
     /// stream offset).
     plan: Option<(u64, u64, u64, i64, i64)>,
@@ -557,7 +557,7 @@ impl VideoReader {
             }
         }
         first.play();
-        reader.segments.push_back(Ok(first));
+        reader.segments.push_back(Slot::Ready(Ok(first)));
         while reader.segments.len() < opts.threads.max(1) as usize && reader.open_next_chunk(None) {}
         Ok(reader)
     }
@@ -577,24 +577,26 @@ impl VideoReader {
             max_buffers: self.opts.max_buffers.max(per_chunk as u32 + 2),
             ..self.opts.clone()
         };
-        if let Some(mut s) = reuse
-            && s.restart(chunk, offset)
-        {
-            self.segments.push_back(Ok(s));
-            return true;
-        }
-        let segment = Segment::open(&self.path, &opts, Some(chunk)).and_then(|mut s| {
+        // Opened (or re-seeked) on a thread of its own: a pipeline takes tens of milliseconds
+        // to preroll and seek, time the consumer spends reading the chunk before.
+        let path = self.path.clone();
+        self.segments.push_back(Slot::Opening(std::thread::spawn(move || {
+            if let Some(mut s) = reuse
+                && s.restart(chunk, offset)
+            {
+                return Ok(s);
+            }
+            let mut s = Segment::open(&path, &opts, Some(chunk))?;
             if !s.seek_chunk(chunk, offset) {
                 return Err(VideoError {
-                    path: self.path.clone(),
+                    path,
                     code: "decode_error",
                     message: format!("could not seek to output frame {}", chunk.k0),
                 });
             }
             s.play();
             Ok(s)
-        });
-        self.segments.push_back(segment);
+        })));
         true
     }
 
@@ -603,7 +605,7 @@ impl VideoReader {
     /// before it is good (a truncated file keeps what was decoded).
     pub fn next_frame(&mut self) -> Option<Frame> {
         loop {
-            let segment = match self.segments.front_mut()? {
+            let segment = match self.segments.front_mut()?.get(&self.path) {
                 Ok(s) => s,
                 Err(e) => {
                     self.error = Some(e.clone());
@@ -617,7 +619,10 @@ impl VideoReader {
             self.created_ns = self.created_ns.or(segment.created_ns);
             self.decoded += segment.decoded;
             let error = segment.error.take();
-            let done = self.segments.pop_front().and_then(|s| s.ok()).filter(|s| s.chunk_done);
+            let done = match self.segments.pop_front() {
+                Some(Slot::Ready(Ok(s))) if s.chunk_done => Some(s),
+                _ => None,
+            };
             if let Some(e) = error {
                 // A fault ends the file: what came before it is kept.
                 self.segments.clear();
@@ -634,7 +639,10 @@ impl VideoReader {
     /// The container's creation time (ns since the epoch), once the file's tags have been read:
     /// available after the first frame.
     pub fn created_ns(&self) -> Option<i64> {
-        self.created_ns.or_else(|| self.segments.front().and_then(|s| s.as_ref().ok()).and_then(|s| s.created_ns))
+        self.created_ns.or_else(|| match self.segments.front() {
+            Some(Slot::Ready(Ok(s))) => s.created_ns,
+            _ => None,
+        })
     }
 
     /// The fault the file ended with, if any (once).
@@ -644,8 +652,39 @@ impl VideoReader {
 
     /// Decoded frames seen so far.
     pub fn decoded(&self) -> u64 {
-        self.decoded + self.segments.iter().filter_map(|s| s.as_ref().ok()).map(|s| s.decoded).sum::<u64>()
+        let ready = self.segments.iter().filter_map(|s| match s {
+            Slot::Ready(Ok(s)) => Some(s.decoded),
+            _ => None,
+        });
+        self.decoded + ready.sum::<u64>()
     }
+}
+
+/// A segment of a [`VideoReader`], ready or still being opened on a thread.
+#[allow(clippy::large_enum_variant)] // at most `threads` of them per file
+enum Slot {
+    Ready(Result<Segment, VideoError>),
+    Opening(std::thread::JoinHandle<Result<Segment, VideoError>>),
+}
+
+impl Slot {
+    /// The segment, waiting for it to open if needed.
+    fn get(&mut self, path: &Path) -> &mut Result<Segment, VideoError> {
+        if let Slot::Opening(_) = self {
+            let Slot::Opening(handle) = std::mem::replace(self, Slot::Ready(Err(thread_failed(path)))) else {
+                unreachable!("checked above")
+            };
+            *self = Slot::Ready(handle.join().unwrap_or_else(|_| Err(thread_failed(path))));
+        }
+        match self {
+            Slot::Ready(r) => r,
+            Slot::Opening(_) => unreachable!("replaced above"),
+        }
+    }
+}
+
+fn thread_failed(path: &Path) -> VideoError {
+    VideoError { path: path.into(), code: "decode_error", message: "the thread opening a chunk failed".into() }
 }
 
 /// For an ISO base media file (MP4, MOV: starts with an `ftyp` box), whether a top-level `moov`
