@@ -44,12 +44,41 @@ fn shipped_pipelines_validate() {
     for e in std::fs::read_dir(root().join("pipelines")).unwrap() {
         let p = e.unwrap().path();
         if p.extension().is_some_and(|x| x == "yaml") {
-            // rav4_can.yaml reads the shared data folder; validate it only where that exists.
-            if p.file_name().unwrap() == "rav4_can.yaml" && crate::common::shared_data().is_none() {
+            let name = p.file_name().unwrap().to_string_lossy().into_owned();
+            // These read the shared data folder; validate them only where that exists.
+            if ["rav4_can.yaml", "highway_video.yaml"].contains(&name.as_str())
+                && crate::common::shared_data().is_none()
+            {
                 continue;
             }
-            let out = dashflow().arg("validate").arg(&p).output().unwrap();
+            let mut cmd = dashflow();
+            // synth_drives.yaml reads drives made by `dashflow synth`: make a small one.
+            let tmp = tempfile::tempdir().unwrap();
+            if name == "synth_drives.yaml" {
+                let drives = tmp.path().join("drives");
+                let video = dashflow::synth::VideoSpec { width: 160, height: 96, fps: 10, file_seconds: 5 };
+                let cfg =
+                    dashflow::synth::SynthConfig { drives: 1, minutes: 0.2, video: Some(video), ..Default::default() };
+                dashflow::synth::generate(&drives, &cfg).unwrap();
+                cmd.env("DASHFLOW_SYNTH", &drives).env("DASHFLOW_OUT", tmp.path().join("out"));
+            }
+            let out = cmd.arg("validate").arg(&p).output().unwrap();
             assert!(out.status.success(), "{}: {}", p.display(), String::from_utf8_lossy(&out.stderr));
+            if name == "synth_drives.yaml" {
+                // And it runs: kinematics and frames of the generated drive.
+                let mut run = dashflow();
+                run.env("DASHFLOW_SYNTH", tmp.path().join("drives")).env("DASHFLOW_OUT", tmp.path().join("out"));
+                crate::common::ok(run.arg("run").arg(&p));
+                let summary: serde_json::Value = serde_json::from_str(
+                    &std::fs::read_to_string(tmp.path().join("out/_dashflow_summary.json")).unwrap(),
+                )
+                .unwrap();
+                assert!(summary["rows"]["kinematics"].as_u64().unwrap() > 100, "{summary}");
+                // 12 s at 10 fps from the first whole second of the camera clock: 11 or 12 s of
+                // frames at 5 fps.
+                let frames = summary["rows"]["video_frames"].as_u64().unwrap();
+                assert!((55..=60).contains(&frames), "{summary}");
+            }
         }
     }
 }
