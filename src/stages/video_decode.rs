@@ -245,7 +245,17 @@ struct VideoFile {
     start_ns: Option<i64>,
     batch_frames: usize,
     frames: u64,
+    /// Presentation time of the last frame out, ns from the file start.
+    last_pts: Option<i64>,
+    /// Output frame period, ns.
+    period_ns: i64,
+    /// Per drive: the previous video file and when its frames ended (ns since the epoch).
+    ends: Arc<std::sync::Mutex<HashMap<Arc<str>, (String, i64)>>>,
 }
+
+/// A drive's videos that leave more than this between one file's last frame and the next
+/// file's start are reported (`video_gap`): a file is missing, or failed.
+pub const GAP_NS: i64 = 2_000_000_000;
 
 impl FileSource for VideoFile {
     fn next_batch(&mut self) -> Option<RecordBatch> {
@@ -260,6 +270,7 @@ impl FileSource for VideoFile {
             return None;
         }
         self.frames += frames.len() as u64;
+        self.last_pts = frames.last().map(|f| f.pts_ns);
         if self.start_ns.is_none() {
             self.start_ns = self.reader.created_ns();
         }
@@ -299,6 +310,23 @@ impl FileSource for VideoFile {
             };
             items.push(issue(drive, Some(&path), stage, code, format!("{message}{kept}"), None));
         }
+        // A gap in the drive's video since the previous file's last frame. It lies between
+        // files, so the issue names both in its message and no file of its own (the frames of
+        // either file are fine).
+        if let (Some(start), Some(last)) = (self.start_ns, self.last_pts) {
+            let mut ends = self.ends.lock().expect("video ends");
+            if let Some((prev, prev_end)) = ends.get(drive)
+                && start - prev_end > GAP_NS
+            {
+                let message = format!(
+                    "no video for {:.1} s between the end of {prev} and the start of {} (a file missing or failed?)",
+                    (start - prev_end) as f64 / 1e9,
+                    self.file
+                );
+                items.push(issue(drive, None, stage, "video_gap", message, None));
+            }
+            ends.insert(drive.clone(), (self.file.clone(), start + last + self.period_ns));
+        }
         items
     }
 }
@@ -330,6 +358,8 @@ impl VideoDecodeSpec {
         let (opts, batch_frames) = (self.options(), self.batch_frames);
         let schema = schema_for(self.height, self.width, self.encoding);
         let metadata_file = metadata_file.to_string();
+        let ends = Arc::new(std::sync::Mutex::new(HashMap::new()));
+        let period_ns = (1_000_000_000 * opts.fps_den.max(1) / opts.fps_num.max(1)) as i64;
         Box::new(move |path: &Path| match VideoReader::open(path, &opts) {
             Ok(reader) => Ok(Box::new(VideoFile {
                 reader,
@@ -338,6 +368,9 @@ impl VideoDecodeSpec {
                 start_ns: file_start_ns(path, &metadata_file),
                 batch_frames,
                 frames: 0,
+                last_pts: None,
+                period_ns,
+                ends: ends.clone(),
             }) as Box<dyn FileSource>),
             Err(e) => Err((e.code, e.message)),
         })

@@ -157,18 +157,22 @@ fn video_stage_decodes_generated_files_to_the_expected_frames() {
     let summary: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("_dashflow_summary.json")).unwrap()).unwrap();
     // Malformed CAN lines in both drives; the power cut of the last drive ends its CAN log
-    // mid-line and its last video before the index.
+    // mid-line and its last video before the index; a gap where the first drive's file is missing.
     let issues: Vec<(String, String, String)> = summary["issues"]
         .as_array()
         .unwrap()
         .iter()
         .map(|i| {
-            let f = i["file"].as_str().unwrap();
-            let name = Path::new(f).file_name().unwrap().to_string_lossy().into_owned();
+            let f = i["file"].as_str().unwrap_or("");
+            let name = Path::new(f).file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
             (name, i["reason"].as_str().unwrap().to_string(), i["message"].as_str().unwrap().to_string())
         })
         .collect();
-    assert_eq!(issues.len(), 3, "{summary}");
+    assert_eq!(issues.len(), 4, "{summary}");
+    // The first drive's missing second file shows as a gap of its length (10 s) before the third.
+    let gap = summary["issues"].as_array().unwrap().iter().find(|i| i["reason"] == "video_gap").expect("a gap");
+    assert_eq!(gap["drive"], "drive_000", "{gap}");
+    assert!(gap["message"].as_str().unwrap().starts_with("no video for 10.0 s"), "{gap}");
     assert!(issues.iter().any(|(f, r, _)| f == "can.csv" && r == "malformed_lines"), "{issues:?}");
     assert!(
         issues.iter().any(|(f, r, m)| f == "can.log" && r == "malformed_lines" && m.contains("last line cut off")),
