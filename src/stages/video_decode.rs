@@ -250,8 +250,11 @@ struct VideoFile {
     /// Output frame period, ns.
     period_ns: i64,
     /// Per drive: the previous video file and when its frames ended (ns since the epoch).
-    ends: Arc<std::sync::Mutex<HashMap<Arc<str>, (String, i64)>>>,
+    ends: VideoEnds,
 }
+
+/// Per drive: the last video file decoded and when its frames ended.
+type VideoEnds = Arc<std::sync::Mutex<HashMap<Arc<str>, (String, i64)>>>;
 
 /// A drive's videos that leave more than this between one file's last frame and the next
 /// file's start are reported (`video_gap`): a file is missing, or failed.
@@ -358,7 +361,7 @@ impl VideoDecodeSpec {
         let (opts, batch_frames) = (self.options(), self.batch_frames);
         let schema = schema_for(self.height, self.width, self.encoding);
         let metadata_file = metadata_file.to_string();
-        let ends = Arc::new(std::sync::Mutex::new(HashMap::new()));
+        let ends: VideoEnds = Arc::default();
         let period_ns = (1_000_000_000 * opts.fps_den.max(1) / opts.fps_num.max(1)) as i64;
         Box::new(move |path: &Path| match VideoReader::open(path, &opts) {
             Ok(reader) => Ok(Box::new(VideoFile {
