@@ -10,6 +10,6 @@ cargo build --release --locked
 ./target/release/dashflow validate pipelines/demo.yaml
 ./target/release/dashflow run pipelines/demo.yaml "$@"
 echo "dataset: $(pwd)/out/demo (read it with pyarrow.dataset.dataset('out/demo/kinematics', partitioning='hive'))"
-./target/release/dashflow synth out/synth --drives 2 --minutes 2 --seed 1 --faults
+./target/release/dashflow synth out/synth --drives 2 --minutes 3 --seed 1 --faults
 ./target/release/dashflow run pipelines/synth_drives.yaml "$@"
 echo "dataset: $(pwd)/out/synth_dataset (truth beside each drive in out/synth/drive_*/)"
