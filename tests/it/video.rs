@@ -405,3 +405,29 @@ fn frames_before_a_mid_stream_fault_are_flagged() {
     assert_eq!(clean, 20);
     assert!(flagged > 0 && flagged < 20, "{flagged}");
 }
+
+/// A 1080p file takes the halving step before the multi-tap scaler (each side at least four
+/// times the output): its frames still agree with ffmpeg's decode and scaling of the same
+/// source frames (the reference of tests/py/psnr_vs_ffmpeg.py) above 30 dB.
+#[test]
+fn large_frames_halved_first_still_match_ffmpeg() {
+    let tmp = tempfile::tempdir().unwrap();
+    let drives = tmp.path().join("drives");
+    std::fs::create_dir_all(&drives).unwrap();
+    let clip = drives.join("smpte.mp4");
+    let desc = format!(
+        "videotestsrc num-buffers=25 pattern=smpte ! video/x-raw,width=1920,height=1080,framerate=25/1 ! videoconvert ! openh264enc bitrate=20000000 ! h264parse ! mp4mux ! filesink location={}",
+        clip.display()
+    );
+    let st = Command::new("gst-launch-1.0").arg("-q").args(desc.split(' ')).status().unwrap();
+    assert!(st.success());
+    let p = video_pipeline(tmp.path(), &drives, "files");
+    crate::common::ok(crate::common::dashflow().arg("run").arg(&p));
+    let text = crate::common::ok(
+        Command::new("python3")
+            .arg(crate::common::root().join("tests/py/psnr_vs_ffmpeg.py"))
+            .arg(tmp.path().join("out/video_frames"))
+            .arg(&clip),
+    );
+    assert!(text.contains("dashflow 5 frames, ffmpeg 5 frames"), "{text}");
+}
