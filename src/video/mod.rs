@@ -199,6 +199,7 @@ impl Segment {
         let halve = if opts.resize == Resize::Stretch {
             let pre = make("videoscale")?;
             pre.set_property_from_str("method", "bilinear");
+            pre.set_property("add-borders", false);
             let size = make("capsfilter")?;
             pipeline.add_many([&pre, &size]).map_err(|e| fail("pipeline", e.to_string()))?;
             gst::Element::link_many([&pre, &size, &scale]).map_err(|e| fail("pipeline", e.to_string()))?;
@@ -301,12 +302,13 @@ impl Segment {
                     let st = c.structure(0)?;
                     Some((st.get::<i32>("width").ok()?, st.get::<i32>("height").ok()?))
                 });
+                // Otherwise the same size: the halving scaler passes frames through untouched.
+                let half = |x: i32, out: i32| if x >= 4 * out { x / 2 } else { x };
                 let caps = match dims {
-                    Some((w, h)) if w >= 4 * out_w || h >= 4 * out_h => {
-                        let half = |x: i32, out: i32| if x >= 4 * out { x / 2 } else { x };
+                    Some((w, h)) => {
                         gst::Caps::builder("video/x-raw").field("width", half(w, out_w)).field("height", half(h, out_h))
                     }
-                    _ => gst::Caps::builder("video/x-raw"),
+                    None => gst::Caps::builder("video/x-raw"),
                 };
                 size.set_property("caps", caps.build());
             }
