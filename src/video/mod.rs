@@ -555,11 +555,64 @@ pub struct VideoReader {
     pub decoded: u64,
 }
 
+/// How a file is cut into chunks: (chunks, output frames per chunk, first frame's pts, stream
+/// time minus pts). Every pipeline computes it from its own preroll of the file, so they agree.
+fn chunk_plan(seg: &Segment, opts: &VideoOptions) -> Option<(u64, u64, i64, i64)> {
+    let (pts, stream, duration) = seg.preroll_times()?;
+    let duration = duration?;
+    if duration < 2 * MIN_CHUNK_S * 1_000_000_000 {
+        return None;
+    }
+    let period = 1e9 * opts.fps_den.max(1) as f64 / opts.fps_num.max(1) as f64;
+    let chunk_s = (duration / 1_000_000_000 / opts.threads.max(1) as i64).clamp(MIN_CHUNK_S, MAX_CHUNK_S);
+    let per_chunk = ((chunk_s as f64 * 1e9) / period).round().max(1.0) as u64;
+    // An estimate: the last chunk runs to the end of the file whatever its length.
+    let chunks = (duration as f64 / period / per_chunk as f64).round().max(1.0) as u64;
+    (chunks > 1).then_some((chunks, per_chunk, pts, stream - pts))
+}
+
+/// Chunk `c` of a plan.
+fn chunk_of(c: u64, (chunks, per_chunk, first_pts, _): (u64, u64, i64, i64)) -> Chunk {
+    Chunk { first_pts, k0: c * per_chunk, k1: (c + 1 < chunks).then_some((c + 1) * per_chunk) }
+}
+
 impl VideoReader {
     /// Starts decoding `path`.
     pub fn open(path: &Path, opts: &VideoOptions) -> Result<Self, VideoError> {
-        let parallel = opts.threads >= 2 && iso_bmff_has_moov(path) == Some(true);
+        // Worth cutting into chunks: MP4/MOV (exact seeks) long enough by its header.
+        let parallel = opts.threads >= 2
+            && iso_bmff_has_moov(path) == Some(true)
+            && mp4_duration_ns(path).is_some_and(|d| d >= 2 * MIN_CHUNK_S * 1_000_000_000);
         let single = VideoOptions { threads: if parallel { 1 } else { opts.threads }, ..opts.clone() };
+        // The pipelines of the other chunks open at the same time as the first, each on a
+        // thread: opening (plugins, typefinding, the first decode) is most of a second's work
+        // on a short file, which one core would otherwise do alone.
+        let mut helpers = Vec::new();
+        if parallel {
+            for c in 1..opts.threads as u64 {
+                let (path, opts) = (path.to_path_buf(), opts.clone());
+                let single = single.clone();
+                helpers.push(std::thread::spawn(move || -> Option<Result<Segment, VideoError>> {
+                    let mut seg = match Segment::open(&path, &single, None) {
+                        Ok(s) => s,
+                        Err(e) => return Some(Err(e)),
+                    };
+                    let plan = chunk_plan(&seg, &opts)?;
+                    if c >= plan.0 {
+                        return None;
+                    }
+                    seg.sink.set_max_buffers(opts.max_buffers.max(plan.1 as u32 + 2));
+                    if !seg.restart(chunk_of(c, plan), plan.3) {
+                        return Some(Err(VideoError {
+                            path,
+                            code: "decode_error",
+                            message: format!("could not seek to output frame {}", c * plan.1),
+                        }));
+                    }
+                    Some(Ok(seg))
+                }));
+            }
+        }
         let mut first = Segment::open(path, &single, None)?;
         let mut reader = Self {
             path: path.into(),
@@ -570,29 +623,30 @@ impl VideoReader {
             created_ns: None,
             decoded: 0,
         };
-        let times = if parallel { first.preroll_times() } else { None };
-        let period = 1e9 * opts.fps_den.max(1) as f64 / opts.fps_num.max(1) as f64;
-        if let Some((pts, stream, Some(duration))) = times
-            && duration >= 2 * MIN_CHUNK_S * 1_000_000_000
-        {
-            let threads = opts.threads as i64;
-            let chunk_s = (duration / 1_000_000_000 / threads).clamp(MIN_CHUNK_S, MAX_CHUNK_S);
-            let per_chunk = ((chunk_s as f64 * 1e9) / period).round().max(1.0) as u64;
-            // An estimate: the last chunk runs to the end of the file whatever its length.
-            let chunks = (duration as f64 / period / per_chunk as f64).round().max(1.0) as u64;
-            let offset = stream - pts;
-            let c0 = Chunk { first_pts: pts, k0: 0, k1: (chunks > 1).then_some(per_chunk) };
-            if chunks > 1 && !first.seek_chunk(c0, offset) {
+        let plan = if parallel { chunk_plan(&first, opts) } else { None };
+        if let Some(plan) = plan {
+            if first.seek_chunk(chunk_of(0, plan), plan.3) {
+                let (chunks, per_chunk, pts, offset) = plan;
+                reader.plan = Some((opts.threads as u64, chunks, per_chunk, pts, offset));
+            } else {
                 // Fall back to decoding the file in one piece.
                 drop(first);
+                helpers.clear();
                 first = Segment::open(path, opts, None)?;
-            } else {
-                reader.plan = Some((1, chunks, per_chunk, pts, offset));
             }
         }
         first.play();
         reader.segments.push_back(Slot::Ready(Ok(first)));
-        while reader.segments.len() < opts.threads.max(1) as usize && reader.open_next_chunk(None) {}
+        if reader.plan.is_some() {
+            let path = reader.path.clone();
+            for h in helpers {
+                match h.join() {
+                    Ok(Some(seg)) => reader.segments.push_back(Slot::Ready(seg)),
+                    Ok(None) => {}
+                    Err(_) => reader.segments.push_back(Slot::Ready(Err(thread_failed(&path)))),
+                }
+            }
+        }
         Ok(reader)
     }
 
@@ -684,6 +738,11 @@ impl VideoReader {
         self.error.take()
     }
 
+    /// How many chunks the file is decoded in, when it is decoded by parallel pipelines.
+    pub fn parallel_chunks(&self) -> Option<u64> {
+        self.plan.map(|p| p.1)
+    }
+
     /// Decoded frames seen so far.
     pub fn decoded(&self) -> u64 {
         let ready = self.segments.iter().filter_map(|s| match s {
@@ -719,6 +778,65 @@ impl Slot {
 
 fn thread_failed(path: &Path) -> VideoError {
     VideoError { path: path.into(), code: "decode_error", message: "the thread opening a chunk failed".into() }
+}
+
+/// The movie duration an MP4/MOV's `mvhd` box states, ns.
+fn mp4_duration_ns(path: &Path) -> Option<i64> {
+    use std::io::{Read, Seek, SeekFrom};
+    let mut f = std::fs::File::open(path).ok()?;
+    let len = f.metadata().ok()?.len();
+    let mut pos = 0u64;
+    while pos + 8 <= len {
+        f.seek(SeekFrom::Start(pos)).ok()?;
+        let mut h = [0u8; 16];
+        f.read_exact(&mut h[..8]).ok()?;
+        let size = match u32::from_be_bytes(h[..4].try_into().ok()?) as u64 {
+            1 => {
+                f.read_exact(&mut h[8..16]).ok()?;
+                u64::from_be_bytes(h[8..16].try_into().ok()?)
+            }
+            0 => len - pos,
+            s => s,
+        };
+        if &h[4..8] == b"moov" {
+            // Look through the moov box's children for mvhd (usually the first).
+            let body = pos + if size > u32::MAX as u64 { 16 } else { 8 };
+            let mut child = body;
+            while child + 8 <= (pos + size).min(len) {
+                f.seek(SeekFrom::Start(child)).ok()?;
+                let mut c = [0u8; 40];
+                let n = f.read(&mut c).ok()?;
+                if n < 8 {
+                    return None;
+                }
+                let csize = u32::from_be_bytes(c[..4].try_into().ok()?) as u64;
+                if &c[4..8] == b"mvhd" && n >= 40 {
+                    let (scale, dur) = if c[8] == 1 {
+                        (
+                            u32::from_be_bytes(c[28..32].try_into().ok()?) as u64,
+                            u64::from_be_bytes(c[32..40].try_into().ok()?),
+                        )
+                    } else {
+                        (
+                            u32::from_be_bytes(c[20..24].try_into().ok()?) as u64,
+                            u32::from_be_bytes(c[24..28].try_into().ok()?) as u64,
+                        )
+                    };
+                    return (scale > 0).then(|| (dur as u128 * 1_000_000_000 / scale as u128) as i64);
+                }
+                if csize < 8 {
+                    return None;
+                }
+                child += csize;
+            }
+            return None;
+        }
+        if size < 8 {
+            return None;
+        }
+        pos += size;
+    }
+    None
 }
 
 /// For an ISO base media file (MP4, MOV: starts with an `ftyp` box), whether a top-level `moov`

@@ -324,6 +324,9 @@ fn videos_in_start_time_order() {
 
 fn decode_with(path: &Path, threads: u32) -> (Vec<dashflow::video::Frame>, Option<dashflow::video::VideoError>) {
     let mut r = VideoReader::open(path, &VideoOptions { threads, ..Default::default() }).unwrap();
+    // 47 s: at least two chunks of 10 to 30 s with two or more threads.
+    assert_eq!(r.parallel_chunks().is_some(), threads >= 2, "{threads} threads");
+    assert!(r.parallel_chunks().is_none_or(|c| c >= 2));
     let mut frames = Vec::new();
     while let Some(f) = r.next_frame() {
         frames.push(f);
