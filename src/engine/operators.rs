@@ -116,6 +116,10 @@ pub fn source<'s>(
                             None,
                         ));
                     }
+                    // An empty batch first: every table downstream learns of the drive even if
+                    // it gets no rows, so a rerun replaces (removes) its old partition.
+                    let marker = RecordBatch::new_empty(Arc::new(arrow::datatypes::Schema::empty()));
+                    output.session(&cap).give(Item::Batch { drive: drive.clone(), port: 0, batch: marker });
                     pending.push_back(DriveRead { cap, drive, files: files.into(), current: None });
                 }
             });
@@ -155,6 +159,8 @@ pub fn source<'s>(
 
 /// `can_decode` as an operator.
 pub fn can_decode<'s>(input: StreamVec<'s, u64, Item>, id: &str, spec: CanDecodeSpec) -> StreamVec<'s, u64, Item> {
+    // Output ports: signals, and kinematics when configured.
+    let ports = 1 + usize::from(spec.kinematics.is_some());
     let mut decoder = CanDecoder::new(spec);
     let mut open: Vec<(u64, Arc<str>)> = Vec::new();
     input.unary_frontier(Pipeline, &format!("can_decode:{id}"), move |_cap, _info| {
@@ -165,6 +171,13 @@ pub fn can_decode<'s>(input: StreamVec<'s, u64, Item>, id: &str, spec: CanDecode
                     if let Item::Batch { drive, batch, .. } = item {
                         if !open.iter().any(|(t, d)| *t == time_of(&cap) && *d == drive) {
                             open.push((time_of(&cap), drive.clone()));
+                        }
+                        if batch.num_columns() == 0 {
+                            // The drive marker: passed on to every output port.
+                            for port in 0..ports {
+                                s.give(Item::Batch { drive: drive.clone(), port, batch: batch.clone() });
+                            }
+                            continue;
                         }
                         for (port, b) in decoder.process(&drive, &batch) {
                             s.give(Item::Batch { drive: drive.clone(), port, batch: b });

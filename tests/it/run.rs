@@ -123,6 +123,34 @@ fn rerun_replaces_a_drive_atomically() {
     assert!(first == tree(&out));
 }
 
+/// A drive that gives no rows for a table on a rerun (its log became unreadable) loses that
+/// table's old partition instead of keeping rows from the earlier run.
+#[test]
+fn rerun_removes_a_partition_that_no_longer_has_rows() {
+    let tmp = tempfile::tempdir().unwrap();
+    let drives = tmp.path().join("drives");
+    let d = drives.join("drive_x");
+    std::fs::create_dir_all(&d).unwrap();
+    std::fs::copy(root().join("pipelines/demo/drives/drive_a/can.csv"), d.join("can.csv")).unwrap();
+    let text = std::fs::read_to_string(root().join("pipelines/demo.yaml")).unwrap().replace(
+        "dbc: demo/dashflow_demo.dbc",
+        &format!("dbc: {}", root().join("pipelines/demo/dashflow_demo.dbc").display()),
+    );
+    let text = text.replace("path: demo/drives", &format!("path: {}", drives.display()));
+    let p = write_pipeline(tmp.path(), "p.yaml", &text);
+    let out = tmp.path().join("out");
+    ok(dashflow().arg("run").arg(&p).env("DASHFLOW_OUT", &out));
+    for t in ["kinematics", "can_signals"] {
+        assert!(out.join(t).join("drive=drive_x").is_dir(), "{t}");
+    }
+    std::fs::write(d.join("can.csv"), "this is no longer a CAN log\n".repeat(10)).unwrap();
+    ok(dashflow().arg("run").arg(&p).env("DASHFLOW_OUT", &out));
+    for t in ["kinematics", "can_signals"] {
+        assert!(!out.join(t).join("drive=drive_x").exists(), "{t}: the old partition is still there");
+    }
+    assert!(out.join("quarantine/drive=drive_x").is_dir());
+}
+
 #[test]
 fn shipped_rav4_pipeline_runs_on_the_real_logs() {
     let Some(data) = shared_data() else { return };
