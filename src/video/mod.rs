@@ -711,13 +711,17 @@ impl VideoReader {
                 Some(Slot::Ready(Ok(s))) if s.chunk_done => Some(s),
                 _ => None,
             };
-            if let Some(e) = error {
-                // A fault ends the file: what came before it is kept.
+            if let Some(mut e) = error {
+                // A fault ends the file: what came before it is kept. A later chunk without a
+                // single frame (every chunk starts well before the stated end) means the data
+                // stops there.
+                if e.code == "no_video" && self.decoded > 0 {
+                    e.code = "truncated";
+                    e.message = "no frames after the first chunks: the file was cut off".into();
+                }
                 self.segments.clear();
                 self.plan = None;
-                if e.code != "no_video" || self.decoded == 0 {
-                    self.error = Some(e);
-                }
+                self.error = Some(e);
                 return None;
             }
             self.open_next_chunk(done);

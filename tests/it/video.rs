@@ -434,3 +434,24 @@ fn large_frames_halved_first_still_match_ffmpeg() {
     );
     assert!(text.contains("dashflow 5 frames, ffmpeg 5 frames"), "{text}");
 }
+
+/// A file cut mid-stream (an MP4 with its index in front, cut at 60 %) decoded in parallel
+/// chunks ends with the same fault and the same frames as one pipeline: the chunks past the
+/// cut do not hide it.
+#[test]
+fn parallel_chunks_of_a_cut_file_end_at_the_cut() {
+    let tmp = tempfile::tempdir().unwrap();
+    let path =
+        make_video(tmp.path(), "front.mp4", "openh264enc gop-size=25 ! h264parse ! mp4mux faststart=true !", 47, 25);
+    let bytes = std::fs::read(&path).unwrap();
+    let cut = tmp.path().join("cut.mp4");
+    std::fs::write(&cut, &bytes[..bytes.len() * 6 / 10]).unwrap();
+    let (one, e1) = decode_with(&cut, 1);
+    let (two, e2) = decode_with(&cut, 2);
+    let (e1, e2) = (e1.expect("a fault"), e2.expect("a fault"));
+    assert_eq!(e1.code, "truncated", "{e1:?}");
+    assert_eq!(e2.code, "truncated", "{e2:?}");
+    assert!(one.len() > 50 && one.len() < 47 * 5, "{}", one.len());
+    assert_eq!(two.len(), one.len());
+    assert!(one.iter().zip(&two).all(|(a, b)| a.index == b.index && a.pixels == b.pixels));
+}
