@@ -56,3 +56,8 @@ pub fn write_pipeline(dir: &Path, name: &str, text: &str) -> PathBuf {
     std::fs::write(&p, text).unwrap();
     p
 }
+
+/// The run summary a run wrote into `out` (`_dashflow_summary.json`).
+pub fn summary(out: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(out.join("_dashflow_summary.json")).unwrap()).unwrap()
+}

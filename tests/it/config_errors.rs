@@ -69,10 +69,7 @@ fn shipped_pipelines_validate() {
                 let mut run = dashflow();
                 run.env("DASHFLOW_SYNTH", tmp.path().join("drives")).env("DASHFLOW_OUT", tmp.path().join("out"));
                 crate::common::ok(run.arg("run").arg(&p));
-                let summary: serde_json::Value = serde_json::from_str(
-                    &std::fs::read_to_string(tmp.path().join("out/_dashflow_summary.json")).unwrap(),
-                )
-                .unwrap();
+                let summary = crate::common::summary(&tmp.path().join("out"));
                 assert!(summary["rows"]["kinematics"].as_u64().unwrap() > 100, "{summary}");
                 // 12 s at 10 fps from the first whole second of the camera clock: 11 or 12 s of
                 // frames at 5 fps.

@@ -3,13 +3,18 @@
 
 use std::path::Path;
 
-use crate::common::{dashflow, ok, root, shared_data, tree, write_pipeline};
+use crate::common::{dashflow, ok, root, shared_data, summary, tree, write_pipeline};
 
 fn demo_pipeline(dir: &Path) -> std::path::PathBuf {
+    demo_pipeline_over(dir, &root().join("pipelines/demo/drives"))
+}
+
+/// The demo pipeline, written into `dir`, reading the drives in `drives`.
+fn demo_pipeline_over(dir: &Path, drives: &Path) -> std::path::PathBuf {
     let demo = root().join("pipelines/demo");
     let text = std::fs::read_to_string(root().join("pipelines/demo.yaml"))
         .unwrap()
-        .replace("path: demo/drives", &format!("path: {}", demo.join("drives").display()))
+        .replace("path: demo/drives", &format!("path: {}", drives.display()))
         .replace("dbc: demo/dashflow_demo.dbc", &format!("dbc: {}", demo.join("dashflow_demo.dbc").display()));
     write_pipeline(dir, "demo.yaml", &text)
 }
@@ -19,10 +24,6 @@ fn pyarrow_check(out: &Path) -> String {
         .arg(root().join("tests/py/check_dataset.py"))
         .arg(out)
         .arg(root().join("schemas")))
-}
-
-fn summary(out: &Path) -> serde_json::Value {
-    serde_json::from_str(&std::fs::read_to_string(out.join("_dashflow_summary.json")).unwrap()).unwrap()
 }
 
 #[test]
@@ -132,12 +133,7 @@ fn rerun_removes_a_partition_that_no_longer_has_rows() {
     let d = drives.join("drive_x");
     std::fs::create_dir_all(&d).unwrap();
     std::fs::copy(root().join("pipelines/demo/drives/drive_a/can.csv"), d.join("can.csv")).unwrap();
-    let text = std::fs::read_to_string(root().join("pipelines/demo.yaml")).unwrap().replace(
-        "dbc: demo/dashflow_demo.dbc",
-        &format!("dbc: {}", root().join("pipelines/demo/dashflow_demo.dbc").display()),
-    );
-    let text = text.replace("path: demo/drives", &format!("path: {}", drives.display()));
-    let p = write_pipeline(tmp.path(), "p.yaml", &text);
+    let p = demo_pipeline_over(tmp.path(), &drives);
     let out = tmp.path().join("out");
     ok(dashflow().arg("run").arg(&p).env("DASHFLOW_OUT", &out));
     for t in ["kinematics", "can_signals"] {

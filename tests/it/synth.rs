@@ -154,8 +154,7 @@ fn video_stage_decodes_generated_files_to_the_expected_frames() {
     );
     ok(dashflow().arg("run").arg(&p));
     let out = tmp.path().join("out");
-    let summary: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("_dashflow_summary.json")).unwrap()).unwrap();
+    let summary = crate::common::summary(&out);
     // Malformed CAN lines in both drives; the power cut of the last drive ends its CAN log
     // mid-line and its last video before the index; a gap where the first drive's file is missing.
     let issues: Vec<(String, String, String)> = summary["issues"]

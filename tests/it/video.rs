@@ -197,8 +197,7 @@ fn bad_videos_are_quarantined_and_good_ones_committed() {
     let p = video_pipeline(tmp.path(), &drives, "folders");
     crate::common::ok(crate::common::dashflow().arg("run").arg(&p));
     let out = tmp.path().join("out");
-    let summary: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("_dashflow_summary.json")).unwrap()).unwrap();
+    let summary = crate::common::summary(&out);
     let reasons: Vec<&str> =
         summary["issues"].as_array().unwrap().iter().map(|i| i["reason"].as_str().unwrap()).collect();
     assert_eq!(reasons, vec!["empty_file", "not_a_video"], "{summary}");
@@ -233,8 +232,7 @@ fn missing_decoder_names_the_debian_package() {
     crate::common::ok(
         crate::common::dashflow().arg("run").arg(&p).env("GST_PLUGIN_FEATURE_RANK", "avdec_h265:NONE,libde265dec:NONE"),
     );
-    let summary: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(tmp.path().join("out/_dashflow_summary.json")).unwrap()).unwrap();
+    let summary = crate::common::summary(&tmp.path().join("out"));
     let issue = &summary["issues"][0];
     assert_eq!(issue["reason"], "missing_plugin", "{summary}");
     assert!(issue["message"].as_str().unwrap().contains("install gstreamer1.0-libav"), "{summary}");
@@ -380,8 +378,7 @@ fn frames_before_a_mid_stream_fault_are_flagged() {
     let p = video_pipeline(tmp.path(), &drives, "folders");
     crate::common::ok(crate::common::dashflow().arg("run").arg(&p));
     let out = tmp.path().join("out");
-    let summary: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("_dashflow_summary.json")).unwrap()).unwrap();
+    let summary = crate::common::summary(&out);
     let issues = summary["issues"].as_array().unwrap();
     assert_eq!(issues.len(), 1, "{summary}");
     let reason = issues[0]["reason"].as_str().unwrap();
