@@ -580,9 +580,7 @@ impl VideoReader {
     /// Starts decoding `path`.
     pub fn open(path: &Path, opts: &VideoOptions) -> Result<Self, VideoError> {
         // Worth cutting into chunks: MP4/MOV (exact seeks) long enough by its header.
-        let parallel = opts.threads >= 2
-            && iso_bmff_has_moov(path) == Some(true)
-            && mp4_duration_ns(path).is_some_and(|d| d >= 2 * MIN_CHUNK_S * 1_000_000_000);
+        let parallel = opts.threads >= 2 && mp4_duration_ns(path).is_some_and(|d| d >= 2 * MIN_CHUNK_S * 1_000_000_000);
         let single = VideoOptions { threads: if parallel { 1 } else { opts.threads }, ..opts.clone() };
         // The pipelines of the other chunks open at the same time as the first, each on a
         // thread: opening (plugins, typefinding, the first decode) is most of a second's work
@@ -784,99 +782,78 @@ fn thread_failed(path: &Path) -> VideoError {
     VideoError { path: path.into(), code: "decode_error", message: "the thread opening a chunk failed".into() }
 }
 
+/// For an ISO base media file (MP4, MOV: starts with an `ftyp` box): the open file and where
+/// its top-level `moov` box's body lies (`None` without one); `None` for other files.
+fn moov_box(path: &Path) -> Option<(std::fs::File, Option<std::ops::Range<u64>>)> {
+    use std::io::{Read, Seek, SeekFrom};
+    let mut f = std::fs::File::open(path).ok()?;
+    let len = f.metadata().ok()?.len();
+    let mut pos = 0u64;
+    while pos + 8 <= len {
+        f.seek(SeekFrom::Start(pos)).ok()?;
+        let mut h = [0u8; 16];
+        f.read_exact(&mut h[..8]).ok()?;
+        let kind: [u8; 4] = h[4..8].try_into().ok()?;
+        if pos == 0 && &kind != b"ftyp" {
+            return None;
+        }
+        let (size, header) = match u32::from_be_bytes(h[..4].try_into().ok()?) as u64 {
+            0 => (len - pos, 8),
+            1 => {
+                f.read_exact(&mut h[8..16]).ok()?;
+                (u64::from_be_bytes(h[8..16].try_into().ok()?), 16)
+            }
+            s => (s, 8),
+        };
+        if &kind == b"moov" {
+            return Some((f, Some(pos + header..(pos + size).min(len))));
+        }
+        if size < 8 {
+            break;
+        }
+        pos += size;
+    }
+    Some((f, None))
+}
+
+/// For an ISO base media file, whether a top-level `moov` box is present; `None` for other
+/// files.
+fn iso_bmff_has_moov(path: &Path) -> Option<bool> {
+    moov_box(path).map(|(_, moov)| moov.is_some())
+}
+
 /// The movie duration an MP4/MOV's `mvhd` box states, ns.
 fn mp4_duration_ns(path: &Path) -> Option<i64> {
     use std::io::{Read, Seek, SeekFrom};
-    let mut f = std::fs::File::open(path).ok()?;
-    let len = f.metadata().ok()?.len();
-    let mut pos = 0u64;
-    while pos + 8 <= len {
-        f.seek(SeekFrom::Start(pos)).ok()?;
-        let mut h = [0u8; 16];
-        f.read_exact(&mut h[..8]).ok()?;
-        let size = match u32::from_be_bytes(h[..4].try_into().ok()?) as u64 {
-            1 => {
-                f.read_exact(&mut h[8..16]).ok()?;
-                u64::from_be_bytes(h[8..16].try_into().ok()?)
-            }
-            0 => len - pos,
-            s => s,
-        };
-        if &h[4..8] == b"moov" {
-            // Look through the moov box's children for mvhd (usually the first).
-            let body = pos + if size > u32::MAX as u64 { 16 } else { 8 };
-            let mut child = body;
-            while child + 8 <= (pos + size).min(len) {
-                f.seek(SeekFrom::Start(child)).ok()?;
-                let mut c = [0u8; 40];
-                let n = f.read(&mut c).ok()?;
-                if n < 8 {
-                    return None;
-                }
-                let csize = u32::from_be_bytes(c[..4].try_into().ok()?) as u64;
-                if &c[4..8] == b"mvhd" && n >= 40 {
-                    let (scale, dur) = if c[8] == 1 {
-                        (
-                            u32::from_be_bytes(c[28..32].try_into().ok()?) as u64,
-                            u64::from_be_bytes(c[32..40].try_into().ok()?),
-                        )
-                    } else {
-                        (
-                            u32::from_be_bytes(c[20..24].try_into().ok()?) as u64,
-                            u32::from_be_bytes(c[24..28].try_into().ok()?) as u64,
-                        )
-                    };
-                    return (scale > 0).then(|| (dur as u128 * 1_000_000_000 / scale as u128) as i64);
-                }
-                if csize < 8 {
-                    return None;
-                }
-                child += csize;
-            }
+    let (mut f, moov) = moov_box(path)?;
+    let moov = moov?;
+    // Look through the moov box's children for mvhd (usually the first).
+    let mut child = moov.start;
+    while child + 8 <= moov.end {
+        f.seek(SeekFrom::Start(child)).ok()?;
+        let mut c = [0u8; 40];
+        let n = f.read(&mut c).ok()?;
+        if n < 8 {
             return None;
+        }
+        let size = u32::from_be_bytes(c[..4].try_into().ok()?) as u64;
+        if &c[4..8] == b"mvhd" && n >= 40 {
+            let (scale, dur) = if c[8] == 1 {
+                (u32::from_be_bytes(c[28..32].try_into().ok()?) as u64, u64::from_be_bytes(c[32..40].try_into().ok()?))
+            } else {
+                (
+                    u32::from_be_bytes(c[20..24].try_into().ok()?) as u64,
+                    u32::from_be_bytes(c[24..28].try_into().ok()?) as u64,
+                )
+            };
+            return (scale > 0).then(|| (dur as u128 * 1_000_000_000 / scale as u128) as i64);
         }
         if size < 8 {
             return None;
         }
-        pos += size;
+        child += size;
     }
     None
-}
-
-/// For an ISO base media file (MP4, MOV: starts with an `ftyp` box), whether a top-level `moov`
-/// box is present; `None` for other files.
-fn iso_bmff_has_moov(path: &Path) -> Option<bool> {
-    use std::io::{Read, Seek, SeekFrom};
-    let mut f = std::fs::File::open(path).ok()?;
-    let len = f.metadata().ok()?.len();
-    let mut pos = 0u64;
-    let mut first = true;
-    while pos + 8 <= len {
-        f.seek(SeekFrom::Start(pos)).ok()?;
-        let mut h = [0u8; 16];
-        f.read_exact(&mut h[..8]).ok()?;
-        let kind = &h[4..8];
-        if first && kind != b"ftyp" {
-            return None;
-        }
-        first = false;
-        if kind == b"moov" {
-            return Some(true);
-        }
-        let size = match u32::from_be_bytes(h[..4].try_into().ok()?) as u64 {
-            0 => return Some(false),
-            1 => {
-                f.read_exact(&mut h[8..16]).ok()?;
-                u64::from_be_bytes(h[8..16].try_into().ok()?)
-            }
-            s => s,
-        };
-        if size < 8 {
-            return Some(false);
-        }
-        pos += size;
-    }
-    Some(false)
 }
 
 /// Copies rows out of a buffer whose rows are padded to a stride.
