@@ -147,8 +147,9 @@ struct Chunk {
 }
 
 impl Segment {
-    /// Builds the pipeline for `path` and waits for preroll, in PAUSED; [`Self::play`] starts it.
-    fn open(path: &Path, opts: &VideoOptions, chunk: Option<Chunk>) -> Result<Self, VideoError> {
+    /// Builds the pipeline for `path` and waits for preroll, in PAUSED; [`Self::play`] starts it
+    /// (or [`Self::restart`] on a chunk).
+    fn open(path: &Path, opts: &VideoOptions) -> Result<Self, VideoError> {
         let fail = |code, message: String| VideoError { path: path.into(), code, message };
         init().map_err(|e| fail("gstreamer_init", e))?;
         let meta = std::fs::metadata(path).map_err(|e| fail("io_error", e.to_string()))?;
@@ -258,7 +259,7 @@ impl Segment {
         // always kept. (On a variable frame rate with gaps longer than a frame's stated
         // duration, a gap's output times show the frame before; see docs/ARCHITECTURE.md.)
         let (fps_num, fps_den) = (opts.fps_num.max(1), opts.fps_den.max(1));
-        let gate = Arc::new(std::sync::Mutex::new(chunk.map_or((None, 0), |c| (Some(c.first_pts as u64), c.k0))));
+        let gate = Arc::new(std::sync::Mutex::new((None, 0)));
         let probe_gate = gate.clone();
         let head = crop.clone().or_else(|| halve.as_ref().map(|h| h.0.clone())).unwrap_or_else(|| scale.clone());
         head.static_pad("sink").expect("the first element has a sink pad").add_probe(
@@ -344,10 +345,10 @@ impl Segment {
             opts: opts.clone(),
             pipeline,
             sink,
-            first_pts: chunk.map(|c| c.first_pts),
+            first_pts: None,
             last: None,
-            next_index: chunk.map_or(0, |c| c.k0),
-            end_index: chunk.and_then(|c| c.k1),
+            next_index: 0,
+            end_index: None,
             gate,
             chunk_done: false,
             ready: Default::default(),
@@ -546,34 +547,66 @@ pub struct VideoReader {
     path: PathBuf,
     opts: VideoOptions,
     segments: std::collections::VecDeque<Slot>,
-    /// Chunks not opened yet: (next chunk, chunks, output frames per chunk, first pts,
-    /// stream offset).
-    plan: Option<(u64, u64, u64, i64, i64)>,
+    /// How the file is cut into chunks, when it is.
+    plan: Option<Plan>,
+    /// The first chunk not opened yet.
+    next_chunk: u64,
     error: Option<VideoError>,
     created_ns: Option<i64>,
     /// Decoded frames seen.
     pub decoded: u64,
 }
 
-/// How a file is cut into chunks: (chunks, output frames per chunk, first frame's pts, stream
-/// time minus pts). Every pipeline computes it from its own preroll of the file, so they agree.
-fn chunk_plan(seg: &Segment, opts: &VideoOptions) -> Option<(u64, u64, i64, i64)> {
-    let (pts, stream, duration) = seg.preroll_times()?;
-    let duration = duration?;
-    if duration < 2 * MIN_CHUNK_S * 1_000_000_000 {
-        return None;
-    }
-    let period = 1e9 * opts.fps_den.max(1) as f64 / opts.fps_num.max(1) as f64;
-    let chunk_s = (duration / 1_000_000_000 / opts.threads.max(1) as i64).clamp(MIN_CHUNK_S, MAX_CHUNK_S);
-    let per_chunk = ((chunk_s as f64 * 1e9) / period).round().max(1.0) as u64;
-    // An estimate: the last chunk runs to the end of the file whatever its length.
-    let chunks = (duration as f64 / period / per_chunk as f64).round().max(1.0) as u64;
-    (chunks > 1).then_some((chunks, per_chunk, pts, stream - pts))
+/// How a file is cut into chunks. Every pipeline computes it from its own preroll of the file,
+/// so they agree.
+#[derive(Debug, Clone, Copy)]
+struct Plan {
+    chunks: u64,
+    /// Output frames per chunk.
+    per_chunk: u64,
+    /// The first frame's presentation time, ns: the output grid's origin.
+    first_pts: i64,
+    /// Stream time minus presentation time, ns.
+    offset: i64,
 }
 
-/// Chunk `c` of a plan.
-fn chunk_of(c: u64, (chunks, per_chunk, first_pts, _): (u64, u64, i64, i64)) -> Chunk {
-    Chunk { first_pts, k0: c * per_chunk, k1: (c + 1 < chunks).then_some((c + 1) * per_chunk) }
+impl Plan {
+    fn new(seg: &Segment, opts: &VideoOptions) -> Option<Self> {
+        let (pts, stream, duration) = seg.preroll_times()?;
+        let duration = duration?;
+        if duration < 2 * MIN_CHUNK_S * 1_000_000_000 {
+            return None;
+        }
+        let period = 1e9 * opts.fps_den.max(1) as f64 / opts.fps_num.max(1) as f64;
+        let chunk_s = (duration / 1_000_000_000 / opts.threads.max(1) as i64).clamp(MIN_CHUNK_S, MAX_CHUNK_S);
+        let per_chunk = ((chunk_s as f64 * 1e9) / period).round().max(1.0) as u64;
+        // An estimate: the last chunk runs to the end of the file whatever its length.
+        let chunks = (duration as f64 / period / per_chunk as f64).round().max(1.0) as u64;
+        (chunks > 1).then_some(Self { chunks, per_chunk, first_pts: pts, offset: stream - pts })
+    }
+
+    /// Chunk `c`.
+    fn chunk(&self, c: u64) -> Chunk {
+        Chunk {
+            first_pts: self.first_pts,
+            k0: c * self.per_chunk,
+            k1: (c + 1 < self.chunks).then_some((c + 1) * self.per_chunk),
+        }
+    }
+
+    /// Starts `seg` decoding chunk `c`, its queue large enough to hold the whole chunk so that
+    /// it never waits for the consumer.
+    fn start(&self, mut seg: Segment, c: u64) -> Result<Segment, VideoError> {
+        seg.sink.set_max_buffers(seg.opts.max_buffers.max(self.per_chunk as u32 + 2));
+        if seg.restart(self.chunk(c), self.offset) {
+            return Ok(seg);
+        }
+        Err(VideoError {
+            path: seg.path.clone(),
+            code: "decode_error",
+            message: format!("could not seek to output frame {}", c * self.per_chunk),
+        })
+    }
 }
 
 impl VideoReader {
@@ -588,49 +621,38 @@ impl VideoReader {
         let mut helpers = Vec::new();
         if parallel {
             for c in 1..opts.threads as u64 {
-                let (path, opts) = (path.to_path_buf(), opts.clone());
-                let single = single.clone();
+                let (path, opts, single) = (path.to_path_buf(), opts.clone(), single.clone());
                 helpers.push(std::thread::spawn(move || -> Option<Result<Segment, VideoError>> {
-                    let mut seg = match Segment::open(&path, &single, None) {
+                    let seg = match Segment::open(&path, &single) {
                         Ok(s) => s,
                         Err(e) => return Some(Err(e)),
                     };
-                    let plan = chunk_plan(&seg, &opts)?;
-                    if c >= plan.0 {
-                        return None;
-                    }
-                    seg.sink.set_max_buffers(opts.max_buffers.max(plan.1 as u32 + 2));
-                    if !seg.restart(chunk_of(c, plan), plan.3) {
-                        return Some(Err(VideoError {
-                            path,
-                            code: "decode_error",
-                            message: format!("could not seek to output frame {}", c * plan.1),
-                        }));
-                    }
-                    Some(Ok(seg))
+                    let plan = Plan::new(&seg, &opts)?;
+                    (c < plan.chunks).then(|| plan.start(seg, c))
                 }));
             }
         }
-        let mut first = Segment::open(path, &single, None)?;
+        let mut first = Segment::open(path, &single)?;
         let mut reader = Self {
             path: path.into(),
             opts: opts.clone(),
             segments: Default::default(),
             plan: None,
+            next_chunk: 0,
             error: None,
             created_ns: None,
             decoded: 0,
         };
-        let plan = if parallel { chunk_plan(&first, opts) } else { None };
+        let plan = if parallel { Plan::new(&first, opts) } else { None };
         if let Some(plan) = plan {
-            if first.seek_chunk(chunk_of(0, plan), plan.3) {
-                let (chunks, per_chunk, pts, offset) = plan;
-                reader.plan = Some((opts.threads as u64, chunks, per_chunk, pts, offset));
+            if first.seek_chunk(plan.chunk(0), plan.offset) {
+                reader.plan = Some(plan);
+                reader.next_chunk = opts.threads as u64;
             } else {
                 // Fall back to decoding the file in one piece.
                 drop(first);
                 helpers.clear();
-                first = Segment::open(path, opts, None)?;
+                first = Segment::open(path, opts)?;
             }
         }
         first.play();
@@ -651,37 +673,22 @@ impl VideoReader {
     /// Opens the next chunk of the plan (it decodes ahead into its queue), in `reuse` if given;
     /// false when none is left.
     fn open_next_chunk(&mut self, reuse: Option<Segment>) -> bool {
-        let Some((next, chunks, per_chunk, first_pts, offset)) = self.plan else { return false };
-        if next >= chunks {
+        let Some(plan) = self.plan else { return false };
+        if self.next_chunk >= plan.chunks {
             return false;
         }
-        self.plan = Some((next + 1, chunks, per_chunk, first_pts, offset));
-        let chunk =
-            Chunk { first_pts, k0: next * per_chunk, k1: (next + 1 < chunks).then_some((next + 1) * per_chunk) };
-        let opts = VideoOptions {
-            threads: 1,
-            max_buffers: self.opts.max_buffers.max(per_chunk as u32 + 2),
-            ..self.opts.clone()
-        };
+        let c = self.next_chunk;
+        self.next_chunk += 1;
+        let (path, opts) = (self.path.clone(), VideoOptions { threads: 1, ..self.opts.clone() });
         // Opened (or re-seeked) on a thread of its own: a pipeline takes tens of milliseconds
         // to preroll and seek, time the consumer spends reading the chunk before.
-        let path = self.path.clone();
         self.segments.push_back(Slot::Opening(std::thread::spawn(move || {
-            if let Some(mut s) = reuse
-                && s.restart(chunk, offset)
+            if let Some(s) = reuse
+                && let Ok(s) = plan.start(s, c)
             {
                 return Ok(s);
             }
-            let mut s = Segment::open(&path, &opts, Some(chunk))?;
-            if !s.seek_chunk(chunk, offset) {
-                return Err(VideoError {
-                    path,
-                    code: "decode_error",
-                    message: format!("could not seek to output frame {}", chunk.k0),
-                });
-            }
-            s.play();
-            Ok(s)
+            plan.start(Segment::open(&path, &opts)?, c)
         })));
         true
     }
@@ -742,7 +749,7 @@ impl VideoReader {
 
     /// How many chunks the file is decoded in, when it is decoded by parallel pipelines.
     pub fn parallel_chunks(&self) -> Option<u64> {
-        self.plan.map(|p| p.1)
+        self.plan.map(|p| p.chunks)
     }
 
     /// Decoded frames seen so far.
