@@ -379,19 +379,21 @@ pub fn generate(out: &Path, cfg: &SynthConfig) -> Result<Vec<PathBuf>, SynthErro
             "camera_offset_ns": camera_offset_ns,
         });
         if let Some(spec) = &cfg.video {
-            let (files, info) = plan_video(&dir, &traj, t0_ns, camera_offset_ns, spec, cfg.faults && d == 0)?;
+            let (files, info) = plan_video(&dir, &traj, t0_ns, camera_offset_ns, spec, cfg.faults && d == 0);
             record["video"] = info;
             if power_cut && let Some(last) = files.last() {
                 truncated.push(last.path.clone());
             }
-            jobs.extend(files.into_iter().map(|f| (f, spec.clone())));
+            jobs.extend(files);
         }
         let path = dir.join("synth.json");
         let text = serde_json::to_string_pretty(&record).expect("json") + "\n";
         std::fs::write(&path, text).map_err(io(&path))?;
         dirs.push(dir);
     }
-    encode_all(&jobs, cfg.threads)?;
+    if let Some(spec) = &cfg.video {
+        encode_all(&jobs, spec, cfg.threads)?;
+    }
     // The power cut: the recorder never wrote the index at the end of its last file.
     for path in truncated {
         let len = std::fs::metadata(&path).map_err(io(&path))?.len();
@@ -487,7 +489,7 @@ fn plan_video(
     camera_offset_ns: i64,
     spec: &VideoSpec,
     missing: bool,
-) -> Result<(Vec<video::FileJob>, serde_json::Value), SynthError> {
+) -> (Vec<video::FileJob>, serde_json::Value) {
     let start_s = (t0_ns + camera_offset_ns).div_euclid(1_000_000_000) + 1;
     // Drive time (s from the CAN clock's start) of the first frame, in [0, 1] s.
     let first_ns = start_s * 1_000_000_000 - camera_offset_ns - t0_ns;
@@ -536,11 +538,11 @@ fn plan_video(
         "frames": total,
         "files": files,
     });
-    Ok((jobs, info))
+    (jobs, info)
 }
 
 /// Encodes the files on `threads` threads (0: one per core); the first failure is returned.
-fn encode_all(jobs: &[(video::FileJob, VideoSpec)], threads: usize) -> Result<(), SynthError> {
+fn encode_all(jobs: &[video::FileJob], spec: &VideoSpec, threads: usize) -> Result<(), SynthError> {
     use std::sync::Mutex;
     use std::sync::atomic::{AtomicUsize, Ordering};
     let threads = if threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { threads };
@@ -549,7 +551,7 @@ fn encode_all(jobs: &[(video::FileJob, VideoSpec)], threads: usize) -> Result<()
     std::thread::scope(|s| {
         for _ in 0..threads.min(jobs.len()) {
             s.spawn(|| {
-                while let Some((job, spec)) = jobs.get(next.fetch_add(1, Ordering::Relaxed)) {
+                while let Some(job) = jobs.get(next.fetch_add(1, Ordering::Relaxed)) {
                     if let Err(e) = video::encode(job, spec) {
                         failure.lock().expect("failure").get_or_insert(e);
                         break;
