@@ -1,5 +1,6 @@
-//! Drives: one subfolder per drive under the pipeline's `drives.path`. A drive's files are found
-//! by glob; an optional metadata file (`drive.json`) may give the drive another id.
+//! Drives: one subfolder per drive under the pipeline's `drives.path` (or, in the `files`
+//! layout, the files sharing a stem). A drive's files are found by glob; an optional metadata
+//! file (`drive.json`) may give the drive another id.
 
 use std::path::{Path, PathBuf};
 
@@ -7,16 +8,28 @@ use globset::{Glob, GlobSet, GlobSetBuilder};
 use serde::{Deserialize, Serialize};
 
 use crate::config::{DriveLayout, DrivesSpec};
+use crate::stage::DriveCtx;
 
-/// A drive to process, as sent to the worker that owns it.
+/// A drive to process, as handed to the worker that takes it.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Eq)]
 pub struct DriveTask {
-    /// Position in the sorted drive list (the dataflow timestamp of the drive).
+    /// Position in the hand-out order (the dataflow timestamp of the drive).
     pub seq: u64,
-    /// Drive id (folder name, or `id` from the metadata file).
+    /// Drive id (folder name, file stem, or `id` from the metadata file).
     pub id: String,
-    /// The drive folder (or, in the `files` layout, the drive's one CAN log).
+    /// The drive folder (in the `files` layout, the folder of its files).
     pub dir: PathBuf,
+    /// In the `files` layout, the drive's files (all with the drive's stem).
+    pub files: Vec<PathBuf>,
+    /// Bytes of its files: drives are handed out largest first.
+    pub bytes: u64,
+}
+
+impl DriveTask {
+    /// The context stages see.
+    pub fn ctx(&self) -> DriveCtx {
+        DriveCtx { seq: self.seq, id: self.id.as_str().into(), dir: self.dir.clone(), files: self.files.clone() }
+    }
 }
 
 /// Optional per-drive metadata.
@@ -25,6 +38,38 @@ pub struct DriveMeta {
     /// Overrides the folder name as the drive id.
     #[serde(default)]
     pub id: Option<String>,
+}
+
+/// Makes a drive id a single path component, one to one: characters other than ASCII letters,
+/// digits, `-`, `_` and `.` are percent-encoded (as Hive and pyarrow's `segment_encoding="uri"`
+/// expect), so `a b` and `a_b` stay two folders.
+pub fn partition_value(drive: &str) -> String {
+    let mut out = String::with_capacity(drive.len());
+    for b in drive.bytes() {
+        if b.is_ascii_alphanumeric() || b"-_.".contains(&b) {
+            out.push(b as char);
+        } else {
+            out.push_str(&format!("%{b:02X}"));
+        }
+    }
+    out
+}
+
+/// Discovery failed: the folder cannot be listed, or two drives would share an id.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum DiscoverError {
+    /// The drives folder could not be listed.
+    #[error("cannot list drives in {path}: {source}")]
+    Io {
+        /// The folder.
+        path: PathBuf,
+        /// The error.
+        source: std::io::Error,
+    },
+    /// Drives whose ids collide (their output would overwrite each other).
+    #[error("{}", .0.join("; "))]
+    Collisions(Vec<String>),
 }
 
 /// Builds a glob matcher.
@@ -36,27 +81,60 @@ pub fn globset(globs: &[String]) -> Result<GlobSet, globset::Error> {
     b.build()
 }
 
-/// Lists the drives of a pipeline in name order, with warnings about what was skipped.
-pub fn discover_spec(spec: &DrivesSpec) -> std::io::Result<(Vec<DriveTask>, Vec<String>)> {
-    match spec.layout {
-        DriveLayout::Folders => discover(&spec.path, &spec.include, &spec.metadata),
-        DriveLayout::Files => {
-            let include = globset(&spec.include).map_err(std::io::Error::other)?;
-            let all: Vec<String> = spec.can.iter().chain(&spec.video).cloned().collect();
-            let globs = globset(&all).map_err(std::io::Error::other)?;
-            let tasks = files(&spec.path, &globs)?
-                .into_iter()
-                .filter(|p| include.is_empty() || p.file_name().is_some_and(|n| include.is_match(n)))
-                .enumerate()
-                .map(|(i, p)| DriveTask {
-                    seq: i as u64,
-                    id: p.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default(),
-                    dir: p,
-                })
-                .collect();
-            Ok((tasks, Vec::new()))
+/// Lists the drives of a pipeline, largest first (ties in name order), with warnings about
+/// what was skipped. Two drives with the same id (after the partition-name mapping) are
+/// refused, naming both paths.
+pub fn discover_spec(spec: &DrivesSpec) -> Result<(Vec<DriveTask>, Vec<String>), DiscoverError> {
+    let io = |source| DiscoverError::Io { path: spec.path.clone(), source };
+    let (mut tasks, warnings) = match spec.layout {
+        DriveLayout::Folders => discover(&spec.path, &spec.include, &spec.metadata).map_err(io)?,
+        DriveLayout::Files => (discover_files(spec).map_err(io)?, Vec::new()),
+    };
+    let mut seen: std::collections::HashMap<String, PathBuf> = std::collections::HashMap::new();
+    let mut collisions = Vec::new();
+    for t in &tasks {
+        let shown = t.files.first().unwrap_or(&t.dir).clone();
+        if let Some(first) = seen.insert(partition_value(&t.id), shown.clone()) {
+            collisions.push(format!(
+                "drives {} and {} both have the id `{}`; give one another id (`id` in its {})",
+                first.display(),
+                shown.display(),
+                t.id,
+                spec.metadata
+            ));
         }
     }
+    if !collisions.is_empty() {
+        return Err(DiscoverError::Collisions(collisions));
+    }
+    tasks.sort_by(|a, b| b.bytes.cmp(&a.bytes).then_with(|| a.id.cmp(&b.id)));
+    for (i, t) in tasks.iter_mut().enumerate() {
+        t.seq = i as u64;
+    }
+    Ok((tasks, warnings))
+}
+
+/// The `files` layout: every CAN log or video directly in the folder; files with the same stem
+/// (`trip.csv` and `trip.mp4`) are one drive.
+fn discover_files(spec: &DrivesSpec) -> std::io::Result<Vec<DriveTask>> {
+    let include = globset(&spec.include).map_err(std::io::Error::other)?;
+    let all: Vec<String> = spec.can.iter().chain(&spec.video).cloned().collect();
+    let globs = globset(&all).map_err(std::io::Error::other)?;
+    let mut by_stem: std::collections::BTreeMap<String, Vec<PathBuf>> = std::collections::BTreeMap::new();
+    for p in files(&spec.path, &globs)? {
+        if !include.is_empty() && !p.file_name().is_some_and(|n| include.is_match(n)) {
+            continue;
+        }
+        let stem = p.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+        by_stem.entry(stem).or_default().push(p);
+    }
+    Ok(by_stem
+        .into_iter()
+        .map(|(id, files)| {
+            let bytes = files.iter().filter_map(|f| f.metadata().ok()).map(|m| m.len()).sum();
+            DriveTask { seq: 0, id, dir: spec.path.clone(), files, bytes }
+        })
+        .collect())
 }
 
 /// Lists the drive folders under `root` in name order.
@@ -87,10 +165,22 @@ pub fn discover(root: &Path, include: &[String], metadata: &str) -> std::io::Res
             },
             Err(_) => DriveMeta::default(),
         };
-        let id = meta.id.unwrap_or(name);
-        tasks.push(DriveTask { seq: tasks.len() as u64, id, dir });
+        let id = meta.id.filter(|i| !i.is_empty()).unwrap_or(name);
+        let bytes = std::fs::read_dir(&dir)
+            .map(|rd| rd.filter_map(|e| e.ok()?.metadata().ok()).filter(|m| m.is_file()).map(|m| m.len()).sum())
+            .unwrap_or(0);
+        tasks.push(DriveTask { seq: tasks.len() as u64, id, dir, files: Vec::new(), bytes });
     }
     Ok((tasks, warnings))
+}
+
+/// The files of a drive matching `globs`, in name order: in the `files` layout those of the
+/// drive's own files that match, otherwise the matching files of its folder.
+pub fn drive_files(drive: &DriveCtx, globs: &GlobSet) -> std::io::Result<Vec<PathBuf>> {
+    if drive.files.is_empty() {
+        return files(&drive.dir, globs);
+    }
+    Ok(drive.files.iter().filter(|p| p.file_name().is_some_and(|n| globs.is_match(n))).cloned().collect())
 }
 
 /// Files of a drive folder matching `globs`, in name order; a drive that is a single file is
@@ -107,4 +197,69 @@ pub fn files(dir: &Path, globs: &GlobSet) -> std::io::Result<Vec<PathBuf>> {
         .collect();
     out.sort();
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn spec(path: &Path, layout: DriveLayout) -> DrivesSpec {
+        DrivesSpec {
+            path: path.into(),
+            can: vec!["*.csv".into(), "*.log".into()],
+            video: vec!["*.mp4".into()],
+            metadata: "drive.json".into(),
+            include: Vec::new(),
+            layout,
+        }
+    }
+
+    #[test]
+    fn partition_names_are_one_to_one() {
+        assert_eq!(partition_value("a_b"), "a_b");
+        assert_eq!(partition_value("a b"), "a%20b");
+        assert_eq!(partition_value("a/b%"), "a%2Fb%25");
+        assert_ne!(partition_value("a b"), partition_value("a_b"));
+    }
+
+    // `trip.csv` + `trip.mp4` and `a.csv` + `a.log` were two drives each with one id, and
+    // destroyed each other's output.
+    #[test]
+    fn files_with_one_stem_are_one_drive() {
+        let tmp = tempfile::tempdir().unwrap();
+        for f in ["trip.csv", "trip.mp4", "a.csv", "a.log", "b.csv"] {
+            std::fs::write(tmp.path().join(f), f).unwrap();
+        }
+        let (tasks, _) = discover_spec(&spec(tmp.path(), DriveLayout::Files)).unwrap();
+        let mut ids: Vec<(&str, usize)> = tasks.iter().map(|t| (t.id.as_str(), t.files.len())).collect();
+        ids.sort();
+        assert_eq!(ids, vec![("a", 2), ("b", 1), ("trip", 2)]);
+    }
+
+    // Two folders whose drive.json give the same id wrote into one partition.
+    #[test]
+    fn colliding_ids_are_refused_with_both_paths() {
+        let tmp = tempfile::tempdir().unwrap();
+        for d in ["x", "y", "a b", "a_b"] {
+            std::fs::create_dir(tmp.path().join(d)).unwrap();
+        }
+        std::fs::write(tmp.path().join("x/drive.json"), r#"{"id": "same"}"#).unwrap();
+        std::fs::write(tmp.path().join("y/drive.json"), r#"{"id": "same"}"#).unwrap();
+        let err = discover_spec(&spec(tmp.path(), DriveLayout::Folders)).unwrap_err().to_string();
+        assert!(err.contains("/x and ") && err.contains("/y both have the id `same`"), "{err}");
+        // `a b` and `a_b` do not collide: their partition names differ.
+        assert!(!err.contains("a_b"), "{err}");
+    }
+
+    #[test]
+    fn largest_drive_first() {
+        let tmp = tempfile::tempdir().unwrap();
+        for (d, n) in [("a", 10), ("b", 1000), ("c", 100)] {
+            std::fs::create_dir(tmp.path().join(d)).unwrap();
+            std::fs::write(tmp.path().join(d).join("can.csv"), vec![b'x'; n]).unwrap();
+        }
+        let (tasks, _) = discover_spec(&spec(tmp.path(), DriveLayout::Folders)).unwrap();
+        let order: Vec<(&str, u64)> = tasks.iter().map(|t| (t.id.as_str(), t.seq)).collect();
+        assert_eq!(order, vec![("b", 0), ("c", 1), ("a", 2)]);
+    }
 }

@@ -50,6 +50,10 @@ enum Cmd {
         /// File with one `host:port` line per process, in process order (default: localhost ports from 2101).
         #[arg(long)]
         hostfile: Option<PathBuf>,
+        /// Cores this process's threads share: workers, video decoders and their parallel
+        /// chunks (default: the number of cores).
+        #[arg(long)]
+        cores: Option<usize>,
     },
     /// Generate drives with known ground truth: dashcam video (H.264 MP4 files) and CAN logs
     /// (encoded through a DBC) of the same scripted drives, the true kinematics and events as
@@ -129,6 +133,7 @@ enum Cmd {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    init_logging();
     match real_main(cli) {
         Ok(code) => code,
         Err(e) => {
@@ -141,13 +146,23 @@ fn main() -> ExitCode {
     }
 }
 
+/// Logs to stderr through `tracing`, at the level `DASHFLOW_LOG` names (error, warn, info,
+/// debug, trace; default warn).
+fn init_logging() {
+    let level = std::env::var("DASHFLOW_LOG")
+        .ok()
+        .and_then(|l| l.parse::<tracing::Level>().ok())
+        .unwrap_or(tracing::Level::WARN);
+    tracing_subscriber::fmt().with_max_level(level).with_writer(std::io::stderr).with_target(false).init();
+}
+
 fn is_broken_pipe(e: &anyhow::Error) -> bool {
     e.chain().any(|c| c.downcast_ref::<std::io::Error>().is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe))
 }
 
 fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.cmd {
-        Cmd::Validate { pipeline } => match dashflow::config::load(&pipeline) {
+        Cmd::Validate { pipeline } => match dashflow::plan::load(&pipeline) {
             Ok(p) => {
                 println!(
                     "{}: ok ({} stages: {})",
@@ -155,6 +170,9 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
                     p.stages.len(),
                     p.stages.iter().map(|s| s.id.as_str()).collect::<Vec<_>>().join(" -> ")
                 );
+                for w in &p.warnings {
+                    println!("warning: {w}");
+                }
                 Ok(ExitCode::SUCCESS)
             }
             Err(d) => {
@@ -162,8 +180,8 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
                 Ok(ExitCode::from(2))
             }
         },
-        Cmd::Run { pipeline, workers, processes, process, hostfile } => {
-            let p = match dashflow::config::load(&pipeline) {
+        Cmd::Run { pipeline, workers, processes, process, hostfile, cores } => {
+            let p = match dashflow::plan::load(&pipeline) {
                 Ok(p) => p,
                 Err(d) => {
                     eprintln!("{d}");
@@ -198,7 +216,7 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
                 (None, n) => (0..n).map(|i| format!("127.0.0.1:{}", 2101 + i)).collect(),
             };
             let workers = workers.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-            let opts = RunOptions { workers, processes, process, hosts };
+            let opts = RunOptions { workers, processes, process, hosts, cores };
             let summary = engine::run(Arc::new(p), &opts).context("run failed")?;
             if process == 0 {
                 println!("{summary}");

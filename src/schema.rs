@@ -4,9 +4,12 @@
 
 use std::sync::{Arc, OnceLock};
 
+use std::collections::HashMap;
+
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef, TimeUnit};
 
-use crate::can::{frames_schema, kinematics::kinematics_schema, signals_schema};
+use crate::can::{kinematics::kinematics_schema, signals_schema, time_type};
+use crate::video::Encoding;
 
 /// Schema of the quarantine table: one row per bad file or bad part of a drive.
 pub fn quarantine_schema() -> SchemaRef {
@@ -26,16 +29,72 @@ pub fn quarantine_schema() -> SchemaRef {
 /// Table kinds with a contract file, and their schemas.
 pub fn table_schema(table: &str) -> Option<SchemaRef> {
     Some(match table {
-        "can_frames" => frames_schema(),
+        "can_frames" => crate::can::frames_schema(),
         "can_signals" => signals_schema(),
         "kinematics" => kinematics_schema(),
         "quarantine" => quarantine_schema(),
-        "video_frames" => crate::stages::video_decode::default_frames_schema(),
-        "video_frames_encoded" => {
-            crate::stages::video_decode::encoded_frames_schema(256, 256, crate::video::Encoding::Jpeg)
-        }
+        "video_frames" => default_frames_schema(),
+        "video_frames_encoded" => encoded_frames_schema(256, 256, Encoding::Jpeg),
         _ => return None,
     })
+}
+
+/// Schema of the frames table of encoded images: `image` (binary) instead of `pixels`, with the
+/// format and shape in the field's metadata.
+pub fn encoded_frames_schema(height: u32, width: u32, encoding: Encoding) -> SchemaRef {
+    let format = if encoding == Encoding::Png { "png" } else { "jpeg" };
+    let image = Field::new("image", DataType::Binary, false).with_metadata(HashMap::from([
+        ("dashflow.image_format".to_string(), format.to_string()),
+        ("dashflow.shape".to_string(), format!("[{height},{width},3]")),
+    ]));
+    let base = frames_schema(height, width);
+    let mut fields: Vec<Field> = base.fields()[..5].iter().map(|f| f.as_ref().clone()).collect();
+    fields.push(image);
+    fields.push(file_fault_field());
+    Arc::new(Schema::new(fields))
+}
+
+/// The frames schema for a spec.
+pub fn schema_for(height: u32, width: u32, encoding: Encoding) -> SchemaRef {
+    match encoding {
+        Encoding::Tensor => frames_schema(height, width),
+        _ => encoded_frames_schema(height, width, encoding),
+    }
+}
+
+/// Schema of the frames table for `height x width` RGB frames: the pixels are Arrow's canonical
+/// `arrow.fixed_shape_tensor` extension (uint8, shape [H, W, 3]).
+pub fn frames_schema(height: u32, width: u32) -> SchemaRef {
+    let n = (height * width * 3) as i32;
+    // The item field is nullable in the canonical storage type; pyarrow drops the extension
+    // from a file whose storage type differs.
+    let item = Arc::new(Field::new("item", DataType::UInt8, true));
+    let pixels = Field::new("pixels", DataType::FixedSizeList(item, n), false).with_metadata(HashMap::from([
+        ("ARROW:extension:name".to_string(), "arrow.fixed_shape_tensor".to_string()),
+        ("ARROW:extension:metadata".to_string(), format!("{{\"shape\":[{height},{width},3]}}")),
+    ]));
+    Arc::new(Schema::new(vec![
+        Field::new("source_file", DataType::Utf8, false),
+        Field::new("frame_index", DataType::UInt64, false),
+        Field::new("pts_ns", DataType::Int64, false),
+        Field::new("decoded_pts_ns", DataType::Int64, false),
+        Field::new("time", time_type(), true),
+        pixels,
+        file_fault_field(),
+    ]))
+}
+
+/// `file_fault`: null, or the reason code of the fault the frame's source file ended with
+/// (the frames decoded before a mid-stream fault are kept and flagged; the sink fills it in
+/// when the drive is committed).
+fn file_fault_field() -> Field {
+    Field::new("file_fault", DataType::Utf8, true)
+}
+
+/// The contract schema (default 256 x 256).
+pub fn default_frames_schema() -> SchemaRef {
+    static S: OnceLock<SchemaRef> = OnceLock::new();
+    S.get_or_init(|| frames_schema(256, 256)).clone()
 }
 
 /// All table kinds with a contract.

@@ -52,10 +52,10 @@ pub enum ReadError {
 
 impl ReadError {
     /// Short machine-readable reason code.
-    pub fn code(&self) -> &'static str {
+    pub fn code(&self) -> crate::stage::Reason {
         match self {
-            ReadError::Io { .. } => "io_error",
-            ReadError::NotACanLog { .. } => "not_a_can_log",
+            ReadError::Io { .. } => crate::stage::Reason::IoError,
+            ReadError::NotACanLog { .. } => crate::stage::Reason::NotACanLog,
         }
     }
 }

@@ -1,62 +1,38 @@
 //! The engine: the only timely / differential code. A validated pipeline becomes one timely
-//! dataflow per worker; drives are routed to workers by a stable hash of their id; each drive is
-//! one timestamp, and when the frontier passes it the sinks commit that drive's files.
+//! dataflow per worker, every stage wrapped generically ([`operators`]). Drives are handed to
+//! workers as they become free (largest first) by worker 0 of process 0, through a small
+//! dispatch dataflow; each drive is one timestamp, and its lifecycle (start, end, commit) is
+//! carried on the streams themselves, so a worker commits a drive as soon as it is done there.
 //! Run statistics are kept as a differential collection that updates as drives complete.
 
 pub mod operators;
+#[cfg(test)]
+mod tests;
 
-use std::collections::BTreeMap;
+use std::cell::{Cell, RefCell};
+use std::collections::{BTreeMap, HashSet, VecDeque};
 use std::path::PathBuf;
+use std::rc::Rc;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use arrow::record_batch::RecordBatch;
 use differential_dataflow::AsCollection;
 use differential_dataflow::operators::CountTotal;
 use timely::dataflow::InputHandleVec;
+use timely::dataflow::channels::pact::Pipeline as Pact;
 use timely::dataflow::operators::generic::Operator;
 use timely::dataflow::operators::vec::Input;
 use timely::dataflow::operators::vec::Map;
 use timely::dataflow::operators::{Concatenate, Exchange, Inspect, Probe};
 
-use crate::config::Pipeline;
 use crate::drive::{self, DriveTask};
-use crate::stages::StageSpec;
+use crate::plan::Pipeline;
+use crate::stage::{CoreBudget, InputMode, Instance, Issue, WorkerCtx};
+use operators::{Gate, Msg};
 
-/// Something that went wrong with part of a drive; becomes a quarantine row.
-#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
-pub struct Issue {
-    /// The drive.
-    pub drive: String,
-    /// The file, if the problem is in one file.
-    pub file: Option<String>,
-    /// The stage id.
-    pub stage: String,
-    /// Reason code (`not_a_can_log`, `malformed_lines`, ...).
-    pub reason: String,
-    /// Human-readable message.
-    pub message: String,
-    /// Skipped lines, for `malformed_lines`.
-    pub bad_lines: Option<u64>,
-}
-
-/// What flows between operators inside a worker.
-#[derive(Clone)]
-pub enum Item {
-    /// A batch from a stage's output port.
-    Batch {
-        /// The drive it belongs to.
-        drive: Arc<str>,
-        /// Output port of the producing stage.
-        port: usize,
-        /// The rows.
-        batch: RecordBatch,
-    },
-    /// A problem to quarantine.
-    Issue(Arc<Issue>),
-    /// A statistic to add to the run summary: (key, amount).
-    Stat(String, i64),
-}
+/// Drives a worker holds at once: the one it works on and the next, whose small inputs
+/// (kinematics) can be read while the large ones (frames) of the first still stream.
+pub const DRIVES_IN_FLIGHT: usize = 2;
 
 /// How to run: worker threads and, for cluster mode, processes.
 #[derive(Debug, Clone)]
@@ -69,11 +45,13 @@ pub struct RunOptions {
     pub process: usize,
     /// `host:port` of every process, in process order (cluster mode).
     pub hosts: Vec<String>,
+    /// Cores of this process that the run's threads share (default: all of them).
+    pub cores: Option<usize>,
 }
 
 impl Default for RunOptions {
     fn default() -> Self {
-        Self { workers: 1, processes: 1, process: 0, hosts: Vec::new() }
+        Self { workers: 1, processes: 1, process: 0, hosts: Vec::new(), cores: None }
     }
 }
 
@@ -88,7 +66,7 @@ pub struct Summary {
     pub issues: Vec<Issue>,
     /// Wall time of the run.
     pub wall: Duration,
-    /// Warnings from discovery.
+    /// Warnings from validation (DBC constructs not decoded, ...) and discovery.
     pub warnings: Vec<String>,
 }
 
@@ -114,6 +92,7 @@ impl Summary {
             "video_frames": self.stats.get("video_frames").copied().unwrap_or(0),
             "bad_lines": self.stats.get("bad_lines").copied().unwrap_or(0),
             "issues": self.issues,
+            "warnings": self.warnings,
             "wall_s": self.wall.as_secs_f64(),
             "rows_per_s": if self.wall.as_secs_f64() > 0.0 { self.rows_written() as f64 / self.wall.as_secs_f64() } else { 0.0 },
         })
@@ -158,14 +137,9 @@ impl std::fmt::Display for Summary {
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
 pub enum EngineError {
-    /// The drives folder could not be listed.
-    #[error("cannot list drives in {path}: {source}")]
-    Discover {
-        /// The folder.
-        path: PathBuf,
-        /// The error.
-        source: std::io::Error,
-    },
+    /// The drives could not be listed, or two of them have one id.
+    #[error(transparent)]
+    Discover(#[from] drive::DiscoverError),
     /// The output folder or the run summary could not be written.
     #[error("cannot write {path}: {source}")]
     Output {
@@ -183,20 +157,30 @@ pub enum EngineError {
 }
 
 /// Runs a pipeline to completion. Every process of a cluster calls this with the same
-/// pipeline; process 0 discovers the drives and returns the summary.
+/// pipeline; process 0 discovers the drives, hands them out and returns the summary.
 pub fn run(pipeline: Arc<Pipeline>, opts: &RunOptions) -> Result<Summary, EngineError> {
     let start = Instant::now();
-    let (tasks, warnings) = if opts.process == 0 {
-        drive::discover_spec(&pipeline.drives)
-            .map_err(|source| EngineError::Discover { path: pipeline.drives.path.clone(), source })?
+    for w in &pipeline.warnings {
+        tracing::warn!("{w}");
+    }
+    std::fs::create_dir_all(&pipeline.output)
+        .map_err(|source| EngineError::Output { path: pipeline.output.clone(), source })?;
+    let (tasks, mut warnings) = if opts.process == 0 {
+        let found = drive::discover_spec(&pipeline.drives)?;
+        // Process 0 hands out every drive, so nothing is written before this.
+        let removed = crate::sinks::parquet::clean_leftovers(&pipeline.output)
+            .map_err(|source| EngineError::Output { path: pipeline.output.clone(), source })?;
+        for r in removed {
+            tracing::info!("removed {} left by an interrupted run", r.display());
+        }
+        found
     } else {
         (Vec::new(), Vec::new())
     };
-    std::fs::create_dir_all(&pipeline.output)
-        .map_err(|source| EngineError::Output { path: pipeline.output.clone(), source })?;
     let n_drives = tasks.len() as u64;
     let pipeline_output = pipeline.output.clone();
-    let tasks = Arc::new(Mutex::new(Some(tasks)));
+    let queue = Arc::new(Mutex::new(VecDeque::from(tasks)));
+    let cores = Arc::new(opts.cores.map(CoreBudget::new).unwrap_or_default());
     let stats: Arc<Mutex<BTreeMap<(String, i64), i64>>> = Arc::default();
     let issues: Arc<Mutex<Vec<Issue>>> = Arc::default();
 
@@ -212,132 +196,12 @@ pub fn run(pipeline: Arc<Pipeline>, opts: &RunOptions) -> Result<Summary, Engine
         }
     };
     let config = timely::Config { communication, worker: timely::WorkerConfig::default() };
-    let (stats_w, issues_w) = (stats.clone(), issues.clone());
-    let guards = timely::execute(config, move |worker| {
-        let mut input: InputHandleVec<u64, DriveTask> = InputHandleVec::new();
-        let pipeline = pipeline.clone();
-        let (stats_w, issues_w) = (stats_w.clone(), issues_w.clone());
-        let is_leader = worker.index() == 0;
-        let probe = worker.dataflow::<u64, _, _>(|scope| {
-            let drives = scope.input_from(&mut input).exchange(|t: &DriveTask| stable_hash(&t.id));
-            let mut outputs: Vec<timely::dataflow::StreamVec<'_, u64, Item>> = Vec::new();
-            let mut side: Vec<timely::dataflow::StreamVec<'_, u64, Item>> = Vec::new();
-            for decl in &pipeline.stages {
-                // A sink also sees its upstream stage's issues about files, to flag the rows of
-                // files that ended in a fault.
-                let sink = matches!(decl.spec, StageSpec::ParquetSink(_));
-                let upstream = decl.input.as_ref().map(|r| {
-                    let port = r.port;
-                    outputs[r.stage].clone().flat_map(move |it| match &it {
-                        Item::Batch { port: p, .. } if *p == port => Some(it),
-                        Item::Issue(i) if sink && i.file.is_some() => Some(it),
-                        _ => None,
-                    })
-                });
-                let out = match &decl.spec {
-                    StageSpec::CanRead(spec) => operators::source(
-                        drives.clone(),
-                        &decl.id,
-                        "can_log",
-                        spec.globs(&pipeline.drives.can),
-                        spec.opener(),
-                        None,
-                    ),
-                    StageSpec::VideoDecode(spec) => operators::source(
-                        drives.clone(),
-                        &decl.id,
-                        "video",
-                        spec.globs(&pipeline.drives.video),
-                        spec.opener(&pipeline.drives.metadata),
-                        Some(crate::stages::video_decode::start_order(&pipeline.drives.metadata)),
-                    ),
-                    StageSpec::CanDecode(spec) => {
-                        operators::can_decode(upstream.expect("validated input"), &decl.id, (**spec).clone())
-                    }
-                    StageSpec::ParquetSink(spec) => operators::parquet_sink(
-                        upstream.expect("validated input"),
-                        &decl.id,
-                        crate::sinks::parquet::Layout {
-                            root: pipeline.output.clone(),
-                            table: spec.table.clone(),
-                            max_rows_per_file: spec.max_rows_per_file,
-                            row_group_rows: spec.row_group_rows,
-                            zstd_level: spec.zstd_level,
-                        },
-                    ),
-                    #[allow(unreachable_patterns)]
-                    _ => unreachable!("every stage kind has an operator"),
-                };
-                side.push(out.clone().flat_map(|it| match it {
-                    Item::Batch { .. } => None,
-                    other => Some(other),
-                }));
-                outputs.push(out);
-            }
-            let side = scope.concatenate(side);
-            // Quarantine rows are a table like any other, committed per drive.
-            let quarantine = operators::quarantine_sink(
-                side.clone(),
-                crate::sinks::parquet::Layout {
-                    root: pipeline.output.clone(),
-                    table: "quarantine".into(),
-                    max_rows_per_file: 1 << 20,
-                    row_group_rows: 1 << 16,
-                    zstd_level: 3,
-                },
-            );
-            let all = scope.concatenate([side, quarantine]);
-            all.clone()
-                .flat_map(|it| match it {
-                    Item::Issue(i) => Some((*i).clone()),
-                    _ => None,
-                })
-                .exchange(|_| 0)
-                .inspect(move |i| issues_w.lock().expect("issues").push(i.clone()));
-            // Statistics as a differential collection: totals per key, maintained as drives
-            // complete, gathered on worker 0.
-            let counted = all
-                .flat_map(|it| match it {
-                    Item::Stat(k, n) if n != 0 => Some((k, n)),
-                    _ => None,
-                })
-                .unary(timely::dataflow::channels::pact::Pipeline, "StatDiffs", |_, _| {
-                    move |input, output| {
-                        input.for_each(|cap, data| {
-                            let t = *cap.least().expect("one time");
-                            output.session(&cap).give_iterator(data.drain(..).map(|(k, n)| (k, t, n as isize)));
-                        });
-                    }
-                })
-                .as_collection()
-                .count_total();
-            let probe = counted
-                .inner
-                .exchange(|_| 0)
-                .inspect(move |((k, total), _t, diff)| {
-                    *stats_w.lock().expect("stats").entry((k.clone(), *total as i64)).or_default() += *diff as i64;
-                })
-                .probe();
-            probe.0
-        });
-        if is_leader {
-            let tasks = tasks.lock().expect("tasks").take().unwrap_or_default();
-            for t in tasks {
-                let seq = t.seq;
-                input.send(t);
-                input.advance_to(seq + 1);
-                worker.step();
-            }
-        }
-        input.close();
-        while !probe.done() {
-            worker.step_or_park(Some(Duration::from_millis(50)));
-        }
-    })
-    .map_err(EngineError::Start)?;
+    let shared = Shared { pipeline: pipeline.clone(), queue, cores, stats: stats.clone(), issues: issues.clone() };
+    let guards = timely::execute(config, move |worker| run_worker(worker, &shared)).map_err(EngineError::Start)?;
     for r in guards.join() {
         r.map_err(EngineError::Worker)?;
     }
+    warnings.splice(0..0, pipeline.warnings.iter().cloned());
     let mut summary = Summary { drives: n_drives, wall: Duration::ZERO, warnings, ..Default::default() };
     for ((k, total), net) in stats.lock().expect("stats").iter() {
         if *net > 0 {
@@ -356,12 +220,242 @@ pub fn run(pipeline: Arc<Pipeline>, opts: &RunOptions) -> Result<Summary, Engine
     Ok(summary)
 }
 
-/// FNV-1a: stable across processes and runs, unlike `DefaultHasher`'s keys.
-pub fn stable_hash(s: &str) -> u64 {
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    for b in s.bytes() {
-        h ^= b as u64;
-        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+/// What every worker of a process shares.
+struct Shared {
+    pipeline: Arc<Pipeline>,
+    /// The drives not yet handed out (filled on process 0 only; served by worker 0).
+    queue: Arc<Mutex<VecDeque<DriveTask>>>,
+    cores: Arc<CoreBudget>,
+    stats: Arc<Mutex<BTreeMap<(String, i64), i64>>>,
+    issues: Arc<Mutex<Vec<Issue>>>,
+}
+
+/// Drives handed to this worker and not yet fed into its dataflow; `done` once the queue ran dry.
+#[derive(Default)]
+struct Inbox {
+    tasks: VecDeque<DriveTask>,
+    done: bool,
+}
+
+fn run_worker(worker: &mut timely::worker::Worker, shared: &Shared) {
+    let index = worker.index();
+    let wctx = WorkerCtx { index, peers: worker.peers(), cores: shared.cores.clone() };
+    let inbox: Rc<RefCell<Inbox>> = Rc::default();
+    let in_flight: Rc<Cell<usize>> = Rc::default();
+    let requests = dispatch_dataflow(worker, shared.queue.clone(), inbox.clone());
+    let mut input: InputHandleVec<u64, DriveTask> = InputHandleVec::new();
+    let probe = worker.dataflow::<u64, _, _>(|scope| {
+        let drives = scope.input_from(&mut input);
+        let in_flight = in_flight.clone();
+        let done = move |_seq: u64| in_flight.set(in_flight.get() - 1);
+        let all = build_stages(drives, &shared.pipeline, &wctx, done);
+        collect(all, shared.issues.clone(), shared.stats.clone())
+    });
+    let (mut input, mut requests) = (Some(input), Some(requests));
+    let (mut asked, mut round, mut busy) = (false, 0u64, false);
+    loop {
+        let (tasks, finished) = {
+            let mut b = inbox.borrow_mut();
+            (std::mem::take(&mut b.tasks), b.done)
+        };
+        if !tasks.is_empty() || finished {
+            asked = false;
+        }
+        if let Some(inp) = input.as_mut() {
+            for t in tasks {
+                tracing::debug!(worker = index, drive = %t.id, seq = t.seq, "drive taken");
+                in_flight.set(in_flight.get() + 1);
+                inp.advance_to(t.seq);
+                inp.send(t);
+            }
+            inp.flush();
+        }
+        if finished {
+            if let Some(i) = input.take() {
+                i.close();
+            }
+            if let Some(r) = requests.take() {
+                r.close();
+            }
+        } else if !asked
+            && in_flight.get() < DRIVES_IN_FLIGHT
+            && let Some(r) = requests.as_mut()
+        {
+            r.send((index, DRIVES_IN_FLIGHT - in_flight.get()));
+            round += 1;
+            r.advance_to(round);
+            asked = true;
+        }
+        if (in_flight.get() > 0) != busy {
+            busy = !busy;
+            shared.cores.set_busy(busy);
+        }
+        if input.is_none() && probe.done() {
+            break;
+        }
+        worker.step_or_park(Some(Duration::from_millis(20)));
     }
-    h
+    if busy {
+        shared.cores.set_busy(false);
+    }
+}
+
+/// The dispatch dataflow: a worker with room sends `(worker, slots)`; worker 0 answers with up
+/// to `slots` drives from the queue (none: the queue is empty, the worker is done).
+fn dispatch_dataflow(
+    worker: &mut timely::worker::Worker,
+    queue: Arc<Mutex<VecDeque<DriveTask>>>,
+    inbox: Rc<RefCell<Inbox>>,
+) -> InputHandleVec<u64, (usize, usize)> {
+    let mut requests: InputHandleVec<u64, (usize, usize)> = InputHandleVec::new();
+    worker.dataflow::<u64, _, _>(|scope| {
+        scope
+            .input_from(&mut requests)
+            .exchange(|_| 0)
+            .unary::<timely::container::CapacityContainerBuilder<Vec<(usize, Vec<DriveTask>)>>, _, _, _>(
+                Pact,
+                "Dispatch",
+                move |_, _| {
+                    move |input, output| {
+                        input.for_each(|cap, data| {
+                            let mut q = queue.lock().expect("drive queue");
+                            let mut s = output.session(&cap);
+                            for (w, slots) in data.drain(..) {
+                                let tasks: Vec<DriveTask> = (0..slots).map_while(|_| q.pop_front()).collect();
+                                s.give((w, tasks));
+                            }
+                        });
+                    }
+                },
+            )
+            .exchange(|(w, _): &(usize, Vec<DriveTask>)| *w as u64)
+            .inspect(move |(_, tasks): &(usize, Vec<DriveTask>)| {
+                let mut b = inbox.borrow_mut();
+                if tasks.is_empty() {
+                    b.done = true;
+                } else {
+                    b.tasks.extend(tasks.iter().cloned());
+                }
+            });
+    });
+    requests
+}
+
+/// Wraps every stage of the pipeline as an operator and adds the quarantine sink; returns the
+/// side outputs (issues, statistics) of all of them.
+fn build_stages<'s>(
+    drives: timely::dataflow::StreamVec<'s, u64, DriveTask>,
+    pipeline: &Pipeline,
+    wctx: &WorkerCtx,
+    done: impl FnMut(u64) + 'static,
+) -> timely::dataflow::StreamVec<'s, u64, Msg> {
+    let scope = drives.scope();
+    let (stage_gates, source_gates) = gates(pipeline);
+    let mut outputs: Vec<timely::dataflow::StreamVec<'s, u64, Msg>> = Vec::new();
+    for (si, decl) in pipeline.stages.iter().enumerate() {
+        let out = match decl.stage.instantiate(wctx) {
+            Instance::Source(src) => operators::source(drives.clone(), &decl.id, src, source_gates[si].clone()),
+            Instance::Operator(op) => {
+                let inputs = decl
+                    .inputs
+                    .iter()
+                    .map(|r| {
+                        let port = r.port;
+                        outputs[r.stage].clone().flat_map(move |m| m.for_port(port).then_some(m))
+                    })
+                    .collect();
+                let modes = decl.inputs.iter().map(|r| r.mode).collect();
+                operators::operator(inputs, modes, &decl.id, op, stage_gates[si].clone())
+            }
+        };
+        outputs.push(out);
+    }
+    let side: Vec<_> = outputs
+        .iter()
+        .map(|s| {
+            s.clone()
+                .flat_map(|m| matches!(m, Msg::Start(_) | Msg::End(_) | Msg::Issue(..) | Msg::Stat(..)).then_some(m))
+        })
+        .collect();
+    let side = scope.concatenate(side);
+    let layout = crate::sinks::parquet::Layout {
+        root: pipeline.output.clone(),
+        table: "quarantine".into(),
+        max_rows_per_file: 1 << 20,
+        row_group_rows: 1 << 16,
+        row_group_bytes: 64 << 20,
+        zstd_level: 3,
+    };
+    let quarantine = operators::quarantine_sink(side.clone(), pipeline.stages.len(), layout, done);
+    scope.concatenate([side, quarantine])
+}
+
+/// The gate of each stage that buffers some inputs and streams others, and for each source the
+/// gates it waits on: those of stages it feeds only through streamed inputs.
+fn gates(pipeline: &Pipeline) -> (Vec<Option<Gate>>, Vec<Vec<Gate>>) {
+    let n = pipeline.stages.len();
+    let mut sources: Vec<HashSet<usize>> = Vec::with_capacity(n);
+    for (i, d) in pipeline.stages.iter().enumerate() {
+        let mut s: HashSet<usize> = d.inputs.iter().flat_map(|r| sources[r.stage].iter().copied()).collect();
+        if d.inputs.is_empty() {
+            s.insert(i);
+        }
+        sources.push(s);
+    }
+    let mut stage_gates = vec![None; n];
+    let mut source_gates = vec![Vec::new(); n];
+    for (i, d) in pipeline.stages.iter().enumerate() {
+        let of = |mode: InputMode| -> HashSet<usize> {
+            d.inputs.iter().filter(|r| r.mode == mode).flat_map(|r| sources[r.stage].iter().copied()).collect()
+        };
+        let (buffered, streamed) = (of(InputMode::Buffered), of(InputMode::Streamed));
+        if buffered.is_empty() || streamed.is_empty() {
+            continue;
+        }
+        let gate = Gate::default();
+        for s in streamed.difference(&buffered) {
+            source_gates[*s].push(gate.clone());
+        }
+        stage_gates[i] = Some(gate);
+    }
+    (stage_gates, source_gates)
+}
+
+/// Gathers issues and statistics on worker 0 (statistics as a differential collection, totals
+/// per key maintained as drives complete); returns the probe that says the run is done.
+fn collect<'s>(
+    all: timely::dataflow::StreamVec<'s, u64, Msg>,
+    issues: Arc<Mutex<Vec<Issue>>>,
+    stats: Arc<Mutex<BTreeMap<(String, i64), i64>>>,
+) -> timely::dataflow::operators::probe::Handle<u64> {
+    all.clone()
+        .flat_map(|m| match m {
+            Msg::Issue(_, i) => Some((*i).clone()),
+            _ => None,
+        })
+        .exchange(|_| 0)
+        .inspect(move |i| issues.lock().expect("issues").push(i.clone()));
+    let counted = all
+        .flat_map(|m| match m {
+            Msg::Stat(k, n) if n != 0 => Some((k, n)),
+            _ => None,
+        })
+        .unary(Pact, "StatDiffs", |_, _| {
+            move |input, output| {
+                input.for_each(|cap, data| {
+                    let t = *cap.least().expect("one time");
+                    output.session(&cap).give_iterator(data.drain(..).map(|(k, n)| (k, t, n as isize)));
+                });
+            }
+        })
+        .as_collection()
+        .count_total();
+    counted
+        .inner
+        .exchange(|_| 0)
+        .inspect(move |((k, total), _t, diff)| {
+            *stats.lock().expect("stats").entry((k.clone(), *total as i64)).or_default() += *diff as i64;
+        })
+        .probe()
+        .0
 }

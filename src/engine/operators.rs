@@ -1,153 +1,164 @@
-//! Stages as timely operators. Sources produce a bounded number of batches per activation and
-//! reschedule themselves, so a long drive never sits in memory whole; sinks write batches as
-//! they arrive and commit a drive when the input frontier passes its timestamp.
+//! Timely operators that wrap any stage: sources, operators of any number of inputs, and the
+//! implicit quarantine sink. They own the drive lifecycle: every stream carries an explicit
+//! `Start` and `End` of each drive, an operator's `on_drive_end` runs once all its inputs have
+//! ended the drive, and the end is then forwarded. Nothing here waits for the frontier: it only
+//! says the run is done.
 
-use std::collections::{HashMap, VecDeque};
-use std::path::{Path, PathBuf};
+use std::cell::RefCell;
+use std::collections::{HashMap, HashSet, VecDeque};
+use std::rc::Rc;
 use std::sync::Arc;
 
 use arrow::array::{ArrayRef, StringArray, UInt64Array};
 use arrow::record_batch::RecordBatch;
 use timely::dataflow::StreamVec;
 use timely::dataflow::channels::pact::Pipeline;
-use timely::dataflow::operators::generic::Operator;
-use timely::dataflow::operators::{Capability, InputCapability};
+use timely::dataflow::operators::Capability;
+use timely::dataflow::operators::Concatenate;
+use timely::dataflow::operators::generic::Operator as _;
+use timely::dataflow::operators::vec::Map;
+use timely::scheduling::Activator;
 
-use super::{Issue, Item};
-use crate::drive::{self, DriveTask};
+use crate::drive::DriveTask;
 use crate::schema::quarantine_schema;
 use crate::sinks::parquet::{DriveWriter, Layout};
-use crate::stages::can_decode::{CanDecodeSpec, CanDecoder};
+use crate::stage::{DriveCtx, InputMode, Issue, Operator, Out, Progress, Source};
 
 /// Batches a source emits per activation before yielding to downstream operators.
-const BATCHES_PER_ACTIVATION: usize = 4;
+pub const BATCHES_PER_ACTIVATION: usize = 4;
 
-/// One file of a drive being read by a source stage.
-pub trait FileSource {
-    /// The next batch of rows; `None` at the end of the file (or at a fault it reports in
-    /// [`FileSource::finish`]).
-    fn next_batch(&mut self) -> Option<RecordBatch>;
-    /// Statistics and issues of the file, once it is done.
-    fn finish(self: Box<Self>, drive: &Arc<str>, stage: &str) -> Vec<Item>;
+/// What flows between operators inside a worker.
+#[derive(Clone)]
+pub enum Msg {
+    /// A drive starts on this stream.
+    Start(Arc<DriveCtx>),
+    /// A batch of drive `seq` on output port `port`.
+    Batch {
+        /// The drive.
+        seq: u64,
+        /// Output port of the producing stage.
+        port: usize,
+        /// The rows.
+        batch: RecordBatch,
+    },
+    /// A file of drive `seq` ended in a fault (passed on through every later stage).
+    Fault(u64, Arc<Issue>),
+    /// A problem with drive `seq` to quarantine (side output: read by the quarantine sink only).
+    Issue(u64, Arc<Issue>),
+    /// A statistic for the run summary: (key, amount) (side output).
+    Stat(String, i64),
+    /// The drive ends on this stream.
+    End(u64),
 }
 
-/// Opens a file for a source stage, or says why it cannot be read (a quarantine row).
-pub type Opener = Box<dyn Fn(&Path) -> Result<Box<dyn FileSource>, (&'static str, String)>>;
+impl Msg {
+    /// Whether a consumer of output port `port` sees this message.
+    pub fn for_port(&self, port: usize) -> bool {
+        match self {
+            Msg::Batch { port: p, .. } => *p == port,
+            Msg::Start(_) | Msg::End(_) | Msg::Fault(..) => true,
+            Msg::Issue(..) | Msg::Stat(..) => false,
+        }
+    }
+}
 
-/// Puts a drive's files (found in name order) in the order a source reads them.
-pub type Order = Box<dyn Fn(&mut Vec<PathBuf>)>;
+/// Turns a hook's output into messages of drive `seq`, in emission order per kind: issues and
+/// statistics first (they describe what came before), then faults, then batches.
+fn messages(seq: u64, out: Out) -> impl Iterator<Item = Msg> {
+    let issues = out.issues.into_iter().map(move |i| Msg::Issue(seq, Arc::new(i)));
+    let stats = out.stats.into_iter().map(|(k, n)| Msg::Stat(k, n));
+    let faults = out.faults.into_iter().map(move |f| Msg::Fault(seq, f));
+    let batches = out.batches.into_iter().map(move |(port, batch)| Msg::Batch { seq, port, batch });
+    issues.chain(stats).chain(batches).chain(faults)
+}
 
-struct DriveRead {
+/// A worker-local gate between a stage with buffered inputs and the sources that feed only its
+/// streamed inputs: a source does not read a drive until the stage has all of the drive's
+/// buffered inputs, so memory holds those (small) and a few batches of the streamed ones.
+#[derive(Clone, Default)]
+pub struct Gate(Rc<RefCell<GateState>>);
+
+#[derive(Default)]
+struct GateState {
+    open: HashSet<u64>,
+    waiters: Vec<Activator>,
+}
+
+impl Gate {
+    /// Whether drive `seq` may stream.
+    pub fn is_open(&self, seq: u64) -> bool {
+        self.0.borrow().open.contains(&seq)
+    }
+
+    fn open(&self, seq: u64) {
+        let mut s = self.0.borrow_mut();
+        s.open.insert(seq);
+        for a in &s.waiters {
+            a.activate();
+        }
+    }
+
+    fn forget(&self, seq: u64) {
+        self.0.borrow_mut().open.remove(&seq);
+    }
+
+    fn wake(&self, a: Activator) {
+        self.0.borrow_mut().waiters.push(a);
+    }
+}
+
+struct SourceDrive {
     cap: Capability<u64>,
-    drive: Arc<str>,
-    files: VecDeque<PathBuf>,
-    current: Option<Box<dyn FileSource>>,
+    ctx: Arc<DriveCtx>,
+    started: bool,
 }
 
-/// Builds a quarantine item.
-pub fn issue(
-    drive: &Arc<str>,
-    file: Option<&Path>,
-    stage: &str,
-    reason: &str,
-    message: String,
-    bad_lines: Option<u64>,
-) -> Item {
-    Item::Issue(Arc::new(Issue {
-        drive: drive.to_string(),
-        file: file.map(|p| p.display().to_string()),
-        stage: stage.to_string(),
-        reason: reason.to_string(),
-        message,
-        bad_lines,
-    }))
-}
-
-/// A source stage as an operator over the drives routed to this worker: the drive's files
-/// matching `globs`, in name order or the order `order` puts them in, each read batch by batch. At most
-/// `BATCHES_PER_ACTIVATION` batches leave per activation before the operator reschedules
-/// itself, so downstream operators drain them first and memory stays bounded.
+/// A source stage as an operator over the drives this worker took, one drive at a time. A
+/// drive's `Start` goes out when it arrives, its batches once every gate it waits on is open,
+/// at most `BATCHES_PER_ACTIVATION` per activation (the operator reschedules itself, so
+/// downstream operators drain them first and memory stays bounded).
 pub fn source<'s>(
     drives: StreamVec<'s, u64, DriveTask>,
     id: &str,
-    what: &'static str,
-    globs: &[String],
-    open: Opener,
-    order: Option<Order>,
-) -> StreamVec<'s, u64, Item> {
+    mut src: Box<dyn Source>,
+    gates: Vec<Gate>,
+) -> StreamVec<'s, u64, Msg> {
     let stage = id.to_string();
-    let globs = drive::globset(globs).expect("validated globs");
     let scope = drives.scope();
     drives.unary_frontier(Pipeline, &format!("source:{id}"), move |_cap, info| {
         let activator = scope.activator_for(info.address.clone());
-        let mut pending: VecDeque<DriveRead> = VecDeque::new();
+        for g in &gates {
+            g.wake(activator.clone());
+        }
+        let mut pending: VecDeque<SourceDrive> = VecDeque::new();
         move |(input, _frontier), output| {
             input.for_each(|cap, data| {
                 for task in data.drain(..) {
                     let cap = cap.delayed(&task.seq, output.output_index());
-                    let drive: Arc<str> = task.id.as_str().into();
-                    let files = match drive::files(&task.dir, &globs) {
-                        Ok(mut f) => {
-                            if let Some(order) = &order {
-                                order(&mut f);
-                            }
-                            f
-                        }
-                        Err(e) => {
-                            output.session(&cap).give(issue(
-                                &drive,
-                                Some(&task.dir),
-                                &stage,
-                                "io_error",
-                                e.to_string(),
-                                None,
-                            ));
-                            Vec::new()
-                        }
-                    };
-                    if files.is_empty() {
-                        let why = format!("no {what} matches the stage's globs");
-                        output.session(&cap).give(issue(
-                            &drive,
-                            Some(&task.dir),
-                            &stage,
-                            &format!("no_{what}_files"),
-                            why,
-                            None,
-                        ));
-                    }
-                    // An empty batch first: every table downstream learns of the drive even if
-                    // it gets no rows, so a rerun replaces (removes) its old partition.
-                    let marker = RecordBatch::new_empty(Arc::new(arrow::datatypes::Schema::empty()));
-                    output.session(&cap).give(Item::Batch { drive: drive.clone(), port: 0, batch: marker });
-                    pending.push_back(DriveRead { cap, drive, files: files.into(), current: None });
+                    let ctx = Arc::new(task.ctx());
+                    output.session(&cap).give(Msg::Start(ctx.clone()));
+                    pending.push_back(SourceDrive { cap, ctx, started: false });
                 }
             });
             let mut budget = BATCHES_PER_ACTIVATION;
             while budget > 0 {
                 let Some(cur) = pending.front_mut() else { break };
-                if cur.current.is_none() {
-                    let Some(path) = cur.files.pop_front() else {
-                        pending.pop_front();
-                        continue;
-                    };
-                    match open(&path) {
-                        Ok(r) => cur.current = Some(r),
-                        Err((code, message)) => {
-                            output.session(&cur.cap).give(issue(&cur.drive, Some(&path), &stage, code, message, None));
-                            continue;
-                        }
-                    }
+                let mut out = Out::new(&stage);
+                if !cur.started {
+                    cur.started = true;
+                    src.start_drive(&cur.ctx, &mut out);
                 }
-                match cur.current.as_mut().expect("open file").next_batch() {
-                    Some(batch) => {
-                        output.session(&cur.cap).give(Item::Batch { drive: cur.drive.clone(), port: 0, batch });
-                        budget -= 1;
-                    }
-                    None => {
-                        let items = cur.current.take().expect("open file").finish(&cur.drive, &stage);
-                        output.session(&cur.cap).give_iterator(items.into_iter());
-                    }
+                if gates.iter().any(|g| !g.is_open(cur.ctx.seq)) {
+                    output.session(&cur.cap).give_iterator(messages(cur.ctx.seq, out));
+                    // Woken by the gate.
+                    return;
+                }
+                let progress = src.poll(&cur.ctx, budget, &mut out);
+                budget = budget.saturating_sub(out.batches.len().max(1));
+                output.session(&cur.cap).give_iterator(messages(cur.ctx.seq, out));
+                if progress == Progress::Done {
+                    let done = pending.pop_front().expect("front");
+                    output.session(&done.cap).give(Msg::End(done.ctx.seq));
                 }
             }
             if !pending.is_empty() {
@@ -157,157 +168,191 @@ pub fn source<'s>(
     })
 }
 
-/// `can_decode` as an operator.
-pub fn can_decode<'s>(input: StreamVec<'s, u64, Item>, id: &str, spec: CanDecodeSpec) -> StreamVec<'s, u64, Item> {
-    // Output ports: signals, and kinematics when configured.
-    let ports = 1 + usize::from(spec.kinematics.is_some());
-    let mut decoder = CanDecoder::new(spec);
-    let mut open: Vec<(u64, Arc<str>)> = Vec::new();
-    input.unary_frontier(Pipeline, &format!("can_decode:{id}"), move |_cap, _info| {
-        move |(input, frontier), output| {
-            input.for_each(|cap, data| {
-                let mut s = output.session(&cap);
-                for item in data.drain(..) {
-                    if let Item::Batch { drive, batch, .. } = item {
-                        if !open.iter().any(|(t, d)| *t == time_of(&cap) && *d == drive) {
-                            open.push((time_of(&cap), drive.clone()));
-                        }
-                        if batch.num_columns() == 0 {
-                            // The drive marker: passed on to every output port.
-                            for port in 0..ports {
-                                s.give(Item::Batch { drive: drive.clone(), port, batch: batch.clone() });
-                            }
-                            continue;
-                        }
-                        for (port, b) in decoder.process(&drive, &batch) {
-                            s.give(Item::Batch { drive: drive.clone(), port, batch: b });
-                        }
-                    }
-                }
-            });
-            open.retain(|(t, d)| {
-                let live = frontier.less_equal(t);
-                if !live {
-                    decoder.finish_drive(d);
-                }
-                live
-            });
-        }
-    })
+struct OpDrive {
+    cap: Capability<u64>,
+    ctx: Arc<DriveCtx>,
+    ended: Vec<bool>,
+    /// Messages of streamed inputs that came before every buffered input ended the drive.
+    held: Vec<(usize, Msg)>,
+    gate_open: bool,
 }
 
-/// `parquet_sink` as an operator: writes as batches arrive, commits on the frontier.
-pub fn parquet_sink<'s>(input: StreamVec<'s, u64, Item>, id: &str, layout: Layout) -> StreamVec<'s, u64, Item> {
+/// Any operator stage over its inputs (each an upstream stream already filtered to the port
+/// it reads). With buffered inputs, batches of streamed inputs of a drive are held until every
+/// buffered input has ended the drive; `gate` is opened then, so the sources that feed only
+/// streamed inputs start reading it.
+pub fn operator<'s>(
+    inputs: Vec<StreamVec<'s, u64, Msg>>,
+    modes: Vec<InputMode>,
+    id: &str,
+    mut op: Box<dyn Operator>,
+    gate: Option<Gate>,
+) -> StreamVec<'s, u64, Msg> {
     let stage = id.to_string();
-    let table = layout.table.clone();
-    let mut writers: HashMap<u64, (Capability<u64>, Arc<str>, DriveWriter, bool)> = HashMap::new();
-    // Per drive: source files the upstream stage reported a fault for, with the reason.
-    let mut faults: HashMap<u64, HashMap<String, String>> = HashMap::new();
-    input.unary_frontier(Pipeline, &format!("parquet_sink:{id}"), move |_cap, _info| {
-        move |(input, frontier), output| {
+    let n = inputs.len();
+    let scope = inputs[0].scope();
+    let tagged: Vec<StreamVec<'s, u64, (usize, Msg)>> =
+        inputs.into_iter().enumerate().map(|(i, s)| s.map(move |m| (i, m))).collect();
+    let merged = if n == 1 { tagged.into_iter().next().expect("one input") } else { scope.concatenate(tagged) };
+    let buffered: Vec<bool> = modes.iter().map(|m| *m == InputMode::Buffered).collect();
+    let mut drives: HashMap<u64, OpDrive> = HashMap::new();
+    merged.unary_frontier(Pipeline, &format!("stage:{id}"), move |_cap, _info| {
+        move |(input, _frontier), output| {
             input.for_each(|cap, data| {
-                for item in data.drain(..) {
-                    if let Item::Issue(i) = &item
-                        && let Some(file) = &i.file
+                for (i, msg) in data.drain(..) {
+                    let seq = match &msg {
+                        Msg::Start(c) => c.seq,
+                        Msg::Batch { seq, .. } | Msg::Fault(seq, _) | Msg::End(seq) => *seq,
+                        Msg::Issue(..) | Msg::Stat(..) => continue,
+                    };
+                    if let Msg::Start(ctx) = &msg
+                        && !drives.contains_key(&seq)
                     {
-                        // Tables name source files by path or by file name.
-                        let of_drive = faults.entry(time_of(&cap)).or_default();
-                        of_drive.insert(file.clone(), i.reason.clone());
-                        if let Some(name) = Path::new(file).file_name() {
-                            of_drive.insert(name.to_string_lossy().into_owned(), i.reason.clone());
+                        let cap = cap.retain_least(output.output_index()).expect("a drive's data has one time");
+                        let mut out = Out::new(&stage);
+                        op.on_drive_start(ctx, &mut out);
+                        {
+                            let mut s = output.session(&cap);
+                            s.give(Msg::Start(ctx.clone()));
+                            s.give_iterator(messages(seq, out));
                         }
+                        let gate_open = !buffered.iter().any(|b| *b);
+                        if gate_open && let Some(g) = &gate {
+                            g.open(seq);
+                        }
+                        drives.insert(
+                            seq,
+                            OpDrive { cap, ctx: ctx.clone(), ended: vec![false; n], held: Vec::new(), gate_open },
+                        );
+                    }
+                    let Some(d) = drives.get_mut(&seq) else {
+                        panic!("stage {stage}: a message of drive {seq} before its start");
+                    };
+                    if !buffered[i] && !d.gate_open && !matches!(msg, Msg::Start(_)) {
+                        d.held.push((i, msg));
                         continue;
                     }
-                    if let Item::Batch { drive, batch, .. } = item {
-                        let t = time_of(&cap);
-                        let entry = writers.entry(t).or_insert_with(|| {
-                            (
-                                cap.retain_least(output.output_index()).expect("a drive's data has one time"),
-                                drive.clone(),
-                                DriveWriter::new(layout.clone(), &drive),
-                                false,
-                            )
-                        });
-                        if entry.3 {
-                            continue;
-                        }
-                        if let Err(e) = entry.2.write(&batch) {
-                            entry.3 = true;
-                            output.session(&entry.0).give(issue(
-                                &drive,
-                                None,
-                                &stage,
-                                "write_failed",
-                                e.to_string(),
-                                None,
-                            ));
+                    deliver(&mut *op, &stage, d, i, msg, &buffered, gate.as_ref(), output);
+                    if d.ended.iter().all(|e| *e) {
+                        let d = drives.remove(&seq).expect("present");
+                        let mut out = Out::new(&stage);
+                        op.on_drive_end(&d.ctx, &mut out);
+                        let mut s = output.session(&d.cap);
+                        s.give_iterator(messages(seq, out));
+                        s.give(Msg::End(seq));
+                        if let Some(g) = &gate {
+                            g.forget(seq);
                         }
                     }
                 }
             });
-            let done: Vec<u64> = writers.keys().copied().filter(|t| !frontier.less_equal(t)).collect();
-            faults.retain(|t, _| frontier.less_equal(t) || writers.contains_key(t));
-            for t in done {
-                let (cap, drive, mut w, failed) = writers.remove(&t).expect("present");
-                let mut s = output.session(&cap);
-                if failed {
-                    w.abort();
-                    continue;
-                }
-                if let Err(e) = w.flag_faulted_files(&faults.remove(&t).unwrap_or_default()) {
-                    s.give(issue(&drive, None, &stage, "write_failed", e.to_string(), None));
-                    w.abort();
-                    continue;
-                }
-                match w.commit() {
-                    Ok((rows, files)) => {
-                        s.give(Item::Stat(format!("rows/{table}"), rows as i64));
-                        s.give(Item::Stat(format!("files/{table}"), files as i64));
-                    }
-                    Err(e) => s.give(issue(&drive, None, &stage, "commit_failed", e.to_string(), None)),
-                }
-            }
         }
     })
 }
 
-/// Writes the run's issues into the `quarantine` table, one partition per drive.
-pub fn quarantine_sink<'s>(input: StreamVec<'s, u64, Item>, layout: Layout) -> StreamVec<'s, u64, Item> {
-    let mut pending: HashMap<u64, (Capability<u64>, Vec<Arc<Issue>>)> = HashMap::new();
+type Output<'a> = timely::dataflow::operators::generic::OutputBuilderSession<
+    'a,
+    u64,
+    timely::container::CapacityContainerBuilder<Vec<Msg>>,
+>;
+
+/// Calls the hook for one message of input `i` (and, once every buffered input has ended the
+/// drive, for the streamed messages held until then).
+#[allow(clippy::too_many_arguments)]
+fn deliver(
+    op: &mut dyn Operator,
+    stage: &str,
+    d: &mut OpDrive,
+    i: usize,
+    msg: Msg,
+    buffered: &[bool],
+    gate: Option<&Gate>,
+    output: &mut Output<'_>,
+) {
+    let mut out = Out::new(stage);
+    match msg {
+        Msg::Batch { batch, .. } => op.on_batch(&d.ctx, i, &batch, &mut out),
+        Msg::Fault(_, f) => op.on_file_fault(&d.ctx, i, &f, &mut out),
+        Msg::End(_) => d.ended[i] = true,
+        Msg::Start(_) | Msg::Issue(..) | Msg::Stat(..) => {}
+    }
+    output.session(&d.cap).give_iterator(messages(d.ctx.seq, out));
+    let all_buffered = buffered.iter().zip(&d.ended).all(|(b, e)| !b || *e);
+    if !d.gate_open && all_buffered {
+        d.gate_open = true;
+        if let Some(g) = gate {
+            g.open(d.ctx.seq);
+        }
+        for (j, m) in std::mem::take(&mut d.held) {
+            deliver(op, stage, d, j, m, buffered, gate, output);
+        }
+    }
+}
+
+struct QDrive {
+    cap: Capability<u64>,
+    ctx: Arc<DriveCtx>,
+    ends: usize,
+    issues: Vec<Arc<Issue>>,
+}
+
+/// Writes the run's issues into the `quarantine` table, one partition per drive, committed
+/// like any table once every stage (`stages` of them, each a concatenated input) has ended the
+/// drive: a drive without issues commits an empty partition, which removes the rows of an
+/// earlier run. `done` is told each drive that is complete on this worker.
+pub fn quarantine_sink<'s>(
+    input: StreamVec<'s, u64, Msg>,
+    stages: usize,
+    layout: Layout,
+    mut done: impl FnMut(u64) + 'static,
+) -> StreamVec<'s, u64, Msg> {
+    let mut drives: HashMap<u64, QDrive> = HashMap::new();
     input.unary_frontier(Pipeline, "quarantine", move |_cap, _info| {
-        move |(input, frontier), output| {
+        move |(input, _frontier), output| {
             input.for_each(|cap, data| {
-                for item in data.drain(..) {
-                    if let Item::Issue(i) = item {
-                        pending
-                            .entry(time_of(&cap))
-                            .or_insert_with(|| {
-                                (
-                                    cap.retain_least(output.output_index()).expect("a drive's data has one time"),
-                                    Vec::new(),
-                                )
-                            })
-                            .1
-                            .push(i);
+                for msg in data.drain(..) {
+                    let seq = match &msg {
+                        Msg::Start(ctx) => {
+                            drives.entry(ctx.seq).or_insert_with(|| QDrive {
+                                cap: cap.retain_least(output.output_index()).expect("one time"),
+                                ctx: ctx.clone(),
+                                ends: 0,
+                                issues: Vec::new(),
+                            });
+                            continue;
+                        }
+                        Msg::Issue(seq, i) => {
+                            drives
+                                .get_mut(seq)
+                                .expect("a drive's start comes before its issues")
+                                .issues
+                                .push(i.clone());
+                            continue;
+                        }
+                        Msg::End(seq) => *seq,
+                        _ => continue,
+                    };
+                    let d = drives.get_mut(&seq).expect("a drive's start comes before its end");
+                    d.ends += 1;
+                    if d.ends < stages {
+                        continue;
                     }
+                    let d = drives.remove(&seq).expect("present");
+                    let mut s = output.session(&d.cap);
+                    let mut w = DriveWriter::new(layout.clone(), &d.ctx.id);
+                    let res = if d.issues.is_empty() { Ok(()) } else { w.write(&issues_batch(&d.issues)) };
+                    match res.and_then(|_| w.commit()) {
+                        Ok((rows, files)) => {
+                            s.give(Msg::Stat("rows/quarantine".into(), rows as i64));
+                            s.give(Msg::Stat("files/quarantine".into(), files as i64));
+                        }
+                        // Reported, not re-quarantined: the summary still lists every issue.
+                        Err(e) => tracing::error!(drive = %d.ctx.id, "cannot write the quarantine rows: {e}"),
+                    }
+                    tracing::debug!(drive = %d.ctx.id, "drive done");
+                    done(seq);
                 }
             });
-            let done: Vec<u64> = pending.keys().copied().filter(|t| !frontier.less_equal(t)).collect();
-            for t in done {
-                let (cap, issues) = pending.remove(&t).expect("present");
-                let batch = issues_batch(&issues);
-                let mut w = DriveWriter::new(layout.clone(), &issues[0].drive);
-                let res = w.write(&batch).and_then(|_| w.commit());
-                let mut s = output.session(&cap);
-                match res {
-                    Ok((rows, files)) => {
-                        s.give(Item::Stat("rows/quarantine".into(), rows as i64));
-                        s.give(Item::Stat("files/quarantine".into(), files as i64));
-                    }
-                    // Reported, not re-quarantined: the summary still lists every issue.
-                    Err(e) => eprintln!("error: cannot write quarantine rows of drive {}: {e}", issues[0].drive),
-                }
-            }
         }
     })
 }
@@ -323,9 +368,4 @@ fn issues_batch(issues: &[Arc<Issue>]) -> RecordBatch {
         Arc::new(UInt64Array::from(sorted.iter().map(|i| i.bad_lines).collect::<Vec<_>>())),
     ];
     RecordBatch::try_new(quarantine_schema(), cols).expect("quarantine schema")
-}
-
-/// The time of a capability for one drive (every message of a drive carries one time).
-fn time_of(cap: &InputCapability<u64>) -> u64 {
-    *cap.least().expect("a drive's data has one time")
 }

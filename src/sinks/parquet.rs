@@ -1,7 +1,9 @@
 //! Hive-partitioned Parquet datasets (`OUT/<table>/drive=<id>/part-NNNNN.parquet`, zstd) whose
 //! drives are committed atomically: a drive's files are written into a hidden temporary folder
 //! and renamed into place only once the drive is complete, so readers see all of a drive's
-//! files or none, and a rerun replaces a drive's old files in one step.
+//! files or none, and a rerun replaces a drive's old files in one step (`renameat2` with
+//! `RENAME_EXCHANGE` on Linux). Leftovers of a crashed run are removed at the start of the next
+//! ([`clean_leftovers`]).
 
 use std::fs::{self, File};
 use std::path::{Path, PathBuf};
@@ -11,6 +13,9 @@ use parquet::arrow::ArrowWriter;
 use parquet::basic::{Compression, ZstdLevel};
 use parquet::file::metadata::KeyValue;
 use parquet::file::properties::WriterProperties;
+use parquet::schema::types::ColumnPath;
+
+use crate::drive::partition_value;
 
 /// Errors while writing a dataset.
 #[derive(Debug, thiserror::Error)]
@@ -45,6 +50,9 @@ pub struct Layout {
     pub max_rows_per_file: usize,
     /// Rows per row group.
     pub row_group_rows: usize,
+    /// Bytes per row group (encoded, as the writer estimates them): the writer holds a row
+    /// group in memory until it is flushed, so this bounds a sink's memory with large rows.
+    pub row_group_bytes: usize,
     /// zstd level.
     pub zstd_level: i32,
 }
@@ -63,11 +71,6 @@ pub struct DriveWriter {
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> SinkError + '_ {
     move |source| SinkError::Io { path: path.to_path_buf(), source }
-}
-
-/// Makes a drive id safe as a single path component.
-pub fn partition_value(drive: &str) -> String {
-    drive.chars().map(|c| if c.is_ascii_alphanumeric() || "-_.".contains(c) { c } else { '_' }).collect()
 }
 
 impl DriveWriter {
@@ -100,7 +103,7 @@ impl DriveWriter {
         }
         let path = self.tmp.join(format!("part-{:05}.parquet", self.part));
         let file = File::create(&path).map_err(io(&path))?;
-        let w = ArrowWriter::try_new(file, batch.schema(), Some(self.props()))
+        let w = ArrowWriter::try_new(file, batch.schema(), Some(self.props(&batch.schema())))
             .map_err(|source| SinkError::Parquet { path, source })?;
         self.writer = Some(w);
         self.part += 1;
@@ -109,72 +112,77 @@ impl DriveWriter {
         Ok(())
     }
 
-    fn props(&self) -> WriterProperties {
-        WriterProperties::builder()
+    fn props(&self, schema: &arrow::datatypes::Schema) -> WriterProperties {
+        let mut b = WriterProperties::builder()
             .set_compression(Compression::ZSTD(ZstdLevel::try_new(self.layout.zstd_level).unwrap_or_default()))
             .set_max_row_group_row_count(Some(self.layout.row_group_rows))
+            .set_max_row_group_bytes(Some(self.layout.row_group_bytes.max(1)))
             .set_key_value_metadata(Some(vec![
                 KeyValue::new("dashflow.table".into(), self.layout.table.clone()),
                 KeyValue::new("dashflow.drive".into(), self.drive.clone()),
-            ]))
-            .build()
+            ]));
+        // Pixels and image bytes repeat nothing a dictionary could use: dictionary encoding
+        // them only costs a hash per byte before falling back.
+        for path in byte_columns(schema) {
+            b = b.set_column_dictionary_enabled(path, false);
+        }
+        b.build()
     }
 
     /// Flags the rows of source files that ended in a fault: in a table with `source_file` and
     /// `file_fault` columns, rows whose `source_file` is a key of `faults` get its value (the
     /// reason code) in `file_fault`. Rows are written before a file's fault is known, so the
-    /// drive's uncommitted part files that hold such rows are rewritten here, before commit.
+    /// drive's uncommitted part files that hold such rows are rewritten here, before commit,
+    /// a few rows at a time (memory stays at a few rows, whatever the file's size).
     pub fn flag_faulted_files(&mut self, faults: &std::collections::HashMap<String, String>) -> Result<(), SinkError> {
-        use arrow::array::{Array, AsArray, StringArray};
         self.close_file()?;
         if faults.is_empty() || self.files == 0 {
             return Ok(());
         }
         for part in 0..self.part {
             let path = self.tmp.join(format!("part-{part:05}.parquet"));
-            let pq = |source| SinkError::Parquet { path: path.clone(), source };
-            let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(
-                File::open(&path).map_err(io(&path))?,
-            )
-            .map_err(pq)?;
-            let schema = reader.schema().clone();
-            let (Ok(src), Ok(flag)) = (schema.index_of("source_file"), schema.index_of("file_fault")) else {
-                return Ok(());
-            };
-            let batches: Vec<RecordBatch> =
-                reader.build().map_err(pq)?.collect::<Result<_, _>>().map_err(|e| pq(e.into()))?;
-            let touched = batches.iter().any(|b| {
-                let files = b.column(src).as_string::<i32>();
-                (0..b.num_rows()).any(|i| faults.contains_key(files.value(i)))
-            });
-            if !touched {
-                continue;
+            if part_has_faulted_rows(&path, faults)? {
+                self.rewrite_flagged(&path, faults)?;
             }
-            let new_path = path.with_extension("parquet.flagged");
-            let pqn = |source| SinkError::Parquet { path: new_path.clone(), source };
-            let file = File::create(&new_path).map_err(io(&new_path))?;
-            let mut w = ArrowWriter::try_new(file, schema.clone(), Some(self.props())).map_err(pqn)?;
-            for b in batches {
-                let files = b.column(src).as_string::<i32>();
-                let old = b.column(flag).as_string::<i32>();
-                let marked: StringArray = (0..b.num_rows())
-                    .map(|i| {
-                        faults
-                            .get(files.value(i))
-                            .map(String::as_str)
-                            .or_else(|| (!old.is_null(i)).then(|| old.value(i)))
-                    })
-                    .collect();
-                let mut cols = b.columns().to_vec();
-                cols[flag] = std::sync::Arc::new(marked);
-                let b = RecordBatch::try_new(schema.clone(), cols).map_err(|e| pqn(e.into()))?;
-                w.write(&b).map_err(pqn)?;
-            }
-            let file = w.into_inner().map_err(pqn)?;
-            file.sync_all().map_err(io(&new_path))?;
-            fs::rename(&new_path, &path).map_err(io(&new_path))?;
         }
         Ok(())
+    }
+
+    fn rewrite_flagged(
+        &self,
+        path: &Path,
+        faults: &std::collections::HashMap<String, String>,
+    ) -> Result<(), SinkError> {
+        use arrow::array::{Array, AsArray, StringArray};
+        let pq = |source| SinkError::Parquet { path: path.to_path_buf(), source };
+        let reader = ParquetRecordBatchReaderBuilder::try_new(File::open(path).map_err(io(path))?)
+            .map_err(pq)?
+            .with_batch_size(REWRITE_BATCH_ROWS);
+        let schema = reader.schema().clone();
+        let (Ok(src), Ok(flag)) = (schema.index_of("source_file"), schema.index_of("file_fault")) else {
+            return Ok(());
+        };
+        let new_path = path.with_extension("parquet.flagged");
+        let pqn = |source| SinkError::Parquet { path: new_path.clone(), source };
+        let file = File::create(&new_path).map_err(io(&new_path))?;
+        let mut w = ArrowWriter::try_new(file, schema.clone(), Some(self.props(&schema))).map_err(pqn)?;
+        for b in reader.build().map_err(pq)? {
+            let b = b.map_err(|e| pq(e.into()))?;
+            let files = b.column(src).as_string::<i32>();
+            let old = b.column(flag).as_string::<i32>();
+            let marked: StringArray = (0..b.num_rows())
+                .map(|i| {
+                    faults.get(files.value(i)).map(String::as_str).or_else(|| (!old.is_null(i)).then(|| old.value(i)))
+                })
+                .collect();
+            let mut cols = b.columns().to_vec();
+            cols[flag] = std::sync::Arc::new(marked);
+            let b = RecordBatch::try_new(schema.clone(), cols).map_err(|e| pqn(e.into()))?;
+            w.write(&b).map_err(pqn)?;
+        }
+        let file = w.into_inner().map_err(pqn)?;
+        file.sync_all().map_err(io(&new_path))?;
+        fs::rename(&new_path, path).map_err(io(&new_path))
     }
 
     /// Appends a batch, starting new part files at the row limit.
@@ -209,18 +217,16 @@ impl DriveWriter {
     }
 
     /// Closes the last file and moves the drive's folder into place, replacing older files of
-    /// the same drive. Returns (rows, files).
+    /// the same drive in one step. A drive without rows removes its old partition. Returns
+    /// (rows, files).
     pub fn commit(mut self) -> Result<(u64, usize), SinkError> {
         self.close_file()?;
         let dest = self.final_dir();
-        let old = dest.with_file_name(format!(".drive={}.old-{}", partition_value(&self.drive), std::process::id()));
-        if dest.exists() {
-            fs::rename(&dest, &old).map_err(io(&dest))?;
-        }
         if self.files > 0 {
-            fs::rename(&self.tmp, &dest).map_err(io(&self.tmp))?;
-        }
-        if old.exists() {
+            replace_dir(&self.tmp, &dest)?;
+        } else if dest.exists() {
+            let old = self.tmp.with_extension(format!("old-{}", std::process::id()));
+            fs::rename(&dest, &old).map_err(io(&dest))?;
             fs::remove_dir_all(&old).map_err(io(&old))?;
         }
         Ok((self.rows, self.files))
@@ -230,5 +236,171 @@ impl DriveWriter {
     pub fn abort(mut self) {
         self.writer = None;
         let _ = fs::remove_dir_all(&self.tmp);
+    }
+}
+
+/// Rows per batch when a part file is rewritten to flag faulted rows.
+const REWRITE_BATCH_ROWS: usize = 64;
+
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+
+/// Whether a part file holds rows of a faulted source file (reads only `source_file`).
+fn part_has_faulted_rows(path: &Path, faults: &std::collections::HashMap<String, String>) -> Result<bool, SinkError> {
+    use arrow::array::AsArray;
+    let pq = |source| SinkError::Parquet { path: path.to_path_buf(), source };
+    let builder = ParquetRecordBatchReaderBuilder::try_new(File::open(path).map_err(io(path))?).map_err(pq)?;
+    let Ok(src) = builder.schema().index_of("source_file") else { return Ok(false) };
+    if builder.schema().index_of("file_fault").is_err() {
+        return Ok(false);
+    }
+    let mask = parquet::arrow::ProjectionMask::roots(builder.parquet_schema(), [src]);
+    for b in builder.with_projection(mask).build().map_err(pq)? {
+        let b = b.map_err(|e| pq(e.into()))?;
+        let files = b.column(0).as_string::<i32>();
+        if files.iter().flatten().any(|f| faults.contains_key(f)) {
+            return Ok(true);
+        }
+    }
+    Ok(false)
+}
+
+/// Leaf columns of byte fields (binary, or lists of `uint8`: pixels and images).
+fn byte_columns(schema: &arrow::datatypes::Schema) -> Vec<ColumnPath> {
+    use arrow::datatypes::DataType;
+    let is_bytes = |t: &DataType| match t {
+        DataType::Binary | DataType::LargeBinary | DataType::FixedSizeBinary(_) => true,
+        DataType::FixedSizeList(f, _) | DataType::List(f) | DataType::LargeList(f) => f.data_type() == &DataType::UInt8,
+        _ => false,
+    };
+    let bytes: Vec<&str> =
+        schema.fields().iter().filter(|f| is_bytes(f.data_type())).map(|f| f.name().as_str()).collect();
+    if bytes.is_empty() {
+        return Vec::new();
+    }
+    let Ok(descr) = parquet::arrow::ArrowSchemaConverter::new().convert(schema) else { return Vec::new() };
+    (0..descr.num_columns())
+        .filter(|&i| bytes.contains(&descr.get_column_root(i).name()))
+        .map(|i| descr.column(i).path().clone())
+        .collect()
+}
+
+/// Puts `src` at `dest` in one step: a plain rename where `dest` does not exist yet, else an
+/// exchange of the two folders (a reader sees the old files or the new, never neither), after
+/// which the old files, now at `src`, are removed. On a file system without `renameat2`, the
+/// old folder is moved aside first.
+fn replace_dir(src: &Path, dest: &Path) -> Result<(), SinkError> {
+    use rustix::fs::{CWD, RenameFlags, renameat_with};
+    match renameat_with(CWD, src, CWD, dest, RenameFlags::NOREPLACE) {
+        Ok(()) => return Ok(()),
+        Err(rustix::io::Errno::EXIST) | Err(rustix::io::Errno::NOTEMPTY) => {}
+        Err(rustix::io::Errno::INVAL) | Err(rustix::io::Errno::NOSYS) => return replace_dir_fallback(src, dest),
+        Err(e) => return Err(SinkError::Io { path: dest.to_path_buf(), source: e.into() }),
+    }
+    match renameat_with(CWD, src, CWD, dest, RenameFlags::EXCHANGE) {
+        Ok(()) => fs::remove_dir_all(src).map_err(io(src)),
+        Err(rustix::io::Errno::INVAL) | Err(rustix::io::Errno::NOSYS) => replace_dir_fallback(src, dest),
+        Err(e) => Err(SinkError::Io { path: dest.to_path_buf(), source: e.into() }),
+    }
+}
+
+fn replace_dir_fallback(src: &Path, dest: &Path) -> Result<(), SinkError> {
+    let old = src.with_extension(format!("old-{}", std::process::id()));
+    if dest.exists() {
+        fs::rename(dest, &old).map_err(io(dest))?;
+    }
+    fs::rename(src, dest).map_err(io(src))?;
+    if old.exists() {
+        fs::remove_dir_all(&old).map_err(io(&old))?;
+    }
+    Ok(())
+}
+
+/// Removes what a crashed run left in the tables under `root`: temporary folders of drives it
+/// was writing (`.drive=*.tmp-*`) and old folders it was replacing (`.drive=*.old-*`). Called
+/// before any drive of a run is written. Returns the folders removed.
+pub fn clean_leftovers(root: &Path) -> std::io::Result<Vec<PathBuf>> {
+    let mut removed = Vec::new();
+    let Ok(tables) = fs::read_dir(root) else { return Ok(removed) };
+    for table in tables.filter_map(|e| e.ok()).map(|e| e.path()).filter(|p| p.is_dir()) {
+        for entry in fs::read_dir(&table)?.filter_map(|e| e.ok()) {
+            let name = entry.file_name().to_string_lossy().into_owned();
+            if name.starts_with(".drive=") && (name.contains(".tmp-") || name.contains(".old-")) {
+                fs::remove_dir_all(entry.path())?;
+                removed.push(entry.path());
+            }
+        }
+    }
+    Ok(removed)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use arrow::array::{ArrayRef, Int64Array};
+    use std::sync::Arc;
+
+    fn layout(root: &Path) -> Layout {
+        Layout {
+            root: root.into(),
+            table: "t".into(),
+            max_rows_per_file: 100,
+            row_group_rows: 10,
+            row_group_bytes: 1 << 20,
+            zstd_level: 3,
+        }
+    }
+
+    fn batch(v: &[i64]) -> RecordBatch {
+        let col: ArrayRef = Arc::new(Int64Array::from(v.to_vec()));
+        RecordBatch::try_from_iter([("x", col)]).unwrap()
+    }
+
+    fn rows(dir: &Path) -> usize {
+        let mut n = 0;
+        for e in fs::read_dir(dir).unwrap() {
+            let f = File::open(e.unwrap().path()).unwrap();
+            let r = ParquetRecordBatchReaderBuilder::try_new(f).unwrap().build().unwrap();
+            n += r.map(|b| b.unwrap().num_rows()).sum::<usize>();
+        }
+        n
+    }
+
+    #[test]
+    fn a_commit_replaces_the_old_partition_and_leaves_nothing_behind() {
+        let tmp = tempfile::tempdir().unwrap();
+        for n in [5usize, 3] {
+            let mut w = DriveWriter::new(layout(tmp.path()), "d 1");
+            w.write(&batch(&vec![1; n])).unwrap();
+            assert_eq!(w.commit().unwrap(), (n as u64, 1));
+            assert_eq!(rows(&tmp.path().join("t/drive=d%201")), n);
+        }
+        let names: Vec<String> = fs::read_dir(tmp.path().join("t"))
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into())
+            .collect();
+        assert_eq!(names, vec!["drive=d%201".to_string()]);
+        // No rows: the old partition goes.
+        let w = DriveWriter::new(layout(tmp.path()), "d 1");
+        assert_eq!(w.commit().unwrap(), (0, 0));
+        assert!(!tmp.path().join("t/drive=d%201").exists());
+    }
+
+    // A crash between the renames of a commit left `.drive=X.old-PID` for good.
+    #[test]
+    fn leftovers_of_a_crashed_run_are_cleaned() {
+        let tmp = tempfile::tempdir().unwrap();
+        for d in ["t/.drive=a.tmp-123", "t/.drive=b.old-9", "t/drive=c"] {
+            fs::create_dir_all(tmp.path().join(d)).unwrap();
+        }
+        let removed = clean_leftovers(tmp.path()).unwrap();
+        assert_eq!(removed.len(), 2);
+        assert!(tmp.path().join("t/drive=c").is_dir());
+    }
+
+    #[test]
+    fn byte_columns_get_no_dictionary() {
+        let schema = crate::schema::frames_schema(8, 8);
+        let paths: Vec<String> = byte_columns(&schema).iter().map(|p| p.string()).collect();
+        assert_eq!(paths, vec!["pixels.list.item".to_string()]);
     }
 }

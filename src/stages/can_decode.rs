@@ -8,7 +8,7 @@ use std::sync::Arc;
 use arrow::record_batch::RecordBatch;
 use serde::Deserialize;
 
-use super::StageSpec;
+use super::StageKind;
 use crate::can::dbc::Database;
 use crate::can::decode::decode_all;
 use crate::can::kinematics::{self, KinematicsMap, LeadRule, NUMERIC_COLUMNS, SignalSource};
@@ -16,6 +16,14 @@ use crate::can::{SignalTable, frame_view};
 use crate::config::de::{list, suggest};
 use crate::config::yaml::Node;
 use crate::config::{Ctx, stage_config};
+use crate::stage::{DriveCtx, InputMode, InputSlot, Instance, Operator, Out, Port, Stage, WorkerCtx};
+
+/// The registry entry.
+pub const KIND: StageKind = StageKind {
+    name: "can_decode",
+    inputs: &[InputSlot { name: "input", tables: Some(&["can_frames"]), mode: InputMode::Streamed }],
+    parse,
+};
 
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -84,7 +92,7 @@ pub struct CanDecodeSpec {
     pub kinematics: Option<(KinematicsMap, Option<Vec<u8>>)>,
 }
 
-pub(crate) fn parse(node: &Node, ctx: &mut Ctx<'_>, _up: Option<&StageSpec>) -> Option<StageSpec> {
+fn parse(node: &Node, ctx: &mut Ctx<'_>, _inputs: &[&Port]) -> Option<Arc<dyn Stage>> {
     let raw: RawSpec = stage_config(node, ctx.problems)?;
     let dbc_pos = node.get("dbc").map_or(node.pos, |(_, v)| v.pos);
     let path = ctx.resolve(&raw.dbc);
@@ -96,7 +104,12 @@ pub(crate) fn parse(node: &Node, ctx: &mut Ctx<'_>, _up: Option<&StageSpec>) -> 
         .entry(path.clone())
         .or_insert_with(|| Database::load(&path).map(Arc::new).map_err(|e| e.to_string()));
     let db = match loaded {
-        Ok(db) => db.clone(),
+        Ok(db) => {
+            for w in &db.warnings {
+                ctx.warnings.push(format!("{}: {w}", path.display()));
+            }
+            db.clone()
+        }
         Err(e) => {
             let e = e.clone();
             ctx.problems.at(dbc_pos, e);
@@ -107,7 +120,7 @@ pub(crate) fn parse(node: &Node, ctx: &mut Ctx<'_>, _up: Option<&StageSpec>) -> 
         None => None,
         Some(k) => Some((resolve_kinematics(k, node.get("kinematics").map(|(_, v)| v), &db, ctx)?, k.buses.clone())),
     };
-    Some(StageSpec::CanDecode(Box::new(CanDecodeSpec { dbc_path: path, db, buses: raw.buses, kinematics })))
+    Some(Arc::new(CanDecode::new(CanDecodeSpec { dbc_path: path, db, buses: raw.buses, kinematics })))
 }
 
 fn locate<'a>(node: Option<&'a Node>, key: &str) -> Option<&'a Node> {
@@ -186,11 +199,40 @@ fn resolve_kinematics(
     ok.then_some(map)
 }
 
+/// The validated stage.
+#[derive(Debug)]
+pub struct CanDecode {
+    spec: CanDecodeSpec,
+    ports: Vec<Port>,
+}
+
+impl CanDecode {
+    /// The stage for `spec`: the `signals` port, and `kinematics` when mapped.
+    pub fn new(spec: CanDecodeSpec) -> Self {
+        let mut ports = vec![Port::new("signals", "can_signals", crate::can::signals_schema())];
+        if spec.kinematics.is_some() {
+            ports.push(Port::new("kinematics", "kinematics", kinematics::kinematics_schema()));
+        }
+        Self { spec, ports }
+    }
+}
+
+impl Stage for CanDecode {
+    fn outputs(&self) -> &[Port] {
+        &self.ports
+    }
+
+    fn instantiate(&self, _worker: &WorkerCtx) -> Instance {
+        Instance::Operator(Box::new(CanDecoder::new(self.spec.clone())))
+    }
+}
+
 /// The runtime decoder of one worker.
 pub struct CanDecoder {
     spec: CanDecodeSpec,
     table: SignalTable,
-    lead_state: HashMap<Arc<str>, Option<bool>>,
+    /// Per drive (by sequence number): whether a lead car was present at the last sample.
+    lead_state: HashMap<u64, Option<bool>>,
 }
 
 impl CanDecoder {
@@ -200,13 +242,14 @@ impl CanDecoder {
         Self { spec, table, lead_state: HashMap::new() }
     }
 
-    /// Decodes one frame batch of `drive`; returns (port, batch) pairs (port 0 signals, 1 kinematics).
-    pub fn process(&mut self, drive: &Arc<str>, frames: &RecordBatch) -> Vec<(usize, RecordBatch)> {
+    /// Decodes one frame batch of drive `seq`; returns (port, batch) pairs (port 0 signals,
+    /// 1 kinematics).
+    pub fn process(&mut self, seq: u64, frames: &RecordBatch) -> Vec<(usize, RecordBatch)> {
         let view = frame_view(frames);
         let decoded = decode_all(&self.spec.db, &view, self.spec.buses.as_deref());
         let mut out = vec![(0, self.table.build(&view, &decoded))];
         if let Some((map, buses)) = &self.spec.kinematics {
-            let state = self.lead_state.entry(drive.clone()).or_default();
+            let state = self.lead_state.entry(seq).or_default();
             let kin = match buses {
                 None => kinematics::build(map, &view, &decoded, state),
                 Some(b) => {
@@ -225,10 +268,17 @@ impl CanDecoder {
         }
         out
     }
+}
 
-    /// Forgets per-drive state once a drive is complete.
-    pub fn finish_drive(&mut self, drive: &str) {
-        self.lead_state.remove(drive);
+impl Operator for CanDecoder {
+    fn on_batch(&mut self, drive: &DriveCtx, _input: usize, batch: &RecordBatch, out: &mut Out) {
+        for (port, b) in self.process(drive.seq, batch) {
+            out.batch(port, b);
+        }
+    }
+
+    fn on_drive_end(&mut self, drive: &DriveCtx, _out: &mut Out) {
+        self.lead_state.remove(&drive.seq);
     }
 }
 

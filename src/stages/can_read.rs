@@ -1,17 +1,19 @@
 //! `can_read`: streams each drive's CAN logs (strym CSV or candump) as batches of raw frames.
 
-use std::path::Path;
+use std::collections::VecDeque;
+use std::path::PathBuf;
 use std::sync::Arc;
 
-use arrow::record_batch::RecordBatch;
 use serde::Deserialize;
 
-use super::StageSpec;
+use super::StageKind;
 use crate::can::reader::{LogFormat, LogReader, ReadError};
 use crate::config::yaml::Node;
 use crate::config::{Ctx, stage_config};
-use crate::engine::Item;
-use crate::engine::operators::{FileSource, Opener, issue};
+use crate::stage::{DriveCtx, Instance, Issue, Out, Port, Progress, Reason, Source, Stage, WorkerCtx};
+
+/// The registry entry.
+pub const KIND: StageKind = StageKind { name: "can_read", inputs: &[], parse };
 
 /// `can_read` configuration.
 #[derive(Debug, Clone, Deserialize)]
@@ -39,7 +41,7 @@ fn default_batch_rows() -> usize {
     DEFAULT_BATCH_ROWS
 }
 
-pub(crate) fn parse(node: &Node, ctx: &mut Ctx<'_>, _up: Option<&StageSpec>) -> Option<StageSpec> {
+fn parse(node: &Node, ctx: &mut Ctx<'_>, _inputs: &[&Port]) -> Option<Arc<dyn Stage>> {
     let spec: CanReadSpec = stage_config(node, ctx.problems)?;
     let mut ok = true;
     for g in &spec.files {
@@ -49,58 +51,148 @@ pub(crate) fn parse(node: &Node, ctx: &mut Ctx<'_>, _up: Option<&StageSpec>) -> 
         }
     }
     if spec.batch_rows == 0 {
-        ctx.problems.at(node.get("batch_rows").map_or(node.pos, |(_, v)| v.pos), "`batch_rows` must be at least 1");
+        ctx.problems.at(super::pos_of(node, "batch_rows"), "`batch_rows` must be at least 1");
         ok = false;
     }
-    ok.then_some(StageSpec::CanRead(spec))
+    let globs = super::globs_or(&spec.files, &ctx.drives.can);
+    ok.then(|| Arc::new(CanRead::new(spec, globs)) as Arc<dyn Stage>)
 }
 
-impl CanReadSpec {
-    /// The globs to use given the pipeline's drive defaults.
-    pub fn globs<'a>(&'a self, defaults: &'a [String]) -> &'a [String] {
-        super::globs_or(&self.files, defaults)
+/// The validated stage.
+#[derive(Debug)]
+pub struct CanRead {
+    spec: CanReadSpec,
+    globs: Vec<String>,
+    ports: [Port; 1],
+}
+
+impl CanRead {
+    /// The stage for `spec`, reading the files of a drive matching `globs`.
+    pub fn new(spec: CanReadSpec, globs: Vec<String>) -> Self {
+        Self { spec, globs, ports: [Port::new("frames", "can_frames", crate::can::frames_schema())] }
     }
 }
 
-/// A CAN log being read.
-struct CanFile {
-    reader: LogReader,
-    error: Option<ReadError>,
+impl Stage for CanRead {
+    fn outputs(&self) -> &[Port] {
+        &self.ports
+    }
+
+    fn instantiate(&self, _worker: &WorkerCtx) -> Instance {
+        Instance::Source(Box::new(CanSource {
+            globs: crate::drive::globset(&self.globs).expect("validated globs"),
+            format: self.spec.format,
+            batch_rows: self.spec.batch_rows,
+            files: VecDeque::new(),
+            current: None,
+        }))
+    }
 }
 
-impl FileSource for CanFile {
-    fn next_batch(&mut self) -> Option<RecordBatch> {
-        match self.reader.next_batch() {
-            Ok(b) => b,
+/// One worker's `can_read`: a drive's logs one after the other.
+struct CanSource {
+    globs: globset::GlobSet,
+    format: LogFormat,
+    batch_rows: usize,
+    files: VecDeque<PathBuf>,
+    current: Option<LogReader>,
+}
+
+impl Source for CanSource {
+    fn start_drive(&mut self, drive: &DriveCtx, out: &mut Out) {
+        self.current = None;
+        let files = match crate::drive::drive_files(drive, &self.globs) {
+            Ok(f) => f,
             Err(e) => {
-                self.error = Some(e);
-                None
+                out.issue(Issue::new(drive, Reason::IoError, e.to_string()).file(&drive.dir));
+                Vec::new()
+            }
+        };
+        if files.is_empty() {
+            out.issue(
+                Issue::new(drive, Reason::NoCanLogFiles, "no can_log matches the stage's globs").file(&drive.dir),
+            );
+        }
+        self.files = files.into();
+    }
+
+    fn poll(&mut self, drive: &DriveCtx, budget: usize, out: &mut Out) -> Progress {
+        let mut emitted = 0;
+        while emitted < budget {
+            let Some(reader) = self.current.as_mut() else {
+                let Some(path) = self.files.pop_front() else { return Progress::Done };
+                match LogReader::open(&path, self.format, self.batch_rows) {
+                    Ok(r) => self.current = Some(r),
+                    Err(e) => out.issue(Issue::new(drive, e.code(), e.to_string()).file(&path)),
+                }
+                continue;
+            };
+            match reader.next_batch() {
+                Ok(Some(b)) => {
+                    out.batch(0, b);
+                    emitted += 1;
+                }
+                Ok(None) => finish(drive, self.current.take().expect("open"), None, out),
+                Err(e) => finish(drive, self.current.take().expect("open"), Some(e), out),
             }
         }
-    }
-
-    fn finish(self: Box<Self>, drive: &Arc<str>, stage: &str) -> Vec<Item> {
-        let rep = self.reader.report();
-        let path = self.reader.path();
-        let mut items = vec![Item::Stat("frames".into(), rep.frames as i64), Item::Stat("files/can_logs".into(), 1)];
-        if rep.bad_lines > 0 {
-            items.push(Item::Stat("bad_lines".into(), rep.bad_lines as i64));
-            items.push(issue(drive, Some(path), stage, "malformed_lines", rep.bad_summary(), Some(rep.bad_lines)));
-        }
-        if let Some(e) = self.error {
-            items.push(issue(drive, Some(path), stage, e.code(), format!("{e} (frames before it are kept)"), None));
-        }
-        items
+        if self.current.is_none() && self.files.is_empty() { Progress::Done } else { Progress::More }
     }
 }
 
-impl CanReadSpec {
-    /// Opens each CAN log of a drive.
-    pub fn opener(&self) -> Opener {
-        let (format, batch_rows) = (self.format, self.batch_rows);
-        Box::new(move |path: &Path| match LogReader::open(path, format, batch_rows) {
-            Ok(reader) => Ok(Box::new(CanFile { reader, error: None }) as Box<dyn FileSource>),
-            Err(e) => Err((e.code(), e.to_string())),
-        })
+/// Statistics and issues of a log read to its end (or to an error, which ends the file).
+fn finish(drive: &DriveCtx, reader: LogReader, error: Option<ReadError>, out: &mut Out) {
+    let rep = reader.report();
+    let path = reader.path();
+    out.stat("frames", rep.frames as i64);
+    out.stat("files/can_logs", 1);
+    if rep.bad_lines > 0 {
+        out.stat("bad_lines", rep.bad_lines as i64);
+        out.issue(Issue::new(drive, Reason::MalformedLines, rep.bad_summary()).file(path).bad_lines(rep.bad_lines));
+    }
+    if let Some(e) = error {
+        out.fault(Issue::new(drive, e.code(), format!("{e} (frames before it are kept)")).file(path));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::stage::harness::{run_source, stat};
+
+    fn stage() -> CanRead {
+        let spec = CanReadSpec { files: Vec::new(), format: LogFormat::Auto, batch_rows: 100 };
+        CanRead::new(spec, vec!["*.csv".into(), "*.log".into()])
+    }
+
+    #[test]
+    fn reads_every_log_of_a_drive_in_batches_and_reports_bad_lines() {
+        let tmp = tempfile::tempdir().unwrap();
+        let mut text = String::from("Time,Bus,MessageID,Message,MessageLength\n");
+        for i in 0..250 {
+            text.push_str(&format!("{}.0,0,{},0102,2\n", 1000 + i, 100 + i % 3));
+        }
+        text.push_str("garbage line\n");
+        std::fs::write(tmp.path().join("a.csv"), &text).unwrap();
+        std::fs::write(tmp.path().join("b.log"), "(1000.000000) can0 064#0102\n(1000.100000) can0 064#03\n").unwrap();
+        std::fs::write(tmp.path().join("notes.txt"), "not matched").unwrap();
+        let out = run_source(&stage(), &DriveCtx::new(0, "d", tmp.path()), 1);
+        let rows: Vec<usize> = out.batches.iter().map(|(_, b)| b.num_rows()).collect();
+        assert_eq!(rows, vec![100, 100, 50, 2]);
+        assert_eq!(stat(&out, "frames"), 252);
+        assert_eq!(stat(&out, "files/can_logs"), 2);
+        assert_eq!(out.issues.len(), 1, "{:?}", out.issues);
+        assert_eq!(out.issues[0].reason, Reason::MalformedLines);
+        assert_eq!(out.issues[0].bad_lines, Some(1));
+        // Malformed lines do not make the file's rows suspect: no fault downstream.
+        assert!(out.faults.is_empty());
+    }
+
+    #[test]
+    fn a_drive_without_logs_is_reported() {
+        let tmp = tempfile::tempdir().unwrap();
+        let out = run_source(&stage(), &DriveCtx::new(0, "d", tmp.path()), 4);
+        assert!(out.batches.is_empty());
+        assert_eq!(out.issues[0].reason, Reason::NoCanLogFiles);
     }
 }

@@ -1,10 +1,22 @@
-//! `parquet_sink`: writes its input as a Hive-partitioned Parquet table (see [`crate::sinks::parquet`]).
+//! `parquet_sink`: writes its input as a Hive-partitioned Parquet table (see
+//! [`crate::sinks::parquet`]): rows as they arrive into the drive's hidden folder, faulted
+//! files' rows flagged and the drive committed when its input ends the drive.
 
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use arrow::record_batch::RecordBatch;
 use serde::Deserialize;
 
-use super::StageSpec;
+use super::StageKind;
 use crate::config::yaml::Node;
 use crate::config::{Ctx, stage_config};
+use crate::sinks::parquet::{DriveWriter, Layout};
+use crate::stage::{DriveCtx, InputSlot, Instance, Issue, Operator, Out, Port, Reason, Stage, WorkerCtx};
+
+/// The registry entry.
+pub const KIND: StageKind = StageKind { name: "parquet_sink", inputs: &[InputSlot::ANY], parse };
 
 /// `parquet_sink` configuration.
 #[derive(Debug, Clone, Deserialize)]
@@ -18,6 +30,10 @@ pub struct SinkSpec {
     /// Rows per row group.
     #[serde(default = "default_row_group")]
     pub row_group_rows: usize,
+    /// Bytes per row group (the writer's estimate of the encoded size); bounds the memory a
+    /// table of large rows (frames) holds before a row group is flushed.
+    #[serde(default = "default_row_group_bytes")]
+    pub row_group_bytes: usize,
     /// zstd compression level (1 to 22).
     #[serde(default = "default_level")]
     pub zstd_level: i32,
@@ -29,13 +45,16 @@ fn default_max_rows() -> usize {
 fn default_row_group() -> usize {
     1 << 20
 }
+fn default_row_group_bytes() -> usize {
+    64 << 20
+}
 fn default_level() -> i32 {
     3
 }
 
-pub(crate) fn parse(node: &Node, ctx: &mut Ctx<'_>, _up: Option<&StageSpec>) -> Option<StageSpec> {
+fn parse(node: &Node, ctx: &mut Ctx<'_>, _inputs: &[&Port]) -> Option<Arc<dyn Stage>> {
     let spec: SinkSpec = stage_config(node, ctx.problems)?;
-    let pos = |k: &str| node.get(k).map_or(node.pos, |(_, v)| v.pos);
+    let pos = |k: &str| super::pos_of(node, k);
     let mut ok = true;
     if spec.table.is_empty() || spec.table.starts_with(['.', '_']) || spec.table.contains(['/', '\\']) {
         ctx.problems.at(
@@ -48,13 +67,206 @@ pub(crate) fn parse(node: &Node, ctx: &mut Ctx<'_>, _up: Option<&StageSpec>) -> 
         ctx.problems.at(pos("table"), "table `quarantine` is reserved for the run's bad-input report");
         ok = false;
     }
-    if spec.max_rows_per_file == 0 || spec.row_group_rows == 0 {
-        ctx.problems.at(node.pos, "`max_rows_per_file` and `row_group_rows` must be at least 1");
+    if spec.max_rows_per_file == 0 || spec.row_group_rows == 0 || spec.row_group_bytes == 0 {
+        ctx.problems.at(node.pos, "`max_rows_per_file`, `row_group_rows` and `row_group_bytes` must be at least 1");
         ok = false;
     }
     if !(1..=22).contains(&spec.zstd_level) {
         ctx.problems.at(pos("zstd_level"), format!("`zstd_level` {} is outside 1..=22", spec.zstd_level));
         ok = false;
     }
-    ok.then_some(StageSpec::ParquetSink(spec))
+    ok.then(|| Arc::new(ParquetSink::new(spec, ctx.output)) as Arc<dyn Stage>)
+}
+
+/// The validated stage.
+#[derive(Debug)]
+pub struct ParquetSink {
+    layout: Layout,
+}
+
+impl ParquetSink {
+    /// A sink writing `spec.table` under `root`.
+    pub fn new(spec: SinkSpec, root: &Path) -> Self {
+        Self {
+            layout: Layout {
+                root: root.to_path_buf(),
+                table: spec.table,
+                max_rows_per_file: spec.max_rows_per_file,
+                row_group_rows: spec.row_group_rows,
+                row_group_bytes: spec.row_group_bytes,
+                zstd_level: spec.zstd_level,
+            },
+        }
+    }
+}
+
+impl Stage for ParquetSink {
+    fn outputs(&self) -> &[Port] {
+        &[]
+    }
+
+    fn writes(&self) -> Option<&str> {
+        Some(&self.layout.table)
+    }
+
+    fn instantiate(&self, _worker: &WorkerCtx) -> Instance {
+        Instance::Operator(Box::new(SinkOp { layout: self.layout.clone(), drives: HashMap::new() }))
+    }
+}
+
+/// A drive being written.
+struct Open {
+    writer: DriveWriter,
+    failed: bool,
+    /// Source files that ended in a fault, by path and by file name, with the reason.
+    faults: HashMap<String, String>,
+}
+
+struct SinkOp {
+    layout: Layout,
+    drives: HashMap<u64, Open>,
+}
+
+impl SinkOp {
+    fn open(&mut self, drive: &DriveCtx) -> &mut Open {
+        self.drives.entry(drive.seq).or_insert_with(|| Open {
+            writer: DriveWriter::new(self.layout.clone(), &drive.id),
+            failed: false,
+            faults: HashMap::new(),
+        })
+    }
+}
+
+impl Operator for SinkOp {
+    fn on_drive_start(&mut self, drive: &DriveCtx, _out: &mut Out) {
+        self.open(drive);
+    }
+
+    fn on_batch(&mut self, drive: &DriveCtx, _input: usize, batch: &RecordBatch, out: &mut Out) {
+        let d = self.open(drive);
+        if d.failed || batch.num_rows() == 0 {
+            return;
+        }
+        if let Err(e) = d.writer.write(batch) {
+            d.failed = true;
+            out.issue(Issue::new(drive, Reason::WriteFailed, e.to_string()));
+        }
+    }
+
+    fn on_file_fault(&mut self, drive: &DriveCtx, _input: usize, fault: &Arc<Issue>, _out: &mut Out) {
+        let Some(file) = &fault.file else { return };
+        // Tables name source files by path or by file name.
+        let reason = fault.reason.as_str().to_string();
+        let d = self.open(drive);
+        d.faults.insert(file.clone(), reason.clone());
+        if let Some(name) = PathBuf::from(file).file_name() {
+            d.faults.insert(name.to_string_lossy().into_owned(), reason);
+        }
+    }
+
+    fn on_drive_end(&mut self, drive: &DriveCtx, out: &mut Out) {
+        let Some(mut d) = self.drives.remove(&drive.seq) else { return };
+        if d.failed {
+            d.writer.abort();
+            return;
+        }
+        if let Err(e) = d.writer.flag_faulted_files(&d.faults) {
+            out.issue(Issue::new(drive, Reason::WriteFailed, e.to_string()));
+            d.writer.abort();
+            return;
+        }
+        match d.writer.commit() {
+            Ok((rows, files)) => {
+                tracing::debug!(drive = %drive.id, table = %self.layout.table, rows, files, "committed");
+                out.stat(format!("rows/{}", self.layout.table), rows as i64);
+                out.stat(format!("files/{}", self.layout.table), files as i64);
+            }
+            Err(e) => out.issue(Issue::new(drive, Reason::CommitFailed, e.to_string())),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::stage::harness::{Harness, stat};
+    use arrow::array::{ArrayRef, StringArray, UInt64Array};
+
+    fn rows(files: &[&str]) -> RecordBatch {
+        let n = files.len() as u64;
+        let cols: Vec<(&str, ArrayRef)> = vec![
+            ("source_file", Arc::new(StringArray::from(files.to_vec()))),
+            ("n", Arc::new(UInt64Array::from_iter_values(0..n))),
+            ("file_fault", Arc::new(StringArray::from(vec![None::<&str>; files.len()]))),
+        ];
+        RecordBatch::try_from_iter_with_nullable(cols.into_iter().map(|(k, v)| (k, v, true))).unwrap()
+    }
+
+    fn sink(root: &Path) -> ParquetSink {
+        let spec = SinkSpec {
+            table: "t".into(),
+            max_rows_per_file: 3,
+            row_group_rows: 2,
+            row_group_bytes: 1 << 20,
+            zstd_level: 3,
+        };
+        ParquetSink::new(spec, root)
+    }
+
+    fn read(dir: &Path) -> Vec<(String, Option<String>)> {
+        use arrow::array::{Array, AsArray};
+        let mut parts: Vec<_> = std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().path()).collect();
+        parts.sort();
+        let mut out = Vec::new();
+        for p in parts {
+            let r =
+                parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(std::fs::File::open(p).unwrap())
+                    .unwrap()
+                    .build()
+                    .unwrap();
+            for b in r {
+                let b = b.unwrap();
+                let (f, flag) = (b.column(0).as_string::<i32>(), b.column(2).as_string::<i32>());
+                for i in 0..b.num_rows() {
+                    out.push((f.value(i).to_string(), (!flag.is_null(i)).then(|| flag.value(i).to_string())));
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn commits_at_drive_end_and_flags_the_rows_of_faulted_files() {
+        let tmp = tempfile::tempdir().unwrap();
+        let mut h = Harness::new(&sink(tmp.path()));
+        let d = DriveCtx::new(0, "d", tmp.path());
+        h.start(&d);
+        h.batch(&d, 0, &rows(&["a.mp4", "a.mp4", "b.mp4", "b.mp4"]));
+        let fault = Issue::new(&d, Reason::Truncated, "cut").file(Path::new("/x/b.mp4"));
+        h.fault(&d, 0, fault);
+        h.batch(&d, 0, &rows(&["b.mp4"]));
+        assert!(!tmp.path().join("t/drive=d").exists(), "committed before the drive ended");
+        let out = h.end(&d);
+        assert_eq!(stat(&out, "rows/t"), 5);
+        assert_eq!(stat(&out, "files/t"), 2);
+        let got = read(&tmp.path().join("t/drive=d"));
+        let flagged: Vec<bool> = got.iter().map(|(_, f)| f.as_deref() == Some("truncated")).collect();
+        assert_eq!(flagged, vec![false, false, true, true, true]);
+    }
+
+    #[test]
+    fn drives_interleave_without_mixing() {
+        let tmp = tempfile::tempdir().unwrap();
+        let mut h = Harness::new(&sink(tmp.path()));
+        let (a, b) = (DriveCtx::new(0, "a", tmp.path()), DriveCtx::new(1, "b", tmp.path()));
+        h.start(&a);
+        h.start(&b);
+        h.batch(&a, 0, &rows(&["a"]));
+        h.batch(&b, 0, &rows(&["b", "b"]));
+        h.end(&b);
+        assert!(!tmp.path().join("t/drive=a").exists());
+        h.end(&a);
+        assert_eq!(read(&tmp.path().join("t/drive=a")).len(), 1);
+        assert_eq!(read(&tmp.path().join("t/drive=b")).len(), 2);
+    }
 }

@@ -1,26 +1,29 @@
 //! `video_decode`: each drive's video files, decoded by GStreamer into a frames table at a fixed
 //! rate and size (see [`crate::video`]).
 
-use std::collections::HashMap;
-use std::path::Path;
-use std::sync::{Arc, OnceLock};
+use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::Duration;
 
 use arrow::array::{
     ArrayRef, BinaryArray, FixedSizeListArray, Int64Array, StringArray, TimestampNanosecondArray, UInt8Array,
     UInt64Array,
 };
-use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use arrow::buffer::{Buffer, MutableBuffer};
+use arrow::datatypes::{DataType, SchemaRef};
 use arrow::record_batch::RecordBatch;
 use serde::Deserialize;
 
-use super::StageSpec;
-use crate::can::time_type;
+use super::StageKind;
 use crate::config::yaml::Node;
 use crate::config::{Ctx, stage_config};
-use crate::engine::Item;
-use crate::engine::operators::{FileSource, Opener, issue};
+use crate::schema::{encoded_frames_schema, frames_schema};
+use crate::stage::{CoreBudget, DriveCtx, Instance, Issue, Out, Port, Progress, Reason, Source, Stage, WorkerCtx};
 use crate::video::{Encoding, Resize, VideoError, VideoOptions, VideoReader};
+
+/// The registry entry.
+pub const KIND: StageKind = StageKind { name: "video_decode", inputs: &[], parse };
 
 /// `video_decode` configuration.
 #[derive(Debug, Clone, Deserialize)]
@@ -38,9 +41,11 @@ pub struct VideoDecodeSpec {
     /// Output height.
     #[serde(default = "default_size")]
     pub height: u32,
-    /// Decoder threads per file (0: the decoder's default).
+    /// Decoder threads per file: `auto` (default) shares the run's cores among the busy
+    /// workers (single-threaded when every core has a drive, parallel chunks when some are
+    /// idle); a number fixes it (0: the decoder's default; 2 or more: parallel chunks).
     #[serde(default)]
-    pub threads: u32,
+    pub threads: Threads,
     /// Decoded frames queued ahead of the dataflow (the per-file memory bound).
     #[serde(default = "default_queue")]
     pub queue_frames: u32,
@@ -62,6 +67,55 @@ pub struct VideoDecodeSpec {
     pub video_stream: u32,
 }
 
+/// `threads:` of `video_decode`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum Threads {
+    /// From the run's core budget, per file.
+    #[default]
+    Auto,
+    /// Fixed.
+    Fixed(u32),
+}
+
+impl<'de> Deserialize<'de> for Threads {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        struct V;
+        impl serde::de::Visitor<'_> for V {
+            type Value = Threads;
+            fn expecting(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                f.write_str("`auto` or a number of threads")
+            }
+            fn visit_i64<E: serde::de::Error>(self, v: i64) -> Result<Threads, E> {
+                u32::try_from(v)
+                    .map(Threads::Fixed)
+                    .map_err(|_| E::custom(format!("expected `auto` or a number of threads, found `{v}`")))
+            }
+            fn visit_u64<E: serde::de::Error>(self, v: u64) -> Result<Threads, E> {
+                u32::try_from(v)
+                    .map(Threads::Fixed)
+                    .map_err(|_| E::custom(format!("expected `auto` or a number of threads, found `{v}`")))
+            }
+            fn visit_str<E: serde::de::Error>(self, v: &str) -> Result<Threads, E> {
+                match v {
+                    "auto" => Ok(Threads::Auto),
+                    _ => Err(E::custom(format!("expected `auto` or a number of threads, found `{v}`"))),
+                }
+            }
+        }
+        d.deserialize_any(V)
+    }
+}
+
+impl Threads {
+    /// Decoder threads for the next file, given the cores the worker may use now.
+    pub fn for_file(self, cores: &CoreBudget) -> u32 {
+        match self {
+            Threads::Fixed(n) => n,
+            Threads::Auto => cores.share() as u32,
+        }
+    }
+}
+
 fn default_fps() -> u32 {
     5
 }
@@ -78,9 +132,9 @@ fn default_stall() -> u64 {
     30
 }
 
-pub(crate) fn parse(node: &Node, ctx: &mut Ctx<'_>, _up: Option<&StageSpec>) -> Option<StageSpec> {
+fn parse(node: &Node, ctx: &mut Ctx<'_>, _inputs: &[&Port]) -> Option<Arc<dyn Stage>> {
     let spec: VideoDecodeSpec = stage_config(node, ctx.problems)?;
-    let pos = |k: &str| node.get(k).map_or(node.pos, |(_, v)| v.pos);
+    let pos = |k: &str| super::pos_of(node, k);
     let mut ok = true;
     for (key, v, lo, hi) in
         [("fps", spec.fps, 1, 1000), ("width", spec.width, 8, 8192), ("height", spec.height, 8, 8192)]
@@ -100,65 +154,54 @@ pub(crate) fn parse(node: &Node, ctx: &mut Ctx<'_>, _up: Option<&StageSpec>) -> 
             ok = false;
         }
     }
-    ok.then_some(StageSpec::VideoDecode(spec))
+    if !ok {
+        return None;
+    }
+    let globs = super::globs_or(&spec.files, &ctx.drives.video);
+    Some(Arc::new(VideoDecode::new(spec, globs, ctx.drives.metadata.clone())))
 }
 
-/// Schema of the frames table of encoded images: `image` (binary) instead of `pixels`, with the
-/// format and shape in the field's metadata.
-pub fn encoded_frames_schema(height: u32, width: u32, encoding: Encoding) -> SchemaRef {
-    let format = if encoding == Encoding::Png { "png" } else { "jpeg" };
-    let image = Field::new("image", DataType::Binary, false).with_metadata(HashMap::from([
-        ("dashflow.image_format".to_string(), format.to_string()),
-        ("dashflow.shape".to_string(), format!("[{height},{width},3]")),
-    ]));
-    let base = frames_schema(height, width);
-    let mut fields: Vec<Field> = base.fields()[..5].iter().map(|f| f.as_ref().clone()).collect();
-    fields.push(image);
-    fields.push(file_fault_field());
-    Arc::new(Schema::new(fields))
+/// The validated stage.
+#[derive(Debug)]
+pub struct VideoDecode {
+    spec: VideoDecodeSpec,
+    globs: Vec<String>,
+    metadata_file: String,
+    ports: [Port; 1],
 }
 
-/// The frames schema for a spec.
-pub fn schema_for(height: u32, width: u32, encoding: Encoding) -> SchemaRef {
-    match encoding {
-        Encoding::Tensor => frames_schema(height, width),
-        _ => encoded_frames_schema(height, width, encoding),
+impl VideoDecode {
+    /// The stage for `spec`, reading files matching `globs`, start times from `metadata_file`.
+    pub fn new(spec: VideoDecodeSpec, globs: Vec<String>, metadata_file: String) -> Self {
+        let (table, schema) = match spec.encoding {
+            Encoding::Tensor => ("video_frames", frames_schema(spec.height, spec.width)),
+            e => ("video_frames_encoded", encoded_frames_schema(spec.height, spec.width, e)),
+        };
+        Self { ports: [Port::new("frames", table, schema)], spec, globs, metadata_file }
     }
 }
 
-/// Schema of the frames table for `height x width` RGB frames: the pixels are Arrow's canonical
-/// `arrow.fixed_shape_tensor` extension (uint8, shape [H, W, 3]).
-pub fn frames_schema(height: u32, width: u32) -> SchemaRef {
-    let n = (height * width * 3) as i32;
-    // The item field is nullable in the canonical storage type; pyarrow drops the extension
-    // from a file whose storage type differs.
-    let item = Arc::new(Field::new("item", DataType::UInt8, true));
-    let pixels = Field::new("pixels", DataType::FixedSizeList(item, n), false).with_metadata(HashMap::from([
-        ("ARROW:extension:name".to_string(), "arrow.fixed_shape_tensor".to_string()),
-        ("ARROW:extension:metadata".to_string(), format!("{{\"shape\":[{height},{width},3]}}")),
-    ]));
-    Arc::new(Schema::new(vec![
-        Field::new("source_file", DataType::Utf8, false),
-        Field::new("frame_index", DataType::UInt64, false),
-        Field::new("pts_ns", DataType::Int64, false),
-        Field::new("decoded_pts_ns", DataType::Int64, false),
-        Field::new("time", time_type(), true),
-        pixels,
-        file_fault_field(),
-    ]))
-}
+impl Stage for VideoDecode {
+    fn outputs(&self) -> &[Port] {
+        &self.ports
+    }
 
-/// `file_fault`: null, or the reason code of the fault the frame's source file ended with
-/// (the frames decoded before a mid-stream fault are kept and flagged; the sink fills it in
-/// when the drive is committed).
-fn file_fault_field() -> Field {
-    Field::new("file_fault", DataType::Utf8, true)
-}
-
-/// The contract schema (default 256 x 256).
-pub fn default_frames_schema() -> SchemaRef {
-    static S: OnceLock<SchemaRef> = OnceLock::new();
-    S.get_or_init(|| frames_schema(256, 256)).clone()
+    fn instantiate(&self, worker: &WorkerCtx) -> Instance {
+        let opts = self.spec.options();
+        Instance::Source(Box::new(VideoSource {
+            globs: crate::drive::globset(&self.globs).expect("validated globs"),
+            schema: self.ports[0].schema.clone(),
+            metadata_file: self.metadata_file.clone(),
+            batch_frames: self.spec.batch_frames,
+            threads: self.spec.threads,
+            cores: worker.cores.clone(),
+            period_ns: (1_000_000_000 * opts.fps_den.max(1) / opts.fps_num.max(1)) as i64,
+            opts,
+            files: VecDeque::new(),
+            current: None,
+            prev_end: None,
+        }))
+    }
 }
 
 /// Start time of a video file, ns since the epoch: from the drive's metadata file
@@ -179,11 +222,8 @@ pub fn file_start_ns(path: &Path, metadata_file: &str) -> Option<i64> {
 
 /// Orders a drive's videos by start time (metadata, then file name); files without one keep
 /// their name order after those with one.
-pub fn start_order(metadata_file: &str) -> crate::engine::operators::Order {
-    let metadata_file = metadata_file.to_string();
-    Box::new(move |files: &mut Vec<std::path::PathBuf>| {
-        files.sort_by_cached_key(|p| (file_start_ns(p, &metadata_file).unwrap_or(i64::MAX), p.clone()));
-    })
+pub fn start_order(files: &mut [PathBuf], metadata_file: &str) {
+    files.sort_by_cached_key(|p| (file_start_ns(p, metadata_file).unwrap_or(i64::MAX), p.clone()));
 }
 
 /// A `YYYY MM DD HH MM SS` run in a file name (any single separators, or none).
@@ -238,145 +278,189 @@ fn days_from_civil(y: i64, m: i64, d: i64) -> i64 {
     era * 146_097 + doe - 719_468
 }
 
+/// One worker's `video_decode`: a drive's files one after the other.
+struct VideoSource {
+    globs: globset::GlobSet,
+    schema: SchemaRef,
+    metadata_file: String,
+    batch_frames: usize,
+    threads: Threads,
+    cores: Arc<CoreBudget>,
+    opts: VideoOptions,
+    /// Output frame period, ns.
+    period_ns: i64,
+    files: VecDeque<PathBuf>,
+    current: Option<VideoFile>,
+    /// The previous file of the drive and when its frames ended (ns since the epoch).
+    prev_end: Option<(String, i64)>,
+}
+
 struct VideoFile {
     reader: VideoReader,
-    schema: SchemaRef,
     file: String,
     start_ns: Option<i64>,
-    batch_frames: usize,
     frames: u64,
     /// Presentation time of the last frame out, ns from the file start.
     last_pts: Option<i64>,
-    /// Output frame period, ns.
-    period_ns: i64,
-    /// Per drive: the previous video file and when its frames ended (ns since the epoch).
-    ends: VideoEnds,
 }
-
-/// Per drive: the last video file decoded and when its frames ended.
-type VideoEnds = Arc<std::sync::Mutex<HashMap<Arc<str>, (String, i64)>>>;
 
 /// A drive's videos that leave more than this between one file's last frame and the next
 /// file's start are reported (`video_gap`): a file is missing, or failed.
 pub const GAP_NS: i64 = 2_000_000_000;
 
-impl FileSource for VideoFile {
-    fn next_batch(&mut self) -> Option<RecordBatch> {
-        let mut frames = Vec::with_capacity(self.batch_frames);
-        while frames.len() < self.batch_frames {
-            match self.reader.next_frame() {
-                Some(f) => frames.push(f),
-                None => break,
+impl Source for VideoSource {
+    fn start_drive(&mut self, drive: &DriveCtx, out: &mut Out) {
+        self.prev_end = None;
+        self.current = None;
+        let mut files = match crate::drive::drive_files(drive, &self.globs) {
+            Ok(f) => f,
+            Err(e) => {
+                out.issue(Issue::new(drive, Reason::IoError, e.to_string()).file(&drive.dir));
+                Vec::new()
             }
-        }
-        if frames.is_empty() {
-            return None;
-        }
-        self.frames += frames.len() as u64;
-        self.last_pts = frames.last().map(|f| f.pts_ns);
-        if self.start_ns.is_none() {
-            self.start_ns = self.reader.created_ns();
-        }
-        let n = frames.len();
-        let image: ArrayRef = match self.schema.field(5).data_type().clone() {
-            DataType::FixedSizeList(item, size) => {
-                let pixels: Vec<u8> = frames.iter().flat_map(|f| f.pixels.iter().copied()).collect();
-                Arc::new(FixedSizeListArray::new(item, size, Arc::new(UInt8Array::from(pixels)), None))
-            }
-            _ => Arc::new(BinaryArray::from_iter_values(frames.iter().map(|f| f.pixels.as_slice()))),
         };
-        let cols: Vec<ArrayRef> = vec![
-            Arc::new(StringArray::from(vec![self.file.as_str(); n])),
-            Arc::new(UInt64Array::from_iter_values(frames.iter().map(|f| f.index))),
-            Arc::new(Int64Array::from_iter_values(frames.iter().map(|f| f.pts_ns))),
-            Arc::new(Int64Array::from_iter_values(frames.iter().map(|f| f.source_pts_ns))),
-            Arc::new(
-                TimestampNanosecondArray::from(
-                    frames.iter().map(|f| self.start_ns.map(|s| s + f.pts_ns)).collect::<Vec<_>>(),
-                )
-                .with_timezone("UTC"),
-            ),
-            image,
-            arrow::array::new_null_array(&DataType::Utf8, n),
-        ];
-        Some(RecordBatch::try_new(self.schema.clone(), cols).expect("frames schema"))
+        if files.is_empty() {
+            out.issue(Issue::new(drive, Reason::NoVideoFiles, "no video matches the stage's globs").file(&drive.dir));
+        }
+        start_order(&mut files, &self.metadata_file);
+        self.files = files.into();
     }
 
-    fn finish(mut self: Box<Self>, drive: &Arc<str>, stage: &str) -> Vec<Item> {
-        let mut items =
-            vec![Item::Stat("video_frames".into(), self.frames as i64), Item::Stat("files/videos".into(), 1)];
-        if let Some(VideoError { path, code, message, .. }) = self.reader.take_error() {
-            let kept = if self.frames > 0 {
-                format!(" ({} frames before the fault are kept)", self.frames)
-            } else {
-                String::new()
-            };
-            items.push(issue(drive, Some(&path), stage, code, format!("{message}{kept}"), None));
+    fn poll(&mut self, drive: &DriveCtx, budget: usize, out: &mut Out) -> Progress {
+        let mut emitted = 0;
+        while emitted < budget {
+            if self.current.is_none() {
+                let Some(path) = self.files.pop_front() else { return Progress::Done };
+                self.open(drive, &path, out);
+                continue;
+            }
+            let cur = self.current.as_mut().expect("open file");
+            match next_batch(cur, &self.schema, self.batch_frames) {
+                Some(b) => {
+                    out.batch(0, b);
+                    emitted += 1;
+                }
+                None => {
+                    let done = self.current.take().expect("open file");
+                    self.finish(drive, done, out);
+                }
+            }
+        }
+        if self.current.is_none() && self.files.is_empty() { Progress::Done } else { Progress::More }
+    }
+}
+
+impl VideoSource {
+    fn open(&mut self, drive: &DriveCtx, path: &Path, out: &mut Out) {
+        let opts = VideoOptions { threads: self.threads.for_file(&self.cores), ..self.opts.clone() };
+        tracing::debug!(drive = %drive.id, file = %path.display(), threads = opts.threads, "decoding video");
+        match VideoReader::open(path, &opts) {
+            Ok(reader) => {
+                self.current = Some(VideoFile {
+                    reader,
+                    file: path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
+                    start_ns: file_start_ns(path, &self.metadata_file),
+                    frames: 0,
+                    last_pts: None,
+                })
+            }
+            Err(e) => out.issue(Issue::new(drive, e.code, e.message).file(path)),
+        }
+    }
+
+    fn finish(&mut self, drive: &DriveCtx, mut f: VideoFile, out: &mut Out) {
+        out.stat("video_frames", f.frames as i64);
+        out.stat("files/videos", 1);
+        if let Some(VideoError { path, code, message, .. }) = f.reader.take_error() {
+            let kept =
+                if f.frames > 0 { format!(" ({} frames before the fault are kept)", f.frames) } else { String::new() };
+            out.fault(Issue::new(drive, code, format!("{message}{kept}")).file(&path));
         }
         // A gap in the drive's video since the previous file's last frame. It lies between
         // files, so the issue names both in its message and no file of its own (the frames of
         // either file are fine).
-        if let (Some(start), Some(last)) = (self.start_ns, self.last_pts) {
-            let mut ends = self.ends.lock().expect("video ends");
-            if let Some((prev, prev_end)) = ends.get(drive)
+        if let (Some(start), Some(last)) = (f.start_ns, f.last_pts) {
+            if let Some((prev, prev_end)) = &self.prev_end
                 && start - prev_end > GAP_NS
             {
                 let message = format!(
                     "no video for {:.1} s between the end of {prev} and the start of {} (a file missing or failed?)",
                     (start - prev_end) as f64 / 1e9,
-                    self.file
+                    f.file
                 );
-                items.push(issue(drive, None, stage, "video_gap", message, None));
+                out.issue(Issue::new(drive, Reason::VideoGap, message));
             }
-            ends.insert(drive.clone(), (self.file.clone(), start + last + self.period_ns));
+            self.prev_end = Some((f.file.clone(), start + last + self.period_ns));
         }
-        items
     }
 }
 
-impl VideoDecodeSpec {
-    /// The globs to use given the pipeline's drive defaults.
-    pub fn globs<'a>(&'a self, defaults: &'a [String]) -> &'a [String] {
-        super::globs_or(&self.files, defaults)
+/// The next batch of frames of a file, or `None` at its end.
+fn next_batch(f: &mut VideoFile, schema: &SchemaRef, batch_frames: usize) -> Option<RecordBatch> {
+    let mut frames = Vec::with_capacity(batch_frames);
+    while frames.len() < batch_frames {
+        match f.reader.next_frame() {
+            Some(fr) => frames.push(fr),
+            None => break,
+        }
     }
+    if frames.is_empty() {
+        return None;
+    }
+    f.frames += frames.len() as u64;
+    f.last_pts = frames.last().map(|fr| fr.pts_ns);
+    if f.start_ns.is_none() {
+        f.start_ns = f.reader.created_ns();
+    }
+    let n = frames.len();
+    let image: ArrayRef = match schema.field(5).data_type().clone() {
+        DataType::FixedSizeList(item, size) => {
+            // One copy of each frame into the column's buffer.
+            let mut buf = MutableBuffer::with_capacity(n * size as usize);
+            for fr in &frames {
+                buf.extend_from_slice(&fr.pixels);
+            }
+            let values = UInt8Array::new(Buffer::from(buf).into(), None);
+            Arc::new(FixedSizeListArray::new(item, size, Arc::new(values), None))
+        }
+        _ => Arc::new(BinaryArray::from_iter_values(frames.iter().map(|fr| fr.pixels.as_slice()))),
+    };
+    let cols: Vec<ArrayRef> = vec![
+        Arc::new(StringArray::from(vec![f.file.as_str(); n])),
+        Arc::new(UInt64Array::from_iter_values(frames.iter().map(|fr| fr.index))),
+        Arc::new(Int64Array::from_iter_values(frames.iter().map(|fr| fr.pts_ns))),
+        Arc::new(Int64Array::from_iter_values(frames.iter().map(|fr| fr.source_pts_ns))),
+        Arc::new(
+            TimestampNanosecondArray::from(
+                frames.iter().map(|fr| f.start_ns.map(|s| s + fr.pts_ns)).collect::<Vec<_>>(),
+            )
+            .with_timezone("UTC"),
+        ),
+        image,
+        arrow::array::new_null_array(&DataType::Utf8, n),
+    ];
+    Some(RecordBatch::try_new(schema.clone(), cols).expect("frames schema"))
+}
 
-    /// Decoder options.
+impl VideoDecodeSpec {
+    /// Decoder options (threads as for a fixed `threads:`; `auto` gives 0 here and is decided
+    /// per file).
     pub fn options(&self) -> VideoOptions {
         VideoOptions {
             fps_num: self.fps as u64,
             fps_den: 1,
             width: self.width,
             height: self.height,
-            threads: self.threads,
+            threads: match self.threads {
+                Threads::Fixed(n) => n,
+                Threads::Auto => 0,
+            },
             max_buffers: self.queue_frames,
             stall_timeout: Duration::from_secs(self.stall_timeout_s),
             resize: self.resize,
             encoding: self.encoding,
             video_stream: self.video_stream,
         }
-    }
-
-    /// Opens each video of a drive.
-    pub fn opener(&self, metadata_file: &str) -> Opener {
-        let (opts, batch_frames) = (self.options(), self.batch_frames);
-        let schema = schema_for(self.height, self.width, self.encoding);
-        let metadata_file = metadata_file.to_string();
-        let ends: VideoEnds = Arc::default();
-        let period_ns = (1_000_000_000 * opts.fps_den.max(1) / opts.fps_num.max(1)) as i64;
-        Box::new(move |path: &Path| match VideoReader::open(path, &opts) {
-            Ok(reader) => Ok(Box::new(VideoFile {
-                reader,
-                schema: schema.clone(),
-                file: path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
-                start_ns: file_start_ns(path, &metadata_file),
-                batch_frames,
-                frames: 0,
-                last_pts: None,
-                period_ns,
-                ends: ends.clone(),
-            }) as Box<dyn FileSource>),
-            Err(e) => Err((e.code, e.message)),
-        })
     }
 }
 

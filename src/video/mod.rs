@@ -13,6 +13,8 @@ use gstreamer as gst;
 use gstreamer::prelude::*;
 use gstreamer_app as gst_app;
 
+use crate::stage::Reason;
+
 /// How to decode.
 #[derive(Debug, Clone, PartialEq)]
 pub struct VideoOptions {
@@ -88,7 +90,7 @@ pub struct VideoError {
     /// The file.
     pub path: PathBuf,
     /// Reason code for the quarantine table.
-    pub code: &'static str,
+    pub code: Reason,
     /// What happened.
     pub message: String,
 }
@@ -151,23 +153,23 @@ impl Segment {
     /// (or [`Self::restart`] on a chunk).
     fn open(path: &Path, opts: &VideoOptions) -> Result<Self, VideoError> {
         let fail = |code, message: String| VideoError { path: path.into(), code, message };
-        init().map_err(|e| fail("gstreamer_init", e))?;
-        let meta = std::fs::metadata(path).map_err(|e| fail("io_error", e.to_string()))?;
+        init().map_err(|e| fail(Reason::GstreamerInit, e))?;
+        let meta = std::fs::metadata(path).map_err(|e| fail(Reason::IoError, e.to_string()))?;
         if meta.len() == 0 {
-            return Err(fail("empty_file", "the file is empty".into()));
+            return Err(fail(Reason::EmptyFile, "the file is empty".into()));
         }
         // An MP4/MOV cut by a power loss has no `moov` index (muxers write it last); qtdemux
         // does not always say so, so look for it here.
         if let Some(false) = iso_bmff_has_moov(path) {
             return Err(fail(
-                "truncated",
+                Reason::Truncated,
                 "MP4/MOV file without its `moov` index (cut off before the recording was closed)".into(),
             ));
         }
         let pipeline = gst::Pipeline::new();
         let make = |name: &str| {
             gst::ElementFactory::make(name).build().map_err(|_| {
-                fail("missing_plugin", format!("GStreamer element `{name}` is missing ({})", package_for(name)))
+                fail(Reason::MissingPlugin, format!("GStreamer element `{name}` is missing ({})", package_for(name)))
             })
         };
         let src = make("filesrc")?;
@@ -191,7 +193,7 @@ impl Segment {
         let sink = gst_app::AppSink::builder().sync(false).max_buffers(opts.max_buffers.max(1)).drop(false).build();
         pipeline
             .add_many([&src, &decode, &convert, &scale, &filter, sink.upcast_ref()])
-            .map_err(|e| fail("pipeline", e.to_string()))?;
+            .map_err(|e| fail(Reason::Pipeline, e.to_string()))?;
         // Stretching a large frame: first halve each side that is at least four times the
         // output (bilinear at exactly 2:1 is the 2 x 2 area average), then the multi-tap
         // scaler, which costs in proportion to its input: a quarter less CPU at 1080p to
@@ -202,8 +204,8 @@ impl Segment {
             pre.set_property_from_str("method", "bilinear");
             pre.set_property("add-borders", false);
             let size = make("capsfilter")?;
-            pipeline.add_many([&pre, &size]).map_err(|e| fail("pipeline", e.to_string()))?;
-            gst::Element::link_many([&pre, &size, &scale]).map_err(|e| fail("pipeline", e.to_string()))?;
+            pipeline.add_many([&pre, &size]).map_err(|e| fail(Reason::Pipeline, e.to_string()))?;
+            gst::Element::link_many([&pre, &size, &scale]).map_err(|e| fail(Reason::Pipeline, e.to_string()))?;
             Some((pre, size))
         } else {
             None
@@ -212,13 +214,13 @@ impl Segment {
         let crop = if opts.resize == Resize::CenterCrop {
             let c = make("aspectratiocrop")?;
             c.set_property("aspect-ratio", gst::Fraction::new(opts.width as i32, opts.height as i32));
-            pipeline.add(&c).map_err(|e| fail("pipeline", e.to_string()))?;
-            c.link(&scale).map_err(|e| fail("pipeline", e.to_string()))?;
+            pipeline.add(&c).map_err(|e| fail(Reason::Pipeline, e.to_string()))?;
+            c.link(&scale).map_err(|e| fail(Reason::Pipeline, e.to_string()))?;
             Some(c)
         } else {
             None
         };
-        src.link(&decode).map_err(|e| fail("pipeline", e.to_string()))?;
+        src.link(&decode).map_err(|e| fail(Reason::Pipeline, e.to_string()))?;
         // Scale first, in the decoder's YUV, then convert the small frame to RGB: converting a
         // full 1080p frame before scaling costs more than the decode.
         let encoder = match opts.encoding {
@@ -231,12 +233,12 @@ impl Segment {
             Encoding::Png => Some(make("pngenc")?),
         };
         if let Some(e) = &encoder {
-            pipeline.add(e).map_err(|e| fail("pipeline", e.to_string()))?;
+            pipeline.add(e).map_err(|e| fail(Reason::Pipeline, e.to_string()))?;
             gst::Element::link_many([&scale, &convert, &filter, e, sink.upcast_ref()])
         } else {
             gst::Element::link_many([&scale, &convert, &filter, sink.upcast_ref()])
         }
-        .map_err(|e| fail("pipeline", e.to_string()))?;
+        .map_err(|e| fail(Reason::Pipeline, e.to_string()))?;
         let threads = opts.threads;
         decode.connect("deep-element-added", false, move |args| {
             // Decoder threads: libav decoders call it max-threads, others n-threads.
@@ -332,9 +334,9 @@ impl Segment {
             Err(_) => (false, false),
         };
         if !started {
-            let stuck = ("stalled", format!("no frame within {:?}: the decoder was stopped", opts.stall_timeout));
+            let stuck = (Reason::Stalled, format!("no frame within {:?}: the decoder was stopped", opts.stall_timeout));
             let why = bus_error_wait(&pipeline, Duration::from_secs(1)).unwrap_or_else(|| {
-                if timed_out { stuck } else { ("decode_error", "the pipeline could not start decoding".into()) }
+                if timed_out { stuck } else { (Reason::DecodeError, "the pipeline could not start decoding".into()) }
             });
             let _ = pipeline.set_state(gst::State::Null);
             return Err(fail(why.0, why.1));
@@ -364,7 +366,7 @@ impl Segment {
     fn play(&mut self) {
         if self.pipeline.set_state(gst::State::Playing).is_err() {
             let why = bus_error_wait(&self.pipeline, Duration::from_secs(1))
-                .unwrap_or(("decode_error", "the pipeline could not start decoding".into()));
+                .unwrap_or((Reason::DecodeError, "the pipeline could not start decoding".into()));
             self.finish(Some(why));
         }
     }
@@ -484,14 +486,14 @@ impl Segment {
                 None if self.sink.is_eos() => self.finish(None),
                 None if waited.elapsed() > self.opts.stall_timeout => {
                     let why = format!("no frame for {:?}: the decoder was stopped", self.opts.stall_timeout);
-                    self.finish(Some(("stalled", why)));
+                    self.finish(Some((Reason::Stalled, why)));
                 }
                 None => {}
             }
         }
     }
 
-    fn finish(&mut self, fault: Option<(&'static str, String)>) {
+    fn finish(&mut self, fault: Option<(Reason, String)>) {
         self.eos = true;
         if let Some((rel, _)) = &self.last {
             let rel = *rel;
@@ -504,7 +506,7 @@ impl Segment {
         let last_end = self.last.as_ref().map(|(rel, _)| self.first_pts.unwrap_or(0) + rel);
         let fault = fault.or_else(|| match (self.duration_ns, last_end) {
             (Some(d), Some(end)) if d - end > (d / 20).max(1_000_000_000) => Some((
-                "truncated",
+                Reason::Truncated,
                 format!(
                     "the video ends at {:.2} s of the {:.2} s the container states (the file was cut off)",
                     end as f64 / 1e9,
@@ -517,7 +519,7 @@ impl Segment {
         if self.error.is_none() && self.decoded == 0 {
             self.error = Some(VideoError {
                 path: self.path.clone(),
-                code: "no_video",
+                code: Reason::NoVideo,
                 message: "no video frames in the file".into(),
             });
         }
@@ -603,7 +605,7 @@ impl Plan {
         }
         Err(VideoError {
             path: seg.path.clone(),
-            code: "decode_error",
+            code: Reason::DecodeError,
             message: format!("could not seek to output frame {}", c * self.per_chunk),
         })
     }
@@ -720,8 +722,8 @@ impl VideoReader {
                 // A fault ends the file: what came before it is kept. A later chunk without a
                 // single frame (every chunk starts well before the stated end) means the data
                 // stops there.
-                if e.code == "no_video" && self.decoded > 0 {
-                    e.code = "truncated";
+                if e.code == Reason::NoVideo && self.decoded > 0 {
+                    e.code = Reason::Truncated;
                     e.message = "no frames after the first chunks: the file was cut off".into();
                 }
                 self.segments.clear();
@@ -786,7 +788,7 @@ impl Slot {
 }
 
 fn thread_failed(path: &Path) -> VideoError {
-    VideoError { path: path.into(), code: "decode_error", message: "the thread opening a chunk failed".into() }
+    VideoError { path: path.into(), code: Reason::DecodeError, message: "the thread opening a chunk failed".into() }
 }
 
 /// For an ISO base media file (MP4, MOV: starts with an `ftyp` box): the open file and where
@@ -875,7 +877,7 @@ fn strip_stride(data: &[u8], width: usize, height: usize) -> Vec<u8> {
 }
 
 /// Like [`bus_error`], waiting up to `wait` for the error to arrive.
-fn bus_error_wait(pipeline: &gst::Pipeline, wait: Duration) -> Option<(&'static str, String)> {
+fn bus_error_wait(pipeline: &gst::Pipeline, wait: Duration) -> Option<(Reason, String)> {
     let t = Instant::now();
     loop {
         if let Some(e) = bus_error(pipeline) {
@@ -889,13 +891,13 @@ fn bus_error_wait(pipeline: &gst::Pipeline, wait: Duration) -> Option<(&'static 
 }
 
 /// The first error on the pipeline's bus, classified.
-fn bus_error(pipeline: &gst::Pipeline) -> Option<(&'static str, String)> {
+fn bus_error(pipeline: &gst::Pipeline) -> Option<(Reason, String)> {
     drain_bus(pipeline, &mut None)
 }
 
 /// Reads the bus: returns the first error, classified; records a container creation time
 /// (the `datetime` tag, for example an MP4's `creation_time`) in `created_ns`.
-fn drain_bus(pipeline: &gst::Pipeline, created_ns: &mut Option<i64>) -> Option<(&'static str, String)> {
+fn drain_bus(pipeline: &gst::Pipeline, created_ns: &mut Option<i64>) -> Option<(Reason, String)> {
     let bus = pipeline.bus()?;
     while let Some(msg) = bus.pop_filtered(&[gst::MessageType::Error, gst::MessageType::Element, gst::MessageType::Tag])
     {
@@ -908,9 +910,10 @@ fn drain_bus(pipeline: &gst::Pipeline, created_ns: &mut Option<i64>) -> Option<(
                 }
             }
             gst::MessageView::Error(e) => {
-                let text = e.error().to_string();
-                let debug = e.debug().map(|d| d.to_string()).unwrap_or_default();
-                return Some(classify(&text, &debug));
+                let details = e.debug().map(|d| d.to_string()).unwrap_or_default();
+                let (code, message) = classify(&e.error(), &details);
+                tracing::debug!("GStreamer error: {message} ({details})");
+                return Some((code, message));
             }
             gst::MessageView::Element(el) => {
                 if let Some(s) = el.structure()
@@ -919,7 +922,7 @@ fn drain_bus(pipeline: &gst::Pipeline, created_ns: &mut Option<i64>) -> Option<(
                     let detail = s.get::<String>("name").unwrap_or_default();
                     let caps = s.get::<gst::Caps>("detail").map(|c| c.to_string()).unwrap_or_default();
                     return Some((
-                        "missing_plugin",
+                        Reason::MissingPlugin,
                         format!("no GStreamer plugin for {detail} {caps}: install {}", package_for(&caps)),
                     ));
                 }
@@ -930,24 +933,38 @@ fn drain_bus(pipeline: &gst::Pipeline, created_ns: &mut Option<i64>) -> Option<(
     None
 }
 
-fn classify(text: &str, debug: &str) -> (&'static str, String) {
-    let lower = format!("{text} {debug}").to_lowercase();
-    let code = if lower.contains("moov")
-        || lower.contains("incomplete")
-        || lower.contains("truncat")
-        || lower.contains("no playable streams")
-        || lower.contains("no known streams")
-    {
-        // qtdemux's words for an MP4/MOV whose index was never written (a power cut).
-        "truncated"
-    } else if lower.contains("could not determine type") || lower.contains("text file") {
-        "not_a_video"
-    } else if lower.contains("missing") && lower.contains("plug") || lower.contains("no decoder") {
-        "missing_plugin"
+/// Classifies a bus error by its GStreamer error domain and code, not by its text (which is
+/// translated under other locales).
+fn classify(err: &gst::glib::Error, debug: &str) -> (Reason, String) {
+    let text = err.to_string();
+    let code = if let Some(k) = err.kind::<gst::StreamError>() {
+        match k {
+            // Typefinding found nothing: not a container any plugin knows.
+            gst::StreamError::TypeNotFound | gst::StreamError::WrongType => Reason::NotAVideo,
+            gst::StreamError::CodecNotFound => Reason::MissingPlugin,
+            // A demuxer that cannot read its container: in a recorded drive, a file cut off
+            // (qtdemux's "no moov", "incomplete", "no playable streams").
+            gst::StreamError::Demux | gst::StreamError::Format => Reason::Truncated,
+            _ => Reason::DecodeError,
+        }
+    } else if let Some(k) = err.kind::<gst::CoreError>() {
+        match k {
+            gst::CoreError::MissingPlugin => Reason::MissingPlugin,
+            _ => Reason::DecodeError,
+        }
+    } else if let Some(k) = err.kind::<gst::ResourceError>() {
+        match k {
+            gst::ResourceError::NotFound | gst::ResourceError::OpenRead | gst::ResourceError::Read => Reason::IoError,
+            _ => Reason::DecodeError,
+        }
     } else {
-        "decode_error"
+        Reason::DecodeError
     };
-    let hint = if code == "missing_plugin" { format!(" (install {})", package_for(&lower)) } else { String::new() };
+    let hint = if code == Reason::MissingPlugin {
+        format!(" (install {})", package_for(&format!("{text} {debug}")))
+    } else {
+        String::new()
+    };
     (code, format!("{text}{hint}"))
 }
 

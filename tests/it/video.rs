@@ -306,7 +306,6 @@ fn second_video_stream_on_request() {
 /// A drive's videos are read in start-time order, not name order.
 #[test]
 fn videos_in_start_time_order() {
-    let order = dashflow::stages::video_decode::start_order("drive.json");
     let tmp = tempfile::tempdir().unwrap();
     std::fs::write(tmp.path().join("drive.json"), r#"{"video_start": {"b.mp4": 100.0, "a.mp4": 200.0}}"#).unwrap();
     let mut files = vec![
@@ -315,7 +314,7 @@ fn videos_in_start_time_order() {
         tmp.path().join("c_2001-01-01_00-00-00.mp4"),
         tmp.path().join("0.mp4"),
     ];
-    order(&mut files);
+    dashflow::stages::video_decode::start_order(&mut files, "drive.json");
     let names: Vec<_> = files.iter().map(|p| p.file_name().unwrap().to_str().unwrap().to_string()).collect();
     assert_eq!(names, vec!["b.mp4", "a.mp4", "c_2001-01-01_00-00-00.mp4", "0.mp4"]);
 }

@@ -1,0 +1,1 @@
+//! Engine tests with small test stages.

@@ -1,0 +1,447 @@
+//! A pipeline file validated into a plan: paths resolved, every stage's inputs resolved to
+//! earlier stages' output ports and checked against what the stage kind reads, each stage built
+//! from its keys (its output schemas computed from its input schemas). Parsing stops at the
+//! first YAML syntax error; validation collects every problem, each with line, column and stage.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use serde::Deserialize;
+
+use crate::config::de::{self, from_node, suggest};
+use crate::config::yaml::{self, Node, NodeKind, Pos};
+use crate::config::{Ctx, Diagnostic, Diagnostics, DriveLayout, DrivesSpec, Problems, unknown};
+use crate::stage::{InputMode, InputSlot, Port, Stage};
+use crate::stages::{self, StageKind};
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct OutputSpec {
+    path: PathBuf,
+}
+
+/// A reference to a stage's output port: `stage` or `stage.port`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct InputRef {
+    /// Index of the producing stage in [`Pipeline::stages`].
+    pub stage: usize,
+    /// Output port index of that stage.
+    pub port: usize,
+    /// Streamed or buffered (from the stage kind's input slot).
+    pub mode: InputMode,
+}
+
+/// A validated stage declaration.
+#[derive(Debug, Clone)]
+pub struct StageDecl {
+    /// Unique id.
+    pub id: String,
+    /// Where it is declared.
+    pub pos: Pos,
+    /// Its inputs, in the order of its kind's input slots (empty for a source).
+    pub inputs: Vec<InputRef>,
+    /// The built stage.
+    pub stage: Arc<dyn Stage>,
+}
+
+/// A validated pipeline, with paths resolved and files it needs loaded.
+#[derive(Debug, Clone)]
+pub struct Pipeline {
+    /// The pipeline file as named by the user.
+    pub file: PathBuf,
+    /// Its name.
+    pub name: String,
+    /// Drives.
+    pub drives: DrivesSpec,
+    /// Output folder.
+    pub output: PathBuf,
+    /// Stages in declaration order (inputs always refer to earlier stages).
+    pub stages: Vec<StageDecl>,
+    /// Warnings found while validating (DBC constructs not decoded, ...), for the run summary.
+    pub warnings: Vec<String>,
+}
+
+const TOP_KEYS: &[&str] = &["name", "description", "drives", "output", "stages"];
+
+/// Loads and validates a pipeline file, expanding `${VAR}` from the process environment.
+pub fn load(file: &Path) -> Result<Pipeline, Diagnostics> {
+    let text = std::fs::read_to_string(file).map_err(|e| Diagnostics {
+        file: file.into(),
+        items: vec![Diagnostic { pos: None, stage: None, message: format!("cannot read the pipeline file: {e}") }],
+    })?;
+    load_str(&text, file, &|k| std::env::var(k).ok())
+}
+
+/// The top-level keys of a pipeline file, parsed.
+struct Top<'n> {
+    name: Option<String>,
+    drives: Option<DrivesSpec>,
+    output: Option<PathBuf>,
+    stages: Option<&'n Node>,
+}
+
+/// Validates pipeline text; `file` locates relative paths and names the file in messages.
+pub fn load_str(text: &str, file: &Path, env: &dyn Fn(&str) -> Option<String>) -> Result<Pipeline, Diagnostics> {
+    let mut problems = Problems::default();
+    let fail = |problems: Problems| Diagnostics { file: file.into(), items: problems.items };
+    let mut root = match yaml::parse(text) {
+        Ok(Some(n)) => n,
+        Ok(None) => {
+            problems.at(Pos { line: 1, col: 1 }, "the file is empty");
+            return Err(fail(problems));
+        }
+        Err(e) => {
+            problems.at(e.pos, format!("YAML syntax error: {}", e.message));
+            return Err(fail(problems));
+        }
+    };
+    let mut missing = Vec::new();
+    yaml::expand_env(&mut root, env, &mut missing);
+    problems.unresolved = missing.iter().map(|m| m.0).collect();
+    for (pos, name) in missing {
+        problems.at(
+            pos,
+            format!("environment variable `{name}` is not set (write `${{{name}:-default}}` to give a default)"),
+        );
+    }
+    let dir = file.parent().map(Path::to_path_buf).unwrap_or_default();
+    let dir = if dir.as_os_str().is_empty() { PathBuf::from(".") } else { dir };
+    let Some(top) = top_level(&root, &dir, &mut problems) else { return Err(fail(problems)) };
+    let start = Pos { line: 1, col: 1 };
+    let drives = top.drives.clone().unwrap_or_else(placeholder_drives);
+    let output = top.output.clone().unwrap_or_default();
+    let mut dbc_cache = HashMap::new();
+    let mut warnings = Vec::new();
+    let mut stages = Vec::new();
+    match top.stages {
+        None => problems.at(start, "missing key `stages`"),
+        Some(v) => match &v.kind {
+            NodeKind::Seq(items) => {
+                let mut ctx = Ctx {
+                    dir: &dir,
+                    problems: &mut problems,
+                    dbc_cache: &mut dbc_cache,
+                    drives: &drives,
+                    output: &output,
+                    warnings: &mut warnings,
+                };
+                stages = validate_stages(items, &mut ctx);
+            }
+            _ => problems.at(v.pos, format!("`stages` is a list of stages; found {}", v.shape())),
+        },
+    }
+    if problems.items.is_empty() && !stages.iter().any(|s| s.stage.writes().is_some()) {
+        problems.at(start, "no `parquet_sink` stage: the pipeline would write nothing");
+    }
+    if !problems.items.is_empty() {
+        problems.items.sort_by_key(|d| d.pos);
+        return Err(fail(problems));
+    }
+    let name =
+        top.name.unwrap_or_else(|| file.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default());
+    warnings.sort();
+    warnings.dedup();
+    Ok(Pipeline {
+        file: file.into(),
+        name,
+        drives: top.drives.expect("checked"),
+        output: top.output.expect("checked"),
+        stages,
+        warnings,
+    })
+}
+
+/// Stages of a pipeline whose `drives:` is broken are still checked, against this.
+fn placeholder_drives() -> DrivesSpec {
+    DrivesSpec {
+        path: PathBuf::new(),
+        can: Vec::new(),
+        video: Vec::new(),
+        metadata: "drive.json".into(),
+        include: Vec::new(),
+        layout: DriveLayout::Folders,
+    }
+}
+
+fn top_level<'n>(root: &'n Node, dir: &Path, problems: &mut Problems) -> Option<Top<'n>> {
+    let Some(entries) = root.entries() else {
+        problems.at(
+            root.pos,
+            format!("a pipeline file is a mapping with keys {}; found {}", de::list(TOP_KEYS), root.shape()),
+        );
+        return None;
+    };
+    let mut top = Top { name: None, drives: None, output: None, stages: None };
+    let (mut has_drives, mut has_output) = (false, false);
+    let start = Pos { line: 1, col: 1 };
+    for (k, v) in entries {
+        match k.as_str().unwrap_or("") {
+            "name" => top.name = v.as_str().map(String::from),
+            "description" => {}
+            "drives" => {
+                has_drives = true;
+                match from_node::<DrivesSpec>(v) {
+                    Ok(mut d) => {
+                        let pos = v.get("path").map_or(v.pos, |(_, p)| p.pos);
+                        d.path = if d.path.is_absolute() { d.path } else { dir.join(&d.path) };
+                        problems.require_path(pos, "drives folder", &d.path, true);
+                        for g in d.can.iter().chain(&d.video).chain(&d.include) {
+                            if let Err(e) = globset::Glob::new(g) {
+                                problems.at(pos, format!("bad glob `{g}`: {e}"));
+                            }
+                        }
+                        top.drives = Some(d);
+                    }
+                    Err(e) => problems.de(e, v),
+                }
+            }
+            "output" => {
+                has_output = true;
+                match from_node::<OutputSpec>(v) {
+                    Ok(o) => top.output = Some(if o.path.is_absolute() { o.path } else { dir.join(o.path) }),
+                    Err(e) => problems.de(e, v),
+                }
+            }
+            "stages" => top.stages = Some(v),
+            other => problems.at(k.pos, unknown(other, "key", TOP_KEYS)),
+        }
+    }
+    if !has_drives {
+        problems.at(start, "missing key `drives` (the folder of drives to process)");
+    }
+    if !has_output {
+        problems.at(start, "missing key `output` (the folder datasets are written to)");
+    }
+    Some(top)
+}
+
+fn validate_stages(items: &[Node], ctx: &mut Ctx<'_>) -> Vec<StageDecl> {
+    let mut out: Vec<StageDecl> = Vec::new();
+    // Every declared id, with its index in `out` if it is valid: a stage reading an invalid
+    // one is not reported again, the cause already is.
+    let mut declared: Vec<(String, Option<usize>)> = Vec::new();
+    let mut ids: HashMap<String, Pos> = HashMap::new();
+    for (i, node) in items.iter().enumerate() {
+        ctx.problems.stage = None;
+        if node.entries().is_none() {
+            ctx.problems.at(node.pos, format!("a stage is a mapping with `id` and `type`; found {}", node.shape()));
+            declared.push((format!("#{}", i + 1), None));
+            continue;
+        }
+        let (id, decl) = validate_stage(i, node, ctx, &out, &declared, &mut ids);
+        let index = decl.map(|d| {
+            out.push(d);
+            out.len() - 1
+        });
+        declared.push((id, index));
+    }
+    ctx.problems.stage = None;
+    // Two sinks writing one table would overwrite each other.
+    let mut tables: HashMap<&str, &str> = HashMap::new();
+    for s in &out {
+        if let Some(table) = s.stage.writes()
+            && let Some(prev) = tables.insert(table, s.id.as_str())
+        {
+            ctx.problems.stage = Some(s.id.clone());
+            ctx.problems.at(s.pos, format!("table `{table}` is already written by stage `{prev}`"));
+        }
+    }
+    ctx.problems.stage = None;
+    if declared.iter().any(|d| d.1.is_none()) {
+        out.clear();
+    }
+    out
+}
+
+fn validate_stage(
+    i: usize,
+    node: &Node,
+    ctx: &mut Ctx<'_>,
+    out: &[StageDecl],
+    declared: &[(String, Option<usize>)],
+    ids: &mut HashMap<String, Pos>,
+) -> (String, Option<StageDecl>) {
+    let id = match node.get("id") {
+        Some((_, v)) => match v.as_str() {
+            Some(s) if !s.is_empty() => s.to_string(),
+            _ => {
+                ctx.problems.at(v.pos, "`id` must be a non-empty name");
+                format!("#{}", i + 1)
+            }
+        },
+        None => {
+            ctx.problems.at(node.pos, format!("stage {} has no `id`", i + 1));
+            format!("#{}", i + 1)
+        }
+    };
+    ctx.problems.stage = Some(id.clone());
+    if let Some((k, _)) = node.get("id") {
+        if let Some(first) = ids.get(&id) {
+            ctx.problems.at(k.pos, format!("duplicate stage id `{id}` (first defined at line {})", first.line));
+            return (id, None);
+        }
+        ids.insert(id.clone(), k.pos);
+    }
+    let Some((_, type_node)) = node.get("type") else {
+        ctx.problems.at(node.pos, format!("missing key `type`; one of {}", de::list(&stages::kind_names())));
+        return (id, None);
+    };
+    let type_name = type_node.as_str().unwrap_or("");
+    let Some(kind) = stages::registry().iter().find(|k| k.name == type_name) else {
+        ctx.problems.at(type_node.pos, unknown(type_name, "stage type", &stages::kind_names()));
+        return (id, None);
+    };
+    // The stage's own keys are checked even when its inputs are bad, so every problem is
+    // listed at once.
+    let inputs = resolve_inputs(node, kind, out, declared, ctx.problems);
+    let ports: Vec<&Port> = match &inputs {
+        Some(refs) => refs.iter().map(|r| &out[r.stage].stage.outputs()[r.port]).collect(),
+        None => Vec::new(),
+    };
+    let built = (kind.parse)(node, ctx, &ports);
+    let decl = match (built, inputs) {
+        (Some(stage), Some(inputs)) => Some(StageDecl { id: id.clone(), pos: node.pos, inputs, stage }),
+        _ => None,
+    };
+    (id, decl)
+}
+
+/// Resolves `input: ref` (one slot; default the previous stage) or `inputs: {slot: ref}`.
+fn resolve_inputs(
+    node: &Node,
+    kind: &StageKind,
+    earlier: &[StageDecl],
+    declared: &[(String, Option<usize>)],
+    problems: &mut Problems,
+) -> Option<Vec<InputRef>> {
+    if kind.inputs.is_empty() {
+        for key in ["input", "inputs"] {
+            if let Some((k, _)) = node.get(key) {
+                problems.at(k.pos, format!("a `{}` stage reads the drives and takes no `{key}`", kind.name));
+                return None;
+            }
+        }
+        return Some(Vec::new());
+    }
+    let mut texts: Vec<(Pos, Option<String>)> = Vec::new();
+    match (node.get("input"), node.get("inputs")) {
+        (Some((k, _)), Some(_)) => {
+            problems.at(k.pos, "give either `input` or `inputs`, not both");
+            return None;
+        }
+        (Some((_, v)), None) if kind.inputs.len() == 1 => texts.push((v.pos, v.as_str().map(String::from))),
+        (Some((k, _)), None) => {
+            let names: Vec<&str> = kind.inputs.iter().map(|s| s.name).collect();
+            problems.at(
+                k.pos,
+                format!("a `{}` stage has several inputs: give `inputs:` with {}", kind.name, de::list(&names)),
+            );
+            return None;
+        }
+        (None, Some((_, v))) => {
+            let Some(entries) = v.entries() else {
+                problems.at(v.pos, format!("`inputs` maps input names to stages; found {}", v.shape()));
+                return None;
+            };
+            let names: Vec<&str> = kind.inputs.iter().map(|s| s.name).collect();
+            for (k, _) in entries {
+                let name = k.as_str().unwrap_or("");
+                if !names.contains(&name) {
+                    problems.at(k.pos, unknown(name, &format!("input of a `{}` stage", kind.name), &names));
+                    return None;
+                }
+            }
+            for slot in kind.inputs {
+                match v.get(slot.name) {
+                    Some((_, r)) => texts.push((r.pos, r.as_str().map(String::from))),
+                    None => {
+                        problems.at(v.pos, format!("missing input `{}` of a `{}` stage", slot.name, kind.name));
+                        return None;
+                    }
+                }
+            }
+        }
+        (None, None) if kind.inputs.len() == 1 => texts.push((node.pos, declared.last().map(|s| s.0.clone()))),
+        (None, None) => {
+            let names: Vec<&str> = kind.inputs.iter().map(|s| s.name).collect();
+            problems.at(node.pos, format!("a `{}` stage needs `inputs:` with {}", kind.name, de::list(&names)));
+            return None;
+        }
+    }
+    let mut refs = Vec::new();
+    let mut ok = true;
+    for ((pos, text), slot) in texts.into_iter().zip(kind.inputs) {
+        match text {
+            None => {
+                problems.at(pos, "this stage needs an `input` and no stage comes before it");
+                ok = false;
+            }
+            Some(text) => match resolve_input(&text, pos, earlier, declared, kind, slot, problems) {
+                Some(r) => refs.push(r),
+                None => ok = false,
+            },
+        }
+    }
+    ok.then_some(refs)
+}
+
+fn resolve_input(
+    text: &str,
+    pos: Pos,
+    earlier: &[StageDecl],
+    declared: &[(String, Option<usize>)],
+    kind: &StageKind,
+    slot: &InputSlot,
+    problems: &mut Problems,
+) -> Option<InputRef> {
+    let (sid, port) = match text.split_once('.') {
+        Some((s, p)) => (s, Some(p)),
+        None => (text, None),
+    };
+    let Some(found) = declared.iter().find(|s| s.0 == sid) else {
+        let names: Vec<&str> = declared.iter().map(|s| s.0.as_str()).collect();
+        let hint = match suggest(sid, names.iter().copied()) {
+            Some(s) => format!(", did you mean `{s}`?"),
+            None if names.is_empty() => String::new(),
+            None => format!("; stages declared before this one: {}", de::list(&names)),
+        };
+        problems.at(pos, format!("input `{sid}` is not a stage declared before this one{hint}"));
+        return None;
+    };
+    // An invalid upstream stage has been reported already.
+    let idx = found.1?;
+    let ports = earlier[idx].stage.outputs();
+    let port_idx = match port {
+        None => 0,
+        Some(p) => match ports.iter().position(|q| q.name == p) {
+            Some(i) => i,
+            None => {
+                let names: Vec<&str> = ports.iter().map(|q| q.name.as_str()).collect();
+                let hint = match suggest(p, names.iter().copied()) {
+                    Some(s) => format!(", did you mean `{s}`?"),
+                    None if names.is_empty() => String::from("; it has no outputs"),
+                    None => format!("; it has {}", de::list(&names)),
+                };
+                problems.at(pos, format!("stage `{sid}` has no output `{p}`{hint}"));
+                return None;
+            }
+        },
+    };
+    let Some(produced) = ports.get(port_idx).map(|p| p.table.as_str()) else {
+        problems.at(pos, format!("stage `{sid}` writes a table and has no output to read"));
+        return None;
+    };
+    if let Some(accepts) = slot.tables
+        && !accepts.contains(&produced)
+    {
+        let what = if kind.inputs.len() > 1 {
+            format!("input `{}` of a `{}` stage", slot.name, kind.name)
+        } else {
+            format!("a `{}` stage", kind.name)
+        };
+        problems.at(pos, format!("{what} reads {}, but `{text}` produces {produced}", accepts.join(" or ")));
+        return None;
+    }
+    Some(InputRef { stage: idx, port: port_idx, mode: slot.mode })
+}

@@ -1,0 +1,495 @@
+//! What stages and the engine share, and nothing else: the drive a stage is working on, the
+//! problems it reports (`Issue`, with a typed [`Reason`]), what a hook emits ([`Out`]), and the
+//! traits a stage implements. No timely and no configuration parsing here: a stage is a plain
+//! object that sees record batches, so it can be driven by the engine or, in tests, by
+//! [`harness`].
+//!
+//! - A [`Source`] reads drives (`can_read`, `video_decode`): it is started on a drive and
+//!   polled with a budget of batches until it says the drive is done.
+//! - An [`Operator`] reads the outputs of other stages (`can_decode`, sinks): the engine calls
+//!   its hooks for a drive's start, each batch on input `i`, each file fault, and the drive's
+//!   end, once every input has ended the drive.
+//! - A [`Stage`] is the validated configuration: its output ports with their schemas (computed
+//!   from the input schemas when the pipeline is validated) and how to build one instance per
+//!   worker.
+
+use std::fmt;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use arrow::datatypes::SchemaRef;
+use arrow::record_batch::RecordBatch;
+use serde::{Deserialize, Serialize};
+
+/// The drive a hook is called for.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct DriveCtx {
+    /// The drive's position in the run's hand-out order (its dataflow timestamp).
+    pub seq: u64,
+    /// Drive id (folder name, file stem, or `id` from `drive.json`).
+    pub id: Arc<str>,
+    /// The drive folder (in the `files` layout: the drive's first file; see `files`).
+    pub dir: PathBuf,
+    /// In the `files` layout, the files with the drive's stem; empty for a drive folder.
+    pub files: Vec<PathBuf>,
+}
+
+impl DriveCtx {
+    /// A drive folder.
+    pub fn new(seq: u64, id: &str, dir: impl Into<PathBuf>) -> Self {
+        Self { seq, id: id.into(), dir: dir.into(), files: Vec::new() }
+    }
+}
+
+macro_rules! reasons {
+    ($($(#[doc = $doc:literal])* $variant:ident = $name:literal,)*) => {
+        /// Why part of a drive was quarantined. The string name is what the quarantine table and
+        /// the run summary store; it is stable across releases.
+        #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+        #[non_exhaustive]
+        pub enum Reason {
+            $($(#[doc = $doc])* #[serde(rename = $name)] $variant,)*
+        }
+
+        impl Reason {
+            /// Every reason, in declaration order.
+            pub const ALL: &'static [Reason] = &[$(Reason::$variant,)*];
+
+            /// The stable name stored in the quarantine table.
+            pub fn as_str(self) -> &'static str {
+                match self {
+                    $(Reason::$variant => $name,)*
+                }
+            }
+        }
+    };
+}
+
+reasons! {
+    /// A file or folder could not be read.
+    IoError = "io_error",
+    /// A file matched the CAN globs but is no CAN log.
+    NotACanLog = "not_a_can_log",
+    /// Lines of a CAN log were skipped (counted in `bad_lines`).
+    MalformedLines = "malformed_lines",
+    /// A drive has no CAN log matching the stage's globs.
+    NoCanLogFiles = "no_can_log_files",
+    /// A drive has no video matching the stage's globs.
+    NoVideoFiles = "no_video_files",
+    /// A video file is empty.
+    EmptyFile = "empty_file",
+    /// A file matched the video globs but is no video.
+    NotAVideo = "not_a_video",
+    /// A video file was cut off (power loss, transfer): no index, or it ends early.
+    Truncated = "truncated",
+    /// No GStreamer plugin for the file's container or codec.
+    MissingPlugin = "missing_plugin",
+    /// The decoder failed.
+    DecodeError = "decode_error",
+    /// A decoder produced nothing for `stall_timeout_s`.
+    Stalled = "stalled",
+    /// A file holds no video frames.
+    NoVideo = "no_video",
+    /// A drive's video has a gap between files (a file missing or failed).
+    VideoGap = "video_gap",
+    /// GStreamer could not be initialised.
+    GstreamerInit = "gstreamer_init",
+    /// A GStreamer pipeline could not be built.
+    Pipeline = "pipeline",
+    /// A sink could not write a drive's rows.
+    WriteFailed = "write_failed",
+    /// A sink could not commit a drive's files.
+    CommitFailed = "commit_failed",
+    /// A stage failed on a drive for a reason of its own (the message says which).
+    StageFailed = "stage_failed",
+}
+
+impl fmt::Display for Reason {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl PartialEq<&str> for Reason {
+    fn eq(&self, other: &&str) -> bool {
+        self.as_str() == *other
+    }
+}
+
+/// Something that went wrong with part of a drive; becomes a row of the quarantine table.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Issue {
+    /// The drive.
+    pub drive: String,
+    /// The file, if the problem is in one file.
+    pub file: Option<String>,
+    /// The stage id (filled in by the engine).
+    pub stage: String,
+    /// Why.
+    pub reason: Reason,
+    /// Human-readable message.
+    pub message: String,
+    /// Skipped lines, for `malformed_lines`.
+    pub bad_lines: Option<u64>,
+}
+
+impl Issue {
+    /// An issue about `drive`.
+    pub fn new(drive: &DriveCtx, reason: Reason, message: impl Into<String>) -> Self {
+        Self {
+            drive: drive.id.to_string(),
+            file: None,
+            stage: String::new(),
+            reason,
+            message: message.into(),
+            bad_lines: None,
+        }
+    }
+
+    /// The file it is about.
+    pub fn file(mut self, path: &std::path::Path) -> Self {
+        self.file = Some(path.display().to_string());
+        self
+    }
+
+    /// Lines skipped.
+    pub fn bad_lines(mut self, n: u64) -> Self {
+        self.bad_lines = Some(n);
+        self
+    }
+}
+
+/// What a hook emits: batches on output ports, issues, file faults and statistics.
+#[derive(Debug, Default)]
+pub struct Out {
+    stage: Arc<str>,
+    /// Batches, each with its output port.
+    pub batches: Vec<(usize, RecordBatch)>,
+    /// Issues to quarantine.
+    pub issues: Vec<Issue>,
+    /// File faults to pass downstream (a file ended in a fault: rows already emitted from it
+    /// are flagged by sinks).
+    pub faults: Vec<Arc<Issue>>,
+    /// Statistics for the run summary: (key, amount).
+    pub stats: Vec<(String, i64)>,
+}
+
+impl Out {
+    /// An empty output of stage `stage`.
+    pub fn new(stage: &str) -> Self {
+        Self { stage: stage.into(), ..Default::default() }
+    }
+
+    /// Emits a batch on output port `port`.
+    pub fn batch(&mut self, port: usize, batch: RecordBatch) {
+        self.batches.push((port, batch));
+    }
+
+    /// Reports an issue (a quarantine row).
+    pub fn issue(&mut self, mut issue: Issue) {
+        if issue.stage.is_empty() {
+            issue.stage = self.stage.to_string();
+        }
+        self.issues.push(issue);
+    }
+
+    /// Reports a file that ended in a fault: a quarantine row, and a fault passed to every
+    /// later stage, so the rows already emitted from the file can be flagged.
+    pub fn fault(&mut self, mut issue: Issue) {
+        if issue.stage.is_empty() {
+            issue.stage = self.stage.to_string();
+        }
+        self.faults.push(Arc::new(issue.clone()));
+        self.issues.push(issue);
+    }
+
+    /// Passes on a fault from an earlier stage.
+    pub fn forward(&mut self, fault: &Arc<Issue>) {
+        self.faults.push(fault.clone());
+    }
+
+    /// Adds to a statistic of the run summary.
+    pub fn stat(&mut self, key: impl Into<String>, amount: i64) {
+        self.stats.push((key.into(), amount));
+    }
+
+    /// Whether nothing was emitted.
+    pub fn is_empty(&self) -> bool {
+        self.batches.is_empty() && self.issues.is_empty() && self.faults.is_empty() && self.stats.is_empty()
+    }
+}
+
+/// What a source says after a poll.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Progress {
+    /// The drive has more to read: poll again.
+    More,
+    /// The drive is done.
+    Done,
+}
+
+/// A stage that reads drives. One drive at a time: `start_drive`, then `poll` until `Done`.
+pub trait Source {
+    /// Starts a drive (lists its files); may report issues.
+    fn start_drive(&mut self, drive: &DriveCtx, out: &mut Out);
+    /// Emits at most `budget` batches of the current drive.
+    fn poll(&mut self, drive: &DriveCtx, budget: usize, out: &mut Out) -> Progress;
+}
+
+/// A stage that reads other stages' outputs. Drives may interleave (a buffered input can
+/// receive the next drive while a streamed one finishes this one), so state is kept per drive.
+pub trait Operator {
+    /// The first input has started the drive.
+    fn on_drive_start(&mut self, _drive: &DriveCtx, _out: &mut Out) {}
+    /// A batch on input `input`. For a stage with buffered inputs, batches of its streamed
+    /// inputs arrive only after every buffered input has ended the drive.
+    fn on_batch(&mut self, drive: &DriveCtx, input: usize, batch: &RecordBatch, out: &mut Out);
+    /// A file of the drive ended in a fault at an earlier stage. The default passes it on.
+    fn on_file_fault(&mut self, _drive: &DriveCtx, _input: usize, fault: &Arc<Issue>, out: &mut Out) {
+        out.forward(fault);
+    }
+    /// Every input has ended the drive: the last output of the drive.
+    fn on_drive_end(&mut self, _drive: &DriveCtx, _out: &mut Out) {}
+}
+
+/// One worker's instance of a stage.
+pub enum Instance {
+    /// Reads drives.
+    Source(Box<dyn Source>),
+    /// Reads other stages.
+    Operator(Box<dyn Operator>),
+}
+
+/// How an input of a stage of several inputs is delivered.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum InputMode {
+    /// Batch by batch as it comes (the large side: frames).
+    Streamed,
+    /// Whole per drive, before any streamed input of that drive (the small side: kinematics).
+    Buffered,
+}
+
+/// An input a stage kind takes.
+#[derive(Debug, Clone, Copy)]
+pub struct InputSlot {
+    /// Name under `inputs:`.
+    pub name: &'static str,
+    /// Table kinds it reads, or `None` for any.
+    pub tables: Option<&'static [&'static str]>,
+    /// Streamed or buffered.
+    pub mode: InputMode,
+}
+
+impl InputSlot {
+    /// A streamed input of any table.
+    pub const ANY: InputSlot = InputSlot { name: "input", tables: None, mode: InputMode::Streamed };
+}
+
+/// An output of a stage: its name (`stage.port` in `input:`), table kind and schema.
+#[derive(Debug, Clone)]
+pub struct Port {
+    /// Port name.
+    pub name: String,
+    /// Table kind (names its contract in `schemas/` where it has one).
+    pub table: String,
+    /// The schema of its batches.
+    pub schema: SchemaRef,
+}
+
+impl Port {
+    /// A port.
+    pub fn new(name: &str, table: &str, schema: SchemaRef) -> Self {
+        Self { name: name.into(), table: table.into(), schema }
+    }
+}
+
+/// The cores of one process, shared by everything that runs threads of its own (workers,
+/// video decoders and their parallel chunks, later inference), so they do not oversubscribe.
+#[derive(Debug)]
+pub struct CoreBudget {
+    cores: usize,
+    busy: AtomicUsize,
+}
+
+impl CoreBudget {
+    /// A budget of `cores`.
+    pub fn new(cores: usize) -> Self {
+        Self { cores: cores.max(1), busy: AtomicUsize::new(0) }
+    }
+
+    /// The process's cores.
+    pub fn cores(&self) -> usize {
+        self.cores
+    }
+
+    /// A worker started (`true`) or stopped (`false`) having drives in flight.
+    pub fn set_busy(&self, busy: bool) {
+        if busy {
+            self.busy.fetch_add(1, Ordering::Relaxed);
+        } else {
+            self.busy.fetch_sub(1, Ordering::Relaxed);
+        }
+    }
+
+    /// Workers with drives in flight.
+    pub fn busy(&self) -> usize {
+        self.busy.load(Ordering::Relaxed)
+    }
+
+    /// The cores one busy worker may use now: all of them divided among the busy workers.
+    pub fn share(&self) -> usize {
+        (self.cores / self.busy().max(1)).max(1)
+    }
+}
+
+impl Default for CoreBudget {
+    fn default() -> Self {
+        Self::new(std::thread::available_parallelism().map_or(1, |n| n.get()))
+    }
+}
+
+/// What a stage instance may know about the worker it runs on.
+#[derive(Debug, Clone)]
+pub struct WorkerCtx {
+    /// Worker index over all processes.
+    pub index: usize,
+    /// Workers over all processes.
+    pub peers: usize,
+    /// This process's cores.
+    pub cores: Arc<CoreBudget>,
+}
+
+impl Default for WorkerCtx {
+    fn default() -> Self {
+        Self { index: 0, peers: 1, cores: Arc::new(CoreBudget::default()) }
+    }
+}
+
+/// A validated stage: what it offers to later stages, and how to run it.
+pub trait Stage: Send + Sync + fmt::Debug {
+    /// Output ports; the first is the default for `input: stage`.
+    fn outputs(&self) -> &[Port];
+    /// The table it writes, for a sink.
+    fn writes(&self) -> Option<&str> {
+        None
+    }
+    /// One instance for one worker.
+    fn instantiate(&self, worker: &WorkerCtx) -> Instance;
+}
+
+/// Runs stages on batches without timely: calls the hooks in the order the engine does and
+/// collects what they emit. For the unit tests of every stage.
+pub mod harness {
+    use super::*;
+
+    /// An operator instance under test.
+    pub struct Harness {
+        op: Box<dyn Operator>,
+        stage: String,
+    }
+
+    impl Harness {
+        /// Instantiates `stage` (which must be an operator) as worker 0 of 1.
+        pub fn new(stage: &dyn Stage) -> Self {
+            match stage.instantiate(&WorkerCtx::default()) {
+                Instance::Operator(op) => Self { op, stage: "test".into() },
+                Instance::Source(_) => panic!("{stage:?} is a source: use `run_source`"),
+            }
+        }
+
+        /// The drive starts.
+        pub fn start(&mut self, drive: &DriveCtx) -> Out {
+            let mut out = Out::new(&self.stage);
+            self.op.on_drive_start(drive, &mut out);
+            out
+        }
+
+        /// A batch on input `input`.
+        pub fn batch(&mut self, drive: &DriveCtx, input: usize, batch: &RecordBatch) -> Out {
+            let mut out = Out::new(&self.stage);
+            self.op.on_batch(drive, input, batch, &mut out);
+            out
+        }
+
+        /// A file fault from an earlier stage.
+        pub fn fault(&mut self, drive: &DriveCtx, input: usize, fault: Issue) -> Out {
+            let mut out = Out::new(&self.stage);
+            self.op.on_file_fault(drive, input, &Arc::new(fault), &mut out);
+            out
+        }
+
+        /// The drive ends.
+        pub fn end(&mut self, drive: &DriveCtx) -> Out {
+            let mut out = Out::new(&self.stage);
+            self.op.on_drive_end(drive, &mut out);
+            out
+        }
+
+        /// A whole drive: start, the batches in order, end; everything emitted, in order.
+        pub fn drive(&mut self, drive: &DriveCtx, batches: &[(usize, RecordBatch)]) -> Out {
+            let mut all = self.start(drive);
+            for (i, b) in batches {
+                let o = self.batch(drive, *i, b);
+                merge(&mut all, o);
+            }
+            let o = self.end(drive);
+            merge(&mut all, o);
+            all
+        }
+    }
+
+    /// Runs a source over one drive to its end, polling with `budget`.
+    pub fn run_source(stage: &dyn Stage, drive: &DriveCtx, budget: usize) -> Out {
+        let Instance::Source(mut src) = stage.instantiate(&WorkerCtx::default()) else {
+            panic!("{stage:?} is not a source")
+        };
+        let mut out = Out::new("test");
+        src.start_drive(drive, &mut out);
+        let mut polls = 0;
+        while src.poll(drive, budget, &mut out) == Progress::More {
+            polls += 1;
+            assert!(polls < 10_000_000, "the source never finished the drive");
+        }
+        out
+    }
+
+    /// Appends `b` to `a`.
+    pub fn merge(a: &mut Out, b: Out) {
+        a.batches.extend(b.batches);
+        a.issues.extend(b.issues);
+        a.faults.extend(b.faults);
+        a.stats.extend(b.stats);
+    }
+
+    /// The sum of a statistic.
+    pub fn stat(out: &Out, key: &str) -> i64 {
+        out.stats.iter().filter(|(k, _)| k == key).map(|(_, v)| v).sum()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn reason_names_are_their_serde_names() {
+        for r in Reason::ALL {
+            assert_eq!(serde_json::to_value(r).unwrap(), serde_json::Value::String(r.as_str().into()));
+        }
+        assert_eq!(Reason::Truncated, "truncated");
+    }
+
+    #[test]
+    fn core_budget_divides_among_busy_workers() {
+        let b = CoreBudget::new(4);
+        assert_eq!(b.share(), 4);
+        b.set_busy(true);
+        b.set_busy(true);
+        assert_eq!(b.share(), 2);
+        for _ in 0..3 {
+            b.set_busy(true);
+        }
+        assert_eq!(b.share(), 1);
+    }
+}
