@@ -5,6 +5,7 @@
 pub mod can_decode;
 pub mod can_read;
 pub mod parquet_sink;
+pub mod select;
 pub mod video_decode;
 
 use std::sync::Arc;
@@ -33,6 +34,7 @@ pub fn registry() -> &'static [StageKind] {
         can_read::KIND,     // CAN logs -> frames
         video_decode::KIND, // video files -> frames
         can_decode::KIND,   // frames -> signals, kinematics
+        select::KIND,       // keep and rename columns
         parquet_sink::KIND, // any table -> Parquet
     ];
     KINDS
