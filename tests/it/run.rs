@@ -201,3 +201,69 @@ fn no_lead_sentinel_gives_nulls_and_lead_values_are_converted() {
     assert!((235..=245).contains(&with_lead), "{with_lead}");
     assert!((155..=165).contains(&without), "{without}");
 }
+
+/// A drive quarantined on one run and clean on the next kept its old quarantine rows: every
+/// drive commits its quarantine partition, empty or not.
+#[test]
+fn a_drive_clean_on_a_rerun_loses_its_old_quarantine_rows() {
+    let tmp = tempfile::tempdir().unwrap();
+    let drives = tmp.path().join("drives");
+    let d = drives.join("drive_x");
+    std::fs::create_dir_all(&d).unwrap();
+    let good = std::fs::read_to_string(root().join("pipelines/demo/drives/drive_a/can.csv")).unwrap();
+    std::fs::write(d.join("can.csv"), format!("{good}not,a,line\n1.0,x,y\n")).unwrap();
+    let p = demo_pipeline_over(tmp.path(), &drives);
+    let out = tmp.path().join("out");
+    ok(dashflow().arg("run").arg(&p).env("DASHFLOW_OUT", &out));
+    assert!(out.join("quarantine/drive=drive_x").is_dir());
+    std::fs::write(d.join("can.csv"), good).unwrap();
+    ok(dashflow().arg("run").arg(&p).env("DASHFLOW_OUT", &out));
+    assert!(!out.join("quarantine/drive=drive_x").exists(), "stale quarantine rows survived the rerun");
+    assert!(out.join("kinematics/drive=drive_x").is_dir());
+}
+
+/// A crash between the steps of a commit left `.drive=X.old-PID` (and temporary folders)
+/// behind for good; the next run removes them before writing.
+#[test]
+fn leftovers_of_an_interrupted_run_are_removed() {
+    let tmp = tempfile::tempdir().unwrap();
+    let p = demo_pipeline(tmp.path());
+    let out = tmp.path().join("out");
+    for left in ["kinematics/.drive=drive_a.old-4242", "can_signals/.drive=drive_b.tmp-4242"] {
+        std::fs::create_dir_all(out.join(left)).unwrap();
+        std::fs::write(out.join(left).join("part-00000.parquet"), b"half written").unwrap();
+    }
+    ok(dashflow().arg("run").arg(&p).env("DASHFLOW_OUT", &out));
+    let hidden: Vec<_> = tree(&out).into_iter().filter(|(p, _)| p.to_string_lossy().contains("/.drive=")).collect();
+    assert!(hidden.is_empty(), "{:?}", hidden.iter().map(|h| &h.0).collect::<Vec<_>>());
+}
+
+/// With `layout: files`, `a.csv` and `a.log` were two drives named `a` that overwrote each
+/// other's partition; files with one stem are now one drive, read whole.
+#[test]
+fn files_with_one_stem_are_one_drive_in_the_files_layout() {
+    let tmp = tempfile::tempdir().unwrap();
+    let drives = tmp.path().join("loose");
+    std::fs::create_dir_all(&drives).unwrap();
+    let demo = root().join("pipelines/demo/drives");
+    std::fs::copy(demo.join("drive_a/can.csv"), drives.join("trip.csv")).unwrap();
+    std::fs::copy(demo.join("drive_b/can.log"), drives.join("trip.log")).unwrap();
+    let text = std::fs::read_to_string(demo_pipeline_over(tmp.path(), &drives)).unwrap();
+    let p = write_pipeline(tmp.path(), "files.yaml", &text.replace("  can: [", "  layout: files\n  can: ["));
+    let out = tmp.path().join("out");
+    let one = ok(dashflow().arg("run").arg(&p).env("DASHFLOW_OUT", &out));
+    assert!(one.contains("drives:      1"), "{one}");
+    let s = summary(&out);
+    assert_eq!(s["files"]["can_logs"], 2, "{s}");
+    // Both logs' rows are in the one partition: as many as the two logs give as two drives.
+    let sep = tmp.path().join("sep");
+    for (d, f) in [("drive_a", "can.csv"), ("drive_b", "can.log")] {
+        std::fs::create_dir_all(sep.join(d)).unwrap();
+        std::fs::copy(demo.join(d).join(f), sep.join(d).join(f)).unwrap();
+    }
+    let sep_out = tmp.path().join("sep_out");
+    ok(dashflow().arg("run").arg(demo_pipeline_over(tmp.path(), &sep)).env("DASHFLOW_OUT", &sep_out));
+    let two = summary(&sep_out)["rows"]["kinematics"].as_i64().unwrap();
+    assert_eq!(s["rows"]["kinematics"].as_i64().unwrap(), two, "{s}");
+    assert!(out.join("kinematics/drive=trip").is_dir());
+}

@@ -129,11 +129,16 @@ fn damaged_files_are_reported_and_keep_what_decoded() {
 }
 
 fn video_pipeline(dir: &Path, drives: &Path, layout: &str) -> PathBuf {
+    video_pipeline_with(dir, drives, layout, "")
+}
+
+/// The video pipeline with `middle` (stage declarations) between the decode and the sink.
+fn video_pipeline_with(dir: &Path, drives: &Path, layout: &str, middle: &str) -> PathBuf {
     crate::common::write_pipeline(
         dir,
         "video.yaml",
         &format!(
-            "drives:\n  path: {}\n  layout: {layout}\n  can: []\noutput:\n  path: {}\nstages:\n  - id: frames\n    type: video_decode\n  - id: sink\n    type: parquet_sink\n    table: video_frames\n",
+            "drives:\n  path: {}\n  layout: {layout}\n  can: []\noutput:\n  path: {}\nstages:\n  - id: frames\n    type: video_decode\n{middle}  - id: sink\n    type: parquet_sink\n    table: video_frames\n",
             drives.display(),
             dir.join("out").display()
         ),
@@ -366,6 +371,18 @@ fn parallel_chunks_equal_a_sequential_decode() {
 /// reason the file's quarantine row gives, while the frames of the drive's good file have none.
 #[test]
 fn frames_before_a_mid_stream_fault_are_flagged() {
+    frames_flagged_through("");
+}
+
+/// The fault reaches the sink through any chain of transforms (it was lost by a stage between
+/// `video_decode` and the sink).
+#[test]
+fn file_faults_pass_through_transforms() {
+    let select = "  - id: keep\n    type: select\n    columns: [source_file, frame_index, pixels, file_fault]\n";
+    frames_flagged_through(select);
+}
+
+fn frames_flagged_through(middle: &str) {
     use arrow::array::{Array, AsArray};
     let tmp = tempfile::tempdir().unwrap();
     let drives = tmp.path().join("drives");
@@ -374,7 +391,7 @@ fn frames_before_a_mid_stream_fault_are_flagged() {
     let good = make_video(&d, "cam_2020-02-03_15-00-00.mkv", "jpegenc ! matroskamux !", 4, 10);
     let bytes = std::fs::read(&good).unwrap();
     std::fs::write(d.join("cam_2020-02-03_15-00-04.mkv"), &bytes[..bytes.len() / 2]).unwrap();
-    let p = video_pipeline(tmp.path(), &drives, "folders");
+    let p = video_pipeline_with(tmp.path(), &drives, "folders", middle);
     crate::common::ok(crate::common::dashflow().arg("run").arg(&p));
     let out = tmp.path().join("out");
     let summary = crate::common::summary(&out);
