@@ -216,7 +216,7 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
                 (None, n) => (0..n).map(|i| format!("127.0.0.1:{}", 2101 + i)).collect(),
             };
             let workers = workers.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-            let opts = RunOptions { workers, processes, process, hosts, cores };
+            let opts = RunOptions { workers, processes, process, hosts, cores, ..Default::default() };
             let summary = engine::run(Arc::new(p), &opts).context("run failed")?;
             if process == 0 {
                 println!("{summary}");

@@ -30,9 +30,10 @@ use crate::plan::Pipeline;
 use crate::stage::{CoreBudget, InputMode, Instance, Issue, WorkerCtx};
 use operators::{Gate, Msg};
 
-/// Drives a worker holds at once: the one it works on and the next, whose small inputs
-/// (kinematics) can be read while the large ones (frames) of the first still stream.
-pub const DRIVES_IN_FLIGHT: usize = 2;
+/// Drives a worker holds at once, by default. A worker is one thread, so a second drive adds
+/// no parallelism, and a drive held by a busy worker is one an idle worker cannot take; the
+/// hand-out is then largest-first onto whichever worker is free.
+pub const DRIVES_IN_FLIGHT: usize = 1;
 
 /// How to run: worker threads and, for cluster mode, processes.
 #[derive(Debug, Clone)]
@@ -47,11 +48,22 @@ pub struct RunOptions {
     pub hosts: Vec<String>,
     /// Cores of this process that the run's threads share (default: all of them).
     pub cores: Option<usize>,
+    /// Drives a worker holds at once (default [`DRIVES_IN_FLIGHT`]): with more, the small
+    /// inputs of the next drive are read while the current one still streams, in the same
+    /// thread.
+    pub drives_in_flight: usize,
 }
 
 impl Default for RunOptions {
     fn default() -> Self {
-        Self { workers: 1, processes: 1, process: 0, hosts: Vec::new(), cores: None }
+        Self {
+            workers: 1,
+            processes: 1,
+            process: 0,
+            hosts: Vec::new(),
+            cores: None,
+            drives_in_flight: DRIVES_IN_FLIGHT,
+        }
     }
 }
 
@@ -196,7 +208,14 @@ pub fn run(pipeline: Arc<Pipeline>, opts: &RunOptions) -> Result<Summary, Engine
         }
     };
     let config = timely::Config { communication, worker: timely::WorkerConfig::default() };
-    let shared = Shared { pipeline: pipeline.clone(), queue, cores, stats: stats.clone(), issues: issues.clone() };
+    let shared = Shared {
+        pipeline: pipeline.clone(),
+        queue,
+        cores,
+        stats: stats.clone(),
+        issues: issues.clone(),
+        in_flight: opts.drives_in_flight.max(1),
+    };
     let guards = timely::execute(config, move |worker| run_worker(worker, &shared)).map_err(EngineError::Start)?;
     for r in guards.join() {
         r.map_err(EngineError::Worker)?;
@@ -228,13 +247,31 @@ struct Shared {
     cores: Arc<CoreBudget>,
     stats: Arc<Mutex<BTreeMap<(String, i64), i64>>>,
     issues: Arc<Mutex<Vec<Issue>>>,
+    /// Drives a worker holds at once.
+    in_flight: usize,
 }
 
-/// Drives handed to this worker and not yet fed into its dataflow; `done` once the queue ran dry.
+/// Drives handed to this worker and not yet fed into its dataflow, and the last answer.
 #[derive(Default)]
 struct Inbox {
     tasks: VecDeque<DriveTask>,
+    /// An answer came since the last look.
+    answered: bool,
+    /// "Not now": no second drive while other workers may still need one.
+    later: bool,
+    /// The queue ran dry.
     done: bool,
+}
+
+/// Worker 0's answer to a request for a drive.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+enum Reply {
+    /// The next drive.
+    Drive(DriveTask),
+    /// None now: the drives left are for idle workers; ask again when idle.
+    Later,
+    /// No drives left.
+    Done,
 }
 
 fn run_worker(worker: &mut timely::worker::Worker, shared: &Shared) {
@@ -253,13 +290,22 @@ fn run_worker(worker: &mut timely::worker::Worker, shared: &Shared) {
     });
     let (mut input, mut requests) = (Some(input), Some(requests));
     let (mut asked, mut round, mut busy) = (false, 0u64, false);
+    // The drives held when the last request was sent.
+    let mut asked_with = 0;
+    // After a "not now", the number of drives held: ask again only with fewer.
+    let mut deferred_at: Option<usize> = None;
     loop {
-        let (tasks, finished) = {
+        let (tasks, answered, later, finished) = {
             let mut b = inbox.borrow_mut();
-            (std::mem::take(&mut b.tasks), b.done)
+            let got = (std::mem::take(&mut b.tasks), b.answered, b.later, b.done);
+            (b.answered, b.later) = (false, false);
+            got
         };
-        if !tasks.is_empty() || finished {
+        if answered {
             asked = false;
+        }
+        if later {
+            deferred_at = Some(asked_with);
         }
         if let Some(inp) = input.as_mut() {
             for t in tasks {
@@ -270,6 +316,9 @@ fn run_worker(worker: &mut timely::worker::Worker, shared: &Shared) {
             }
             inp.flush();
         }
+        if deferred_at.is_some_and(|at| in_flight.get() < at) {
+            deferred_at = None;
+        }
         if finished {
             if let Some(i) = input.take() {
                 i.close();
@@ -278,10 +327,12 @@ fn run_worker(worker: &mut timely::worker::Worker, shared: &Shared) {
                 r.close();
             }
         } else if !asked
-            && in_flight.get() < DRIVES_IN_FLIGHT
+            && deferred_at.is_none()
+            && in_flight.get() < shared.in_flight
             && let Some(r) = requests.as_mut()
         {
-            r.send((index, DRIVES_IN_FLIGHT - in_flight.get()));
+            asked_with = in_flight.get();
+            r.send((index, asked_with));
             round += 1;
             r.advance_to(round);
             asked = true;
@@ -300,19 +351,22 @@ fn run_worker(worker: &mut timely::worker::Worker, shared: &Shared) {
     }
 }
 
-/// The dispatch dataflow: a worker with room sends `(worker, slots)`; worker 0 answers with up
-/// to `slots` drives from the queue (none: the queue is empty, the worker is done).
+/// The dispatch dataflow: a worker with room sends `(worker, drives it holds)`; worker 0
+/// answers from the queue. An idle worker always gets the next drive; a second drive to read
+/// ahead only while more drives are left than there are workers, so no worker idles while
+/// another holds a drive it has not started.
 fn dispatch_dataflow(
     worker: &mut timely::worker::Worker,
     queue: Arc<Mutex<VecDeque<DriveTask>>>,
     inbox: Rc<RefCell<Inbox>>,
 ) -> InputHandleVec<u64, (usize, usize)> {
+    let peers = worker.peers();
     let mut requests: InputHandleVec<u64, (usize, usize)> = InputHandleVec::new();
     worker.dataflow::<u64, _, _>(|scope| {
         scope
             .input_from(&mut requests)
             .exchange(|_| 0)
-            .unary::<timely::container::CapacityContainerBuilder<Vec<(usize, Vec<DriveTask>)>>, _, _, _>(
+            .unary::<timely::container::CapacityContainerBuilder<Vec<(usize, Reply)>>, _, _, _>(
                 Pact,
                 "Dispatch",
                 move |_, _| {
@@ -320,21 +374,28 @@ fn dispatch_dataflow(
                         input.for_each(|cap, data| {
                             let mut q = queue.lock().expect("drive queue");
                             let mut s = output.session(&cap);
-                            for (w, slots) in data.drain(..) {
-                                let tasks: Vec<DriveTask> = (0..slots).map_while(|_| q.pop_front()).collect();
-                                s.give((w, tasks));
+                            for (w, held) in data.drain(..) {
+                                let reply = if q.is_empty() {
+                                    Reply::Done
+                                } else if held == 0 || q.len() > peers {
+                                    Reply::Drive(q.pop_front().expect("not empty"))
+                                } else {
+                                    Reply::Later
+                                };
+                                s.give((w, reply));
                             }
                         });
                     }
                 },
             )
-            .exchange(|(w, _): &(usize, Vec<DriveTask>)| *w as u64)
-            .inspect(move |(_, tasks): &(usize, Vec<DriveTask>)| {
+            .exchange(|(w, _): &(usize, Reply)| *w as u64)
+            .inspect(move |(_, reply): &(usize, Reply)| {
                 let mut b = inbox.borrow_mut();
-                if tasks.is_empty() {
-                    b.done = true;
-                } else {
-                    b.tasks.extend(tasks.iter().cloned());
+                b.answered = true;
+                match reply {
+                    Reply::Drive(t) => b.tasks.push_back(t.clone()),
+                    Reply::Later => b.later = true,
+                    Reply::Done => b.done = true,
                 }
             });
     });

@@ -1,1 +1,297 @@
-//! Engine tests with small test stages.
+//! The engine with small test stages: lifecycle order, the gate of a stage with a buffered and
+//! a streamed input, end-of-drive output, hand-out to free workers, and identical files for 1
+//! and 2 workers.
+
+use std::path::Path;
+use std::sync::{Arc, Mutex};
+
+use arrow::array::{ArrayRef, StringArray, UInt64Array};
+use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use arrow::record_batch::RecordBatch;
+
+use super::{RunOptions, run};
+use crate::config::{DriveLayout, DrivesSpec};
+use crate::plan::{InputRef, Pipeline, StageDecl};
+use crate::stage::{DriveCtx, InputMode, Instance, Operator, Out, Port, Progress, Source, Stage, WorkerCtx};
+use crate::stages::parquet_sink::{ParquetSink, SinkSpec};
+
+type Log = Arc<Mutex<Vec<String>>>;
+
+fn schema() -> SchemaRef {
+    Arc::new(Schema::new(vec![
+        Field::new("drive", DataType::Utf8, false),
+        Field::new("side", DataType::Utf8, false),
+        Field::new("n", DataType::UInt64, false),
+    ]))
+}
+
+fn batch(drive: &str, side: &str, n: u64) -> RecordBatch {
+    let cols: Vec<ArrayRef> = vec![
+        Arc::new(StringArray::from(vec![drive])),
+        Arc::new(StringArray::from(vec![side])),
+        Arc::new(UInt64Array::from(vec![n])),
+    ];
+    RecordBatch::try_new(schema(), cols).unwrap()
+}
+
+/// Emits `batches` one-row batches per drive, one per poll, logging each.
+#[derive(Debug)]
+struct TestSource {
+    side: &'static str,
+    batches: u64,
+    log: Log,
+    ports: [Port; 1],
+}
+
+impl TestSource {
+    fn new(side: &'static str, batches: u64, log: &Log) -> Self {
+        Self { side, batches, log: log.clone(), ports: [Port::new("out", side, schema())] }
+    }
+}
+
+struct SourceRun {
+    side: &'static str,
+    batches: u64,
+    next: u64,
+    worker: usize,
+    log: Log,
+}
+
+impl Stage for TestSource {
+    fn outputs(&self) -> &[Port] {
+        &self.ports
+    }
+    fn instantiate(&self, w: &WorkerCtx) -> Instance {
+        let (side, batches, log) = (self.side, self.batches, self.log.clone());
+        Instance::Source(Box::new(SourceRun { side, batches, next: 0, worker: w.index, log }))
+    }
+}
+
+impl Source for SourceRun {
+    fn start_drive(&mut self, drive: &DriveCtx, _out: &mut Out) {
+        self.next = 0;
+        self.log.lock().unwrap().push(format!("{} start {} w{}", self.side, drive.id, self.worker));
+    }
+    fn poll(&mut self, drive: &DriveCtx, _budget: usize, out: &mut Out) -> Progress {
+        if self.next == self.batches {
+            return Progress::Done;
+        }
+        self.log.lock().unwrap().push(format!("{} emit {} {}", self.side, drive.id, self.next));
+        out.batch(0, batch(&drive.id, self.side, self.next));
+        self.next += 1;
+        Progress::More
+    }
+}
+
+/// Two inputs, `small` buffered and `large` streamed; logs every hook and emits one row per
+/// drive at its end with the number of rows seen on each input.
+#[derive(Debug)]
+struct Join {
+    log: Log,
+    ports: [Port; 1],
+}
+
+struct JoinRun {
+    log: Log,
+    seen: std::collections::HashMap<u64, [u64; 2]>,
+}
+
+impl Stage for Join {
+    fn outputs(&self) -> &[Port] {
+        &self.ports
+    }
+    fn instantiate(&self, _w: &WorkerCtx) -> Instance {
+        Instance::Operator(Box::new(JoinRun { log: self.log.clone(), seen: Default::default() }))
+    }
+}
+
+impl Operator for JoinRun {
+    fn on_drive_start(&mut self, drive: &DriveCtx, _out: &mut Out) {
+        self.log.lock().unwrap().push(format!("join start {}", drive.id));
+    }
+    fn on_batch(&mut self, drive: &DriveCtx, input: usize, batch: &RecordBatch, out: &mut Out) {
+        let side = ["small", "large"][input];
+        self.log.lock().unwrap().push(format!("join {side} {}", drive.id));
+        self.seen.entry(drive.seq).or_default()[input] += batch.num_rows() as u64;
+        out.batch(0, batch.clone());
+    }
+    fn on_drive_end(&mut self, drive: &DriveCtx, out: &mut Out) {
+        self.log.lock().unwrap().push(format!("join end {}", drive.id));
+        let [s, l] = self.seen.remove(&drive.seq).unwrap_or_default();
+        out.batch(0, batch(&drive.id, "total", s * 100 + l));
+    }
+}
+
+/// Logs what reaches it.
+#[derive(Debug)]
+struct Recorder {
+    log: Log,
+}
+
+struct RecorderRun {
+    log: Log,
+}
+
+impl Stage for Recorder {
+    fn outputs(&self) -> &[Port] {
+        &[]
+    }
+    fn writes(&self) -> Option<&str> {
+        Some("recorded")
+    }
+    fn instantiate(&self, _w: &WorkerCtx) -> Instance {
+        Instance::Operator(Box::new(RecorderRun { log: self.log.clone() }))
+    }
+}
+
+impl Operator for RecorderRun {
+    fn on_batch(&mut self, drive: &DriveCtx, _input: usize, batch: &RecordBatch, _out: &mut Out) {
+        use arrow::array::AsArray;
+        let side = batch.column(1).as_string::<i32>().value(0).to_string();
+        let n = batch.column(2).as_primitive::<arrow::datatypes::UInt64Type>().value(0);
+        self.log.lock().unwrap().push(format!("sink {side} {} {n}", drive.id));
+    }
+    fn on_drive_end(&mut self, drive: &DriveCtx, _out: &mut Out) {
+        self.log.lock().unwrap().push(format!("sink end {}", drive.id));
+    }
+}
+
+fn decl(id: &str, inputs: Vec<InputRef>, stage: Arc<dyn Stage>) -> StageDecl {
+    StageDecl { id: id.into(), pos: Default::default(), inputs, stage }
+}
+
+fn input(stage: usize, mode: InputMode) -> InputRef {
+    InputRef { stage, port: 0, mode }
+}
+
+/// Drive folders `d0..`, with `sizes[i]` bytes each (drives are handed out largest first).
+fn drives(root: &Path, sizes: &[usize]) -> DrivesSpec {
+    for (i, n) in sizes.iter().enumerate() {
+        let d = root.join(format!("d{i}"));
+        std::fs::create_dir_all(&d).unwrap();
+        std::fs::write(d.join("data"), vec![0u8; *n]).unwrap();
+    }
+    DrivesSpec {
+        path: root.into(),
+        can: Vec::new(),
+        video: Vec::new(),
+        metadata: "drive.json".into(),
+        include: Vec::new(),
+        layout: DriveLayout::Folders,
+    }
+}
+
+/// small source -> join.small (buffered); large source -> join.large (streamed); join -> sink.
+fn join_pipeline(root: &Path, sizes: &[usize], log: &Log, sink: Arc<dyn Stage>) -> Pipeline {
+    let stages = vec![
+        decl("small", Vec::new(), Arc::new(TestSource::new("small", 3, log))),
+        decl("large", Vec::new(), Arc::new(TestSource::new("large", 5, log))),
+        decl(
+            "join",
+            vec![input(0, InputMode::Buffered), input(1, InputMode::Streamed)],
+            Arc::new(Join { log: log.clone(), ports: [Port::new("out", "joined", schema())] }),
+        ),
+        decl("sink", vec![input(2, InputMode::Streamed)], sink),
+    ];
+    Pipeline {
+        file: root.join("test.yaml"),
+        name: "test".into(),
+        drives: drives(&root.join("drives"), sizes),
+        output: root.join("out"),
+        stages,
+        warnings: Vec::new(),
+    }
+}
+
+fn position(log: &[String], entry: &str) -> usize {
+    log.iter().position(|l| l == entry).unwrap_or_else(|| panic!("no `{entry}` in {log:#?}"))
+}
+
+#[test]
+fn lifecycle_gate_and_end_of_drive_output() {
+    let tmp = tempfile::tempdir().unwrap();
+    let log: Log = Arc::default();
+    let p = join_pipeline(tmp.path(), &[300, 200, 100], &log, Arc::new(Recorder { log: log.clone() }));
+    // Two drives in flight: the small side of the next drive is read while the large side of
+    // the first streams, and the gate still holds each drive's large side back.
+    let summary = run(Arc::new(p), &RunOptions { drives_in_flight: 2, ..Default::default() }).unwrap();
+    assert_eq!(summary.drives, 3);
+    let log = log.lock().unwrap().clone();
+    for d in ["d0", "d1", "d2"] {
+        let start = position(&log, &format!("join start {d}"));
+        let small = format!("join small {d}");
+        assert_eq!(log.iter().filter(|l| **l == small).count(), 3, "{log:#?}");
+        let last_small = log.iter().rposition(|l| *l == small).unwrap();
+        // The gate: the large side's source does not read a drive before the join has all of
+        // its small side.
+        let first_large = position(&log, &format!("large emit {d} 0"));
+        assert!(start < last_small && last_small < first_large, "{d}: {log:#?}");
+        // End-of-drive output reaches the sink before the sink's end of the drive.
+        let total = position(&log, &format!("sink total {d} 305"));
+        let join_end = position(&log, &format!("join end {d}"));
+        let sink_end = position(&log, &format!("sink end {d}"));
+        assert!(join_end < total && total < sink_end, "{d}: {log:#?}");
+        let rows = log.iter().filter(|l| l.starts_with("sink ") && l.contains(&format!(" {d} "))).count();
+        assert_eq!(rows, 3 + 5 + 1, "{d}: {log:#?}");
+        assert_eq!(log.iter().filter(|l| **l == format!("sink end {d}")).count(), 1);
+    }
+    // Largest first.
+    let starts: Vec<&String> = log.iter().filter(|l| l.starts_with("small start")).collect();
+    assert_eq!(starts, ["small start d0 w0", "small start d1 w0", "small start d2 w0"]);
+}
+
+#[test]
+fn drives_go_to_free_workers() {
+    let tmp = tempfile::tempdir().unwrap();
+    let log: Log = Arc::default();
+    // Two drives whose ids hashed to the same worker under the old routing.
+    let p = join_pipeline(tmp.path(), &[100, 100], &log, Arc::new(Recorder { log: log.clone() }));
+    run(Arc::new(p), &RunOptions { workers: 2, ..Default::default() }).unwrap();
+    let log = log.lock().unwrap().clone();
+    let mut workers: Vec<&str> =
+        log.iter().filter(|l| l.starts_with("large start")).map(|l| l.rsplit(' ').next().unwrap()).collect();
+    workers.sort();
+    assert_eq!(workers, ["w0", "w1"], "{log:#?}");
+}
+
+#[test]
+fn identical_files_for_one_and_two_workers() {
+    let tmp = tempfile::tempdir().unwrap();
+    let mut trees = Vec::new();
+    for workers in [1, 2] {
+        let root = tmp.path().join(format!("w{workers}"));
+        let log: Log = Arc::default();
+        let spec = SinkSpec {
+            table: "joined".into(),
+            max_rows_per_file: 4,
+            row_group_rows: 2,
+            row_group_bytes: 1 << 20,
+            zstd_level: 3,
+        };
+        let sink = Arc::new(ParquetSink::new(spec, &root.join("out")));
+        let p = join_pipeline(&root, &[500, 400, 300, 200, 100], &log, sink);
+        let s = run(Arc::new(p), &RunOptions { workers, ..Default::default() }).unwrap();
+        assert_eq!(s.stats["rows/joined"], 5 * 9, "{s}");
+        trees.push(files(&root.join("out")));
+    }
+    assert!(trees[0].len() > 10);
+    assert!(trees[0] == trees[1], "1 vs 2 workers differ");
+}
+
+/// Every file under `dir` but the run summary: (relative path, bytes).
+fn files(dir: &Path) -> Vec<(std::path::PathBuf, Vec<u8>)> {
+    let mut out = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                stack.push(p);
+            } else if p.file_name().unwrap() != "_dashflow_summary.json" {
+                out.push((p.strip_prefix(dir).unwrap().to_path_buf(), std::fs::read(&p).unwrap()));
+            }
+        }
+    }
+    out.sort();
+    out
+}

@@ -296,3 +296,76 @@ fn subset(m: &crate::can::decode::MessageColumns, keep: &[usize]) -> crate::can:
             .collect(),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::stage::harness::Harness;
+
+    fn demo(path: &str) -> std::path::PathBuf {
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/demo").join(path)
+    }
+
+    fn frames(log: &str) -> Vec<RecordBatch> {
+        let mut r = crate::can::reader::LogReader::open(&demo(log), crate::can::reader::LogFormat::Auto, 500).unwrap();
+        let mut out = Vec::new();
+        while let Some(b) = r.next_batch().unwrap() {
+            out.push(b);
+        }
+        out
+    }
+
+    fn stage() -> CanDecode {
+        let db = Arc::new(Database::load(&demo("dashflow_demo.dbc")).unwrap());
+        let m = |name: &str, sig: &str| {
+            let mi = db.messages.iter().position(|x| x.name == name).unwrap();
+            let si = db.messages[mi].signals.iter().position(|s| s.name == sig).unwrap();
+            (mi, si)
+        };
+        let mut map = KinematicsMap::default();
+        let (mi, si) = m("SPEED", "SPEED");
+        map.columns[0] = Some(SignalSource { message: mi, signal: si, scale: 1.0, offset: 0.0 });
+        let (mi, si) = m("DSU_CRUISE", "LEAD_DISTANCE");
+        map.columns[2] = Some(SignalSource { message: mi, signal: si, scale: 1.0, offset: 0.0 });
+        map.lead = Some(LeadRule { message: mi, signal: si, no_lead_at_least: 252.0 });
+        CanDecode::new(CanDecodeSpec {
+            dbc_path: demo("dashflow_demo.dbc"),
+            db,
+            buses: None,
+            kinematics: Some((map, None)),
+        })
+    }
+
+    fn pretty(out: &Out, port: usize) -> RecordBatch {
+        let b: Vec<RecordBatch> = out.batches.iter().filter(|(p, _)| *p == port).map(|(_, b)| b.clone()).collect();
+        arrow::compute::concat_batches(&b[0].schema(), &b).unwrap()
+    }
+
+    // Per-drive state (whether a lead car was present at the last sample) is kept per drive:
+    // two drives whose batches interleave decode as they do one after the other.
+    #[test]
+    fn interleaved_drives_decode_as_separate_ones() {
+        let (a, b) = (frames("drives/drive_a/can.csv"), frames("drives/drive_b/can.log"));
+        let (da, db) = (DriveCtx::new(0, "a", "."), DriveCtx::new(1, "b", "."));
+        let st = stage();
+        let alone_a = Harness::new(&st).drive(&da, &a.iter().map(|x| (0, x.clone())).collect::<Vec<_>>());
+        let alone_b = Harness::new(&st).drive(&db, &b.iter().map(|x| (0, x.clone())).collect::<Vec<_>>());
+        let mut h = Harness::new(&st);
+        let (mut oa, mut ob) = (h.start(&da), h.start(&db));
+        for i in 0..a.len().max(b.len()) {
+            if let Some(x) = a.get(i) {
+                crate::stage::harness::merge(&mut oa, h.batch(&da, 0, x));
+            }
+            if let Some(x) = b.get(i) {
+                crate::stage::harness::merge(&mut ob, h.batch(&db, 0, x));
+            }
+        }
+        h.end(&da);
+        h.end(&db);
+        for port in [0, 1] {
+            assert_eq!(pretty(&oa, port), pretty(&alone_a, port));
+            assert_eq!(pretty(&ob, port), pretty(&alone_b, port));
+        }
+        assert!(oa.batches.iter().any(|(p, b)| *p == 1 && b.num_rows() > 0));
+    }
+}

@@ -477,3 +477,54 @@ mod tests {
         assert_eq!(start_from_name("cam_1234567890123456.mp4"), None);
     }
 }
+
+#[cfg(test)]
+mod source_tests {
+    use super::*;
+    use crate::stage::harness::{run_source, stat};
+
+    fn make_mkv(path: &Path, seconds: u32) {
+        let status = std::process::Command::new("gst-launch-1.0")
+            .args(["-q", "videotestsrc", &format!("num-buffers={}", seconds * 10), "!"])
+            .args(["video/x-raw,width=64,height=48,framerate=10/1", "!", "jpegenc", "!", "matroskamux", "!"])
+            .arg("filesink")
+            .arg(format!("location={}", path.display()))
+            .status()
+            .expect("gst-launch-1.0 (scripts/setup.sh installs it)");
+        assert!(status.success());
+    }
+
+    fn stage() -> VideoDecode {
+        let spec: VideoDecodeSpec = serde_json::from_str(r#"{"width": 32, "height": 32, "batch_frames": 4}"#).unwrap();
+        VideoDecode::new(spec, vec!["*.mkv".into()], "drive.json".into())
+    }
+
+    #[test]
+    fn a_drive_becomes_batches_of_frames_and_a_cut_file_a_fault() {
+        let tmp = tempfile::tempdir().unwrap();
+        make_mkv(&tmp.path().join("cam_2020-02-03_15-00-00.mkv"), 2);
+        let bytes = std::fs::read(tmp.path().join("cam_2020-02-03_15-00-00.mkv")).unwrap();
+        std::fs::write(tmp.path().join("cam_2020-02-03_15-00-02.mkv"), &bytes[..bytes.len() / 2]).unwrap();
+        let out = run_source(&stage(), &DriveCtx::new(0, "d", tmp.path()), 1);
+        let rows: Vec<usize> = out.batches.iter().map(|(_, b)| b.num_rows()).collect();
+        // 2 s at 5 fps from the whole file, then what the cut one gives before its fault.
+        assert_eq!(&rows[..3], &[4, 4, 2], "{rows:?}");
+        let cut = stat(&out, "video_frames") - 10;
+        assert!(cut > 0 && cut < 10, "{cut}");
+        assert_eq!(stat(&out, "files/videos"), 2);
+        assert_eq!(out.faults.len(), 1, "{:?}", out.issues);
+        assert!(out.faults[0].file.as_deref().unwrap().ends_with("15-00-02.mkv"));
+        assert_eq!(out.batches[0].1.schema(), stage().outputs()[0].schema);
+    }
+
+    #[test]
+    fn threads_auto_shares_the_cores_among_busy_workers() {
+        let cores = CoreBudget::new(4);
+        assert_eq!(Threads::Auto.for_file(&cores), 4);
+        for _ in 0..4 {
+            cores.set_busy(true);
+        }
+        assert_eq!(Threads::Auto.for_file(&cores), 1);
+        assert_eq!(Threads::Fixed(3).for_file(&cores), 3);
+    }
+}

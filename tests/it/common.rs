@@ -8,11 +8,14 @@ pub fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
 }
 
-/// `../shared/data`, or `None` (with a note) when this checkout has no shared folder.
+/// `../shared/data`, or `None` (with a note) when this checkout has no shared folder. CI always
+/// has it: with `CI` set, a missing folder fails the test instead of skipping it.
 pub fn shared_data() -> Option<PathBuf> {
     let p = std::env::var_os("DASHFLOW_DATA").map(PathBuf::from).unwrap_or_else(|| root().join("../shared/data"));
     if p.join("can").is_dir() {
         Some(p)
+    } else if std::env::var_os("CI").is_some() {
+        panic!("CI is set but the shared data folder {} is missing (set DASHFLOW_DATA)", p.display());
     } else {
         eprintln!("skipping: no shared data folder at {} (set DASHFLOW_DATA)", p.display());
         None
