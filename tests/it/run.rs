@@ -161,6 +161,10 @@ fn shipped_rav4_pipeline_runs_on_the_real_logs() {
     let s = summary(&out);
     // cantools decodes 206448 + 127350 values from these logs (../shared/data/reference).
     assert_eq!(s["rows"]["can_signals"], 206_448 + 127_350, "{s}");
+    // The DBC's warnings reach the summary and its JSON.
+    assert!(text.contains("warning: ") && text.contains("VAL_ 295 GEAR"), "{text}");
+    let warnings = s["warnings"].as_array().unwrap();
+    assert!(warnings.iter().any(|w| w.as_str().unwrap().contains("VAL_ 295 GEAR")), "{s}");
     pyarrow_check(&out);
 }
 
