@@ -11,13 +11,13 @@ made once under target/bench-fleet:
          B-frames (what dashcams record).
 For each fleet it runs
   dashflow run  (video_decode 256 x 256 at 5 fps, default `threads: auto`, into a Parquet
-                frames table) with --workers W, and with --workers 1;
+                frames table) with --workers W, and with --workers 1 --cores 1 (scaling);
   ffmpeg        -threads 1 -i FILE -vf fps=5,scale=256:256 -pix_fmt rgb24 -f null -, one
                 single-threaded process per core over all the fleet's files (a pool of W);
 and prints wall times, frames per second, the ratio ffmpeg wall / dashflow wall (goal: 1.0 or
 better) and the speed-up of W workers over 1 (goal: at least 1.8 for 2).
 """
-import argparse, concurrent.futures, glob, json, os, shutil, subprocess, sys, time
+import argparse, concurrent.futures, glob, json, os, resource, shutil, subprocess, sys, time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 EXE = os.path.join(ROOT, "target", "release", "dashflow")
@@ -27,6 +27,18 @@ SHARED = os.environ.get("DASHFLOW_DATA", os.path.join(ROOT, "..", "shared", "dat
 
 def sh(cmd, **kw):
     return subprocess.run(cmd, check=True, capture_output=True, text=True, **kw)
+
+
+def child_cpu():
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def timed(f):
+    """(wall s, CPU s of the processes it ran, result)."""
+    c0, t0 = child_cpu(), time.perf_counter()
+    res = f()
+    return time.perf_counter() - t0, child_cpu() - c0, res
 
 
 def synth_fleet(minutes):
@@ -75,28 +87,26 @@ def files_of(fleet):
     return sorted(glob.glob(os.path.join(fleet, "*", "*.mp4")))
 
 
-def run_dashflow(fleet, workers, out):
+def run_dashflow(fleet, workers, out, extra=()):
     shutil.rmtree(out, ignore_errors=True)
     p = os.path.join(os.path.dirname(out), "fleet.yaml")
     open(p, "w").write(f"drives:\n  path: {fleet}\n  can: []\noutput:\n  path: {out}\nstages:\n"
                        "  - id: frames\n    type: video_decode\n    fps: 5\n    width: 256\n    height: 256\n"
                        "  - id: sink\n    type: parquet_sink\n    table: video_frames\n")
-    t0 = time.perf_counter()
-    sh([EXE, "run", p, "--workers", str(workers)])
-    wall = time.perf_counter() - t0
+    wall, cpu, _ = timed(lambda: sh([EXE, "run", p, "--workers", str(workers), *extra]))
     s = json.load(open(os.path.join(out, "_dashflow_summary.json")))
-    return wall, s["rows"].get("video_frames", 0), len(s["issues"])
+    return wall, cpu, s["rows"].get("video_frames", 0), len(s["issues"])
 
 
 def run_ffmpeg(files, procs):
     def one(f):
         sh(["ffmpeg", "-v", "error", "-threads", "1", "-filter_threads", "1", "-i", f,
             "-vf", "fps=5,scale=256:256", "-pix_fmt", "rgb24", "-f", "null", "-"])
-    t0 = time.perf_counter()
-    # Longest first, like dashflow's hand-out (all files here are one minute).
-    with concurrent.futures.ThreadPoolExecutor(procs) as pool:
-        list(pool.map(one, files))
-    return time.perf_counter() - t0
+    def pool():
+        with concurrent.futures.ThreadPoolExecutor(procs) as p:
+            list(p.map(one, files))
+    wall, cpu, _ = timed(pool)
+    return wall, cpu
 
 
 def main():
@@ -115,14 +125,18 @@ def main():
     for kind in kinds:
         fleet = synth_fleet(minutes) if kind == "synth" else x264_fleet(minutes)
         files = files_of(fleet)
-        ff = run_ffmpeg(files, a.workers)
-        dw, frames, issues = run_dashflow(fleet, a.workers, os.path.join(work, "out"))
-        d1, frames1, _ = run_dashflow(fleet, 1, os.path.join(work, "out"))
+        ff, ffc = run_ffmpeg(files, a.workers)
+        dw, dwc, frames, issues = run_dashflow(fleet, a.workers, os.path.join(work, "out"))
+        # Scaling by workers: one worker on one core (single-threaded decoding), against W
+        # workers on W cores.
+        d1, d1c, frames1, _ = run_dashflow(fleet, 1, os.path.join(work, "out"), ["--cores", "1"])
         assert frames == frames1, (frames, frames1)
         print(f"{kind}: {len(files)} files, {frames} frames out ({issues} issues)\n"
-              f"  ffmpeg x{a.workers}:           {ff:7.1f} s  {frames / ff:7.1f} frames/s\n"
-              f"  dashflow {a.workers} workers:     {dw:7.1f} s  {frames / dw:7.1f} frames/s  ratio {ff / dw:.2f} (ffmpeg wall / dashflow wall)\n"
-              f"  dashflow 1 worker:      {d1:7.1f} s  {frames / d1:7.1f} frames/s  {a.workers} workers / 1: {d1 / dw:.2f}x")
+              f"  ffmpeg x{a.workers}:          wall {ff:7.1f} s  cpu {ffc:7.1f} s  {frames / ff:7.1f} frames/s\n"
+              f"  dashflow {a.workers} workers:    wall {dw:7.1f} s  cpu {dwc:7.1f} s  {frames / dw:7.1f} frames/s  "
+              f"ratio {ff / dw:.2f} (ffmpeg wall / dashflow wall), cpu ratio {ffc / dwc:.2f}\n"
+              f"  dashflow 1 worker, 1 core: wall {d1:7.1f} s  cpu {d1c:7.1f} s  {frames / d1:7.1f} frames/s  "
+              f"{a.workers} workers / 1: {d1 / dw:.2f}x", flush=True)
 
 
 if __name__ == "__main__":

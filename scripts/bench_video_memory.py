@@ -38,13 +38,32 @@ def noise_video(seconds, short):
     return out
 
 
-def peak(video, drives_n, tmp, workers, threads):
+def cut_video(seconds, short):
+    """A --seconds noise file with its index first (faststart), cut at 90 % as a power loss
+    cuts a recording: its frames decode up to the cut, then it ends in a fault, and the sink
+    flags the frames already written."""
+    out = os.path.join(CACHE, f"noise_720p30_{seconds}s_cut90.mp4")
+    if not os.path.exists(out):
+        full = out + ".full.mp4"
+        subprocess.run(["ffmpeg", "-v", "error", "-y", "-i", noise_video(seconds, short), "-c", "copy",
+                        "-movflags", "+faststart", full], check=True)
+        data = open(full, "rb").read()
+        open(out, "wb").write(data[: len(data) * 9 // 10])
+        os.remove(full)
+    return out
+
+
+def peak(videos, drives_n, tmp, workers, threads):
+    """Peak RSS (MiB) of a run over `drives_n` drives, each holding `videos`."""
+    if isinstance(videos, str):
+        videos = [videos]
     drives = os.path.join(tmp, "drives")
     shutil.rmtree(drives, ignore_errors=True)
     for i in range(drives_n):
         d = os.path.join(drives, f"d{i:02d}")
         os.makedirs(d)
-        os.symlink(video, os.path.join(d, "front.mp4"))
+        for k, v in enumerate(videos):
+            os.symlink(v, os.path.join(d, f"front_2020-02-03_10-{k * 10:02d}-00.mp4"))
     out = os.path.join(tmp, "out")
     shutil.rmtree(out, ignore_errors=True)
     p = os.path.join(tmp, "p.yaml")
@@ -66,8 +85,19 @@ def main():
     ap.add_argument("--short", type=int, default=60)
     ap.add_argument("--long", type=int, default=600)
     ap.add_argument("--drives", type=int, default=10)
+    ap.add_argument("--cut", type=int, default=0,
+                    help="instead: a drive of one N-second file cut at 90 %%, then with a second whole file")
     a = ap.parse_args()
     subprocess.run(["cargo", "build", "--release", "--locked", "-q"], cwd=ROOT, check=True)
+    if a.cut:
+        cut, whole = cut_video(a.cut, a.short), noise_video(a.cut, a.short)
+        with tempfile.TemporaryDirectory(dir=os.path.join(ROOT, "target")) as tmp:
+            w, _ = peak(whole, 1, tmp, a.workers, a.threads)
+            c, _ = peak(cut, 1, tmp, a.workers, a.threads)
+            cw, _ = peak([cut, whole], 1, tmp, a.workers, a.threads)
+        print(f"peak RSS, {a.cut} s 720p noise: whole {w:.1f} MiB; cut at 90 % {c:.1f} MiB; "
+              f"cut + a whole second file {cw:.1f} MiB")
+        return
     short, long_ = noise_video(a.short, a.short), noise_video(a.long, a.short)
     with tempfile.TemporaryDirectory(dir=os.path.join(ROOT, "target")) as tmp:
         one, c1 = peak(short, 1, tmp, a.workers, a.threads)

@@ -444,7 +444,7 @@ fn build_stages<'s>(
         table: "quarantine".into(),
         max_rows_per_file: 1 << 20,
         row_group_rows: 1 << 16,
-        row_group_bytes: 64 << 20,
+        row_group_bytes: 16 << 20,
         zstd_level: 3,
     };
     let quarantine = operators::quarantine_sink(side.clone(), pipeline.stages.len(), layout, done);

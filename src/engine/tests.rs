@@ -41,15 +41,19 @@ struct TestSource {
     batches: u64,
     log: Log,
     ports: [Port; 1],
+    /// Time each batch takes.
+    pace: std::time::Duration,
 }
 
 impl TestSource {
     fn new(side: &'static str, batches: u64, log: &Log) -> Self {
-        Self { side, batches, log: log.clone(), ports: [Port::new("out", side, schema())] }
+        let pace = std::time::Duration::ZERO;
+        Self { side, batches, log: log.clone(), ports: [Port::new("out", side, schema())], pace }
     }
 }
 
 struct SourceRun {
+    pace: std::time::Duration,
     side: &'static str,
     batches: u64,
     next: u64,
@@ -63,7 +67,7 @@ impl Stage for TestSource {
     }
     fn instantiate(&self, w: &WorkerCtx) -> Instance {
         let (side, batches, log) = (self.side, self.batches, self.log.clone());
-        Instance::Source(Box::new(SourceRun { side, batches, next: 0, worker: w.index, log }))
+        Instance::Source(Box::new(SourceRun { pace: self.pace, side, batches, next: 0, worker: w.index, log }))
     }
 }
 
@@ -76,6 +80,7 @@ impl Source for SourceRun {
         if self.next == self.batches {
             return Progress::Done;
         }
+        std::thread::sleep(self.pace);
         self.log.lock().unwrap().push(format!("{} emit {} {}", self.side, drive.id, self.next));
         out.batch(0, batch(&drive.id, self.side, self.next));
         self.next += 1;
@@ -183,9 +188,20 @@ fn drives(root: &Path, sizes: &[usize]) -> DrivesSpec {
 
 /// small source -> join.small (buffered); large source -> join.large (streamed); join -> sink.
 fn join_pipeline(root: &Path, sizes: &[usize], log: &Log, sink: Arc<dyn Stage>) -> Pipeline {
+    paced_join_pipeline(root, sizes, log, sink, std::time::Duration::ZERO)
+}
+
+/// The join pipeline with each large batch taking `pace`.
+fn paced_join_pipeline(
+    root: &Path,
+    sizes: &[usize],
+    log: &Log,
+    sink: Arc<dyn Stage>,
+    pace: std::time::Duration,
+) -> Pipeline {
     let stages = vec![
         decl("small", Vec::new(), Arc::new(TestSource::new("small", 3, log))),
-        decl("large", Vec::new(), Arc::new(TestSource::new("large", 5, log))),
+        decl("large", Vec::new(), Arc::new(TestSource { pace, ..TestSource::new("large", 5, log) })),
         decl(
             "join",
             vec![input(0, InputMode::Buffered), input(1, InputMode::Streamed)],
@@ -244,8 +260,10 @@ fn lifecycle_gate_and_end_of_drive_output() {
 fn drives_go_to_free_workers() {
     let tmp = tempfile::tempdir().unwrap();
     let log: Log = Arc::default();
-    // Two drives whose ids hashed to the same worker under the old routing.
-    let p = join_pipeline(tmp.path(), &[100, 100], &log, Arc::new(Recorder { log: log.clone() }));
+    // Two drives whose ids hashed to the same worker under the old routing; each long enough
+    // (0.25 s) that the second worker asks for one before the first is done.
+    let recorder = Arc::new(Recorder { log: log.clone() });
+    let p = paced_join_pipeline(tmp.path(), &[100, 100], &log, recorder, std::time::Duration::from_millis(50));
     run(Arc::new(p), &RunOptions { workers: 2, ..Default::default() }).unwrap();
     let log = log.lock().unwrap().clone();
     let mut workers: Vec<&str> =

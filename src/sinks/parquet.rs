@@ -122,9 +122,14 @@ impl DriveWriter {
                 KeyValue::new("dashflow.drive".into(), self.drive.clone()),
             ]));
         // Pixels and image bytes repeat nothing a dictionary could use: dictionary encoding
-        // them only costs a hash per byte before falling back.
+        // them only costs hashing before falling back. They are most of a frames table's bytes,
+        // and zstd's fastest level compresses them nearly as well as the default.
         for path in byte_columns(schema) {
-            b = b.set_column_dictionary_enabled(path, false);
+            b = b.set_column_dictionary_enabled(path.clone(), false);
+            b = b.set_column_compression(
+                path,
+                Compression::ZSTD(ZstdLevel::try_new(BYTES_ZSTD_LEVEL).unwrap_or_default()),
+            );
         }
         b.build()
     }
@@ -239,6 +244,9 @@ impl DriveWriter {
     }
 }
 
+/// zstd level of pixel and image columns.
+const BYTES_ZSTD_LEVEL: i32 = 1;
+
 /// Rows per batch when a part file is rewritten to flag faulted rows.
 const REWRITE_BATCH_ROWS: usize = 64;
 
@@ -264,7 +272,7 @@ fn part_has_faulted_rows(path: &Path, faults: &std::collections::HashMap<String,
     Ok(false)
 }
 
-/// Leaf columns of byte fields (binary, or lists of `uint8`: pixels and images).
+/// Leaf columns of byte fields (binary, or lists of `uint8`): pixels and images.
 fn byte_columns(schema: &arrow::datatypes::Schema) -> Vec<ColumnPath> {
     use arrow::datatypes::DataType;
     let is_bytes = |t: &DataType| match t {
@@ -401,6 +409,6 @@ mod tests {
     fn byte_columns_get_no_dictionary() {
         let schema = crate::schema::frames_schema(8, 8);
         let paths: Vec<String> = byte_columns(&schema).iter().map(|p| p.string()).collect();
-        assert_eq!(paths, vec!["pixels.list.item".to_string()]);
+        assert_eq!(paths, vec!["pixels".to_string()]);
     }
 }

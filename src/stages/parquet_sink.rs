@@ -45,8 +45,10 @@ fn default_max_rows() -> usize {
 fn default_row_group() -> usize {
     1 << 20
 }
+/// A sink holds its row group in memory until it is flushed: with frames, this is what bounds
+/// a worker's memory (16 MiB is about 85 frames of 256 x 256; `bench_video_memory.py`).
 fn default_row_group_bytes() -> usize {
-    64 << 20
+    16 << 20
 }
 fn default_level() -> i32 {
     3

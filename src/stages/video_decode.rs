@@ -7,8 +7,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use arrow::array::{
-    ArrayRef, BinaryArray, FixedSizeListArray, Int64Array, StringArray, TimestampNanosecondArray, UInt8Array,
-    UInt64Array,
+    ArrayRef, BinaryArray, FixedSizeBinaryArray, Int64Array, StringArray, TimestampNanosecondArray, UInt64Array,
 };
 use arrow::buffer::{Buffer, MutableBuffer};
 use arrow::datatypes::{DataType, SchemaRef};
@@ -58,7 +57,7 @@ pub struct VideoDecodeSpec {
     /// `stretch` (default, like the paper), `letterbox` or `center_crop`.
     #[serde(default)]
     pub resize: Resize,
-    /// `tensor` (default: raw RGB as `arrow.fixed_shape_tensor`), `jpeg` or `png` (an `image`
+    /// `tensor` (default: raw RGB, `H * W * 3` bytes per frame), `jpeg` or `png` (an `image`
     /// binary column instead).
     #[serde(default)]
     pub encoding: Encoding,
@@ -414,14 +413,13 @@ fn next_batch(f: &mut VideoFile, schema: &SchemaRef, batch_frames: usize) -> Opt
     }
     let n = frames.len();
     let image: ArrayRef = match schema.field(5).data_type().clone() {
-        DataType::FixedSizeList(item, size) => {
+        DataType::FixedSizeBinary(size) => {
             // One copy of each frame into the column's buffer.
             let mut buf = MutableBuffer::with_capacity(n * size as usize);
             for fr in &frames {
                 buf.extend_from_slice(&fr.pixels);
             }
-            let values = UInt8Array::new(Buffer::from(buf).into(), None);
-            Arc::new(FixedSizeListArray::new(item, size, Arc::new(values), None))
+            Arc::new(FixedSizeBinaryArray::try_new(size, Buffer::from(buf), None).expect("frames of the output size"))
         }
         _ => Arc::new(BinaryArray::from_iter_values(frames.iter().map(|fr| fr.pixels.as_slice()))),
     };

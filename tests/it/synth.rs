@@ -191,10 +191,9 @@ fn video_stage_decodes_generated_files_to_the_expected_frames() {
             let index = b.column_by_name("frame_index").unwrap().as_primitive::<arrow::datatypes::UInt64Type>().clone();
             let pts = b.column_by_name("pts_ns").unwrap().as_primitive::<arrow::datatypes::Int64Type>().clone();
             let time = b.column_by_name("time").unwrap().as_primitive::<TimestampNanosecondType>().clone();
-            let pixels = b.column_by_name("pixels").unwrap().as_fixed_size_list().clone();
+            let pixels = b.column_by_name("pixels").unwrap().as_fixed_size_binary().clone();
             for i in 0..b.num_rows() {
                 let rgb = pixels.value(i);
-                let rgb = rgb.as_primitive::<arrow::datatypes::UInt8Type>().values();
                 let name = Path::new(file.value(i)).file_name().unwrap().to_string_lossy().into_owned();
                 let counter = Renderer::read_counter(rgb, 256, 256);
                 got.insert((name, index.value(i)), (pts.value(i), time.value(i), counter));

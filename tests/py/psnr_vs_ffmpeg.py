@@ -11,9 +11,18 @@ dashflow takes as "the latest frame at or before k/5 s". (ffmpeg's own fps filte
 frame of each rounding slot instead, another frame.) Prints one line per frame and the minimum;
 exits 1 if any frame is below the threshold or the frame counts differ.
 """
-import argparse, subprocess, sys
+import argparse, json, subprocess, sys
 import numpy as np
 import pyarrow.dataset as ds
+
+
+def frames_array(table):
+    """The pixels column as an (n, H, W, 3) uint8 array, without a copy: each value is a frame's
+    row-major RGB bytes, its shape in the field metadata."""
+    field = table.schema.field("pixels")
+    h, w, c = json.loads(field.metadata[b"dashflow.shape"])
+    col = table.column("pixels").combine_chunks()
+    return np.frombuffer(col.buffers()[1], np.uint8, count=len(col) * h * w * c).reshape(-1, h, w, c)
 
 
 def main():
@@ -24,7 +33,7 @@ def main():
     ap.add_argument("--step", type=int, default=5, help="source frames per output frame")
     a = ap.parse_args()
     t = ds.dataset(a.frames, format="parquet", partitioning="hive").to_table().sort_by("frame_index")
-    ours = t.column("pixels").combine_chunks().to_numpy_ndarray()
+    ours = frames_array(t)
     n, h, w, _ = ours.shape
     vf = f"select=not(mod(n\\,{a.step})),scale={w}:{h}:flags=bilinear"
     raw = subprocess.run(["ffmpeg", "-v", "error", "-i", a.video, "-an", "-vf", vf, "-fps_mode", "passthrough",
