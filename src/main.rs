@@ -132,7 +132,6 @@ enum Cmd {
 }
 
 fn main() -> ExitCode {
-    limit_malloc_arenas();
     let cli = Cli::parse();
     init_logging();
     match real_main(cli) {
@@ -143,23 +142,6 @@ fn main() -> ExitCode {
             }
             eprintln!("error: {e:#}");
             ExitCode::from(1)
-        }
-    }
-}
-
-/// One glibc malloc arena for the C libraries (GStreamer, libav, zstd; Rust's own allocations
-/// go to mimalloc). GStreamer starts new streaming threads for every file, and glibc gives new
-/// threads arenas of their own that keep what they freed: a fleet's memory then grows with the
-/// number of files decoded (10 one-minute 720p drives on 2 workers: 265 MiB, 198 MiB with one
-/// arena, at the same speed; `scripts/bench_video_memory.py`). `MALLOC_ARENA_MAX` in the
-/// environment still wins.
-fn limit_malloc_arenas() {
-    if std::env::var_os("MALLOC_ARENA_MAX").is_none() {
-        // SAFETY: called first thing in `main`, before any other thread exists; `mallopt`
-        // only sets a glibc tunable.
-        #[allow(unsafe_code)]
-        unsafe {
-            libc::mallopt(libc::M_ARENA_MAX, 1);
         }
     }
 }
