@@ -63,7 +63,7 @@ impl Msg {
 }
 
 /// Turns a hook's output into messages of drive `seq`, in emission order per kind: issues and
-/// statistics first (they describe what came before), then faults, then batches.
+/// statistics, then batches, then faults (a fault flags the rows of its file emitted before it).
 fn messages(seq: u64, out: Out) -> impl Iterator<Item = Msg> {
     let issues = out.issues.into_iter().map(move |i| Msg::Issue(seq, Arc::new(i)));
     let stats = out.stats.into_iter().map(|(k, n)| Msg::Stat(k, n));

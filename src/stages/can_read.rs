@@ -101,19 +101,7 @@ struct CanSource {
 impl Source for CanSource {
     fn start_drive(&mut self, drive: &DriveCtx, out: &mut Out) {
         self.current = None;
-        let files = match crate::drive::drive_files(drive, &self.globs) {
-            Ok(f) => f,
-            Err(e) => {
-                out.issue(Issue::new(drive, Reason::IoError, e.to_string()).file(&drive.dir));
-                Vec::new()
-            }
-        };
-        if files.is_empty() {
-            out.issue(
-                Issue::new(drive, Reason::NoCanLogFiles, "no can_log matches the stage's globs").file(&drive.dir),
-            );
-        }
-        self.files = files.into();
+        self.files = super::source_files(drive, &self.globs, Reason::NoCanLogFiles, "can_log", out).into();
     }
 
     fn poll(&mut self, drive: &DriveCtx, budget: usize, out: &mut Out) -> Progress {

@@ -50,6 +50,26 @@ pub fn globs_or(own: &[String], defaults: &[String]) -> Vec<String> {
     if own.is_empty() { defaults.to_vec() } else { own.to_vec() }
 }
 
+/// A source's files of `drive` matching `globs`, in name order; an unreadable folder is an
+/// `io_error` issue, a drive without such files a `none` issue (both name the drive's folder).
+pub fn source_files(
+    drive: &crate::stage::DriveCtx,
+    globs: &globset::GlobSet,
+    none: crate::stage::Reason,
+    what: &str,
+    out: &mut crate::stage::Out,
+) -> Vec<std::path::PathBuf> {
+    use crate::stage::{Issue, Reason};
+    let files = crate::drive::drive_files(drive, globs).unwrap_or_else(|e| {
+        out.issue(Issue::new(drive, Reason::IoError, e.to_string()).file(&drive.dir));
+        Vec::new()
+    });
+    if files.is_empty() {
+        out.issue(Issue::new(drive, none, format!("no {what} matches the stage's globs")).file(&drive.dir));
+    }
+    files
+}
+
 /// The position of a stage key's value (or of the stage) for a problem.
 pub fn pos_of(node: &Node, key: &str) -> crate::config::yaml::Pos {
     node.get(key).map_or(node.pos, |(_, v)| v.pos)

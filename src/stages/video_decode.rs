@@ -311,16 +311,7 @@ impl Source for VideoSource {
     fn start_drive(&mut self, drive: &DriveCtx, out: &mut Out) {
         self.prev_end = None;
         self.current = None;
-        let mut files = match crate::drive::drive_files(drive, &self.globs) {
-            Ok(f) => f,
-            Err(e) => {
-                out.issue(Issue::new(drive, Reason::IoError, e.to_string()).file(&drive.dir));
-                Vec::new()
-            }
-        };
-        if files.is_empty() {
-            out.issue(Issue::new(drive, Reason::NoVideoFiles, "no video matches the stage's globs").file(&drive.dir));
-        }
+        let mut files = super::source_files(drive, &self.globs, Reason::NoVideoFiles, "video", out);
         start_order(&mut files, &self.metadata_file);
         self.files = files.into();
     }
