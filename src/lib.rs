@@ -4,6 +4,7 @@ pub mod can;
 pub mod config;
 pub mod drive;
 pub mod engine;
+pub mod labels;
 pub mod plan;
 pub mod schema;
 pub mod sinks;

@@ -103,6 +103,12 @@ reasons! {
     CommitFailed = "commit_failed",
     /// A stage failed on a drive for a reason of its own (the message says which).
     StageFailed = "stage_failed",
+    /// A drive's video and CAN do not overlap: no frame could be labelled.
+    NoOverlap = "no_overlap",
+    /// Two video files of a drive cover the same time.
+    VideoOverlap = "video_overlap",
+    /// A drive's metadata file could not be used.
+    BadMetadata = "bad_metadata",
 }
 
 impl fmt::Display for Reason {

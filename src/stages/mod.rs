@@ -2,6 +2,7 @@
 //! configuration, validation and runtime, behind the traits of [`crate::stage`]) and one line
 //! in [`registry`]; nothing else in the crate names it.
 
+pub mod align;
 pub mod can_decode;
 pub mod can_read;
 pub mod parquet_sink;
@@ -35,6 +36,7 @@ pub fn registry() -> &'static [StageKind] {
         video_decode::KIND, // video files -> frames
         can_decode::KIND,   // frames -> signals, kinematics
         select::KIND,       // keep and rename columns
+        align::KIND,        // frames + kinematics -> labelled frames on the CAN clock, coverage
         parquet_sink::KIND, // any table -> Parquet
     ];
     KINDS

@@ -176,6 +176,9 @@ impl VideoDecode {
             Encoding::Tensor => ("video_frames", frames_schema(spec.height, spec.width)),
             e => ("video_frames_encoded", encoded_frames_schema(spec.height, spec.width, e)),
         };
+        // The frame rate travels with the schema, for the stages that cut time into frames.
+        let meta = std::collections::HashMap::from([("dashflow.fps".to_string(), spec.fps.to_string())]);
+        let schema = Arc::new(arrow::datatypes::Schema::new_with_metadata(schema.fields().clone(), meta));
         Self { ports: [Port::new("frames", table, schema)], spec, globs, metadata_file }
     }
 }

@@ -1,0 +1,599 @@
+//! `align`: puts each frame on the CAN clock and gives it the five labels at that instant (see
+//! [`crate::labels`]), and reports per drive where video and CAN both exist (`coverage`).
+//!
+//! ```yaml
+//! - id: align
+//!   type: align
+//!   inputs: { frames: frames, kinematics: decode.kinematics }
+//!   camera_offset_s: 0.0        # camera clock minus CAN clock, for every drive
+//!   offset_file: synth.json     # per-drive JSON with `camera_offset_ns` (default: drives.metadata)
+//!   gap_periods: 5              # labels are null where samples are further apart than this many periods
+//!   max_gap_s: 0.5              # or one threshold for every label
+//!   rel_speed_class_kmh: 2.0    # |relative speed| below this is `steady`
+//! ```
+//!
+//! The kinematics of a drive are buffered (they are small) and every frame streams through:
+//! `can_time = time - camera_offset`. Outputs: `frames` (the input's columns and the label
+//! columns of [`crate::labels::label_fields`]) and `coverage` (one row per drive).
+
+use std::collections::HashMap;
+
+#[cfg(test)]
+use std::path::Path;
+use std::sync::{Arc, OnceLock};
+
+use arrow::array::{
+    Array, ArrayRef, AsArray, Float64Array, Int64Array, RecordBatch, StringArray, TimestampNanosecondArray,
+    UInt32Array, UInt64Array,
+};
+use arrow::datatypes::{DataType, Field, Schema, SchemaRef, TimestampNanosecondType};
+use serde::Deserialize;
+
+use super::StageKind;
+use crate::can::time_type;
+use crate::config::yaml::Node;
+use crate::config::{Ctx, stage_config};
+use crate::labels::{self, DriveLabels, FrameLabels};
+use crate::stage::{DriveCtx, InputMode, InputSlot, Instance, Issue, Operator, Out, Port, Reason, Stage, WorkerCtx};
+
+/// The registry entry.
+pub const KIND: StageKind = StageKind {
+    name: "align",
+    inputs: &[
+        InputSlot { name: "frames", tables: None, mode: InputMode::Streamed },
+        InputSlot { name: "kinematics", tables: Some(&["kinematics"]), mode: InputMode::Buffered },
+    ],
+    parse,
+};
+
+/// Label options shared with `label_grid`.
+#[derive(Debug, Clone)]
+pub struct LabelSpec {
+    /// A label is null where its samples are further apart than this many median periods.
+    pub gap_periods: f64,
+    /// One gap threshold for every label, seconds (instead of `gap_periods`).
+    pub max_gap_s: Option<f64>,
+    /// Lead relative speeds within this many km/h of zero are `steady`.
+    pub rel_speed_class_kmh: f64,
+}
+
+/// Default of `gap_periods`.
+pub fn default_gap_periods() -> f64 {
+    labels::DEFAULT_GAP_PERIODS
+}
+/// Default of `rel_speed_class_kmh`.
+pub fn default_class_kmh() -> f64 {
+    2.0
+}
+
+impl LabelSpec {
+    /// Checks the values; records problems.
+    pub fn check(&self, node: &Node, ctx: &mut Ctx<'_>) -> bool {
+        let mut ok = true;
+        if !(self.gap_periods > 0.0) {
+            ctx.problems.at(super::pos_of(node, "gap_periods"), "`gap_periods` must be positive");
+            ok = false;
+        }
+        if self.max_gap_s.is_some_and(|g| !(g > 0.0)) {
+            ctx.problems.at(super::pos_of(node, "max_gap_s"), "`max_gap_s` must be positive");
+            ok = false;
+        }
+        if !(self.rel_speed_class_kmh >= 0.0) {
+            ctx.problems.at(super::pos_of(node, "rel_speed_class_kmh"), "`rel_speed_class_kmh` must be at least 0");
+            ok = false;
+        }
+        ok
+    }
+
+    /// The drive's labels from its kinematics batches.
+    pub fn drive_labels(&self, batches: &[RecordBatch]) -> DriveLabels {
+        DriveLabels::from_kinematics(batches, self.max_gap_s.map(|s| (s * 1e9) as i64), self.gap_periods)
+    }
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct AlignSpec {
+    #[serde(default)]
+    camera_offset_s: f64,
+    #[serde(default)]
+    offset_file: Option<String>,
+    #[serde(default)]
+    fps: Option<f64>,
+    #[serde(default = "default_gap_periods")]
+    gap_periods: f64,
+    #[serde(default)]
+    max_gap_s: Option<f64>,
+    #[serde(default = "default_class_kmh")]
+    rel_speed_class_kmh: f64,
+}
+
+/// The frame rate a frames schema declares (`dashflow.fps`), or the stage's `fps:`.
+pub fn frame_rate(node: &Node, ctx: &mut Ctx<'_>, input: &Port, fps: Option<f64>) -> Option<f64> {
+    let declared = input.schema.metadata().get("dashflow.fps").and_then(|v| v.parse::<f64>().ok());
+    match fps.or(declared) {
+        Some(f) if f > 0.0 && f.is_finite() => Some(f),
+        Some(f) => {
+            ctx.problems.at(super::pos_of(node, "fps"), format!("`fps` must be positive, not {f}"));
+            None
+        }
+        None => {
+            ctx.problems.at(node.pos, format!("input `{}` does not say its frame rate: give `fps:`", input.name));
+            None
+        }
+    }
+}
+
+fn parse(node: &Node, ctx: &mut Ctx<'_>, inputs: &[&Port]) -> Option<Arc<dyn Stage>> {
+    let spec: AlignSpec = stage_config(node, ctx.problems)?;
+    let label_spec = LabelSpec {
+        gap_periods: spec.gap_periods,
+        max_gap_s: spec.max_gap_s,
+        rel_speed_class_kmh: spec.rel_speed_class_kmh,
+    };
+    let ok = label_spec.check(node, ctx);
+    let frames = inputs.first()?;
+    let fps = frame_rate(node, ctx, frames, spec.fps)?;
+    match frames.schema.field_with_name("time").map(|f| f.data_type().clone()) {
+        Ok(DataType::Timestamp(arrow::datatypes::TimeUnit::Nanosecond, _)) => {}
+        _ => {
+            ctx.problems.at(node.pos, format!("input `{}` has no `time` column (timestamp[ns]) to align", frames.name));
+            return None;
+        }
+    }
+    for f in labels::label_fields().iter().map(|f| f.name().clone()).chain(["can_time".to_string()]) {
+        if frames.schema.field_with_name(&f).is_ok() {
+            ctx.problems.at(node.pos, format!("input `{}` already has a column `{f}`", frames.name));
+            return None;
+        }
+    }
+    if !ok {
+        return None;
+    }
+    let mut fields: Vec<Field> = frames.schema.fields().iter().map(|f| f.as_ref().clone()).collect();
+    fields.push(Field::new("can_time", time_type(), true));
+    fields.extend(labels::label_fields());
+    let mut meta = frames.schema.metadata().clone();
+    meta.insert("dashflow.fps".to_string(), fps.to_string());
+    let schema = Arc::new(Schema::new_with_metadata(fields, meta));
+    let offset_file = spec.offset_file.clone().unwrap_or_else(|| ctx.drives.metadata.clone());
+    Some(Arc::new(Align {
+        ports: [Port::new("frames", "labelled_frames", schema), Port::new("coverage", "coverage", coverage_schema())],
+        offset_ns: (spec.camera_offset_s * 1e9).round() as i64,
+        offset_file,
+        period_ns: (1e9 / fps).round() as i64,
+        labels: label_spec,
+    }))
+}
+
+/// The validated stage.
+#[derive(Debug)]
+pub struct Align {
+    ports: [Port; 2],
+    offset_ns: i64,
+    offset_file: String,
+    period_ns: i64,
+    labels: LabelSpec,
+}
+
+impl Stage for Align {
+    fn outputs(&self) -> &[Port] {
+        &self.ports
+    }
+
+    fn instantiate(&self, _worker: &WorkerCtx) -> Instance {
+        Instance::Operator(Box::new(AlignOp {
+            schema: self.ports[0].schema.clone(),
+            offset_ns: self.offset_ns,
+            offset_file: self.offset_file.clone(),
+            period_ns: self.period_ns,
+            labels: self.labels.clone(),
+            drives: HashMap::new(),
+        }))
+    }
+}
+
+/// Schema of the coverage table: one row per drive.
+pub fn coverage_schema() -> SchemaRef {
+    static S: OnceLock<SchemaRef> = OnceLock::new();
+    S.get_or_init(|| {
+        Arc::new(Schema::new(vec![
+            Field::new("camera_offset_ns", DataType::Int64, true),
+            Field::new("offset_from", DataType::Utf8, false),
+            Field::new("frames", DataType::UInt64, false),
+            Field::new("labelled_frames", DataType::UInt64, false),
+            Field::new("video_start", time_type(), true),
+            Field::new("video_end", time_type(), true),
+            Field::new("can_start", time_type(), true),
+            Field::new("can_end", time_type(), true),
+            Field::new("video_s", DataType::Float64, false),
+            Field::new("can_s", DataType::Float64, false),
+            Field::new("both_s", DataType::Float64, false),
+            Field::new("blocks", DataType::UInt32, false),
+            Field::new("longest_block_s", DataType::Float64, false),
+        ]))
+    })
+    .clone()
+}
+
+/// A drive's camera offset: from its offset file when that has `camera_offset_ns`, else the
+/// pipeline's. `Err` when the file exists but cannot be used.
+pub fn drive_offset(drive: &DriveCtx, file: &str, default_ns: i64) -> Result<(i64, String), String> {
+    let path = drive.dir.join(file);
+    if !drive.dir.is_dir() || !path.is_file() {
+        return Ok((default_ns, "pipeline".into()));
+    }
+    let text = std::fs::read_to_string(&path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| format!("{}: not JSON: {e}", path.display()))?;
+    match v.get("camera_offset_ns") {
+        None => Ok((default_ns, "pipeline".into())),
+        Some(n) => match n.as_i64() {
+            Some(n) => Ok((n, file.to_string())),
+            None => Err(format!("{}: `camera_offset_ns` is {n}, not an integer of nanoseconds", path.display())),
+        },
+    }
+}
+
+/// What a drive's coverage row is computed from: each frame's CAN time and whether it has every
+/// label, in arrival order.
+#[derive(Debug, Default)]
+pub struct CoverageAcc {
+    frames: Vec<(Option<i64>, bool)>,
+}
+
+impl CoverageAcc {
+    /// One frame.
+    pub fn push(&mut self, can_time: Option<i64>, labelled: bool) {
+        self.frames.push((can_time, labelled));
+    }
+
+    /// Blocks: runs of labelled frames, each no more than 1.5 periods after the previous, in
+    /// arrival order (what `clip` cuts windows from). Returns (frames, start, end) per block.
+    pub fn blocks(&self, period_ns: i64) -> Vec<(u64, i64, i64)> {
+        let mut out: Vec<(u64, i64, i64)> = Vec::new();
+        let mut prev: Option<i64> = None;
+        for &(t, labelled) in &self.frames {
+            match (t, labelled) {
+                (Some(t), true) => {
+                    match (prev, out.last_mut()) {
+                        (Some(p), Some(b)) if continues(p, t, period_ns) => {
+                            b.0 += 1;
+                            b.2 = t;
+                        }
+                        _ => out.push((1, t, t)),
+                    }
+                    prev = Some(t);
+                }
+                _ => prev = None,
+            }
+        }
+        out
+    }
+
+    /// The coverage row of the drive.
+    pub fn row(&self, offset: Option<(i64, String)>, drive: &DriveLabels, period_ns: i64, video: bool) -> Coverage {
+        let times: Vec<i64> = self.frames.iter().filter_map(|f| f.0).collect();
+        let video_spans = labels::merge(times.iter().map(|&t| (t, t + period_ns)).collect(), period_ns / 2);
+        let can_spans = drive.covered();
+        let blocks = self.blocks(period_ns);
+        let both_ns: i64 = blocks.iter().map(|b| b.0 as i64 * period_ns).sum();
+        let longest = blocks.iter().map(|b| b.0 as i64 * period_ns).max().unwrap_or(0);
+        let all_t: Vec<i64> =
+            drive.series.iter().flat_map(|s| s.t.first().into_iter().chain(s.t.last())).copied().collect();
+        Coverage {
+            offset,
+            frames: self.frames.len() as u64,
+            labelled: self.frames.iter().filter(|f| f.1).count() as u64,
+            video: video
+                .then(|| (video_spans.first().map(|s| s.0), video_spans.last().map(|s| s.1)))
+                .unwrap_or((None, None)),
+            can: (all_t.iter().min().copied(), all_t.iter().max().copied()),
+            video_s: labels::total(&video_spans) as f64 / 1e9,
+            can_s: labels::total(&can_spans) as f64 / 1e9,
+            both_s: both_ns as f64 / 1e9,
+            blocks: blocks.len() as u32,
+            longest_s: longest as f64 / 1e9,
+        }
+    }
+}
+
+/// Whether a frame at `t` continues a block whose last frame was at `prev`.
+pub fn continues(prev: i64, t: i64, period_ns: i64) -> bool {
+    let d = t - prev;
+    d > period_ns / 2 && d <= period_ns * 3 / 2
+}
+
+/// A drive's coverage.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Coverage {
+    /// The camera offset applied and where it came from (`None`: no usable offset).
+    pub offset: Option<(i64, String)>,
+    /// Frames seen.
+    pub frames: u64,
+    /// Frames with every label.
+    pub labelled: u64,
+    /// First and last instant of video, CAN clock.
+    pub video: (Option<i64>, Option<i64>),
+    /// First and last CAN sample.
+    pub can: (Option<i64>, Option<i64>),
+    /// Seconds of video, of CAN (every label takeable), of both (labelled frames in blocks).
+    pub video_s: f64,
+    /// See `video_s`.
+    pub can_s: f64,
+    /// See `video_s`.
+    pub both_s: f64,
+    /// Blocks.
+    pub blocks: u32,
+    /// The longest block, s.
+    pub longest_s: f64,
+}
+
+impl Coverage {
+    /// The row as a batch of [`coverage_schema`].
+    pub fn batch(&self) -> RecordBatch {
+        let ts = |v: Option<i64>| Arc::new(TimestampNanosecondArray::from(vec![v]).with_timezone("UTC")) as ArrayRef;
+        let f = |v: f64| Arc::new(Float64Array::from(vec![v])) as ArrayRef;
+        let cols: Vec<ArrayRef> = vec![
+            Arc::new(Int64Array::from(vec![self.offset.as_ref().map(|o| o.0)])),
+            Arc::new(StringArray::from(vec![self.offset.as_ref().map_or("none", |o| o.1.as_str())])),
+            Arc::new(UInt64Array::from(vec![self.frames])),
+            Arc::new(UInt64Array::from(vec![self.labelled])),
+            ts(self.video.0),
+            ts(self.video.1),
+            ts(self.can.0),
+            ts(self.can.1),
+            f(self.video_s),
+            f(self.can_s),
+            f(self.both_s),
+            Arc::new(UInt32Array::from(vec![self.blocks])),
+            f(self.longest_s),
+        ];
+        RecordBatch::try_new(coverage_schema(), cols).expect("coverage schema")
+    }
+
+    /// Emits the row on `port`, the run summary's coverage statistics, and a `no_overlap`
+    /// issue when no frame (or grid instant) could be labelled.
+    pub fn emit(&self, drive: &DriveCtx, port: usize, what: &str, out: &mut Out) {
+        out.batch(port, self.batch());
+        let ms = |s: f64| (s * 1000.0).round() as i64;
+        for (k, v) in [("video", self.video_s), ("can", self.can_s), ("both", self.both_s)] {
+            out.stat(format!("coverage_ms/{k}"), ms(v));
+            out.stat(format!("coverage_ms/{k}/{}", drive.id), ms(v));
+        }
+        out.stat("blocks", self.blocks as i64);
+        if self.labelled == 0 {
+            let side = match (self.frames, self.can_s > 0.0) {
+                (0, _) if what == "frames" => "the drive has no video frames".to_string(),
+                (_, false) => "the drive has no usable CAN kinematics".to_string(),
+                _ => format!(
+                    "video ({:.1} s) and CAN ({:.1} s) do not overlap on the CAN clock with camera offset {}",
+                    self.video_s,
+                    self.can_s,
+                    self.offset.as_ref().map_or("none".into(), |o| format!("{:.3} s", o.0 as f64 / 1e9))
+                ),
+            };
+            out.issue(Issue::new(drive, Reason::NoOverlap, format!("no {what} could be labelled: {side}")));
+        }
+    }
+}
+
+/// A drive being aligned.
+#[derive(Default)]
+struct DriveState {
+    kinematics: Vec<RecordBatch>,
+    labels: Option<DriveLabels>,
+    offset: Option<Option<(i64, String)>>,
+    coverage: CoverageAcc,
+    /// The last frame's CAN time and file, to find overlapping files.
+    last: Option<(i64, String)>,
+    overlaps: Vec<(String, String)>,
+}
+
+struct AlignOp {
+    schema: SchemaRef,
+    offset_ns: i64,
+    offset_file: String,
+    period_ns: i64,
+    labels: LabelSpec,
+    drives: HashMap<u64, DriveState>,
+}
+
+impl AlignOp {
+    fn prepare(&mut self, drive: &DriveCtx, out: &mut Out) -> &mut DriveState {
+        let d = self.drives.entry(drive.seq).or_default();
+        if d.labels.is_none() {
+            d.labels = Some(self.labels.drive_labels(&std::mem::take(&mut d.kinematics)));
+        }
+        if d.offset.is_none() {
+            d.offset = Some(match drive_offset(drive, &self.offset_file, self.offset_ns) {
+                Ok(o) => Some(o),
+                Err(e) => {
+                    out.issue(
+                        Issue::new(drive, Reason::BadMetadata, format!("{e}; the drive's frames are left unlabelled"))
+                            .file(&drive.dir.join(&self.offset_file)),
+                    );
+                    None
+                }
+            });
+        }
+        d
+    }
+}
+
+impl Operator for AlignOp {
+    fn on_batch(&mut self, drive: &DriveCtx, input: usize, batch: &RecordBatch, out: &mut Out) {
+        if input == 1 {
+            self.drives.entry(drive.seq).or_default().kinematics.push(batch.clone());
+            return;
+        }
+        let schema = self.schema.clone();
+        let d = self.prepare(drive, out);
+        let labels = d.labels.as_ref().expect("prepared");
+        let offset = d.offset.clone().expect("prepared").map(|o| o.0);
+        let time =
+            batch.column_by_name("time").expect("checked at validation").as_primitive::<TimestampNanosecondType>();
+        let files = batch.column_by_name("source_file").and_then(|c| c.as_string_opt::<i32>().cloned());
+        let mut can_time = Vec::with_capacity(batch.num_rows());
+        let mut rows: Vec<FrameLabels> = Vec::with_capacity(batch.num_rows());
+        for i in 0..batch.num_rows() {
+            let t = (time.is_valid(i)).then(|| time.value(i)).zip(offset).map(|(t, o)| t - o);
+            let l = match t {
+                Some(t) => labels.at(t),
+                None => FrameLabels { values: [None; 5], nearest_ns: [None; 5], labelled: false },
+            };
+            if let (Some(t), Some(files)) = (t, &files) {
+                let file = files.value(i);
+                if let Some((last, last_file)) = &d.last
+                    && t < *last
+                    && last_file != file
+                    && !d.overlaps.iter().any(|(a, b)| a == last_file && b == file)
+                {
+                    d.overlaps.push((last_file.clone(), file.to_string()));
+                }
+                if d.last.as_ref().is_none_or(|(_, f)| f != file) {
+                    d.last = Some((t, file.to_string()));
+                } else if let Some(l) = d.last.as_mut() {
+                    l.0 = t;
+                }
+            }
+            d.coverage.push(t, l.labelled);
+            can_time.push(t);
+            rows.push(l);
+        }
+        let mut cols: Vec<ArrayRef> = batch.columns().to_vec();
+        cols.push(Arc::new(TimestampNanosecondArray::from(can_time).with_timezone("UTC")));
+        cols.extend(labels::label_columns(&rows, self.labels.rel_speed_class_kmh));
+        match RecordBatch::try_new(schema, cols) {
+            Ok(b) => out.batch(0, b),
+            Err(e) => out.issue(Issue::new(drive, Reason::StageFailed, format!("a frames batch does not fit: {e}"))),
+        }
+    }
+
+    fn on_drive_end(&mut self, drive: &DriveCtx, out: &mut Out) {
+        self.prepare(drive, out);
+        let Some(d) = self.drives.remove(&drive.seq) else { return };
+        for (a, b) in &d.overlaps {
+            out.issue(Issue::new(
+                drive,
+                Reason::VideoOverlap,
+                format!("video files {a} and {b} cover the same time: a block ends where they overlap"),
+            ));
+        }
+        let labels = d.labels.unwrap_or_default();
+        let row = d.coverage.row(d.offset.flatten(), &labels, self.period_ns, true);
+        row.emit(drive, 1, "frames", out);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::stage::harness::Harness;
+    use arrow::array::BooleanArray;
+
+    fn kin(t: &[i64], speed: f64) -> RecordBatch {
+        let n = t.len();
+        let cols: Vec<ArrayRef> = vec![
+            Arc::new(TimestampNanosecondArray::from(t.to_vec()).with_timezone("UTC")),
+            Arc::new(arrow::array::UInt8Array::from(vec![0u8; n])),
+            Arc::new(Float64Array::from(vec![speed; n])),
+            Arc::new(Float64Array::from(vec![1.0; n])),
+            Arc::new(BooleanArray::from(vec![false; n])),
+            Arc::new(Float64Array::from(vec![None; n])),
+            Arc::new(Float64Array::from(vec![None; n])),
+        ];
+        RecordBatch::try_new(crate::can::kinematics::kinematics_schema(), cols).unwrap()
+    }
+
+    fn frames_port() -> Port {
+        let s = crate::schema::frames_schema(2, 2);
+        let meta = HashMap::from([("dashflow.fps".to_string(), "5".to_string())]);
+        Port::new("frames", "video_frames", Arc::new(Schema::new_with_metadata(s.fields().clone(), meta)))
+    }
+
+    fn frames(times: &[i64], file: &str) -> RecordBatch {
+        let n = times.len();
+        let cols: Vec<ArrayRef> = vec![
+            Arc::new(StringArray::from(vec![file; n])),
+            Arc::new(UInt64Array::from_iter_values(0..n as u64)),
+            Arc::new(Int64Array::from(vec![0; n])),
+            Arc::new(Int64Array::from(vec![0; n])),
+            Arc::new(TimestampNanosecondArray::from(times.to_vec()).with_timezone("UTC")),
+            Arc::new(arrow::array::FixedSizeBinaryArray::try_from_iter((0..n).map(|_| vec![0u8; 12])).unwrap()),
+            arrow::array::new_null_array(&DataType::Utf8, n),
+        ];
+        RecordBatch::try_new(frames_port().schema, cols).unwrap()
+    }
+
+    fn build(yaml: &str) -> Arc<dyn Stage> {
+        let node = crate::config::yaml::parse(yaml).unwrap().unwrap();
+        let mut problems = crate::config::Problems::default();
+        let mut cache = HashMap::new();
+        let mut warnings = Vec::new();
+        let drives: crate::config::DrivesSpec = serde_json::from_value(serde_json::json!({"path": "."})).unwrap();
+        let mut ctx = Ctx {
+            dir: Path::new("."),
+            problems: &mut problems,
+            dbc_cache: &mut cache,
+            drives: &drives,
+            output: Path::new("."),
+            warnings: &mut warnings,
+        };
+        let kp = Port::new("kinematics", "kinematics", crate::can::kinematics::kinematics_schema());
+        let stage = parse(&node, &mut ctx, &[&frames_port(), &kp]);
+        assert!(problems.items.is_empty(), "{:?}", problems.items);
+        stage.unwrap()
+    }
+
+    const S: i64 = 1_000_000_000;
+
+    #[test]
+    fn frames_get_can_time_labels_and_coverage() {
+        let stage = build("id: a\ntype: align\ncamera_offset_s: 1.5\n");
+        let drive = DriveCtx::new(0, "d", "/nonexistent");
+        // CAN samples every 100 ms from 10 s to 20 s, a gap from 14 to 16 s.
+        let t: Vec<i64> = (100..=200).map(|i| i * S / 10).filter(|&t| !(14 * S < t && t < 16 * S)).collect();
+        // Frames at 5 fps from camera time 11.5 s (CAN 10 s) for 12 s.
+        let ft: Vec<i64> = (0..60).map(|i| 23 * S / 2 + i * S / 5).collect();
+        let out = Harness::new(stage.as_ref()).drive(&drive, &[(1, kin(&t, 36.0)), (0, frames(&ft, "f.mp4"))]);
+        let b = &out.batches[0].1;
+        assert_eq!(out.batches[0].0, 0);
+        let can = b.column_by_name("can_time").unwrap().as_primitive::<TimestampNanosecondType>();
+        assert_eq!(can.value(0), 10 * S);
+        let labelled = b.column_by_name("labelled").unwrap().as_boolean();
+        // Labelled: 10 .. 14 s (21 frames) and 16 .. 20 s (21 frames); the last two beyond 20 s.
+        assert_eq!(labelled.true_count(), 42);
+        assert!(!labelled.value(22) && labelled.value(30));
+        let cov = &out.batches[1];
+        assert_eq!(cov.0, 1);
+        let c = &cov.1;
+        assert_eq!(c.column_by_name("blocks").unwrap().as_primitive::<arrow::datatypes::UInt32Type>().value(0), 2);
+        let f = |n: &str| c.column_by_name(n).unwrap().as_primitive::<arrow::datatypes::Float64Type>().value(0);
+        assert_eq!(f("both_s"), 42.0 * 0.2);
+        assert_eq!(f("can_s"), 8.0);
+        assert_eq!(f("video_s"), 12.0);
+        assert!(out.issues.is_empty());
+    }
+
+    #[test]
+    fn a_drive_without_kinematics_is_reported_and_overlapping_files_named() {
+        let stage = build("id: a\ntype: align\n");
+        let drive = DriveCtx::new(0, "d", "/nonexistent");
+        let out = Harness::new(stage.as_ref())
+            .drive(&drive, &[(0, frames(&[0, S / 5, 2 * S / 5], "a.mp4")), (0, frames(&[S / 5, 2 * S / 5], "b.mp4"))]);
+        let reasons: Vec<&str> = out.issues.iter().map(|i| i.reason.as_str()).collect();
+        assert_eq!(reasons, vec!["video_overlap", "no_overlap"]);
+        assert!(out.issues[1].message.contains("no usable CAN"), "{}", out.issues[1].message);
+    }
+
+    #[test]
+    fn the_offset_comes_from_the_drive_file() {
+        let tmp = tempfile::tempdir().unwrap();
+        let drive = DriveCtx::new(0, "d", tmp.path());
+        assert_eq!(drive_offset(&drive, "synth.json", 7).unwrap(), (7, "pipeline".into()));
+        std::fs::write(tmp.path().join("synth.json"), r#"{"camera_offset_ns": -1200}"#).unwrap();
+        assert_eq!(drive_offset(&drive, "synth.json", 7).unwrap(), (-1200, "synth.json".into()));
+        std::fs::write(tmp.path().join("synth.json"), r#"{"camera_offset_ns": 1.5}"#).unwrap();
+        assert!(drive_offset(&drive, "synth.json", 7).unwrap_err().contains("not an integer"));
+    }
+}
