@@ -5,6 +5,8 @@
 pub mod align;
 pub mod can_decode;
 pub mod can_read;
+pub mod clip;
+pub mod label_grid;
 pub mod parquet_sink;
 pub mod select;
 pub mod video_decode;
@@ -37,6 +39,8 @@ pub fn registry() -> &'static [StageKind] {
         can_decode::KIND,   // frames -> signals, kinematics
         select::KIND,       // keep and rename columns
         align::KIND,        // frames + kinematics -> labelled frames on the CAN clock, coverage
+        label_grid::KIND,   // kinematics -> labels on a regular grid, coverage
+        clip::KIND,         // labelled frames -> fixed windows inside usable blocks, clips
         parquet_sink::KIND, // any table -> Parquet
     ];
     KINDS

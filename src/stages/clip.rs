@@ -1,0 +1,416 @@
+//! `clip`: cuts a drive's labelled frames into fixed windows (the paper's 40 s of 200 frames at
+//! 5 fps by default), only full windows inside usable blocks: a window is `seconds * fps`
+//! consecutive frames, each labelled and no more than 1.5 periods after the one before, so a
+//! missing or failed video file, a CAN gap or an unlabelled frame ends a block. Windows start
+//! at a block's first frame and every `stride_s` after it (default: no overlap).
+//!
+//! ```yaml
+//! - id: clip
+//!   type: clip
+//!   input: split
+//!   seconds: 40
+//!   stride_s: 40                # < seconds overlaps windows, > seconds leaves frames out
+//! ```
+//!
+//! Outputs: `frames` (the input's columns and `clip_id`, `clip_frame`, `augmentation`,
+//! `origin_clip`; each clip is one batch) and `clips` (one row per clip). A clip's id is the
+//! drive id and its first frame's CAN time in ms (`drive_1580765473200`): the same for any
+//! number of workers and across reruns.
+
+use std::collections::HashMap;
+use std::sync::{Arc, OnceLock};
+
+use arrow::array::{
+    Array, ArrayRef, AsArray, BooleanArray, RecordBatch, StringArray, TimestampNanosecondArray, UInt32Array,
+};
+use arrow::datatypes::{DataType, Field, Schema, SchemaRef, TimestampNanosecondType};
+use serde::Deserialize;
+
+use super::StageKind;
+use super::align::{continues, frame_rate};
+use crate::can::time_type;
+use crate::config::yaml::Node;
+use crate::config::{Ctx, stage_config};
+use crate::stage::{DriveCtx, InputSlot, Instance, Issue, Operator, Out, Port, Reason, Stage, WorkerCtx};
+
+/// The registry entry.
+pub const KIND: StageKind = StageKind { name: "clip", inputs: &[InputSlot::ANY], parse };
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ClipSpec {
+    #[serde(default = "default_seconds")]
+    seconds: f64,
+    #[serde(default)]
+    stride_s: Option<f64>,
+    #[serde(default)]
+    fps: Option<f64>,
+}
+
+fn default_seconds() -> f64 {
+    40.0
+}
+
+/// The columns `clip` adds to each frame.
+pub fn clip_fields() -> Vec<Field> {
+    vec![
+        Field::new("clip_id", DataType::Utf8, false),
+        Field::new("clip_frame", DataType::UInt32, false),
+        Field::new("augmentation", DataType::Utf8, true),
+        Field::new("origin_clip", DataType::Utf8, true),
+    ]
+}
+
+/// Schema of the clips table (with `split` when the frames carry one).
+pub fn clips_schema(with_split: bool) -> SchemaRef {
+    static S: OnceLock<[SchemaRef; 2]> = OnceLock::new();
+    let both = S.get_or_init(|| {
+        let make = |split: bool| {
+            let mut f = vec![Field::new("clip_id", DataType::Utf8, false)];
+            if split {
+                f.push(Field::new("split", DataType::Utf8, false));
+            }
+            f.extend([
+                Field::new("start_can_time", time_type(), false),
+                Field::new("end_can_time", time_type(), false),
+                Field::new("start_time", time_type(), true),
+                Field::new("end_time", time_type(), true),
+                Field::new("frame_count", DataType::UInt32, false),
+                Field::new("lead_frames", DataType::UInt32, false),
+                Field::new("augmentation", DataType::Utf8, true),
+                Field::new("origin_clip", DataType::Utf8, true),
+            ]);
+            Arc::new(Schema::new(f))
+        };
+        [make(false), make(true)]
+    });
+    both[with_split as usize].clone()
+}
+
+fn parse(node: &Node, ctx: &mut Ctx<'_>, inputs: &[&Port]) -> Option<Arc<dyn Stage>> {
+    let spec: ClipSpec = stage_config(node, ctx.problems)?;
+    let input = inputs.first()?;
+    let fps = frame_rate(node, ctx, input, spec.fps)?;
+    let mut ok = true;
+    for (col, want) in [("can_time", "a timestamp"), ("labelled", "a boolean")] {
+        let good = match input.schema.field_with_name(col).map(|f| f.data_type()) {
+            Ok(DataType::Timestamp(arrow::datatypes::TimeUnit::Nanosecond, _)) => col == "can_time",
+            Ok(DataType::Boolean) => col == "labelled",
+            _ => false,
+        };
+        if !good {
+            ctx.problems.at(
+                node.pos,
+                format!(
+                    "input `{}` has no `{col}` column ({want}): clip the output of `align` or `label_grid`",
+                    input.name
+                ),
+            );
+            ok = false;
+        }
+    }
+    if let Some(f) = clip_fields().iter().find(|f| input.schema.field_with_name(f.name()).is_ok()) {
+        ctx.problems.at(node.pos, format!("input `{}` is clipped already (it has `{}`)", input.name, f.name()));
+        ok = false;
+    }
+    let frames = (spec.seconds * fps).round();
+    let stride = (spec.stride_s.unwrap_or(spec.seconds) * fps).round();
+    if !(frames >= 1.0) || !(stride >= 1.0) {
+        ctx.problems.at(node.pos, format!("`seconds` and `stride_s` must each be at least one frame at {fps} fps"));
+        ok = false;
+    }
+    if !ok {
+        return None;
+    }
+    let mut fields: Vec<Field> = input.schema.fields().iter().map(|f| f.as_ref().clone()).collect();
+    fields.extend(clip_fields());
+    let schema = Arc::new(Schema::new_with_metadata(fields, input.schema.metadata().clone()));
+    let with_split = input.schema.field_with_name("split").is_ok();
+    Some(Arc::new(Clip {
+        ports: [Port::new("frames", "clip_frames", schema), Port::new("clips", "clips", clips_schema(with_split))],
+        frames: frames as usize,
+        stride: stride as usize,
+        period_ns: (1e9 / fps).round() as i64,
+    }))
+}
+
+/// The validated stage.
+#[derive(Debug)]
+pub struct Clip {
+    ports: [Port; 2],
+    frames: usize,
+    stride: usize,
+    period_ns: i64,
+}
+
+impl Stage for Clip {
+    fn outputs(&self) -> &[Port] {
+        &self.ports
+    }
+
+    fn instantiate(&self, _worker: &WorkerCtx) -> Instance {
+        Instance::Operator(Box::new(ClipOp {
+            frames: self.frames,
+            stride: self.stride,
+            period_ns: self.period_ns,
+            schema: self.ports[0].schema.clone(),
+            clips_schema: self.ports[1].schema.clone(),
+            drives: HashMap::new(),
+        }))
+    }
+}
+
+/// A drive's current block: the frames since its start not yet past every window they are in.
+#[derive(Default)]
+struct Run {
+    batches: Vec<RecordBatch>,
+    rows: usize,
+    /// Frames still to pass over before the next window starts (`stride_s > seconds`).
+    skip: usize,
+    last: Option<i64>,
+}
+
+struct ClipOp {
+    frames: usize,
+    stride: usize,
+    period_ns: i64,
+    schema: SchemaRef,
+    clips_schema: SchemaRef,
+    drives: HashMap<u64, Run>,
+}
+
+impl ClipOp {
+    /// Adds rows `[a, b)` of `batch` (one stretch of a block) and emits every window now full.
+    fn extend(&mut self, drive: &DriveCtx, batch: &RecordBatch, a: usize, b: usize, out: &mut Out) {
+        let (n, stride) = (self.frames, self.stride);
+        let run = self.drives.entry(drive.seq).or_default();
+        let mut a = a;
+        let passed = run.skip.min(b - a);
+        run.skip -= passed;
+        a += passed;
+        if a < b {
+            run.batches.push(batch.slice(a, b - a));
+            run.rows += b - a;
+        }
+        let mut full = Vec::new();
+        while run.rows >= n {
+            full.push(front(&run.batches, n));
+            let dropped = stride.min(run.rows);
+            drop_front(&mut run.batches, dropped);
+            run.rows -= dropped;
+            run.skip = stride - dropped;
+        }
+        for clip in full {
+            if let Err(e) = self.emit(drive, &clip, out) {
+                out.issue(Issue::new(drive, Reason::StageFailed, format!("a clip could not be built: {e}")));
+            }
+        }
+    }
+
+    fn emit(&self, drive: &DriveCtx, parts: &[RecordBatch], out: &mut Out) -> Result<(), arrow::error::ArrowError> {
+        let input_schema = parts[0].schema();
+        let frames = arrow::compute::concat_batches(&input_schema, parts)?;
+        let n = frames.num_rows();
+        let can = frames.column_by_name("can_time").expect("checked").as_primitive::<TimestampNanosecondType>();
+        let start = can.value(0);
+        let id = format!("{}_{}", drive.id, start.div_euclid(1_000_000));
+        let mut cols: Vec<ArrayRef> = frames.columns().to_vec();
+        cols.push(Arc::new(StringArray::from(vec![id.as_str(); n])));
+        cols.push(Arc::new(UInt32Array::from_iter_values(0..n as u32)));
+        cols.push(arrow::array::new_null_array(&DataType::Utf8, n));
+        cols.push(arrow::array::new_null_array(&DataType::Utf8, n));
+        out.batch(0, RecordBatch::try_new(self.schema.clone(), cols)?);
+        let time = frames.column_by_name("time").and_then(|c| c.as_primitive_opt::<TimestampNanosecondType>().cloned());
+        let cam = |i: usize| time.as_ref().filter(|t| t.is_valid(i)).map(|t| t.value(i) + self.period_ns);
+        let lead = frames.column_by_name("lead_present").and_then(|c| c.as_boolean_opt().cloned());
+        let lead_frames = lead.map_or(0, |l| l.iter().filter(|v| *v == Some(true)).count()) as u32;
+        let split = frames.column_by_name("split").map(|c| c.as_string::<i32>().value(0).to_string());
+        out.batch(
+            1,
+            clip_row(
+                &self.clips_schema,
+                &id,
+                split.as_deref(),
+                (start, can.value(n - 1) + self.period_ns),
+                (cam(0).map(|t| t - self.period_ns), cam(n - 1)),
+                n as u32,
+                lead_frames,
+                None,
+            )?,
+        );
+        out.stat("clips", 1);
+        Ok(())
+    }
+}
+
+/// One row of the clips table.
+#[allow(clippy::too_many_arguments)]
+pub fn clip_row(
+    schema: &SchemaRef,
+    id: &str,
+    split: Option<&str>,
+    can: (i64, i64),
+    camera: (Option<i64>, Option<i64>),
+    frame_count: u32,
+    lead_frames: u32,
+    augmented: Option<(&str, &str)>,
+) -> Result<RecordBatch, arrow::error::ArrowError> {
+    let ts = |v: Option<i64>| Arc::new(TimestampNanosecondArray::from(vec![v]).with_timezone("UTC")) as ArrayRef;
+    let mut cols: Vec<ArrayRef> = vec![Arc::new(StringArray::from(vec![id]))];
+    if schema.field_with_name("split").is_ok() {
+        cols.push(Arc::new(StringArray::from(vec![split.unwrap_or_default()])));
+    }
+    cols.extend([
+        ts(Some(can.0)),
+        ts(Some(can.1)),
+        ts(camera.0),
+        ts(camera.1),
+        Arc::new(UInt32Array::from(vec![frame_count])) as ArrayRef,
+        Arc::new(UInt32Array::from(vec![lead_frames])),
+        Arc::new(StringArray::from(vec![augmented.map(|a| a.0)])),
+        Arc::new(StringArray::from(vec![augmented.map(|a| a.1)])),
+    ]);
+    RecordBatch::try_new(schema.clone(), cols)
+}
+
+/// The first `n` rows of `batches` (which hold at least that many), as slices.
+fn front(batches: &[RecordBatch], n: usize) -> Vec<RecordBatch> {
+    let mut out = Vec::new();
+    let mut left = n;
+    for b in batches {
+        if left == 0 {
+            break;
+        }
+        let k = b.num_rows().min(left);
+        out.push(b.slice(0, k));
+        left -= k;
+    }
+    out
+}
+
+/// Drops the first `n` rows of `batches`.
+fn drop_front(batches: &mut Vec<RecordBatch>, n: usize) {
+    let mut left = n;
+    while left > 0 && !batches.is_empty() {
+        let rows = batches[0].num_rows();
+        if rows <= left {
+            left -= rows;
+            batches.remove(0);
+        } else {
+            batches[0] = batches[0].slice(left, rows - left);
+            left = 0;
+        }
+    }
+}
+
+impl Operator for ClipOp {
+    fn on_batch(&mut self, drive: &DriveCtx, _input: usize, batch: &RecordBatch, out: &mut Out) {
+        let can = batch.column_by_name("can_time").expect("checked").as_primitive::<TimestampNanosecondType>().clone();
+        let labelled: BooleanArray = batch.column_by_name("labelled").expect("checked").as_boolean().clone();
+        // Stretches of this batch inside one block: [a, i).
+        let mut a = 0;
+        for i in 0..batch.num_rows() {
+            let good = labelled.is_valid(i) && labelled.value(i) && can.is_valid(i);
+            let t = can.is_valid(i).then(|| can.value(i));
+            let run = self.drives.entry(drive.seq).or_default();
+            let joins = good && run.last.zip(t).is_some_and(|(p, t)| continues(p, t, self.period_ns));
+            if !joins {
+                // The block ends before row i: add what this batch gave it, then start anew.
+                if a < i {
+                    self.extend(drive, batch, a, i, out);
+                }
+                let run = self.drives.entry(drive.seq).or_default();
+                *run = Run::default();
+                a = if good { i } else { i + 1 };
+            }
+            self.drives.get_mut(&drive.seq).expect("run").last = if good { t } else { None };
+        }
+        if a < batch.num_rows() {
+            self.extend(drive, batch, a, batch.num_rows(), out);
+        }
+    }
+
+    fn on_drive_end(&mut self, drive: &DriveCtx, _out: &mut Out) {
+        self.drives.remove(&drive.seq);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::stage::harness::Harness;
+
+    const P: i64 = 200_000_000;
+
+    fn input(times: &[i64], labelled: &[bool]) -> RecordBatch {
+        let schema = Arc::new(Schema::new_with_metadata(
+            vec![
+                Field::new("can_time", time_type(), true),
+                Field::new("speed_kmh", DataType::Float64, true),
+                Field::new("labelled", DataType::Boolean, false),
+            ],
+            HashMap::from([("dashflow.fps".to_string(), "5".to_string())]),
+        ));
+        let cols: Vec<ArrayRef> = vec![
+            Arc::new(TimestampNanosecondArray::from(times.to_vec()).with_timezone("UTC")),
+            Arc::new(arrow::array::Float64Array::from(vec![1.0; times.len()])),
+            Arc::new(BooleanArray::from(labelled.to_vec())),
+        ];
+        RecordBatch::try_new(schema, cols).unwrap()
+    }
+
+    fn stage(frames: usize, stride: usize) -> Clip {
+        let schema = input(&[], &[]).schema();
+        let mut fields: Vec<Field> = schema.fields().iter().map(|f| f.as_ref().clone()).collect();
+        fields.extend(clip_fields());
+        Clip {
+            ports: [
+                Port::new("frames", "clip_frames", Arc::new(Schema::new(fields))),
+                Port::new("clips", "clips", clips_schema(false)),
+            ],
+            frames,
+            stride,
+            period_ns: P,
+        }
+    }
+
+    fn clip_ids(out: &Out) -> Vec<(String, usize)> {
+        out.batches
+            .iter()
+            .filter(|b| b.0 == 0)
+            .map(|(_, b)| (b.column_by_name("clip_id").unwrap().as_string::<i32>().value(0).to_string(), b.num_rows()))
+            .collect()
+    }
+
+    #[test]
+    fn only_full_windows_inside_blocks_across_batches() {
+        // 0..23 labelled, 24 not, 25..34 labelled, then a time gap, 40..52.
+        let times: Vec<i64> = (0..35).chain(40..53).map(|i| i * P).collect();
+        let labelled: Vec<bool> = times.iter().map(|t| t / P != 24).collect();
+        let b = input(&times, &labelled);
+        let batches: Vec<(usize, RecordBatch)> =
+            (0..b.num_rows()).step_by(7).map(|i| (0, b.slice(i, 7.min(b.num_rows() - i)))).collect();
+        let out = Harness::new(&stage(10, 10)).drive(&DriveCtx::new(0, "d", "."), &batches);
+        assert_eq!(
+            clip_ids(&out),
+            vec![("d_0".into(), 10), ("d_2000".into(), 10), ("d_5000".into(), 10), ("d_8000".into(), 10)]
+        );
+        assert_eq!(crate::stage::harness::stat(&out, "clips"), 4);
+        let clips: Vec<&RecordBatch> = out.batches.iter().filter(|b| b.0 == 1).map(|b| &b.1).collect();
+        let end = clips[0].column_by_name("end_can_time").unwrap().as_primitive::<TimestampNanosecondType>().value(0);
+        assert_eq!(end, 10 * P);
+    }
+
+    #[test]
+    fn strides_overlap_or_skip() {
+        let times: Vec<i64> = (0..20).map(|i| i * P).collect();
+        let b = input(&times, &[true; 20]);
+        let ids = |frames, stride| {
+            let out = Harness::new(&stage(frames, stride)).drive(&DriveCtx::new(0, "d", "."), &[(0, b.clone())]);
+            clip_ids(&out).into_iter().map(|c| c.0).collect::<Vec<_>>()
+        };
+        assert_eq!(ids(10, 5), vec!["d_0", "d_1000", "d_2000"]);
+        assert_eq!(ids(5, 7), vec!["d_0", "d_1400", "d_2800"]);
+        assert_eq!(ids(5, 8), vec!["d_0", "d_1600"]);
+    }
+}
