@@ -446,6 +446,8 @@ fn build_stages<'s>(
         row_group_rows: 1 << 16,
         row_group_bytes: 16 << 20,
         zstd_level: 3,
+        kind: "quarantine".into(),
+        partition_by: None,
     };
     let quarantine = operators::quarantine_sink(side.clone(), pipeline.stages.len(), layout, done);
     scope.concatenate([side, quarantine])

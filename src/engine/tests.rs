@@ -285,8 +285,9 @@ fn identical_files_for_one_and_two_workers() {
             row_group_rows: 2,
             row_group_bytes: 1 << 20,
             zstd_level: 3,
+            partition_by: None,
         };
-        let sink = Arc::new(ParquetSink::new(spec, &root.join("out")));
+        let sink = Arc::new(ParquetSink::new(spec, &root.join("out"), "joined"));
         let p = join_pipeline(&root, &[500, 400, 300, 200, 100], &log, sink);
         let s = run(Arc::new(p), &RunOptions { workers, ..Default::default() }).unwrap();
         assert_eq!(s.stats["rows/joined"], 5 * 9, "{s}");

@@ -29,6 +29,14 @@ pub enum SinkError {
         /// The error.
         source: std::io::Error,
     },
+    /// A drive's rows do not give one value of the partition column.
+    #[error("drive {drive}: {message}")]
+    Partition {
+        /// The drive.
+        drive: String,
+        /// What is wrong.
+        message: String,
+    },
     /// Parquet encoding failure.
     #[error("{path}: {source}")]
     Parquet {
@@ -55,6 +63,11 @@ pub struct Layout {
     pub row_group_bytes: usize,
     /// zstd level.
     pub zstd_level: i32,
+    /// The table kind of the rows (names its contract in `schemas/`), stored in each file.
+    pub kind: String,
+    /// A column whose (per-drive) value is a partition level above the drive
+    /// (`split=train/drive=X`); it is not stored in the files, as Hive does.
+    pub partition_by: Option<String>,
 }
 
 /// The files of one drive of one table, being written.
@@ -67,6 +80,8 @@ pub struct DriveWriter {
     rows_in_file: usize,
     rows: u64,
     files: usize,
+    /// The drive's value of the partition column, once its first row is seen.
+    partition: Option<String>,
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> SinkError + '_ {
@@ -81,12 +96,63 @@ impl DriveWriter {
             partition_value(drive),
             std::process::id()
         ));
-        Self { layout, drive: drive.into(), tmp, writer: None, part: 0, rows_in_file: 0, rows: 0, files: 0 }
+        Self {
+            layout,
+            drive: drive.into(),
+            tmp,
+            writer: None,
+            part: 0,
+            rows_in_file: 0,
+            rows: 0,
+            files: 0,
+            partition: None,
+        }
     }
 
     /// The final folder of this drive.
     pub fn final_dir(&self) -> PathBuf {
-        self.layout.root.join(&self.layout.table).join(format!("drive={}", partition_value(&self.drive)))
+        let mut dir = self.layout.root.join(&self.layout.table);
+        if let (Some(col), Some(v)) = (&self.layout.partition_by, &self.partition) {
+            dir = dir.join(format!("{col}={}", partition_value(v)));
+        }
+        dir.join(format!("drive={}", partition_value(&self.drive)))
+    }
+
+    /// The drive's folders under every value of the partition column but `keep`: a drive that
+    /// moved to another split leaves none behind.
+    fn other_partitions(&self, keep: Option<&Path>) -> Vec<PathBuf> {
+        let Some(col) = &self.layout.partition_by else { return Vec::new() };
+        let table = self.layout.root.join(&self.layout.table);
+        let Ok(entries) = fs::read_dir(&table) else { return Vec::new() };
+        let prefix = format!("{col}=");
+        let name = format!("drive={}", partition_value(&self.drive));
+        entries
+            .filter_map(|e| e.ok())
+            .filter(|e| e.file_name().to_string_lossy().starts_with(&prefix))
+            .map(|e| e.path().join(&name))
+            .filter(|p| p.is_dir() && Some(p.as_path()) != keep)
+            .collect()
+    }
+
+    /// Takes the partition column out of `batch`, checking the drive has one value of it.
+    fn strip_partition(&mut self, batch: &RecordBatch) -> Result<RecordBatch, SinkError> {
+        use arrow::array::{Array, AsArray};
+        let Some(col) = &self.layout.partition_by else { return Ok(batch.clone()) };
+        let bad = |m: String| SinkError::Partition { drive: self.drive.clone(), message: m };
+        let Ok(i) = batch.schema().index_of(col) else { return Err(bad(format!("the rows have no column `{col}`"))) };
+        let values =
+            batch.column(i).as_string_opt::<i32>().ok_or_else(|| bad(format!("`{col}` is not a string column")))?;
+        for k in 0..values.len() {
+            let v = (!values.is_null(k)).then(|| values.value(k)).ok_or_else(|| bad(format!("`{col}` is null")))?;
+            match &self.partition {
+                None => self.partition = Some(v.to_string()),
+                Some(p) if p != v => return Err(bad(format!("rows of one drive have `{col}` `{p}` and `{v}`"))),
+                Some(_) => {}
+            }
+        }
+        let mut b = batch.clone();
+        b.remove_column(i);
+        Ok(b)
     }
 
     /// Rows written so far.
@@ -119,6 +185,7 @@ impl DriveWriter {
             .set_max_row_group_bytes(Some(self.layout.row_group_bytes.max(1)))
             .set_key_value_metadata(Some(vec![
                 KeyValue::new("dashflow.table".into(), self.layout.table.clone()),
+                KeyValue::new("dashflow.kind".into(), self.layout.kind.clone()),
                 KeyValue::new("dashflow.drive".into(), self.drive.clone()),
             ]));
         // Pixels and image bytes repeat nothing a dictionary could use: dictionary encoding
@@ -192,6 +259,7 @@ impl DriveWriter {
 
     /// Appends a batch, starting new part files at the row limit.
     pub fn write(&mut self, batch: &RecordBatch) -> Result<(), SinkError> {
+        let batch = &self.strip_partition(batch)?;
         let mut offset = 0;
         while offset < batch.num_rows() {
             if self.writer.is_none() {
@@ -227,11 +295,18 @@ impl DriveWriter {
     pub fn commit(mut self) -> Result<(u64, usize), SinkError> {
         self.close_file()?;
         let dest = self.final_dir();
+        let mut stale = self.other_partitions((self.files > 0).then_some(dest.as_path()));
         if self.files > 0 {
+            if let Some(parent) = dest.parent() {
+                fs::create_dir_all(parent).map_err(io(parent))?;
+            }
             replace_dir(&self.tmp, &dest)?;
         } else if dest.exists() {
-            let old = self.tmp.with_extension(format!("old-{}", std::process::id()));
-            fs::rename(&dest, &old).map_err(io(&dest))?;
+            stale.push(dest);
+        }
+        for (k, dir) in stale.iter().enumerate() {
+            let old = self.tmp.with_extension(format!("old-{}-{k}", std::process::id()));
+            fs::rename(dir, &old).map_err(io(dir))?;
             fs::remove_dir_all(&old).map_err(io(&old))?;
         }
         Ok((self.rows, self.files))
@@ -355,6 +430,8 @@ mod tests {
             row_group_rows: 10,
             row_group_bytes: 1 << 20,
             zstd_level: 3,
+            kind: "t".into(),
+            partition_by: None,
         }
     }
 
@@ -391,6 +468,34 @@ mod tests {
         let w = DriveWriter::new(layout(tmp.path()), "d 1");
         assert_eq!(w.commit().unwrap(), (0, 0));
         assert!(!tmp.path().join("t/drive=d%201").exists());
+    }
+
+    fn split_batch(split: &str, n: usize) -> RecordBatch {
+        let x: ArrayRef = Arc::new(Int64Array::from(vec![1; n]));
+        let s: ArrayRef = Arc::new(arrow::array::StringArray::from(vec![split; n]));
+        RecordBatch::try_from_iter([("x", x), ("split", s)]).unwrap()
+    }
+
+    #[test]
+    fn a_partition_column_is_a_folder_level_and_a_drive_that_moves_leaves_nothing_behind() {
+        let tmp = tempfile::tempdir().unwrap();
+        let l = Layout { partition_by: Some("split".into()), ..layout(tmp.path()) };
+        for split in ["train", "validation"] {
+            let mut w = DriveWriter::new(l.clone(), "d");
+            w.write(&split_batch(split, 3)).unwrap();
+            w.commit().unwrap();
+            let dir = tmp.path().join(format!("t/split={split}/drive=d"));
+            assert_eq!(rows(&dir), 3);
+            // The column is the folder, not in the file.
+            let f = File::open(fs::read_dir(&dir).unwrap().next().unwrap().unwrap().path()).unwrap();
+            let r = ParquetRecordBatchReaderBuilder::try_new(f).unwrap();
+            assert_eq!(r.schema().fields().len(), 1);
+        }
+        assert!(!tmp.path().join("t/split=train/drive=d").exists());
+        let mut w = DriveWriter::new(l, "d");
+        w.write(&split_batch("train", 1)).unwrap();
+        let err = w.write(&split_batch("test", 1)).unwrap_err().to_string();
+        assert_eq!(err, "drive d: rows of one drive have `split` `train` and `test`");
     }
 
     // A crash between the renames of a commit left `.drive=X.old-PID` for good.

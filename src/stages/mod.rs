@@ -3,12 +3,14 @@
 //! in [`registry`]; nothing else in the crate names it.
 
 pub mod align;
+pub mod augment;
 pub mod can_decode;
 pub mod can_read;
 pub mod clip;
 pub mod label_grid;
 pub mod parquet_sink;
 pub mod select;
+pub mod split;
 pub mod video_decode;
 
 use std::sync::Arc;
@@ -40,7 +42,9 @@ pub fn registry() -> &'static [StageKind] {
         select::KIND,       // keep and rename columns
         align::KIND,        // frames + kinematics -> labelled frames on the CAN clock, coverage
         label_grid::KIND,   // kinematics -> labels on a regular grid, coverage
+        split::KIND,        // any table -> the same with each drive's `split`
         clip::KIND,         // labelled frames -> fixed windows inside usable blocks, clips
+        augment::KIND,      // clips -> the same with flipped and time-reversed copies
         parquet_sink::KIND, // any table -> Parquet
     ];
     KINDS

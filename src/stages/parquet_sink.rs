@@ -37,6 +37,10 @@ pub struct SinkSpec {
     /// zstd compression level (1 to 22).
     #[serde(default = "default_level")]
     pub zstd_level: i32,
+    /// A string column with one value per drive (`split`) written as a partition level above
+    /// the drive: `table/split=train/drive=X/`.
+    #[serde(default)]
+    pub partition_by: Option<String>,
 }
 
 fn default_max_rows() -> usize {
@@ -54,7 +58,7 @@ fn default_level() -> i32 {
     3
 }
 
-fn parse(node: &Node, ctx: &mut Ctx<'_>, _inputs: &[&Port]) -> Option<Arc<dyn Stage>> {
+fn parse(node: &Node, ctx: &mut Ctx<'_>, inputs: &[&Port]) -> Option<Arc<dyn Stage>> {
     let spec: SinkSpec = stage_config(node, ctx.problems)?;
     let pos = |k: &str| super::pos_of(node, k);
     let mut ok = true;
@@ -77,7 +81,26 @@ fn parse(node: &Node, ctx: &mut Ctx<'_>, _inputs: &[&Port]) -> Option<Arc<dyn St
         ctx.problems.at(pos("zstd_level"), format!("`zstd_level` {} is outside 1..=22", spec.zstd_level));
         ok = false;
     }
-    ok.then(|| Arc::new(ParquetSink::new(spec, ctx.output)) as Arc<dyn Stage>)
+    let input = inputs.first()?;
+    if let Some(col) = &spec.partition_by {
+        match input.schema.field_with_name(col).map(|f| f.data_type().clone()) {
+            Ok(arrow::datatypes::DataType::Utf8) => {}
+            Ok(t) => {
+                ctx.problems.at(pos("partition_by"), format!("`partition_by` column `{col}` is {t}, not a string"));
+                ok = false;
+            }
+            Err(_) => {
+                let names: Vec<&str> = input.schema.fields().iter().map(|f| f.name().as_str()).collect();
+                let hint = match crate::config::de::suggest(col, names.iter().copied()) {
+                    Some(s) => format!(", did you mean `{s}`?"),
+                    None => " (a `split` stage adds `split`)".into(),
+                };
+                ctx.problems.at(pos("partition_by"), format!("input `{}` has no column `{col}`{hint}", input.name));
+                ok = false;
+            }
+        }
+    }
+    ok.then(|| Arc::new(ParquetSink::new(spec, ctx.output, &input.table)) as Arc<dyn Stage>)
 }
 
 /// The validated stage.
@@ -87,8 +110,8 @@ pub struct ParquetSink {
 }
 
 impl ParquetSink {
-    /// A sink writing `spec.table` under `root`.
-    pub fn new(spec: SinkSpec, root: &Path) -> Self {
+    /// A sink writing `spec.table` under `root`, of rows of table kind `kind`.
+    pub fn new(spec: SinkSpec, root: &Path, kind: &str) -> Self {
         Self {
             layout: Layout {
                 root: root.to_path_buf(),
@@ -97,6 +120,8 @@ impl ParquetSink {
                 row_group_rows: spec.row_group_rows,
                 row_group_bytes: spec.row_group_bytes,
                 zstd_level: spec.zstd_level,
+                kind: kind.to_string(),
+                partition_by: spec.partition_by,
             },
         }
     }
@@ -211,8 +236,9 @@ mod tests {
             row_group_rows: 2,
             row_group_bytes: 1 << 20,
             zstd_level: 3,
+            partition_by: None,
         };
-        ParquetSink::new(spec, root)
+        ParquetSink::new(spec, root, "t")
     }
 
     fn read(dir: &Path) -> Vec<(String, Option<String>)> {

@@ -832,7 +832,7 @@ fn iso_bmff_has_moov(path: &Path) -> Option<bool> {
 }
 
 /// The movie duration an MP4/MOV's `mvhd` box states, ns.
-fn mp4_duration_ns(path: &Path) -> Option<i64> {
+pub fn mp4_duration_ns(path: &Path) -> Option<i64> {
     use std::io::{Read, Seek, SeekFrom};
     let (mut f, moov) = moov_box(path)?;
     let moov = moov?;
