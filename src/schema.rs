@@ -2,9 +2,8 @@
 //! rendered in the type names pyarrow prints, so both Rust and Python tests can hold a written
 //! file against the same contract.
 
-use std::sync::{Arc, OnceLock};
-
 use std::collections::HashMap;
+use std::sync::{Arc, OnceLock};
 
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef, TimeUnit};
 
@@ -35,6 +34,12 @@ pub fn table_schema(table: &str) -> Option<SchemaRef> {
         "quarantine" => quarantine_schema(),
         "video_frames" => default_frames_schema(),
         "video_frames_encoded" => encoded_frames_schema(256, 256, Encoding::Jpeg),
+        "labelled_frames" => Arc::new(labelled_frames_schema(&default_frames_schema())),
+        "labels" => grid_schema(5.0),
+        "clip_frames" => Arc::new(clipped_schema(&labelled_frames_schema(&default_frames_schema()))),
+        "label_clips" => Arc::new(clipped_schema(&grid_schema(5.0))),
+        "clips" => clips_schema(false),
+        "coverage" => coverage_schema(),
         _ => return None,
     })
 }
@@ -99,9 +104,104 @@ pub fn default_frames_schema() -> SchemaRef {
     S.get_or_init(|| frames_schema(256, 256)).clone()
 }
 
+/// Schema of the labelled frames (`align`): a frames schema with `can_time` and the label
+/// columns.
+pub fn labelled_frames_schema(frames: &Schema) -> Schema {
+    let mut fields: Vec<Field> = frames.fields().iter().map(|f| f.as_ref().clone()).collect();
+    fields.push(Field::new("can_time", time_type(), true));
+    fields.extend(crate::labels::label_fields());
+    Schema::new_with_metadata(fields, frames.metadata().clone())
+}
+
+/// A schema with the columns `clip` adds.
+pub fn clipped_schema(frames: &Schema) -> Schema {
+    let mut fields: Vec<Field> = frames.fields().iter().map(|f| f.as_ref().clone()).collect();
+    fields.extend(clip_fields());
+    Schema::new_with_metadata(fields, frames.metadata().clone())
+}
+
+/// Schema of the coverage table: one row per drive.
+pub fn coverage_schema() -> SchemaRef {
+    static S: OnceLock<SchemaRef> = OnceLock::new();
+    S.get_or_init(|| {
+        Arc::new(Schema::new(vec![
+            Field::new("camera_offset_ns", DataType::Int64, true),
+            Field::new("offset_from", DataType::Utf8, false),
+            Field::new("frames", DataType::UInt64, false),
+            Field::new("labelled_frames", DataType::UInt64, false),
+            Field::new("video_start", time_type(), true),
+            Field::new("video_end", time_type(), true),
+            Field::new("can_start", time_type(), true),
+            Field::new("can_end", time_type(), true),
+            Field::new("video_s", DataType::Float64, false),
+            Field::new("can_s", DataType::Float64, false),
+            Field::new("both_s", DataType::Float64, false),
+            Field::new("blocks", DataType::UInt32, false),
+            Field::new("longest_block_s", DataType::Float64, false),
+        ]))
+    })
+    .clone()
+}
+
+/// The columns `clip` adds to each frame.
+pub fn clip_fields() -> Vec<Field> {
+    vec![
+        Field::new("clip_id", DataType::Utf8, false),
+        Field::new("clip_frame", DataType::UInt32, false),
+        Field::new("augmentation", DataType::Utf8, true),
+        Field::new("origin_clip", DataType::Utf8, true),
+    ]
+}
+
+/// Schema of the clips table (with `split` when the frames carry one).
+pub fn clips_schema(with_split: bool) -> SchemaRef {
+    static S: OnceLock<[SchemaRef; 2]> = OnceLock::new();
+    let both = S.get_or_init(|| {
+        let make = |split: bool| {
+            let mut f = vec![Field::new("clip_id", DataType::Utf8, false)];
+            if split {
+                f.push(Field::new("split", DataType::Utf8, false));
+            }
+            f.extend([
+                Field::new("start_can_time", time_type(), false),
+                Field::new("end_can_time", time_type(), false),
+                Field::new("start_time", time_type(), true),
+                Field::new("end_time", time_type(), true),
+                Field::new("frame_count", DataType::UInt32, false),
+                Field::new("lead_frames", DataType::UInt32, false),
+                Field::new("augmentation", DataType::Utf8, true),
+                Field::new("origin_clip", DataType::Utf8, true),
+            ]);
+            Arc::new(Schema::new(f))
+        };
+        [make(false), make(true)]
+    });
+    both[with_split as usize].clone()
+}
+
+/// Schema of the grid: `can_time` and the label columns, the rate in the metadata.
+pub fn grid_schema(fps: f64) -> SchemaRef {
+    let mut fields = vec![Field::new("can_time", time_type(), false)];
+    fields.extend(crate::labels::label_fields());
+    let meta = HashMap::from([("dashflow.fps".to_string(), fps.to_string())]);
+    Arc::new(Schema::new_with_metadata(fields, meta))
+}
+
 /// All table kinds with a contract.
-pub const TABLES: &[&str] =
-    &["can_frames", "can_signals", "kinematics", "quarantine", "video_frames", "video_frames_encoded"];
+pub const TABLES: &[&str] = &[
+    "can_frames",
+    "can_signals",
+    "kinematics",
+    "quarantine",
+    "video_frames",
+    "video_frames_encoded",
+    "labelled_frames",
+    "labels",
+    "clip_frames",
+    "label_clips",
+    "clips",
+    "coverage",
+];
 
 /// The pyarrow name of an Arrow type (`timestamp[ns, tz=UTC]`, `dictionary<values=string, ...>`).
 pub fn type_name(t: &DataType) -> String {
@@ -165,6 +265,11 @@ pub fn contract_json(table: &str, schema: &Schema) -> String {
         .iter()
         .map(|f| serde_json::json!({"name": f.name(), "type": field_type_name(f), "nullable": f.is_nullable()}))
         .collect();
-    let v = serde_json::json!({"table": table, "partitioning": {"hive": ["drive"]}, "fields": fields});
+    // The shipped dataset pipeline writes clips with the split above the drive.
+    let hive: &[&str] = match table {
+        "clip_frames" | "label_clips" | "clips" => &["split", "drive"],
+        _ => &["drive"],
+    };
+    let v = serde_json::json!({"table": table, "partitioning": {"hive": hive}, "fields": fields});
     serde_json::to_string_pretty(&v).expect("json") + "\n"
 }

@@ -90,6 +90,19 @@ impl Summary {
 }
 
 impl Summary {
+    /// Per-drive coverage seconds (`video`, `can`, `both`), from the `coverage_ms/<k>/<drive>`
+    /// statistics of `align` and `label_grid`.
+    pub fn coverage(&self) -> BTreeMap<&str, BTreeMap<&str, f64>> {
+        let mut out: BTreeMap<&str, BTreeMap<&str, f64>> = BTreeMap::new();
+        for (k, v) in &self.stats {
+            let Some(rest) = k.strip_prefix("coverage_ms/") else { continue };
+            if let Some((what, drive)) = rest.split_once('/') {
+                out.entry(drive).or_default().insert(what, *v as f64 / 1000.0);
+            }
+        }
+        out
+    }
+
     /// The summary as JSON (written to `OUT/_dashflow_summary.json`).
     pub fn to_json(&self) -> serde_json::Value {
         let rows: BTreeMap<&str, i64> =
@@ -103,6 +116,13 @@ impl Summary {
             "frames": self.stats.get("frames").copied().unwrap_or(0),
             "video_frames": self.stats.get("video_frames").copied().unwrap_or(0),
             "bad_lines": self.stats.get("bad_lines").copied().unwrap_or(0),
+            "coverage": self.coverage().into_iter().map(|(d, c)| {
+                let c: BTreeMap<String, f64> = c.into_iter().map(|(k, v)| (format!("{k}_s"), v)).collect();
+                (d, c)
+            }).collect::<BTreeMap<_, _>>(),
+            "clips": self.stats.get("clips").copied().unwrap_or(0),
+            "augmented_clips": self.stats.iter().filter_map(|(k, v)| Some((k.strip_prefix("clips/")?, *v))).collect::<BTreeMap<_, _>>(),
+            "drives_per_split": self.stats.iter().filter_map(|(k, v)| Some((k.strip_prefix("drives/")?, *v))).collect::<BTreeMap<_, _>>(),
             "issues": self.issues,
             "warnings": self.warnings,
             "wall_s": self.wall.as_secs_f64(),
@@ -128,6 +148,42 @@ impl std::fmt::Display for Summary {
         }
         if stat("files/videos") > 0 {
             writeln!(f, "video:       {} frames out from {} files", stat("video_frames"), stat("files/videos"))?;
+        }
+        let cov = self.coverage();
+        if !cov.is_empty() {
+            let h = |k: &str| stat(&format!("coverage_ms/{k}")) as f64 / 3.6e6;
+            writeln!(
+                f,
+                "coverage:    {:.2} h of video, {:.2} h of CAN, {:.2} h of both in {} blocks",
+                h("video"),
+                h("can"),
+                h("both"),
+                stat("blocks")
+            )?;
+            for (drive, c) in cov.iter().take(20) {
+                let g = |k: &str| c.get(k).copied().unwrap_or(0.0);
+                writeln!(
+                    f,
+                    "  drive {drive}: video {:.1} s, CAN {:.1} s, both {:.1} s",
+                    g("video"),
+                    g("can"),
+                    g("both")
+                )?;
+            }
+            if cov.len() > 20 {
+                writeln!(f, "  ... {} more drives in the coverage table", cov.len() - 20)?;
+            }
+        }
+        let splits: Vec<String> =
+            self.stats.iter().filter_map(|(k, v)| Some(format!("{} {v}", k.strip_prefix("drives/")?))).collect();
+        if !splits.is_empty() {
+            writeln!(f, "splits:      drives in {}", splits.join(", "))?;
+        }
+        if stat("clips") > 0 {
+            let aug: Vec<String> =
+                self.stats.iter().filter_map(|(k, v)| Some(format!("{v} {}", k.strip_prefix("clips/")?))).collect();
+            let aug = if aug.is_empty() { String::new() } else { format!(" (and {} augmented)", aug.join(", ")) };
+            writeln!(f, "clips:       {}{aug}", stat("clips"))?;
         }
         writeln!(f, "quarantined: {}", self.issues.len())?;
         for i in self.issues.iter().take(20) {

@@ -20,20 +20,20 @@ use std::collections::HashMap;
 
 #[cfg(test)]
 use std::path::Path;
-use std::sync::{Arc, OnceLock};
+use std::sync::Arc;
 
 use arrow::array::{
     Array, ArrayRef, AsArray, Float64Array, Int64Array, RecordBatch, StringArray, TimestampNanosecondArray,
     UInt32Array, UInt64Array,
 };
-use arrow::datatypes::{DataType, Field, Schema, SchemaRef, TimestampNanosecondType};
+use arrow::datatypes::{DataType, SchemaRef, TimestampNanosecondType};
 use serde::Deserialize;
 
 use super::StageKind;
-use crate::can::time_type;
 use crate::config::yaml::Node;
 use crate::config::{Ctx, stage_config};
 use crate::labels::{self, DriveLabels, FrameLabels};
+pub use crate::schema::coverage_schema;
 use crate::stage::{DriveCtx, InputMode, InputSlot, Instance, Issue, Operator, Out, Port, Reason, Stage, WorkerCtx};
 
 /// The registry entry.
@@ -70,15 +70,15 @@ impl LabelSpec {
     /// Checks the values; records problems.
     pub fn check(&self, node: &Node, ctx: &mut Ctx<'_>) -> bool {
         let mut ok = true;
-        if !(self.gap_periods > 0.0) {
+        if !super::positive(self.gap_periods) {
             ctx.problems.at(super::pos_of(node, "gap_periods"), "`gap_periods` must be positive");
             ok = false;
         }
-        if self.max_gap_s.is_some_and(|g| !(g > 0.0)) {
+        if self.max_gap_s.is_some_and(|g| !super::positive(g)) {
             ctx.problems.at(super::pos_of(node, "max_gap_s"), "`max_gap_s` must be positive");
             ok = false;
         }
-        if !(self.rel_speed_class_kmh >= 0.0) {
+        if !(super::positive(self.rel_speed_class_kmh) || self.rel_speed_class_kmh == 0.0) {
             ctx.problems.at(super::pos_of(node, "rel_speed_class_kmh"), "`rel_speed_class_kmh` must be at least 0");
             ok = false;
         }
@@ -150,12 +150,10 @@ fn parse(node: &Node, ctx: &mut Ctx<'_>, inputs: &[&Port]) -> Option<Arc<dyn Sta
     if !ok {
         return None;
     }
-    let mut fields: Vec<Field> = frames.schema.fields().iter().map(|f| f.as_ref().clone()).collect();
-    fields.push(Field::new("can_time", time_type(), true));
-    fields.extend(labels::label_fields());
-    let mut meta = frames.schema.metadata().clone();
+    let labelled = crate::schema::labelled_frames_schema(&frames.schema);
+    let mut meta = labelled.metadata().clone();
     meta.insert("dashflow.fps".to_string(), fps.to_string());
-    let schema = Arc::new(Schema::new_with_metadata(fields, meta));
+    let schema = Arc::new(labelled.with_metadata(meta));
     let offset_file = spec.offset_file.clone().unwrap_or_else(|| ctx.drives.metadata.clone());
     Some(Arc::new(Align {
         ports: [Port::new("frames", "labelled_frames", schema), Port::new("coverage", "coverage", coverage_schema())],
@@ -191,29 +189,6 @@ impl Stage for Align {
             drives: HashMap::new(),
         }))
     }
-}
-
-/// Schema of the coverage table: one row per drive.
-pub fn coverage_schema() -> SchemaRef {
-    static S: OnceLock<SchemaRef> = OnceLock::new();
-    S.get_or_init(|| {
-        Arc::new(Schema::new(vec![
-            Field::new("camera_offset_ns", DataType::Int64, true),
-            Field::new("offset_from", DataType::Utf8, false),
-            Field::new("frames", DataType::UInt64, false),
-            Field::new("labelled_frames", DataType::UInt64, false),
-            Field::new("video_start", time_type(), true),
-            Field::new("video_end", time_type(), true),
-            Field::new("can_start", time_type(), true),
-            Field::new("can_end", time_type(), true),
-            Field::new("video_s", DataType::Float64, false),
-            Field::new("can_s", DataType::Float64, false),
-            Field::new("both_s", DataType::Float64, false),
-            Field::new("blocks", DataType::UInt32, false),
-            Field::new("longest_block_s", DataType::Float64, false),
-        ]))
-    })
-    .clone()
 }
 
 /// A drive's camera offset: from its offset file when that has `camera_offset_ns`, else the
@@ -284,9 +259,11 @@ impl CoverageAcc {
             offset,
             frames: self.frames.len() as u64,
             labelled: self.frames.iter().filter(|f| f.1).count() as u64,
-            video: video
-                .then(|| (video_spans.first().map(|s| s.0), video_spans.last().map(|s| s.1)))
-                .unwrap_or((None, None)),
+            video: if video {
+                (video_spans.first().map(|s| s.0), video_spans.last().map(|s| s.1))
+            } else {
+                (None, None)
+            },
             can: (all_t.iter().min().copied(), all_t.iter().max().copied()),
             video_s: labels::total(&video_spans) as f64 / 1e9,
             can_s: labels::total(&can_spans) as f64 / 1e9,
@@ -490,6 +467,7 @@ mod tests {
     use super::*;
     use crate::stage::harness::Harness;
     use arrow::array::BooleanArray;
+    use arrow::datatypes::Schema;
 
     fn kin(t: &[i64], speed: f64) -> RecordBatch {
         let n = t.len();

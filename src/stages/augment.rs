@@ -21,7 +21,7 @@ use std::sync::Arc;
 
 use arrow::array::{Array, ArrayRef, AsArray, FixedSizeBinaryArray, RecordBatch, StringArray, UInt32Array};
 use arrow::buffer::Buffer;
-use arrow::datatypes::{DataType, Float64Type, SchemaRef};
+use arrow::datatypes::{Float64Type, SchemaRef};
 use serde::Deserialize;
 
 use super::StageKind;
@@ -247,7 +247,7 @@ impl Operator for Augment {
 mod tests {
     use super::*;
     use arrow::array::{BooleanArray, Float64Array};
-    use arrow::datatypes::{Field, Schema};
+    use arrow::datatypes::{DataType, Field, Schema};
     use std::collections::HashMap;
 
     fn clip_batch() -> RecordBatch {

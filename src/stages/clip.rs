@@ -18,19 +18,19 @@
 //! number of workers and across reruns.
 
 use std::collections::HashMap;
-use std::sync::{Arc, OnceLock};
+use std::sync::Arc;
 
 use arrow::array::{
     Array, ArrayRef, AsArray, BooleanArray, RecordBatch, StringArray, TimestampNanosecondArray, UInt32Array,
 };
-use arrow::datatypes::{DataType, Field, Schema, SchemaRef, TimestampNanosecondType};
+use arrow::datatypes::{DataType, SchemaRef, TimestampNanosecondType};
 use serde::Deserialize;
 
 use super::StageKind;
 use super::align::{continues, frame_rate};
-use crate::can::time_type;
 use crate::config::yaml::Node;
 use crate::config::{Ctx, stage_config};
+pub use crate::schema::{clip_fields, clips_schema};
 use crate::stage::{DriveCtx, InputSlot, Instance, Issue, Operator, Out, Port, Reason, Stage, WorkerCtx};
 
 /// The registry entry.
@@ -49,42 +49,6 @@ struct ClipSpec {
 
 fn default_seconds() -> f64 {
     40.0
-}
-
-/// The columns `clip` adds to each frame.
-pub fn clip_fields() -> Vec<Field> {
-    vec![
-        Field::new("clip_id", DataType::Utf8, false),
-        Field::new("clip_frame", DataType::UInt32, false),
-        Field::new("augmentation", DataType::Utf8, true),
-        Field::new("origin_clip", DataType::Utf8, true),
-    ]
-}
-
-/// Schema of the clips table (with `split` when the frames carry one).
-pub fn clips_schema(with_split: bool) -> SchemaRef {
-    static S: OnceLock<[SchemaRef; 2]> = OnceLock::new();
-    let both = S.get_or_init(|| {
-        let make = |split: bool| {
-            let mut f = vec![Field::new("clip_id", DataType::Utf8, false)];
-            if split {
-                f.push(Field::new("split", DataType::Utf8, false));
-            }
-            f.extend([
-                Field::new("start_can_time", time_type(), false),
-                Field::new("end_can_time", time_type(), false),
-                Field::new("start_time", time_type(), true),
-                Field::new("end_time", time_type(), true),
-                Field::new("frame_count", DataType::UInt32, false),
-                Field::new("lead_frames", DataType::UInt32, false),
-                Field::new("augmentation", DataType::Utf8, true),
-                Field::new("origin_clip", DataType::Utf8, true),
-            ]);
-            Arc::new(Schema::new(f))
-        };
-        [make(false), make(true)]
-    });
-    both[with_split as usize].clone()
 }
 
 fn parse(node: &Node, ctx: &mut Ctx<'_>, inputs: &[&Port]) -> Option<Arc<dyn Stage>> {
@@ -115,19 +79,23 @@ fn parse(node: &Node, ctx: &mut Ctx<'_>, inputs: &[&Port]) -> Option<Arc<dyn Sta
     }
     let frames = (spec.seconds * fps).round();
     let stride = (spec.stride_s.unwrap_or(spec.seconds) * fps).round();
-    if !(frames >= 1.0) || !(stride >= 1.0) {
+    if !super::positive(frames) || !super::positive(stride) || frames < 1.0 || stride < 1.0 {
         ctx.problems.at(node.pos, format!("`seconds` and `stride_s` must each be at least one frame at {fps} fps"));
         ok = false;
     }
     if !ok {
         return None;
     }
-    let mut fields: Vec<Field> = input.schema.fields().iter().map(|f| f.as_ref().clone()).collect();
-    fields.extend(clip_fields());
-    let schema = Arc::new(Schema::new_with_metadata(fields, input.schema.metadata().clone()));
+    let schema = Arc::new(crate::schema::clipped_schema(&input.schema));
     let with_split = input.schema.field_with_name("split").is_ok();
+    // The table kinds whose contracts are in `schemas/`.
+    let kind = match input.table.as_str() {
+        "labelled_frames" => "clip_frames".to_string(),
+        "labels" => "label_clips".to_string(),
+        other => format!("clip_{other}"),
+    };
     Some(Arc::new(Clip {
-        ports: [Port::new("frames", "clip_frames", schema), Port::new("clips", "clips", clips_schema(with_split))],
+        ports: [Port::new("frames", &kind, schema), Port::new("clips", "clips", clips_schema(with_split))],
         frames: frames as usize,
         stride: stride as usize,
         period_ns: (1e9 / fps).round() as i64,
@@ -338,7 +306,9 @@ impl Operator for ClipOp {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::can::time_type;
     use crate::stage::harness::Harness;
+    use arrow::datatypes::{Field, Schema};
 
     const P: i64 = 200_000_000;
 

@@ -16,15 +16,15 @@ use std::collections::HashMap;
 use std::sync::Arc;
 
 use arrow::array::{ArrayRef, RecordBatch, TimestampNanosecondArray};
-use arrow::datatypes::{Field, Schema, SchemaRef};
+use arrow::datatypes::SchemaRef;
 use serde::Deserialize;
 
 use super::StageKind;
 use super::align::{CoverageAcc, LabelSpec, coverage_schema, default_class_kmh, default_gap_periods};
-use crate::can::time_type;
 use crate::config::yaml::Node;
 use crate::config::{Ctx, stage_config};
 use crate::labels;
+pub use crate::schema::grid_schema;
 use crate::stage::{DriveCtx, InputMode, InputSlot, Instance, Operator, Out, Port, Stage, WorkerCtx};
 
 /// The registry entry.
@@ -77,14 +77,6 @@ fn parse(node: &Node, ctx: &mut Ctx<'_>, _inputs: &[&Port]) -> Option<Arc<dyn St
         period_ns: (1e9 / spec.fps).round() as i64,
         labels: label_spec,
     }))
-}
-
-/// Schema of the grid: `can_time` and the label columns, the rate in the metadata.
-pub fn grid_schema(fps: f64) -> SchemaRef {
-    let mut fields = vec![Field::new("can_time", time_type(), false)];
-    fields.extend(labels::label_fields());
-    let meta = HashMap::from([("dashflow.fps".to_string(), fps.to_string())]);
-    Arc::new(Schema::new_with_metadata(fields, meta))
 }
 
 /// The validated stage.

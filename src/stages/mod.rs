@@ -84,3 +84,8 @@ pub fn source_files(
 pub fn pos_of(node: &Node, key: &str) -> crate::config::yaml::Pos {
     node.get(key).map_or(node.pos, |(_, v)| v.pos)
 }
+
+/// Whether a number from a pipeline file is finite and above zero (NaN is not).
+pub fn positive(x: f64) -> bool {
+    x > 0.0 && x.is_finite()
+}

@@ -80,7 +80,10 @@ fn parse(node: &Node, ctx: &mut Ctx<'_>, inputs: &[&Port]) -> Option<Arc<dyn Sta
     let input = inputs.first()?;
     let mut ok = true;
     let sum: f64 = spec.fractions.values().sum();
-    if spec.fractions.is_empty() || spec.fractions.values().any(|f| !(*f >= 0.0)) || (sum - 1.0).abs() > 1e-6 {
+    if spec.fractions.is_empty()
+        || spec.fractions.values().any(|f| !(super::positive(*f) || *f == 0.0))
+        || (sum - 1.0).abs() > 1e-6
+    {
         ctx.problems.at(
             super::pos_of(node, "fractions"),
             format!("`fractions` must be at least 0 each and add up to 1; they add up to {sum}"),

@@ -54,7 +54,7 @@ fn shipped_pipelines_validate() {
             let mut cmd = dashflow();
             // synth_drives.yaml reads drives made by `dashflow synth`: make a small one.
             let tmp = tempfile::tempdir().unwrap();
-            if name == "synth_drives.yaml" {
+            if name == "synth_drives.yaml" || name == "dataset.yaml" {
                 let drives = tmp.path().join("drives");
                 let video = dashflow::synth::VideoSpec { width: 160, height: 96, fps: 10, file_seconds: 5 };
                 let cfg =

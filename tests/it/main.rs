@@ -2,6 +2,7 @@
 
 mod common;
 mod config_errors;
+mod dataset;
 mod decode_oracle;
 mod reference;
 mod run;
