@@ -97,7 +97,16 @@ impl Summary {
         for (k, v) in &self.stats {
             let Some(rest) = k.strip_prefix("coverage_ms/") else { continue };
             if let Some((what, drive)) = rest.split_once('/') {
-                out.entry(drive).or_default().insert(what, *v as f64 / 1000.0);
+                let c = out.entry(drive).or_default();
+                if what != "seen" {
+                    c.insert(what, *v as f64 / 1000.0);
+                }
+            }
+        }
+        // A statistic that adds up to zero is no record of the collection.
+        for c in out.values_mut() {
+            for k in ["video", "can", "both"] {
+                c.entry(k).or_insert(0.0);
             }
         }
         out

@@ -338,6 +338,8 @@ impl Coverage {
             out.stat(format!("coverage_ms/{k}/{}", drive.id), ms(v));
         }
         out.stat("blocks", self.blocks as i64);
+        // Counts the drive in the summary's coverage even where all its figures are zero.
+        out.stat(format!("coverage_ms/seen/{}", drive.id), 1);
         if self.labelled == 0 {
             let side = match (self.frames, self.can_s > 0.0) {
                 (0, _) if what == "frames" => "the drive has no video frames".to_string(),

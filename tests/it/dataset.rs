@@ -73,3 +73,97 @@ fn generated_drives_become_clips_labelled_with_their_truth() {
         assert!(s["coverage"][d]["both_s"].as_f64().unwrap() > 0.0, "{}", s["coverage"]);
     }
 }
+
+/// One drive per kind of bad input, and a good one: each is reported by name (a coverage row,
+/// a quarantine row) and the good drive is built.
+#[test]
+fn bad_drives_are_reported_and_the_rest_of_the_fleet_is_built() {
+    let tmp = tempfile::tempdir().unwrap();
+    let drives = tmp.path().join("drives");
+    let video = dashflow::synth::VideoSpec { width: 320, height: 192, fps: 10, file_seconds: 30 };
+    let cfg = dashflow::synth::SynthConfig { drives: 6, minutes: 1.5, seed: 3, video: Some(video), ..Default::default() };
+    dashflow::synth::generate(&drives, &cfg).unwrap();
+    let files = |d: &str, ext: &str| -> Vec<PathBuf> {
+        let mut v: Vec<PathBuf> = std::fs::read_dir(drives.join(d))
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .filter(|p| p.extension().is_some_and(|e| e == ext))
+            .collect();
+        v.sort();
+        v
+    };
+    // No CAN; no video.
+    for f in files("drive_000", "csv").into_iter().chain(files("drive_000", "log")) {
+        std::fs::remove_file(f).unwrap();
+    }
+    for f in files("drive_001", "mp4") {
+        std::fs::remove_file(f).unwrap();
+    }
+    // A CAN log that covers only the first half of the drive.
+    for f in files("drive_002", "csv").into_iter().chain(files("drive_002", "log")) {
+        let text = std::fs::read_to_string(&f).unwrap();
+        let lines: Vec<&str> = text.lines().collect();
+        std::fs::write(&f, lines[..lines.len() / 2].join("\n") + "\n").unwrap();
+    }
+    // Overlapping video files: the first file again, named 10 s after its start.
+    let first = files("drive_003", "mp4").remove(0);
+    let name = first.file_name().unwrap().to_string_lossy().into_owned();
+    let stamp = chrono_like_plus_10s(&name);
+    std::fs::copy(&first, drives.join("drive_003").join(stamp)).unwrap();
+    // A camera offset longer than the drive.
+    let meta = drives.join("drive_004/synth.json");
+    let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&meta).unwrap()).unwrap();
+    v["camera_offset_ns"] = serde_json::json!(600_000_000_000i64);
+    std::fs::write(&meta, v.to_string()).unwrap();
+
+    let out = tmp.path().join("out");
+    let p = write_pipeline(tmp.path(), "dataset.yaml", &test_pipeline(&drives, &out, ""));
+    let text = ok(dashflow().arg("run").arg(&p));
+    let s = summary(&out);
+    let issues = s["issues"].as_array().unwrap();
+    let has = |drive: &str, reason: &str, words: &str| {
+        issues.iter().any(|i| i["drive"] == drive && i["reason"] == reason && i["message"].as_str().unwrap().contains(words))
+    };
+    assert!(has("drive_000", "no_can_log_files", ""), "{text}");
+    assert!(has("drive_000", "no_overlap", "no usable CAN"), "{text}");
+    assert!(has("drive_001", "no_video_files", ""), "{text}");
+    assert!(has("drive_001", "no_overlap", "no video frames"), "{text}");
+    assert!(has("drive_003", "video_overlap", "cover the same time"), "{text}");
+    assert!(has("drive_004", "no_overlap", "do not overlap on the CAN clock with camera offset 600.000 s"), "{text}");
+    let cov = &s["coverage"];
+    for d in ["drive_000", "drive_001", "drive_002", "drive_003", "drive_004", "drive_005"] {
+        assert!(cov[d].is_object(), "no coverage for {d}: {cov}");
+    }
+    let c = |d: &str, k: &str| cov[d][k].as_f64().unwrap();
+    assert_eq!(c("drive_000", "can_s"), 0.0);
+    assert_eq!(c("drive_001", "video_s"), 0.0);
+    assert!(c("drive_002", "can_s") < 0.6 * c("drive_002", "video_s"), "{cov}");
+    assert!(c("drive_002", "both_s") > 0.0, "{cov}");
+    assert_eq!(c("drive_004", "both_s"), 0.0);
+    // The good drive, and the good part of the half-CAN drive, are built.
+    let drives_with_clips = partitions(&out.join("clips"));
+    assert!(drives_with_clips.contains("drive_005"), "{drives_with_clips:?}\n{text}");
+    python("check_dataset.py", &[&out, &root().join("schemas")]);
+}
+
+/// `front_2020-02-03_21-31-13.mp4` -> the same 10 s later.
+fn chrono_like_plus_10s(name: &str) -> String {
+    let stem = name.strip_prefix("front_").unwrap().strip_suffix(".mp4").unwrap();
+    let (date, time) = stem.split_once('_').unwrap();
+    let t: Vec<u32> = time.split('-').map(|x| x.parse().unwrap()).collect();
+    let secs = t[0] * 3600 + t[1] * 60 + t[2] + 10;
+    format!("front_{date}_{:02}-{:02}-{:02}.mp4", secs / 3600, secs / 60 % 60, secs % 60)
+}
+
+/// The drives of a table partitioned by split: `split=*/drive=*` folder names.
+fn partitions(table: &Path) -> std::collections::BTreeSet<String> {
+    let mut out = std::collections::BTreeSet::new();
+    for split in std::fs::read_dir(table).unwrap().map(|e| e.unwrap().path()) {
+        if split.file_name().unwrap().to_string_lossy().starts_with("split=") {
+            for d in std::fs::read_dir(&split).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()) {
+                out.insert(d.trim_start_matches("drive=").to_string());
+            }
+        }
+    }
+    out
+}
