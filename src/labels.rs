@@ -5,8 +5,14 @@
 //! numeric labels linearly between the samples around the instant, `lead_present` held from the
 //! last sample at or before it. Lead distance and relative speed exist only while a lead car is
 //! present. No value is made across a gap: where the samples around the instant are further
-//! apart than the label's threshold (by default [`DEFAULT_GAP_PERIODS`] of its median sample
+//! apart than the label's threshold (by default [`DEFAULT_GAP_PERIODS`] of its mean sample
 //! period in the drive), or the instant lies outside the samples, the label is null.
+//!
+//! Apart from the labels, an instant is *covered by CAN* when the kinematics rows around it (of
+//! any label) are no more than the CAN gap apart (default [`DEFAULT_CAN_GAP_NS`]): a longer
+//! silence is the logger's dropout, and it ends a usable block. Real loggers drop single
+//! messages all the time (the RAV4 log's SPEED frames arrive 40 ms apart in bursts, with
+//! pauses of up to 1.4 s), which nulls one label for a moment but does not end the block.
 
 use arrow::array::{Array, AsArray, RecordBatch};
 use arrow::datatypes::TimestampNanosecondType;
@@ -17,8 +23,11 @@ pub const LABELS: [&str; 5] = ["speed_kmh", "yaw_rate_dps", "lead_present", "lea
 /// The unit of each label of [`LABELS`].
 pub const UNITS: [&str; 5] = ["km/h", "deg/s", "bool", "m", "km/h"];
 
-/// A label is null where its samples are further apart than this many of its median periods.
+/// A label is null where its samples are further apart than this many of its mean periods.
 pub const DEFAULT_GAP_PERIODS: f64 = 5.0;
+
+/// No kinematics row for longer than this ends a usable block, ns.
+pub const DEFAULT_CAN_GAP_NS: i64 = 1_000_000_000;
 
 /// The samples of one label: times (ns, CAN clock, sorted) and values. For the lead distance
 /// and relative speed, a sample without a lead car has the value NaN; for `lead_present`, the
@@ -43,17 +52,16 @@ pub struct Taken {
 }
 
 impl Series {
-    /// Sets the gap threshold: `max_gap_ns` if given, else `periods` times the median spacing
-    /// of the samples (distinct times).
+    /// Sets the gap threshold: `max_gap_ns` if given, else `periods` times the mean spacing of
+    /// the samples' distinct times (the mean, not the median: loggers deliver a message in
+    /// bursts, so the median spacing is the burst's, far below the message's real rate).
     pub fn with_gap(mut self, max_gap_ns: Option<i64>, periods: f64) -> Self {
         self.max_gap_ns = max_gap_ns.unwrap_or_else(|| {
-            let mut d: Vec<i64> = self.t.windows(2).map(|w| w[1] - w[0]).filter(|&d| d > 0).collect();
-            if d.is_empty() {
-                return 0;
+            let distinct = 1 + self.t.windows(2).filter(|w| w[1] > w[0]).count();
+            match (self.t.first(), self.t.last()) {
+                (Some(a), Some(b)) if distinct >= 2 => ((b - a) as f64 / (distinct - 1) as f64 * periods) as i64,
+                _ => 0,
             }
-            let mid = d.len() / 2;
-            let (_, m, _) = d.select_nth_unstable(mid);
-            (*m as f64 * periods) as i64
         });
         self
     }
@@ -118,6 +126,8 @@ impl Series {
 pub struct DriveLabels {
     /// One series per label of [`LABELS`].
     pub series: [Series; 5],
+    /// The times of every kinematics row (any label), with the CAN gap as threshold.
+    pub rows: Series,
 }
 
 /// The labels of a frame.
@@ -129,13 +139,21 @@ pub struct FrameLabels {
     pub nearest_ns: [Option<i64>; 5],
     /// Every label known (lead distance and relative speed null only because no lead car).
     pub labelled: bool,
+    /// The instant is covered by CAN (no dropout longer than the CAN gap around it).
+    pub can_covered: bool,
+}
+
+impl FrameLabels {
+    /// No labels (no CAN time).
+    pub const NONE: FrameLabels =
+        FrameLabels { values: [None; 5], nearest_ns: [None; 5], labelled: false, can_covered: false };
 }
 
 impl DriveLabels {
     /// Collects the samples of each label from a drive's kinematics batches (any order; rows
     /// with a null time are skipped). `max_gap_ns` overrides the per-label threshold of
-    /// `periods` median periods.
-    pub fn from_kinematics(batches: &[RecordBatch], max_gap_ns: Option<i64>, periods: f64) -> Self {
+    /// `periods` mean periods; `can_gap_ns` is the dropout that ends a block.
+    pub fn from_kinematics(batches: &[RecordBatch], max_gap_ns: Option<i64>, periods: f64, can_gap_ns: i64) -> Self {
         let mut rows: Vec<(i64, [Option<f64>; 5])> = Vec::new();
         for b in batches {
             let col = |name: &str| b.column_by_name(name);
@@ -178,7 +196,10 @@ impl DriveLabels {
             }
             s.with_gap(max_gap_ns, periods)
         });
-        Self { series }
+        let mut t: Vec<i64> = rows.iter().map(|r| r.0).collect();
+        t.dedup();
+        let rows = Series { v: vec![0.0; t.len()], t, max_gap_ns: can_gap_ns };
+        Self { series, rows }
     }
 
     /// Whether the drive has no samples at all.
@@ -204,22 +225,14 @@ impl DriveLabels {
                 Some(false) => true,
                 None => false,
             };
-        FrameLabels { values, nearest_ns: taken.map(|x| x.nearest_ns), labelled }
+        let can_covered = self.rows.bracket(t).is_some();
+        FrameLabels { values, nearest_ns: taken.map(|x| x.nearest_ns), labelled, can_covered }
     }
 
-    /// The spans of the CAN clock (ns, sorted, disjoint) where every label can be taken: the
-    /// intersection over labels of the stretches between samples no further apart than the
-    /// label's threshold.
+    /// The spans of the CAN clock (ns, sorted, disjoint) covered by CAN: between kinematics
+    /// rows no further apart than the CAN gap.
     pub fn covered(&self) -> Vec<(i64, i64)> {
-        let mut acc: Option<Vec<(i64, i64)>> = None;
-        for s in &self.series {
-            let spans = s.spans();
-            acc = Some(match acc {
-                None => spans,
-                Some(a) => intersect(&a, &spans),
-            });
-        }
-        acc.unwrap_or_default()
+        self.rows.spans()
     }
 }
 
@@ -302,6 +315,7 @@ pub fn label_fields() -> Vec<arrow::datatypes::Field> {
         f.push(Field::new(format!("{l}_nearest_ns"), DataType::Int64, true));
     }
     f.push(Field::new("labelled", DataType::Boolean, false));
+    f.push(Field::new("can_covered", DataType::Boolean, false));
     f
 }
 
@@ -322,6 +336,7 @@ pub fn label_columns(rows: &[FrameLabels], class_threshold_kmh: f64) -> Vec<arro
         cols.push(Arc::new(rows.iter().map(|r| r.nearest_ns[k]).collect::<Int64Array>()));
     }
     cols.push(Arc::new(BooleanArray::from(rows.iter().map(|r| r.labelled).collect::<Vec<_>>())));
+    cols.push(Arc::new(BooleanArray::from(rows.iter().map(|r| r.can_covered).collect::<Vec<_>>())));
     cols
 }
 
@@ -355,9 +370,12 @@ mod tests {
     }
 
     #[test]
-    fn the_gap_threshold_is_a_multiple_of_the_median_period() {
-        let s = series(&[0, 10, 20, 30, 500], &[0.0; 5], 0).with_gap(None, 5.0);
-        assert_eq!(s.max_gap_ns, 50);
+    fn the_gap_threshold_is_a_multiple_of_the_mean_period() {
+        // Mean spacing 100: threshold 500.
+        let s = series(&[0, 10, 20, 30, 400], &[0.0; 5], 0).with_gap(None, 5.0);
+        assert_eq!(s.max_gap_ns, 500);
+        assert_eq!(s.spans(), vec![(0, 400)]);
+        let s = series(&[0, 10, 20, 30, 400], &[0.0; 5], 0).with_gap(None, 3.0);
         assert_eq!(s.spans(), vec![(0, 30)]);
         assert_eq!(series(&[0, 10], &[0.0; 2], 0).with_gap(Some(7), 5.0).max_gap_ns, 7);
     }

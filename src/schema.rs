@@ -168,6 +168,8 @@ pub fn clips_schema(with_split: bool) -> SchemaRef {
                 Field::new("start_time", time_type(), true),
                 Field::new("end_time", time_type(), true),
                 Field::new("frame_count", DataType::UInt32, false),
+                Field::new("labelled_frames", DataType::UInt32, false),
+                Field::new("label_coverage", DataType::Float64, false),
                 Field::new("lead_frames", DataType::UInt32, false),
                 Field::new("augmentation", DataType::Utf8, true),
                 Field::new("origin_clip", DataType::Utf8, true),

@@ -7,8 +7,9 @@
 //!   inputs: { frames: frames, kinematics: decode.kinematics }
 //!   camera_offset_s: 0.0        # camera clock minus CAN clock, for every drive
 //!   offset_file: synth.json     # per-drive JSON with `camera_offset_ns` (default: drives.metadata)
-//!   gap_periods: 5              # labels are null where samples are further apart than this many periods
+//!   gap_periods: 5              # a label is null where its samples are further apart than this many of its mean periods
 //!   max_gap_s: 0.5              # or one threshold for every label
+//!   can_gap_s: 1.0              # no kinematics row for longer than this ends a usable block
 //!   rel_speed_class_kmh: 2.0    # |relative speed| below this is `steady`
 //! ```
 //!
@@ -55,11 +56,17 @@ pub struct LabelSpec {
     pub max_gap_s: Option<f64>,
     /// Lead relative speeds within this many km/h of zero are `steady`.
     pub rel_speed_class_kmh: f64,
+    /// No kinematics row for longer than this (seconds) ends a usable block.
+    pub can_gap_s: f64,
 }
 
 /// Default of `gap_periods`.
 pub fn default_gap_periods() -> f64 {
     labels::DEFAULT_GAP_PERIODS
+}
+/// Default of `can_gap_s`.
+pub fn default_can_gap_s() -> f64 {
+    labels::DEFAULT_CAN_GAP_NS as f64 / 1e9
 }
 /// Default of `rel_speed_class_kmh`.
 pub fn default_class_kmh() -> f64 {
@@ -78,6 +85,10 @@ impl LabelSpec {
             ctx.problems.at(super::pos_of(node, "max_gap_s"), "`max_gap_s` must be positive");
             ok = false;
         }
+        if !super::positive(self.can_gap_s) {
+            ctx.problems.at(super::pos_of(node, "can_gap_s"), "`can_gap_s` must be positive");
+            ok = false;
+        }
         if !(super::positive(self.rel_speed_class_kmh) || self.rel_speed_class_kmh == 0.0) {
             ctx.problems.at(super::pos_of(node, "rel_speed_class_kmh"), "`rel_speed_class_kmh` must be at least 0");
             ok = false;
@@ -87,7 +98,12 @@ impl LabelSpec {
 
     /// The drive's labels from its kinematics batches.
     pub fn drive_labels(&self, batches: &[RecordBatch]) -> DriveLabels {
-        DriveLabels::from_kinematics(batches, self.max_gap_s.map(|s| (s * 1e9) as i64), self.gap_periods)
+        DriveLabels::from_kinematics(
+            batches,
+            self.max_gap_s.map(|s| (s * 1e9) as i64),
+            self.gap_periods,
+            (self.can_gap_s * 1e9) as i64,
+        )
     }
 }
 
@@ -106,6 +122,8 @@ struct AlignSpec {
     max_gap_s: Option<f64>,
     #[serde(default = "default_class_kmh")]
     rel_speed_class_kmh: f64,
+    #[serde(default = "default_can_gap_s")]
+    can_gap_s: f64,
 }
 
 /// The frame rate a frames schema declares (`dashflow.fps`), or the stage's `fps:`.
@@ -130,6 +148,7 @@ fn parse(node: &Node, ctx: &mut Ctx<'_>, inputs: &[&Port]) -> Option<Arc<dyn Sta
         gap_periods: spec.gap_periods,
         max_gap_s: spec.max_gap_s,
         rel_speed_class_kmh: spec.rel_speed_class_kmh,
+        can_gap_s: spec.can_gap_s,
     };
     let ok = label_spec.check(node, ctx);
     let frames = inputs.first()?;
@@ -209,26 +228,26 @@ pub fn drive_offset(drive: &DriveCtx, file: &str, default_ns: i64) -> Result<(i6
     }
 }
 
-/// What a drive's coverage row is computed from: each frame's CAN time and whether it has every
-/// label, in arrival order.
+/// What a drive's coverage row is computed from: each frame's CAN time, whether CAN covers it
+/// and whether it has every label, in arrival order.
 #[derive(Debug, Default)]
 pub struct CoverageAcc {
-    frames: Vec<(Option<i64>, bool)>,
+    frames: Vec<(Option<i64>, bool, bool)>,
 }
 
 impl CoverageAcc {
     /// One frame.
-    pub fn push(&mut self, can_time: Option<i64>, labelled: bool) {
-        self.frames.push((can_time, labelled));
+    pub fn push(&mut self, can_time: Option<i64>, can_covered: bool, labelled: bool) {
+        self.frames.push((can_time, can_covered, labelled));
     }
 
-    /// Blocks: runs of labelled frames, each no more than 1.5 periods after the previous, in
-    /// arrival order (what `clip` cuts windows from). Returns (frames, start, end) per block.
+    /// Blocks: runs of frames covered by CAN, each no more than 1.5 periods after the previous,
+    /// in arrival order (what `clip` cuts windows from). Returns (frames, start, end) per block.
     pub fn blocks(&self, period_ns: i64) -> Vec<(u64, i64, i64)> {
         let mut out: Vec<(u64, i64, i64)> = Vec::new();
         let mut prev: Option<i64> = None;
-        for &(t, labelled) in &self.frames {
-            match (t, labelled) {
+        for &(t, covered, _) in &self.frames {
+            match (t, covered) {
                 (Some(t), true) => {
                     match (prev, out.last_mut()) {
                         (Some(p), Some(b)) if continues(p, t, period_ns) => {
@@ -258,7 +277,7 @@ impl CoverageAcc {
         Coverage {
             offset,
             frames: self.frames.len() as u64,
-            labelled: self.frames.iter().filter(|f| f.1).count() as u64,
+            labelled: self.frames.iter().filter(|f| f.2).count() as u64,
             video: if video {
                 (video_spans.first().map(|s| s.0), video_spans.last().map(|s| s.1))
             } else {
@@ -293,7 +312,7 @@ pub struct Coverage {
     pub video: (Option<i64>, Option<i64>),
     /// First and last CAN sample.
     pub can: (Option<i64>, Option<i64>),
-    /// Seconds of video, of CAN (every label takeable), of both (labelled frames in blocks).
+    /// Seconds of video, of CAN (no dropout longer than the CAN gap), of both (frames in blocks).
     pub video_s: f64,
     /// See `video_s`.
     pub can_s: f64,
@@ -340,7 +359,7 @@ impl Coverage {
         out.stat("blocks", self.blocks as i64);
         // Counts the drive in the summary's coverage even where all its figures are zero.
         out.stat(format!("coverage_ms/seen/{}", drive.id), 1);
-        if self.labelled == 0 {
+        if self.both_s == 0.0 {
             let side = match (self.frames, self.can_s > 0.0) {
                 (0, _) if what == "frames" => "the drive has no video frames".to_string(),
                 (_, false) => "the drive has no usable CAN kinematics".to_string(),
@@ -351,7 +370,7 @@ impl Coverage {
                     self.offset.as_ref().map_or("none".into(), |o| format!("{:.3} s", o.0 as f64 / 1e9))
                 ),
             };
-            out.issue(Issue::new(drive, Reason::NoOverlap, format!("no {what} could be labelled: {side}")));
+            out.issue(Issue::new(drive, Reason::NoOverlap, format!("no {what} is covered by CAN: {side}")));
         }
     }
 }
@@ -418,7 +437,7 @@ impl Operator for AlignOp {
             let t = (time.is_valid(i)).then(|| time.value(i)).zip(offset).map(|(t, o)| t - o);
             let l = match t {
                 Some(t) => labels.at(t),
-                None => FrameLabels { values: [None; 5], nearest_ns: [None; 5], labelled: false },
+                None => FrameLabels::NONE,
             };
             if let (Some(t), Some(files)) = (t, &files) {
                 let file = files.value(i);
@@ -435,7 +454,7 @@ impl Operator for AlignOp {
                     l.0 = t;
                 }
             }
-            d.coverage.push(t, l.labelled);
+            d.coverage.push(t, l.can_covered, l.labelled);
             can_time.push(t);
             rows.push(l);
         }

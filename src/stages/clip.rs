@@ -1,8 +1,10 @@
 //! `clip`: cuts a drive's labelled frames into fixed windows (the paper's 40 s of 200 frames at
 //! 5 fps by default), only full windows inside usable blocks: a window is `seconds * fps`
-//! consecutive frames, each labelled and no more than 1.5 periods after the one before, so a
-//! missing or failed video file, a CAN gap or an unlabelled frame ends a block. Windows start
-//! at a block's first frame and every `stride_s` after it (default: no overlap).
+//! consecutive frames, each covered by CAN (`can_covered`) and no more than 1.5 periods after
+//! the one before, so a missing or failed video file or a CAN dropout ends a block. A label
+//! missing for a moment inside a block (a message the logger dropped) is null in its frames and
+//! counted in the clip's `label_coverage`. Windows start at a block's first frame and every
+//! `stride_s` after it (default: no overlap).
 //!
 //! ```yaml
 //! - id: clip
@@ -56,10 +58,10 @@ fn parse(node: &Node, ctx: &mut Ctx<'_>, inputs: &[&Port]) -> Option<Arc<dyn Sta
     let input = inputs.first()?;
     let fps = frame_rate(node, ctx, input, spec.fps)?;
     let mut ok = true;
-    for (col, want) in [("can_time", "a timestamp"), ("labelled", "a boolean")] {
+    for (col, want) in [("can_time", "a timestamp"), ("can_covered", "a boolean")] {
         let good = match input.schema.field_with_name(col).map(|f| f.data_type()) {
             Ok(DataType::Timestamp(arrow::datatypes::TimeUnit::Nanosecond, _)) => col == "can_time",
-            Ok(DataType::Boolean) => col == "labelled",
+            Ok(DataType::Boolean) => col == "can_covered",
             _ => false,
         };
         if !good {
@@ -192,6 +194,8 @@ impl ClipOp {
         let cam = |i: usize| time.as_ref().filter(|t| t.is_valid(i)).map(|t| t.value(i) + self.period_ns);
         let lead = frames.column_by_name("lead_present").and_then(|c| c.as_boolean_opt().cloned());
         let lead_frames = lead.map_or(0, |l| l.iter().filter(|v| *v == Some(true)).count()) as u32;
+        let labelled = frames.column_by_name("labelled").and_then(|c| c.as_boolean_opt().map(|b| b.true_count()));
+        let labelled = labelled.unwrap_or(n) as u32;
         let split = frames.column_by_name("split").map(|c| c.as_string::<i32>().value(0).to_string());
         out.batch(
             1,
@@ -201,9 +205,7 @@ impl ClipOp {
                 split.as_deref(),
                 (start, can.value(n - 1) + self.period_ns),
                 (cam(0).map(|t| t - self.period_ns), cam(n - 1)),
-                n as u32,
-                lead_frames,
-                None,
+                (n as u32, labelled, lead_frames),
             )?,
         );
         out.stat("clips", 1);
@@ -211,17 +213,15 @@ impl ClipOp {
     }
 }
 
-/// One row of the clips table.
-#[allow(clippy::too_many_arguments)]
+/// One row of the clips table (not augmented); `counts` are the frames, those with every
+/// label, and those with a lead car.
 pub fn clip_row(
     schema: &SchemaRef,
     id: &str,
     split: Option<&str>,
     can: (i64, i64),
     camera: (Option<i64>, Option<i64>),
-    frame_count: u32,
-    lead_frames: u32,
-    augmented: Option<(&str, &str)>,
+    (frame_count, labelled, lead_frames): (u32, u32, u32),
 ) -> Result<RecordBatch, arrow::error::ArrowError> {
     let ts = |v: Option<i64>| Arc::new(TimestampNanosecondArray::from(vec![v]).with_timezone("UTC")) as ArrayRef;
     let mut cols: Vec<ArrayRef> = vec![Arc::new(StringArray::from(vec![id]))];
@@ -234,9 +234,11 @@ pub fn clip_row(
         ts(camera.0),
         ts(camera.1),
         Arc::new(UInt32Array::from(vec![frame_count])) as ArrayRef,
+        Arc::new(UInt32Array::from(vec![labelled])),
+        Arc::new(arrow::array::Float64Array::from(vec![labelled as f64 / frame_count.max(1) as f64])),
         Arc::new(UInt32Array::from(vec![lead_frames])),
-        Arc::new(StringArray::from(vec![augmented.map(|a| a.0)])),
-        Arc::new(StringArray::from(vec![augmented.map(|a| a.1)])),
+        arrow::array::new_null_array(&DataType::Utf8, 1),
+        arrow::array::new_null_array(&DataType::Utf8, 1),
     ]);
     RecordBatch::try_new(schema.clone(), cols)
 }
@@ -274,7 +276,7 @@ fn drop_front(batches: &mut Vec<RecordBatch>, n: usize) {
 impl Operator for ClipOp {
     fn on_batch(&mut self, drive: &DriveCtx, _input: usize, batch: &RecordBatch, out: &mut Out) {
         let can = batch.column_by_name("can_time").expect("checked").as_primitive::<TimestampNanosecondType>().clone();
-        let labelled: BooleanArray = batch.column_by_name("labelled").expect("checked").as_boolean().clone();
+        let labelled: BooleanArray = batch.column_by_name("can_covered").expect("checked").as_boolean().clone();
         // Stretches of this batch inside one block: [a, i).
         let mut a = 0;
         for i in 0..batch.num_rows() {
@@ -317,7 +319,7 @@ mod tests {
             vec![
                 Field::new("can_time", time_type(), true),
                 Field::new("speed_kmh", DataType::Float64, true),
-                Field::new("labelled", DataType::Boolean, false),
+                Field::new("can_covered", DataType::Boolean, false),
             ],
             HashMap::from([("dashflow.fps".to_string(), "5".to_string())]),
         ));

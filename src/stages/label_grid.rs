@@ -10,6 +10,7 @@
 //!   gap_periods: 5              # as in `align`
 //!   max_gap_s: 0.5
 //!   rel_speed_class_kmh: 2.0
+//!   can_gap_s: 1.0             # as in `align`
 //! ```
 
 use std::collections::HashMap;
@@ -20,7 +21,9 @@ use arrow::datatypes::SchemaRef;
 use serde::Deserialize;
 
 use super::StageKind;
-use super::align::{CoverageAcc, LabelSpec, coverage_schema, default_class_kmh, default_gap_periods};
+use super::align::{
+    CoverageAcc, LabelSpec, coverage_schema, default_can_gap_s, default_class_kmh, default_gap_periods,
+};
 use crate::config::yaml::Node;
 use crate::config::{Ctx, stage_config};
 use crate::labels;
@@ -48,6 +51,8 @@ struct GridSpec {
     max_gap_s: Option<f64>,
     #[serde(default = "default_class_kmh")]
     rel_speed_class_kmh: f64,
+    #[serde(default = "default_can_gap_s")]
+    can_gap_s: f64,
 }
 
 fn default_fps() -> f64 {
@@ -60,6 +65,7 @@ fn parse(node: &Node, ctx: &mut Ctx<'_>, _inputs: &[&Port]) -> Option<Arc<dyn St
         gap_periods: spec.gap_periods,
         max_gap_s: spec.max_gap_s,
         rel_speed_class_kmh: spec.rel_speed_class_kmh,
+        can_gap_s: spec.can_gap_s,
     };
     let mut ok = label_spec.check(node, ctx);
     if !(spec.fps > 0.0 && spec.fps <= 1000.0) {
@@ -127,7 +133,7 @@ impl Operator for GridOp {
             for chunk in times.chunks(BATCH_ROWS) {
                 let rows: Vec<labels::FrameLabels> = chunk.iter().map(|&t| labels.at(t)).collect();
                 for (t, r) in chunk.iter().zip(&rows) {
-                    cov.push(Some(*t), r.labelled);
+                    cov.push(Some(*t), r.can_covered, r.labelled);
                 }
                 let mut cols: Vec<ArrayRef> =
                     vec![Arc::new(TimestampNanosecondArray::from(chunk.to_vec()).with_timezone("UTC"))];
@@ -171,7 +177,7 @@ mod tests {
                 Port::new("coverage", "coverage", coverage_schema()),
             ],
             period_ns: 200_000_000,
-            labels: LabelSpec { gap_periods: 5.0, max_gap_s: None, rel_speed_class_kmh: 2.0 },
+            labels: LabelSpec { gap_periods: 5.0, max_gap_s: None, rel_speed_class_kmh: 2.0, can_gap_s: 1.0 },
         };
         let out = Harness::new(&stage).drive(&DriveCtx::new(0, "d", "."), &[(0, k)]);
         let b = &out.batches[0].1;

@@ -40,7 +40,7 @@ fn test_pipeline(drives: &Path, out: &Path, extra: &str) -> String {
         "name: dataset_test\ndrives:\n  path: {d}\n  can: [\"can.csv\", \"can.log\"]\noutput:\n  path: {o}\n{stages}{extra}",
         d = drives.display(),
         o = out.display(),
-    ) + "  - id: labelled_cols\n    type: select\n    input: align.frames\n    columns: [source_file, time, can_time, speed_kmh, yaw_rate_dps, lead_present, lead_distance_m, lead_rel_speed_kmh, labelled]\n  - id: labelled_sink\n    type: parquet_sink\n    input: labelled_cols\n    table: labelled\n  - id: kin_sink\n    type: parquet_sink\n    input: decode.kinematics\n    table: kinematics\n"
+    ) + "  - id: labelled_cols\n    type: select\n    input: align.frames\n    columns: [source_file, time, can_time, speed_kmh, yaw_rate_dps, lead_present, lead_distance_m, lead_rel_speed_kmh, labelled, can_covered]\n  - id: labelled_sink\n    type: parquet_sink\n    input: labelled_cols\n    table: labelled\n  - id: kin_sink\n    type: parquet_sink\n    input: decode.kinematics\n    table: kinematics\n"
 }
 
 fn python(script: &str, args: &[&Path]) -> String {
@@ -81,7 +81,8 @@ fn bad_drives_are_reported_and_the_rest_of_the_fleet_is_built() {
     let tmp = tempfile::tempdir().unwrap();
     let drives = tmp.path().join("drives");
     let video = dashflow::synth::VideoSpec { width: 320, height: 192, fps: 10, file_seconds: 30 };
-    let cfg = dashflow::synth::SynthConfig { drives: 6, minutes: 1.5, seed: 3, video: Some(video), ..Default::default() };
+    let cfg =
+        dashflow::synth::SynthConfig { drives: 6, minutes: 1.5, seed: 3, video: Some(video), ..Default::default() };
     dashflow::synth::generate(&drives, &cfg).unwrap();
     let files = |d: &str, ext: &str| -> Vec<PathBuf> {
         let mut v: Vec<PathBuf> = std::fs::read_dir(drives.join(d))
@@ -122,7 +123,9 @@ fn bad_drives_are_reported_and_the_rest_of_the_fleet_is_built() {
     let s = summary(&out);
     let issues = s["issues"].as_array().unwrap();
     let has = |drive: &str, reason: &str, words: &str| {
-        issues.iter().any(|i| i["drive"] == drive && i["reason"] == reason && i["message"].as_str().unwrap().contains(words))
+        issues
+            .iter()
+            .any(|i| i["drive"] == drive && i["reason"] == reason && i["message"].as_str().unwrap().contains(words))
     };
     assert!(has("drive_000", "no_can_log_files", ""), "{text}");
     assert!(has("drive_000", "no_overlap", "no usable CAN"), "{text}");
@@ -166,4 +169,25 @@ fn partitions(table: &Path) -> std::collections::BTreeSet<String> {
         }
     }
     out
+}
+
+/// Label-only clips from the real RAV4 log (CAN alone, `pipelines/rav4_labels.yaml`): every
+/// 200 ms label equals `numpy.interp` over a cantools decode within 1e-6, and the 115 s log makes
+/// exactly 2 full 40 s windows.
+#[test]
+fn rav4_labels_every_200_ms_equal_numpy_interp_and_make_two_clips() {
+    let Some(data) = crate::common::shared_data() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("out");
+    ok(dashflow()
+        .env("DASHFLOW_DATA", &data)
+        .env("DASHFLOW_OUT", &out)
+        .arg("run")
+        .arg(root().join("pipelines/rav4_labels.yaml")));
+    let report = python(
+        "check_rav4_labels.py",
+        &[&out, &data.join("can/rav4_2020-02-03_following.csv"), &data.join("dbc/strym_toyota_rav4_2019.dbc")],
+    );
+    assert!(report.contains("2 clips of 40 s"), "{report}");
+    python("check_dataset.py", &[&out, &root().join("schemas")]);
 }

@@ -13,8 +13,10 @@ only, never with dashflow's code:
 - each label equals the CAN samples around the frame, interpolated linearly (lead present held),
   within one quantisation step of the DBC, and the truth within that plus the interpolation
   error, which is printed; lead fields null exactly where no lead car, never 252;
-- the clips are exactly the full 200-frame windows of the runs of consecutive labelled frames,
-  where labelled means every label's samples around the frame lie within 5 median periods;
+- `labelled` means every label's samples around the frame lie within 5 of its mean periods;
+  `can_covered` that the kinematics rows around it (any label) lie within 1 s;
+- the clips are exactly the full 200-frame windows of the runs of consecutive frames covered by
+  CAN (a frame 200 ms after the one before);
 - no drive in two splits, and each drive's split is the documented hash draw;
 - flipped clips: pixels mirrored exactly, yaw negated exactly, the rest equal; reversed clips:
   frames in reverse order, lead present and distance kept exactly, the others null.
@@ -30,6 +32,7 @@ FPS_OUT = 5
 PERIOD = 200_000_000
 CLIP = 200
 GAP_PERIODS = 5.0
+CAN_GAP = 1_000_000_000
 LABELS = ["speed_kmh", "yaw_rate_dps", "lead_present", "lead_distance_m", "lead_rel_speed_kmh"]
 
 
@@ -96,8 +99,8 @@ def samples(kin, label):
 
 
 def threshold(t):
-    d = np.diff(np.unique(t))
-    return int(np.sort(d)[len(d) // 2] * GAP_PERIODS) if len(d) else 0
+    u = np.unique(t)
+    return int((u[-1] - u[0]) / (len(u) - 1) * GAP_PERIODS) if len(u) > 1 else 0
 
 
 def bracket(t, x, gap):
@@ -137,6 +140,11 @@ def main():
         fr = labelled_all.filter(pc.field("drive") == drive)
         can_t = ns(fr["can_time"])
         flags = fr["labelled"].to_numpy(zero_copy_only=False)
+        covered = fr["can_covered"].to_numpy(zero_copy_only=False)
+        rows_t = np.unique(ns(kin["time"]))
+        mine_cov = np.array([bracket(rows_t, x, CAN_GAP) is not None for x in can_t])
+        if not np.array_equal(mine_cov, covered):
+            fail(f"{drive}: `can_covered` differs from the independent rule at {np.nonzero(mine_cov != covered)[0][:5].tolist()}")
         # Labelled, independently: every label takeable (lead fields only with a lead car).
         mine = []
         for k, x in enumerate(can_t):
@@ -194,15 +202,15 @@ def main():
                     fail(f"{drive}: {l} {got} at frame {k}: truth {tr}, beyond one step {q[l]} + interpolation {interp_err}")
                 worst[l] = max(worst[l], abs(got - tr))
         checked += int(flags.sum())
-        # Clips: the full windows of runs of consecutive labelled frames.
+        # Clips: the full windows of runs of consecutive frames covered by CAN.
         runs, cur, prev = [], [], None
         for k in range(len(can_t)):
-            joins = flags[k] and prev is not None and PERIOD // 2 < can_t[k] - prev <= PERIOD * 3 // 2
-            if flags[k] and not joins:
+            joins = covered[k] and prev is not None and PERIOD // 2 < can_t[k] - prev <= PERIOD * 3 // 2
+            if covered[k] and not joins:
                 if cur:
                     runs.append(cur)
                 cur = []
-            if flags[k]:
+            if covered[k]:
                 cur.append(can_t[k])
                 prev = can_t[k]
             else:
@@ -241,7 +249,7 @@ def main():
             c = read_counter(rgb, shape[1], shape[0])
             if c != i:
                 fail(f"{drive}: the frame at CAN time {x} shows counter {c}, the truth says frame {i}")
-        print(f"{drive}: offset {offset / 1e9:+.3f} s, {int(flags.sum())} of {len(flags)} frames labelled, "
+        print(f"{drive}: offset {offset / 1e9:+.3f} s, {int(flags.sum())} of {len(flags)} frames labelled, {int(covered.sum())} covered by CAN, "
               f"{len(runs)} blocks, {len(got)} clips ({splits or '-'}), {frames.num_rows} clip frames' counters ok")
     check_augmented(out)
     print(f"labels of {checked} frames within one DBC step plus interpolation error; worst |label - truth|: "
