@@ -61,6 +61,7 @@ stages:
     input: augment.frames
     table: frames
     partition_by: split
+    describe: true               # frames/_dataset.json: fps, shape, labels, splits, statistics
   - id: clips_sink
     type: parquet_sink
     input: augment.clips

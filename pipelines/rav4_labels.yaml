@@ -41,6 +41,7 @@ stages:
     input: clip.frames
     table: label_clips
     partition_by: split
+    describe: true               # frames/_dataset.json: fps, shape, labels, splits, statistics
   - id: clips_sink
     type: parquet_sink
     input: clip.clips

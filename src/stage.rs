@@ -382,6 +382,12 @@ pub trait Stage: Send + Sync + fmt::Debug {
     }
     /// One instance for one worker.
     fn instantiate(&self, worker: &WorkerCtx) -> Instance;
+    /// Called once, on process 0, after every drive of the run is committed: for what is
+    /// computed over the whole output (a dataset's description). Returns a line for the run
+    /// summary; an error becomes a warning of the run.
+    fn finish_run(&self) -> Result<Option<String>, String> {
+        Ok(None)
+    }
 }
 
 /// Runs stages on batches without timely: calls the hooks in the order the engine does and

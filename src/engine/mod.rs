@@ -80,6 +80,8 @@ pub struct Summary {
     pub wall: Duration,
     /// Warnings from validation (DBC constructs not decoded, ...) and discovery.
     pub warnings: Vec<String>,
+    /// What stages did after the run (`described OUT/frames/_dataset.json`).
+    pub notes: Vec<String>,
 }
 
 impl Summary {
@@ -134,6 +136,7 @@ impl Summary {
             "drives_per_split": self.stats.iter().filter_map(|(k, v)| Some((k.strip_prefix("drives/")?, *v))).collect::<BTreeMap<_, _>>(),
             "issues": self.issues,
             "warnings": self.warnings,
+            "notes": self.notes,
             "wall_s": self.wall.as_secs_f64(),
             "rows_per_s": if self.wall.as_secs_f64() > 0.0 { self.rows_written() as f64 / self.wall.as_secs_f64() } else { 0.0 },
         })
@@ -201,6 +204,9 @@ impl std::fmt::Display for Summary {
         }
         if self.issues.len() > 20 {
             writeln!(f, "  ... {} more in the quarantine table", self.issues.len() - 20)?;
+        }
+        for n in &self.notes {
+            writeln!(f, "{n}")?;
         }
         for w in &self.warnings {
             writeln!(f, "warning: {w}")?;
@@ -295,6 +301,15 @@ pub fn run(pipeline: Arc<Pipeline>, opts: &RunOptions) -> Result<Summary, Engine
     let mut issues = std::mem::take(&mut *issues.lock().expect("issues"));
     issues.sort_by(|a, b| (&a.drive, &a.file, &a.stage).cmp(&(&b.drive, &b.file, &b.stage)));
     summary.issues = issues;
+    if opts.process == 0 {
+        for decl in &pipeline.stages {
+            match decl.stage.finish_run() {
+                Ok(Some(note)) => summary.notes.push(note),
+                Ok(None) => {}
+                Err(e) => summary.warnings.push(format!("stage `{}`: {e}", decl.id)),
+            }
+        }
+    }
     summary.wall = start.elapsed();
     if opts.process == 0 {
         let path = pipeline_output.join("_dashflow_summary.json");

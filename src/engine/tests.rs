@@ -286,6 +286,7 @@ fn identical_files_for_one_and_two_workers() {
             row_group_bytes: 1 << 20,
             zstd_level: 3,
             partition_by: None,
+            describe: false,
         };
         let sink = Arc::new(ParquetSink::new(spec, &root.join("out"), "joined"));
         let p = join_pipeline(&root, &[500, 400, 300, 200, 100], &log, sink);

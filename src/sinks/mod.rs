@@ -1,3 +1,4 @@
 //! Output sinks.
 
+pub mod describe;
 pub mod parquet;

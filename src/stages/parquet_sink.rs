@@ -41,6 +41,10 @@ pub struct SinkSpec {
     /// the drive: `table/split=train/drive=X/`.
     #[serde(default)]
     pub partition_by: Option<String>,
+    /// After the run, describe the table in `<table>/_dataset.json` (frame rate and shape,
+    /// labels and units, per split: drives, clips, hours, label statistics and histograms).
+    #[serde(default)]
+    pub describe: bool,
 }
 
 fn default_max_rows() -> usize {
@@ -107,12 +111,14 @@ fn parse(node: &Node, ctx: &mut Ctx<'_>, inputs: &[&Port]) -> Option<Arc<dyn Sta
 #[derive(Debug)]
 pub struct ParquetSink {
     layout: Layout,
+    describe: bool,
 }
 
 impl ParquetSink {
     /// A sink writing `spec.table` under `root`, of rows of table kind `kind`.
     pub fn new(spec: SinkSpec, root: &Path, kind: &str) -> Self {
         Self {
+            describe: spec.describe,
             layout: Layout {
                 root: root.to_path_buf(),
                 table: spec.table,
@@ -134,6 +140,18 @@ impl Stage for ParquetSink {
 
     fn writes(&self) -> Option<&str> {
         Some(&self.layout.table)
+    }
+
+    fn finish_run(&self) -> Result<Option<String>, String> {
+        if !self.describe {
+            return Ok(None);
+        }
+        let table = self.layout.root.join(&self.layout.table);
+        if !table.is_dir() {
+            return Ok(None);
+        }
+        let path = crate::sinks::describe::write(&table)?;
+        Ok(Some(format!("described {}", path.display())))
     }
 
     fn instantiate(&self, _worker: &WorkerCtx) -> Instance {
@@ -237,6 +255,7 @@ mod tests {
             row_group_bytes: 1 << 20,
             zstd_level: 3,
             partition_by: None,
+            describe: false,
         };
         ParquetSink::new(spec, root, "t")
     }

@@ -252,8 +252,37 @@ def main():
         print(f"{drive}: offset {offset / 1e9:+.3f} s, {int(flags.sum())} of {len(flags)} frames labelled, {int(covered.sum())} covered by CAN, "
               f"{len(runs)} blocks, {len(got)} clips ({splits or '-'}), {frames.num_rows} clip frames' counters ok")
     check_augmented(out)
+    check_description(out)
     print(f"labels of {checked} frames within one DBC step plus interpolation error; worst |label - truth|: "
           + ", ".join(f"{l} {worst[l]:.4f}" for l in LABELS if l != "lead_present"))
+
+
+def check_description(out):
+    """frames/_dataset.json against the tables themselves."""
+    d = json.load(open(os.path.join(out, "frames", "_dataset.json")))
+    if d["fps"] != FPS_OUT or d["frame"]["shape"] != [256, 256, 3]:
+        fail(f"_dataset.json: fps {d['fps']}, shape {d['frame']['shape']}")
+    clips = table(out, "clips")
+    for split, v in d["splits"].items():
+        c = clips.filter((pc.field("split") == split) & pc.field("augmentation").is_null())
+        if v["clips"] != c.num_rows or v["frames"] != c.num_rows * CLIP:
+            fail(f"_dataset.json: split {split} has {v['clips']} clips, {v['frames']} frames; the clips table {c.num_rows}")
+        if abs(v["hours"] - c.num_rows * CLIP / FPS_OUT / 3600) > 1e-12:
+            fail(f"_dataset.json: split {split} hours {v['hours']}")
+        f = table(out, "frames", columns=LABELS, filt=(pc.field("split") == split) & pc.field("augmentation").is_null())
+        for l in ("speed_kmh", "yaw_rate_dps", "lead_distance_m"):
+            x = f[l].drop_null().to_numpy()
+            st = v["labels"][l]
+            if st["count"] != len(x) or abs(st["mean"] - x.mean()) > 1e-9 or abs(st["std"] - x.std(ddof=1)) > 1e-6:
+                fail(f"_dataset.json: {split} {l} count/mean/std {st['count']} {st['mean']} {st['std']}, numpy {len(x)} {x.mean()} {x.std(ddof=1)}")
+            h = st["histogram"]
+            if sum(h["counts"]) + h["below"] + h["above"] != len(x):
+                fail(f"_dataset.json: {split} {l} histogram does not add up")
+            inside = (x >= h["edges"][0]) & (x < h["edges"][-1])
+            want, _ = np.histogram(x[inside], bins=h["edges"])
+            if want.tolist() != h["counts"]:
+                fail(f"_dataset.json: {split} {l} histogram {h['counts']} != numpy {want.tolist()}")
+    print(f"_dataset.json: {sorted((k, v['clips']) for k, v in d['splits'].items())} agree with the tables")
 
 
 def check_augmented(out):
