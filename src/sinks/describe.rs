@@ -168,9 +168,9 @@ pub fn describe(table: &Path) -> Result<Value, String> {
             let aug = b.column_by_name("augmentation").map(|c| c.as_string::<i32>().clone());
             let ids = b.column_by_name("clip_id").map(|c| c.as_string::<i32>().clone());
             let original: Vec<bool> = (0..b.num_rows()).map(|i| aug.as_ref().is_none_or(|a| a.is_null(i))).collect();
-            for i in 0..b.num_rows() {
+            for (i, &orig) in original.iter().enumerate() {
                 let id = ids.as_ref().map(|c| c.value(i).to_string());
-                match (original[i], id) {
+                match (orig, id) {
                     (true, Some(id)) => {
                         s.clips.insert(id);
                     }
