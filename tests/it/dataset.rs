@@ -64,6 +64,9 @@ fn generated_drives_become_clips_labelled_with_their_truth() {
     python("check_dataset.py", &[&out, &root().join("schemas")]);
     let report = python("check_synth_dataset.py", &[&out, fleet()]);
     eprintln!("{report}");
+    // The README's and docs/DATASET.md's Python examples load it.
+    let docs = python("run_doc_examples.py", &[&out, &root().join("README.md"), &root().join("docs/DATASET.md")]);
+    eprintln!("{docs}");
     // The missing file and the power cut are reported; the coverage of each drive is in the
     // summary.
     let reasons: Vec<&str> = s["issues"].as_array().unwrap().iter().map(|i| i["reason"].as_str().unwrap()).collect();
