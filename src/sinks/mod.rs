@@ -1,4 +1,5 @@
 //! Output sinks.
 
 pub mod describe;
+pub mod lerobot;
 pub mod parquet;

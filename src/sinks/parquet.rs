@@ -371,7 +371,7 @@ fn byte_columns(schema: &arrow::datatypes::Schema) -> Vec<ColumnPath> {
 /// exchange of the two folders (a reader sees the old files or the new, never neither), after
 /// which the old files, now at `src`, are removed. On a file system without `renameat2`, the
 /// old folder is moved aside first.
-fn replace_dir(src: &Path, dest: &Path) -> Result<(), SinkError> {
+pub(crate) fn replace_dir(src: &Path, dest: &Path) -> Result<(), SinkError> {
     use rustix::fs::{CWD, RenameFlags, renameat_with};
     match renameat_with(CWD, src, CWD, dest, RenameFlags::NOREPLACE) {
         Ok(()) => return Ok(()),

@@ -8,6 +8,7 @@ pub mod can_decode;
 pub mod can_read;
 pub mod clip;
 pub mod label_grid;
+pub mod lerobot_export;
 pub mod parquet_sink;
 pub mod select;
 pub mod split;
@@ -36,16 +37,17 @@ pub struct StageKind {
 /// Every stage kind, in the order `dashflow validate` lists them.
 pub fn registry() -> &'static [StageKind] {
     static KINDS: &[StageKind] = &[
-        can_read::KIND,     // CAN logs -> frames
-        video_decode::KIND, // video files -> frames
-        can_decode::KIND,   // frames -> signals, kinematics
-        select::KIND,       // keep and rename columns
-        align::KIND,        // frames + kinematics -> labelled frames on the CAN clock, coverage
-        label_grid::KIND,   // kinematics -> labels on a regular grid, coverage
-        split::KIND,        // any table -> the same with each drive's `split`
-        clip::KIND,         // labelled frames -> fixed windows inside usable blocks, clips
-        augment::KIND,      // clips -> the same with flipped and time-reversed copies
-        parquet_sink::KIND, // any table -> Parquet
+        can_read::KIND,       // CAN logs -> frames
+        video_decode::KIND,   // video files -> frames
+        can_decode::KIND,     // frames -> signals, kinematics
+        select::KIND,         // keep and rename columns
+        align::KIND,          // frames + kinematics -> labelled frames on the CAN clock, coverage
+        label_grid::KIND,     // kinematics -> labels on a regular grid, coverage
+        split::KIND,          // any table -> the same with each drive's `split`
+        clip::KIND,           // labelled frames -> fixed windows inside usable blocks, clips
+        augment::KIND,        // clips -> the same with flipped and time-reversed copies
+        lerobot_export::KIND, // clip frames -> a LeRobot v3.0 dataset
+        parquet_sink::KIND,   // any table -> Parquet
     ];
     KINDS
 }

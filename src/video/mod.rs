@@ -15,6 +15,8 @@ use gstreamer_app as gst_app;
 
 use crate::stage::Reason;
 
+pub mod encode;
+
 /// How to decode.
 #[derive(Debug, Clone, PartialEq)]
 pub struct VideoOptions {

@@ -58,6 +58,9 @@ fn generated_drives_become_clips_labelled_with_their_truth() {
     let out = tmp.path().join("out");
     let p = write_pipeline(tmp.path(), "dataset.yaml", &test_pipeline(fleet(), &out, ""));
     let text = ok(dashflow().arg("run").arg(&p).arg("--workers").arg("2"));
+    // The LeRobot v3.0 export, against the frames and clips it came from.
+    let lerobot = python("check_lerobot.py", &[&out]);
+    eprintln!("{lerobot}");
     let s = summary(&out);
     assert!(s["rows"]["clips"].as_i64().unwrap() > 0, "{text}");
     // Every table holds its contract and the row counts of the summary.

@@ -28,7 +28,8 @@ def main():
         kinds = set()
         for f in files:
             s = pq.read_schema(f)
-            kind = (s.metadata or {}).get(b"dashflow.kind", table.encode()).decode()
+            # The file's key-value metadata (pyarrow's schema metadata is the Arrow schema's).
+            kind = (pq.ParquetFile(f).metadata.metadata or {}).get(b"dashflow.kind", table.encode()).decode()
             kinds.add(kind)
             path = os.path.join(schemas, f"{kind}.json")
             if not os.path.exists(path):

@@ -1,0 +1,182 @@
+//! Encoding RGB frames to an H.264 MP4 file with GStreamer:
+//! `appsrc (RGB) ! videoconvert ! openh264enc ! h264parse ! mp4mux faststart=true ! filesink`:
+//! yuv420p, a key frame every `gop` frames, the index (`moov`) at the front of the file so a
+//! reader seeks without scanning it.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use gstreamer as gst;
+use gstreamer::prelude::*;
+use gstreamer_app as gst_app;
+
+/// An MP4 file being written, frame by frame.
+pub struct Mp4Writer {
+    path: PathBuf,
+    pipeline: gst::Pipeline,
+    src: gst_app::AppSrc,
+    parse: gst::Element,
+    encoded: Arc<AtomicU64>,
+    frames: u64,
+    fps: u32,
+    frame_bytes: usize,
+}
+
+/// Settings of an [`Mp4Writer`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Mp4Spec {
+    /// Frame width, pixels (even).
+    pub width: u32,
+    /// Frame height, pixels (even).
+    pub height: u32,
+    /// Frames per second.
+    pub fps: u32,
+    /// Frames from one key frame to the next.
+    pub gop: u32,
+    /// Target bit rate, bits per second.
+    pub bitrate: u32,
+}
+
+fn err(path: &Path, e: impl std::fmt::Display) -> String {
+    format!("{}: {e}", path.display())
+}
+
+impl Mp4Writer {
+    /// Starts writing `path`.
+    pub fn create(path: &Path, spec: Mp4Spec) -> Result<Self, String> {
+        super::init().map_err(|e| err(path, e))?;
+        let make = |name: &str| {
+            gst::ElementFactory::make(name)
+                .build()
+                .map_err(|_| err(path, format!("GStreamer element `{name}` is missing ({})", super::package_for(name))))
+        };
+        let caps = gst::Caps::builder("video/x-raw")
+            .field("format", "RGB")
+            .field("width", spec.width as i32)
+            .field("height", spec.height as i32)
+            .field("framerate", gst::Fraction::new(spec.fps as i32, 1))
+            .field("pixel-aspect-ratio", gst::Fraction::new(1, 1))
+            .build();
+        let src = gst_app::AppSrc::builder().caps(&caps).format(gst::Format::Time).block(true).is_live(false).build();
+        src.set_property("max-buffers", 4u64);
+        let convert = make("videoconvert")?;
+        let i420 = make("capsfilter")?;
+        i420.set_property("caps", gst::Caps::builder("video/x-raw").field("format", "I420").build());
+        let enc = make("openh264enc")?;
+        // One thread: files are encoded in parallel by the workers instead.
+        enc.set_property("multi-thread", 1u32);
+        enc.set_property("gop-size", spec.gop.max(1));
+        enc.set_property("bitrate", spec.bitrate);
+        let parse = make("h264parse")?;
+        let mux = make("mp4mux")?;
+        mux.set_property("faststart", true);
+        mux.set_property("faststart-file", format!("{}.moov-tmp", path.display()));
+        let sink = make("filesink")?;
+        sink.set_property("location", path.to_string_lossy().as_ref());
+        let pipeline = gst::Pipeline::new();
+        let chain = [src.upcast_ref(), &convert, &i420, &enc, &parse, &mux, &sink];
+        pipeline.add_many(chain).map_err(|e| err(path, e))?;
+        gst::Element::link_many(chain).map_err(|e| err(path, e))?;
+        let encoded = Arc::new(AtomicU64::new(0));
+        let seen = encoded.clone();
+        enc.static_pad("src").expect("openh264enc has a src pad").add_probe(gst::PadProbeType::BUFFER, move |_, _| {
+            seen.fetch_add(1, Ordering::Release);
+            gst::PadProbeReturn::Ok
+        });
+        pipeline.set_state(gst::State::Playing).map_err(|e| err(path, e))?;
+        Ok(Self {
+            path: path.to_path_buf(),
+            pipeline,
+            src,
+            parse,
+            encoded,
+            frames: 0,
+            fps: spec.fps,
+            frame_bytes: (spec.width * spec.height * 3) as usize,
+        })
+    }
+
+    /// Appends one frame (`height * width * 3` RGB bytes, row-major).
+    pub fn push(&mut self, rgb: &[u8]) -> Result<(), String> {
+        if rgb.len() != self.frame_bytes {
+            return Err(err(&self.path, format!("a frame of {} bytes, not {}", rgb.len(), self.frame_bytes)));
+        }
+        let pts = |i: u64| i * 1_000_000_000 / self.fps as u64;
+        let mut buffer = gst::Buffer::from_slice(rgb.to_vec());
+        {
+            let b = buffer.get_mut().expect("a new buffer is writable");
+            b.set_pts(gst::ClockTime::from_nseconds(pts(self.frames)));
+            b.set_duration(gst::ClockTime::from_nseconds(pts(self.frames + 1) - pts(self.frames)));
+        }
+        self.frames += 1;
+        self.src.push_buffer(buffer).map_err(|e| err(&self.path, format!("encoding failed: {e:?}")))?;
+        Ok(())
+    }
+
+    /// Ends the stream and waits for the file to be complete.
+    pub fn finish(self) -> Result<u64, String> {
+        // End the stream after the encoder rather than through it: openh264enc's drain at EOS
+        // makes libopenh264 print a spurious "cmInitParaError", and the encoder has no
+        // look-ahead, so once every frame has come out there is nothing left to drain.
+        let bus = self.pipeline.bus().expect("a pipeline has a bus");
+        let mut eos_sent = false;
+        let result = loop {
+            if !eos_sent && self.encoded.load(Ordering::Acquire) >= self.frames {
+                self.parse.static_pad("sink").expect("h264parse has a sink pad").send_event(gst::event::Eos::new());
+                eos_sent = true;
+            }
+            let wait = if eos_sent { gst::ClockTime::NONE } else { Some(gst::ClockTime::from_mseconds(2)) };
+            match bus.timed_pop_filtered(wait, &[gst::MessageType::Eos, gst::MessageType::Error]) {
+                Some(msg) => match msg.view() {
+                    gst::MessageView::Error(e) => {
+                        break Err(err(&self.path, format!("encoding failed: {}", e.error())));
+                    }
+                    _ => break Ok(self.frames),
+                },
+                None if eos_sent => break Err(err(&self.path, "the pipeline ended without end-of-stream")),
+                None => {}
+            }
+        };
+        let _ = self.pipeline.set_state(gst::State::Null);
+        result
+    }
+}
+
+impl Drop for Mp4Writer {
+    fn drop(&mut self) {
+        let _ = self.pipeline.set_state(gst::State::Null);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn frames_go_in_and_the_index_comes_first() {
+        let tmp = tempfile::tempdir().unwrap();
+        let path = tmp.path().join("a.mp4");
+        let spec = Mp4Spec { width: 64, height: 48, fps: 5, gop: 5, bitrate: 200_000 };
+        let mut w = Mp4Writer::create(&path, spec).unwrap();
+        for i in 0..12u8 {
+            w.push(&vec![i * 20; 64 * 48 * 3]).unwrap();
+        }
+        assert_eq!(w.finish().unwrap(), 12);
+        let data = std::fs::read(&path).unwrap();
+        let (moov, mdat) = (find(&data, b"moov"), find(&data, b"mdat"));
+        assert!(moov.unwrap() < mdat.unwrap(), "moov after mdat");
+        // Decoded back: 12 frames.
+        let opts = crate::video::VideoOptions { fps_num: 5, fps_den: 1, width: 64, height: 48, ..Default::default() };
+        let mut r = crate::video::VideoReader::open(&path, &opts).unwrap();
+        let mut n = 0;
+        while r.next_frame().is_some() {
+            n += 1;
+        }
+        assert_eq!(n, 12);
+    }
+
+    fn find(data: &[u8], kind: &[u8; 4]) -> Option<usize> {
+        data.windows(4).position(|w| w == kind)
+    }
+}
