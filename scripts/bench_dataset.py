@@ -17,6 +17,8 @@ For each fleet it runs, on W workers:
                  coverage tables;
   dataset, no augmentation   the same without the augment stage (its copies are extra rows to
                  write: 3x the pixels of every training clip);
+  dataset + LeRobot export   the dataset with a `lerobot_export` stage (every clip encoded to
+                 H.264 once more);
 and prints hours of drive per hour of wall time (goal: 27x, the paper's 18 h in 40 min) and the
 dataset's wall over the video stage's (goal: within 10 %).
 --memory: peak RSS of the dataset pipeline on one generated 5-minute drive and one 30-minute
@@ -91,7 +93,10 @@ def throughput(kind, workers, work):
     hours = sum(MINUTES) / 60
     print(f"{kind}: {len(MINUTES)} drives, {sum(MINUTES)} min of 720p 30 fps, {workers} workers", flush=True)
     results = {}
-    for name, body in [("video alone", VIDEO_ONLY), ("dataset", stages(True)), ("dataset, no augmentation", stages(False))]:
+    lerobot = stages(True) + "  - id: lerobot\n    type: lerobot_export\n    input: augment.frames\n"
+    runs = [("video alone", VIDEO_ONLY), ("dataset", stages(True)), ("dataset, no augmentation", stages(False)),
+            ("dataset + LeRobot export", lerobot)]
+    for name, body in runs:
         wall, s, _ = run(fleet, body, workers, work)
         results[name] = wall
         rows = s["rows"]
@@ -101,7 +106,8 @@ def throughput(kind, workers, work):
         print(f"  {name:26s} wall {wall:7.1f} s  {hours / (wall / 3600):6.1f}x real time{extra}", flush=True)
     v = results["video alone"]
     print(f"  dataset / video alone: {results['dataset'] / v:.2f} (goal <= 1.10); "
-          f"without augmentation {results['dataset, no augmentation'] / v:.2f}", flush=True)
+          f"without augmentation {results['dataset, no augmentation'] / v:.2f}; "
+          f"with the LeRobot export {results['dataset + LeRobot export'] / v:.2f}", flush=True)
 
 
 def memory(workers, work):

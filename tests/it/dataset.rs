@@ -56,7 +56,8 @@ fn python(script: &str, args: &[&Path]) -> String {
 fn generated_drives_become_clips_labelled_with_their_truth() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("out");
-    let p = write_pipeline(tmp.path(), "dataset.yaml", &test_pipeline(fleet(), &out, ""));
+    let lerobot = "  - id: lerobot\n    type: lerobot_export\n    input: augment.frames\n";
+    let p = write_pipeline(tmp.path(), "dataset.yaml", &test_pipeline(fleet(), &out, lerobot));
     let text = ok(dashflow().arg("run").arg(&p).arg("--workers").arg("2"));
     // The LeRobot v3.0 export, against the frames and clips it came from.
     let lerobot = python("check_lerobot.py", &[&out]);

@@ -25,6 +25,9 @@ def main():
         for root, dirs, names in os.walk(os.path.join(out, table)):
             dirs[:] = [d for d in dirs if not d.startswith(".")]
             files += [os.path.join(root, n) for n in names if n.endswith(".parquet")]
+        if os.path.exists(os.path.join(out, table, "meta", "info.json")):
+            print(f"{table}: a LeRobot export, not a table (tests/py/check_lerobot.py checks it)")
+            continue
         kinds = set()
         for f in files:
             s = pq.read_schema(f)
