@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # The main job on the shipped demo: set up, build, run pipelines/demo.yaml (three generated
 # drives, one with bad input), then generate two drives with dashcam video and CAN logs
-# (`dashflow synth`, with faults) and run pipelines/synth_drives.yaml on them, and print where
-# the datasets went. Arguments go to both runs (for example --workers 2).
+# (`dashflow synth`, with faults) and run pipelines/synth_drives.yaml and pipelines/dataset.yaml
+# (the paper's training dataset: labelled 40 s clips, split and augmented) on them, and print
+# where the datasets went. Arguments go to every run (for example --workers 2).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh
@@ -10,6 +11,8 @@ cargo build --release --locked
 ./target/release/dashflow validate pipelines/demo.yaml
 ./target/release/dashflow run pipelines/demo.yaml "$@"
 echo "dataset: $(pwd)/out/demo (read it with pyarrow.dataset.dataset('out/demo/kinematics', partitioning='hive'))"
-./target/release/dashflow synth out/synth --drives 2 --minutes 3 --seed 1 --faults
+./target/release/dashflow synth out/synth --drives 4 --minutes 3 --seed 1 --faults
 ./target/release/dashflow run pipelines/synth_drives.yaml "$@"
 echo "dataset: $(pwd)/out/synth_dataset (truth beside each drive in out/synth/drive_*/)"
+./target/release/dashflow run pipelines/dataset.yaml "$@"
+echo "dataset: $(pwd)/out/dataset (clips by split; frames/_dataset.json describes it; see the README's example)"

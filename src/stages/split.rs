@@ -302,6 +302,42 @@ mod tests {
     }
 
     #[test]
+    fn by_duration_balances_hours_not_drives() {
+        let tmp = tempfile::tempdir().unwrap();
+        // One 100 s drive and nine 10 s ones: half the hours is the long drive alone.
+        let lengths = [100u32, 10, 10, 10, 10, 10, 10, 10, 10, 10];
+        for (i, secs) in lengths.iter().enumerate() {
+            let d = tmp.path().join(format!("d{i}"));
+            std::fs::create_dir_all(&d).unwrap();
+            let text = format!("(1000.000000) can0 0B4#00\n({}.000000) can0 0B4#00\n", 1000 + secs);
+            std::fs::write(d.join("can.log"), text).unwrap();
+        }
+        let node =
+            crate::config::yaml::parse("id: s\ntype: split\nby: duration\nfractions: {train: 0.5, validation: 0.5}\n")
+                .unwrap()
+                .unwrap();
+        let mut problems = crate::config::Problems::default();
+        let (mut cache, mut warnings) = (HashMap::new(), Vec::new());
+        let drives: crate::config::DrivesSpec =
+            serde_json::from_value(serde_json::json!({"path": tmp.path(), "can": ["*.log"]})).unwrap();
+        let mut ctx = Ctx {
+            dir: Path::new("."),
+            problems: &mut problems,
+            dbc_cache: &mut cache,
+            drives: &drives,
+            output: Path::new("."),
+            warnings: &mut warnings,
+        };
+        let spec: SplitSpec = stage_config(&node, ctx.problems).unwrap();
+        let split = by_duration(&spec, &node, &mut ctx).expect("drives measured");
+        assert_eq!(split.len(), lengths.len());
+        let long = &split["d0"];
+        for i in 1..lengths.len() {
+            assert_ne!(&split[&format!("d{i}")], long, "a short drive joined the long one: {split:?}");
+        }
+    }
+
+    #[test]
     fn a_log_span_comes_from_its_first_and_last_lines() {
         let tmp = tempfile::tempdir().unwrap();
         let p = tmp.path().join("can.log");

@@ -66,6 +66,7 @@ impl Mp4Writer {
         let enc = make("openh264enc")?;
         // One thread: files are encoded in parallel by the workers instead.
         enc.set_property("multi-thread", 1u32);
+        enc.set_property_from_str("complexity", "low");
         enc.set_property("gop-size", spec.gop.max(1));
         enc.set_property("bitrate", spec.bitrate);
         let parse = make("h264parse")?;
