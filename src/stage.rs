@@ -257,6 +257,13 @@ pub trait Operator {
     }
     /// Every input has ended the drive: the last output of the drive.
     fn on_drive_end(&mut self, _drive: &DriveCtx, _out: &mut Out) {}
+    /// After `on_drive_end`, more of the drive's last output, at most `budget` batches per
+    /// call: for an operator that held a drive's rows until its end (`align` waiting for the
+    /// drive's clock offset), so they go out a few at a time rather than all at once. The
+    /// engine calls it until it says `Done`, then forwards the drive's end. Default: nothing.
+    fn drain_drive(&mut self, _drive: &DriveCtx, _budget: usize, _out: &mut Out) -> Progress {
+        Progress::Done
+    }
 }
 
 /// One worker's instance of a stage.
@@ -431,10 +438,15 @@ pub mod harness {
             out
         }
 
-        /// The drive ends.
+        /// The drive ends (with everything `drain_drive` emits, one batch at a time).
         pub fn end(&mut self, drive: &DriveCtx) -> Out {
             let mut out = Out::new(&self.stage);
             self.op.on_drive_end(drive, &mut out);
+            let mut calls = 0;
+            while self.op.drain_drive(drive, 1, &mut out) == Progress::More {
+                calls += 1;
+                assert!(calls < 10_000_000, "the operator never finished draining the drive");
+            }
             out
         }
 

@@ -196,7 +196,10 @@ pub fn operator<'s>(
     let merged = if n == 1 { tagged.into_iter().next().expect("one input") } else { scope.concatenate(tagged) };
     let buffered: Vec<bool> = modes.iter().map(|m| *m == InputMode::Buffered).collect();
     let mut drives: HashMap<u64, OpDrive> = HashMap::new();
-    merged.unary_frontier(Pipeline, &format!("stage:{id}"), move |_cap, _info| {
+    // Drives whose end the operator is still emitting output for (`drain_drive`), in order.
+    let mut draining: VecDeque<(Capability<u64>, Arc<DriveCtx>)> = VecDeque::new();
+    merged.unary_frontier(Pipeline, &format!("stage:{id}"), move |_cap, info| {
+        let activator = scope.activator_for(info.address.clone());
         move |(input, _frontier), output| {
             input.for_each(|cap, data| {
                 for (i, msg) in data.drain(..) {
@@ -237,15 +240,31 @@ pub fn operator<'s>(
                         let d = drives.remove(&seq).expect("present");
                         let mut out = Out::new(&stage);
                         op.on_drive_end(&d.ctx, &mut out);
-                        let mut s = output.session(&d.cap);
-                        s.give_iterator(messages(seq, out));
-                        s.give(Msg::End(seq));
-                        if let Some(g) = &gate {
-                            g.forget(seq);
-                        }
+                        output.session(&d.cap).give_iterator(messages(seq, out));
+                        draining.push_back((d.cap, d.ctx));
                     }
                 }
             });
+            // The drives' last output, a few batches per activation (so downstream operators
+            // drain them first), then their ends.
+            let mut budget = BATCHES_PER_ACTIVATION;
+            while budget > 0 {
+                let Some((cap, ctx)) = draining.front() else { break };
+                let mut out = Out::new(&stage);
+                let progress = op.drain_drive(ctx, budget, &mut out);
+                budget = budget.saturating_sub(out.batches.len().max(1));
+                output.session(cap).give_iterator(messages(ctx.seq, out));
+                if progress == Progress::Done {
+                    let (cap, ctx) = draining.pop_front().expect("front");
+                    output.session(&cap).give(Msg::End(ctx.seq));
+                    if let Some(g) = &gate {
+                        g.forget(ctx.seq);
+                    }
+                }
+            }
+            if !draining.is_empty() {
+                activator.activate();
+            }
         }
     })
 }

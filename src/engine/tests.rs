@@ -315,3 +315,79 @@ fn files(dir: &Path) -> Vec<(std::path::PathBuf, Vec<u8>)> {
     out.sort();
     out
 }
+
+/// Holds every batch of a drive and gives them back at its end, one per `drain_drive` call.
+#[derive(Debug)]
+struct Holder {
+    log: Log,
+    ports: [Port; 1],
+}
+
+struct HolderRun {
+    log: Log,
+    held: std::collections::HashMap<u64, std::collections::VecDeque<RecordBatch>>,
+}
+
+impl Stage for Holder {
+    fn outputs(&self) -> &[Port] {
+        &self.ports
+    }
+    fn instantiate(&self, _w: &WorkerCtx) -> Instance {
+        Instance::Operator(Box::new(HolderRun { log: self.log.clone(), held: Default::default() }))
+    }
+}
+
+impl Operator for HolderRun {
+    fn on_batch(&mut self, drive: &DriveCtx, _input: usize, batch: &RecordBatch, _out: &mut Out) {
+        self.held.entry(drive.seq).or_default().push_back(batch.clone());
+    }
+    fn drain_drive(&mut self, drive: &DriveCtx, budget: usize, out: &mut Out) -> Progress {
+        assert!(budget >= 1);
+        let q = self.held.entry(drive.seq).or_default();
+        if let Some(b) = q.pop_front() {
+            self.log.lock().unwrap().push(format!("drain {} {}", drive.id, q.len()));
+            out.batch(0, b);
+        }
+        if q.is_empty() {
+            self.held.remove(&drive.seq);
+            Progress::Done
+        } else {
+            Progress::More
+        }
+    }
+}
+
+// An operator that held a drive's rows (align waiting for its clock offset) gives them back at
+// the drive's end a few at a time: each reaches the sink before the drive's end, and the sink
+// sees the first ones before the last are drained (they never all sit in one activation).
+#[test]
+fn held_rows_are_drained_a_few_at_a_time_before_the_drive_ends() {
+    let tmp = tempfile::tempdir().unwrap();
+    let log: Log = Arc::default();
+    let stages = vec![
+        decl("large", Vec::new(), Arc::new(TestSource::new("large", 9, &log))),
+        decl(
+            "hold",
+            vec![input(0, InputMode::Streamed)],
+            Arc::new(Holder { log: log.clone(), ports: [Port::new("out", "held", schema())] }),
+        ),
+        decl("sink", vec![input(1, InputMode::Streamed)], Arc::new(Recorder { log: log.clone() })),
+    ];
+    let p = Pipeline {
+        file: tmp.path().join("test.yaml"),
+        name: "test".into(),
+        drives: drives(&tmp.path().join("drives"), &[200, 100]),
+        output: tmp.path().join("out"),
+        stages,
+        warnings: Vec::new(),
+    };
+    run(Arc::new(p), &RunOptions { workers: 1, ..Default::default() }).unwrap();
+    let log = log.lock().unwrap().clone();
+    for d in ["d0", "d1"] {
+        let sunk: Vec<usize> = (0..9).map(|n| position(&log, &format!("sink large {d} {n}"))).collect();
+        assert!(sunk.windows(2).all(|w| w[0] < w[1]), "{d}: out of order: {log:#?}");
+        let end = position(&log, &format!("sink end {d}"));
+        assert!(sunk.iter().all(|&i| i < end), "{d}: {log:#?}");
+        assert!(sunk[0] < position(&log, &format!("drain {d} 0")), "{d}: drained all at once: {log:#?}");
+    }
+}
