@@ -55,6 +55,21 @@ enum Cmd {
         #[arg(long)]
         cores: Option<usize>,
     },
+    /// Estimate every drive's camera-to-CAN clock offset (the pipeline's `align` stage with
+    /// `offset: auto`) and print them, without building the dataset.
+    Align {
+        /// The pipeline YAML.
+        pipeline: PathBuf,
+        /// Worker threads (default: the number of cores).
+        #[arg(short, long)]
+        workers: Option<usize>,
+        /// Cores the threads share (default: the number of cores).
+        #[arg(long)]
+        cores: Option<usize>,
+        /// Print JSON (one object per drive) instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
     /// Generate drives with known ground truth: dashcam video (H.264 MP4 files) and CAN logs
     /// (encoded through a DBC) of the same scripted drives, the true kinematics and events as
     /// Parquet, and synth.json with the clocks and files of each drive.
@@ -98,6 +113,9 @@ enum Cmd {
         /// Video files encoded at once (default: one per core).
         #[arg(long, default_value_t = 0)]
         threads: usize,
+        /// Every drive cruises straight at one speed (no turns, stops or other events).
+        #[arg(long)]
+        cruise: bool,
     },
     /// Print the contract of a table schema (what schemas/<table>.json holds).
     Schema {
@@ -223,6 +241,30 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
+        Cmd::Align { pipeline, workers, cores, json } => {
+            let p = match dashflow::plan::load(&pipeline) {
+                Ok(p) => p,
+                Err(d) => {
+                    eprintln!("{d}");
+                    return Ok(ExitCode::from(2));
+                }
+            };
+            let workers = workers.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+            match dashflow::offsets::estimate(&p, &RunOptions { workers, cores, ..Default::default() })? {
+                None => {
+                    eprintln!("error: {} has no `align` stage with `offset: auto`", pipeline.display());
+                    Ok(ExitCode::from(2))
+                }
+                Some(report) => {
+                    if json {
+                        println!("{}", serde_json::to_string_pretty(&report.to_json()).expect("json"));
+                    } else {
+                        print!("{report}");
+                    }
+                    Ok(ExitCode::SUCCESS)
+                }
+            }
+        }
         Cmd::Synth {
             out,
             drives,
@@ -237,9 +279,11 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
             fps,
             file_seconds,
             threads,
+            cruise,
         } => {
             let video = (!no_video).then_some(dashflow::synth::VideoSpec { width, height, fps, file_seconds });
-            let cfg = dashflow::synth::SynthConfig { drives, minutes, seed, dbc, faults, video, can_format, threads };
+            let cfg =
+                dashflow::synth::SynthConfig { drives, minutes, seed, dbc, faults, video, can_format, threads, cruise };
             let started = std::time::Instant::now();
             let dirs = dashflow::synth::generate(&out, &cfg)?;
             println!(

@@ -40,6 +40,7 @@ pub fn table_schema(table: &str) -> Option<SchemaRef> {
         "label_clips" => Arc::new(clipped_schema(&grid_schema(5.0))),
         "clips" => clips_schema(false),
         "coverage" => coverage_schema(),
+        "alignment" => alignment_schema(),
         _ => return None,
     })
 }
@@ -189,6 +190,26 @@ pub fn grid_schema(fps: f64) -> SchemaRef {
     Arc::new(Schema::new_with_metadata(fields, meta))
 }
 
+/// Schema of the alignment table: one row per drive, the camera offset estimated from the data
+/// (`offset: auto`) and the one applied.
+pub fn alignment_schema() -> SchemaRef {
+    static S: OnceLock<SchemaRef> = OnceLock::new();
+    S.get_or_init(|| {
+        Arc::new(Schema::new(vec![
+            Field::new("estimated_offset_ns", DataType::Int64, true),
+            Field::new("confidence", DataType::Float64, false),
+            Field::new("peak", DataType::Float64, false),
+            Field::new("signals", DataType::Utf8, false),
+            Field::new("motion_s", DataType::Float64, false),
+            Field::new("drift_ns_per_s", DataType::Float64, true),
+            Field::new("configured_offset_ns", DataType::Int64, false),
+            Field::new("applied_offset_ns", DataType::Int64, true),
+            Field::new("applied_from", DataType::Utf8, false),
+        ]))
+    })
+    .clone()
+}
+
 /// All table kinds with a contract.
 pub const TABLES: &[&str] = &[
     "can_frames",
@@ -203,6 +224,7 @@ pub const TABLES: &[&str] = &[
     "label_clips",
     "clips",
     "coverage",
+    "alignment",
 ];
 
 /// The pyarrow name of an Arrow type (`timestamp[ns, tz=UTC]`, `dictionary<values=string, ...>`).

@@ -109,6 +109,8 @@ reasons! {
     VideoOverlap = "video_overlap",
     /// A drive's metadata file could not be used.
     BadMetadata = "bad_metadata",
+    /// A drive's camera offset could not be estimated from its data with confidence.
+    OffsetNotFound = "offset_not_found",
 }
 
 impl fmt::Display for Reason {
@@ -394,6 +396,11 @@ pub trait Stage: Send + Sync + fmt::Debug {
     /// summary; an error becomes a warning of the run.
     fn finish_run(&self) -> Result<Option<String>, String> {
         Ok(None)
+    }
+    /// A variant of the stage for a command (`dashflow align` asks `align` for
+    /// `estimate_offsets`); `None` when it has none.
+    fn variant(&self, _name: &str) -> Option<Arc<dyn Stage>> {
+        None
     }
 }
 

@@ -11,7 +11,20 @@
 //!   max_gap_s: 0.5              # or one threshold for every label
 //!   can_gap_s: 1.0              # no kinematics row for longer than this ends a usable block
 //!   rel_speed_class_kmh: 2.0    # |relative speed| below this is `steady`
+//!   offset: auto                # estimate each drive's offset from the data (see below)
+//!   search_s: 10                # ... within +-10 s of camera_offset_s
+//!   min_confidence: 0.2         # ... used only above this confidence
+//!   fallback: none              # ... else: none (frames unlabelled) or configured (camera_offset_s)
 //! ```
+//!
+//! With `offset: auto`, each drive's offset is found by matching the rotation seen in its
+//! frames with the CAN yaw rate (or, on a drive that never turns, its standstill-to-moving
+//! transitions; see [`crate::clock`]). The frames of a drive are held on disk
+//! ([`crate::spill`]) until its end, when the offset is known, and then go out a few batches
+//! at a time. A drive's offset file still wins where it gives `camera_offset_ns`. A drive whose
+//! estimate is not confident gets an `offset_not_found` quarantine row and the fallback, never a
+//! guess. A third output, `alignment`, has a row per drive: the estimate, its confidence, the
+//! signals matched, the seconds of motion, and what was applied.
 //!
 //! The kinematics of a drive are buffered (they are small) and every frame streams through:
 //! `can_time = time - camera_offset`. Outputs: `frames` (the input's columns and the label
@@ -35,7 +48,9 @@ use crate::config::yaml::Node;
 use crate::config::{Ctx, stage_config};
 use crate::labels::{self, DriveLabels, FrameLabels};
 pub use crate::schema::coverage_schema;
-use crate::stage::{DriveCtx, InputMode, InputSlot, Instance, Issue, Operator, Out, Port, Reason, Stage, WorkerCtx};
+use crate::stage::{
+    DriveCtx, InputMode, InputSlot, Instance, Issue, Operator, Out, Port, Progress, Reason, Stage, WorkerCtx,
+};
 
 /// The registry entry.
 pub const KIND: StageKind = StageKind {
@@ -124,6 +139,40 @@ struct AlignSpec {
     rel_speed_class_kmh: f64,
     #[serde(default = "default_can_gap_s")]
     can_gap_s: f64,
+    #[serde(default)]
+    offset: Option<OffsetMode>,
+    #[serde(default = "default_search_s")]
+    search_s: f64,
+    #[serde(default = "default_min_confidence")]
+    min_confidence: f64,
+    #[serde(default)]
+    fallback: Fallback,
+}
+
+/// `offset:`: how each drive's offset is found beyond the configured one.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+enum OffsetMode {
+    /// Estimated from the data.
+    Auto,
+}
+
+/// What a drive whose offset could not be estimated gets.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Fallback {
+    /// No offset: its frames are left unlabelled.
+    #[default]
+    None,
+    /// The configured `camera_offset_s`.
+    Configured,
+}
+
+fn default_search_s() -> f64 {
+    10.0
+}
+fn default_min_confidence() -> f64 {
+    crate::clock::Search::default().min_confidence
 }
 
 /// The frame rate a frames schema declares (`dashflow.fps`), or the stage's `fps:`.
@@ -166,6 +215,26 @@ fn parse(node: &Node, ctx: &mut Ctx<'_>, inputs: &[&Port]) -> Option<Arc<dyn Sta
             return None;
         }
     }
+    let auto = spec.offset == Some(OffsetMode::Auto);
+    let pixels = frames.schema.field_with_name("pixels").ok().and_then(|f| {
+        let v: Vec<usize> = serde_json::from_str(f.metadata().get("dashflow.shape")?).ok()?;
+        matches!(v[..], [_, _, 3]).then(|| (v[1], v[0]))
+    });
+    let mut ok = ok;
+    if auto && pixels.is_none() {
+        ctx.problems.at(
+            super::pos_of(node, "offset"),
+            format!(
+                "`offset: auto` reads the frames' pixels: input `{}` has no `pixels` tensor (`encoding: tensor`)",
+                frames.name
+            ),
+        );
+        ok = false;
+    }
+    if !super::positive(spec.search_s) || !(spec.min_confidence.is_finite()) {
+        ctx.problems.at(node.pos, "`search_s` must be positive and `min_confidence` a number");
+        ok = false;
+    }
     if !ok {
         return None;
     }
@@ -174,23 +243,63 @@ fn parse(node: &Node, ctx: &mut Ctx<'_>, inputs: &[&Port]) -> Option<Arc<dyn Sta
     meta.insert("dashflow.fps".to_string(), fps.to_string());
     let schema = Arc::new(labelled.with_metadata(meta));
     let offset_file = spec.offset_file.clone().unwrap_or_else(|| ctx.drives.metadata.clone());
+    let offset_ns = (spec.camera_offset_s * 1e9).round() as i64;
+    let auto = auto.then(|| Auto {
+        search: crate::clock::Search {
+            range_ns: (spec.search_s * 1e9) as i64,
+            center_ns: offset_ns,
+            min_confidence: spec.min_confidence,
+            ..Default::default()
+        },
+        fallback: spec.fallback,
+        spill_root: ctx.output.to_path_buf(),
+        size: pixels.expect("checked"),
+    });
     Some(Arc::new(Align {
-        ports: [Port::new("frames", "labelled_frames", schema), Port::new("coverage", "coverage", coverage_schema())],
-        offset_ns: (spec.camera_offset_s * 1e9).round() as i64,
+        ports: [
+            Port::new("frames", "labelled_frames", schema),
+            Port::new("coverage", "coverage", coverage_schema()),
+            Port::new("alignment", "alignment", crate::schema::alignment_schema()),
+        ],
+        offset_ns,
         offset_file,
         period_ns: (1e9 / fps).round() as i64,
         labels: label_spec,
+        auto,
+        estimate_only: false,
     }))
 }
 
+/// `offset: auto` settings.
+#[derive(Debug, Clone)]
+pub struct Auto {
+    search: crate::clock::Search,
+    fallback: Fallback,
+    /// Where drives' frames wait for their offset (the pipeline's output).
+    spill_root: std::path::PathBuf,
+    /// (width, height) of the frames.
+    size: (usize, usize),
+}
+
 /// The validated stage.
-#[derive(Debug)]
+#[derive(Debug, Clone)]
 pub struct Align {
-    ports: [Port; 2],
+    ports: [Port; 3],
     offset_ns: i64,
     offset_file: String,
     period_ns: i64,
     labels: LabelSpec,
+    auto: Option<Auto>,
+    /// Only estimate offsets (`dashflow align`): no frames out, nothing held.
+    estimate_only: bool,
+}
+
+impl Align {
+    /// The same stage that only estimates and reports each drive's offset (its `alignment`
+    /// rows), for `dashflow align`; `None` without `offset: auto`.
+    pub fn estimating(&self) -> Option<Align> {
+        self.auto.as_ref().map(|_| Align { estimate_only: true, ..self.clone() })
+    }
 }
 
 impl Stage for Align {
@@ -205,8 +314,17 @@ impl Stage for Align {
             offset_file: self.offset_file.clone(),
             period_ns: self.period_ns,
             labels: self.labels.clone(),
+            auto: self.auto.clone(),
+            estimate_only: self.estimate_only,
             drives: HashMap::new(),
         }))
+    }
+
+    fn variant(&self, name: &str) -> Option<Arc<dyn Stage>> {
+        match name {
+            "estimate_offsets" => self.estimating().map(|a| Arc::new(a) as Arc<dyn Stage>),
+            _ => None,
+        }
     }
 }
 
@@ -380,11 +498,23 @@ impl Coverage {
 struct DriveState {
     kinematics: Vec<RecordBatch>,
     labels: Option<DriveLabels>,
+    /// The offset applied, once decided (`Some(None)`: none).
     offset: Option<Option<(i64, String)>>,
+    /// With `offset: auto`: the frames' motion and the frames held until the drive's end.
+    waiting: Option<Waiting>,
+    /// The frames held, being given back at the drive's end.
+    reading: Option<crate::spill::SpillReader>,
     coverage: CoverageAcc,
     /// The last frame's CAN time and file, to find overlapping files.
     last: Option<(i64, String)>,
     overlaps: Vec<(String, String)>,
+}
+
+/// A drive waiting for its estimated offset.
+struct Waiting {
+    motion: crate::clock::Motion,
+    spill: Option<crate::spill::Spill>,
+    failed: bool,
 }
 
 struct AlignOp {
@@ -393,6 +523,8 @@ struct AlignOp {
     offset_file: String,
     period_ns: i64,
     labels: LabelSpec,
+    auto: Option<Auto>,
+    estimate_only: bool,
     drives: HashMap<u64, DriveState>,
 }
 
@@ -402,73 +534,111 @@ impl AlignOp {
         if d.labels.is_none() {
             d.labels = Some(self.labels.drive_labels(&std::mem::take(&mut d.kinematics)));
         }
-        if d.offset.is_none() {
-            d.offset = Some(match drive_offset(drive, &self.offset_file, self.offset_ns) {
-                Ok(o) => Some(o),
+        if d.offset.is_none() && d.waiting.is_none() {
+            match drive_offset(drive, &self.offset_file, self.offset_ns) {
+                // Estimated unless the drive's own file gives a number.
+                Ok((_, from)) if self.auto.is_some() && from == "pipeline" => {
+                    d.waiting = Some(Waiting { motion: Default::default(), spill: None, failed: false })
+                }
+                Ok(o) => d.offset = Some(Some(o)),
                 Err(e) => {
                     out.issue(
                         Issue::new(drive, Reason::BadMetadata, format!("{e}; the drive's frames are left unlabelled"))
                             .file(&drive.dir.join(&self.offset_file)),
                     );
-                    None
+                    d.offset = Some(None);
                 }
-            });
+            }
         }
         d
     }
-}
 
-impl Operator for AlignOp {
-    fn on_batch(&mut self, drive: &DriveCtx, input: usize, batch: &RecordBatch, out: &mut Out) {
-        if input == 1 {
-            self.drives.entry(drive.seq).or_default().kinematics.push(batch.clone());
+    /// A drive's frames while its offset is being estimated: their motion noted, the frames
+    /// held on disk.
+    fn hold(&mut self, drive: &DriveCtx, batch: &RecordBatch, out: &mut Out) {
+        let auto = self.auto.clone().expect("waiting only with offset: auto");
+        let (estimate_only, max_dt) = (self.estimate_only, self.period_ns * 3 / 2);
+        let w = self.drives.get_mut(&drive.seq).and_then(|d| d.waiting.as_mut()).expect("waiting");
+        let time = batch.column_by_name("time").expect("checked").as_primitive::<TimestampNanosecondType>();
+        let px = batch.column_by_name("pixels").expect("checked").as_fixed_size_binary();
+        for i in 0..batch.num_rows() {
+            let t = time.is_valid(i).then(|| time.value(i));
+            w.motion.push(px.value(i), auto.size.0, auto.size.1, t, max_dt);
+        }
+        if estimate_only || w.failed {
             return;
         }
-        let schema = self.schema.clone();
-        let d = self.prepare(drive, out);
-        let labels = d.labels.as_ref().expect("prepared");
-        let offset = d.offset.clone().expect("prepared").map(|o| o.0);
-        let time =
-            batch.column_by_name("time").expect("checked at validation").as_primitive::<TimestampNanosecondType>();
-        let files = batch.column_by_name("source_file").and_then(|c| c.as_string_opt::<i32>().cloned());
-        let mut can_time = Vec::with_capacity(batch.num_rows());
-        let mut rows: Vec<FrameLabels> = Vec::with_capacity(batch.num_rows());
-        for i in 0..batch.num_rows() {
-            let t = (time.is_valid(i)).then(|| time.value(i)).zip(offset).map(|(t, o)| t - o);
-            let l = match t {
-                Some(t) => labels.at(t),
-                None => FrameLabels::NONE,
-            };
-            if let (Some(t), Some(files)) = (t, &files) {
-                let file = files.value(i);
-                if let Some((last, last_file)) = &d.last
-                    && t < *last
-                    && last_file != file
-                    && !d.overlaps.iter().any(|(a, b)| a == last_file && b == file)
-                {
-                    d.overlaps.push((last_file.clone(), file.to_string()));
-                }
-                if d.last.as_ref().is_none_or(|(_, f)| f != file) {
-                    d.last = Some((t, file.to_string()));
-                } else if let Some(l) = d.last.as_mut() {
-                    l.0 = t;
-                }
+        let result = match &mut w.spill {
+            Some(s) => s.write(batch),
+            None => crate::spill::Spill::create(&auto.spill_root, &drive.id, &batch.schema()).and_then(|mut s| {
+                let r = s.write(batch);
+                w.spill = Some(s);
+                r
+            }),
+        };
+        if let Err(e) = result {
+            w.failed = true;
+            if let Some(s) = w.spill.take() {
+                s.abort();
             }
-            d.coverage.push(t, l.can_covered, l.labelled);
-            can_time.push(t);
-            rows.push(l);
-        }
-        let mut cols: Vec<ArrayRef> = batch.columns().to_vec();
-        cols.push(Arc::new(TimestampNanosecondArray::from(can_time).with_timezone("UTC")));
-        cols.extend(labels::label_columns(&rows, self.labels.rel_speed_class_kmh));
-        match RecordBatch::try_new(schema, cols) {
-            Ok(b) => out.batch(0, b),
-            Err(e) => out.issue(Issue::new(drive, Reason::StageFailed, format!("a frames batch does not fit: {e}"))),
+            out.issue(Issue::new(
+                drive,
+                Reason::WriteFailed,
+                format!("cannot hold the frames until the offset is known: {e}"),
+            ));
         }
     }
 
-    fn on_drive_end(&mut self, drive: &DriveCtx, out: &mut Out) {
-        self.prepare(drive, out);
+    /// Decides a waiting drive's offset at its end: the estimate, or the fallback.
+    fn decide(&mut self, drive: &DriveCtx, out: &mut Out) {
+        let auto = self.auto.clone().expect("waiting only with offset: auto");
+        let configured = self.offset_ns;
+        let Some(d) = self.drives.get_mut(&drive.seq) else { return };
+        let Some(w) = d.waiting.take() else { return };
+        let labels = d.labels.as_ref().expect("prepared");
+        let (yaw, speed) = can_grids(labels);
+        let e = crate::clock::estimate(&w.motion.pairs, &yaw, &speed, &auto.search);
+        let applied = if e.confident(&auto.search) {
+            Some((e.offset_ns.expect("confident"), "estimate".to_string()))
+        } else {
+            let what = match e.offset_ns {
+                None => format!(
+                    "nothing to match: {:.0} s of motion on CAN, no turn or stop the frames could be matched with",
+                    e.motion_s
+                ),
+                Some(o) => format!(
+                    "the best match ({:.3} s) has confidence {:.2}, below {:.2}",
+                    o as f64 / 1e9,
+                    e.confidence,
+                    auto.search.min_confidence
+                ),
+            };
+            let fallback = match auto.fallback {
+                Fallback::None => "its frames are left unlabelled".to_string(),
+                Fallback::Configured => format!("the configured offset {:.3} s is applied", configured as f64 / 1e9),
+            };
+            out.issue(Issue::new(
+                drive,
+                Reason::OffsetNotFound,
+                format!("camera offset not estimated ({what}); {fallback}"),
+            ));
+            (auto.fallback == Fallback::Configured).then(|| (configured, "pipeline".to_string()))
+        };
+        out.stat("offsets_estimated", i64::from(applied.as_ref().is_some_and(|a| a.1 == "estimate")));
+        out.batch(2, alignment_row(Some(&e), configured, applied.as_ref()));
+        d.offset = Some(applied);
+        if let Some(spill) = w.spill {
+            match spill.finish() {
+                Ok(r) => d.reading = Some(r),
+                Err(e) => {
+                    out.issue(Issue::new(drive, Reason::WriteFailed, format!("cannot read the held frames back: {e}")))
+                }
+            }
+        }
+    }
+
+    /// The drive's coverage row and overlap issues, once all its frames are out.
+    fn finish(&mut self, drive: &DriveCtx, out: &mut Out) {
         let Some(d) = self.drives.remove(&drive.seq) else { return };
         for (a, b) in &d.overlaps {
             out.issue(Issue::new(
@@ -480,6 +650,144 @@ impl Operator for AlignOp {
         let labels = d.labels.unwrap_or_default();
         let row = d.coverage.row(d.offset.flatten(), &labels, self.period_ns, true);
         row.emit(drive, 1, "frames", out);
+    }
+}
+
+/// The CAN yaw rate and speed of a drive on a 10 ms grid, for the offset search.
+fn can_grids(labels: &DriveLabels) -> (crate::clock::Grid, crate::clock::Grid) {
+    let (a, z) = (labels.rows.t.first().copied().unwrap_or(0), labels.rows.t.last().copied().unwrap_or(0));
+    let grid = |k: usize| crate::clock::Grid::sample(a, z, 10_000_000, |t| labels.series[k].linear(t).value);
+    (grid(1), grid(0))
+}
+
+/// One row of the alignment table.
+fn alignment_row(e: Option<&crate::clock::Estimate>, configured: i64, applied: Option<&(i64, String)>) -> RecordBatch {
+    let f = |v: f64| Arc::new(Float64Array::from(vec![v])) as ArrayRef;
+    let cols: Vec<ArrayRef> = vec![
+        Arc::new(Int64Array::from(vec![e.and_then(|e| e.offset_ns)])),
+        f(e.map_or(0.0, |e| e.confidence)),
+        f(e.map_or(0.0, |e| e.peak)),
+        Arc::new(StringArray::from(vec![e.map_or(String::new(), |e| e.signals.join(","))])),
+        f(e.map_or(0.0, |e| e.motion_s)),
+        Arc::new(Float64Array::from(vec![None::<f64>])),
+        Arc::new(Int64Array::from(vec![configured])),
+        Arc::new(Int64Array::from(vec![applied.map(|a| a.0)])),
+        Arc::new(StringArray::from(vec![applied.map_or("none", |a| a.1.as_str())])),
+    ];
+    RecordBatch::try_new(crate::schema::alignment_schema(), cols).expect("alignment schema")
+}
+
+/// Labels a batch of frames with the drive's decided offset (noting coverage and overlaps).
+fn label_batch(
+    schema: &SchemaRef,
+    class_kmh: f64,
+    d: &mut DriveState,
+    batch: &RecordBatch,
+) -> Result<RecordBatch, arrow::error::ArrowError> {
+    let labels = d.labels.as_ref().expect("prepared");
+    let offset = d.offset.clone().flatten().map(|o| o.0);
+    let time = batch.column_by_name("time").expect("checked at validation").as_primitive::<TimestampNanosecondType>();
+    let files = batch.column_by_name("source_file").and_then(|c| c.as_string_opt::<i32>().cloned());
+    let mut can_time = Vec::with_capacity(batch.num_rows());
+    let mut rows: Vec<FrameLabels> = Vec::with_capacity(batch.num_rows());
+    for i in 0..batch.num_rows() {
+        let t = (time.is_valid(i)).then(|| time.value(i)).zip(offset).map(|(t, o)| t - o);
+        let l = match t {
+            Some(t) => labels.at(t),
+            None => FrameLabels::NONE,
+        };
+        if let (Some(t), Some(files)) = (t, &files) {
+            let file = files.value(i);
+            if let Some((last, last_file)) = &d.last
+                && t < *last
+                && last_file != file
+                && !d.overlaps.iter().any(|(a, b)| a == last_file && b == file)
+            {
+                d.overlaps.push((last_file.clone(), file.to_string()));
+            }
+            if d.last.as_ref().is_none_or(|(_, f)| f != file) {
+                d.last = Some((t, file.to_string()));
+            } else if let Some(l) = d.last.as_mut() {
+                l.0 = t;
+            }
+        }
+        d.coverage.push(t, l.can_covered, l.labelled);
+        can_time.push(t);
+        rows.push(l);
+    }
+    let mut cols: Vec<ArrayRef> = batch.columns().to_vec();
+    cols.push(Arc::new(TimestampNanosecondArray::from(can_time).with_timezone("UTC")));
+    cols.extend(labels::label_columns(&rows, class_kmh));
+    RecordBatch::try_new(schema.clone(), cols)
+}
+
+impl Operator for AlignOp {
+    fn on_batch(&mut self, drive: &DriveCtx, input: usize, batch: &RecordBatch, out: &mut Out) {
+        if input == 1 {
+            self.drives.entry(drive.seq).or_default().kinematics.push(batch.clone());
+            return;
+        }
+        if self.prepare(drive, out).waiting.is_some() {
+            self.hold(drive, batch, out);
+            return;
+        }
+        if self.estimate_only {
+            return;
+        }
+        let (schema, class) = (self.schema.clone(), self.labels.rel_speed_class_kmh);
+        let d = self.drives.get_mut(&drive.seq).expect("prepared");
+        match label_batch(&schema, class, d, batch) {
+            Ok(b) => out.batch(0, b),
+            Err(e) => out.issue(Issue::new(drive, Reason::StageFailed, format!("a frames batch does not fit: {e}"))),
+        }
+    }
+
+    fn on_drive_end(&mut self, drive: &DriveCtx, out: &mut Out) {
+        let waiting = self.prepare(drive, out).waiting.is_some();
+        if waiting {
+            self.decide(drive, out);
+        } else {
+            let d = self.drives.get(&drive.seq).expect("prepared");
+            out.batch(2, alignment_row(None, self.offset_ns, d.offset.clone().flatten().as_ref()));
+        }
+        if self.drives.get(&drive.seq).is_some_and(|d| d.reading.is_none()) {
+            if self.estimate_only {
+                self.drives.remove(&drive.seq);
+            } else {
+                self.finish(drive, out);
+            }
+        }
+    }
+
+    fn drain_drive(&mut self, drive: &DriveCtx, budget: usize, out: &mut Out) -> Progress {
+        let (schema, class) = (self.schema.clone(), self.labels.rel_speed_class_kmh);
+        let Some(d) = self.drives.get_mut(&drive.seq) else { return Progress::Done };
+        let Some(mut reader) = d.reading.take() else { return Progress::Done };
+        for _ in 0..budget.max(1) {
+            match reader.next_batch() {
+                Some(Ok(b)) => match label_batch(&schema, class, d, &b) {
+                    Ok(l) => out.batch(0, l),
+                    Err(e) => {
+                        out.issue(Issue::new(drive, Reason::StageFailed, format!("a frames batch does not fit: {e}")))
+                    }
+                },
+                Some(Err(e)) => {
+                    out.issue(Issue::new(
+                        drive,
+                        Reason::StageFailed,
+                        format!("the held frames cannot be read back: {e}"),
+                    ));
+                    break;
+                }
+                None => {
+                    drop(reader);
+                    self.finish(drive, out);
+                    return Progress::Done;
+                }
+            }
+        }
+        d.reading = Some(reader);
+        Progress::More
     }
 }
 
@@ -563,8 +871,7 @@ mod tests {
         // Labelled: 10 .. 14 s (21 frames) and 16 .. 20 s (21 frames); the last two beyond 20 s.
         assert_eq!(labelled.true_count(), 42);
         assert!(!labelled.value(22) && labelled.value(30));
-        let cov = &out.batches[1];
-        assert_eq!(cov.0, 1);
+        let cov = out.batches.iter().find(|b| b.0 == 1).expect("a coverage row");
         let c = &cov.1;
         assert_eq!(c.column_by_name("blocks").unwrap().as_primitive::<arrow::datatypes::UInt32Type>().value(0), 2);
         let f = |n: &str| c.column_by_name(n).unwrap().as_primitive::<arrow::datatypes::Float64Type>().value(0);

@@ -58,6 +58,9 @@ pub struct SynthConfig {
     pub can_format: CanFormat,
     /// Files encoded at once (0: one per core).
     pub threads: usize,
+    /// Every drive cruises straight at a constant speed: no turns, stops or other events
+    /// (nothing a clock alignment could match).
+    pub cruise: bool,
 }
 
 impl Default for SynthConfig {
@@ -71,6 +74,7 @@ impl Default for SynthConfig {
             video: Some(VideoSpec::default()),
             can_format: CanFormat::Alternate,
             threads: 0,
+            cruise: false,
         }
     }
 }
@@ -221,6 +225,11 @@ impl Trajectory {
         Self { seconds, events, cruise_kmh: rng.range(70.0, 110.0) }
     }
 
+    /// Straight on at one speed for `seconds`: no events.
+    pub fn cruise(seconds: f64, rng: &mut Rng) -> Self {
+        Self { seconds, events: Vec::new(), cruise_kmh: rng.range(70.0, 110.0) }
+    }
+
     /// The truth at `t` seconds from the start.
     pub fn at(&self, t: f64) -> Truth {
         let mut speed = self.cruise_kmh;
@@ -316,7 +325,7 @@ pub fn generate(out: &Path, cfg: &SynthConfig) -> Result<Vec<PathBuf>, SynthErro
         let dir = out.join(format!("drive_{d:03}"));
         std::fs::create_dir_all(&dir).map_err(io(&dir))?;
         let seconds = cfg.minutes * 60.0;
-        let traj = Trajectory::new(seconds, &mut rng);
+        let traj = if cfg.cruise { Trajectory::cruise(seconds, &mut rng) } else { Trajectory::new(seconds, &mut rng) };
         // The CAN clock (ns since the epoch): a fixed day per drive plus a whole number of
         // microseconds, so every logged time is exact in the log's 6 decimals.
         let t0_ns = (1_580_765_471 + d as i64 * 86_400) * 1_000_000_000 + (rng.next_u64() % 1_000_000) as i64 * 1000;

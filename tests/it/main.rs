@@ -1,5 +1,6 @@
 //! Integration tests: one binary, one module per concern.
 
+mod alignment;
 mod common;
 mod config_errors;
 mod dataset;
