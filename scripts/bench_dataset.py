@@ -19,6 +19,9 @@ For each fleet it runs, on W workers:
                  write: 3x the pixels of every training clip);
   dataset + LeRobot export   the dataset with a `lerobot_export` stage (every clip encoded to
                  H.264 once more);
+  dataset, offset: auto      the dataset with each drive's camera offset estimated from its
+                 frames and CAN (frames held on disk until the drive's end) instead of read
+                 from synth.json;
 and prints hours of drive per hour of wall time (goal: 27x, the paper's 18 h in 40 min) and the
 dataset's wall over the video stage's (goal: within 10 %).
 --memory: peak RSS of the dataset pipeline on one generated 5-minute drive and one 30-minute
@@ -94,8 +97,10 @@ def throughput(kind, workers, work):
     print(f"{kind}: {len(MINUTES)} drives, {sum(MINUTES)} min of 720p 30 fps, {workers} workers", flush=True)
     results = {}
     lerobot = stages(True) + "  - id: lerobot\n    type: lerobot_export\n    input: augment.frames\n"
+    auto = stages(True).replace("    offset_file: synth.json\n", "    offset: auto\n")
+    assert "offset: auto" in auto
     runs = [("video alone", VIDEO_ONLY), ("dataset", stages(True)), ("dataset, no augmentation", stages(False)),
-            ("dataset + LeRobot export", lerobot)]
+            ("dataset + LeRobot export", lerobot), ("dataset, offset: auto", auto)]
     for name, body in runs:
         wall, s, _ = run(fleet, body, workers, work)
         results[name] = wall
@@ -108,6 +113,8 @@ def throughput(kind, workers, work):
     print(f"  dataset / video alone: {results['dataset'] / v:.2f} (goal <= 1.10); "
           f"without augmentation {results['dataset, no augmentation'] / v:.2f}; "
           f"with the LeRobot export {results['dataset + LeRobot export'] / v:.2f}", flush=True)
+    print(f"  offset: auto / offsets from synth.json: {results['dataset, offset: auto'] / results['dataset']:.3f} "
+          "(goal <= 1.05)", flush=True)
 
 
 def memory(workers, work):

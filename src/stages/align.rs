@@ -798,7 +798,7 @@ mod tests {
     use arrow::array::BooleanArray;
     use arrow::datatypes::Schema;
 
-    fn kin(t: &[i64], speed: f64) -> RecordBatch {
+    pub(super) fn kin(t: &[i64], speed: f64) -> RecordBatch {
         let n = t.len();
         let cols: Vec<ArrayRef> = vec![
             Arc::new(TimestampNanosecondArray::from(t.to_vec()).with_timezone("UTC")),
@@ -812,13 +812,13 @@ mod tests {
         RecordBatch::try_new(crate::can::kinematics::kinematics_schema(), cols).unwrap()
     }
 
-    fn frames_port() -> Port {
+    pub(super) fn frames_port() -> Port {
         let s = crate::schema::frames_schema(2, 2);
         let meta = HashMap::from([("dashflow.fps".to_string(), "5".to_string())]);
         Port::new("frames", "video_frames", Arc::new(Schema::new_with_metadata(s.fields().clone(), meta)))
     }
 
-    fn frames(times: &[i64], file: &str) -> RecordBatch {
+    pub(super) fn frames(times: &[i64], file: &str) -> RecordBatch {
         let n = times.len();
         let cols: Vec<ArrayRef> = vec![
             Arc::new(StringArray::from(vec![file; n])),
@@ -901,5 +901,58 @@ mod tests {
         assert_eq!(drive_offset(&drive, "synth.json", 7).unwrap(), (-1200, "synth.json".into()));
         std::fs::write(tmp.path().join("synth.json"), r#"{"camera_offset_ns": 1.5}"#).unwrap();
         assert!(drive_offset(&drive, "synth.json", 7).unwrap_err().contains("not an integer"));
+    }
+}
+
+#[cfg(test)]
+mod auto_tests {
+    use super::*;
+    use crate::stage::harness::Harness;
+
+    // A drive whose frames show nothing to match: held on disk until its end, then given back
+    // with the configured offset (fallback: configured), an `offset_not_found` row saying why,
+    // and nothing left on disk.
+    #[test]
+    fn frames_wait_for_the_offset_and_a_doubtful_one_falls_back() {
+        let tmp = tempfile::tempdir().unwrap();
+        let node = crate::config::yaml::parse("id: a\ntype: align\noffset: auto\nfallback: configured\ncamera_offset_s: 1\n")
+            .unwrap()
+            .unwrap();
+        let mut problems = crate::config::Problems::default();
+        let (mut cache, mut warnings) = (HashMap::new(), Vec::new());
+        let drives: crate::config::DrivesSpec = serde_json::from_value(serde_json::json!({"path": "."})).unwrap();
+        let mut ctx = Ctx {
+            dir: Path::new("."),
+            problems: &mut problems,
+            dbc_cache: &mut cache,
+            drives: &drives,
+            output: tmp.path(),
+            warnings: &mut warnings,
+        };
+        let kp = Port::new("kinematics", "kinematics", crate::can::kinematics::kinematics_schema());
+        let stage = parse(&node, &mut ctx, &[&tests::frames_port(), &kp]).expect("valid");
+        let drive = DriveCtx::new(0, "d", "/nonexistent");
+        let s = 1_000_000_000i64;
+        let t: Vec<i64> = (0..=100).map(|i| i * s / 10).collect();
+        let frames: Vec<i64> = (0..40).map(|i| s + i * s / 5).collect();
+        let mut h = Harness::new(stage.as_ref());
+        h.start(&drive);
+        h.batch(&drive, 1, &tests::kin(&t, 50.0));
+        for chunk in frames.chunks(8) {
+            let out = h.batch(&drive, 0, &tests::frames(chunk, "f.mp4"));
+            assert!(out.batches.is_empty(), "frames went out before the offset was known");
+        }
+        assert!(tmp.path().join(".spill").is_dir());
+        let out = h.end(&drive);
+        let labelled: Vec<&RecordBatch> = out.batches.iter().filter(|b| b.0 == 0).map(|b| &b.1).collect();
+        assert_eq!(labelled.iter().map(|b| b.num_rows()).sum::<usize>(), 40);
+        let can = labelled[0].column_by_name("can_time").unwrap().as_primitive::<TimestampNanosecondType>();
+        assert_eq!(can.value(0), 0, "the configured offset (1 s) applied");
+        let issue = out.issues.iter().find(|i| i.reason == Reason::OffsetNotFound).expect("offset_not_found");
+        assert!(issue.message.contains("nothing to match"), "{}", issue.message);
+        let align = out.batches.iter().find(|b| b.0 == 2).expect("an alignment row");
+        let from = align.1.column_by_name("applied_from").unwrap().as_string::<i32>().value(0).to_string();
+        assert_eq!(from, "pipeline");
+        assert!(!tmp.path().join(".spill").exists(), "the held frames are left on disk");
     }
 }
