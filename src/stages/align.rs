@@ -515,6 +515,19 @@ struct Waiting {
     motion: crate::clock::Motion,
     spill: Option<crate::spill::Spill>,
     failed: bool,
+    /// The drive's CAN yaw rate and speed for the search, made at the first try.
+    grids: Option<(crate::clock::Grid, crate::clock::Grid)>,
+    /// Pairs at the last early try.
+    tried_at: usize,
+}
+
+/// Pairs of frames between two early tries of the offset (30 s at 5 fps).
+const EARLY_EVERY: usize = 150;
+
+/// An early estimate (before the drive's end) is taken only when this sure: the frames held
+/// so far then go out, and the rest of the drive streams through without being held.
+fn sure_early(e: &crate::clock::Estimate, s: &crate::clock::Search) -> bool {
+    e.confident(s) && e.confidence >= 2.0 * s.min_confidence && e.peak >= 0.9
 }
 
 struct AlignOp {
@@ -538,7 +551,13 @@ impl AlignOp {
             match drive_offset(drive, &self.offset_file, self.offset_ns) {
                 // Estimated unless the drive's own file gives a number.
                 Ok((_, from)) if self.auto.is_some() && from == "pipeline" => {
-                    d.waiting = Some(Waiting { motion: Default::default(), spill: None, failed: false })
+                    d.waiting = Some(Waiting {
+                        motion: Default::default(),
+                        spill: None,
+                        failed: false,
+                        grids: None,
+                        tried_at: 0,
+                    })
                 }
                 Ok(o) => d.offset = Some(Some(o)),
                 Err(e) => {
@@ -589,15 +608,25 @@ impl AlignOp {
         }
     }
 
-    /// Decides a waiting drive's offset at its end: the estimate, or the fallback.
-    fn decide(&mut self, drive: &DriveCtx, out: &mut Out) {
+    /// Decides a waiting drive's offset: at its end (`last`), the estimate or the fallback;
+    /// before (every `EARLY_EVERY` pairs), only an estimate that is `sure_early`. Returns
+    /// whether it decided.
+    fn decide(&mut self, drive: &DriveCtx, out: &mut Out, last: bool) -> bool {
         let auto = self.auto.clone().expect("waiting only with offset: auto");
         let configured = self.offset_ns;
-        let Some(d) = self.drives.get_mut(&drive.seq) else { return };
-        let Some(w) = d.waiting.take() else { return };
+        let Some(d) = self.drives.get_mut(&drive.seq) else { return false };
         let labels = d.labels.as_ref().expect("prepared");
-        let (yaw, speed) = can_grids(labels);
-        let e = crate::clock::estimate(&w.motion.pairs, &yaw, &speed, &auto.search);
+        let Some(w) = d.waiting.as_mut() else { return false };
+        if !last && (w.failed || w.motion.pairs.len() < w.tried_at + EARLY_EVERY) {
+            return false;
+        }
+        w.tried_at = w.motion.pairs.len();
+        let (yaw, speed) = w.grids.get_or_insert_with(|| can_grids(labels));
+        let e = crate::clock::estimate(&w.motion.pairs, yaw, speed, &auto.search);
+        if !last && !sure_early(&e, &auto.search) {
+            return false;
+        }
+        let w = d.waiting.take().expect("waiting");
         let applied = if e.confident(&auto.search) {
             Some((e.offset_ns.expect("confident"), "estimate".to_string()))
         } else {
@@ -632,6 +661,28 @@ impl AlignOp {
                 Ok(r) => d.reading = Some(r),
                 Err(e) => {
                     out.issue(Issue::new(drive, Reason::WriteFailed, format!("cannot read the held frames back: {e}")))
+                }
+            }
+        }
+        true
+    }
+
+    /// Gives back every held frame of a drive decided early (at most the frames of the first
+    /// tries: a minute or two of the drive), labelled.
+    fn release(&mut self, drive: &DriveCtx, out: &mut Out) {
+        let (schema, class) = (self.schema.clone(), self.labels.rel_speed_class_kmh);
+        let Some(d) = self.drives.get_mut(&drive.seq) else { return };
+        let Some(mut reader) = d.reading.take() else { return };
+        while let Some(b) = reader.next_batch() {
+            match b.and_then(|b| label_batch(&schema, class, d, &b).map_err(|e| e.to_string())) {
+                Ok(l) => out.batch(0, l),
+                Err(e) => {
+                    out.issue(Issue::new(
+                        drive,
+                        Reason::StageFailed,
+                        format!("the held frames cannot be read back: {e}"),
+                    ));
+                    break;
                 }
             }
         }
@@ -729,6 +780,9 @@ impl Operator for AlignOp {
         }
         if self.prepare(drive, out).waiting.is_some() {
             self.hold(drive, batch, out);
+            if !self.estimate_only && self.decide(drive, out, false) {
+                self.release(drive, out);
+            }
             return;
         }
         if self.estimate_only {
@@ -745,7 +799,7 @@ impl Operator for AlignOp {
     fn on_drive_end(&mut self, drive: &DriveCtx, out: &mut Out) {
         let waiting = self.prepare(drive, out).waiting.is_some();
         if waiting {
-            self.decide(drive, out);
+            self.decide(drive, out, true);
         } else {
             let d = self.drives.get(&drive.seq).expect("prepared");
             out.batch(2, alignment_row(None, self.offset_ns, d.offset.clone().flatten().as_ref()));
@@ -915,9 +969,10 @@ mod auto_tests {
     #[test]
     fn frames_wait_for_the_offset_and_a_doubtful_one_falls_back() {
         let tmp = tempfile::tempdir().unwrap();
-        let node = crate::config::yaml::parse("id: a\ntype: align\noffset: auto\nfallback: configured\ncamera_offset_s: 1\n")
-            .unwrap()
-            .unwrap();
+        let node =
+            crate::config::yaml::parse("id: a\ntype: align\noffset: auto\nfallback: configured\ncamera_offset_s: 1\n")
+                .unwrap()
+                .unwrap();
         let mut problems = crate::config::Problems::default();
         let (mut cache, mut warnings) = (HashMap::new(), Vec::new());
         let drives: crate::config::DrivesSpec = serde_json::from_value(serde_json::json!({"path": "."})).unwrap();

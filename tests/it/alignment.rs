@@ -84,4 +84,38 @@ fn offsets_are_found_from_the_data_and_doubtful_ones_are_flagged() {
         .map(|i| i["drive"].as_str().unwrap())
         .collect();
     assert!(flagged.iter().any(|d| d.contains("cruise")), "{report}");
+
+    // A run takes its offsets as early as it is sure of them (the frames before wait on disk,
+    // the rest stream through): what it applied is as close to the truth, and it is what its
+    // `alignment` table says.
+    ok(dashflow().arg("run").arg(&p));
+    let out = tmp.path().join("out/alignment");
+    let mut applied = 0;
+    for d in std::fs::read_dir(&out).unwrap().map(|e| e.unwrap().path()) {
+        let drive = d.file_name().unwrap().to_string_lossy().trim_start_matches("drive=").to_string();
+        let meta: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(fleet.join(&drive).join("synth.json")).unwrap()).unwrap();
+        let truth = meta["camera_offset_ns"].as_i64().unwrap();
+        for f in std::fs::read_dir(&d).unwrap().map(|e| e.unwrap().path()) {
+            use arrow::array::{Array, AsArray};
+            let r =
+                parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(std::fs::File::open(f).unwrap())
+                    .unwrap()
+                    .build()
+                    .unwrap();
+            for b in r {
+                let b = b.unwrap();
+                let from = b.column_by_name("applied_from").unwrap().as_string::<i32>().value(0).to_string();
+                let a = b.column_by_name("applied_offset_ns").unwrap().as_primitive::<arrow::datatypes::Int64Type>();
+                if from == "estimate" {
+                    let err = (a.value(0) - truth).abs();
+                    assert!(err <= 100_000_000, "{drive}: the run applied an offset {err} ns off");
+                    applied += 1;
+                } else {
+                    assert!(a.is_null(0), "{drive}: {from}");
+                }
+            }
+        }
+    }
+    assert!(applied >= 19, "{applied} offsets applied");
 }
