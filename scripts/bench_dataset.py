@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Dataset pipeline throughput and memory: hours of drive per hour of wall time.
 
-usage: scripts/bench_dataset.py [--fleet synth|x264|both] [--workers 2] [--memory] [--no-throughput]
+usage: scripts/bench_dataset.py [--fleet synth|x264|both] [--workers 2] [--repeat N] [--memory] [--no-throughput]
 
 Fleets (made once under target/bench-fleet by scripts/bench_fleet.py's helpers; 10 drives of
 8, 1, 3, 5, 2, 7, 1, 4, 6 and 3 minutes = 40 min of 1280x720 30 fps in one-minute files):
@@ -91,19 +91,26 @@ def run(fleet, body, workers, work, time_v=False):
     return wall, s, rss
 
 
-def throughput(kind, workers, work):
+def throughput(kind, workers, work, repeat):
     fleet = bf.synth_fleet(MINUTES) if kind == "synth" else x264_dataset_fleet(MINUTES)
     hours = sum(MINUTES) / 60
-    print(f"{kind}: {len(MINUTES)} drives, {sum(MINUTES)} min of 720p 30 fps, {workers} workers", flush=True)
-    results = {}
+    print(f"{kind}: {len(MINUTES)} drives, {sum(MINUTES)} min of 720p 30 fps, {workers} workers, "
+          f"best of {repeat} interleaved runs", flush=True)
     lerobot = stages(True) + "  - id: lerobot\n    type: lerobot_export\n    input: augment.frames\n"
     auto = stages(True).replace("    offset_file: synth.json\n", "    offset: auto\n")
     assert "offset: auto" in auto
     runs = [("video alone", VIDEO_ONLY), ("dataset", stages(True)), ("dataset, no augmentation", stages(False)),
             ("dataset + LeRobot export", lerobot), ("dataset, offset: auto", auto)]
-    for name, body in runs:
-        wall, s, _ = run(fleet, body, workers, work)
-        results[name] = wall
+    results, summaries = {}, {}
+    # Interleaved repetitions, the best of each kept: the machine's noise between runs is as
+    # large as the differences measured.
+    for _ in range(repeat):
+        for name, body in runs:
+            wall, s, _ = run(fleet, body, workers, work)
+            results[name] = min(wall, results.get(name, wall))
+            summaries[name] = s
+    for name, _ in runs:
+        wall, s = results[name], summaries[name]
         rows = s["rows"]
         extra = ""
         if "clips" in rows:
@@ -138,13 +145,14 @@ def main():
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 2)
     ap.add_argument("--memory", action="store_true")
     ap.add_argument("--no-throughput", action="store_true")
+    ap.add_argument("--repeat", type=int, default=1, help="interleaved runs of each variant; the best is kept")
     a = ap.parse_args()
     subprocess.run(["cargo", "build", "--release", "--locked", "-q"], cwd=ROOT, check=True)
     work = os.path.join(bf.CACHE, "dataset-runs")
     os.makedirs(work, exist_ok=True)
     if not a.no_throughput:
         for kind in (["synth", "x264"] if a.fleet == "both" else [a.fleet]):
-            throughput(kind, a.workers, work)
+            throughput(kind, a.workers, work, a.repeat)
     if a.memory:
         print(f"memory ({a.workers} workers):")
         memory(a.workers, work)
