@@ -31,8 +31,9 @@ stages:
     width: 256
     height: 256
   # Each frame on the CAN clock (time minus the camera's offset, here from each drive's
-  # synth.json; a real fleet writes `camera_offset_ns` into drive.json or sets
-  # camera_offset_s), with the five labels at that instant; a coverage row per drive.
+  # synth.json; a real fleet writes `camera_offset_ns` into drive.json, sets camera_offset_s,
+  # or has it estimated from the data with `offset: auto`, see the README), with the five
+  # labels at that instant; a coverage and an alignment row per drive.
   - id: align
     type: align
     inputs: { frames: frames, kinematics: decode.kinematics }
@@ -71,3 +72,7 @@ stages:
     type: parquet_sink
     input: align.coverage
     table: coverage
+  - id: alignment_sink
+    type: parquet_sink
+    input: align.alignment
+    table: alignment

@@ -145,11 +145,11 @@ impl Stage for Augment {
 pub fn mirror(pixels: &FixedSizeBinaryArray, width: usize) -> FixedSizeBinaryArray {
     let size = pixels.value_length() as usize;
     let row = width * 3;
-    let mut out = Vec::with_capacity(pixels.len() * size);
-    for i in 0..pixels.len() {
-        for r in pixels.value(i).chunks_exact(row) {
-            for px in r.chunks_exact(3).rev() {
-                out.extend_from_slice(px);
+    let mut out = vec![0u8; pixels.len() * size];
+    for (i, dst) in out.chunks_exact_mut(size).enumerate() {
+        for (d, s) in dst.chunks_exact_mut(row).zip(pixels.value(i).chunks_exact(row)) {
+            for (dp, sp) in d.chunks_exact_mut(3).zip(s.chunks_exact(3).rev()) {
+                dp.copy_from_slice(sp);
             }
         }
     }
