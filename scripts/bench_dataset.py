@@ -79,6 +79,8 @@ def run(fleet, body, workers, work, time_v=False):
     cmd = [EXE, "run", p, "--workers", str(workers)]
     if time_v:
         cmd = ["/usr/bin/time", "-v"] + cmd
+    # The previous run's files (and their removal) reach the disk before this run is timed.
+    os.sync()
     t0 = time.perf_counter()
     r = subprocess.run(cmd, capture_output=True, text=True)
     wall = time.perf_counter() - t0
