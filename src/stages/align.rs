@@ -521,7 +521,7 @@ struct Waiting {
     tried_at: usize,
 }
 
-/// Pairs of frames between two early tries of the offset (30 s at 5 fps).
+/// Pairs of frames before the first early try of the offset (30 s at 5 fps).
 const EARLY_EVERY: usize = 150;
 
 /// An early estimate (before the drive's end) is taken only when this sure: the frames held
@@ -609,7 +609,8 @@ impl AlignOp {
     }
 
     /// Decides a waiting drive's offset: at its end (`last`), the estimate or the fallback;
-    /// before (every `EARLY_EVERY` pairs), only an estimate that is `sure_early`. Returns
+    /// before (after `EARLY_EVERY` pairs, then each time they double), only an estimate that
+    /// is `sure_early`. Returns
     /// whether it decided.
     fn decide(&mut self, drive: &DriveCtx, out: &mut Out, last: bool) -> bool {
         let auto = self.auto.clone().expect("waiting only with offset: auto");
@@ -617,7 +618,9 @@ impl AlignOp {
         let Some(d) = self.drives.get_mut(&drive.seq) else { return false };
         let labels = d.labels.as_ref().expect("prepared");
         let Some(w) = d.waiting.as_mut() else { return false };
-        if !last && (w.failed || w.motion.pairs.len() < w.tried_at + EARLY_EVERY) {
+        // Tried after 30 s of frames, then each time they have doubled: a long drive with nothing
+        // to match costs a few searches, not one every 30 s.
+        if !last && (w.failed || w.motion.pairs.len() < (2 * w.tried_at).max(EARLY_EVERY)) {
             return false;
         }
         w.tried_at = w.motion.pairs.len();
