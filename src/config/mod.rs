@@ -196,3 +196,27 @@ pub fn stage_config<T: for<'de> Deserialize<'de>>(node: &Node, problems: &mut Pr
         }
     }
 }
+
+/// Runs `f` in a validation context over `drives` (a `drives:` section, as JSON) with `output`
+/// as the pipeline's output, for the unit tests of stage kinds; returns what `f` returned and
+/// the problems recorded.
+#[cfg(test)]
+pub(crate) fn with_test_ctx<R>(
+    drives: serde_json::Value,
+    output: &Path,
+    f: impl FnOnce(&mut Ctx<'_>) -> R,
+) -> (R, Vec<String>) {
+    let mut problems = Problems::default();
+    let (mut dbc_cache, mut warnings) = (HashMap::new(), Vec::new());
+    let drives: DrivesSpec = serde_json::from_value(drives).expect("a drives section");
+    let mut ctx = Ctx {
+        dir: Path::new("."),
+        problems: &mut problems,
+        dbc_cache: &mut dbc_cache,
+        drives: &drives,
+        output,
+        warnings: &mut warnings,
+    };
+    let r = f(&mut ctx);
+    (r, problems.items.into_iter().map(|d| d.message).collect())
+}

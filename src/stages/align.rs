@@ -308,16 +308,7 @@ impl Stage for Align {
     }
 
     fn instantiate(&self, _worker: &WorkerCtx) -> Instance {
-        Instance::Operator(Box::new(AlignOp {
-            schema: self.ports[0].schema.clone(),
-            offset_ns: self.offset_ns,
-            offset_file: self.offset_file.clone(),
-            period_ns: self.period_ns,
-            labels: self.labels.clone(),
-            auto: self.auto.clone(),
-            estimate_only: self.estimate_only,
-            drives: HashMap::new(),
-        }))
+        Instance::Operator(Box::new(AlignOp { cfg: self.clone(), drives: HashMap::new() }))
     }
 
     fn variant(&self, name: &str) -> Option<Arc<dyn Stage>> {
@@ -382,26 +373,25 @@ impl CoverageAcc {
         out
     }
 
-    /// The coverage row of the drive.
+    /// The coverage row of the drive; `video: false` for instants of a grid (`label_grid`),
+    /// which are no video.
     pub fn row(&self, offset: Option<(i64, String)>, drive: &DriveLabels, period_ns: i64, video: bool) -> Coverage {
-        let times: Vec<i64> = self.frames.iter().filter_map(|f| f.0).collect();
-        let video_spans = labels::merge(times.iter().map(|&t| (t, t + period_ns)).collect(), period_ns / 2);
+        let video_spans = if video {
+            let times = self.frames.iter().filter_map(|f| f.0);
+            labels::merge(times.map(|t| (t, t + period_ns)).collect(), period_ns / 2)
+        } else {
+            Vec::new()
+        };
         let can_spans = drive.covered();
         let blocks = self.blocks(period_ns);
         let both_ns: i64 = blocks.iter().map(|b| b.0 as i64 * period_ns).sum();
         let longest = blocks.iter().map(|b| b.0 as i64 * period_ns).max().unwrap_or(0);
-        let all_t: Vec<i64> =
-            drive.series.iter().flat_map(|s| s.t.first().into_iter().chain(s.t.last())).copied().collect();
         Coverage {
             offset,
-            frames: self.frames.len() as u64,
+            frames: if video { self.frames.len() as u64 } else { 0 },
             labelled: self.frames.iter().filter(|f| f.2).count() as u64,
-            video: if video {
-                (video_spans.first().map(|s| s.0), video_spans.last().map(|s| s.1))
-            } else {
-                (None, None)
-            },
-            can: (all_t.iter().min().copied(), all_t.iter().max().copied()),
+            video: (video_spans.first().map(|s| s.0), video_spans.last().map(|s| s.1)),
+            can: (drive.rows.t.first().copied(), drive.rows.t.last().copied()),
             video_s: labels::total(&video_spans) as f64 / 1e9,
             can_s: labels::total(&can_spans) as f64 / 1e9,
             both_s: both_ns as f64 / 1e9,
@@ -531,13 +521,8 @@ fn sure_early(e: &crate::clock::Estimate, s: &crate::clock::Search) -> bool {
 }
 
 struct AlignOp {
-    schema: SchemaRef,
-    offset_ns: i64,
-    offset_file: String,
-    period_ns: i64,
-    labels: LabelSpec,
-    auto: Option<Auto>,
-    estimate_only: bool,
+    /// The stage's settings.
+    cfg: Align,
     drives: HashMap<u64, DriveState>,
 }
 
@@ -545,12 +530,12 @@ impl AlignOp {
     fn prepare(&mut self, drive: &DriveCtx, out: &mut Out) -> &mut DriveState {
         let d = self.drives.entry(drive.seq).or_default();
         if d.labels.is_none() {
-            d.labels = Some(self.labels.drive_labels(&std::mem::take(&mut d.kinematics)));
+            d.labels = Some(self.cfg.labels.drive_labels(&std::mem::take(&mut d.kinematics)));
         }
         if d.offset.is_none() && d.waiting.is_none() {
-            match drive_offset(drive, &self.offset_file, self.offset_ns) {
+            match drive_offset(drive, &self.cfg.offset_file, self.cfg.offset_ns) {
                 // Estimated unless the drive's own file gives a number.
-                Ok((_, from)) if self.auto.is_some() && from == "pipeline" => {
+                Ok((_, from)) if self.cfg.auto.is_some() && from == "pipeline" => {
                     d.waiting = Some(Waiting {
                         motion: Default::default(),
                         spill: None,
@@ -563,7 +548,7 @@ impl AlignOp {
                 Err(e) => {
                     out.issue(
                         Issue::new(drive, Reason::BadMetadata, format!("{e}; the drive's frames are left unlabelled"))
-                            .file(&drive.dir.join(&self.offset_file)),
+                            .file(&drive.dir.join(&self.cfg.offset_file)),
                     );
                     d.offset = Some(None);
                 }
@@ -575,8 +560,8 @@ impl AlignOp {
     /// A drive's frames while its offset is being estimated: their motion noted, the frames
     /// held on disk.
     fn hold(&mut self, drive: &DriveCtx, batch: &RecordBatch, out: &mut Out) {
-        let auto = self.auto.clone().expect("waiting only with offset: auto");
-        let (estimate_only, max_dt) = (self.estimate_only, self.period_ns * 3 / 2);
+        let auto = self.cfg.auto.clone().expect("waiting only with offset: auto");
+        let (estimate_only, max_dt) = (self.cfg.estimate_only, self.cfg.period_ns * 3 / 2);
         let w = self.drives.get_mut(&drive.seq).and_then(|d| d.waiting.as_mut()).expect("waiting");
         let time = batch.column_by_name("time").expect("checked").as_primitive::<TimestampNanosecondType>();
         let px = batch.column_by_name("pixels").expect("checked").as_fixed_size_binary();
@@ -613,8 +598,8 @@ impl AlignOp {
     /// is `sure_early`. Returns
     /// whether it decided.
     fn decide(&mut self, drive: &DriveCtx, out: &mut Out, last: bool) -> bool {
-        let auto = self.auto.clone().expect("waiting only with offset: auto");
-        let configured = self.offset_ns;
+        let auto = self.cfg.auto.clone().expect("waiting only with offset: auto");
+        let configured = self.cfg.offset_ns;
         let Some(d) = self.drives.get_mut(&drive.seq) else { return false };
         let labels = d.labels.as_ref().expect("prepared");
         let Some(w) = d.waiting.as_mut() else { return false };
@@ -673,7 +658,7 @@ impl AlignOp {
     /// Gives back every held frame of a drive decided early (at most the frames of the first
     /// tries: a minute or two of the drive), labelled.
     fn release(&mut self, drive: &DriveCtx, out: &mut Out) {
-        let (schema, class) = (self.schema.clone(), self.labels.rel_speed_class_kmh);
+        let (schema, class) = (self.cfg.ports[0].schema.clone(), self.cfg.labels.rel_speed_class_kmh);
         let Some(d) = self.drives.get_mut(&drive.seq) else { return };
         let Some(mut reader) = d.reading.take() else { return };
         while let Some(b) = reader.next_batch() {
@@ -702,7 +687,7 @@ impl AlignOp {
             ));
         }
         let labels = d.labels.unwrap_or_default();
-        let row = d.coverage.row(d.offset.flatten(), &labels, self.period_ns, true);
+        let row = d.coverage.row(d.offset.flatten(), &labels, self.cfg.period_ns, true);
         row.emit(drive, 1, "frames", out);
     }
 }
@@ -783,15 +768,15 @@ impl Operator for AlignOp {
         }
         if self.prepare(drive, out).waiting.is_some() {
             self.hold(drive, batch, out);
-            if !self.estimate_only && self.decide(drive, out, false) {
+            if !self.cfg.estimate_only && self.decide(drive, out, false) {
                 self.release(drive, out);
             }
             return;
         }
-        if self.estimate_only {
+        if self.cfg.estimate_only {
             return;
         }
-        let (schema, class) = (self.schema.clone(), self.labels.rel_speed_class_kmh);
+        let (schema, class) = (self.cfg.ports[0].schema.clone(), self.cfg.labels.rel_speed_class_kmh);
         let d = self.drives.get_mut(&drive.seq).expect("prepared");
         match label_batch(&schema, class, d, batch) {
             Ok(b) => out.batch(0, b),
@@ -805,10 +790,10 @@ impl Operator for AlignOp {
             self.decide(drive, out, true);
         } else {
             let d = self.drives.get(&drive.seq).expect("prepared");
-            out.batch(2, alignment_row(None, self.offset_ns, d.offset.clone().flatten().as_ref()));
+            out.batch(2, alignment_row(None, self.cfg.offset_ns, d.offset.clone().flatten().as_ref()));
         }
         if self.drives.get(&drive.seq).is_some_and(|d| d.reading.is_none()) {
-            if self.estimate_only {
+            if self.cfg.estimate_only {
                 self.drives.remove(&drive.seq);
             } else {
                 self.finish(drive, out);
@@ -817,7 +802,7 @@ impl Operator for AlignOp {
     }
 
     fn drain_drive(&mut self, drive: &DriveCtx, budget: usize, out: &mut Out) -> Progress {
-        let (schema, class) = (self.schema.clone(), self.labels.rel_speed_class_kmh);
+        let (schema, class) = (self.cfg.ports[0].schema.clone(), self.cfg.labels.rel_speed_class_kmh);
         let Some(d) = self.drives.get_mut(&drive.seq) else { return Progress::Done };
         let Some(mut reader) = d.reading.take() else { return Progress::Done };
         for _ in 0..budget.max(1) {
@@ -891,21 +876,11 @@ mod tests {
 
     fn build(yaml: &str) -> Arc<dyn Stage> {
         let node = crate::config::yaml::parse(yaml).unwrap().unwrap();
-        let mut problems = crate::config::Problems::default();
-        let mut cache = HashMap::new();
-        let mut warnings = Vec::new();
-        let drives: crate::config::DrivesSpec = serde_json::from_value(serde_json::json!({"path": "."})).unwrap();
-        let mut ctx = Ctx {
-            dir: Path::new("."),
-            problems: &mut problems,
-            dbc_cache: &mut cache,
-            drives: &drives,
-            output: Path::new("."),
-            warnings: &mut warnings,
-        };
         let kp = Port::new("kinematics", "kinematics", crate::can::kinematics::kinematics_schema());
-        let stage = parse(&node, &mut ctx, &[&frames_port(), &kp]);
-        assert!(problems.items.is_empty(), "{:?}", problems.items);
+        let (stage, problems) = crate::config::with_test_ctx(serde_json::json!({"path": "."}), Path::new("."), |ctx| {
+            parse(&node, ctx, &[&frames_port(), &kp])
+        });
+        assert!(problems.is_empty(), "{problems:?}");
         stage.unwrap()
     }
 
@@ -976,19 +951,11 @@ mod auto_tests {
             crate::config::yaml::parse("id: a\ntype: align\noffset: auto\nfallback: configured\ncamera_offset_s: 1\n")
                 .unwrap()
                 .unwrap();
-        let mut problems = crate::config::Problems::default();
-        let (mut cache, mut warnings) = (HashMap::new(), Vec::new());
-        let drives: crate::config::DrivesSpec = serde_json::from_value(serde_json::json!({"path": "."})).unwrap();
-        let mut ctx = Ctx {
-            dir: Path::new("."),
-            problems: &mut problems,
-            dbc_cache: &mut cache,
-            drives: &drives,
-            output: tmp.path(),
-            warnings: &mut warnings,
-        };
         let kp = Port::new("kinematics", "kinematics", crate::can::kinematics::kinematics_schema());
-        let stage = parse(&node, &mut ctx, &[&tests::frames_port(), &kp]).expect("valid");
+        let (stage, _) = crate::config::with_test_ctx(serde_json::json!({"path": "."}), tmp.path(), |ctx| {
+            parse(&node, ctx, &[&tests::frames_port(), &kp])
+        });
+        let stage = stage.expect("valid");
         let drive = DriveCtx::new(0, "d", "/nonexistent");
         let s = 1_000_000_000i64;
         let t: Vec<i64> = (0..=100).map(|i| i * s / 10).collect();

@@ -54,9 +54,7 @@ fn yes() -> bool {
     true
 }
 
-/// Labels a time reversal keeps; every other label column becomes null.
-const REVERSE_KEEPS: [&str; 2] = ["lead_present", "lead_distance_m"];
-/// Label columns nulled by a reversal.
+/// Label columns nulled by a reversal (it keeps `lead_present` and `lead_distance_m`).
 const REVERSE_NULLS: [&str; 4] = ["speed_kmh", "yaw_rate_dps", "lead_rel_speed_kmh", "lead_rel_speed_class"];
 
 fn parse(node: &Node, ctx: &mut Ctx<'_>, inputs: &[&Port]) -> Option<Arc<dyn Stage>> {
@@ -212,8 +210,7 @@ impl Augment {
                 return Some(Arc::new(UInt32Array::from_iter_values(0..n as u32)));
             }
             let label = name.strip_suffix("_nearest_ns").unwrap_or(name);
-            (frames && REVERSE_NULLS.contains(&label) && !REVERSE_KEEPS.contains(&label))
-                .then(|| arrow::array::new_null_array(c.data_type(), n))
+            (frames && REVERSE_NULLS.contains(&label)).then(|| arrow::array::new_null_array(c.data_type(), n))
         })
     }
 }

@@ -276,11 +276,11 @@ fn drop_front(batches: &mut Vec<RecordBatch>, n: usize) {
 impl Operator for ClipOp {
     fn on_batch(&mut self, drive: &DriveCtx, _input: usize, batch: &RecordBatch, out: &mut Out) {
         let can = batch.column_by_name("can_time").expect("checked").as_primitive::<TimestampNanosecondType>().clone();
-        let labelled: BooleanArray = batch.column_by_name("can_covered").expect("checked").as_boolean().clone();
+        let covered: BooleanArray = batch.column_by_name("can_covered").expect("checked").as_boolean().clone();
         // Stretches of this batch inside one block: [a, i).
         let mut a = 0;
         for i in 0..batch.num_rows() {
-            let good = labelled.is_valid(i) && labelled.value(i) && can.is_valid(i);
+            let good = covered.is_valid(i) && covered.value(i) && can.is_valid(i);
             let t = can.is_valid(i).then(|| can.value(i));
             let run = self.drives.entry(drive.seq).or_default();
             let joins = good && run.last.zip(t).is_some_and(|(p, t)| continues(p, t, self.period_ns));

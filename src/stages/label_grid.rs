@@ -141,11 +141,7 @@ impl Operator for GridOp {
                 out.batch(0, RecordBatch::try_new(self.schema.clone(), cols).expect("grid schema"));
             }
         }
-        let mut row = cov.row(None, &labels, self.period_ns, false);
-        row.offset = None;
-        row.frames = 0;
-        row.video_s = 0.0;
-        row.emit(drive, 1, "grid instant", out);
+        cov.row(None, &labels, self.period_ns, false).emit(drive, 1, "grid instant", out);
     }
 }
 

@@ -137,28 +137,12 @@ mod tests {
 
     fn build(yaml: &str) -> Result<Arc<dyn Stage>, Vec<String>> {
         let node = crate::config::yaml::parse(yaml).unwrap().unwrap();
-        let mut problems = crate::config::Problems::default();
-        let mut cache = HashMap::new();
-        let mut warnings = Vec::new();
-        let drives = crate::config::DrivesSpec {
-            path: ".".into(),
-            can: Vec::new(),
-            video: Vec::new(),
-            metadata: "drive.json".into(),
-            include: Vec::new(),
-            layout: Default::default(),
-        };
         let p = port();
-        let mut ctx = Ctx {
-            dir: std::path::Path::new("."),
-            problems: &mut problems,
-            dbc_cache: &mut cache,
-            drives: &drives,
-            output: std::path::Path::new("."),
-            warnings: &mut warnings,
-        };
-        let built = parse(&node, &mut ctx, &[&p]);
-        built.ok_or_else(|| problems.items.iter().map(|d| d.message.clone()).collect())
+        let (built, problems) =
+            crate::config::with_test_ctx(serde_json::json!({"path": "."}), std::path::Path::new("."), |ctx| {
+                parse(&node, ctx, &[&p])
+            });
+        built.ok_or(problems)
     }
 
     #[test]

@@ -202,7 +202,7 @@ fn log_span_ns(path: &Path) -> Option<i64> {
 }
 
 /// The validated stage.
-#[derive(Debug)]
+#[derive(Debug, Clone)]
 pub struct Split {
     ports: [Port; 1],
     fractions: Vec<(String, f64)>,
@@ -235,18 +235,7 @@ impl Stage for Split {
     }
 
     fn instantiate(&self, _worker: &WorkerCtx) -> Instance {
-        Instance::Operator(Box::new(SplitOp { schema: self.ports[0].schema.clone(), stage: self.clone_rules() }))
-    }
-}
-
-impl Split {
-    fn clone_rules(&self) -> Split {
-        Split {
-            ports: self.ports.clone(),
-            fractions: self.fractions.clone(),
-            salt: self.salt.clone(),
-            overrides: self.overrides.clone(),
-        }
+        Instance::Operator(Box::new(SplitOp { schema: self.ports[0].schema.clone(), stage: self.clone() }))
     }
 }
 
@@ -316,20 +305,12 @@ mod tests {
             crate::config::yaml::parse("id: s\ntype: split\nby: duration\nfractions: {train: 0.5, validation: 0.5}\n")
                 .unwrap()
                 .unwrap();
-        let mut problems = crate::config::Problems::default();
-        let (mut cache, mut warnings) = (HashMap::new(), Vec::new());
-        let drives: crate::config::DrivesSpec =
-            serde_json::from_value(serde_json::json!({"path": tmp.path(), "can": ["*.log"]})).unwrap();
-        let mut ctx = Ctx {
-            dir: Path::new("."),
-            problems: &mut problems,
-            dbc_cache: &mut cache,
-            drives: &drives,
-            output: Path::new("."),
-            warnings: &mut warnings,
-        };
-        let spec: SplitSpec = stage_config(&node, ctx.problems).unwrap();
-        let split = by_duration(&spec, &node, &mut ctx).expect("drives measured");
+        let drives = serde_json::json!({"path": tmp.path(), "can": ["*.log"]});
+        let (split, _) = crate::config::with_test_ctx(drives, Path::new("."), |ctx| {
+            let spec: SplitSpec = stage_config(&node, ctx.problems).unwrap();
+            by_duration(&spec, &node, ctx)
+        });
+        let split = split.expect("drives measured");
         assert_eq!(split.len(), lengths.len());
         let long = &split["d0"];
         for i in 1..lengths.len() {
