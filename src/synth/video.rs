@@ -55,11 +55,7 @@ fn err(path: &Path, message: impl std::fmt::Display) -> SynthError {
 pub(crate) fn encode(job: &FileJob, spec: &VideoSpec) -> Result<(), SynthError> {
     let path = job.path.as_path();
     crate::video::init().map_err(|e| err(path, e))?;
-    let make = |name: &str| {
-        gst::ElementFactory::make(name).build().map_err(|_| {
-            err(path, format!("GStreamer element `{name}` is missing ({})", crate::video::package_for(name)))
-        })
-    };
+    let make = |name: &str| crate::video::encode::element(name).map_err(|e| err(path, e));
     let caps = gst::Caps::builder("video/x-raw")
         .field("format", "I420")
         .field("width", spec.width as i32)
@@ -83,12 +79,7 @@ pub(crate) fn encode(job: &FileJob, spec: &VideoSpec) -> Result<(), SynthError> 
     let pipeline = gst::Pipeline::new();
     pipeline.add_many([src.upcast_ref(), &enc, &parse, &mux, &sink]).map_err(|e| err(path, e))?;
     gst::Element::link_many([src.upcast_ref(), &enc, &parse, &mux, &sink]).map_err(|e| err(path, e))?;
-    let encoded = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
-    let seen = encoded.clone();
-    enc.static_pad("src").expect("openh264enc has a src pad").add_probe(gst::PadProbeType::BUFFER, move |_, _| {
-        seen.fetch_add(1, std::sync::atomic::Ordering::Release);
-        gst::PadProbeReturn::Ok
-    });
+    let encoded = crate::video::encode::count_encoded(&enc);
     let pool = gst::BufferPool::new();
     let mut renderer = Renderer::new(spec.width, spec.height);
     let size = renderer.frame_bytes();
@@ -97,7 +88,6 @@ pub(crate) fn encode(job: &FileJob, spec: &VideoSpec) -> Result<(), SynthError> 
     pool.set_config(config).map_err(|e| err(path, e))?;
     pool.set_active(true).map_err(|e| err(path, e))?;
     pipeline.set_state(gst::State::Playing).map_err(|e| err(path, e))?;
-    let bus = pipeline.bus().expect("a pipeline has a bus");
     let result = (|| {
         for (i, view) in job.views.iter().enumerate() {
             let mut buffer = pool.acquire_buffer(None).map_err(|e| err(path, e))?;
@@ -113,26 +103,8 @@ pub(crate) fn encode(job: &FileJob, spec: &VideoSpec) -> Result<(), SynthError> 
                 break; // The error is on the bus.
             }
         }
-        // End the stream after the encoder rather than through it: openh264enc's drain at EOS
-        // makes libopenh264 print a spurious "cmInitParaError" per file, and the encoder has no
-        // look-ahead, so once every frame has come out there is nothing left to drain.
-        let frames = job.views.len() as u64;
-        let mut eos_sent = false;
-        loop {
-            if !eos_sent && encoded.load(std::sync::atomic::Ordering::Acquire) >= frames {
-                parse.static_pad("sink").expect("h264parse has a sink pad").send_event(gst::event::Eos::new());
-                eos_sent = true;
-            }
-            let wait = if eos_sent { gst::ClockTime::NONE } else { Some(gst::ClockTime::from_mseconds(2)) };
-            match bus.timed_pop_filtered(wait, &[gst::MessageType::Eos, gst::MessageType::Error]) {
-                Some(msg) => match msg.view() {
-                    gst::MessageView::Error(e) => return Err(err(path, format!("encoding failed: {}", e.error()))),
-                    _ => return Ok(()),
-                },
-                None if eos_sent => return Err(err(path, "the pipeline ended without end-of-stream")),
-                None => {}
-            }
-        }
+        crate::video::encode::finish_after_encoder(&pipeline, &parse, &encoded, job.views.len() as u64)
+            .map_err(|e| err(path, e))
     })();
     let _ = pipeline.set_state(gst::State::Null);
     let _ = pool.set_active(false);

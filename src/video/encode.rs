@@ -42,15 +42,58 @@ fn err(path: &Path, e: impl std::fmt::Display) -> String {
     format!("{}: {e}", path.display())
 }
 
+/// A GStreamer element, or what is missing and which Debian package has it.
+pub(crate) fn element(name: &str) -> Result<gst::Element, String> {
+    gst::ElementFactory::make(name)
+        .build()
+        .map_err(|_| format!("GStreamer element `{name}` is missing ({})", super::package_for(name)))
+}
+
+/// Counts the buffers an encoder puts out, for [`finish_after_encoder`].
+pub(crate) fn count_encoded(enc: &gst::Element) -> Arc<AtomicU64> {
+    let encoded = Arc::new(AtomicU64::new(0));
+    let seen = encoded.clone();
+    enc.static_pad("src").expect("an encoder has a src pad").add_probe(gst::PadProbeType::BUFFER, move |_, _| {
+        seen.fetch_add(1, Ordering::Release);
+        gst::PadProbeReturn::Ok
+    });
+    encoded
+}
+
+/// Ends an encoding pipeline once the encoder has put out all `frames` (`encoded` counts
+/// them) and waits for the file: end-of-stream goes in after the encoder (at `parse`), not
+/// through it, because openh264enc's drain at end-of-stream makes libopenh264 print a spurious
+/// "cmInitParaError", and the encoder has no look-ahead, so nothing is left to drain.
+pub(crate) fn finish_after_encoder(
+    pipeline: &gst::Pipeline,
+    parse: &gst::Element,
+    encoded: &AtomicU64,
+    frames: u64,
+) -> Result<(), String> {
+    let bus = pipeline.bus().expect("a pipeline has a bus");
+    let mut eos_sent = false;
+    loop {
+        if !eos_sent && encoded.load(Ordering::Acquire) >= frames {
+            parse.static_pad("sink").expect("a parser has a sink pad").send_event(gst::event::Eos::new());
+            eos_sent = true;
+        }
+        let wait = if eos_sent { gst::ClockTime::NONE } else { Some(gst::ClockTime::from_mseconds(2)) };
+        match bus.timed_pop_filtered(wait, &[gst::MessageType::Eos, gst::MessageType::Error]) {
+            Some(msg) => match msg.view() {
+                gst::MessageView::Error(e) => return Err(format!("encoding failed: {}", e.error())),
+                _ => return Ok(()),
+            },
+            None if eos_sent => return Err("the pipeline ended without end-of-stream".into()),
+            None => {}
+        }
+    }
+}
+
 impl Mp4Writer {
     /// Starts writing `path`.
     pub fn create(path: &Path, spec: Mp4Spec) -> Result<Self, String> {
         super::init().map_err(|e| err(path, e))?;
-        let make = |name: &str| {
-            gst::ElementFactory::make(name)
-                .build()
-                .map_err(|_| err(path, format!("GStreamer element `{name}` is missing ({})", super::package_for(name))))
-        };
+        let make = |name: &str| element(name).map_err(|e| err(path, e));
         let caps = gst::Caps::builder("video/x-raw")
             .field("format", "RGB")
             .field("width", spec.width as i32)
@@ -79,12 +122,7 @@ impl Mp4Writer {
         let chain = [src.upcast_ref(), &convert, &i420, &enc, &parse, &mux, &sink];
         pipeline.add_many(chain).map_err(|e| err(path, e))?;
         gst::Element::link_many(chain).map_err(|e| err(path, e))?;
-        let encoded = Arc::new(AtomicU64::new(0));
-        let seen = encoded.clone();
-        enc.static_pad("src").expect("openh264enc has a src pad").add_probe(gst::PadProbeType::BUFFER, move |_, _| {
-            seen.fetch_add(1, Ordering::Release);
-            gst::PadProbeReturn::Ok
-        });
+        let encoded = count_encoded(&enc);
         pipeline.set_state(gst::State::Playing).map_err(|e| err(path, e))?;
         Ok(Self {
             path: path.to_path_buf(),
@@ -117,30 +155,9 @@ impl Mp4Writer {
 
     /// Ends the stream and waits for the file to be complete.
     pub fn finish(self) -> Result<u64, String> {
-        // End the stream after the encoder rather than through it: openh264enc's drain at EOS
-        // makes libopenh264 print a spurious "cmInitParaError", and the encoder has no
-        // look-ahead, so once every frame has come out there is nothing left to drain.
-        let bus = self.pipeline.bus().expect("a pipeline has a bus");
-        let mut eos_sent = false;
-        let result = loop {
-            if !eos_sent && self.encoded.load(Ordering::Acquire) >= self.frames {
-                self.parse.static_pad("sink").expect("h264parse has a sink pad").send_event(gst::event::Eos::new());
-                eos_sent = true;
-            }
-            let wait = if eos_sent { gst::ClockTime::NONE } else { Some(gst::ClockTime::from_mseconds(2)) };
-            match bus.timed_pop_filtered(wait, &[gst::MessageType::Eos, gst::MessageType::Error]) {
-                Some(msg) => match msg.view() {
-                    gst::MessageView::Error(e) => {
-                        break Err(err(&self.path, format!("encoding failed: {}", e.error())));
-                    }
-                    _ => break Ok(self.frames),
-                },
-                None if eos_sent => break Err(err(&self.path, "the pipeline ended without end-of-stream")),
-                None => {}
-            }
-        };
+        let result = finish_after_encoder(&self.pipeline, &self.parse, &self.encoded, self.frames);
         let _ = self.pipeline.set_state(gst::State::Null);
-        result
+        result.map(|()| self.frames).map_err(|e| err(&self.path, e))
     }
 }
 
