@@ -15,10 +15,11 @@ import argparse, os, re, subprocess, sys, tempfile, time
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def cantools_decode(dbc, log):
+def load_dbc(path):
+    """A DBC through cantools. strym's rav4 DBCs carry a VAL_ table for a signal that does not
+    exist, which cantools refuses: such tables are dropped first."""
     import cantools
-    text = open(dbc, encoding="latin-1").read()
-    # strym's rav4 DBCs carry a VAL_ table for a signal that does not exist; cantools refuses it.
+    text = open(path, encoding="latin-1").read()
     pairs, cur = set(), None
     for l in text.splitlines():
         m = re.match(r"\s*BO_\s+(\d+)", l)
@@ -31,7 +32,11 @@ def cantools_decode(dbc, log):
             if not (l.startswith("VAL_ ") and len(l.split()) > 2 and tuple(l.split()[1:3]) not in pairs)]
     with tempfile.NamedTemporaryFile("w", suffix=".dbc", delete=False) as f:
         f.write("\n".join(keep))
-    db = cantools.database.load_file(f.name, strict=False)
+    return cantools.database.load_file(f.name, strict=False)
+
+
+def cantools_decode(dbc, log):
+    db = load_dbc(dbc)
     by_id = {m.frame_id: m for m in db.messages}
     # Decode step alone, on frames already parsed (what `dashflow bench-decode` reports as decode).
     frames = []

@@ -10,29 +10,13 @@ where the samples around an instant are further apart than 5 of the label's mean
 Values must agree within 1e-6; the clips table must hold exactly the full 40 s windows of the
 runs of instants covered by CAN (kinematics rows no more than 1 s apart).
 """
-import os, re, sys, tempfile
+import os, sys
 import numpy as np
 import pyarrow.compute as pc
 import pyarrow.dataset as ds
-import cantools
 
-
-def load_dbc(path):
-    # strym's rav4 DBCs carry a VAL_ table for a signal that does not exist; cantools refuses it.
-    text = open(path, encoding="latin-1").read()
-    pairs, cur = set(), None
-    for l in text.splitlines():
-        m = re.match(r"\s*BO_\s+(\d+)", l)
-        if m:
-            cur = m.group(1)
-        m = re.match(r"\s*SG_\s+(\w+)", l)
-        if m and cur is not None:
-            pairs.add((cur, m.group(1)))
-    keep = [l for l in text.splitlines()
-            if not (l.startswith("VAL_ ") and len(l.split()) > 2 and tuple(l.split()[1:3]) not in pairs)]
-    with tempfile.NamedTemporaryFile("w", suffix=".dbc", delete=False) as f:
-        f.write("\n".join(keep))
-    return cantools.database.load_file(f.name, strict=False)
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "scripts"))
+from compare_cantools import load_dbc  # noqa: E402  (the same DBC clean-up as the comparison script)
 
 
 def ns(text):
