@@ -202,11 +202,6 @@ impl DriveLabels {
         Self { series, rows }
     }
 
-    /// Whether the drive has no samples at all.
-    pub fn is_empty(&self) -> bool {
-        self.series.iter().all(|s| s.t.is_empty())
-    }
-
     /// The labels at CAN time `t` (ns).
     pub fn at(&self, t: i64) -> FrameLabels {
         let [speed, yaw, lead, dist, rel] = &self.series;
@@ -250,21 +245,6 @@ impl Series {
         }
         out
     }
-}
-
-/// The intersection of two sorted lists of disjoint spans.
-pub fn intersect(a: &[(i64, i64)], b: &[(i64, i64)]) -> Vec<(i64, i64)> {
-    let (mut i, mut j) = (0, 0);
-    let mut out = Vec::new();
-    while i < a.len() && j < b.len() {
-        let lo = a[i].0.max(b[j].0);
-        let hi = a[i].1.min(b[j].1);
-        if lo < hi {
-            out.push((lo, hi));
-        }
-        if a[i].1 < b[j].1 { i += 1 } else { j += 1 }
-    }
-    out
 }
 
 /// Merges spans (any order) into sorted disjoint ones, joining those closer than `join_ns`.
@@ -402,8 +382,7 @@ mod tests {
     }
 
     #[test]
-    fn spans_intersect_and_merge() {
-        assert_eq!(intersect(&[(0, 10), (20, 30)], &[(5, 25)]), vec![(5, 10), (20, 25)]);
+    fn spans_merge() {
         assert_eq!(merge(vec![(20, 30), (0, 10), (11, 15)], 1), vec![(0, 15), (20, 30)]);
         assert_eq!(total(&[(0, 10), (20, 25)]), 15);
         assert_eq!(rel_speed_class(Some(-3.0), 2.0), Some("closing"));
