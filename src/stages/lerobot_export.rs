@@ -179,7 +179,6 @@ impl ExportOp {
         if s.failed {
             return Ok(());
         }
-        std::fs::create_dir_all(&s.tmp).map_err(|e| format!("{}: {e}", s.tmp.display()))?;
         let col = |n: &str| batch.column_by_name(n);
         let ids = col("clip_id").expect("checked").as_string::<i32>();
         let frame = col("clip_frame").expect("checked").as_primitive::<UInt32Type>();
@@ -199,6 +198,7 @@ impl ExportOp {
                     close(&s.tmp, done)?;
                     s.clips += 1;
                 }
+                std::fs::create_dir_all(&s.tmp).map_err(|e| format!("{}: {e}", s.tmp.display()))?;
                 let file = s.tmp.join(format!("{}.mp4", partition_value(id)));
                 s.clip = Some(OpenClip {
                     meta: ClipMeta {
