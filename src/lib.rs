@@ -5,6 +5,7 @@ pub mod clock;
 pub mod config;
 pub mod drive;
 pub mod engine;
+pub mod infer;
 pub mod labels;
 pub mod offsets;
 pub mod plan;

@@ -371,13 +371,23 @@ pub struct WorkerCtx {
     pub index: usize,
     /// Workers over all processes.
     pub peers: usize,
+    /// Worker threads in this process.
+    pub local: usize,
     /// This process's cores.
     pub cores: Arc<CoreBudget>,
 }
 
+impl WorkerCtx {
+    /// The cores one worker of this process may keep busy for the whole run (a thread pool
+    /// sized once, like an inference session's): the process's cores divided among its workers.
+    pub fn core_share(&self) -> usize {
+        (self.cores.cores() / self.local.max(1)).max(1)
+    }
+}
+
 impl Default for WorkerCtx {
     fn default() -> Self {
-        Self { index: 0, peers: 1, cores: Arc::new(CoreBudget::default()) }
+        Self { index: 0, peers: 1, local: 1, cores: Arc::new(CoreBudget::default()) }
     }
 }
 

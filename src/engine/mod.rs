@@ -286,6 +286,7 @@ pub fn run(pipeline: Arc<Pipeline>, opts: &RunOptions) -> Result<Summary, Engine
         stats: stats.clone(),
         issues: issues.clone(),
         in_flight: opts.drives_in_flight.max(1),
+        workers: opts.workers.max(1),
     };
     let guards = timely::execute(config, move |worker| run_worker(worker, &shared)).map_err(EngineError::Start)?;
     for r in guards.join() {
@@ -329,6 +330,8 @@ struct Shared {
     issues: Arc<Mutex<Vec<Issue>>>,
     /// Drives a worker holds at once.
     in_flight: usize,
+    /// Worker threads in this process.
+    workers: usize,
 }
 
 /// Drives handed to this worker and not yet fed into its dataflow, and the last answer.
@@ -356,7 +359,7 @@ enum Reply {
 
 fn run_worker(worker: &mut timely::worker::Worker, shared: &Shared) {
     let index = worker.index();
-    let wctx = WorkerCtx { index, peers: worker.peers(), cores: shared.cores.clone() };
+    let wctx = WorkerCtx { index, peers: worker.peers(), local: shared.workers, cores: shared.cores.clone() };
     let inbox: Rc<RefCell<Inbox>> = Rc::default();
     let in_flight: Rc<Cell<usize>> = Rc::default();
     let requests = dispatch_dataflow(worker, shared.queue.clone(), inbox.clone());

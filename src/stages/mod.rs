@@ -7,6 +7,7 @@ pub mod augment;
 pub mod can_decode;
 pub mod can_read;
 pub mod clip;
+pub mod infer;
 pub mod label_grid;
 pub mod lerobot_export;
 pub mod parquet_sink;
@@ -47,6 +48,7 @@ pub fn registry() -> &'static [StageKind] {
         clip::KIND,           // labelled frames -> fixed windows inside usable blocks, clips
         augment::KIND,        // clips -> the same with flipped and time-reversed copies
         lerobot_export::KIND, // clip frames -> a LeRobot v3.0 dataset
+        infer::KIND,          // frames or clips -> the same with an ONNX model's outputs
         parquet_sink::KIND,   // any table -> Parquet
     ];
     KINDS
