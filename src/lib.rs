@@ -7,6 +7,7 @@ pub mod drive;
 pub mod engine;
 pub mod infer;
 pub mod labels;
+pub mod metrics;
 pub mod offsets;
 pub mod plan;
 pub mod schema;

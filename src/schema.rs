@@ -41,6 +41,8 @@ pub fn table_schema(table: &str) -> Option<SchemaRef> {
         "clips" => clips_schema(false),
         "coverage" => coverage_schema(),
         "alignment" => alignment_schema(),
+        "predictions" => predictions_schema(false),
+        "metrics" => crate::metrics::metrics_schema(),
         _ => return None,
     })
 }
@@ -210,6 +212,36 @@ pub fn alignment_schema() -> SchemaRef {
     .clone()
 }
 
+/// Schema of the predictions table: a row per model and frame of a clip, the model's five
+/// attributes in the labels' units (lead present from its logit), beside the frame's key.
+pub fn predictions_schema(with_split: bool) -> SchemaRef {
+    static S: OnceLock<[SchemaRef; 2]> = OnceLock::new();
+    let both = S.get_or_init(|| {
+        let make = |split: bool| {
+            let mut f = Vec::new();
+            if split {
+                f.push(Field::new("split", DataType::Utf8, false));
+            }
+            f.extend([
+                Field::new("clip_id", DataType::Utf8, false),
+                Field::new("clip_frame", DataType::UInt32, false),
+                Field::new("can_time", time_type(), true),
+                Field::new("model", DataType::Utf8, false),
+                Field::new("speed_kmh", DataType::Float64, true),
+                Field::new("yaw_rate_dps", DataType::Float64, true),
+                Field::new("lead_present", DataType::Boolean, true),
+                Field::new("lead_present_logit", DataType::Float64, true),
+                Field::new("lead_distance_m", DataType::Float64, true),
+                Field::new("lead_rel_speed_kmh", DataType::Float64, true),
+                Field::new("lead_rel_speed_class", DataType::Utf8, true),
+            ]);
+            Arc::new(Schema::new(f))
+        };
+        [make(false), make(true)]
+    });
+    both[with_split as usize].clone()
+}
+
 /// All table kinds with a contract.
 pub const TABLES: &[&str] = &[
     "can_frames",
@@ -225,6 +257,8 @@ pub const TABLES: &[&str] = &[
     "clips",
     "coverage",
     "alignment",
+    "predictions",
+    "metrics",
 ];
 
 /// The pyarrow name of an Arrow type (`timestamp[ns, tz=UTC]`, `dictionary<values=string, ...>`).

@@ -107,7 +107,7 @@ struct SplitStats {
 
 /// The part files of a table with their split and drive (`split=S/drive=D/part-*.parquet`, or
 /// `drive=D/...` with split `all`).
-fn parts(table: &Path) -> std::io::Result<Vec<(String, String, PathBuf)>> {
+pub(crate) fn parts(table: &Path) -> std::io::Result<Vec<(String, String, PathBuf)>> {
     let value = |p: &Path, key: &str| {
         let name = p.file_name()?.to_string_lossy().into_owned();
         name.strip_prefix(&format!("{key}=")).map(String::from)

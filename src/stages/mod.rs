@@ -11,6 +11,7 @@ pub mod infer;
 pub mod label_grid;
 pub mod lerobot_export;
 pub mod parquet_sink;
+pub mod score;
 pub mod select;
 pub mod split;
 pub mod video_decode;
@@ -49,6 +50,7 @@ pub fn registry() -> &'static [StageKind] {
         augment::KIND,        // clips -> the same with flipped and time-reversed copies
         lerobot_export::KIND, // clip frames -> a LeRobot v3.0 dataset
         infer::KIND,          // frames or clips -> the same with an ONNX model's outputs
+        score::KIND,          // predictions beside labels -> predictions, metrics per clip
         parquet_sink::KIND,   // any table -> Parquet
     ];
     KINDS

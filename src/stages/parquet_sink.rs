@@ -143,11 +143,15 @@ impl Stage for ParquetSink {
     }
 
     fn finish_run(&self) -> Result<Option<String>, String> {
-        if !self.describe {
-            return Ok(None);
-        }
         let table = self.layout.root.join(&self.layout.table);
         if !table.is_dir() {
+            return Ok(None);
+        }
+        if self.layout.kind == "metrics" {
+            let md = crate::sinks::bench::write(&table)?;
+            return Ok(Some(format!("benchmark report in {}/_report.md:\n{md}", table.display())));
+        }
+        if !self.describe {
             return Ok(None);
         }
         let path = crate::sinks::describe::write(&table)?;

@@ -1,0 +1,128 @@
+# The paper's benchmark runs: the dataset's validation-style clips (40 s, 256 x 256 at 5 fps,
+# labelled from CAN) through the CNN encoder (512 latents per frame) and four sequence heads
+# (per-frame baseline, GRU, LSTM, transformer), each scored against the CAN ground truth as the
+# paper's tables are. Writes `predictions` (a row per model and frame), `metrics` (a row per
+# model and clip, and after the run metrics/_report.md, _report.json and _summary.parquet per
+# split and per model) and `truth` (the labels the scores were computed from).
+#
+# The models are the reference models of scripts/make_models.py (the paper's architectures
+# with seeded RANDOM weights: their scores mean nothing; docs/INFERENCE.md shows how to export a
+# trained PyTorch model to the same contract):
+#   scripts/make_models.py --out out/models
+#   DASHFLOW_SYNTH=out/synth DASHFLOW_MODELS=out/models dashflow run pipelines/bench.yaml
+name: bench
+drives:
+  path: ${DASHFLOW_SYNTH:-../out/synth}
+  can: ["can.csv", "can.log"]
+output:
+  path: ${DASHFLOW_OUT:-../out/bench}
+stages:
+  # CAN logs -> the sparse kinematics table (a row per CAN frame that carries a label).
+  - id: read
+    type: can_read
+  - id: decode
+    type: can_decode
+    dbc: ${DASHFLOW_SYNTH:-../out/synth}/dashflow_synth.dbc
+    kinematics:
+      buses: [0]
+      speed_kmh: { message: SPEED, signal: SPEED }
+      yaw_rate_dps: { message: KINEMATICS, signal: YAW_RATE }
+      lead_distance_m: { message: DSU_CRUISE, signal: LEAD_DISTANCE }
+      lead_rel_speed_kmh: { message: DSU_CRUISE, signal: REL_SPEED, unit: m/s }
+      lead_present: { message: DSU_CRUISE, signal: LEAD_DISTANCE, no_lead_at_least: 252 }
+  # Dashcam files -> 256 x 256 RGB frames at 5 fps (the paper's input).
+  - id: frames
+    type: video_decode
+    fps: 5
+    width: 256
+    height: 256
+  # Each frame on the CAN clock (time minus the camera's offset, here from each drive's
+  # synth.json; a real fleet writes `camera_offset_ns` into drive.json, sets camera_offset_s,
+  # or has it estimated from the data with `offset: auto`, see the README), with the five
+  # labels at that instant; a coverage and an alignment row per drive.
+  - id: align
+    type: align
+    inputs: { frames: frames, kinematics: decode.kinematics }
+    offset_file: synth.json
+    gap_periods: 5               # no label across more than 5 of its message periods
+    rel_speed_class_kmh: 2.0     # closing / steady / opening
+  - id: split
+    type: split
+    input: align.frames
+    fractions: { train: 0.86, validation: 0.14 }
+  - id: clip
+    type: clip
+    input: split
+    seconds: 40
+  # Each frame to 512 latents: the paper's CNN (channels [3, 32, 64, 64, 128, 256], blocks
+  # [1, 1, 2, 2, 4, 4]), fed as the contract it was trained with says: NCHW, RGB, scaled to
+  # 0..1 and normalised with the ImageNet mean and std.
+  - id: cnn
+    type: infer
+    input: clip.frames
+    model: ${DASHFLOW_MODELS:-../out/models}/encoder.onnx
+    batch: 16
+    feed:
+      name: image
+      from: pixels
+      layout: NCHW
+      color: rgb
+      scale: 0.00392156862745098
+      mean: [0.485, 0.456, 0.406]
+      std: [0.229, 0.224, 0.225]
+    outputs:
+      latent: { column: latent }
+    drop: [pixels]
+  # The heads see a whole clip's latents, [1, 200, 512], and give the five attributes per frame.
+  - id: baseline
+    type: infer
+    input: cnn
+    model: ${DASHFLOW_MODELS:-../out/models}/head_baseline.onnx
+    feed: { name: latents, from: latent, layout: BTC }
+    outputs:
+      attributes: { prefix: baseline_, columns: &attributes [speed_kmh, yaw_rate_dps, lead_present_logit, lead_distance_m, lead_rel_speed_kmh] }
+  - id: gru
+    type: infer
+    input: baseline
+    model: ${DASHFLOW_MODELS:-../out/models}/head_gru.onnx
+    feed: { name: latents, from: latent, layout: BTC }
+    outputs:
+      attributes: { prefix: gru_, columns: *attributes }
+  - id: lstm
+    type: infer
+    input: gru
+    model: ${DASHFLOW_MODELS:-../out/models}/head_lstm.onnx
+    feed: { name: latents, from: latent, layout: BTC }
+    outputs:
+      attributes: { prefix: lstm_, columns: *attributes }
+  - id: transformer
+    type: infer
+    input: lstm
+    model: ${DASHFLOW_MODELS:-../out/models}/head_transformer.onnx
+    feed: { name: latents, from: latent, layout: BTC }
+    outputs:
+      attributes: { prefix: transformer_, columns: *attributes }
+    drop: [latent]
+  - id: score
+    type: score
+    input: transformer
+    models: [baseline, gru, lstm, transformer]
+    rel_speed_class_kmh: 2.0     # as align's
+  - id: truth
+    type: select
+    input: transformer
+    columns: [split, clip_id, clip_frame, can_time, speed_kmh, yaw_rate_dps, lead_present, lead_distance_m, lead_rel_speed_kmh, lead_rel_speed_class]
+  - id: predictions_sink
+    type: parquet_sink
+    input: score.predictions
+    table: predictions
+    partition_by: split
+  - id: metrics_sink
+    type: parquet_sink
+    input: score.metrics
+    table: metrics
+  - id: truth_sink
+    type: parquet_sink
+    input: truth
+    table: truth
+    partition_by: split

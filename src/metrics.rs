@@ -1,0 +1,318 @@
+//! The paper's scores of a model against CAN ground truth, in one place for the `score` stage
+//! (per clip, while the run goes) and the benchmark report (per split and per model, after it):
+//! mean squared error of speed (km/h), yaw rate (deg/s), lead distance (m) and lead relative
+//! speed (km/h), the last two only where a lead car is present (the paper scored lead
+//! distance against the radar's 252 m "no lead" value, which swamped its table), and the
+//! accuracy of lead present (a logit above 0 is "present") and of the relative-speed class
+//! (closing / steady / opening, as the dataset's labels). No timely, no configuration.
+
+use std::sync::Arc;
+
+use arrow::array::{ArrayRef, Float64Array, RecordBatch, StringArray, UInt64Array};
+use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+
+/// Whether a score is an error or a hit rate.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Kind {
+    /// Mean squared error: the sum of squared errors over the frames scored.
+    Mse,
+    /// Accuracy: the frames right over the frames scored.
+    Accuracy,
+}
+
+/// One score.
+#[derive(Debug, Clone, Copy)]
+pub struct Metric {
+    /// The label it scores.
+    pub label: &'static str,
+    /// Error or hit rate.
+    pub kind: Kind,
+    /// Its column in the metrics table (`n_<label>` holds the frames scored).
+    pub column: &'static str,
+    /// Its row in the report.
+    pub title: &'static str,
+}
+
+/// Every score, in the report's order.
+pub const METRICS: [Metric; 6] = [
+    Metric { label: "speed_kmh", kind: Kind::Mse, column: "mse_speed_kmh", title: "Speed MSE (km/h)²" },
+    Metric { label: "yaw_rate_dps", kind: Kind::Mse, column: "mse_yaw_rate_dps", title: "Yaw rate MSE (deg/s)²" },
+    Metric {
+        label: "lead_distance_m",
+        kind: Kind::Mse,
+        column: "mse_lead_distance_m",
+        title: "Lead distance MSE m², lead present",
+    },
+    Metric {
+        label: "lead_rel_speed_kmh",
+        kind: Kind::Mse,
+        column: "mse_lead_rel_speed_kmh",
+        title: "Lead relative speed MSE (km/h)², lead present",
+    },
+    Metric {
+        label: "lead_present",
+        kind: Kind::Accuracy,
+        column: "accuracy_lead_present",
+        title: "Lead present accuracy",
+    },
+    Metric {
+        label: "lead_rel_speed_class",
+        kind: Kind::Accuracy,
+        column: "accuracy_rel_speed_class",
+        title: "Relative speed class accuracy",
+    },
+];
+
+/// The prediction columns a model's outputs give, by attribute (`{prefix}{attribute}`).
+pub const PREDICTED: [&str; 5] =
+    ["speed_kmh", "yaw_rate_dps", "lead_present_logit", "lead_distance_m", "lead_rel_speed_kmh"];
+
+/// Sums of one score: squared errors (or hits) and frames scored.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Sum {
+    /// Sum of squared errors, or of hits.
+    pub total: f64,
+    /// Frames scored.
+    pub n: u64,
+}
+
+impl Sum {
+    /// The score: `total / n`, or `None` when nothing was scored.
+    pub fn value(self) -> Option<f64> {
+        (self.n > 0).then(|| self.total / self.n as f64)
+    }
+}
+
+/// All scores of one clip (or split, or model) and its frame count.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Scores {
+    /// Frames seen.
+    pub frames: u64,
+    /// Per metric, in [`METRICS`] order.
+    pub sums: [Sum; 6],
+}
+
+/// A frame's ground truth.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Truth<'a> {
+    /// Speed, km/h.
+    pub speed_kmh: Option<f64>,
+    /// Yaw rate, deg/s.
+    pub yaw_rate_dps: Option<f64>,
+    /// Lead car present.
+    pub lead_present: Option<bool>,
+    /// Lead distance, m.
+    pub lead_distance_m: Option<f64>,
+    /// Lead relative speed, km/h.
+    pub lead_rel_speed_kmh: Option<f64>,
+    /// Relative-speed class.
+    pub lead_rel_speed_class: Option<&'a str>,
+}
+
+/// A frame's prediction (all from one model).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Prediction {
+    /// Speed, km/h.
+    pub speed_kmh: Option<f64>,
+    /// Yaw rate, deg/s.
+    pub yaw_rate_dps: Option<f64>,
+    /// Lead present, as a logit.
+    pub lead_present_logit: Option<f64>,
+    /// Lead distance, m.
+    pub lead_distance_m: Option<f64>,
+    /// Lead relative speed, km/h.
+    pub lead_rel_speed_kmh: Option<f64>,
+}
+
+impl Scores {
+    /// Scores one frame; `threshold` is the relative-speed class threshold (km/h).
+    pub fn add(&mut self, t: &Truth<'_>, p: &Prediction, threshold: f64) {
+        fn sq(s: &mut Sum, l: Option<f64>, p: Option<f64>) {
+            if let (Some(l), Some(p)) = (l, p) {
+                s.total += (p - l) * (p - l);
+                s.n += 1;
+            }
+        }
+        fn hit(s: &mut Sum, right: Option<bool>) {
+            if let Some(r) = right {
+                s.total += r as u8 as f64;
+                s.n += 1;
+            }
+        }
+        self.frames += 1;
+        let lead = t.lead_present == Some(true);
+        sq(&mut self.sums[0], t.speed_kmh, p.speed_kmh);
+        sq(&mut self.sums[1], t.yaw_rate_dps, p.yaw_rate_dps);
+        sq(&mut self.sums[2], t.lead_distance_m.filter(|_| lead), p.lead_distance_m);
+        sq(&mut self.sums[3], t.lead_rel_speed_kmh.filter(|_| lead), p.lead_rel_speed_kmh);
+        hit(&mut self.sums[4], t.lead_present.zip(p.lead_present_logit).map(|(l, z)| l == (z > 0.0)));
+        let class = crate::labels::rel_speed_class(p.lead_rel_speed_kmh, threshold);
+        hit(&mut self.sums[5], t.lead_rel_speed_class.zip(class).map(|(l, c)| l == c));
+    }
+
+    /// Adds another's sums.
+    pub fn merge(&mut self, o: &Scores) {
+        self.frames += o.frames;
+        for (a, b) in self.sums.iter_mut().zip(&o.sums) {
+            a.total += b.total;
+            a.n += b.n;
+        }
+    }
+}
+
+/// A row of the metrics table: what it scores, and the scores.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Row {
+    /// `clip`, `split` or `model`.
+    pub level: &'static str,
+    /// The model.
+    pub model: String,
+    /// The split (none for a model row, or a table without splits).
+    pub split: Option<String>,
+    /// The drive (clip rows).
+    pub drive: Option<String>,
+    /// The clip (clip rows).
+    pub clip_id: Option<String>,
+    /// The scores.
+    pub scores: Scores,
+}
+
+/// Schema of the metrics table: a row per model and clip (what the `score` stage writes),
+/// per model and split, and per model (the report's `_summary.parquet`).
+pub fn metrics_schema() -> SchemaRef {
+    let mut fields = vec![
+        Field::new("level", DataType::Utf8, false),
+        Field::new("model", DataType::Utf8, false),
+        Field::new("split", DataType::Utf8, true),
+        Field::new("drive", DataType::Utf8, true),
+        Field::new("clip_id", DataType::Utf8, true),
+        Field::new("frames", DataType::UInt64, false),
+    ];
+    for m in METRICS {
+        fields.push(Field::new(m.column, DataType::Float64, true));
+        fields.push(Field::new(format!("n_{}", m.label), DataType::UInt64, false));
+    }
+    Arc::new(Schema::new(fields))
+}
+
+/// Rows as a batch of [`metrics_schema`].
+pub fn to_batch(rows: &[Row]) -> RecordBatch {
+    let text = |f: &dyn Fn(&Row) -> Option<&str>| Arc::new(rows.iter().map(f).collect::<StringArray>()) as ArrayRef;
+    let mut cols: Vec<ArrayRef> = vec![
+        text(&|r| Some(r.level)),
+        text(&|r| Some(&r.model)),
+        text(&|r| r.split.as_deref()),
+        text(&|r| r.drive.as_deref()),
+        text(&|r| r.clip_id.as_deref()),
+        Arc::new(rows.iter().map(|r| r.scores.frames).collect::<UInt64Array>()),
+    ];
+    for k in 0..METRICS.len() {
+        cols.push(Arc::new(rows.iter().map(|r| r.scores.sums[k].value()).collect::<Float64Array>()));
+        cols.push(Arc::new(rows.iter().map(|r| r.scores.sums[k].n).collect::<UInt64Array>()));
+    }
+    RecordBatch::try_new(metrics_schema(), cols).expect("metrics schema")
+}
+
+/// The rows of a batch of [`metrics_schema`] (sums rebuilt as score x frames scored).
+pub fn from_batch(b: &RecordBatch) -> Result<Vec<Row>, String> {
+    use arrow::array::{Array, AsArray};
+    use arrow::datatypes::{Float64Type, UInt64Type};
+    let col = |name: &str| b.column_by_name(name).ok_or_else(|| format!("metrics table has no `{name}`"));
+    let text = |name: &str| -> Result<StringArray, String> {
+        Ok(col(name)?.as_string_opt::<i32>().ok_or(format!("`{name}` is not text"))?.clone())
+    };
+    let (level, model, split, drive, clip) =
+        (text("level")?, text("model")?, text("split")?, text("drive")?, text("clip_id")?);
+    let frames = col("frames")?.as_primitive_opt::<UInt64Type>().ok_or("`frames` is not uint64")?.clone();
+    let opt = |a: &StringArray, i: usize| a.is_valid(i).then(|| a.value(i).to_string());
+    let mut values = Vec::new();
+    for m in METRICS {
+        let v =
+            col(m.column)?.as_primitive_opt::<Float64Type>().ok_or(format!("`{}` is not double", m.column))?.clone();
+        let n =
+            col(&format!("n_{}", m.label))?.as_primitive_opt::<UInt64Type>().ok_or("counts are not uint64")?.clone();
+        values.push((v, n));
+    }
+    (0..b.num_rows())
+        .map(|i| {
+            let mut scores = Scores { frames: frames.value(i), ..Default::default() };
+            for (k, (v, n)) in values.iter().enumerate() {
+                let n = n.value(i);
+                scores.sums[k] = Sum { total: if v.is_valid(i) { v.value(i) * n as f64 } else { 0.0 }, n };
+            }
+            let level = match level.value(i) {
+                "clip" => "clip",
+                "split" => "split",
+                "model" => "model",
+                other => return Err(format!("unknown level `{other}`")),
+            };
+            Ok(Row {
+                level,
+                model: model.value(i).to_string(),
+                split: opt(&split, i),
+                drive: opt(&drive, i),
+                clip_id: opt(&clip, i),
+                scores,
+            })
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn scores_follow_the_paper_with_lead_scores_only_where_a_lead_is_present() {
+        let mut s = Scores::default();
+        let with_lead = Truth {
+            speed_kmh: Some(50.0),
+            yaw_rate_dps: Some(1.0),
+            lead_present: Some(true),
+            lead_distance_m: Some(30.0),
+            lead_rel_speed_kmh: Some(-5.0),
+            lead_rel_speed_class: Some("closing"),
+        };
+        let p = Prediction {
+            speed_kmh: Some(52.0),
+            yaw_rate_dps: Some(0.0),
+            lead_present_logit: Some(0.3),
+            lead_distance_m: Some(33.0),
+            lead_rel_speed_kmh: Some(0.0),
+        };
+        s.add(&with_lead, &p, 2.0);
+        let no_lead = Truth {
+            lead_present: Some(false),
+            lead_distance_m: None,
+            lead_rel_speed_kmh: None,
+            lead_rel_speed_class: None,
+            ..with_lead
+        };
+        s.add(&no_lead, &p, 2.0);
+        assert_eq!(s.frames, 2);
+        assert_eq!(s.sums[0], Sum { total: 8.0, n: 2 });
+        assert_eq!(s.sums[2], Sum { total: 9.0, n: 1 }, "lead distance only where a lead is present");
+        assert_eq!(s.sums[4], Sum { total: 1.0, n: 2 }, "logit 0.3 is present: right once, wrong once");
+        assert_eq!(s.sums[5], Sum { total: 0.0, n: 1 }, "0 km/h is steady, truth closing");
+        assert_eq!(s.sums[0].value(), Some(4.0));
+    }
+
+    #[test]
+    fn rows_survive_a_batch() {
+        let mut scores = Scores::default();
+        scores.add(
+            &Truth { speed_kmh: Some(1.0), ..Default::default() },
+            &Prediction { speed_kmh: Some(4.0), ..Default::default() },
+            2.0,
+        );
+        let rows = vec![Row {
+            level: "clip",
+            model: "m".into(),
+            split: Some("train".into()),
+            drive: Some("d".into()),
+            clip_id: Some("c".into()),
+            scores,
+        }];
+        assert_eq!(from_batch(&to_batch(&rows)).unwrap(), rows);
+    }
+}
