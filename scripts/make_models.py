@@ -18,6 +18,7 @@ Writes into OUT:
   head_lstm.onnx         the same through a 2-layer LSTM, hidden 512.
   head_transformer.onnx  the same through a 2-layer transformer encoder (d 512, 8 heads,
                          feed-forward 1024, sinusoidal positions, post-norm as PyTorch's).
+  odd_uint8.onnx         (--odd) takes uint8: for the tests of the contract checks.
   reference/             per model: the seeded input and onnxruntime's outputs as raw
                          little-endian float32, described by reference/<model>.json.
 
@@ -179,6 +180,18 @@ def head_transformer(seed=5, max_len=4096, ff=1024):
     return finish_head(g, x, LATENT, "head_transformer")
 
 
+def odd_uint8(seed=9):
+    """For the tests of the contract checks: an image model that takes bytes, not floats."""
+    g = Graph(seed)
+    x = g.op("Cast", ["image"], to=TensorProto.FLOAT)
+    g.nodes.append(helper.make_node("ReduceMean", [x], ["latent"], axes=[2, 3], keepdims=0))
+    return g.model(
+        [helper.make_tensor_value_info("image", TensorProto.UINT8, ["N", 3, 256, 256])],
+        [helper.make_tensor_value_info("latent", TensorProto.FLOAT, ["N", 3])],
+        "odd_uint8",
+    )
+
+
 MODELS = {
     "encoder": encoder,
     "head_baseline": head_baseline,
@@ -219,6 +232,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", required=True)
     ap.add_argument("--no-reference", action="store_true", help="models only, no onnxruntime outputs")
+    ap.add_argument("--odd", action="store_true", help="also odd_uint8.onnx, for the tests of the contract checks")
     args = ap.parse_args()
     os.makedirs(args.out, exist_ok=True)
     for name, make in MODELS.items():
@@ -229,6 +243,8 @@ def main():
         if not args.no_reference:
             reference(args.out, name, path)
         print(f"{path}: {os.path.getsize(path) / 1e6:.1f} MB")
+    if args.odd:
+        onnx.save(odd_uint8(), os.path.join(args.out, "odd_uint8.onnx"))
 
 
 if __name__ == "__main__":

@@ -2,7 +2,7 @@
 //! (0 ok, 1 runtime failure, 2 bad pipeline or usage).
 
 use std::io::Write;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::sync::Arc;
 use std::time::Instant;
@@ -146,6 +146,32 @@ enum Cmd {
         /// Passes over the file; the best is reported.
         #[arg(long, default_value_t = 5)]
         repeat: usize,
+    },
+    /// Measure an image model (the encoder) over raw RGB frames: normalising (ImageNet mean and
+    /// std, NCHW) and running in batches (frames/s), for scripts/compare_onnxruntime.py.
+    BenchInfer {
+        /// The ONNX model (input [N, 3, H, W] float32).
+        model: PathBuf,
+        /// Raw rgb24 frames of --size x --size, back to back.
+        frames: PathBuf,
+        /// Frame size (square).
+        #[arg(long, default_value_t = 256)]
+        size: usize,
+        /// Frames per run.
+        #[arg(long, default_value_t = 16)]
+        batch: usize,
+        /// Intra-op threads.
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
+        /// Passes over the frames; the best is reported.
+        #[arg(long, default_value_t = 3)]
+        repeat: usize,
+        /// The model's input name.
+        #[arg(long, default_value = "image")]
+        input: String,
+        /// The output read back.
+        #[arg(long, default_value = "latent")]
+        output: String,
     },
 }
 
@@ -327,6 +353,10 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
             println!("frames={frames} decoded={} seconds={s:.4} frames_per_s={:.1}", r.decoded, frames as f64 / s);
             Ok(ExitCode::SUCCESS)
         }
+        Cmd::BenchInfer { model, frames, size, batch, threads, repeat, input, output } => {
+            bench_infer(&model, &frames, size, batch.max(1), threads, repeat, &input, &output)?;
+            Ok(ExitCode::SUCCESS)
+        }
         Cmd::BenchDecode { dbc, log, repeat } => {
             let db = Database::load(&dbc)?;
             let table = SignalTable::new(&db);
@@ -368,4 +398,60 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
     }
+}
+
+/// `dashflow bench-infer`: the encoder's throughput the way the `infer` stage runs it.
+#[allow(clippy::too_many_arguments)]
+fn bench_infer(
+    model: &Path,
+    frames: &Path,
+    size: usize,
+    batch: usize,
+    threads: usize,
+    repeat: usize,
+    input: &str,
+    output: &str,
+) -> anyhow::Result<()> {
+    use dashflow::infer::prep::{Color, Normalize};
+    let rt = dashflow::infer::runtime(None).map_err(anyhow::Error::msg)?;
+    let mut m =
+        dashflow::infer::Model::open(rt, model, threads, dashflow::infer::Provider::Cpu).map_err(anyhow::Error::msg)?;
+    let raw = std::fs::read(frames)?;
+    let frame = size * size * 3;
+    let n = raw.len() / frame;
+    anyhow::ensure!(n > 0, "{}: no whole {size} x {size} RGB frame", frames.display());
+    let norm = Normalize::new(Color::Rgb, 1.0 / 255.0, [0.485, 0.456, 0.406], [0.229, 0.224, 0.225]);
+    let wanted = [output.to_string()];
+    let pass = |m: &mut dashflow::infer::Model| -> anyhow::Result<(f64, f64, f64)> {
+        let (t, mut run_s, mut sum) = (Instant::now(), 0.0, 0.0);
+        for chunk in raw[..n * frame].chunks(batch * frame) {
+            let k = chunk.len() / frame;
+            let mut x = Vec::with_capacity(chunk.len());
+            for f in chunk.chunks_exact(frame) {
+                norm.planar(f, &mut x);
+            }
+            let r = Instant::now();
+            let out = m.run(input, &[k, 3, size, size], x, &wanted).map_err(anyhow::Error::msg)?;
+            run_s += r.elapsed().as_secs_f64();
+            sum += out[0].values.iter().map(|v| *v as f64).sum::<f64>();
+        }
+        Ok((t.elapsed().as_secs_f64(), run_s, sum))
+    };
+    pass(&mut m)?; // warm-up: the first runs allocate and plan
+    let mut best = (f64::INFINITY, 0.0, 0.0);
+    for _ in 0..repeat.max(1) {
+        let r = pass(&mut m)?;
+        if r.0 < best.0 {
+            best = r;
+        }
+    }
+    println!(
+        "frames={n} batch={batch} threads={threads} seconds={:.4} frames_per_s={:.2} run_seconds={:.4} checksum={:.6e} runtime={}",
+        best.0,
+        n as f64 / best.0,
+        best.1,
+        best.2,
+        rt.version
+    );
+    Ok(())
 }

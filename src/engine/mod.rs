@@ -114,6 +114,22 @@ impl Summary {
         out
     }
 
+    /// Per model (`infer` stage): frames run and seconds spent in the model, summed over
+    /// workers, from the `infer/<model>/frames` and `infer/<model>/run_us` statistics.
+    pub fn inference(&self) -> BTreeMap<&str, (i64, f64)> {
+        let mut out: BTreeMap<&str, (i64, f64)> = BTreeMap::new();
+        for (k, v) in &self.stats {
+            let Some((model, what)) = k.strip_prefix("infer/").and_then(|r| r.rsplit_once('/')) else { continue };
+            let e = out.entry(model).or_default();
+            match what {
+                "frames" => e.0 += v,
+                "run_us" => e.1 += *v as f64 / 1e6,
+                _ => {}
+            }
+        }
+        out
+    }
+
     /// The summary as JSON (written to `OUT/_dashflow_summary.json`).
     pub fn to_json(&self) -> serde_json::Value {
         let rows: BTreeMap<&str, i64> =
@@ -133,6 +149,9 @@ impl Summary {
             }).collect::<BTreeMap<_, _>>(),
             "clips": self.stats.get("clips").copied().unwrap_or(0),
             "augmented_clips": self.stats.iter().filter_map(|(k, v)| Some((k.strip_prefix("clips/")?, *v))).collect::<BTreeMap<_, _>>(),
+            "inference": self.inference().into_iter().map(|(m, (frames, secs))| {
+                (m, serde_json::json!({"frames": frames, "model_s": secs}))
+            }).collect::<BTreeMap<_, _>>(),
             "drives_per_split": self.stats.iter().filter_map(|(k, v)| Some((k.strip_prefix("drives/")?, *v))).collect::<BTreeMap<_, _>>(),
             "issues": self.issues,
             "warnings": self.warnings,
@@ -196,6 +215,13 @@ impl std::fmt::Display for Summary {
                 self.stats.iter().filter_map(|(k, v)| Some(format!("{v} {}", k.strip_prefix("clips/")?))).collect();
             let aug = if aug.is_empty() { String::new() } else { format!(" (and {} augmented)", aug.join(", ")) };
             writeln!(f, "clips:       {}{aug}", stat("clips"))?;
+        }
+        for (model, (frames, secs)) in self.inference() {
+            let rate = if secs > 0.0 { frames as f64 / secs } else { 0.0 };
+            writeln!(
+                f,
+                "inference:   {model}: {frames} frames, {secs:.2} s in the model ({rate:.0} frames/s of model time)"
+            )?;
         }
         writeln!(f, "quarantined: {}", self.issues.len())?;
         for i in self.issues.iter().take(20) {

@@ -5,6 +5,7 @@ mod common;
 mod config_errors;
 mod dataset;
 mod decode_oracle;
+mod infer;
 mod reference;
 mod run;
 mod synth;
