@@ -19,6 +19,8 @@ Writes into OUT:
   head_transformer.onnx  the same through a 2-layer transformer encoder (d 512, 8 heads,
                          feed-forward 1024, sinusoidal positions, post-norm as PyTorch's).
   odd_uint8.onnx         (--odd) takes uint8: for the tests of the contract checks.
+  tiny_mean.onnx, tiny_cumsum.onnx  (--fixtures, alone) the unit tests' models, committed
+                         in tests/fixtures/models.
   reference/             per model: the seeded input and onnxruntime's outputs as raw
                          little-endian float32, described by reference/<model>.json.
 
@@ -192,6 +194,28 @@ def odd_uint8(seed=9):
     )
 
 
+def tiny_mean():
+    """Unit-test fixture: image [N, 3, H, W] -> mean [N, 3] (each channel's mean)."""
+    g = Graph(0)
+    g.nodes.append(helper.make_node("ReduceMean", ["image"], ["mean"], axes=[2, 3], keepdims=0))
+    return g.model(
+        [helper.make_tensor_value_info("image", TensorProto.FLOAT, ["N", 3, "H", "W"])],
+        [helper.make_tensor_value_info("mean", TensorProto.FLOAT, ["N", 3])],
+        "tiny_mean",
+    )
+
+
+def tiny_cumsum():
+    """Unit-test fixture: latents [B, T, 2] -> running sum over T [B, T, 2]."""
+    g = Graph(0)
+    g.nodes.append(helper.make_node("CumSum", ["latents", g.const("axis", np.array(1, dtype=np.int64))], ["sums"]))
+    return g.model(
+        [helper.make_tensor_value_info("latents", TensorProto.FLOAT, ["B", "T", 2])],
+        [helper.make_tensor_value_info("sums", TensorProto.FLOAT, ["B", "T", 2])],
+        "tiny_cumsum",
+    )
+
+
 MODELS = {
     "encoder": encoder,
     "head_baseline": head_baseline,
@@ -233,8 +257,13 @@ def main():
     ap.add_argument("--out", required=True)
     ap.add_argument("--no-reference", action="store_true", help="models only, no onnxruntime outputs")
     ap.add_argument("--odd", action="store_true", help="also odd_uint8.onnx, for the tests of the contract checks")
+    ap.add_argument("--fixtures", action="store_true", help="only the unit tests' tiny models (tests/fixtures/models)")
     args = ap.parse_args()
     os.makedirs(args.out, exist_ok=True)
+    if args.fixtures:
+        for name, make in [("tiny_mean", tiny_mean), ("tiny_cumsum", tiny_cumsum)]:
+            onnx.save(make(), os.path.join(args.out, f"{name}.onnx"))
+        return
     for name, make in MODELS.items():
         path = os.path.join(args.out, f"{name}.onnx")
         tmp = path + ".tmp"

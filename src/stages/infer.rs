@@ -692,3 +692,195 @@ impl InferOp {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::stage::harness::{Harness, stat};
+    use arrow::array::{FixedSizeBinaryArray, StringArray};
+    use std::path::Path;
+
+    /// ONNX Runtime, or `None` (skip) in a checkout without it; CI always has it.
+    fn have_runtime() -> bool {
+        match infer::runtime(None) {
+            Ok(_) => true,
+            Err(e) if std::env::var_os("CI").is_none() => {
+                eprintln!("skipping: {e}");
+                false
+            }
+            Err(e) => panic!("CI is set but {e}"),
+        }
+    }
+
+    fn fixture(name: &str) -> String {
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/models").join(name).display().to_string()
+    }
+
+    fn build(yaml: &str, input: Schema) -> Result<Arc<dyn Stage>, Vec<String>> {
+        let node = crate::config::yaml::parse(yaml).unwrap().unwrap();
+        let port = Port::new("frames", "clip_frames", Arc::new(input));
+        let (stage, problems) = crate::config::with_test_ctx(serde_json::json!({"path": "."}), Path::new("."), |ctx| {
+            parse(&node, ctx, &[&port])
+        });
+        stage.ok_or(problems)
+    }
+
+    fn pixel_schema() -> Schema {
+        let px = Field::new("pixels", DataType::FixedSizeBinary(12), true)
+            .with_metadata(HashMap::from([("dashflow.shape".to_string(), "[2,2,3]".to_string())]));
+        Schema::new(vec![Field::new("n", DataType::UInt32, false), px])
+    }
+
+    /// `rows` 2 x 2 frames; frame `i` has every byte `i * 10 + channel`, or is null.
+    fn pixel_batch(first: u32, rows: u32, null: Option<u32>) -> RecordBatch {
+        let px = (first..first + rows)
+            .map(|i| (Some(i) != null).then(|| (0..12).map(|k| (i * 10 + k % 3) as u8).collect::<Vec<u8>>()));
+        let px = FixedSizeBinaryArray::try_from_sparse_iter_with_size(px, 12).unwrap();
+        let n = arrow::array::UInt32Array::from_iter_values(first..first + rows);
+        RecordBatch::try_new(Arc::new(pixel_schema()), vec![Arc::new(n), Arc::new(px)]).unwrap()
+    }
+
+    #[test]
+    fn frames_are_batched_across_record_batches_and_come_out_whole_in_order() {
+        if !have_runtime() {
+            return;
+        }
+        let yaml = format!(
+            "id: m\ntype: infer\nmodel: {}\nbatch: 4\nfeed: {{ name: image, from: pixels, layout: NCHW, scale: 1.0, mean: [0, 1, 2], std: [1, 1, 2] }}\noutputs:\n  mean: {{ prefix: m_, columns: [r, g, b] }}\ndrop: [pixels]\n",
+            fixture("tiny_mean.onnx")
+        );
+        let stage = build(&yaml, pixel_schema()).unwrap();
+        let mut h = Harness::new(stage.as_ref());
+        let d = DriveCtx::new(0, "d", "/x");
+        let batches = [(0, pixel_batch(0, 5, None)), (0, pixel_batch(5, 7, Some(9))), (0, pixel_batch(12, 3, None))];
+        let mut first = h.start(&d);
+        let o = h.batch(&d, 0, &batches[0].1);
+        assert_eq!(o.batches.len(), 0, "5 rows, 4 run: the batch waits for its fifth");
+        crate::stage::harness::merge(&mut first, o);
+        for (i, b) in &batches[1..] {
+            crate::stage::harness::merge(&mut first, h.batch(&d, *i, b));
+        }
+        crate::stage::harness::merge(&mut first, h.end(&d));
+        let out = first;
+        assert!(out.issues.is_empty(), "{:?}", out.issues);
+        let sizes: Vec<usize> = out.batches.iter().map(|(_, b)| b.num_rows()).collect();
+        assert_eq!(sizes, [5, 7, 3], "every input batch whole, in order");
+        assert_eq!(stat(&out, "infer/tiny_mean/frames"), 15);
+        let mut n = 0u32;
+        for (_, b) in &out.batches {
+            assert!(b.column_by_name("pixels").is_none(), "dropped");
+            let [r, g, bl] = ["m_r", "m_g", "m_b"]
+                .map(|c| b.column_by_name(c).unwrap().as_primitive::<arrow::datatypes::Float32Type>().clone());
+            for row in 0..b.num_rows() {
+                if n == 9 {
+                    assert!(r.is_null(row) && g.is_null(row), "a null frame gets null outputs");
+                } else {
+                    let v = (n * 10) as f32;
+                    assert_eq!(
+                        (r.value(row), g.value(row), bl.value(row)),
+                        (v, v + 1.0 - 1.0, (v + 2.0 - 2.0) / 2.0),
+                        "frame {n}"
+                    );
+                }
+                n += 1;
+            }
+        }
+    }
+
+    fn latent_batch(clips: &[(&str, usize)]) -> RecordBatch {
+        let ids: Vec<&str> = clips.iter().flat_map(|(c, n)| std::iter::repeat_n(*c, *n)).collect();
+        let values: Vec<f32> = (0..ids.len()).flat_map(|i| [1.0, i as f32]).collect();
+        let field = Arc::new(Field::new("item", DataType::Float32, false));
+        let list = FixedSizeListArray::new(field, 2, Arc::new(Float32Array::from(values)), None);
+        let schema = Schema::new(vec![
+            Field::new("clip_id", DataType::Utf8, false),
+            Field::new("latent", list.data_type().clone(), false),
+        ]);
+        RecordBatch::try_new(Arc::new(schema), vec![Arc::new(StringArray::from(ids)), Arc::new(list)]).unwrap()
+    }
+
+    #[test]
+    fn a_sequence_model_sees_each_clip_alone_clips_of_one_length_run_together() {
+        if !have_runtime() {
+            return;
+        }
+        let yaml = format!(
+            "id: s\ntype: infer\nmodel: {}\nbatch: 2\nfeed: {{ name: latents, from: latent, layout: BTC }}\noutputs:\n  sums: {{ columns: [count, total] }}\n",
+            fixture("tiny_cumsum.onnx")
+        );
+        let clips = [("a", 3), ("b", 3), ("c", 3), ("d", 2), ("e", 3)];
+        let stage = build(&yaml, latent_batch(&clips).schema().as_ref().clone()).unwrap();
+        let mut h = Harness::new(stage.as_ref());
+        let d = DriveCtx::new(0, "d", "/x");
+        // Clip `b` split over two record batches, the others one batch each.
+        let all = latent_batch(&clips);
+        let parts =
+            [all.slice(0, 3), all.slice(3, 1), all.slice(4, 2), all.slice(6, 3), all.slice(9, 2), all.slice(11, 3)];
+        let out = h.drive(&d, &parts.iter().map(|b| (0, b.clone())).collect::<Vec<_>>());
+        assert!(out.issues.is_empty(), "{:?}", out.issues);
+        let rows: usize = out.batches.iter().map(|(_, b)| b.num_rows()).sum();
+        assert_eq!(rows, 14);
+        let (mut count, mut total, mut ids) = (Vec::new(), Vec::new(), Vec::new());
+        for (_, b) in &out.batches {
+            let f = |c: &str| {
+                b.column_by_name(c).unwrap().as_primitive::<arrow::datatypes::Float32Type>().values().to_vec()
+            };
+            count.extend(f("count"));
+            total.extend(f("total"));
+            ids.extend(b.column_by_name("clip_id").unwrap().as_string::<i32>().iter().map(|s| s.unwrap().to_string()));
+        }
+        // The running count restarts with each clip: no clip sees another's rows.
+        assert_eq!(count, [1., 2., 3., 1., 2., 3., 1., 2., 3., 1., 2., 1., 2., 3.]);
+        assert_eq!(&total[..3], &[0., 1., 3.]);
+        assert_eq!(&total[3..6], &[3., 7., 12.], "clip b, rows 3 to 5, across two batches");
+        assert_eq!(ids.iter().filter(|i| *i == "d").count(), 2);
+        // a and b share a run, c runs alone (d's length differs), d alone, e alone at the end.
+        assert_eq!(stat(&out, "infer/tiny_cumsum/frames"), 14);
+    }
+
+    #[test]
+    fn a_contract_the_model_does_not_take_lists_what_it_has() {
+        if !have_runtime() {
+            return;
+        }
+        let yaml = |feed: &str, outputs: &str| {
+            format!("id: m\ntype: infer\nmodel: {}\nfeed: {feed}\noutputs:\n  {outputs}\n", fixture("tiny_mean.onnx"))
+        };
+        let has = "has inputs `image` f32 [?, 3, ?, ?]; outputs `mean` f32 [?, 3]";
+        let cases = [
+            (yaml("{ name: img, from: pixels, layout: NCHW }", "mean: { column: m }"), "no input `img`"),
+            (yaml("{ name: image, from: px, layout: NCHW }", "mean: { column: m }"), "no column `px`"),
+            (
+                yaml("{ name: image, from: pixels, layout: BTC }", "mean: { column: m }"),
+                "is not a fixed-size list of float32",
+            ),
+            (yaml("{ name: image, from: pixels, layout: NCHW }", "avg: { column: m }"), "no output `avg`"),
+            (
+                yaml("{ name: image, from: pixels, layout: NCHW }", "mean: { columns: [r, g] }"),
+                "gives 3 values per frame; `columns` names 2",
+            ),
+            (
+                yaml("{ name: image, from: pixels, layout: NCHW }", "mean: { column: n }"),
+                "column `n` is in the input already",
+            ),
+        ];
+        for (text, want) in cases {
+            let problems = build(&text, pixel_schema()).unwrap_err();
+            let all = problems.join("\n");
+            assert!(all.contains(want), "no `{want}` in {all}");
+            if want.starts_with("no input") || want.starts_with("no output") {
+                assert!(all.contains(has), "no `{has}` in {all}");
+            }
+        }
+    }
+
+    #[test]
+    fn values_per_frame_need_fixed_trailing_dimensions() {
+        let t = |shape: Vec<i64>| TensorInfo { name: "x".into(), dtype: "f32".into(), shape };
+        assert_eq!(per_row(&t(vec![-1, 512]), 1), Some(512));
+        assert_eq!(per_row(&t(vec![-1, -1, 5]), 2), Some(5));
+        assert_eq!(per_row(&t(vec![-1, 4, 4]), 1), Some(16));
+        assert_eq!(per_row(&t(vec![-1, -1]), 1), None);
+        assert_eq!(per_row(&t(vec![-1]), 1), Some(1));
+    }
+}
