@@ -228,13 +228,11 @@ impl Model {
             return Err(format!("model `{}` {why}", path.display()));
         }
         let fail = |e: &dyn fmt::Display| format!("model `{}`: {e}", path.display());
-        let mut b = Session::builder(&rt.env)
-            .map_err(|e| fail(&e))?
-            .with_optimization_level(GraphOptimizationLevel::Level3)
-            .and_then(|b| b.with_intra_threads(threads.max(1)))
-            .and_then(|b| b.with_inter_threads(1))
-            .and_then(|b| b.with_intra_op_spinning(false))
-            .map_err(|e| fail(&e))?;
+        let mut b = Session::builder(&rt.env).map_err(|e| fail(&e))?;
+        b = b.with_optimization_level(GraphOptimizationLevel::Level3).map_err(|e| fail(&e))?;
+        b = b.with_intra_threads(threads.max(1)).map_err(|e| fail(&e))?;
+        b = b.with_inter_threads(1).map_err(|e| fail(&e))?;
+        b = b.with_intra_op_spinning(false).map_err(|e| fail(&e))?;
         if provider == Provider::Cuda {
             b = b.with_execution_providers([ort::ep::CUDA::default().build().error_on_failure()]).map_err(|e| {
                 format!(

@@ -192,16 +192,16 @@ fn parse(node: &Node, ctx: &mut Ctx<'_>, inputs: &[&Port]) -> Option<Arc<dyn Sta
         check.fail("threads", "`threads` must be at least 1".into());
     }
     let group_by = spec.feed.layout.is_sequence().then(|| spec.group_by.clone());
-    if let Some(g) = &group_by {
-        if !matches!(input.schema.field_with_name(g).map(|f| f.data_type().clone()), Ok(DataType::Utf8)) {
-            check.fail(
-                "group_by",
-                format!(
-                    "input `{}` has no text column `{g}` to group clips by (a `clip` stage's frames have `clip_id`)",
-                    input.name
-                ),
-            );
-        }
+    if let Some(g) = &group_by
+        && !matches!(input.schema.field_with_name(g).map(|f| f.data_type().clone()), Ok(DataType::Utf8))
+    {
+        check.fail(
+            "group_by",
+            format!(
+                "input `{}` has no text column `{g}` to group clips by (a `clip` stage's frames have `clip_id`)",
+                input.name
+            ),
+        );
     }
     let fixed_batch = check.fixed_batch(&spec);
     let keep = check.kept(&spec, &input.schema, &outputs);
@@ -548,15 +548,15 @@ impl InferOp {
                 }
             }
         }
-        if let Err(e) = result {
-            out.issue(Issue::new(drive, Reason::StageFailed, format!("{} frames got no outputs: {e}", frames)));
-        } else if let Ok(outs) = &result {
-            if let Some(o) = outs.iter().zip(&self.stage.outputs).find(|(o, p)| o.values.len() < frames * p.per_row) {
-                out.issue(Issue::new(
-                    drive,
-                    Reason::StageFailed,
-                    format!("output `{}` of shape {:?} is short for {frames} frames", o.0.name, o.0.shape),
-                ));
+        match &result {
+            Err(e) => out.issue(Issue::new(drive, Reason::StageFailed, format!("{frames} frames got no outputs: {e}"))),
+            Ok(outs) => {
+                if let Some((o, _)) =
+                    outs.iter().zip(&self.stage.outputs).find(|(o, p)| o.values.len() < frames * p.per_row)
+                {
+                    let message = format!("output `{}` of shape {:?} is short for {frames} frames", o.name, o.shape);
+                    out.issue(Issue::new(drive, Reason::StageFailed, message));
+                }
             }
         }
         st.done_rows += frames;

@@ -301,7 +301,7 @@ mod tests {
         assert!(out.issues.is_empty(), "{:?}", out.issues);
         let preds = &out.batches.iter().find(|(p, _)| *p == 0).unwrap().1;
         assert_eq!(preds.num_rows(), 3);
-        assert_eq!(preds.column_by_name("lead_present").unwrap().as_boolean().value(1), false);
+        assert!(!preds.column_by_name("lead_present").unwrap().as_boolean().value(1));
         let metrics = &out.batches.iter().find(|(p, _)| *p == 1).unwrap().1;
         let rows = crate::metrics::from_batch(metrics).unwrap();
         assert_eq!(rows.len(), 2);

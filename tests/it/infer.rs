@@ -123,48 +123,40 @@ fn models_that_do_not_fit_their_contract_are_refused_at_validate_time_with_what_
     let (ok_, text) = validate(&|t| t, &[]);
     assert!(ok_, "the shipped pipeline validates: {text}");
     let has = "has inputs `image` f32 [?, 3, 256, 256]; outputs `latent` f32 [?, 512]";
-    let cases: Vec<(&str, Box<dyn Fn(String) -> String>, Vec<&str>)> = vec![
-        (
-            "input name",
-            Box::new(|t: String| t.replacen("name: image", "name: rgb", 1)),
-            vec!["the model has no input `rgb`", has],
-        ),
+    let cases: [(&str, &str, &str, Vec<&str>); 7] = [
+        ("input name", "name: image", "name: rgb", vec!["the model has no input `rgb`", has]),
         (
             "input shape",
-            Box::new(|t: String| t.replacen("layout: NCHW", "layout: NHWC", 1)),
+            "layout: NCHW",
+            "layout: NHWC",
             vec![
                 "layout NHWC of `pixels` makes [?, 256, 256, 3], which input `image` f32 [?, 3, 256, 256] does not take",
                 has,
             ],
         ),
-        (
-            "frame size",
-            Box::new(|t: String| t.replacen("width: 256", "width: 320", 1)),
-            vec!["makes [?, 3, 256, 320]", has],
-        ),
+        ("frame size", "width: 256", "width: 320", vec!["makes [?, 3, 256, 320]", has]),
         (
             "input dtype",
-            Box::new(|t: String| t.replacen("encoder.onnx", "odd_uint8.onnx", 1)),
+            "encoder.onnx",
+            "odd_uint8.onnx",
             vec!["input `image` u8 [?, 3, 256, 256] is not float32", "odd_uint8.onnx` has inputs `image` u8"],
         ),
         (
             "output name",
-            Box::new(|t: String| t.replacen("latent: { column: latent }", "embedding: { column: latent }", 1)),
+            "latent: { column: latent }",
+            "embedding: { column: latent }",
             vec!["the model has no output `embedding`", has],
         ),
         (
             "head's feature size",
-            Box::new(|t: String| t.replacen("from: latent, layout: BTC", "from: latent, layout: NC", 1)),
+            "from: latent, layout: BTC",
+            "from: latent, layout: NC",
             vec!["layout NC of `latent` makes [?, 512], which input `latents` f32 [?, ?, 512] does not take"],
         ),
-        (
-            "missing model",
-            Box::new(|t: String| t.replacen("head_gru.onnx", "head_gru_v2.onnx", 1)),
-            vec!["head_gru_v2.onnx` does not exist"],
-        ),
+        ("missing model", "head_gru.onnx", "head_gru_v2.onnx", vec!["head_gru_v2.onnx` does not exist"]),
     ];
-    for (what, change, want) in cases {
-        let (passed, text) = validate(&change, &[]);
+    for (what, from, to, want) in cases {
+        let (passed, text) = validate(&|t: String| t.replacen(from, to, 1), &[]);
         assert!(!passed, "{what}: validated: {text}");
         for w in want {
             assert!(text.contains(w), "{what}: no `{w}` in:\n{text}");
