@@ -181,7 +181,10 @@ pub struct Ctx<'a> {
 impl Ctx<'_> {
     /// Resolves a path from the pipeline file relative to the file's folder.
     pub fn resolve(&self, p: &Path) -> PathBuf {
-        if p.is_absolute() { p.to_path_buf() } else { self.dir.join(p) }
+        let joined = if p.is_absolute() { p.to_path_buf() } else { self.dir.join(p) };
+        // `./x/./y` reads `x/y` in messages; `..` stays (it is not lexical where links are).
+        let clean: PathBuf = joined.components().filter(|c| *c != std::path::Component::CurDir).collect();
+        if clean.as_os_str().is_empty() { PathBuf::from(".") } else { clean }
     }
 }
 

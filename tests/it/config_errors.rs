@@ -54,13 +54,15 @@ fn shipped_pipelines_validate() {
             let mut cmd = dashflow();
             // synth_drives.yaml reads drives made by `dashflow synth`: make a small one.
             let tmp = tempfile::tempdir().unwrap();
-            if name == "synth_drives.yaml" || name == "dataset.yaml" {
+            if ["synth_drives.yaml", "dataset.yaml", "bench.yaml"].contains(&name.as_str()) {
                 let drives = tmp.path().join("drives");
                 let video = dashflow::synth::VideoSpec { width: 160, height: 96, fps: 10, file_seconds: 5 };
                 let cfg =
                     dashflow::synth::SynthConfig { drives: 1, minutes: 0.2, video: Some(video), ..Default::default() };
                 dashflow::synth::generate(&drives, &cfg).unwrap();
                 cmd.env("DASHFLOW_SYNTH", &drives).env("DASHFLOW_OUT", tmp.path().join("out"));
+                // bench.yaml opens its models (scripts/make_models.py's) when it is validated.
+                cmd.env("DASHFLOW_MODELS", crate::infer::models());
             }
             let out = cmd.arg("validate").arg(&p).output().unwrap();
             assert!(out.status.success(), "{}: {}", p.display(), String::from_utf8_lossy(&out.stderr));

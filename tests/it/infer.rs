@@ -11,7 +11,7 @@ use std::sync::OnceLock;
 use crate::common::{dashflow, ok, root, summary, write_pipeline};
 
 /// The reference models and their onnxruntime outputs, made once per test process.
-fn models() -> &'static Path {
+pub fn models() -> &'static Path {
     static MODELS: OnceLock<PathBuf> = OnceLock::new();
     MODELS.get_or_init(|| {
         let dir = std::env::temp_dir().join(format!("dashflow-models-{}", std::process::id()));
