@@ -54,6 +54,13 @@ stages:
     type: clip
     input: split
     seconds: 40
+  # To score only the validation clips (as the paper's tables do), put a filter here and feed
+  # `cnn` from it:
+  #   - id: validation
+  #     type: filter
+  #     input: clip.frames
+  #     column: split
+  #     values: [validation]
   # Each frame to 512 latents: the paper's CNN (channels [3, 32, 64, 64, 128, 256], blocks
   # [1, 1, 2, 2, 4, 4]), fed as the contract it was trained with says: NCHW, RGB, scaled to
   # 0..1 and normalised with the ImageNet mean and std.

@@ -32,7 +32,7 @@ def variants(models):
     truth = ("  - id: truth\n    type: select\n    input: clip.frames\n    columns: [split, clip_id, clip_frame, can_time, speed_kmh]\n"
              "  - id: truth_sink\n    type: parquet_sink\n    input: truth\n    table: truth\n    partition_by: split\n")
     enc_truth = truth.replace("input: clip.frames", "input: cnn")
-    return [("labels only", head + truth), ("+ encoder", head + cnn.replace("drop: [pixels]", "drop: [pixels, latent]") + enc_truth),
+    return [("labels only", head + truth), ("+ encoder", head + cnn + enc_truth),
             ("whole bench", body)]
 
 

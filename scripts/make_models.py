@@ -19,7 +19,7 @@ Writes into OUT:
   head_transformer.onnx  the same through a 2-layer transformer encoder (d 512, 8 heads,
                          feed-forward 1024, sinusoidal positions, post-norm as PyTorch's).
   odd_uint8.onnx         (--odd) takes uint8: for the tests of the contract checks.
-  tiny_mean.onnx, tiny_cumsum.onnx  (--fixtures, alone) the unit tests' models, committed
+  tiny_*.onnx            (--fixtures, alone) the unit tests' models, committed
                          in tests/fixtures/models.
   reference/             per model: the seeded input and onnxruntime's outputs as raw
                          little-endian float32, described by reference/<model>.json.
@@ -216,6 +216,17 @@ def tiny_cumsum():
     )
 
 
+def tiny_clip_mean():
+    """Unit-test fixture: clips [B, T, 3, H, W] -> each frame's channel means [B, T, 3]."""
+    g = Graph(0)
+    g.nodes.append(helper.make_node("ReduceMean", ["clips"], ["means"], axes=[3, 4], keepdims=0))
+    return g.model(
+        [helper.make_tensor_value_info("clips", TensorProto.FLOAT, ["B", "T", 3, "H", "W"])],
+        [helper.make_tensor_value_info("means", TensorProto.FLOAT, ["B", "T", 3])],
+        "tiny_clip_mean",
+    )
+
+
 MODELS = {
     "encoder": encoder,
     "head_baseline": head_baseline,
@@ -261,7 +272,7 @@ def main():
     args = ap.parse_args()
     os.makedirs(args.out, exist_ok=True)
     if args.fixtures:
-        for name, make in [("tiny_mean", tiny_mean), ("tiny_cumsum", tiny_cumsum)]:
+        for name, make in [("tiny_mean", tiny_mean), ("tiny_cumsum", tiny_cumsum), ("tiny_clip_mean", tiny_clip_mean)]:
             onnx.save(make(), os.path.join(args.out, f"{name}.onnx"))
         return
     for name, make in MODELS.items():

@@ -152,6 +152,7 @@ impl Summary {
             "inference": self.inference().into_iter().map(|(m, (frames, secs))| {
                 (m, serde_json::json!({"frames": frames, "model_s": secs}))
             }).collect::<BTreeMap<_, _>>(),
+            "filtered": self.stats.iter().filter_map(|(k, v)| Some((k.strip_prefix("filtered/")?, *v))).collect::<BTreeMap<_, _>>(),
             "drives_per_split": self.stats.iter().filter_map(|(k, v)| Some((k.strip_prefix("drives/")?, *v))).collect::<BTreeMap<_, _>>(),
             "issues": self.issues,
             "warnings": self.warnings,
@@ -215,6 +216,11 @@ impl std::fmt::Display for Summary {
                 self.stats.iter().filter_map(|(k, v)| Some(format!("{v} {}", k.strip_prefix("clips/")?))).collect();
             let aug = if aug.is_empty() { String::new() } else { format!(" (and {} augmented)", aug.join(", ")) };
             writeln!(f, "clips:       {}{aug}", stat("clips"))?;
+        }
+        for (k, v) in &self.stats {
+            if let Some(stage) = k.strip_prefix("filtered/") {
+                writeln!(f, "filtered:    {stage}: {v} rows left out")?;
+            }
         }
         for (model, (frames, secs)) in self.inference() {
             let rate = if secs > 0.0 { frames as f64 / secs } else { 0.0 };

@@ -839,6 +839,48 @@ mod tests {
     }
 
     #[test]
+    fn a_clip_of_images_is_one_input_in_the_clip_layout() {
+        if !have_runtime() {
+            return;
+        }
+        let yaml = format!(
+            "id: c\ntype: infer\nmodel: {}\nfeed: {{ name: clips, from: pixels, layout: BTCHW, scale: 1.0 }}\noutputs:\n  means: {{ columns: [r, g, b] }}\n",
+            fixture("tiny_clip_mean.onnx")
+        );
+        let mut schema = pixel_schema();
+        let mut fields: Vec<Field> = schema.fields().iter().map(|f| f.as_ref().clone()).collect();
+        fields.push(Field::new("clip_id", DataType::Utf8, false));
+        schema = Schema::new(fields);
+        let stage = build(&yaml, schema.clone()).unwrap();
+        let px = pixel_batch(0, 5, None);
+        let ids = StringArray::from(vec!["a", "a", "a", "b", "b"]);
+        let b = RecordBatch::try_new(Arc::new(schema), vec![px.column(0).clone(), px.column(1).clone(), Arc::new(ids)])
+            .unwrap();
+        let out = Harness::new(stage.as_ref()).drive(&DriveCtx::new(0, "d", "/x"), &[(0, b)]);
+        assert!(out.issues.is_empty(), "{:?}", out.issues);
+        let mut got = Vec::new();
+        for (_, b) in &out.batches {
+            for c in ["r", "g", "b"] {
+                got.push(
+                    b.column_by_name(c).unwrap().as_primitive::<arrow::datatypes::Float32Type>().values().to_vec(),
+                );
+            }
+        }
+        // Clip a (frames 0..3) then clip b (3..5); frame i's channel k is i * 10 + k.
+        assert_eq!(
+            got,
+            [
+                vec![0., 10., 20.],
+                vec![1., 11., 21.],
+                vec![2., 12., 22.],
+                vec![30., 40.],
+                vec![31., 41.],
+                vec![32., 42.]
+            ]
+        );
+    }
+
+    #[test]
     fn a_contract_the_model_does_not_take_lists_what_it_has() {
         if !have_runtime() {
             return;

@@ -7,6 +7,7 @@ pub mod augment;
 pub mod can_decode;
 pub mod can_read;
 pub mod clip;
+pub mod filter;
 pub mod infer;
 pub mod label_grid;
 pub mod lerobot_export;
@@ -43,6 +44,7 @@ pub fn registry() -> &'static [StageKind] {
         video_decode::KIND,   // video files -> frames
         can_decode::KIND,     // frames -> signals, kinematics
         select::KIND,         // keep and rename columns
+        filter::KIND,         // keep the rows with one of some values
         align::KIND,          // frames + kinematics -> labelled frames on the CAN clock, coverage
         label_grid::KIND,     // kinematics -> labels on a regular grid, coverage
         split::KIND,          // any table -> the same with each drive's `split`
