@@ -9,7 +9,7 @@
 # with seeded RANDOM weights: their scores mean nothing; docs/INFERENCE.md shows how to export a
 # trained PyTorch model to the same contract):
 #   scripts/make_models.py --out out/models
-#   DASHFLOW_SYNTH=out/synth DASHFLOW_MODELS=out/models dashflow run pipelines/bench.yaml
+#   dashflow run pipelines/bench.yaml    # reads out/synth and out/models, writes out/bench
 name: bench
 drives:
   path: ${DASHFLOW_SYNTH:-../out/synth}

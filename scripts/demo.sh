@@ -2,8 +2,9 @@
 # The main job on the shipped demo: set up, build, run pipelines/demo.yaml (three generated
 # drives, one with bad input), then generate two drives with dashcam video and CAN logs
 # (`dashflow synth`, with faults) and run pipelines/synth_drives.yaml and pipelines/dataset.yaml
-# (the paper's training dataset: labelled 40 s clips, split and augmented) on them, and print
-# where the datasets went. Arguments go to every run (for example --workers 2).
+# (the paper's training dataset: labelled 40 s clips, split and augmented) and
+# pipelines/bench.yaml (the paper's benchmark: the reference models, random weights, scored
+# against the CAN labels) on them, and print where the datasets went. Arguments go to every run (for example --workers 2).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh
@@ -16,3 +17,6 @@ echo "dataset: $(pwd)/out/demo (read it with pyarrow.dataset.dataset('out/demo/k
 echo "dataset: $(pwd)/out/synth_dataset (truth beside each drive in out/synth/drive_*/)"
 ./target/release/dashflow run pipelines/dataset.yaml "$@"
 echo "dataset: $(pwd)/out/dataset (clips by split; frames/_dataset.json describes it; see the README's example)"
+python3 scripts/make_models.py --out out/models --no-reference
+./target/release/dashflow run pipelines/bench.yaml "$@"
+echo "benchmark: $(pwd)/out/bench (predictions, metrics; metrics/_report.md is the paper-style table; the models' weights are random)"
