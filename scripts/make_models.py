@@ -216,6 +216,17 @@ def tiny_cumsum():
     )
 
 
+def tiny_fixed_t():
+    """Unit-test fixture: tiny_cumsum over clips of exactly 4 frames (another length fails)."""
+    g = Graph(0)
+    g.nodes.append(helper.make_node("CumSum", ["latents", g.const("axis", np.array(1, dtype=np.int64))], ["sums"]))
+    return g.model(
+        [helper.make_tensor_value_info("latents", TensorProto.FLOAT, ["B", 4, 2])],
+        [helper.make_tensor_value_info("sums", TensorProto.FLOAT, ["B", 4, 2])],
+        "tiny_fixed_t",
+    )
+
+
 def tiny_clip_mean():
     """Unit-test fixture: clips [B, T, 3, H, W] -> each frame's channel means [B, T, 3]."""
     g = Graph(0)
@@ -272,7 +283,7 @@ def main():
     args = ap.parse_args()
     os.makedirs(args.out, exist_ok=True)
     if args.fixtures:
-        for name, make in [("tiny_mean", tiny_mean), ("tiny_cumsum", tiny_cumsum), ("tiny_clip_mean", tiny_clip_mean)]:
+        for name, make in [("tiny_mean", tiny_mean), ("tiny_cumsum", tiny_cumsum), ("tiny_clip_mean", tiny_clip_mean), ("tiny_fixed_t", tiny_fixed_t)]:
             onnx.save(make(), os.path.join(args.out, f"{name}.onnx"))
         return
     for name, make in MODELS.items():

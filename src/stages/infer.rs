@@ -484,6 +484,8 @@ struct DriveState {
     input_rows: usize,
     /// Sequence layouts: the clips in `input`, as (group value, frames).
     clips: Vec<(String, usize)>,
+    /// Frames whose run failed, and the first failure: one quarantine row at the drive's end.
+    failed: Option<(usize, String)>,
 }
 
 struct InferOp {
@@ -548,16 +550,17 @@ impl InferOp {
                 }
             }
         }
-        match &result {
-            Err(e) => out.issue(Issue::new(drive, Reason::StageFailed, format!("{frames} frames got no outputs: {e}"))),
-            Ok(outs) => {
-                if let Some((o, _)) =
-                    outs.iter().zip(&self.stage.outputs).find(|(o, p)| o.values.len() < frames * p.per_row)
-                {
-                    let message = format!("output `{}` of shape {:?} is short for {frames} frames", o.name, o.shape);
-                    out.issue(Issue::new(drive, Reason::StageFailed, message));
-                }
-            }
+        let failure = match &result {
+            Err(e) => Some(e.clone()),
+            Ok(outs) => outs
+                .iter()
+                .zip(&self.stage.outputs)
+                .find(|(o, p)| o.values.len() < frames * p.per_row)
+                .map(|(o, _)| format!("output `{}` of shape {:?} is short for {frames} frames", o.name, o.shape)),
+        };
+        if let Some(why) = failure {
+            let f = st.failed.get_or_insert((0, why));
+            f.0 += frames;
         }
         st.done_rows += frames;
     }
@@ -642,6 +645,13 @@ impl Operator for InferOp {
             self.run(drive, &mut st, rows, 0, out);
         }
         self.emit_done(drive, &mut st, out);
+        if let Some((frames, first)) = st.failed {
+            let message = format!(
+                "{frames} frames got null outputs from model `{}`; the first failure: {first}",
+                self.stage.name
+            );
+            out.issue(Issue::new(drive, Reason::StageFailed, message).file(&self.stage.model));
+        }
     }
 }
 
@@ -878,6 +888,31 @@ mod tests {
                 vec![32., 42.]
             ]
         );
+    }
+
+    #[test]
+    fn a_run_that_fails_gives_null_outputs_and_one_quarantine_row_per_drive() {
+        if !have_runtime() {
+            return;
+        }
+        let yaml = format!(
+            "id: s\ntype: infer\nmodel: {}\nbatch: 1\nfeed: {{ name: latents, from: latent, layout: BTC }}\noutputs:\n  sums: {{ columns: [count, total] }}\n",
+            fixture("tiny_fixed_t.onnx")
+        );
+        let clips = [("a", 4), ("b", 3), ("c", 2), ("d", 4)];
+        let all = latent_batch(&clips);
+        let stage = build(&yaml, all.schema().as_ref().clone()).unwrap();
+        let out = Harness::new(stage.as_ref()).drive(&DriveCtx::new(0, "d", "/x"), &[(0, all)]);
+        assert_eq!(out.issues.len(), 1, "{:?}", out.issues);
+        let msg = &out.issues[0].message;
+        assert!(msg.starts_with("5 frames got null outputs from model `tiny_fixed_t`"), "{msg}");
+        let mut nulls = Vec::new();
+        for (_, b) in &out.batches {
+            let c = b.column_by_name("count").unwrap();
+            nulls.extend((0..b.num_rows()).map(|i| c.is_null(i)));
+        }
+        // Clips a and d (4 frames) ran; b and c were kept, with null outputs.
+        assert_eq!(nulls, [false, false, false, false, true, true, true, true, true, false, false, false, false]);
     }
 
     #[test]
