@@ -522,7 +522,7 @@ impl InferOp {
     /// Runs the model on `rows` frames (or `rows` clips of `t` frames) of `st.input`,
     /// appending the outputs to `st.done`; a failure fills them with NaN (nulled later) and
     /// is reported.
-    fn run(&mut self, drive: &DriveCtx, st: &mut DriveState, rows: usize, t: usize, out: &mut Out) {
+    fn run(&mut self, st: &mut DriveState, rows: usize, t: usize, out: &mut Out) {
         let per: usize = self.stage.item.iter().product();
         let frames = if t == 0 { rows } else { rows * t };
         let mut values: Vec<f32> = st.input.drain(..frames * per).collect();
@@ -584,10 +584,10 @@ impl InferOp {
     }
 
     /// Sequence layouts: runs the pending clips (all of one length).
-    fn run_clips(&mut self, drive: &DriveCtx, st: &mut DriveState, out: &mut Out) {
+    fn run_clips(&mut self, st: &mut DriveState, out: &mut Out) {
         if let Some(&(_, t)) = st.clips.first() {
             let b = st.clips.len();
-            self.run(drive, st, b, t, out);
+            self.run(st, b, t, out);
             st.clips.clear();
         }
     }
@@ -620,13 +620,13 @@ impl Operator for InferOp {
         let mut st = self.drives.remove(&drive.seq).unwrap_or_default();
         let kept = batch.project(&self.stage.keep).expect("validated indices");
         if let Some(group) = self.stage.group_by.clone() {
-            self.clip_rows(drive, &mut st, batch, &kept, &group, out);
+            self.clip_rows(&mut st, batch, &kept, &group, out);
         } else {
             let nulls = self.append_input(batch, &mut st);
             st.queue.push_back((kept, nulls));
             while st.input_rows >= self.stage.batch {
                 st.input_rows -= self.stage.batch;
-                self.run(drive, &mut st, self.stage.batch, 0, out);
+                self.run(&mut st, self.stage.batch, 0, out);
             }
         }
         self.emit_done(drive, &mut st, out);
@@ -637,12 +637,12 @@ impl Operator for InferOp {
         let Some(mut st) = self.drives.remove(&drive.seq) else { return };
         if self.stage.group_by.is_some() {
             if !st.clips.is_empty() {
-                self.settle(drive, &mut st, out);
+                self.settle(&mut st, out);
             }
-            self.run_clips(drive, &mut st, out);
+            self.run_clips(&mut st, out);
         } else if st.input_rows > 0 {
             let rows = std::mem::take(&mut st.input_rows);
-            self.run(drive, &mut st, rows, 0, out);
+            self.run(&mut st, rows, 0, out);
         }
         self.emit_done(drive, &mut st, out);
         if let Some((frames, first)) = st.failed {
@@ -659,15 +659,7 @@ impl InferOp {
     /// Sequence layouts: adds a batch's rows to the clips they belong to. A clip is complete
     /// when a row of another clip comes (a `clip` stage sends each clip as one batch) or the
     /// drive ends; complete clips of one length are run together, `batch` at a time.
-    fn clip_rows(
-        &mut self,
-        drive: &DriveCtx,
-        st: &mut DriveState,
-        batch: &RecordBatch,
-        kept: &RecordBatch,
-        group: &str,
-        out: &mut Out,
-    ) {
+    fn clip_rows(&mut self, st: &mut DriveState, batch: &RecordBatch, kept: &RecordBatch, group: &str, out: &mut Out) {
         let ids = batch.column_by_name(group).expect("validated").as_string::<i32>();
         let id_at = |i: usize| if ids.is_valid(i) { ids.value(i) } else { "" };
         let mut start = 0;
@@ -676,7 +668,7 @@ impl InferOp {
             let end = (start + 1..batch.num_rows()).find(|&i| id_at(i) != id).unwrap_or(batch.num_rows());
             let continues = st.clips.last().is_some_and(|(g, _)| g == id);
             if !continues && !st.clips.is_empty() {
-                self.settle(drive, st, out);
+                self.settle(st, out);
             }
             let nulls = self.append_input(&batch.slice(start, end - start), st);
             st.queue.push_back((kept.slice(start, end - start), nulls));
@@ -690,15 +682,15 @@ impl InferOp {
 
     /// The newest pending clip is complete. The ones before it share a length: run them first
     /// when its length differs, and run all when `batch` are pending.
-    fn settle(&mut self, drive: &DriveCtx, st: &mut DriveState, out: &mut Out) {
+    fn settle(&mut self, st: &mut DriveState, out: &mut Out) {
         let n = st.clips.len();
         if n >= 2 && st.clips[n - 1].1 != st.clips[0].1 {
             let last = st.clips.pop().expect("two");
-            self.run_clips(drive, st, out);
+            self.run_clips(st, out);
             st.clips.push(last);
         }
         if st.clips.len() >= self.stage.batch {
-            self.run_clips(drive, st, out);
+            self.run_clips(st, out);
         }
     }
 }
