@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::OnceLock;
 
-use crate::common::{dashflow, ok, root, summary, write_pipeline};
+use crate::common::{dashflow, ok, root, summary, tree, write_pipeline};
 
 /// The reference models and their onnxruntime outputs, made once per test process.
 pub fn models() -> &'static Path {
@@ -98,6 +98,13 @@ fn the_bench_pipeline_scores_every_model_as_numpy_does_and_predicts_as_onnxrunti
     let mut cmd = Command::new("python3");
     cmd.arg(root().join("tests/py/check_bench.py")).arg(&out).arg(models()).arg(out.join("clip_frames"));
     eprintln!("{}", ok(&mut cmd));
+    // One worker (its session on every core) writes the same bytes as two (one core each).
+    let out1 = tmp.path().join("out1");
+    let p1 = write_pipeline(tmp.path(), "bench1.yaml", &bench_pipeline(&drives, &out1, ""));
+    ok(dashflow().arg("run").arg(&p1).arg("--workers").arg("1"));
+    for table in ["predictions", "metrics", "truth"] {
+        assert!(tree(&out.join(table)) == tree(&out1.join(table)), "{table} differs between 1 and 2 workers");
+    }
 }
 
 /// `dashflow validate` on the benchmark pipeline with one change; its output, and whether it
