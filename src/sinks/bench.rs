@@ -12,7 +12,7 @@ use parquet::arrow::ArrowWriter;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use serde_json::{Value, json};
 
-use crate::metrics::{Kind, METRICS, Row, Scores};
+use crate::metrics::{METRICS, Row, Scores};
 
 /// The report's numbers: per model, per split (`None`: every split) the summed scores and the
 /// clips in them.
@@ -85,7 +85,6 @@ impl Report {
                 let cells: Vec<String> = models
                     .iter()
                     .map(|model| match self.cells.get(&key(model)).and_then(|c| c.1.sums[k].value()) {
-                        Some(v) if m.kind == Kind::Accuracy => format!("{v:.3}"),
                         Some(v) => format!("{v:.3}"),
                         None => "–".into(),
                     })

@@ -205,7 +205,7 @@ fn parse(node: &Node, ctx: &mut Ctx<'_>, inputs: &[&Port]) -> Option<Arc<dyn Sta
     }
     let fixed_batch = check.fixed_batch(&spec);
     let keep = check.kept(&spec, &input.schema, &outputs);
-    let (ok, item, keep) = (check.ok, item?, keep?);
+    let (ok, item) = (check.ok, item?);
     if !ok {
         return None;
     }
@@ -400,7 +400,7 @@ impl Check<'_, '_, '_> {
         None
     }
 
-    fn kept(&mut self, spec: &InferSpec, schema: &Schema, outputs: &[OutPlan]) -> Option<Vec<usize>> {
+    fn kept(&mut self, spec: &InferSpec, schema: &Schema, outputs: &[OutPlan]) -> Vec<usize> {
         for d in &spec.drop {
             if schema.field_with_name(d).is_err() {
                 self.fail("drop", format!("`drop` names `{d}`, which the input does not have"));
@@ -416,7 +416,7 @@ impl Check<'_, '_, '_> {
                 self.fail("outputs", format!("column `{col}` is in the input already: set a `prefix` or another name"));
             }
         }
-        Some(keep)
+        keep
     }
 }
 
@@ -427,7 +427,7 @@ fn column_item(f: &Field, image: bool) -> Option<Vec<usize>> {
             let v: Vec<usize> = serde_json::from_str(f.metadata().get("dashflow.shape")?).ok()?;
             matches!(v[..], [_, _, 3]).then_some(v)
         }
-        DataType::FixedSizeList(inner, n) if !image && inner.data_type() == &DataType::Float32 => {
+        DataType::FixedSizeList(inner, n) if !image && *n > 0 && inner.data_type() == &DataType::Float32 => {
             Some(vec![*n as usize])
         }
         _ => None,
@@ -481,7 +481,6 @@ struct DriveState {
     done_rows: usize,
     /// Model input of the rows after those (frame layouts), or of the pending clips.
     input: Vec<f32>,
-    input_rows: usize,
     /// Sequence layouts: the clips in `input`, as (group value, frames).
     clips: Vec<(String, usize)>,
     /// Frames whose run failed, and the first failure: one quarantine row at the drive's end.
@@ -496,10 +495,15 @@ struct InferOp {
 }
 
 impl InferOp {
+    /// Model input values per frame.
+    fn per_frame(&self) -> usize {
+        self.stage.item.iter().product()
+    }
+
     /// Appends the model input of each row of `batch` (zeros for a null one).
     fn append_input(&self, batch: &RecordBatch, st: &mut DriveState) -> Option<NullBuffer> {
         let col = batch.column_by_name(&self.stage.from).expect("validated");
-        let per: usize = self.stage.item.iter().product();
+        let per = self.per_frame();
         for i in 0..batch.num_rows() {
             if col.is_null(i) {
                 st.input.resize(st.input.len() + per, 0.0);
@@ -515,7 +519,6 @@ impl InferOp {
                 st.input.extend_from_slice(list.value(i).as_primitive::<arrow::datatypes::Float32Type>().values());
             }
         }
-        st.input_rows += batch.num_rows();
         col.logical_nulls()
     }
 
@@ -523,7 +526,7 @@ impl InferOp {
     /// appending the outputs to `st.done`; a failure fills them with NaN (nulled later) and
     /// is reported.
     fn run(&mut self, st: &mut DriveState, rows: usize, t: usize, out: &mut Out) {
-        let per: usize = self.stage.item.iter().product();
+        let per = self.per_frame();
         let frames = if t == 0 { rows } else { rows * t };
         let mut values: Vec<f32> = st.input.drain(..frames * per).collect();
         let mut n = rows;
@@ -596,9 +599,9 @@ impl InferOp {
 /// A model output's columns for `n` rows; rows whose input was null, or whose run failed
 /// (NaN), are null.
 fn output_columns(plan: &OutPlan, values: Vec<f32>, n: usize, nulls: Option<&NullBuffer>) -> Vec<ArrayRef> {
-    let failed = values.iter().any(|v| v.is_nan());
-    let valid = |i: usize| nulls.is_none_or(|b| b.is_valid(i)) && !(failed && values[i * plan.per_row].is_nan());
-    let row_nulls = (nulls.is_some() || failed).then(|| NullBuffer::from_iter((0..n).map(valid)));
+    let valid: Vec<bool> =
+        (0..n).map(|i| nulls.is_none_or(|b| b.is_valid(i)) && !values[i * plan.per_row].is_nan()).collect();
+    let row_nulls = valid.contains(&false).then(|| NullBuffer::from(valid));
     if plan.list {
         let field = Arc::new(Field::new("item", DataType::Float32, false));
         let list = FixedSizeListArray::new(field, plan.per_row as i32, Arc::new(Float32Array::from(values)), row_nulls);
@@ -624,8 +627,7 @@ impl Operator for InferOp {
         } else {
             let nulls = self.append_input(batch, &mut st);
             st.queue.push_back((kept, nulls));
-            while st.input_rows >= self.stage.batch {
-                st.input_rows -= self.stage.batch;
+            while st.input.len() >= self.stage.batch * self.per_frame() {
                 self.run(&mut st, self.stage.batch, 0, out);
             }
         }
@@ -640,8 +642,8 @@ impl Operator for InferOp {
                 self.settle(&mut st, out);
             }
             self.run_clips(&mut st, out);
-        } else if st.input_rows > 0 {
-            let rows = std::mem::take(&mut st.input_rows);
+        } else if !st.input.is_empty() {
+            let rows = st.input.len() / self.per_frame();
             self.run(&mut st, rows, 0, out);
         }
         self.emit_done(drive, &mut st, out);

@@ -131,45 +131,59 @@ fn at(a: &Float64Array, i: usize) -> Option<f64> {
     a.is_valid(i).then(|| a.value(i))
 }
 
+/// A batch's ground truth and keys, read once for every model scored on it.
+struct TruthCols {
+    /// speed, yaw rate, lead distance, lead relative speed.
+    num: [Float64Array; 4],
+    present: BooleanArray,
+    class: StringArray,
+    clips: StringArray,
+    split: Option<StringArray>,
+}
+
+impl TruthCols {
+    fn of(b: &RecordBatch) -> Result<Self, String> {
+        let text = |name: &str| -> Result<StringArray, String> {
+            let c = b.column_by_name(name).expect("validated");
+            c.as_string_opt::<i32>().cloned().ok_or_else(|| format!("`{name}` is not text"))
+        };
+        let present = b.column_by_name("lead_present").expect("validated");
+        Ok(Self {
+            num: ["speed_kmh", "yaw_rate_dps", "lead_distance_m", "lead_rel_speed_kmh"].map(|c| floats(b, c)),
+            present: present.as_boolean_opt().cloned().ok_or("`lead_present` is not boolean")?,
+            class: text("lead_rel_speed_class")?,
+            clips: text("clip_id")?,
+            split: b.column_by_name("split").and_then(|c| c.as_string_opt::<i32>()).cloned(),
+        })
+    }
+
+    fn at(&self, i: usize) -> Truth<'_> {
+        let t = &self.num;
+        Truth {
+            speed_kmh: at(&t[0], i),
+            yaw_rate_dps: at(&t[1], i),
+            lead_present: self.present.is_valid(i).then(|| self.present.value(i)),
+            lead_distance_m: at(&t[2], i),
+            lead_rel_speed_kmh: at(&t[3], i),
+            lead_rel_speed_class: self.class.is_valid(i).then(|| self.class.value(i)),
+        }
+    }
+}
+
 impl ScoreOp {
     /// The model's rows of the predictions table for `b`, scoring each frame into `scores`.
-    fn model_rows(&self, b: &RecordBatch, k: usize, scores: &mut DriveScores) -> Result<RecordBatch, String> {
+    fn model_rows(
+        &self,
+        b: &RecordBatch,
+        truth: &TruthCols,
+        k: usize,
+        scores: &mut DriveScores,
+    ) -> Result<RecordBatch, String> {
         let m = &self.stage.models[k];
         let p: Vec<Float64Array> = PREDICTED.iter().map(|a| floats(b, &format!("{m}_{a}"))).collect();
-        let t: Vec<Float64Array> = ["speed_kmh", "yaw_rate_dps", "lead_distance_m", "lead_rel_speed_kmh"]
-            .iter()
-            .map(|c| floats(b, c))
-            .collect();
-        let present = b
-            .column_by_name("lead_present")
-            .expect("validated")
-            .as_boolean_opt()
-            .ok_or("`lead_present` is not boolean")?
-            .clone();
-        let class = b
-            .column_by_name("lead_rel_speed_class")
-            .expect("validated")
-            .as_string_opt::<i32>()
-            .ok_or("`lead_rel_speed_class` is not text")?
-            .clone();
-        let clips = b
-            .column_by_name("clip_id")
-            .expect("validated")
-            .as_string_opt::<i32>()
-            .ok_or("`clip_id` is not text")?
-            .clone();
-        let split = b.column_by_name("split").and_then(|c| c.as_string_opt::<i32>()).cloned();
         let threshold = self.stage.threshold;
         let n = b.num_rows();
         for i in 0..n {
-            let truth = Truth {
-                speed_kmh: at(&t[0], i),
-                yaw_rate_dps: at(&t[1], i),
-                lead_present: present.is_valid(i).then(|| present.value(i)),
-                lead_distance_m: at(&t[2], i),
-                lead_rel_speed_kmh: at(&t[3], i),
-                lead_rel_speed_class: class.is_valid(i).then(|| class.value(i)),
-            };
             let pred = Prediction {
                 speed_kmh: at(&p[0], i),
                 yaw_rate_dps: at(&p[1], i),
@@ -177,20 +191,20 @@ impl ScoreOp {
                 lead_distance_m: at(&p[3], i),
                 lead_rel_speed_kmh: at(&p[4], i),
             };
-            let key = (k, clips.value(i).to_string());
+            let key = (k, truth.clips.value(i).to_string());
             let entry = scores
                 .entry(key)
-                .or_insert_with(|| (split.as_ref().map(|s| s.value(i).to_string()), Scores::default()));
-            entry.1.add(&truth, &pred, threshold);
+                .or_insert_with(|| (truth.split.as_ref().map(|s| s.value(i).to_string()), Scores::default()));
+            entry.1.add(&truth.at(i), &pred, threshold);
         }
         let present_pred: BooleanArray = (0..n).map(|i| at(&p[2], i).map(|z| z > 0.0)).collect();
         let class_pred: StringArray = (0..n).map(|i| crate::labels::rel_speed_class(at(&p[4], i), threshold)).collect();
         let mut cols: Vec<ArrayRef> = Vec::new();
-        if let Some(s) = &split {
+        if let Some(s) = &truth.split {
             cols.push(Arc::new(s.clone()));
         }
         cols.extend([
-            Arc::new(clips) as ArrayRef,
+            Arc::new(truth.clips.clone()) as ArrayRef,
             b.column_by_name("clip_frame").expect("validated").clone(),
             b.column_by_name("can_time")
                 .cloned()
@@ -215,12 +229,21 @@ impl Operator for ScoreOp {
             return;
         }
         let mut scores = self.drives.remove(&drive.seq).unwrap_or_default();
-        for k in 0..self.stage.models.len() {
-            match self.model_rows(batch, k, &mut scores) {
-                Ok(b) => out.batch(0, b),
-                Err(e) => {
-                    out.issue(Issue::new(drive, Reason::StageFailed, format!("model `{}`: {e}", self.stage.models[k])))
+        match TruthCols::of(batch) {
+            Ok(truth) => {
+                for k in 0..self.stage.models.len() {
+                    match self.model_rows(batch, &truth, k, &mut scores) {
+                        Ok(b) => out.batch(0, b),
+                        Err(e) => out.issue(Issue::new(
+                            drive,
+                            Reason::StageFailed,
+                            format!("model `{}`: {e}", self.stage.models[k]),
+                        )),
+                    }
                 }
+            }
+            Err(e) => {
+                out.issue(Issue::new(drive, Reason::StageFailed, format!("{} rows not scored: {e}", batch.num_rows())))
             }
         }
         self.drives.insert(drive.seq, scores);
