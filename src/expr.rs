@@ -9,6 +9,18 @@
 //! `x [NOT] BETWEEN a AND b`; parentheses; and the functions `abs(x)`, `least(a, b)`,
 //! `greatest(a, b)`. Numbers are float64 (integer and float32 columns are widened); logic is
 //! SQL's three-valued one, so a comparison with a null is null, which a rule takes as false.
+//!
+//! On a regular time grid (what the `events` stage evaluates on, [`Expr::eval_on_grid`]) there
+//! are window functions too, with windows in seconds:
+//!
+//! - `derivative(x)`: per second, from the instants on either side (one side at the ends);
+//!   `derivative(x, w)`: the slope across `w` seconds centred on the instant;
+//! - `rolling_mean(x, w)`, `rolling_min(x, w)`, `rolling_max(x, w)`: over the trailing `w`
+//!   seconds (nulls skipped; null where the window holds none);
+//! - `integral(x, w)`: the sum of `x` times the grid period over the trailing `w` seconds
+//!   (heading change in degrees from a yaw rate in degrees per second);
+//! - `lag(x, w)` / `lead(x, w)`: the value `w` seconds before / after (null off the grid), of a
+//!   number or a condition.
 
 use std::fmt;
 use std::sync::Arc;
@@ -105,6 +117,35 @@ enum Node {
     Abs(Box<Node>),
     Least(Box<Node>, Box<Node>),
     Greatest(Box<Node>, Box<Node>),
+    /// A window function over the grid: what, its argument, the window in seconds.
+    Window(Win, Box<Node>, f64),
+}
+
+/// The window functions.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Win {
+    Derivative,
+    Mean,
+    Min,
+    Max,
+    Integral,
+    Lag,
+    Lead,
+}
+
+impl Win {
+    fn named(name: &str) -> Option<Win> {
+        Some(match name {
+            "derivative" => Win::Derivative,
+            "rolling_mean" => Win::Mean,
+            "rolling_min" => Win::Min,
+            "rolling_max" => Win::Max,
+            "integral" => Win::Integral,
+            "lag" => Win::Lag,
+            "lead" => Win::Lead,
+            _ => return None,
+        })
+    }
 }
 
 /// A compiled expression: checked, ready to evaluate on batches holding its columns.
@@ -295,6 +336,9 @@ impl Checker<'_> {
             }
         };
         let num = |i: usize| self.want(args[i], Ty::Number).map(Box::new);
+        if let Some(win) = Win::named(&name) {
+            return self.window(e, win, &name, &args);
+        }
         Ok(match name.as_str() {
             "abs" => {
                 arity(1)?;
@@ -308,10 +352,37 @@ impl Checker<'_> {
                 arity(2)?;
                 (Node::Greatest(num(0)?, num(1)?), Ty::Number)
             }
-            _ => return Err(at(e, format!("unknown function `{name}`; there are abs, least and greatest"))),
+            _ => return Err(at(e, format!("unknown function `{name}`; there are {FUNCTIONS}"))),
         })
     }
+
+    /// A window function: its argument and its window, a positive number of seconds (optional
+    /// for `derivative` only).
+    fn window(&self, e: &ast::Expr, win: Win, name: &str, args: &[&ast::Expr]) -> Result<(Node, Ty), ExprError> {
+        let optional = win == Win::Derivative && args.len() == 1;
+        if args.len() != 2 && !optional {
+            let takes = if win == Win::Derivative { "1 or 2" } else { "2" };
+            return Err(at(e, format!("`{name}` takes {takes} arguments (a value and a window in seconds), not {}", args.len())));
+        }
+        let (x, ty) = if matches!(win, Win::Lag | Win::Lead) {
+            self.node(args[0])?
+        } else {
+            (self.want(args[0], Ty::Number)?, Ty::Number)
+        };
+        let seconds = match args.get(1) {
+            None => 0.0,
+            Some(w) => match self.node(w)?.0 {
+                Node::Number(s) if s > 0.0 && s.is_finite() => s,
+                _ => return Err(at(w, format!("the window of `{name}` must be a positive number of seconds, not `{w}`"))),
+            },
+        };
+        Ok((Node::Window(win, Box::new(x), seconds), ty))
+    }
 }
+
+/// The functions, for messages.
+const FUNCTIONS: &str =
+    "abs, least, greatest, derivative, rolling_mean, rolling_min, rolling_max, integral, lag and lead";
 
 /// A value while evaluating: an array of the batch's length, or a scalar.
 enum Val {
@@ -353,7 +424,7 @@ impl Expr {
                         out.push(c.clone())
                     }
                 }
-                Node::Neg(x) | Node::Not(x) | Node::IsNull(x, _) | Node::Abs(x) => walk(x, out),
+                Node::Neg(x) | Node::Not(x) | Node::IsNull(x, _) | Node::Abs(x) | Node::Window(_, x, _) => walk(x, out),
                 Node::Arith(_, a, b)
                 | Node::Cmp(_, a, b)
                 | Node::And(a, b)
@@ -374,8 +445,37 @@ impl Expr {
     /// Evaluates it on every row of `batch` (which holds its columns): a float64 array for a
     /// number, a boolean array for a condition.
     pub fn eval(&self, batch: &RecordBatch) -> Result<ArrayRef, String> {
+        self.eval_at(batch, None)
+    }
+
+    /// Evaluates it on a batch whose rows are the instants of a regular grid `period_s` apart,
+    /// where window functions have a meaning.
+    pub fn eval_on_grid(&self, batch: &RecordBatch, period_s: f64) -> Result<ArrayRef, String> {
+        self.eval_at(batch, Some(period_s))
+    }
+
+    fn eval_at(&self, batch: &RecordBatch, grid: Option<f64>) -> Result<ArrayRef, String> {
         let n = batch.num_rows();
-        eval(&self.node, batch).map(|v| v.array(n)).map_err(|e| format!("`{}`: {e}", self.text))
+        let cx = Cx { batch, grid };
+        cx.eval(&self.node).map(|v| v.array(n)).map_err(|e| format!("`{}`: {e}", self.text))
+    }
+
+    /// Whether it uses a window function (and so needs a grid).
+    pub fn has_windows(&self) -> bool {
+        fn walk(n: &Node) -> bool {
+            match n {
+                Node::Window(..) => true,
+                Node::Neg(x) | Node::Not(x) | Node::IsNull(x, _) | Node::Abs(x) => walk(x),
+                Node::Arith(_, a, b)
+                | Node::Cmp(_, a, b)
+                | Node::And(a, b)
+                | Node::Or(a, b)
+                | Node::Least(a, b)
+                | Node::Greatest(a, b) => walk(a) || walk(b),
+                Node::Column(..) | Node::Number(_) | Node::Bool(_) | Node::Null => false,
+            }
+        }
+        walk(&self.node)
     }
 
     /// Evaluates a condition: true where it holds, false where it does not or is null.
@@ -386,10 +486,18 @@ impl Expr {
     }
 }
 
-fn eval(n: &Node, batch: &RecordBatch) -> Result<Val, arrow::error::ArrowError> {
+/// What an expression is evaluated over: a batch, and the grid period where it is a grid.
+struct Cx<'a> {
+    batch: &'a RecordBatch,
+    grid: Option<f64>,
+}
+
+impl Cx<'_> {
+fn eval(&self, n: &Node) -> Result<Val, arrow::error::ArrowError> {
     use arrow::error::ArrowError as E;
+    let batch = self.batch;
     let len = batch.num_rows();
-    let both = |a: &Node, b: &Node| -> Result<(Val, Val), E> { Ok((eval(a, batch)?, eval(b, batch)?)) };
+    let both = |a: &Node, b: &Node| -> Result<(Val, Val), E> { Ok((self.eval(a)?, self.eval(b)?)) };
     Ok(match n {
         Node::Column(c, ty) => {
             let col = batch.column_by_name(c).ok_or_else(|| E::SchemaError(format!("no column `{c}`")))?;
@@ -401,8 +509,8 @@ fn eval(n: &Node, batch: &RecordBatch) -> Result<Val, arrow::error::ArrowError> 
         Node::Number(x) => Val::Number(*x),
         Node::Bool(b) => Val::Bool(*b),
         Node::Null => Val::Bool(None),
-        Node::Neg(x) => Val::Array(numeric::neg(&eval(x, batch)?.array(len))?),
-        Node::Not(x) => Val::Array(Arc::new(boolean::not(eval(x, batch)?.array(len).as_boolean())?)),
+        Node::Neg(x) => Val::Array(numeric::neg(&self.eval(x)?.array(len))?),
+        Node::Not(x) => Val::Array(Arc::new(boolean::not(self.eval(x)?.array(len).as_boolean())?)),
         Node::Arith(op, a, b) => {
             let (x, y) = both(a, b)?;
             type Kernel = fn(&dyn Datum, &dyn Datum) -> Result<ArrayRef, E>;
@@ -438,12 +546,12 @@ fn eval(n: &Node, batch: &RecordBatch) -> Result<Val, arrow::error::ArrowError> 
             Val::Array(Arc::new(f(x.as_boolean(), y.as_boolean())?))
         }
         Node::IsNull(x, negated) => {
-            let a = eval(x, batch)?.array(len);
+            let a = self.eval(x)?.array(len);
             let r = if *negated { arrow::compute::is_not_null(&a)? } else { arrow::compute::is_null(&a)? };
             Val::Array(Arc::new(r))
         }
         Node::Abs(x) => {
-            let a = eval(x, batch)?.array(len);
+            let a = self.eval(x)?.array(len);
             Val::Array(Arc::new(
                 a.as_primitive::<arrow::datatypes::Float64Type>().unary::<_, arrow::datatypes::Float64Type>(f64::abs),
             ))
@@ -458,7 +566,90 @@ fn eval(n: &Node, batch: &RecordBatch) -> Result<Val, arrow::error::ArrowError> 
                 x.iter().zip(y.iter()).map(|(p, q)| Some(if least { p?.min(q?) } else { p?.max(q?) })).collect();
             Val::Array(Arc::new(r))
         }
+        Node::Window(win, x, seconds) => {
+            let period = self.grid.ok_or_else(|| E::ComputeError("window functions need a regular time grid".into()))?;
+            Val::Array(window(*win, &self.eval(x)?.array(len), *seconds, period))
+        }
     })
+}
+}
+
+/// A window function over an array of grid instants `period` seconds apart.
+fn window(win: Win, a: &ArrayRef, seconds: f64, period: f64) -> ArrayRef {
+    let n = a.len();
+    let k = ((seconds / period).round() as usize).max(1);
+    if let Some(b) = a.as_boolean_opt() {
+        // lag / lead of a condition.
+        let get = |i: Option<usize>| i.filter(|&i| i < n && b.is_valid(i)).map(|i| b.value(i));
+        let r: BooleanArray = (0..n).map(|i| get(shift(win, i, k))).collect();
+        return Arc::new(r);
+    }
+    let x = a.as_primitive::<arrow::datatypes::Float64Type>();
+    let v: Vec<Option<f64>> = x.iter().collect();
+    let r: Float64Array = match win {
+        Win::Lag | Win::Lead => (0..n).map(|i| shift(win, i, k).and_then(|j| v.get(j).copied().flatten())).collect(),
+        Win::Derivative => {
+            // Half the window on each side: one instant by default.
+            let h = if seconds > 0.0 { ((seconds / period / 2.0).round() as usize).max(1) } else { 1 };
+            (0..n)
+                .map(|i| {
+                    let (lo, hi) = (i.saturating_sub(h), (i + h).min(n.saturating_sub(1)));
+                    match (v[lo], v[hi]) {
+                        (Some(p), Some(q)) if hi > lo => Some((q - p) / ((hi - lo) as f64 * period)),
+                        _ => None,
+                    }
+                })
+                .collect()
+        }
+        Win::Mean | Win::Integral => {
+            // Trailing sums of the window's k + 1 instants (k for the integral).
+            let span = if win == Win::Integral { k } else { k + 1 };
+            let (mut sum, mut count) = (0.0, 0usize);
+            (0..n)
+                .map(|i| {
+                    if let Some(x) = v[i] {
+                        sum += x;
+                        count += 1;
+                    }
+                    if i >= span
+                        && let Some(x) = v[i - span]
+                    {
+                        sum -= x;
+                        count -= 1;
+                    }
+                    (count > 0).then(|| if win == Win::Integral { sum * period } else { sum / count as f64 })
+                })
+                .collect()
+        }
+        Win::Min | Win::Max => rolling_extreme(&v, k + 1, win == Win::Max).into_iter().collect(),
+    };
+    Arc::new(r)
+}
+
+/// The instant `k` before (`lag`) or after (`lead`) `i`.
+fn shift(win: Win, i: usize, k: usize) -> Option<usize> {
+    if win == Win::Lag { i.checked_sub(k) } else { Some(i + k) }
+}
+
+/// The trailing minimum or maximum over `span` instants (nulls skipped), with a monotonic
+/// queue: linear in the length.
+fn rolling_extreme(v: &[Option<f64>], span: usize, max: bool) -> Vec<Option<f64>> {
+    let mut q: std::collections::VecDeque<usize> = std::collections::VecDeque::new();
+    let better = |a: f64, b: f64| if max { a >= b } else { a <= b };
+    (0..v.len())
+        .map(|i| {
+            if let Some(x) = v[i] {
+                while q.back().is_some_and(|&j| v[j].is_some_and(|y| better(x, y))) {
+                    q.pop_back();
+                }
+                q.push_back(i);
+            }
+            while q.front().is_some_and(|&j| j + span <= i) {
+                q.pop_front();
+            }
+            q.front().and_then(|&j| v[j])
+        })
+        .collect()
 }
 
 fn divide(a: &ArrayRef, b: &ArrayRef) -> ArrayRef {
@@ -551,5 +742,47 @@ mod tests {
         assert!(e.message.contains("cannot compare a boolean with a number"), "{e}");
         let e = err("speed_kmh LIKE 'a%'");
         assert!(e.message.contains("not supported"), "{e}");
+    }
+
+    fn grid(x: &[Option<f64>]) -> RecordBatch {
+        let schema = Schema::new(vec![Field::new("x", DataType::Float64, true)]);
+        RecordBatch::try_new(Arc::new(schema), vec![Arc::new(Float64Array::from(x.to_vec()))]).unwrap()
+    }
+
+    fn on_grid(text: &str, x: &[Option<f64>], period: f64) -> Vec<Option<f64>> {
+        let known = |n: &str| (n == "x").then_some(Ty::Number);
+        let e = compile(text, &known, &["x"]).unwrap();
+        assert!(e.has_windows());
+        let a = e.eval_on_grid(&grid(x), period).unwrap();
+        a.as_primitive::<arrow::datatypes::Float64Type>().iter().collect()
+    }
+
+    #[test]
+    fn window_functions_run_over_the_grid_in_seconds() {
+        let x: Vec<Option<f64>> = [0.0, 1.0, 2.0, 4.0, 8.0].map(Some).to_vec();
+        // Central differences, one-sided at the ends; 0.5 s apart.
+        assert_eq!(on_grid("derivative(x)", &x, 0.5), [2.0, 2.0, 3.0, 6.0, 8.0].map(Some));
+        assert_eq!(on_grid("rolling_max(x, 1)", &x, 0.5), [0.0, 1.0, 2.0, 4.0, 8.0].map(Some));
+        assert_eq!(on_grid("rolling_min(x, 1)", &x, 0.5), [0.0, 0.0, 0.0, 1.0, 2.0].map(Some));
+        assert_eq!(on_grid("rolling_mean(x, 0.5)", &x, 0.5), [0.0, 0.5, 1.5, 3.0, 6.0].map(Some));
+        assert_eq!(on_grid("integral(x, 1)", &x, 0.5), [0.0, 0.5, 1.5, 3.0, 6.0].map(Some));
+        assert_eq!(on_grid("lag(x, 1)", &x, 0.5), [None, None, Some(0.0), Some(1.0), Some(2.0)]);
+        assert_eq!(on_grid("lead(x, 0.5) - x", &x, 0.5), [Some(1.0), Some(1.0), Some(2.0), Some(4.0), None]);
+        // Nulls are skipped by the rolling functions and null a difference.
+        let holes = [Some(5.0), None, Some(1.0), None];
+        assert_eq!(on_grid("rolling_min(x, 1)", &holes, 0.5), [Some(5.0), Some(5.0), Some(1.0), Some(1.0)]);
+        assert_eq!(on_grid("derivative(x)", &holes, 1.0), [None, Some(-2.0), None, None]);
+    }
+
+    #[test]
+    fn window_functions_need_a_grid_and_a_positive_window() {
+        let known = |n: &str| (n == "x").then_some(Ty::Number);
+        let e = compile("rolling_mean(x, 2) > 1", &known, &["x"]).unwrap();
+        assert!(e.eval(&grid(&[Some(1.0)])).unwrap_err().contains("regular time grid"));
+        let err = compile("rolling_mean(x, -2) > 1", &known, &["x"]).unwrap_err();
+        assert!(err.message.contains("positive number of seconds"), "{err}");
+        assert_eq!(err.column, 18, "{err}");
+        let err = compile("integral(x) > 1", &known, &["x"]).unwrap_err();
+        assert!(err.message.contains("takes 2 arguments"), "{err}");
     }
 }
