@@ -5,6 +5,7 @@ pub mod clock;
 pub mod config;
 pub mod drive;
 pub mod engine;
+pub mod events;
 pub mod expr;
 pub mod infer;
 pub mod labels;
