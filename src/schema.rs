@@ -43,6 +43,8 @@ pub fn table_schema(table: &str) -> Option<SchemaRef> {
         "alignment" => alignment_schema(),
         "predictions" => predictions_schema(false),
         "metrics" => crate::metrics::metrics_schema(),
+        "events" => events_schema(),
+        "event_matches" => event_matches_schema(),
         _ => return None,
     })
 }
@@ -242,6 +244,52 @@ pub fn predictions_schema(with_split: bool) -> SchemaRef {
     both[with_split as usize].clone()
 }
 
+/// Schema of the events table: a row per event found by a rule (or, from a reference file, per
+/// scripted event), on the CAN clock.
+pub fn events_schema() -> SchemaRef {
+    static S: OnceLock<SchemaRef> = OnceLock::new();
+    S.get_or_init(|| {
+        Arc::new(Schema::new(vec![
+            Field::new("event", DataType::Utf8, false),
+            Field::new("start", time_type(), false),
+            Field::new("end", time_type(), false),
+            Field::new("duration_s", DataType::Float64, false),
+            Field::new("peak", DataType::Float64, true),
+            Field::new("peak_signal", DataType::Utf8, true),
+            Field::new("source", DataType::Utf8, false),
+            Field::new("rule_set", DataType::Utf8, false),
+            Field::new("open_start", DataType::Boolean, false),
+            Field::new("open_end", DataType::Boolean, false),
+            Field::new("clips", DataType::List(Arc::new(Field::new("item", DataType::Utf8, true))), true),
+        ]))
+    })
+    .clone()
+}
+
+/// Schema of the event matches table: found events against reference events, a row per match,
+/// per event found and not in the reference (`spurious`), and per reference event not found
+/// (`missed`).
+pub fn event_matches_schema() -> SchemaRef {
+    static S: OnceLock<SchemaRef> = OnceLock::new();
+    S.get_or_init(|| {
+        Arc::new(Schema::new(vec![
+            Field::new("event", DataType::Utf8, false),
+            Field::new("source", DataType::Utf8, false),
+            Field::new("reference", DataType::Utf8, false),
+            Field::new("outcome", DataType::Utf8, false),
+            Field::new("found_start", time_type(), true),
+            Field::new("found_end", time_type(), true),
+            Field::new("reference_start", time_type(), true),
+            Field::new("reference_end", time_type(), true),
+            Field::new("start_error_s", DataType::Float64, true),
+            Field::new("end_error_s", DataType::Float64, true),
+            Field::new("iou", DataType::Float64, true),
+            Field::new("within_tolerance", DataType::Boolean, true),
+        ]))
+    })
+    .clone()
+}
+
 /// All table kinds with a contract.
 pub const TABLES: &[&str] = &[
     "can_frames",
@@ -259,6 +307,8 @@ pub const TABLES: &[&str] = &[
     "alignment",
     "predictions",
     "metrics",
+    "events",
+    "event_matches",
 ];
 
 /// The pyarrow name of an Arrow type (`timestamp[ns, tz=UTC]`, `dictionary<values=string, ...>`).

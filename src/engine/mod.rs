@@ -130,6 +130,17 @@ impl Summary {
         out
     }
 
+    /// Events found, per `events` stage and event type (statistics `events/<stage>/<event>`).
+    fn events(&self) -> BTreeMap<&str, BTreeMap<&str, i64>> {
+        let mut out: BTreeMap<&str, BTreeMap<&str, i64>> = BTreeMap::new();
+        for (k, v) in &self.stats {
+            if let Some((stage, event)) = k.strip_prefix("events/").and_then(|r| r.split_once('/')) {
+                *out.entry(stage).or_default().entry(event).or_default() += v;
+            }
+        }
+        out
+    }
+
     /// The summary as JSON (written to `OUT/_dashflow_summary.json`).
     pub fn to_json(&self) -> serde_json::Value {
         let rows: BTreeMap<&str, i64> =
@@ -152,6 +163,7 @@ impl Summary {
             "inference": self.inference().into_iter().map(|(m, (frames, secs))| {
                 (m, serde_json::json!({"frames": frames, "model_s": secs}))
             }).collect::<BTreeMap<_, _>>(),
+            "events": self.events(),
             "filtered": self.stats.iter().filter_map(|(k, v)| Some((k.strip_prefix("filtered/")?, *v))).collect::<BTreeMap<_, _>>(),
             "drives_per_split": self.stats.iter().filter_map(|(k, v)| Some((k.strip_prefix("drives/")?, *v))).collect::<BTreeMap<_, _>>(),
             "issues": self.issues,
@@ -221,6 +233,10 @@ impl std::fmt::Display for Summary {
             if let Some(stage) = k.strip_prefix("filtered/") {
                 writeln!(f, "filtered:    {stage}: {v} rows left out")?;
             }
+        }
+        for (stage, counts) in self.events() {
+            let counts: Vec<String> = counts.iter().map(|(e, n)| format!("{e} {n}")).collect();
+            writeln!(f, "events:      {stage}: {}", counts.join(", "))?;
         }
         for (model, (frames, secs)) in self.inference() {
             let rate = if secs > 0.0 { frames as f64 / secs } else { 0.0 };

@@ -7,6 +7,7 @@ pub mod augment;
 pub mod can_decode;
 pub mod can_read;
 pub mod clip;
+pub mod events;
 pub mod filter;
 pub mod infer;
 pub mod label_grid;
@@ -53,6 +54,7 @@ pub fn registry() -> &'static [StageKind] {
         lerobot_export::KIND, // clip frames -> a LeRobot v3.0 dataset
         infer::KIND,          // frames or clips -> the same with an ONNX model's outputs
         score::KIND,          // predictions beside labels -> predictions, metrics per clip
+        events::KIND,         // kinematics, labels or predictions -> driving events
         parquet_sink::KIND,   // any table -> Parquet
     ];
     KINDS
