@@ -309,7 +309,8 @@ impl RuleSet {
         let spans = merge_spans(machine(&enter, &exit, &back, need), times, rule.merge_gap_s);
         let peak = match &rule.peak {
             Some(e) => {
-                let a = e.eval_on_grid(batch, self.period_s).map_err(|m| format!("rule `{}`: peak: {m}", rule.event))?;
+                let a =
+                    e.eval_on_grid(batch, self.period_s).map_err(|m| format!("rule `{}`: peak: {m}", rule.event))?;
                 Some(a.as_primitive::<Float64Type>().clone())
             }
             None => None,
@@ -335,9 +336,9 @@ impl RuleSet {
             .iter()
             .map(|f| {
                 let unless = &self.rules[f.rule].unless;
-                !found.iter().any(|g| {
-                    unless.contains(&self.rules[g.rule].event) && g.start <= f.end && f.start <= g.end
-                })
+                !found
+                    .iter()
+                    .any(|g| unless.contains(&self.rules[g.rule].event) && g.start <= f.end && f.start <= g.end)
             })
             .collect();
         found.into_iter().zip(keep).filter_map(|(f, k)| k.then_some(f)).collect()

@@ -362,7 +362,10 @@ impl Checker<'_> {
         let optional = win == Win::Derivative && args.len() == 1;
         if args.len() != 2 && !optional {
             let takes = if win == Win::Derivative { "1 or 2" } else { "2" };
-            return Err(at(e, format!("`{name}` takes {takes} arguments (a value and a window in seconds), not {}", args.len())));
+            return Err(at(
+                e,
+                format!("`{name}` takes {takes} arguments (a value and a window in seconds), not {}", args.len()),
+            ));
         }
         let (x, ty) = if matches!(win, Win::Lag | Win::Lead) {
             self.node(args[0])?
@@ -373,7 +376,12 @@ impl Checker<'_> {
             None => 0.0,
             Some(w) => match self.node(w)?.0 {
                 Node::Number(s) if s > 0.0 && s.is_finite() => s,
-                _ => return Err(at(w, format!("the window of `{name}` must be a positive number of seconds, not `{w}`"))),
+                _ => {
+                    return Err(at(
+                        w,
+                        format!("the window of `{name}` must be a positive number of seconds, not `{w}`"),
+                    ));
+                }
             },
         };
         Ok((Node::Window(win, Box::new(x), seconds), ty))
@@ -493,85 +501,89 @@ struct Cx<'a> {
 }
 
 impl Cx<'_> {
-fn eval(&self, n: &Node) -> Result<Val, arrow::error::ArrowError> {
-    use arrow::error::ArrowError as E;
-    let batch = self.batch;
-    let len = batch.num_rows();
-    let both = |a: &Node, b: &Node| -> Result<(Val, Val), E> { Ok((self.eval(a)?, self.eval(b)?)) };
-    Ok(match n {
-        Node::Column(c, ty) => {
-            let col = batch.column_by_name(c).ok_or_else(|| E::SchemaError(format!("no column `{c}`")))?;
-            Val::Array(match ty {
-                Ty::Number => arrow::compute::cast(col, &DataType::Float64)?,
-                Ty::Bool => col.clone(),
-            })
-        }
-        Node::Number(x) => Val::Number(*x),
-        Node::Bool(b) => Val::Bool(*b),
-        Node::Null => Val::Bool(None),
-        Node::Neg(x) => Val::Array(numeric::neg(&self.eval(x)?.array(len))?),
-        Node::Not(x) => Val::Array(Arc::new(boolean::not(self.eval(x)?.array(len).as_boolean())?)),
-        Node::Arith(op, a, b) => {
-            let (x, y) = both(a, b)?;
-            type Kernel = fn(&dyn Datum, &dyn Datum) -> Result<ArrayRef, E>;
-            let kernel: Kernel = match op {
-                Arith::Add => numeric::add,
-                Arith::Sub => numeric::sub,
-                Arith::Mul => numeric::mul,
-                // Division by zero is null, not an error that stops the drive.
-                Arith::Div => return Ok(Val::Array(divide(&x.array(len), &y.array(len)))),
-            };
-            Val::Array(kernel(x.datum().as_ref(), y.datum().as_ref())?)
-        }
-        Node::Cmp(op, a, b) => {
-            let (x, y) = both(a, b)?;
-            if matches!(x, Val::Bool(None)) || matches!(y, Val::Bool(None)) {
-                return Ok(Val::Array(Arc::new(BooleanArray::new_null(len))));
+    fn eval(&self, n: &Node) -> Result<Val, arrow::error::ArrowError> {
+        use arrow::error::ArrowError as E;
+        let batch = self.batch;
+        let len = batch.num_rows();
+        let both = |a: &Node, b: &Node| -> Result<(Val, Val), E> { Ok((self.eval(a)?, self.eval(b)?)) };
+        Ok(match n {
+            Node::Column(c, ty) => {
+                let col = batch.column_by_name(c).ok_or_else(|| E::SchemaError(format!("no column `{c}`")))?;
+                Val::Array(match ty {
+                    Ty::Number => arrow::compute::cast(col, &DataType::Float64)?,
+                    Ty::Bool => col.clone(),
+                })
             }
-            let (x, y) = (x.datum(), y.datum());
-            let r = match op {
-                Cmp::Eq => cmp::eq(x.as_ref(), y.as_ref())?,
-                Cmp::Ne => cmp::neq(x.as_ref(), y.as_ref())?,
-                Cmp::Lt => cmp::lt(x.as_ref(), y.as_ref())?,
-                Cmp::Le => cmp::lt_eq(x.as_ref(), y.as_ref())?,
-                Cmp::Gt => cmp::gt(x.as_ref(), y.as_ref())?,
-                Cmp::Ge => cmp::gt_eq(x.as_ref(), y.as_ref())?,
-            };
-            Val::Array(Arc::new(r))
-        }
-        Node::And(a, b) | Node::Or(a, b) => {
-            let (x, y) = both(a, b)?;
-            let (x, y) = (x.array(len), y.array(len));
-            let f = if matches!(n, Node::And(..)) { boolean::and_kleene } else { boolean::or_kleene };
-            Val::Array(Arc::new(f(x.as_boolean(), y.as_boolean())?))
-        }
-        Node::IsNull(x, negated) => {
-            let a = self.eval(x)?.array(len);
-            let r = if *negated { arrow::compute::is_not_null(&a)? } else { arrow::compute::is_null(&a)? };
-            Val::Array(Arc::new(r))
-        }
-        Node::Abs(x) => {
-            let a = self.eval(x)?.array(len);
-            Val::Array(Arc::new(
-                a.as_primitive::<arrow::datatypes::Float64Type>().unary::<_, arrow::datatypes::Float64Type>(f64::abs),
-            ))
-        }
-        Node::Least(a, b) | Node::Greatest(a, b) => {
-            let (x, y) = both(a, b)?;
-            let (x, y) = (x.array(len), y.array(len));
-            let (x, y) =
-                (x.as_primitive::<arrow::datatypes::Float64Type>(), y.as_primitive::<arrow::datatypes::Float64Type>());
-            let least = matches!(n, Node::Least(..));
-            let r: Float64Array =
-                x.iter().zip(y.iter()).map(|(p, q)| Some(if least { p?.min(q?) } else { p?.max(q?) })).collect();
-            Val::Array(Arc::new(r))
-        }
-        Node::Window(win, x, seconds) => {
-            let period = self.grid.ok_or_else(|| E::ComputeError("window functions need a regular time grid".into()))?;
-            Val::Array(window(*win, &self.eval(x)?.array(len), *seconds, period))
-        }
-    })
-}
+            Node::Number(x) => Val::Number(*x),
+            Node::Bool(b) => Val::Bool(*b),
+            Node::Null => Val::Bool(None),
+            Node::Neg(x) => Val::Array(numeric::neg(&self.eval(x)?.array(len))?),
+            Node::Not(x) => Val::Array(Arc::new(boolean::not(self.eval(x)?.array(len).as_boolean())?)),
+            Node::Arith(op, a, b) => {
+                let (x, y) = both(a, b)?;
+                type Kernel = fn(&dyn Datum, &dyn Datum) -> Result<ArrayRef, E>;
+                let kernel: Kernel = match op {
+                    Arith::Add => numeric::add,
+                    Arith::Sub => numeric::sub,
+                    Arith::Mul => numeric::mul,
+                    // Division by zero is null, not an error that stops the drive.
+                    Arith::Div => return Ok(Val::Array(divide(&x.array(len), &y.array(len)))),
+                };
+                Val::Array(kernel(x.datum().as_ref(), y.datum().as_ref())?)
+            }
+            Node::Cmp(op, a, b) => {
+                let (x, y) = both(a, b)?;
+                if matches!(x, Val::Bool(None)) || matches!(y, Val::Bool(None)) {
+                    return Ok(Val::Array(Arc::new(BooleanArray::new_null(len))));
+                }
+                let (x, y) = (x.datum(), y.datum());
+                let r = match op {
+                    Cmp::Eq => cmp::eq(x.as_ref(), y.as_ref())?,
+                    Cmp::Ne => cmp::neq(x.as_ref(), y.as_ref())?,
+                    Cmp::Lt => cmp::lt(x.as_ref(), y.as_ref())?,
+                    Cmp::Le => cmp::lt_eq(x.as_ref(), y.as_ref())?,
+                    Cmp::Gt => cmp::gt(x.as_ref(), y.as_ref())?,
+                    Cmp::Ge => cmp::gt_eq(x.as_ref(), y.as_ref())?,
+                };
+                Val::Array(Arc::new(r))
+            }
+            Node::And(a, b) | Node::Or(a, b) => {
+                let (x, y) = both(a, b)?;
+                let (x, y) = (x.array(len), y.array(len));
+                let f = if matches!(n, Node::And(..)) { boolean::and_kleene } else { boolean::or_kleene };
+                Val::Array(Arc::new(f(x.as_boolean(), y.as_boolean())?))
+            }
+            Node::IsNull(x, negated) => {
+                let a = self.eval(x)?.array(len);
+                let r = if *negated { arrow::compute::is_not_null(&a)? } else { arrow::compute::is_null(&a)? };
+                Val::Array(Arc::new(r))
+            }
+            Node::Abs(x) => {
+                let a = self.eval(x)?.array(len);
+                Val::Array(Arc::new(
+                    a.as_primitive::<arrow::datatypes::Float64Type>()
+                        .unary::<_, arrow::datatypes::Float64Type>(f64::abs),
+                ))
+            }
+            Node::Least(a, b) | Node::Greatest(a, b) => {
+                let (x, y) = both(a, b)?;
+                let (x, y) = (x.array(len), y.array(len));
+                let (x, y) = (
+                    x.as_primitive::<arrow::datatypes::Float64Type>(),
+                    y.as_primitive::<arrow::datatypes::Float64Type>(),
+                );
+                let least = matches!(n, Node::Least(..));
+                let r: Float64Array =
+                    x.iter().zip(y.iter()).map(|(p, q)| Some(if least { p?.min(q?) } else { p?.max(q?) })).collect();
+                Val::Array(Arc::new(r))
+            }
+            Node::Window(win, x, seconds) => {
+                let period =
+                    self.grid.ok_or_else(|| E::ComputeError("window functions need a regular time grid".into()))?;
+                Val::Array(window(*win, &self.eval(x)?.array(len), *seconds, period))
+            }
+        })
+    }
 }
 
 /// A window function over an array of grid instants `period` seconds apart.

@@ -131,17 +131,20 @@ pub fn read(table: &Path) -> Result<Report, String> {
     Ok(report)
 }
 
+/// Writes `bytes` to `name` in `table` atomically (a temporary file renamed into place).
+pub fn put(table: &Path, name: &str, bytes: &[u8]) -> Result<(), String> {
+    let path = table.join(name);
+    let tmp = table.join(format!(".{name}.tmp-{}", std::process::id()));
+    std::fs::write(&tmp, bytes)
+        .and_then(|_| std::fs::rename(&tmp, &path))
+        .map_err(|e| format!("{}: {e}", path.display()))
+}
+
 /// Writes the report of the metrics table at `table` beside it (each file atomically);
 /// returns the Markdown.
 pub fn write(table: &Path) -> Result<String, String> {
     let report = read(table)?;
-    let put = |name: &str, bytes: &[u8]| -> Result<(), String> {
-        let path = table.join(name);
-        let tmp = table.join(format!(".{name}.tmp-{}", std::process::id()));
-        std::fs::write(&tmp, bytes)
-            .and_then(|_| std::fs::rename(&tmp, &path))
-            .map_err(|e| format!("{}: {e}", path.display()))
-    };
+    let put = |name: &str, bytes: &[u8]| put(table, name, bytes);
     let md = report.markdown();
     put("_report.md", md.as_bytes())?;
     put("_report.json", (serde_json::to_string_pretty(&report.json()).expect("json") + "\n").as_bytes())?;

@@ -262,7 +262,8 @@ fn compile_rule(r: &RuleSpec, node: &Node, names: &Names, problems: &mut Problem
         match names.compile(text) {
             Ok(e) if e.ty() == want => Some(e),
             Ok(e) => {
-                problems.at(pos, format!("rule `{}`, `{key}`: `{text}` is {}, where {want} is needed", r.event, e.ty()));
+                problems
+                    .at(pos, format!("rule `{}`, `{key}`: `{text}` is {}, where {want} is needed", r.event, e.ty()));
                 ok = false;
                 None
             }
@@ -284,7 +285,9 @@ fn compile_rule(r: &RuleSpec, node: &Node, names: &Names, problems: &mut Problem
             names.compile(&first).ok()
         }),
     };
-    for (key, x) in [("enter_for_s", r.enter_for_s), ("min_duration_s", r.min_duration_s), ("merge_gap_s", r.merge_gap_s)] {
+    for (key, x) in
+        [("enter_for_s", r.enter_for_s), ("min_duration_s", r.min_duration_s), ("merge_gap_s", r.merge_gap_s)]
+    {
         if !(x >= 0.0 && x.is_finite()) {
             problems.at(super::pos_of(node, key), format!("rule `{}`: `{key}` must be 0 or more, not {x}", r.event));
             ok = false;
@@ -309,7 +312,13 @@ fn compile_rule(r: &RuleSpec, node: &Node, names: &Names, problems: &mut Problem
 
 /// Compiles a rule set from another file, its problems reported at `rules_from` with the
 /// file's line and column.
-fn compile_elsewhere(rs: &Node, file: &Path, at: Pos, input: &SchemaRef, ctx: &mut Ctx<'_>) -> Option<(RuleSet, RuleSetSpec)> {
+fn compile_elsewhere(
+    rs: &Node,
+    file: &Path,
+    at: Pos,
+    input: &SchemaRef,
+    ctx: &mut Ctx<'_>,
+) -> Option<(RuleSet, RuleSetSpec)> {
     let mut theirs = Problems::default();
     let compiled = compile_rules(rs, input, &mut theirs);
     for d in theirs.items {
@@ -348,7 +357,9 @@ fn parse(node: &Node, ctx: &mut Ctx<'_>, inputs: &[&Port]) -> Option<Arc<dyn Sta
         ctx.problems.at(node.pos, "`max_gap_s` and `segment_gap_s` must be above 0");
         return None;
     }
-    let hash = digest(&serde_json::to_string(&(&set_spec, spec.gap_periods, spec.max_gap_s, spec.segment_gap_s)).expect("json"));
+    let hash = digest(
+        &serde_json::to_string(&(&set_spec, spec.gap_periods, spec.max_gap_s, spec.segment_gap_s)).expect("json"),
+    );
     let id = node.get("id").and_then(|(_, v)| v.as_str()).unwrap_or("events").to_string();
     Some(Arc::new(Events {
         ports: [Port::new("events", "events", events_schema())],
@@ -395,7 +406,10 @@ fn columns(node: &Node, spec: &EventsSpec, input: &Port, ctx: &mut Ctx<'_>) -> O
     if let Some(g) = &spec.group_by
         && has(g) != Some(DataType::Utf8)
     {
-        ctx.problems.at(super::pos_of(node, "group_by"), format!("`group_by`: input `{}` has no string column `{g}`", input.name));
+        ctx.problems.at(
+            super::pos_of(node, "group_by"),
+            format!("`group_by`: input `{}` has no string column `{g}`", input.name),
+        );
         ok = false;
     }
     ok.then(|| Layout {
@@ -487,7 +501,15 @@ impl EventsOp {
         }
     }
 
-    fn emit(&self, drive: &DriveCtx, source: &str, samples: &Samples, clips: &[String], found: &[Found], out: &mut Out) {
+    fn emit(
+        &self,
+        drive: &DriveCtx,
+        source: &str,
+        samples: &Samples,
+        clips: &[String],
+        found: &[Found],
+        out: &mut Out,
+    ) {
         let rules = &self.rules.rules;
         let n = found.len();
         let ts = |f: &dyn Fn(&Found) -> i64| -> ArrayRef {
@@ -539,7 +561,8 @@ impl Operator for EventsOp {
                 arrow::compute::cast(c, &DataType::Float64).ok().map(|a| a.as_primitive::<Float64Type>().clone())
             })
             .collect();
-        let strings = |name: Option<&str>| name.and_then(|n| batch.column_by_name(n)).map(|c| c.as_string::<i32>().clone());
+        let strings =
+            |name: Option<&str>| name.and_then(|n| batch.column_by_name(n)).map(|c| c.as_string::<i32>().clone());
         let group = strings(self.layout.group_by.as_deref());
         let clip = strings(self.layout.clip.then_some("clip_id"));
         let aug = strings(self.layout.augmentation.then_some("augmentation"));

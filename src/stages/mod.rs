@@ -7,6 +7,7 @@ pub mod augment;
 pub mod can_decode;
 pub mod can_read;
 pub mod clip;
+pub mod event_eval;
 pub mod events;
 pub mod filter;
 pub mod infer;
@@ -41,21 +42,23 @@ pub struct StageKind {
 /// Every stage kind, in the order `dashflow validate` lists them.
 pub fn registry() -> &'static [StageKind] {
     static KINDS: &[StageKind] = &[
-        can_read::KIND,       // CAN logs -> frames
-        video_decode::KIND,   // video files -> frames
-        can_decode::KIND,     // frames -> signals, kinematics
-        select::KIND,         // keep and rename columns
-        filter::KIND,         // keep the rows with one of some values
-        align::KIND,          // frames + kinematics -> labelled frames on the CAN clock, coverage
-        label_grid::KIND,     // kinematics -> labels on a regular grid, coverage
-        split::KIND,          // any table -> the same with each drive's `split`
-        clip::KIND,           // labelled frames -> fixed windows inside usable blocks, clips
-        augment::KIND,        // clips -> the same with flipped and time-reversed copies
-        lerobot_export::KIND, // clip frames -> a LeRobot v3.0 dataset
-        infer::KIND,          // frames or clips -> the same with an ONNX model's outputs
-        score::KIND,          // predictions beside labels -> predictions, metrics per clip
-        events::KIND,         // kinematics, labels or predictions -> driving events
-        parquet_sink::KIND,   // any table -> Parquet
+        can_read::KIND,        // CAN logs -> frames
+        video_decode::KIND,    // video files -> frames
+        can_decode::KIND,      // frames -> signals, kinematics
+        select::KIND,          // keep and rename columns
+        filter::KIND,          // keep the rows with one of some values
+        align::KIND,           // frames + kinematics -> labelled frames on the CAN clock, coverage
+        label_grid::KIND,      // kinematics -> labels on a regular grid, coverage
+        split::KIND,           // any table -> the same with each drive's `split`
+        clip::KIND,            // labelled frames -> fixed windows inside usable blocks, clips
+        augment::KIND,         // clips -> the same with flipped and time-reversed copies
+        lerobot_export::KIND,  // clip frames -> a LeRobot v3.0 dataset
+        infer::KIND,           // frames or clips -> the same with an ONNX model's outputs
+        score::KIND,           // predictions beside labels -> predictions, metrics per clip
+        events::KIND,          // kinematics, labels or predictions -> driving events
+        event_eval::REFERENCE, // each drive's reference events file -> events
+        event_eval::EVAL,      // found events + reference events -> matches (and a report)
+        parquet_sink::KIND,    // any table -> Parquet
     ];
     KINDS
 }

@@ -151,6 +151,10 @@ impl Stage for ParquetSink {
             let md = crate::sinks::bench::write(&table)?;
             return Ok(Some(format!("benchmark report in {}/_report.md:\n{md}", table.display())));
         }
+        if self.layout.kind == "event_matches" {
+            let md = crate::sinks::event_report::write(&table)?;
+            return Ok(Some(format!("event report in {}/_report.md:\n{md}", table.display())));
+        }
         if !self.describe {
             return Ok(None);
         }

@@ -1,0 +1,245 @@
+//! The evaluation report of an event matches table (what an `event_eval` stage writes): after
+//! the run, per source of the found events and event type, how many reference and found
+//! events, precision, recall, how many matches had start and end within the tolerance, and the
+//! mean and largest start and end errors; written beside the table as `_summary.parquet`,
+//! `_report.md` and `_report.json`.
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::path::Path;
+use std::sync::Arc;
+
+use arrow::array::{Array, ArrayRef, AsArray, Float64Array, RecordBatch, StringArray, UInt64Array};
+use arrow::datatypes::{DataType, Field, Float64Type, Schema};
+use parquet::arrow::ArrowWriter;
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use serde_json::json;
+
+/// The counts and errors of one source and event type.
+#[derive(Debug, Default, Clone, PartialEq)]
+pub struct Cell {
+    /// Reference events.
+    pub reference: u64,
+    /// Found events.
+    pub found: u64,
+    /// Matched pairs.
+    pub hits: u64,
+    /// Matches with start and end within the tolerance.
+    pub on_time: u64,
+    /// Sums and maxima of |start error| and |end error| over the matches, s.
+    pub start_err: (f64, f64),
+    /// As `start_err`, of the ends.
+    pub end_err: (f64, f64),
+}
+
+impl Cell {
+    /// Matched found events over found events.
+    pub fn precision(&self) -> Option<f64> {
+        (self.found > 0).then(|| self.hits as f64 / self.found as f64)
+    }
+
+    /// Matched reference events over reference events.
+    pub fn recall(&self) -> Option<f64> {
+        (self.reference > 0).then(|| self.hits as f64 / self.reference as f64)
+    }
+
+    fn mean(sum: f64, n: u64) -> Option<f64> {
+        (n > 0).then(|| sum / n as f64)
+    }
+}
+
+/// The report: (source, reference, event) -> cell.
+#[derive(Debug, Default)]
+pub struct Report {
+    /// The cells.
+    pub cells: BTreeMap<(String, String, String), Cell>,
+}
+
+impl Report {
+    /// Adds the rows of a matches batch.
+    pub fn add(&mut self, b: &RecordBatch) {
+        let s = |n: &str| b.column_by_name(n).map(|c| c.as_string::<i32>().clone());
+        let f = |n: &str| b.column_by_name(n).map(|c| c.as_primitive::<Float64Type>().clone());
+        let (Some(event), Some(source), Some(reference), Some(outcome)) =
+            (s("event"), s("source"), s("reference"), s("outcome"))
+        else {
+            return;
+        };
+        let (se, ee) = (f("start_error_s"), f("end_error_s"));
+        let on_time = b.column_by_name("within_tolerance").map(|c| c.as_boolean().clone());
+        for i in 0..b.num_rows() {
+            let key = (source.value(i).to_string(), reference.value(i).to_string(), event.value(i).to_string());
+            let c = self.cells.entry(key).or_default();
+            match outcome.value(i) {
+                "hit" => {
+                    c.hits += 1;
+                    c.found += 1;
+                    c.reference += 1;
+                    c.on_time += on_time.as_ref().is_some_and(|a| a.is_valid(i) && a.value(i)) as u64;
+                    for (acc, col) in [(&mut c.start_err, &se), (&mut c.end_err, &ee)] {
+                        if let Some(x) = col.as_ref().filter(|a| a.is_valid(i)).map(|a| a.value(i).abs()) {
+                            acc.0 += x;
+                            acc.1 = acc.1.max(x);
+                        }
+                    }
+                }
+                "spurious" => c.found += 1,
+                _ => c.reference += 1,
+            }
+        }
+    }
+
+    /// The Markdown tables, one per source.
+    pub fn markdown(&self) -> String {
+        let mut md = String::from("# Events against the reference\n\n");
+        md.push_str("Per event type: reference and found events, precision (found events that match one of the reference), recall (reference events found), matches with start and end both within the tolerance, and the mean / largest start and end errors of the matches in seconds.\n");
+        let mut last = None;
+        for ((source, reference, event), c) in &self.cells {
+            if last != Some((source, reference)) {
+                md.push_str(&format!(
+                    "\n## `{source}` against `{reference}`\n\n| Event | Reference | Found | Precision | Recall | On time | Start error (mean / max) | End error (mean / max) |\n|---|---|---|---|---|---|---|---|\n"
+                ));
+                last = Some((source, reference));
+            }
+            let p = |x: Option<f64>| x.map_or("–".to_string(), |v| format!("{v:.3}"));
+            let err = |e: (f64, f64)| match Cell::mean(e.0, c.hits) {
+                Some(m) => format!("{m:.2} / {:.2}", e.1),
+                None => "–".into(),
+            };
+            let note = if c.reference == 0 { " (not in the reference)" } else { "" };
+            md.push_str(&format!(
+                "| {event}{note} | {} | {} | {} | {} | {} | {} | {} |\n",
+                c.reference,
+                c.found,
+                p(c.precision()),
+                p(c.recall()),
+                c.on_time,
+                err(c.start_err),
+                err(c.end_err)
+            ));
+        }
+        md
+    }
+
+    /// The same numbers as JSON.
+    pub fn json(&self) -> serde_json::Value {
+        let rows: Vec<serde_json::Value> = self
+            .cells
+            .iter()
+            .map(|((source, reference, event), c)| {
+                json!({
+                    "source": source, "reference": reference, "event": event,
+                    "reference_events": c.reference, "found_events": c.found, "hits": c.hits, "on_time": c.on_time,
+                    "precision": c.precision(), "recall": c.recall(),
+                    "mean_abs_start_error_s": Cell::mean(c.start_err.0, c.hits), "max_abs_start_error_s": (c.hits > 0).then_some(c.start_err.1),
+                    "mean_abs_end_error_s": Cell::mean(c.end_err.0, c.hits), "max_abs_end_error_s": (c.hits > 0).then_some(c.end_err.1),
+                })
+            })
+            .collect();
+        json!({ "events": rows })
+    }
+
+    /// The summary as a batch.
+    pub fn batch(&self) -> RecordBatch {
+        let keys: Vec<&(String, String, String)> = self.cells.keys().collect();
+        let cells: Vec<&Cell> = self.cells.values().collect();
+        let s = |f: &dyn Fn(&(String, String, String)) -> &str| -> ArrayRef {
+            Arc::new(StringArray::from_iter_values(keys.iter().map(|k| f(k))))
+        };
+        let u = |f: &dyn Fn(&Cell) -> u64| -> ArrayRef {
+            Arc::new(UInt64Array::from_iter_values(cells.iter().map(|c| f(c))))
+        };
+        let x = |f: &dyn Fn(&Cell) -> Option<f64>| -> ArrayRef {
+            Arc::new(cells.iter().map(|c| f(c)).collect::<Float64Array>())
+        };
+        let mean = |e: fn(&Cell) -> (f64, f64)| move |c: &Cell| Cell::mean(e(c).0, c.hits);
+        let max = |e: fn(&Cell) -> (f64, f64)| move |c: &Cell| (c.hits > 0).then_some(e(c).1);
+        let fields = [
+            ("source", DataType::Utf8),
+            ("reference", DataType::Utf8),
+            ("event", DataType::Utf8),
+            ("reference_events", DataType::UInt64),
+            ("found_events", DataType::UInt64),
+            ("hits", DataType::UInt64),
+            ("on_time", DataType::UInt64),
+            ("precision", DataType::Float64),
+            ("recall", DataType::Float64),
+            ("mean_abs_start_error_s", DataType::Float64),
+            ("max_abs_start_error_s", DataType::Float64),
+            ("mean_abs_end_error_s", DataType::Float64),
+            ("max_abs_end_error_s", DataType::Float64),
+        ];
+        let schema = Schema::new(fields.map(|(n, t)| Field::new(n, t.clone(), t == DataType::Float64)).to_vec());
+        let cols = vec![
+            s(&|k| &k.0),
+            s(&|k| &k.1),
+            s(&|k| &k.2),
+            u(&|c| c.reference),
+            u(&|c| c.found),
+            u(&|c| c.hits),
+            u(&|c| c.on_time),
+            x(&|c| c.precision()),
+            x(&|c| c.recall()),
+            x(&mean(|c| c.start_err)),
+            x(&max(|c| c.start_err)),
+            x(&mean(|c| c.end_err)),
+            x(&max(|c| c.end_err)),
+        ];
+        RecordBatch::try_new(Arc::new(schema), cols).expect("summary schema")
+    }
+}
+
+/// Reads the matches table at `table`.
+pub fn read(table: &Path) -> Result<Report, String> {
+    let err = |p: &Path, e: &dyn std::fmt::Display| format!("{}: {e}", p.display());
+    let mut report = Report::default();
+    for (_, _, path) in crate::sinks::describe::parts(table).map_err(|e| err(table, &e))? {
+        let file = File::open(&path).map_err(|e| err(&path, &e))?;
+        let reader =
+            ParquetRecordBatchReaderBuilder::try_new(file).and_then(|b| b.build()).map_err(|e| err(&path, &e))?;
+        for batch in reader {
+            report.add(&batch.map_err(|e| err(&path, &e))?);
+        }
+    }
+    Ok(report)
+}
+
+/// Writes the report of the matches table at `table` beside it (each file atomically); returns
+/// the Markdown.
+pub fn write(table: &Path) -> Result<String, String> {
+    let report = read(table)?;
+    let md = report.markdown();
+    crate::sinks::bench::put(table, "_report.md", md.as_bytes())?;
+    let text = serde_json::to_string_pretty(&report.json()).expect("json") + "\n";
+    crate::sinks::bench::put(table, "_report.json", text.as_bytes())?;
+    let batch = report.batch();
+    let mut buf = Vec::new();
+    let mut w = ArrowWriter::try_new(&mut buf, batch.schema(), None).map_err(|e| e.to_string())?;
+    w.write(&batch).and_then(|_| w.close().map(|_| ())).map_err(|e| e.to_string())?;
+    crate::sinks::bench::put(table, "_summary.parquet", &buf)?;
+    Ok(md)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::stages::event_eval::{Ev, match_events, matches_batch};
+
+    #[test]
+    fn precision_recall_and_errors_per_type() {
+        let ev = |e: &str, s: &str, a: i64, b: i64| Ev { event: e.into(), source: s.into(), start: a, end: b };
+        let s = 1_000_000_000;
+        let truth = [ev("stop", "script", 10 * s, 20 * s), ev("stop", "script", 30 * s, 40 * s)];
+        let found = [ev("stop", "gt", 10 * s + s / 5, 21 * s), ev("turn", "gt", 50 * s, 55 * s)];
+        let mut r = Report::default();
+        r.add(&matches_batch(&match_events(&found, &truth), s / 2));
+        let stop = &r.cells[&("gt".into(), "script".into(), "stop".into())];
+        assert_eq!((stop.reference, stop.found, stop.hits, stop.on_time), (2, 1, 1, 0));
+        assert_eq!((stop.precision(), stop.recall()), (Some(1.0), Some(0.5)));
+        assert!((stop.start_err.1 - 0.2).abs() < 1e-9 && (stop.end_err.1 - 1.0).abs() < 1e-9);
+        let md = r.markdown();
+        assert!(md.contains("| stop | 2 | 1 | 1.000 | 0.500 | 0 | 0.20 / 0.20 | 1.00 / 1.00 |"), "{md}");
+        assert!(md.contains("| turn (not in the reference) | 0 | 1 | 0.000 | – |"), "{md}");
+        assert_eq!(r.batch().num_rows(), 2);
+    }
+}

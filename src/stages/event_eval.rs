@@ -1,0 +1,434 @@
+//! The evaluation of found events against reference events: `event_reference` reads each
+//! drive's reference events from a file of its folder (the generated drives' `events.parquet`:
+//! `event`, `start`, `end`) as an events table, and `event_eval` matches the events of its
+//! `found` input to those of its `reference` input (a reference file, or events found from CAN
+//! when the found ones come from a model) drive by drive.
+//!
+//! ```yaml
+//! - id: script
+//!   type: event_reference
+//!   file: events.parquet         # in each drive's folder
+//!   source: script               # the reference's name in the matches table
+//! - id: eval
+//!   type: event_eval
+//!   inputs: { found: events, reference: script }
+//!   tolerance_s: 0.5             # start and end errors counted as on time
+//! ```
+//!
+//! Within a drive, a found event and a reference event of the same type match where they
+//! overlap in time, one to one, the pairs with the largest intersection over union first. The
+//! `event_matches` table has a row per match (`hit`, with its start and end errors and whether
+//! both are within the tolerance), per found event without a match (`spurious`) and per
+//! reference event without one (`missed`), for each source of the found events. A Parquet sink
+//! of it writes, after the run, `_summary.parquet`, `_report.md` and `_report.json` beside it:
+//! per source and event type, precision, recall and the start and end errors
+//! ([`crate::sinks::event_report`]).
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use arrow::array::{
+    Array, ArrayRef, AsArray, BooleanArray, Float64Array, ListArray, RecordBatch, StringArray, TimestampNanosecondArray,
+};
+use arrow::datatypes::{DataType, TimestampNanosecondType};
+use serde::Deserialize;
+
+use super::StageKind;
+use crate::config::yaml::Node;
+use crate::config::{Ctx, stage_config};
+pub use crate::schema::{event_matches_schema, events_schema};
+use crate::stage::{
+    DriveCtx, InputMode, InputSlot, Instance, Issue, Operator, Out, Port, Progress, Reason, Source, Stage, WorkerCtx,
+};
+
+/// The registry entry of the reference reader.
+pub const REFERENCE: StageKind = StageKind { name: "event_reference", inputs: &[], parse: parse_reference };
+
+/// The registry entry of the evaluation.
+pub const EVAL: StageKind = StageKind {
+    name: "event_eval",
+    inputs: &[
+        InputSlot { name: "found", tables: Some(&["events"]), mode: InputMode::Streamed },
+        InputSlot { name: "reference", tables: Some(&["events"]), mode: InputMode::Buffered },
+    ],
+    parse: parse_eval,
+};
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ReferenceSpec {
+    #[serde(default = "default_file")]
+    file: String,
+    #[serde(default = "default_source")]
+    source: String,
+}
+
+fn default_file() -> String {
+    "events.parquet".into()
+}
+
+fn default_source() -> String {
+    "script".into()
+}
+
+fn parse_reference(node: &Node, ctx: &mut Ctx<'_>, _inputs: &[&Port]) -> Option<Arc<dyn Stage>> {
+    let spec: ReferenceSpec = stage_config(node, ctx.problems)?;
+    if spec.file.is_empty() || std::path::Path::new(&spec.file).is_absolute() {
+        ctx.problems.at(super::pos_of(node, "file"), "`file` is a file name inside each drive's folder");
+        return None;
+    }
+    Some(Arc::new(Reference { spec, ports: [Port::new("events", "events", events_schema())] }))
+}
+
+/// The validated reference reader.
+#[derive(Debug)]
+pub struct Reference {
+    spec: ReferenceSpec,
+    ports: [Port; 1],
+}
+
+impl Stage for Reference {
+    fn outputs(&self) -> &[Port] {
+        &self.ports
+    }
+
+    fn instantiate(&self, _worker: &WorkerCtx) -> Instance {
+        Instance::Source(Box::new(ReferenceSource { spec: self.spec.clone(), pending: None }))
+    }
+}
+
+struct ReferenceSource {
+    spec: ReferenceSpec,
+    pending: Option<PathBuf>,
+}
+
+impl Source for ReferenceSource {
+    fn start_drive(&mut self, drive: &DriveCtx, _out: &mut Out) {
+        self.pending = Some(drive.dir.join(&self.spec.file));
+    }
+
+    fn poll(&mut self, drive: &DriveCtx, _budget: usize, out: &mut Out) -> Progress {
+        let Some(path) = self.pending.take() else { return Progress::Done };
+        match read_reference(&path, &self.spec.source) {
+            Ok(b) => out.batch(0, b),
+            Err(e) => out.issue(Issue::new(drive, Reason::IoError, format!("reference events: {e}")).file(&path)),
+        }
+        Progress::Done
+    }
+}
+
+/// A reference file (`event`, `start`, `end`) as an events table.
+pub fn read_reference(path: &std::path::Path, source: &str) -> Result<RecordBatch, String> {
+    let file = std::fs::File::open(path).map_err(|e| e.to_string())?;
+    let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
+        .and_then(|b| b.build())
+        .map_err(|e| e.to_string())?;
+    let (mut event, mut start, mut end) = (Vec::new(), Vec::new(), Vec::new());
+    for b in reader {
+        let b = b.map_err(|e| e.to_string())?;
+        let col = |n: &str, t: &DataType| {
+            let c = b.column_by_name(n).ok_or_else(|| format!("no column `{n}`"))?;
+            arrow::compute::cast(c, t).map_err(|e| format!("column `{n}`: {e}"))
+        };
+        let ts = DataType::Timestamp(arrow::datatypes::TimeUnit::Nanosecond, Some("UTC".into()));
+        let (e, s, x) = (col("event", &DataType::Utf8)?, col("start", &ts)?, col("end", &ts)?);
+        for i in 0..b.num_rows() {
+            if e.is_null(i) || s.is_null(i) || x.is_null(i) {
+                return Err(format!("row {i} has a null event, start or end"));
+            }
+            event.push(e.as_string::<i32>().value(i).to_string());
+            start.push(s.as_primitive::<TimestampNanosecondType>().value(i));
+            end.push(x.as_primitive::<TimestampNanosecondType>().value(i));
+        }
+    }
+    let n = event.len();
+    let ts = |v: &[i64]| Arc::new(TimestampNanosecondArray::from(v.to_vec()).with_timezone("UTC")) as ArrayRef;
+    let cols: Vec<ArrayRef> = vec![
+        Arc::new(StringArray::from(event)),
+        ts(&start),
+        ts(&end),
+        Arc::new(Float64Array::from_iter_values(start.iter().zip(&end).map(|(a, b)| (b - a) as f64 / 1e9))),
+        Arc::new(Float64Array::from(vec![None; n])),
+        Arc::new(StringArray::from(vec![None::<&str>; n])),
+        Arc::new(StringArray::from(vec![source; n])),
+        Arc::new(StringArray::from(vec![
+            format!("file:{}", path.file_name().unwrap_or_default().to_string_lossy());
+            n
+        ])),
+        Arc::new(BooleanArray::from(vec![false; n])),
+        Arc::new(BooleanArray::from(vec![false; n])),
+        Arc::new(ListArray::new_null(Arc::new(arrow::datatypes::Field::new("item", DataType::Utf8, true)), n)),
+    ];
+    RecordBatch::try_new(events_schema(), cols).map_err(|e| e.to_string())
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct EvalSpec {
+    #[serde(default = "default_tolerance")]
+    tolerance_s: f64,
+}
+
+fn default_tolerance() -> f64 {
+    0.5
+}
+
+fn parse_eval(node: &Node, ctx: &mut Ctx<'_>, _inputs: &[&Port]) -> Option<Arc<dyn Stage>> {
+    let spec: EvalSpec = stage_config(node, ctx.problems)?;
+    if !(spec.tolerance_s >= 0.0 && spec.tolerance_s.is_finite()) {
+        ctx.problems.at(super::pos_of(node, "tolerance_s"), "`tolerance_s` must be 0 or more");
+        return None;
+    }
+    Some(Arc::new(Eval {
+        tolerance_ns: (spec.tolerance_s * 1e9).round() as i64,
+        ports: [Port::new("matches", "event_matches", event_matches_schema())],
+    }))
+}
+
+/// The validated evaluation.
+#[derive(Debug)]
+pub struct Eval {
+    tolerance_ns: i64,
+    ports: [Port; 1],
+}
+
+impl Stage for Eval {
+    fn outputs(&self) -> &[Port] {
+        &self.ports
+    }
+
+    fn instantiate(&self, _worker: &WorkerCtx) -> Instance {
+        Instance::Operator(Box::new(EvalOp { tolerance_ns: self.tolerance_ns, drives: HashMap::new() }))
+    }
+}
+
+/// An event: type, source, start, end.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Ev {
+    /// Type.
+    pub event: String,
+    /// Source.
+    pub source: String,
+    /// Start, ns.
+    pub start: i64,
+    /// End, ns.
+    pub end: i64,
+}
+
+/// The events of an events-table batch.
+pub fn events_of(b: &RecordBatch) -> Vec<Ev> {
+    let s = |i: usize| b.column(i).as_string::<i32>().clone();
+    let t = |i: usize| b.column(i).as_primitive::<TimestampNanosecondType>().clone();
+    let (event, start, end, source) = (s(0), t(1), t(2), s(6));
+    (0..b.num_rows())
+        .map(|i| Ev {
+            event: event.value(i).into(),
+            source: source.value(i).into(),
+            start: start.value(i),
+            end: end.value(i),
+        })
+        .collect()
+}
+
+/// One row of the matches table.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Match {
+    /// Type.
+    pub event: String,
+    /// The found events' source.
+    pub source: String,
+    /// The reference's source.
+    pub reference: String,
+    /// The found event.
+    pub found: Option<(i64, i64)>,
+    /// The reference event.
+    pub truth: Option<(i64, i64)>,
+}
+
+impl Match {
+    /// `hit`, `spurious` or `missed`.
+    pub fn outcome(&self) -> &'static str {
+        match (self.found, self.truth) {
+            (Some(_), Some(_)) => "hit",
+            (Some(_), None) => "spurious",
+            _ => "missed",
+        }
+    }
+}
+
+fn iou(a: (i64, i64), b: (i64, i64)) -> f64 {
+    let inter = (a.1.min(b.1) - a.0.max(b.0)).max(0) as f64;
+    let union = (a.1.max(b.1) - a.0.min(b.0)).max(1) as f64;
+    inter / union
+}
+
+/// Matches `found` (any sources) to `truth` within a drive: per found source and type, pairs
+/// that overlap, one to one, by intersection over union.
+pub fn match_events(found: &[Ev], truth: &[Ev]) -> Vec<Match> {
+    let mut groups: BTreeMap<(&str, &str), (Vec<(i64, i64)>, Vec<(i64, i64)>)> = BTreeMap::new();
+    let sources: Vec<&str> = {
+        let mut s: Vec<&str> = found.iter().map(|e| e.source.as_str()).collect();
+        s.sort();
+        s.dedup();
+        s
+    };
+    for f in found {
+        groups.entry((&f.source, &f.event)).or_default().0.push((f.start, f.end));
+    }
+    for t in truth {
+        for s in &sources {
+            groups.entry((s, &t.event)).or_default().1.push((t.start, t.end));
+        }
+    }
+    let reference = truth.first().map_or("reference", |t| t.source.as_str());
+    let mut out = Vec::new();
+    for ((source, event), (f, t)) in groups {
+        let mut pairs: Vec<(f64, usize, usize)> = Vec::new();
+        for (i, a) in f.iter().enumerate() {
+            for (j, b) in t.iter().enumerate() {
+                if a.0 <= b.1 && b.0 <= a.1 {
+                    pairs.push((iou(*a, *b), i, j));
+                }
+            }
+        }
+        pairs.sort_by(|x, y| y.0.total_cmp(&x.0).then(x.1.cmp(&y.1)).then(x.2.cmp(&y.2)));
+        let (mut fu, mut tu) = (vec![false; f.len()], vec![false; t.len()]);
+        let row = |found, truth| Match {
+            event: event.into(),
+            source: source.into(),
+            reference: reference.into(),
+            found,
+            truth,
+        };
+        for (_, i, j) in pairs {
+            if !fu[i] && !tu[j] {
+                (fu[i], tu[j]) = (true, true);
+                out.push(row(Some(f[i]), Some(t[j])));
+            }
+        }
+        out.extend(f.iter().zip(&fu).filter(|(_, u)| !**u).map(|(a, _)| row(Some(*a), None)));
+        out.extend(t.iter().zip(&tu).filter(|(_, u)| !**u).map(|(b, _)| row(None, Some(*b))));
+    }
+    out.sort_by_key(|m| (m.source.clone(), m.truth.or(m.found), m.event.clone()));
+    out
+}
+
+/// The matches as a batch of the matches table.
+pub fn matches_batch(rows: &[Match], tolerance_ns: i64) -> RecordBatch {
+    let ts = |f: &dyn Fn(&Match) -> Option<i64>| -> ArrayRef {
+        Arc::new(rows.iter().map(f).collect::<TimestampNanosecondArray>().with_timezone("UTC"))
+    };
+    let err = |f: &dyn Fn((i64, i64)) -> i64| -> ArrayRef {
+        Arc::new(rows.iter().map(|m| Some((f(m.found?) - f(m.truth?)) as f64 / 1e9)).collect::<Float64Array>())
+    };
+    let on_time = |m: &Match| {
+        let (a, b) = (m.found?, m.truth?);
+        Some((a.0 - b.0).abs() <= tolerance_ns && (a.1 - b.1).abs() <= tolerance_ns)
+    };
+    let cols: Vec<ArrayRef> = vec![
+        Arc::new(StringArray::from_iter_values(rows.iter().map(|m| &m.event))),
+        Arc::new(StringArray::from_iter_values(rows.iter().map(|m| &m.source))),
+        Arc::new(StringArray::from_iter_values(rows.iter().map(|m| &m.reference))),
+        Arc::new(StringArray::from_iter_values(rows.iter().map(|m| m.outcome()))),
+        ts(&|m| m.found.map(|f| f.0)),
+        ts(&|m| m.found.map(|f| f.1)),
+        ts(&|m| m.truth.map(|f| f.0)),
+        ts(&|m| m.truth.map(|f| f.1)),
+        err(&|x| x.0),
+        err(&|x| x.1),
+        Arc::new(rows.iter().map(|m| Some(iou(m.found?, m.truth?))).collect::<Float64Array>()),
+        Arc::new(rows.iter().map(on_time).collect::<BooleanArray>()),
+    ];
+    RecordBatch::try_new(event_matches_schema(), cols).expect("matches schema")
+}
+
+#[derive(Default)]
+struct Sides {
+    found: Vec<Ev>,
+    truth: Vec<Ev>,
+}
+
+struct EvalOp {
+    tolerance_ns: i64,
+    drives: HashMap<u64, Sides>,
+}
+
+impl Operator for EvalOp {
+    fn on_batch(&mut self, drive: &DriveCtx, input: usize, batch: &RecordBatch, _out: &mut Out) {
+        let d = self.drives.entry(drive.seq).or_default();
+        let evs = events_of(batch);
+        if input == 0 { d.found.extend(evs) } else { d.truth.extend(evs) }
+    }
+
+    fn on_drive_end(&mut self, drive: &DriveCtx, out: &mut Out) {
+        let d = self.drives.remove(&drive.seq).unwrap_or_default();
+        let rows = match_events(&d.found, &d.truth);
+        if !rows.is_empty() {
+            out.batch(0, matches_batch(&rows, self.tolerance_ns));
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ev(event: &str, source: &str, start: i64, end: i64) -> Ev {
+        Ev { event: event.into(), source: source.into(), start, end }
+    }
+
+    #[test]
+    fn events_match_one_to_one_by_overlap() {
+        let truth = [ev("stop", "script", 10, 20), ev("stop", "script", 30, 40), ev("left_turn", "script", 50, 60)];
+        let found = [
+            ev("stop", "m", 11, 21),
+            ev("stop", "m", 12, 18), // a second, worse match of the first stop: spurious
+            ev("right_turn", "m", 50, 60),
+        ];
+        let rows = match_events(&found, &truth);
+        let outcomes: Vec<(&str, &str)> = rows.iter().map(|m| (m.event.as_str(), m.outcome())).collect();
+        assert_eq!(
+            outcomes,
+            [
+                ("stop", "hit"),
+                ("stop", "spurious"),
+                ("stop", "missed"),
+                ("left_turn", "missed"),
+                ("right_turn", "spurious")
+            ]
+        );
+        let b = matches_batch(&rows, 1);
+        let start_err = b.column_by_name("start_error_s").unwrap().as_primitive::<arrow::datatypes::Float64Type>();
+        assert_eq!(start_err.value(0), 1e-9);
+        assert_eq!(b.column_by_name("within_tolerance").unwrap().as_boolean().value(0), true);
+        assert!(b.column_by_name("iou").unwrap().is_null(1));
+    }
+
+    #[test]
+    fn a_reference_file_becomes_an_events_table() {
+        let tmp = tempfile::tempdir().unwrap();
+        let schema = Arc::new(arrow::datatypes::Schema::new(vec![
+            arrow::datatypes::Field::new("event", DataType::Utf8, false),
+            arrow::datatypes::Field::new("start", crate::can::time_type(), false),
+            arrow::datatypes::Field::new("end", crate::can::time_type(), false),
+        ]));
+        let b = RecordBatch::try_new(
+            schema.clone(),
+            vec![
+                Arc::new(StringArray::from(vec!["stop"])),
+                Arc::new(TimestampNanosecondArray::from(vec![1_000_000_000]).with_timezone("UTC")),
+                Arc::new(TimestampNanosecondArray::from(vec![3_500_000_000]).with_timezone("UTC")),
+            ],
+        )
+        .unwrap();
+        let path = tmp.path().join("events.parquet");
+        let mut w = parquet::arrow::ArrowWriter::try_new(std::fs::File::create(&path).unwrap(), schema, None).unwrap();
+        w.write(&b).unwrap();
+        w.close().unwrap();
+        let t = read_reference(&path, "script").unwrap();
+        assert_eq!(events_of(&t), [ev("stop", "script", 1_000_000_000, 3_500_000_000)]);
+        assert_eq!(t.column(3).as_primitive::<arrow::datatypes::Float64Type>().value(0), 2.5);
+        assert!(read_reference(&tmp.path().join("none.parquet"), "s").is_err());
+    }
+}
