@@ -189,6 +189,35 @@ impl Resampler {
     }
 }
 
+impl Segment {
+    /// The spans (ns, first and last instant) where every signal is known: a value, or for a
+    /// signal that exists only under another one, that one known to be false. Where a signal
+    /// is null, an event's start or end cannot be seen.
+    pub fn observed(&self, signals: &[Signal]) -> Vec<(i64, i64)> {
+        let b = &self.batch;
+        let known = |i: usize| {
+            signals.iter().enumerate().all(|(k, s)| {
+                b.column(k + 1).is_valid(i)
+                    || s.only_while.is_some_and(|w| {
+                        let p = b.column(w + 1).as_boolean();
+                        p.is_valid(i) && !p.value(i)
+                    })
+            })
+        };
+        let mut out: Vec<(i64, i64)> = Vec::new();
+        let mut open = false;
+        for (i, &t) in self.times.iter().enumerate() {
+            match (known(i), open) {
+                (true, true) => out.last_mut().expect("open span").1 = t,
+                (true, false) => out.push((t, t)),
+                _ => {}
+            }
+            open = known(i);
+        }
+        out
+    }
+}
+
 /// Which value of the peak signal over an event is its peak.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize, serde::Serialize)]
 #[serde(rename_all = "snake_case")]
@@ -302,8 +331,8 @@ impl RuleSet {
             None => enter.iter().map(|x| x.map(|v| !v)).collect(),
         };
         let back = match &rule.start_while {
-            Some(e) => cond(e)?.into_iter().map(|x| x == Some(true)).collect(),
-            None => vec![false; enter.len()],
+            Some(e) => cond(e)?,
+            None => vec![Some(false); enter.len()],
         };
         let need = ((rule.enter_for_s / self.period_s - 1e-9).ceil() as usize).max(1);
         let spans = merge_spans(machine(&enter, &exit, &back, need), times, rule.merge_gap_s);
@@ -347,8 +376,9 @@ impl RuleSet {
 
 /// The rule state machine over a segment's instants: `enter` held for `need` instants starts an
 /// event (at the first of them, moved back while `back` holds, never into the previous event);
-/// the first instant where `exit` holds ends it. Nulls neither start nor end one.
-fn machine(enter: &[Option<bool>], exit: &[Option<bool>], back: &[bool], need: usize) -> Vec<Span> {
+/// the first instant where `exit` holds ends it. Nulls neither start nor end one, and the move
+/// back goes on across nulls to where `back` held before them.
+fn machine(enter: &[Option<bool>], exit: &[Option<bool>], back: &[Option<bool>], need: usize) -> Vec<Span> {
     let mut out = Vec::new();
     let (mut run, mut active, mut floor) = (None::<usize>, None::<usize>, 0usize);
     for i in 0..enter.len() {
@@ -357,8 +387,12 @@ fn machine(enter: &[Option<bool>], exit: &[Option<bool>], back: &[bool], need: u
                 let first = *run.get_or_insert(i);
                 if i + 1 - first >= need {
                     let mut start = first;
-                    while start > floor && back[start - 1] {
+                    while start > floor && back[start - 1] != Some(false) {
                         start -= 1;
+                    }
+                    // Not onto the nulls it crossed last.
+                    while start < first && back[start].is_none() {
+                        start += 1;
                     }
                     active = Some(start);
                 }
@@ -427,18 +461,22 @@ mod tests {
     fn the_machine_has_hysteresis_a_hold_time_and_extends_back() {
         let enter = b(&[0, 1, 1, 0, 0, 1, 1, 1, 0, 0]);
         let exit_ = b(&[0, 0, 0, 0, 1, 0, 0, 0, 0, 1]);
-        let none = vec![false; 10];
+        let none = vec![Some(false); 10];
         // Ends where exit holds, not where enter stops.
         assert_eq!(spans(&machine(&enter, &exit_, &none, 1)), [(1, 4), (5, 9)]);
         // Enter must hold three instants: only the second run does, from its first instant.
         assert_eq!(spans(&machine(&enter, &exit_, &none, 3)), [(5, 9)]);
         // Moved back over the instants before where `back` holds, not into the last event.
-        let back = [false, false, false, true, true, true, false, false, false, false];
+        let back = b(&[0, 0, 0, 1, 1, 1, 0, 0, 0, 0]);
         assert_eq!(spans(&machine(&enter, &exit_, &back, 3)), [(3, 9)]);
         assert_eq!(spans(&machine(&enter, &exit_, &back, 1)), [(1, 4), (4, 9)]);
         // Still open at the end; nulls neither start nor end an event.
         let enter = b(&[-1, 1, -1, 0]);
-        assert_eq!(spans(&machine(&enter, &b(&[-1, -1, -1, -1]), &[false; 4], 1)), [(1, 4)]);
+        assert_eq!(spans(&machine(&enter, &b(&[-1, -1, -1, -1]), &[Some(false); 4], 1)), [(1, 4)]);
+        // The move back crosses unknown instants to where `back` held, and no further.
+        let (enter, never) = (b(&[0, 0, 0, 0, 1, 0]), b(&[0; 6]));
+        assert_eq!(spans(&machine(&enter, &never, &b(&[0, 1, -1, -1, 0, 0]), 1)), [(1, 6)]);
+        assert_eq!(spans(&machine(&enter, &never, &b(&[-1, 0, -1, -1, 0, 0]), 1)), [(4, 6)]);
     }
 
     #[test]
@@ -522,6 +560,7 @@ mod tests {
         assert_eq!(found.len(), 2);
         assert!(found.iter().all(|f| f.open_start && f.open_end), "{found:?}");
         assert_eq!((found[0].start, found[0].end), (0, 3_900_000_000));
+        assert_eq!(segs[0].observed(&signals), [(0, 3_900_000_000)]);
     }
 
     #[test]

@@ -45,6 +45,7 @@ pub fn table_schema(table: &str) -> Option<SchemaRef> {
         "metrics" => crate::metrics::metrics_schema(),
         "events" => events_schema(),
         "event_matches" => event_matches_schema(),
+        "event_spans" => event_spans_schema(),
         _ => return None,
     })
 }
@@ -266,9 +267,24 @@ pub fn events_schema() -> SchemaRef {
     .clone()
 }
 
+/// Schema of the observed spans of an `events` stage: per source, the stretches of the CAN
+/// clock where every signal its rules read was known (where an event could be seen).
+pub fn event_spans_schema() -> SchemaRef {
+    static S: OnceLock<SchemaRef> = OnceLock::new();
+    S.get_or_init(|| {
+        Arc::new(Schema::new(vec![
+            Field::new("source", DataType::Utf8, false),
+            Field::new("start", time_type(), false),
+            Field::new("end", time_type(), false),
+        ]))
+    })
+    .clone()
+}
+
 /// Schema of the event matches table: found events against reference events, a row per match,
-/// per event found and not in the reference (`spurious`), and per reference event not found
-/// (`missed`).
+/// per event found and not in the reference (`spurious`), per reference event not found
+/// (`missed`), and per reference event whose start or end the found events' source did not
+/// observe (`unobserved`: not scored).
 pub fn event_matches_schema() -> SchemaRef {
     static S: OnceLock<SchemaRef> = OnceLock::new();
     S.get_or_init(|| {
@@ -309,6 +325,7 @@ pub const TABLES: &[&str] = &[
     "metrics",
     "events",
     "event_matches",
+    "event_spans",
 ];
 
 /// The pyarrow name of an Arrow type (`timestamp[ns, tz=UTC]`, `dictionary<values=string, ...>`).

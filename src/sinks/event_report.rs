@@ -26,6 +26,8 @@ pub struct Cell {
     pub hits: u64,
     /// Matches with start and end within the tolerance.
     pub on_time: u64,
+    /// Reference events the source could not observe (not scored).
+    pub unobserved: u64,
     /// Sums and maxima of |start error| and |end error| over the matches, s.
     pub start_err: (f64, f64),
     /// As `start_err`, of the ends.
@@ -84,6 +86,7 @@ impl Report {
                     }
                 }
                 "spurious" => c.found += 1,
+                "unobserved" => c.unobserved += 1,
                 _ => c.reference += 1,
             }
         }
@@ -92,12 +95,12 @@ impl Report {
     /// The Markdown tables, one per source.
     pub fn markdown(&self) -> String {
         let mut md = String::from("# Events against the reference\n\n");
-        md.push_str("Per event type: reference and found events, precision (found events that match one of the reference), recall (reference events found), matches with start and end both within the tolerance, and the mean / largest start and end errors of the matches in seconds.\n");
+        md.push_str("Per event type: reference and found events, precision (found events that match one of the reference), recall (reference events found), matches with start and end both within the tolerance, the mean / largest start and end errors of the matches in seconds, and the reference events whose start or end the source could not observe (a data gap; not scored).\n");
         let mut last = None;
         for ((source, reference, event), c) in &self.cells {
             if last != Some((source, reference)) {
                 md.push_str(&format!(
-                    "\n## `{source}` against `{reference}`\n\n| Event | Reference | Found | Precision | Recall | On time | Start error (mean / max) | End error (mean / max) |\n|---|---|---|---|---|---|---|---|\n"
+                    "\n## `{source}` against `{reference}`\n\n| Event | Reference | Found | Precision | Recall | On time | Start error (mean / max) | End error (mean / max) | Unobserved |\n|---|---|---|---|---|---|---|---|---|\n"
                 ));
                 last = Some((source, reference));
             }
@@ -108,14 +111,15 @@ impl Report {
             };
             let note = if c.reference == 0 { " (not in the reference)" } else { "" };
             md.push_str(&format!(
-                "| {event}{note} | {} | {} | {} | {} | {} | {} | {} |\n",
+                "| {event}{note} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
                 c.reference,
                 c.found,
                 p(c.precision()),
                 p(c.recall()),
                 c.on_time,
                 err(c.start_err),
-                err(c.end_err)
+                err(c.end_err),
+                c.unobserved
             ));
         }
         md
@@ -129,7 +133,7 @@ impl Report {
             .map(|((source, reference, event), c)| {
                 json!({
                     "source": source, "reference": reference, "event": event,
-                    "reference_events": c.reference, "found_events": c.found, "hits": c.hits, "on_time": c.on_time,
+                    "reference_events": c.reference, "found_events": c.found, "hits": c.hits, "on_time": c.on_time, "unobserved": c.unobserved,
                     "precision": c.precision(), "recall": c.recall(),
                     "mean_abs_start_error_s": Cell::mean(c.start_err.0, c.hits), "max_abs_start_error_s": (c.hits > 0).then_some(c.start_err.1),
                     "mean_abs_end_error_s": Cell::mean(c.end_err.0, c.hits), "max_abs_end_error_s": (c.hits > 0).then_some(c.end_err.1),
@@ -162,6 +166,7 @@ impl Report {
             ("found_events", DataType::UInt64),
             ("hits", DataType::UInt64),
             ("on_time", DataType::UInt64),
+            ("unobserved", DataType::UInt64),
             ("precision", DataType::Float64),
             ("recall", DataType::Float64),
             ("mean_abs_start_error_s", DataType::Float64),
@@ -178,6 +183,7 @@ impl Report {
             u(&|c| c.found),
             u(&|c| c.hits),
             u(&|c| c.on_time),
+            u(&|c| c.unobserved),
             x(&|c| c.precision()),
             x(&|c| c.recall()),
             x(&mean(|c| c.start_err)),
@@ -232,13 +238,14 @@ mod tests {
         let truth = [ev("stop", "script", 10 * s, 20 * s), ev("stop", "script", 30 * s, 40 * s)];
         let found = [ev("stop", "gt", 10 * s + s / 5, 21 * s), ev("turn", "gt", 50 * s, 55 * s)];
         let mut r = Report::default();
-        r.add(&matches_batch(&match_events(&found, &truth), s / 2));
+        let observed = std::collections::BTreeMap::from([("gt".to_string(), vec![(0, 100 * s)])]);
+        r.add(&matches_batch(&match_events(&found, &truth, &observed), s / 2));
         let stop = &r.cells[&("gt".into(), "script".into(), "stop".into())];
         assert_eq!((stop.reference, stop.found, stop.hits, stop.on_time), (2, 1, 1, 0));
         assert_eq!((stop.precision(), stop.recall()), (Some(1.0), Some(0.5)));
         assert!((stop.start_err.1 - 0.2).abs() < 1e-9 && (stop.end_err.1 - 1.0).abs() < 1e-9);
         let md = r.markdown();
-        assert!(md.contains("| stop | 2 | 1 | 1.000 | 0.500 | 0 | 0.20 / 0.20 | 1.00 / 1.00 |"), "{md}");
+        assert!(md.contains("| stop | 2 | 1 | 1.000 | 0.500 | 0 | 0.20 / 0.20 | 1.00 / 1.00 | 0 |"), "{md}");
         assert!(md.contains("| turn (not in the reference) | 0 | 1 | 0.000 | – |"), "{md}");
         assert_eq!(r.batch().num_rows(), 2);
     }

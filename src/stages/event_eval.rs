@@ -2,7 +2,10 @@
 //! drive's reference events from a file of its folder (the generated drives' `events.parquet`:
 //! `event`, `start`, `end`) as an events table, and `event_eval` matches the events of its
 //! `found` input to those of its `reference` input (a reference file, or events found from CAN
-//! when the found ones come from a model) drive by drive.
+//! when the found ones come from a model) drive by drive. Its `observed` input is the `events`
+//! stage's spans where every signal its rules read was known: a reference event whose start or
+//! end lies outside them (a logger dropout, a cut log, frames outside clips) could not be seen,
+//! so it is `unobserved`, not scored.
 //!
 //! ```yaml
 //! - id: script
@@ -11,15 +14,17 @@
 //!   source: script               # the reference's name in the matches table
 //! - id: eval
 //!   type: event_eval
-//!   inputs: { found: events, reference: script }
+//!   inputs: { found: events, reference: script, observed: events.observed }
 //!   tolerance_s: 0.5             # start and end errors counted as on time
 //! ```
 //!
 //! Within a drive, a found event and a reference event of the same type match where they
 //! overlap in time, one to one, the pairs with the largest intersection over union first. The
 //! `event_matches` table has a row per match (`hit`, with its start and end errors and whether
-//! both are within the tolerance), per found event without a match (`spurious`) and per
-//! reference event without one (`missed`), for each source of the found events. A Parquet sink
+//! both are within the tolerance), per found event without a match (`spurious`), per
+//! reference event without one (`missed`), and per reference event not observed
+//! (`unobserved`, with the found event matched to it if any), for each source of the found
+//! events. A Parquet sink
 //! of it writes, after the run, `_summary.parquet`, `_report.md` and `_report.json` beside it:
 //! per source and event type, precision, recall and the start and end errors
 //! ([`crate::sinks::event_report`]).
@@ -51,6 +56,7 @@ pub const EVAL: StageKind = StageKind {
     inputs: &[
         InputSlot { name: "found", tables: Some(&["events"]), mode: InputMode::Streamed },
         InputSlot { name: "reference", tables: Some(&["events"]), mode: InputMode::Buffered },
+        InputSlot { name: "observed", tables: Some(&["event_spans"]), mode: InputMode::Buffered },
     ],
     parse: parse_eval,
 };
@@ -244,12 +250,15 @@ pub struct Match {
     pub found: Option<(i64, i64)>,
     /// The reference event.
     pub truth: Option<(i64, i64)>,
+    /// Whether the source observed the reference event's start and end.
+    pub observed: bool,
 }
 
 impl Match {
-    /// `hit`, `spurious` or `missed`.
+    /// `hit`, `spurious`, `missed` or `unobserved`.
     pub fn outcome(&self) -> &'static str {
         match (self.found, self.truth) {
+            _ if !self.observed => "unobserved",
             (Some(_), Some(_)) => "hit",
             (Some(_), None) => "spurious",
             _ => "missed",
@@ -264,15 +273,19 @@ fn iou(a: (i64, i64), b: (i64, i64)) -> f64 {
 }
 
 /// Matches `found` (any sources) to `truth` within a drive: per found source and type, pairs
-/// that overlap, one to one, by intersection over union.
-pub fn match_events(found: &[Ev], truth: &[Ev]) -> Vec<Match> {
+/// that overlap, one to one, by intersection over union. `observed` holds each source's spans
+/// where it could see events: a reference event whose start or end it did not see, and a found
+/// event without a match that overlaps such a reference event (of any type), are `unobserved`.
+pub fn match_events(found: &[Ev], truth: &[Ev], observed: &BTreeMap<String, Vec<(i64, i64)>>) -> Vec<Match> {
     let mut groups: BTreeMap<(&str, &str), (Vec<(i64, i64)>, Vec<(i64, i64)>)> = BTreeMap::new();
     let sources: Vec<&str> = {
-        let mut s: Vec<&str> = found.iter().map(|e| e.source.as_str()).collect();
+        let mut s: Vec<&str> =
+            found.iter().map(|e| e.source.as_str()).chain(observed.keys().map(|k| k.as_str())).collect();
         s.sort();
         s.dedup();
         s
     };
+    let seen = |source: &str, t: i64| observed.get(source).is_some_and(|v| v.iter().any(|s| s.0 <= t && t <= s.1));
     for f in found {
         groups.entry((&f.source, &f.event)).or_default().0.push((f.start, f.end));
     }
@@ -294,12 +307,13 @@ pub fn match_events(found: &[Ev], truth: &[Ev]) -> Vec<Match> {
         }
         pairs.sort_by(|x, y| y.0.total_cmp(&x.0).then(x.1.cmp(&y.1)).then(x.2.cmp(&y.2)));
         let (mut fu, mut tu) = (vec![false; f.len()], vec![false; t.len()]);
-        let row = |found, truth| Match {
+        let row = |found, truth: Option<(i64, i64)>| Match {
             event: event.into(),
             source: source.into(),
             reference: reference.into(),
             found,
             truth,
+            observed: truth.is_none_or(|t| seen(source, t.0) && seen(source, t.1)),
         };
         for (_, i, j) in pairs {
             if !fu[i] && !tu[j] {
@@ -307,7 +321,14 @@ pub fn match_events(found: &[Ev], truth: &[Ev]) -> Vec<Match> {
                 out.push(row(Some(f[i]), Some(t[j])));
             }
         }
-        out.extend(f.iter().zip(&fu).filter(|(_, u)| !**u).map(|(a, _)| row(Some(*a), None)));
+        // A found event without a match where the reference has an event of any type that the
+        // source could not see whole (its data end in the middle of a stop) cannot be judged.
+        let unseen = |a: &(i64, i64)| {
+            truth.iter().any(|t| a.0 <= t.end && t.start <= a.1 && !(seen(source, t.start) && seen(source, t.end)))
+        };
+        out.extend(
+            f.iter().zip(&fu).filter(|(_, u)| !**u).map(|(a, _)| Match { observed: !unseen(a), ..row(Some(*a), None) }),
+        );
         out.extend(t.iter().zip(&tu).filter(|(_, u)| !**u).map(|(b, _)| row(None, Some(*b))));
     }
     out.sort_by_key(|m| (m.source.clone(), m.truth.or(m.found), m.event.clone()));
@@ -347,6 +368,7 @@ pub fn matches_batch(rows: &[Match], tolerance_ns: i64) -> RecordBatch {
 struct Sides {
     found: Vec<Ev>,
     truth: Vec<Ev>,
+    observed: BTreeMap<String, Vec<(i64, i64)>>,
 }
 
 struct EvalOp {
@@ -357,13 +379,23 @@ struct EvalOp {
 impl Operator for EvalOp {
     fn on_batch(&mut self, drive: &DriveCtx, input: usize, batch: &RecordBatch, _out: &mut Out) {
         let d = self.drives.entry(drive.seq).or_default();
-        let evs = events_of(batch);
-        if input == 0 { d.found.extend(evs) } else { d.truth.extend(evs) }
+        match input {
+            0 => d.found.extend(events_of(batch)),
+            1 => d.truth.extend(events_of(batch)),
+            _ => {
+                let source = batch.column(0).as_string::<i32>();
+                let (a, b) = (batch.column(1), batch.column(2));
+                let (a, b) = (a.as_primitive::<TimestampNanosecondType>(), b.as_primitive::<TimestampNanosecondType>());
+                for i in 0..batch.num_rows() {
+                    d.observed.entry(source.value(i).to_string()).or_default().push((a.value(i), b.value(i)));
+                }
+            }
+        }
     }
 
     fn on_drive_end(&mut self, drive: &DriveCtx, out: &mut Out) {
         let d = self.drives.remove(&drive.seq).unwrap_or_default();
-        let rows = match_events(&d.found, &d.truth);
+        let rows = match_events(&d.found, &d.truth, &d.observed);
         if !rows.is_empty() {
             out.batch(0, matches_batch(&rows, self.tolerance_ns));
         }
@@ -386,16 +418,19 @@ mod tests {
             ev("stop", "m", 12, 18), // a second, worse match of the first stop: spurious
             ev("right_turn", "m", 50, 60),
         ];
-        let rows = match_events(&found, &truth);
+        let observed = BTreeMap::from([("m".to_string(), vec![(0, 45)])]);
+        let rows = match_events(&found, &truth, &observed);
         let outcomes: Vec<(&str, &str)> = rows.iter().map(|m| (m.event.as_str(), m.outcome())).collect();
+        // The left turn at 50..60 was not observed (the source's data end at 45), so neither it
+        // nor the right turn found over it is scored.
         assert_eq!(
             outcomes,
             [
                 ("stop", "hit"),
                 ("stop", "spurious"),
                 ("stop", "missed"),
-                ("left_turn", "missed"),
-                ("right_turn", "spurious")
+                ("left_turn", "unobserved"),
+                ("right_turn", "unobserved")
             ]
         );
         let b = matches_batch(&rows, 1);

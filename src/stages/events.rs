@@ -13,7 +13,7 @@
 //!   source: ground_truth         # the `source` column where there is no `group_by`
 //!   gap_periods: 5               # no signal across more than 5 of its mean sample periods
 //!   max_gap_s: ~                 # or across more than this many seconds
-//!   segment_gap_s: 1.0           # no row at all for longer than this cuts the grid
+//!   segment_gap_s: 2.0           # no row at all for longer than this cuts the grid
 //!   derive:                      # derived signals, in order, by name
 //!     accel_mps2: derivative(speed_kmh) / 3.6
 //!   rules:
@@ -35,7 +35,11 @@
 //!
 //! The lead car's distance and relative speed exist only while `lead_present` is true (as in
 //! the dataset builder). Rows of augmented clips (`augmentation` not null) are left out and
-//! counted (the summary's `filtered:` line). Statistics: `events/<stage>/<event>` (the summary's
+//! counted (the summary's `filtered:` line).
+//!
+//! Outputs: `events` (the events table) and `observed` (per source, the spans of the CAN clock
+//! where every signal the rules read was known: where an event could be seen at all; the
+//! evaluation does not score reference events outside them). Statistics: `events/<stage>/<event>` (the summary's
 //! `events:` lines).
 
 use std::collections::{BTreeMap, HashMap};
@@ -54,7 +58,7 @@ use crate::config::yaml::{Node, Pos};
 use crate::config::{Ctx, Problems, stage_config};
 use crate::events::{Found, PeakBy, Resampler, Rule, RuleSet, Samples, Signal, digest};
 use crate::expr::{self, Ty};
-pub use crate::schema::events_schema;
+pub use crate::schema::{event_spans_schema, events_schema};
 use crate::stage::{DriveCtx, InputSlot, Instance, Issue, Operator, Out, Port, Reason, Stage, WorkerCtx};
 
 /// The registry entry.
@@ -86,7 +90,7 @@ struct EventsSpec {
 }
 
 fn default_segment_gap_s() -> f64 {
-    1.0
+    2.0
 }
 
 /// The rule set's keys (what `rules_from` takes from another file, and what the hash covers).
@@ -362,7 +366,10 @@ fn parse(node: &Node, ctx: &mut Ctx<'_>, inputs: &[&Port]) -> Option<Arc<dyn Sta
     );
     let id = node.get("id").and_then(|(_, v)| v.as_str()).unwrap_or("events").to_string();
     Some(Arc::new(Events {
-        ports: [Port::new("events", "events", events_schema())],
+        ports: [
+            Port::new("events", "events", events_schema()),
+            Port::new("observed", "event_spans", event_spans_schema()),
+        ],
         resampler: Resampler {
             period_ns: (1e9 / set_spec.rate_hz).round() as i64,
             gap_periods: spec.gap_periods,
@@ -448,7 +455,7 @@ fn signals(used: &[String], schema: &SchemaRef) -> Vec<Signal> {
 /// The validated stage.
 #[derive(Debug)]
 pub struct Events {
-    ports: [Port; 1],
+    ports: [Port; 2],
     resampler: Resampler,
     rules: Arc<RuleSet>,
     layout: Layout,
@@ -549,6 +556,17 @@ impl EventsOp {
     }
 }
 
+/// A source's observed spans as a batch.
+fn spans_batch(source: &str, spans: &[(i64, i64)]) -> RecordBatch {
+    let ts = |v: Vec<i64>| Arc::new(TimestampNanosecondArray::from(v).with_timezone("UTC")) as ArrayRef;
+    let cols: Vec<ArrayRef> = vec![
+        Arc::new(StringArray::from(vec![source; spans.len()])),
+        ts(spans.iter().map(|s| s.0).collect()),
+        ts(spans.iter().map(|s| s.1).collect()),
+    ];
+    RecordBatch::try_new(event_spans_schema(), cols).expect("spans schema")
+}
+
 impl Operator for EventsOp {
     fn on_batch(&mut self, drive: &DriveCtx, _input: usize, batch: &RecordBatch, _out: &mut Out) {
         let times = self.times(batch);
@@ -610,6 +628,8 @@ impl Operator for EventsOp {
         for (source, samples) in &mut d.sources {
             samples.sort();
             let segments = self.resampler.segments(samples, &self.layout.signals);
+            let spans: Vec<(i64, i64)> = segments.iter().flat_map(|s| s.observed(&self.layout.signals)).collect();
+            out.batch(1, spans_batch(source, &spans));
             match self.rules.detect(&segments) {
                 Ok(mut found) => {
                     found.sort_by_key(|f| (f.start, f.rule));
@@ -668,8 +688,10 @@ mod tests {
         let drive = DriveCtx::new(0, "d", ".");
         let batches: Vec<(usize, RecordBatch)> = (0..3).map(|k| (0, all.slice(k * 100, 100))).collect();
         let out = Harness::new(s.unwrap().as_ref()).drive(&drive, &batches);
-        assert_eq!(out.batches.len(), 1, "{:?}", out.issues);
-        let b = &out.batches[0].1;
+        assert_eq!(out.batches.len(), 2, "{:?}", out.issues);
+        let spans = &out.batches[0].1;
+        assert_eq!(spans.num_rows(), 1, "one observed span");
+        let b = &out.batches[1].1;
         let ev: Vec<&str> = b.column(0).as_string::<i32>().iter().flatten().collect();
         assert_eq!(ev, ["stop", "lead_car"]);
         let start = b.column(1).as_primitive::<TimestampNanosecondType>();
