@@ -60,10 +60,10 @@ stages:
         peak: speed_kmh
         peak_by: min
       # Pulling away from rest: accelerating by more than 0.3 m/s^2 within 3 s of being below
-      # 1 km/h, until the acceleration falls below that.
+      # 1 km/h, from the first speeding up until the acceleration falls below 0.3 m/s^2.
       - event: start
         enter: accel_mps2 > 0.3 AND rolling_min(speed_kmh, 3) < 1
-        start_while: accel_mps2 > 0.3
+        start_while: accel_mps2 > 0.05   # from the first speeding up (at rest it reads 0)
         exit: accel_mps2 <= 0.3
         peak: accel_mps2
       # Hard braking as telematics services score it: deceleration beyond 2.7 m/s^2 (about
@@ -109,12 +109,14 @@ stages:
         exit: abs(yaw_rate_dps) < 0.3
         peak: yaw_rate_dps
         peak_by: abs
-      # The lead car (radar, about 2 Hz on the RAV4's DSU): it appears (present now, absent
-      # 5 s ago) until it is closed in on or 5 s have passed; closing in is approaching it by
-      # more than 5 km/h (1.4 m/s: within 10 s at 15 m); an overtake is a close lead car
-      # (under 30 m) the gap to which opens slowly (0.5 to 9 km/h) as it is passed; it
-      # disappears when the gap opens faster than 9 km/h until the radar loses it. These follow
-      # the generator's scripted lead sequence (appears, closed in on, overtaken, gone).
+      # The lead car (radar, about 2 Hz on the RAV4's DSU). It appears: present now, absent
+      # 5 s ago, until it is closed in on or 5 s have passed. Closing in: approaching it by
+      # more than 5 km/h (1.4 m/s: within 10 s at 15 m). Overtake: right after closing in
+      # (within 2 s), the close lead car (under 30 m) draws away slowly (0.5 to 9 km/h) as it
+      # is passed, until the gap opens faster or it is lost. It disappears: the gap opens faster
+      # than 9 km/h until the radar loses it (kept only where it is lost at the end). These
+      # follow the generator's scripted lead sequence (appears, closed in on, overtaken, gone);
+      # in the RAV4 log's traffic only closing in happens.
       - event: lead_appears
         enter: lead_present AND NOT lag(lead_present, 5) AND lead_rel_speed_kmh >= -5
         exit: NOT lead_present OR lead_rel_speed_kmh < -5 OR lag(lead_present, 5)
@@ -125,12 +127,14 @@ stages:
         peak: lead_rel_speed_kmh
         peak_by: min
       - event: overtake
-        enter: lead_present AND lead_distance_m < 30 AND lead_rel_speed_kmh BETWEEN 0.5 AND 9
+        enter: lead_present AND lead_distance_m < 30 AND lead_rel_speed_kmh BETWEEN 0.5 AND 9 AND rolling_min(lead_rel_speed_kmh, 2) < -5
+        exit: NOT (lead_present AND lead_distance_m < 30 AND lead_rel_speed_kmh BETWEEN 0.5 AND 9)
         min_duration_s: 1.0
         peak: lead_distance_m
         peak_by: min
       - event: lead_disappears
         enter: lead_present AND lead_rel_speed_kmh > 9
+        ends_with: NOT lead_present
         peak: lead_distance_m
   # The events the generator scripted for each drive, and the found ones scored against them.
   - id: script

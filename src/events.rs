@@ -13,8 +13,8 @@
 //!    `enter` condition has held for `enter_for_s` (its start moved back over the instants just
 //!    before where `start_while` holds), and ends at the first instant where `exit` holds
 //!    (default: where `enter` no longer does). Events of a rule closer than its merge gap are
-//!    joined, shorter than its minimum duration dropped, and those that overlap an event of a rule
-//!    named in `unless` dropped. An event still open where its segment ends (the drive's end, or
+//!    joined; those that do not end where `ends_with` holds, shorter than the rule's minimum
+//!    duration, or overlapping an event of a rule named in `unless` are dropped. An event still open where its segment ends (the drive's end, or
 //!    a gap in the data) is closed there and marked `open_end`; one already under way where its
 //!    segment starts is marked `open_start`.
 //!
@@ -242,6 +242,9 @@ pub struct Rule {
     pub exit: Option<Expr>,
     /// An event's start moves back over the instants just before it where this holds.
     pub start_while: Option<Expr>,
+    /// An event is kept only where this holds at the instant it ends (the lead car lost at the
+    /// end of a disappearance).
+    pub ends_with: Option<Expr>,
     /// `enter` must hold this long (s) before an event starts.
     pub enter_for_s: f64,
     /// Events shorter than this (s) are dropped.
@@ -335,7 +338,11 @@ impl RuleSet {
             None => vec![Some(false); enter.len()],
         };
         let need = ((rule.enter_for_s / self.period_s - 1e-9).ceil() as usize).max(1);
-        let spans = merge_spans(machine(&enter, &exit, &back, need), times, rule.merge_gap_s);
+        let mut spans = merge_spans(machine(&enter, &exit, &back, need), times, rule.merge_gap_s);
+        if let Some(e) = &rule.ends_with {
+            let at_end = cond(e)?;
+            spans.retain(|s| at_end.get(s.end).copied().flatten() == Some(true));
+        }
         let peak = match &rule.peak {
             Some(e) => {
                 let a =
@@ -501,6 +508,7 @@ mod tests {
                 enter: c("speed_kmh < 1"),
                 exit: Some(c("speed_kmh > 1 AND accel < 0.2")),
                 start_while: Some(c("accel < -0.2")),
+                ends_with: None,
                 enter_for_s: 0.5,
                 min_duration_s: 0.0,
                 merge_gap_s: 0.0,

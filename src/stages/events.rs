@@ -22,6 +22,7 @@
 //!       enter_for_s: 0.6         # enter must hold this long
 //!       exit: accel_mps2 > -0.3  # default: NOT enter
 //!       start_while: accel_mps2 < -0.3   # the start moves back over these instants
+//!       ends_with: speed_kmh > 5 # kept only where this holds at its end (default: any end)
 //!       min_duration_s: 0        # shorter events are dropped
 //!       merge_gap_s: 0           # closer events are joined
 //!       peak: -accel_mps2        # the rule's main signal; default its enter's first number
@@ -110,6 +111,8 @@ struct RuleSpec {
     exit: Option<String>,
     #[serde(default)]
     start_while: Option<String>,
+    #[serde(default)]
+    ends_with: Option<String>,
     #[serde(default)]
     enter_for_s: f64,
     #[serde(default)]
@@ -281,6 +284,7 @@ fn compile_rule(r: &RuleSpec, node: &Node, names: &Names, problems: &mut Problem
     let enter = one("enter", &r.enter, Ty::Bool);
     let exit = r.exit.as_ref().map(|t| one("exit", t, Ty::Bool));
     let start_while = r.start_while.as_ref().map(|t| one("start_while", t, Ty::Bool));
+    let ends_with = r.ends_with.as_ref().map(|t| one("ends_with", t, Ty::Bool));
     let peak = match &r.peak {
         Some(t) => one("peak", t, Ty::Number),
         // The first number the enter condition reads.
@@ -305,6 +309,7 @@ fn compile_rule(r: &RuleSpec, node: &Node, names: &Names, problems: &mut Problem
         enter: enter?,
         exit: exit.flatten(),
         start_while: start_while.flatten(),
+        ends_with: ends_with.flatten(),
         enter_for_s: r.enter_for_s,
         min_duration_s: r.min_duration_s,
         merge_gap_s: r.merge_gap_s,
@@ -347,7 +352,9 @@ fn parse(node: &Node, ctx: &mut Ctx<'_>, inputs: &[&Port]) -> Option<Arc<dyn Sta
     let derived: Vec<&str> = set.derive.iter().map(|(n, _)| n.as_str()).collect();
     let mut used: Vec<String> = Vec::new();
     let exprs = set.derive.iter().map(|(_, e)| e).chain(set.rules.iter().flat_map(|r| {
-        [Some(&r.enter), r.exit.as_ref(), r.start_while.as_ref(), r.peak.as_ref()].into_iter().flatten()
+        [Some(&r.enter), r.exit.as_ref(), r.start_while.as_ref(), r.ends_with.as_ref(), r.peak.as_ref()]
+            .into_iter()
+            .flatten()
     }));
     for e in exprs {
         for c in e.columns() {

@@ -46,7 +46,7 @@ fn shipped_pipelines_validate() {
         if p.extension().is_some_and(|x| x == "yaml") {
             let name = p.file_name().unwrap().to_string_lossy().into_owned();
             // These read the shared data folder; validate them only where that exists.
-            if ["rav4_can.yaml", "highway_video.yaml"].contains(&name.as_str())
+            if ["rav4_can.yaml", "highway_video.yaml", "rav4_events.yaml"].contains(&name.as_str())
                 && crate::common::shared_data().is_none()
             {
                 continue;
@@ -54,7 +54,7 @@ fn shipped_pipelines_validate() {
             let mut cmd = dashflow();
             // synth_drives.yaml reads drives made by `dashflow synth`: make a small one.
             let tmp = tempfile::tempdir().unwrap();
-            if ["synth_drives.yaml", "dataset.yaml", "bench.yaml"].contains(&name.as_str()) {
+            if ["synth_drives.yaml", "dataset.yaml", "bench.yaml", "events.yaml"].contains(&name.as_str()) {
                 let drives = tmp.path().join("drives");
                 let video = dashflow::synth::VideoSpec { width: 160, height: 96, fps: 10, file_seconds: 5 };
                 let cfg =

@@ -5,6 +5,7 @@ mod common;
 mod config_errors;
 mod dataset;
 mod decode_oracle;
+mod events;
 mod infer;
 mod reference;
 mod run;

@@ -1,0 +1,131 @@
+#!/usr/bin/env python3
+"""Checks the events dashflow found on generated drives against the events the generator
+scripted, independently of dashflow's own evaluation: reads the `events` table and each drive's
+`events.parquet` with pyarrow, matches them itself (same type, overlapping, one to one), and
+checks that every scripted stop, hard brake, turn, lane change and overtake is found with start
+and end within 0.5 s, and that no found event of those types lacks a scripted one.
+
+A scripted event whose start or end the CAN log does not show (the logger silent for longer
+than a signal's gap threshold around it, or the log cut before it) cannot be timed by anyone:
+dashflow's evaluation calls those `unobserved` and does not score them. This script checks
+from the CAN log itself that each of them is hidden (every other scripted event must be found
+on time), so `unobserved` cannot hide a miss. It prints a table per type, and the
+evaluation report's table for comparison.
+
+usage: check_events.py OUT DRIVES
+"""
+
+import re
+import sys
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.dataset as ds
+import pyarrow.parquet as pq
+
+TYPES = ["stop", "hard_brake", "left_turn", "right_turn", "lane_change_left", "lane_change_right", "overtake"]
+TOL_NS = 500_000_000
+# A signal is null where its samples are further apart than 5 mean periods: the yaw rate's
+# (13.3 Hz) is the shortest, 0.375 s. Any silence of the logger longer than that near an
+# event's start or end hides it.
+SILENCE_S = 0.37
+
+
+def ints(table):
+    return table.cast(pa.schema([pa.field(f.name, pa.int64() if pa.types.is_timestamp(f.type) else f.type) for f in table.schema]))
+
+
+def can_times(drive: Path) -> np.ndarray:
+    """Times (s) of the bus-0 frames of a generated drive's CAN log, CSV or candump."""
+    out = []
+    for name in ["can.csv", "can.log"]:
+        p = drive / name
+        if not p.exists():
+            continue
+        for line in p.read_text().splitlines():
+            m = re.match(r"^\(?(\d+\.\d+)\)?[ ,](?:can)?(\d+)[ ,#]", line)
+            if m and m.group(2) == "0":
+                out.append(float(m.group(1)))
+        break
+    return np.array(sorted(out))
+
+
+def visible(times: np.ndarray, t: float) -> bool:
+    """Whether the log shows instant t: inside the log, no silence longer than SILENCE_S
+    within 0.3 s of it."""
+    if len(times) == 0 or t < times[0] or t > times[-1]:
+        return False
+    lo, hi = np.searchsorted(times, t - 0.3), np.searchsorted(times, t + 0.3)
+    window = times[max(lo - 1, 0) : min(hi + 1, len(times))]
+    return bool(len(window) >= 2 and np.diff(window).max() <= SILENCE_S)
+
+
+def main() -> None:
+    out, drives = Path(sys.argv[1]), Path(sys.argv[2])
+    found = ints(ds.dataset(out / "events", partitioning="hive").to_table()).to_pylist()
+    matches = ints(ds.dataset(out / "event_matches", partitioning="hive").to_table()).to_pylist()
+    stats = {t: dict(script=0, hidden=0, hit=0, late=0, spurious=0, worst=0.0) for t in TYPES}
+    problems = []
+    for d in sorted(p for p in drives.iterdir() if (p / "events.parquet").exists()):
+        times = can_times(d) + 0.0
+        script = [r for r in ints(pq.read_table(d / "events.parquet")).to_pylist() if r["event"] in TYPES]
+        mine = [r for r in found if r["drive"] == d.name and r["event"] in TYPES]
+        unobserved = {
+            (m["event"], m["reference_start"]) for m in matches if m["drive"] == d.name and m["outcome"] == "unobserved" and m["reference_start"] is not None
+        }
+        used = set()
+        hidden_spans = []
+        for s in script:
+            st = stats[s["event"]]
+            st["script"] += 1
+            # dashflow leaves out what its source did not observe; the log must hide it.
+            if (s["event"], s["start"]) in unobserved:
+                st["hidden"] += 1
+                hidden_spans.append((s["start"], s["end"]))
+                if visible(times, s["start"] / 1e9) and visible(times, s["end"] / 1e9):
+                    problems.append(f"{d.name}: {s['event']} at {s['start']}: the log shows it but dashflow did not score it")
+                continue
+            cands = [
+                (i, f) for i, f in enumerate(mine) if i not in used and f["event"] == s["event"] and f["start"] <= s["end"] and s["start"] <= f["end"]
+            ]
+            if not cands:
+                problems.append(f"{d.name}: {s['event']} {s['start']}..{s['end']} not found")
+                continue
+            i, f = max(cands, key=lambda c: min(c[1]["end"], s["end"]) - max(c[1]["start"], s["start"]))
+            used.add(i)
+            err = max(abs(f["start"] - s["start"]), abs(f["end"] - s["end"]))
+            st["hit"] += 1
+            st["worst"] = max(st["worst"], err / 1e9)
+            if err > TOL_NS:
+                st["late"] += 1
+                problems.append(f"{d.name}: {s['event']} found {(f['start'] - s['start']) / 1e9:+.2f} s / {(f['end'] - s['end']) / 1e9:+.2f} s off")
+        for i, f in enumerate(mine):
+            if i in used:
+                continue
+            if any(f["start"] <= b and a <= f["end"] for a, b in hidden_spans):
+                continue
+            # Found where the log hides what the script did (its data end inside another event).
+            near_hidden = any(
+                f["start"] <= r["end"] and r["start"] <= f["end"] and not (visible(times, r["start"] / 1e9) and visible(times, r["end"] / 1e9))
+                for r in ints(pq.read_table(d / "events.parquet")).to_pylist()
+            )
+            if near_hidden:
+                continue
+            stats[f["event"]]["spurious"] += 1
+            problems.append(f"{d.name}: spurious {f['event']} {f['start']}..{f['end']}")
+    print(f"{'event':<18} {'scripted':>8} {'hidden':>6} {'found':>5} {'>0.5s':>5} {'spurious':>8} {'worst s':>7}")
+    for t, st in stats.items():
+        print(f"{t:<18} {st['script']:>8} {st['hidden']:>6} {st['hit']:>5} {st['late']:>5} {st['spurious']:>8} {st['worst']:>7.2f}")
+    print((out / "event_matches" / "_report.md").read_text())
+    total = sum(s["script"] for s in stats.values())
+    hidden = sum(s["hidden"] for s in stats.values())
+    assert total >= 100, f"only {total} scripted events"
+    assert hidden <= total * 0.2, f"{hidden} of {total} scripted events hidden by the logs"
+    assert all(stats[t]["script"] - stats[t]["hidden"] >= 5 for t in TYPES), stats
+    if problems:
+        sys.exit("\n".join(problems))
+
+
+if __name__ == "__main__":
+    main()
