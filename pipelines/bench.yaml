@@ -3,7 +3,9 @@
 # (per-frame baseline, GRU, LSTM, transformer), each scored against the CAN ground truth as the
 # paper's tables are. Writes `predictions` (a row per model and frame), `metrics` (a row per
 # model and clip, and after the run metrics/_report.md, _report.json and _summary.parquet per
-# split and per model) and `truth` (the labels the scores were computed from).
+# split and per model), `truth` (the labels the scores were computed from), and driving events
+# from each model's predictions scored against those from the labels (`model_events`,
+# `truth_events`, `event_matches` with its _report.md).
 #
 # The models are the reference models of scripts/make_models.py (the paper's architectures
 # with seeded RANDOM weights: their scores mean nothing; docs/INFERENCE.md shows how to export a
@@ -119,6 +121,36 @@ stages:
     type: select
     input: transformer
     columns: [split, clip_id, clip_frame, can_time, speed_kmh, yaw_rate_dps, lead_present, lead_distance_m, lead_rel_speed_kmh, lead_rel_speed_class]
+  # Driving events by the default rule set of events.yaml: from each model's predictions, and
+  # from the CAN labels of the same frames; each model's events scored against the labels'
+  # (event_matches/_report.md after the run). Events are found only on the clips' frames, so
+  # the labels' events outside a model's clips are not scored against it.
+  - id: truth_events
+    type: events
+    input: truth
+    rules_from: events.yaml
+    source: ground_truth
+  - id: model_events
+    type: events
+    input: score.predictions
+    group_by: model              # one event stream per model, its name in `source`
+    rules_from: events.yaml
+  - id: event_eval
+    type: event_eval
+    inputs: { found: model_events, reference: truth_events, observed: model_events.observed }
+    tolerance_s: 0.5
+  - id: model_events_sink
+    type: parquet_sink
+    input: model_events
+    table: model_events
+  - id: truth_events_sink
+    type: parquet_sink
+    input: truth_events
+    table: truth_events
+  - id: event_matches_sink
+    type: parquet_sink
+    input: event_eval
+    table: event_matches
   - id: predictions_sink
     type: parquet_sink
     input: score.predictions

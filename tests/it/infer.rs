@@ -64,6 +64,7 @@ fn bench_pipeline(drives: &Path, out: &Path, extra: &str) -> String {
         .replace("${DASHFLOW_SYNTH:-../out/synth}", &drives.display().to_string())
         .replace("${DASHFLOW_MODELS:-../out/models}", &models().display().to_string())
         .replace("${DASHFLOW_OUT:-../out/bench}", &out.display().to_string())
+        .replace("rules_from: events.yaml", &format!("rules_from: {}", root().join("pipelines/events.yaml").display()))
         .replace(
             "fractions: { train: 0.86, validation: 0.14 }",
             "fractions: { train: 0.86, validation: 0.14 }\n    drives: { drive_000: validation, drive_001: train }",
@@ -95,6 +96,10 @@ fn the_bench_pipeline_scores_every_model_as_numpy_does_and_predicts_as_onnxrunti
         assert_eq!(s["inference"][head]["frames"].as_i64().unwrap(), cnn, "{head}: {text}");
     }
     assert!(text.contains("| Score | baseline | gru | lstm | transformer |"), "{text}");
+    // Events from each model's predictions, scored against those from the labels.
+    for model in ["baseline", "gru", "lstm", "transformer"] {
+        assert!(text.contains(&format!("## `{model}` against `ground_truth`")), "{text}");
+    }
     let mut cmd = Command::new("python3");
     cmd.arg(root().join("tests/py/check_bench.py")).arg(&out).arg(models()).arg(out.join("clip_frames"));
     eprintln!("{}", ok(&mut cmd));
@@ -102,7 +107,7 @@ fn the_bench_pipeline_scores_every_model_as_numpy_does_and_predicts_as_onnxrunti
     let out1 = tmp.path().join("out1");
     let p1 = write_pipeline(tmp.path(), "bench1.yaml", &bench_pipeline(&drives, &out1, ""));
     ok(dashflow().arg("run").arg(&p1).arg("--workers").arg("1"));
-    for table in ["predictions", "metrics", "truth"] {
+    for table in ["predictions", "metrics", "truth", "model_events", "truth_events", "event_matches"] {
         assert!(tree(&out.join(table)) == tree(&out1.join(table)), "{table} differs between 1 and 2 workers");
     }
 }
