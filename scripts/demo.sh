@@ -4,7 +4,8 @@
 # (`dashflow synth`, with faults) and run pipelines/synth_drives.yaml and pipelines/dataset.yaml
 # (the paper's training dataset: labelled 40 s clips, split and augmented) and
 # pipelines/bench.yaml (the paper's benchmark: the reference models, random weights, scored
-# against the CAN labels) on them, and print where the datasets went. Arguments go to every run (for example --workers 2).
+# against the CAN labels) and pipelines/events.yaml (driving events from CAN, scored against the
+# generator's script) on them, and print where the datasets went. Arguments go to every run (for example --workers 2).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh
@@ -20,3 +21,5 @@ echo "dataset: $(pwd)/out/dataset (clips by split; frames/_dataset.json describe
 python3 scripts/make_models.py --out out/models --no-reference
 ./target/release/dashflow run pipelines/bench.yaml "$@"
 echo "benchmark: $(pwd)/out/bench (predictions, metrics; metrics/_report.md is the paper-style table; the models' weights are random)"
+./target/release/dashflow run pipelines/events.yaml "$@"
+echo "events: $(pwd)/out/events (events; event_matches/_report.md scores them against the generator's script)"

@@ -277,7 +277,9 @@ fn iou(a: (i64, i64), b: (i64, i64)) -> f64 {
 /// where it could see events: a reference event whose start or end it did not see, and a found
 /// event without a match that overlaps such a reference event (of any type), are `unobserved`.
 pub fn match_events(found: &[Ev], truth: &[Ev], observed: &BTreeMap<String, Vec<(i64, i64)>>) -> Vec<Match> {
-    let mut groups: BTreeMap<(&str, &str), (Vec<(i64, i64)>, Vec<(i64, i64)>)> = BTreeMap::new();
+    // (source, type) -> (found spans, reference spans).
+    type Spans = Vec<(i64, i64)>;
+    let mut groups: BTreeMap<(&str, &str), (Spans, Spans)> = BTreeMap::new();
     let sources: Vec<&str> = {
         let mut s: Vec<&str> =
             found.iter().map(|e| e.source.as_str()).chain(observed.keys().map(|k| k.as_str())).collect();
@@ -436,7 +438,7 @@ mod tests {
         let b = matches_batch(&rows, 1);
         let start_err = b.column_by_name("start_error_s").unwrap().as_primitive::<arrow::datatypes::Float64Type>();
         assert_eq!(start_err.value(0), 1e-9);
-        assert_eq!(b.column_by_name("within_tolerance").unwrap().as_boolean().value(0), true);
+        assert!(b.column_by_name("within_tolerance").unwrap().as_boolean().value(0));
         assert!(b.column_by_name("iou").unwrap().is_null(1));
     }
 
