@@ -110,7 +110,7 @@ stages:
         peak: yaw_rate_dps
         peak_by: abs
       # The lead car (radar, about 2 Hz on the RAV4's DSU). It appears: present now, absent
-      # 5 s ago, until it is closed in on or 5 s have passed. Closing in: approaching it by
+      # 1 s ago (two radar messages), until it is closed in on or has been there for 5 s. Closing in: approaching it by
       # more than 5 km/h (1.4 m/s: within 10 s at 15 m). Overtake: right after closing in
       # (within 2 s), the close lead car (under 30 m) draws away slowly (0.5 to 9 km/h) as it
       # is passed, until the gap opens faster or it is lost. It disappears: the gap opens faster
@@ -118,8 +118,8 @@ stages:
       # follow the generator's scripted lead sequence (appears, closed in on, overtaken, gone);
       # in the RAV4 log's traffic only closing in happens.
       - event: lead_appears
-        enter: lead_present AND NOT lag(lead_present, 5) AND lead_rel_speed_kmh >= -5
-        exit: NOT lead_present OR lead_rel_speed_kmh < -5 OR lag(lead_present, 5)
+        enter: lead_present AND NOT lag(lead_present, 1) AND lead_rel_speed_kmh >= -5
+        exit: NOT lead_present OR lead_rel_speed_kmh < -5 OR rolling_min(lead_present, 5) = 1
         peak: lead_distance_m
       - event: lead_closes_in
         enter: lead_present AND lead_rel_speed_kmh < -5

@@ -21,6 +21,8 @@
 //!   (heading change in degrees from a yaw rate in degrees per second);
 //! - `lag(x, w)` / `lead(x, w)`: the value `w` seconds before / after (null off the grid), of a
 //!   number or a condition.
+//!
+//! The rolling functions and the integral of a condition are those of 0 / 1.
 
 use std::fmt;
 use std::sync::Arc;
@@ -367,10 +369,12 @@ impl Checker<'_> {
                 format!("`{name}` takes {takes} arguments (a value and a window in seconds), not {}", args.len()),
             ));
         }
-        let (x, ty) = if matches!(win, Win::Lag | Win::Lead) {
-            self.node(args[0])?
-        } else {
-            (self.want(args[0], Ty::Number)?, Ty::Number)
+        let (x, ty) = match (win, self.node(args[0])?) {
+            (Win::Lag | Win::Lead, (x, ty)) => (x, ty),
+            // The derivative of a condition means nothing; its rolling values and integral are
+            // those of 0 / 1 (`rolling_min(lead_present, 5) = 1`: present throughout 5 s).
+            (Win::Derivative, _) => (self.want(args[0], Ty::Number)?, Ty::Number),
+            (_, (x, _)) => (x, Ty::Number),
         };
         let seconds = match args.get(1) {
             None => 0.0,
@@ -590,12 +594,15 @@ impl Cx<'_> {
 fn window(win: Win, a: &ArrayRef, seconds: f64, period: f64) -> ArrayRef {
     let n = a.len();
     let k = ((seconds / period).round() as usize).max(1);
-    if let Some(b) = a.as_boolean_opt() {
+    if let Some(b) = a.as_boolean_opt()
+        && matches!(win, Win::Lag | Win::Lead)
+    {
         // lag / lead of a condition.
         let get = |i: Option<usize>| i.filter(|&i| i < n && b.is_valid(i)).map(|i| b.value(i));
         let r: BooleanArray = (0..n).map(|i| get(shift(win, i, k))).collect();
         return Arc::new(r);
     }
+    let a = arrow::compute::cast(a, &DataType::Float64).expect("numbers and booleans cast to float64");
     let x = a.as_primitive::<arrow::datatypes::Float64Type>();
     let v: Vec<Option<f64>> = x.iter().collect();
     let r: Float64Array = match win {
@@ -784,6 +791,23 @@ mod tests {
         let holes = [Some(5.0), None, Some(1.0), None];
         assert_eq!(on_grid("rolling_min(x, 1)", &holes, 0.5), [Some(5.0), Some(5.0), Some(1.0), Some(1.0)]);
         assert_eq!(on_grid("derivative(x)", &holes, 1.0), [None, Some(-2.0), None, None]);
+    }
+
+    #[test]
+    fn rolling_values_of_a_condition_are_those_of_zero_and_one() {
+        let schema = Schema::new(vec![Field::new("p", DataType::Boolean, true)]);
+        let b = RecordBatch::try_new(
+            Arc::new(schema),
+            vec![Arc::new(BooleanArray::from(vec![Some(false), Some(true), Some(true), None]))],
+        )
+        .unwrap();
+        let known = |n: &str| (n == "p").then_some(Ty::Bool);
+        let e = compile("rolling_min(p, 1) = 1", &known, &["p"]).unwrap();
+        let a = e.eval_on_grid(&b, 1.0).unwrap();
+        assert_eq!(a.as_boolean().iter().collect::<Vec<_>>(), [Some(false), Some(false), Some(true), Some(true)]);
+        assert!(compile("derivative(p) > 0", &known, &["p"]).is_err());
+        let lagged = compile("lag(p, 1)", &known, &["p"]).unwrap();
+        assert_eq!(lagged.ty(), Ty::Bool);
     }
 
     #[test]

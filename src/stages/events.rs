@@ -734,4 +734,51 @@ mod tests {
         let p = stage(&bad, schema).1.join("\n");
         assert!(p.contains("rule `lead_car`, `enter`: unknown function `sqrt`"), "{p}");
     }
+
+    #[test]
+    fn an_event_across_two_clips_is_one_event_in_both_and_augmented_copies_are_left_out() {
+        use arrow::datatypes::{Field, Schema};
+        let schema = Arc::new(Schema::new(vec![
+            Field::new("can_time", crate::can::time_type(), true),
+            Field::new("speed_kmh", DataType::Float64, true),
+            Field::new("yaw_rate_dps", DataType::Float64, true),
+            Field::new("lead_present", DataType::Boolean, true),
+            Field::new("lead_distance_m", DataType::Float64, true),
+            Field::new("clip_id", DataType::Utf8, false),
+            Field::new("augmentation", DataType::Utf8, true),
+        ]));
+        let rules = RULES.replace("id: ev\ntype: events\n", "id: ev\ntype: events\ntime: can_time\n");
+        let (s, problems) = stage(&rules, schema.clone());
+        assert!(problems.is_empty(), "{problems:?}");
+        // 5 fps, 20 s in two 10 s clips; at rest from 8 s to 12 s; each clip also flipped.
+        let clip = |name: &str, from: usize, aug: Option<&str>| {
+            let t: Vec<i64> = (from..from + 50).map(|i| i as i64 * 200_000_000).collect();
+            let v: Vec<f64> =
+                t.iter().map(|&t| if (8e9 as i64..12e9 as i64).contains(&t) { 0.0 } else { 30.0 }).collect();
+            let n = t.len();
+            let cols: Vec<ArrayRef> = vec![
+                Arc::new(TimestampNanosecondArray::from(t).with_timezone("UTC")),
+                Arc::new(Float64Array::from(v)),
+                Arc::new(Float64Array::from(vec![0.0; n])),
+                Arc::new(BooleanArray::from(vec![false; n])),
+                Arc::new(Float64Array::from(vec![None; n])),
+                Arc::new(StringArray::from(vec![name; n])),
+                Arc::new(StringArray::from(vec![aug; n])),
+            ];
+            (0, RecordBatch::try_new(schema.clone(), cols).unwrap())
+        };
+        let batches = [
+            clip("a", 0, None),
+            clip("a_flip", 0, Some("flip")),
+            clip("b", 50, None),
+            clip("b_flip", 50, Some("flip")),
+        ];
+        let out = Harness::new(s.unwrap().as_ref()).drive(&DriveCtx::new(0, "d", "."), &batches);
+        let b = &out.batches.iter().find(|(p, _)| *p == 0).unwrap().1;
+        assert_eq!(b.num_rows(), 1, "one stop");
+        let clips = b.column(10).as_list::<i32>().value(0);
+        let clips: Vec<&str> = clips.as_string::<i32>().iter().flatten().collect();
+        assert_eq!(clips, ["a", "b"]);
+        assert_eq!(crate::stage::harness::stat(&out, "filtered/ev"), 100, "the flipped copies' rows");
+    }
 }
