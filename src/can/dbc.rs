@@ -58,14 +58,23 @@ pub enum RawKind {
 }
 
 /// A signal's role in multiplexing.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Mux {
     /// Always present.
     Plain,
-    /// The multiplexor switch of its message.
+    /// The multiplexor switch of its message (simple multiplexing's `M`).
     Switch,
-    /// Present only when the message's switch has this raw value.
+    /// Present only when the message's switch has this raw value (simple multiplexing's `m3`).
     When(u64),
+    /// Extended multiplexing (`SG_MUL_VAL_`): present only when the signal at index `switch`
+    /// of the message is present and has a raw value in one of `ranges` (inclusive). That
+    /// switch may itself be multiplexed (cascaded), and a message may have several switches.
+    Under {
+        /// Index of the controlling switch in the message's signals.
+        switch: usize,
+        /// Raw values of the switch, as inclusive ranges.
+        ranges: Vec<(u64, u64)>,
+    },
 }
 
 /// Byte order of a signal.
@@ -239,10 +248,10 @@ impl Database {
                 let mux = match s.multiplexer_indicator {
                     MultiplexIndicator::Plain => Mux::Plain,
                     MultiplexIndicator::Multiplexor => Mux::Switch,
-                    MultiplexIndicator::MultiplexedSignal(v) => Mux::When(v),
-                    // Extended multiplexing (a switch that is itself multiplexed) is decoded as a
-                    // multiplexed signal; its own dependants then follow the top-level switch.
-                    MultiplexIndicator::MultiplexorAndMultiplexedSignal(v) => Mux::When(v),
+                    // Without a SG_MUL_VAL_ line (resolved below), a cascaded switch `m1M`
+                    // follows the top-level switch like any `m1`.
+                    MultiplexIndicator::MultiplexedSignal(v)
+                    | MultiplexIndicator::MultiplexorAndMultiplexedSignal(v) => Mux::When(v),
                 };
                 let layout = SignalLayout {
                     name: s.name.clone(),
@@ -266,21 +275,41 @@ impl Database {
                         reason,
                     });
                 }
-                if mux == Mux::Switch {
+                if layout.mux == Mux::Switch && switch.is_none() {
                     switch = Some(signals.len());
                 }
                 signals.push(layout);
             }
+            let mul_val: Vec<&can_dbc::ExtendedMultiplex> =
+                dbc.extended_multiplex.iter().filter(|x| x.message_id.raw() & 0x1FFF_FFFF == id).collect();
+            extended_mux(&m.name, &mut signals, &mul_val, &mut warnings);
             if signals.iter().any(|s| matches!(s.mux, Mux::When(_))) && switch.is_none() {
                 warnings.push(format!(
                     "message {} has multiplexed signals but no multiplexor; they are never decoded",
                     m.name
                 ));
             }
-            if by_id.insert(id, messages.len()).is_some() {
-                warnings.push(format!("message id {id} ({}) is defined twice; the last one is used", m.name));
+            // Names longer than 32 characters live in attributes, as cantools reads them.
+            for a in dbc.attribute_values_signal.iter().filter(|a| a.message_id.raw() == raw) {
+                if let (true, can_dbc::AttributeValue::String(long)) = (a.name == "SystemSignalLongSymbol", &a.value)
+                    && let Some(sig) = signals.iter_mut().find(|s| s.name == a.signal_name)
+                {
+                    sig.name = long.clone();
+                }
             }
-            messages.push(MessageLayout { id, extended, name: m.name.clone(), size: m.size as usize, signals, switch });
+            let name = dbc
+                .attribute_values_message
+                .iter()
+                .find(|a| a.message_id.raw() == raw && a.name == "SystemMessageLongSymbol")
+                .and_then(|a| match &a.value {
+                    can_dbc::AttributeValue::String(long) => Some(long.clone()),
+                    _ => None,
+                })
+                .unwrap_or_else(|| m.name.clone());
+            if by_id.insert(id, messages.len()).is_some() {
+                warnings.push(format!("message id {id} ({name}) is defined twice; the last one is used"));
+            }
+            messages.push(MessageLayout { id, extended, name, size: m.size as usize, signals, switch });
         }
         // Value tables for signals that do not exist (strym's rav4 files have `VAL_ 295 GEAR`)
         // are harmless to decoding; say so rather than refuse the file.
@@ -323,6 +352,49 @@ impl Database {
     /// The message with this name.
     pub fn message_by_name(&self, name: &str) -> Option<&MessageLayout> {
         self.messages.iter().find(|m| m.name == name)
+    }
+}
+
+/// Applies a message's `SG_MUL_VAL_` lines: each names a signal, the switch it depends on and
+/// the switch values (ranges) it is present for. A line naming a signal or switch the message
+/// lacks, or switches that depend on each other in a circle, is a warning, and the signals it
+/// concerns are never decoded.
+fn extended_mux(
+    message: &str,
+    signals: &mut [SignalLayout],
+    lines: &[&can_dbc::ExtendedMultiplex],
+    warnings: &mut Vec<String>,
+) {
+    let index = |name: &str, signals: &[SignalLayout]| signals.iter().position(|s| s.name == name);
+    for x in lines {
+        let (Some(sig), Some(sw)) = (index(&x.signal_name, signals), index(&x.multiplexor_signal_name, signals)) else {
+            warnings.push(format!(
+                "message {message}: SG_MUL_VAL_ for signal {} under switch {}: no such signal; not decoded",
+                x.signal_name, x.multiplexor_signal_name
+            ));
+            if let Some(sig) = index(&x.signal_name, signals) {
+                signals[sig].mux = Mux::Under { switch: sig, ranges: Vec::new() };
+            }
+            continue;
+        };
+        let ranges = x.mappings.iter().map(|r| (r.min_value, r.max_value)).collect();
+        signals[sig].mux = Mux::Under { switch: sw, ranges };
+    }
+    // A signal whose chain of switches does not end at an unmultiplexed one is never present.
+    for i in 0..signals.len() {
+        let (mut at, mut steps) = (i, 0);
+        while let Mux::Under { switch, .. } = &signals[at].mux {
+            at = *switch;
+            steps += 1;
+            if steps > signals.len() {
+                warnings.push(format!(
+                    "message {message}: signal {} depends on a circle of multiplexors; not decoded",
+                    signals[i].name
+                ));
+                signals[i].mux = Mux::Under { switch: i, ranges: Vec::new() };
+                break;
+            }
+        }
     }
 }
 
@@ -438,5 +510,20 @@ VAL_ 295 GEAR 0 "P" 1 "R" ;
             mux: Mux::Plain,
         };
         assert_eq!(s.byte_span(), (5, 6));
+    }
+
+    #[test]
+    fn sg_mul_val_gives_switches_and_ranges_and_bad_lines_are_warnings() {
+        let text = "VERSION \"\"\n\nNS_ :\n\nBS_:\n\nBU_: E\n\nBO_ 200 EXT: 8 E\n SG_ SW M : 0|4@1+ (1,0) [0|15] \"\" E\n SG_ SUB m2M : 4|4@1+ (1,0) [0|15] \"\" E\n SG_ X m1 : 8|8@1+ (1,0) [0|255] \"\" E\n SG_ Q m1 : 16|8@1+ (1,0) [0|255] \"\" E\n SG_ Z m1 : 24|8@1+ (1,0) [0|255] \"\" E\n\nSG_MUL_VAL_ 200 X SW 1-1, 7-9;\nSG_MUL_VAL_ 200 SUB SW 2-2;\nSG_MUL_VAL_ 200 Q SUB 1-5;\nSG_MUL_VAL_ 200 Z NOPE 0-0;\n";
+        let db = Database::parse(text, Path::new("x.dbc")).unwrap();
+        let m = &db.messages[0];
+        assert_eq!(m.signals[2].mux, Mux::Under { switch: 0, ranges: vec![(1, 1), (7, 9)] });
+        assert_eq!(m.signals[1].mux, Mux::Under { switch: 0, ranges: vec![(2, 2)] });
+        assert_eq!(m.signals[3].mux, Mux::Under { switch: 1, ranges: vec![(1, 5)] });
+        assert!(
+            db.warnings.iter().any(|w| w.contains("signal Z under switch NOPE: no such signal; not decoded")),
+            "{:?}",
+            db.warnings
+        );
     }
 }

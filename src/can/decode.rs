@@ -128,21 +128,9 @@ pub fn decode_message(msg: &MessageLayout, message: usize, frames: &FrameView<'_
     };
     let mut cols: Vec<SignalColumn> = Vec::with_capacity(msg.signals.len());
     let mut raws: Vec<u64> = vec![0; n];
-    let mut switch_raw: Option<Vec<u64>> = None;
-    if let Some(si) = msg.switch {
-        extract_raw(&msg.signals[si], &payloads, &mut raws);
-        switch_raw = Some(raws.clone());
-    }
-    for s in &msg.signals {
-        let need = s.byte_span().1 + 1;
-        let valid = match (s.mux, switch_raw.as_ref()) {
-            (Mux::When(v), Some(sw)) => {
-                Some(lens.iter().zip(sw).map(|(&l, &x)| l as usize >= need && x == v).collect())
-            }
-            (Mux::When(_), None) => Some(vec![false; n]),
-            _ if min_len >= need => None,
-            _ => Some(lens.iter().map(|&l| l as usize >= need).collect()),
-        };
+    let mut presence = Presence { msg, payloads: &payloads, lens: &lens, min_len, memo: vec![None; msg.signals.len()] };
+    for (i, s) in msg.signals.iter().enumerate() {
+        let valid = presence.of(i);
         let values = match word_column(s, &payloads) {
             // Classic frames: extraction and scaling in one pass over the words.
             Some((words, shift, mask)) => physical_iter(s, words.iter().map(|&w| (w >> shift) & mask)),
@@ -154,6 +142,51 @@ pub fn decode_message(msg: &MessageLayout, message: usize, frames: &FrameView<'_
         cols.push(SignalColumn { values, valid });
     }
     MessageColumns { message, rows, signals: cols }
+}
+
+/// Which frames carry each signal of a message: long enough, and, for a multiplexed signal,
+/// its switch present with a matching value (recursively, for cascaded switches). `None` means
+/// every frame. Computed once per signal.
+struct Presence<'a> {
+    msg: &'a MessageLayout,
+    payloads: &'a Payloads,
+    lens: &'a [u8],
+    min_len: usize,
+    memo: Vec<Option<Option<Vec<bool>>>>,
+}
+
+impl Presence<'_> {
+    fn of(&mut self, i: usize) -> Option<Vec<bool>> {
+        if let Some(v) = &self.memo[i] {
+            return v.clone();
+        }
+        // Guards against a circle the loader did not break: absent while being worked out.
+        self.memo[i] = Some(Some(vec![false; self.lens.len()]));
+        let s = &self.msg.signals[i];
+        let need = s.byte_span().1 + 1;
+        let long_enough = |k: usize| self.lens[k] as usize >= need;
+        let under = |this: &mut Self, sw: usize, hit: &dyn Fn(u64) -> bool| -> Option<Vec<bool>> {
+            let parent = this.of(sw);
+            let mut raw = vec![0u64; this.lens.len()];
+            extract_raw(&this.msg.signals[sw], this.payloads, &mut raw);
+            Some(
+                (0..raw.len()).map(|k| long_enough(k) && parent.as_ref().is_none_or(|p| p[k]) && hit(raw[k])).collect(),
+            )
+        };
+        let v = match (&s.mux, self.msg.switch) {
+            (Mux::When(v), Some(sw)) => under(self, sw, &|x| x == *v),
+            (Mux::When(_), None) => Some(vec![false; self.lens.len()]),
+            (Mux::Under { switch, ranges }, _) if *switch != i => {
+                let ranges = ranges.clone();
+                under(self, *switch, &|x| ranges.iter().any(|&(a, b)| a <= x && x <= b))
+            }
+            (Mux::Under { .. }, _) => Some(vec![false; self.lens.len()]),
+            _ if self.min_len >= need => None,
+            _ => Some((0..self.lens.len()).map(long_enough).collect()),
+        };
+        self.memo[i] = Some(v.clone());
+        v
+    }
 }
 
 /// A message's payloads laid out for extraction.

@@ -4,6 +4,7 @@ mod alignment;
 mod common;
 mod config_errors;
 mod dataset;
+mod dbc;
 mod decode_oracle;
 mod events;
 mod infer;
