@@ -7,6 +7,7 @@ mod dataset;
 mod dbc;
 mod decode_oracle;
 mod events;
+mod fuzz;
 mod infer;
 mod reference;
 mod run;
