@@ -73,6 +73,9 @@ reasons! {
     NotACanLog = "not_a_can_log",
     /// Lines of a CAN log were skipped (counted in `bad_lines`).
     MalformedLines = "malformed_lines",
+    /// Lines of a CAN log were repaired as the stage was told to (counted in `bad_lines`): their
+    /// frames are kept.
+    RepairedLines = "repaired_lines",
     /// A drive has no CAN log matching the stage's globs.
     NoCanLogFiles = "no_can_log_files",
     /// A drive has no video matching the stage's globs.

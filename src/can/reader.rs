@@ -73,6 +73,8 @@ pub enum BadLine {
     Payload,
     /// Payload longer than the line's length field.
     LongerThanLength,
+    /// Payload shorter than the line's length field (and not repaired).
+    ShorterThanLength,
     /// Not `(time) iface id#data`.
     Syntax,
     /// The file's last line has no line end: the file was cut off while it was written.
@@ -88,6 +90,7 @@ impl BadLine {
             BadLine::Number => "bad bus/id/length",
             BadLine::Payload => "non-hex payload",
             BadLine::LongerThanLength => "payload longer than its length field",
+            BadLine::ShorterThanLength => "payload shorter than its length field",
             BadLine::Syntax => "not a candump frame",
             BadLine::CutOff => "last line cut off (no line end)",
         }
@@ -107,6 +110,9 @@ pub struct ReadReport {
     pub bad_lines: u64,
     /// The first few skipped lines: (1-based line number, reason).
     pub first_bad: Vec<(u64, &'static str)>,
+    /// Lines whose payload was shorter than their length field, left-padded with zeros (with
+    /// `pad_short_payloads`).
+    pub repaired_lines: u64,
 }
 
 impl ReadReport {
@@ -179,6 +185,7 @@ pub struct LogReader {
     builder: FrameBuilder,
     report: ReadReport,
     done: bool,
+    pad_short: bool,
     ifaces: Vec<Vec<u8>>,
 }
 
@@ -217,6 +224,7 @@ impl LogReader {
             builder: FrameBuilder::with_capacity(batch_rows.clamp(1, 1 << 16)),
             report: ReadReport { path: path.into(), ..Default::default() },
             done: false,
+            pad_short: false,
             ifaces: Vec::new(),
         };
         r.fill()?;
@@ -277,6 +285,14 @@ impl LogReader {
             r.line_no = 1;
         }
         Ok(r)
+    }
+
+    /// Left-pads a CSV payload shorter than its length field with zero bytes (an export that
+    /// wrote payloads as numbers drops their leading zeros), counting each in
+    /// `repaired_lines`, instead of skipping the line as malformed.
+    pub fn pad_short_payloads(mut self, yes: bool) -> Self {
+        self.pad_short = yes;
+        self
     }
 
     /// The report so far (complete once the iterator is exhausted).
@@ -387,7 +403,10 @@ impl LogReader {
             }
             let l = &self.buf[s..e];
             let res = match self.format {
-                Parsed::Strym(cols, n) => parse_strym(l, &cols[..n], &mut self.builder),
+                Parsed::Strym(cols, n) => {
+                    let repaired = self.pad_short.then_some(&mut self.report.repaired_lines);
+                    parse_strym(l, &cols[..n], &mut self.builder, repaired)
+                }
                 Parsed::Candump => parse_candump(l, &mut self.ifaces, &mut self.builder),
             };
             match res {
@@ -653,7 +672,7 @@ fn fast_strym(s: &[u8], b: &mut FrameBuilder) -> Option<usize> {
     } else {
         small_uint(s, &mut i, 2, b'\n')?
     };
-    if bus > 255 || id > 0x1FFF_FFFF || len > 64 || hex.len() as u64 > 2 * len {
+    if bus > 255 || id > 0x1FFF_FFFF || len > 64 || hex.len() as u64 != 2 * len {
         return None;
     }
     if hex.len() == 16 {
@@ -754,7 +773,12 @@ fn field_end(line: &[u8], i: &mut usize) -> bool {
 
 /// One pass over a strym CSV line, field by field, without splitting it first.
 #[inline]
-fn parse_strym_fields(line: &[u8], cols: &[Col], b: &mut FrameBuilder) -> Result<(), BadLine> {
+fn parse_strym_fields(
+    line: &[u8],
+    cols: &[Col],
+    b: &mut FrameBuilder,
+    repaired: Option<&mut u64>,
+) -> Result<(), BadLine> {
     let mut i = 0;
     let (mut t, mut bus, mut id, mut len) = (0i64, 0u64, 0u64, None);
     let mut hex: &[u8] = &[];
@@ -810,6 +834,17 @@ fn parse_strym_fields(line: &[u8], cols: &[Col], b: &mut FrameBuilder) -> Result
     if len.is_some_and(|l| hex.len() as u64 > 2 * l) {
         return Err(BadLine::LongerThanLength);
     }
+    let padded;
+    let hex = match (len, repaired) {
+        (Some(l), None) if (hex.len() as u64) < 2 * l => return Err(BadLine::ShorterThanLength),
+        // An export that wrote the payload as a number drops its leading zero bytes.
+        (Some(l), Some(count)) if (hex.len() as u64) < 2 * l => {
+            *count += 1;
+            padded = [&vec![b'0'; 2 * l as usize - hex.len()][..], hex].concat();
+            &padded[..]
+        }
+        _ => hex,
+    };
     if !push_hex(hex, &mut b.data) {
         return Err(BadLine::Payload);
     }
@@ -821,8 +856,8 @@ fn parse_strym_fields(line: &[u8], cols: &[Col], b: &mut FrameBuilder) -> Result
 }
 
 #[inline]
-fn parse_strym(line: &[u8], cols: &[Col], b: &mut FrameBuilder) -> Result<bool, BadLine> {
-    match parse_strym_fields(line, cols, b) {
+fn parse_strym(line: &[u8], cols: &[Col], b: &mut FrameBuilder, repaired: Option<&mut u64>) -> Result<bool, BadLine> {
+    match parse_strym_fields(line, cols, b, repaired) {
         Ok(()) => Ok(true),
         // A line with the wrong number of fields says so, whatever field it failed in.
         Err(_) if memchr::memchr_iter(b',', line).count() + 1 != cols.len() => Err(BadLine::ColumnCount),
@@ -931,19 +966,34 @@ mod tests {
                     1.4,1,36,0011,8\n";
         let (batches, rep) = read_all(text);
         let frames: usize = batches.iter().map(|b| b.num_rows()).sum();
-        assert_eq!(frames, 2);
-        assert_eq!(rep.bad_lines, 4);
+        assert_eq!(frames, 1);
+        assert_eq!(rep.bad_lines, 5);
         assert_eq!(
             rep.first_bad,
             vec![
                 (3, "non-hex payload"),
                 (4, "wrong column count"),
                 (5, "unparsable time"),
-                (6, "payload longer than its length field")
+                (6, "payload longer than its length field"),
+                (7, "payload shorter than its length field")
             ]
         );
-        let all = arrow::compute::concat_batches(&frames_schema(), &batches).unwrap();
-        assert_eq!(all.column(3).as_binary::<i32>().value(1), &[0x00, 0x11]);
+        // Repaired where asked: the leading zero bytes an export as a number dropped.
+        let mut r = LogReader::from_reader(
+            Path::new("t.csv"),
+            Box::new(std::io::Cursor::new(text.as_bytes().to_vec())),
+            LogFormat::Auto,
+            100,
+        )
+        .unwrap()
+        .pad_short_payloads(true);
+        let mut all = Vec::new();
+        while let Some(b) = r.next_batch().unwrap() {
+            all.push(b);
+        }
+        assert_eq!((r.report().bad_lines, r.report().repaired_lines), (4, 1));
+        let all = arrow::compute::concat_batches(&frames_schema(), &all).unwrap();
+        assert_eq!(all.column(3).as_binary::<i32>().value(1), &[0, 0, 0, 0, 0, 0, 0x00, 0x11]);
         assert_eq!(all.column(2).as_primitive::<arrow::datatypes::UInt32Type>().values(), &[180, 36]);
     }
 
@@ -1006,7 +1056,7 @@ mod tests {
             while let [rest @ .., b'\r' | b' ' | b'\t'] = trimmed {
                 trimmed = rest;
             }
-            let g = parse_strym(trimmed, &CANONICAL, &mut slow);
+            let g = parse_strym(trimmed, &CANONICAL, &mut slow, None);
             let text = String::from_utf8_lossy(&v);
             if let Some(k) = f {
                 assert_eq!(k, line.len(), "{text}");

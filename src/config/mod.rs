@@ -182,8 +182,23 @@ impl Ctx<'_> {
     /// Resolves a path from the pipeline file relative to the file's folder.
     pub fn resolve(&self, p: &Path) -> PathBuf {
         let joined = if p.is_absolute() { p.to_path_buf() } else { self.dir.join(p) };
-        // `./x/./y` reads `x/y` in messages; `..` stays (it is not lexical where links are).
-        let clean: PathBuf = joined.components().filter(|c| *c != std::path::Component::CurDir).collect();
+        // `./x/./y` reads `x/y` and `pipelines/../data` reads `data` in messages and tables. A
+        // `..` takes back the folder before it only where that folder is not a symbolic link
+        // (through a link, `..` leads to the link target's parent, so it stays).
+        let mut clean = PathBuf::new();
+        for c in joined.components() {
+            use std::path::Component as C;
+            match c {
+                C::CurDir => {}
+                C::ParentDir
+                    if matches!(clean.components().next_back(), Some(C::Normal(_)))
+                        && !std::fs::symlink_metadata(&clean).is_ok_and(|m| m.file_type().is_symlink()) =>
+                {
+                    clean.pop();
+                }
+                c => clean.push(c),
+            }
+        }
         if clean.as_os_str().is_empty() { PathBuf::from(".") } else { clean }
     }
 }
@@ -222,4 +237,34 @@ pub(crate) fn with_test_ctx<R>(
     };
     let r = f(&mut ctx);
     (r, problems.items.into_iter().map(|d| d.message).collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn resolved_paths_drop_dot_and_dot_dot_except_through_a_link() {
+        let tmp = tempfile::tempdir().unwrap();
+        let base = tmp.path();
+        std::fs::create_dir_all(base.join("pipelines")).unwrap();
+        std::fs::create_dir_all(base.join("deep/x")).unwrap();
+        std::os::unix::fs::symlink(base.join("deep/x"), base.join("link")).unwrap();
+        let mut problems = Problems::default();
+        let (mut cache, mut warnings) = (HashMap::new(), Vec::new());
+        let drives: DrivesSpec = serde_json::from_value(serde_json::json!({"path": "."})).unwrap();
+        let dir = base.join("pipelines");
+        let ctx = Ctx {
+            dir: &dir,
+            problems: &mut problems,
+            dbc_cache: &mut cache,
+            drives: &drives,
+            output: base,
+            warnings: &mut warnings,
+        };
+        assert_eq!(ctx.resolve(Path::new("../data/./a.dbc")), base.join("data/a.dbc"));
+        assert_eq!(ctx.resolve(Path::new("/abs/../x")), PathBuf::from("/x"));
+        // Through a link `..` is the link target's parent: it stays.
+        assert_eq!(ctx.resolve(Path::new("../link/../y")), base.join("link/../y"));
+    }
 }

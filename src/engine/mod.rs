@@ -154,6 +154,7 @@ impl Summary {
             "frames": self.stats.get("frames").copied().unwrap_or(0),
             "video_frames": self.stats.get("video_frames").copied().unwrap_or(0),
             "bad_lines": self.stats.get("bad_lines").copied().unwrap_or(0),
+            "repaired_lines": self.stats.get("repaired_lines").copied().unwrap_or(0),
             "coverage": self.coverage().into_iter().map(|(d, c)| {
                 let c: BTreeMap<String, f64> = c.into_iter().map(|(k, v)| (format!("{k}_s"), v)).collect();
                 (d, c)
@@ -189,6 +190,9 @@ impl std::fmt::Display for Summary {
         if stat("files/can_logs") > 0 {
             writeln!(f, "CAN frames:  {} from {} logs", stat("frames"), stat("files/can_logs"))?;
             writeln!(f, "bad lines:   {}", stat("bad_lines"))?;
+            if stat("repaired_lines") > 0 {
+                writeln!(f, "repaired:    {} lines (short payloads padded)", stat("repaired_lines"))?;
+            }
         }
         if stat("files/videos") > 0 {
             writeln!(f, "video:       {} frames out from {} files", stat("video_frames"), stat("files/videos"))?;

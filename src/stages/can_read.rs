@@ -28,6 +28,22 @@ pub struct CanReadSpec {
     /// Frames per batch.
     #[serde(default = "default_batch_rows")]
     pub batch_rows: usize,
+    /// A CSV payload shorter than its line's length field: `reject` (a malformed line, the
+    /// default) or `pad_leading_zeros` (an export that wrote payloads as numbers drops their
+    /// leading zero bytes: padded back, and counted).
+    #[serde(default)]
+    pub short_payloads: ShortPayloads,
+}
+
+/// What to do with a payload shorter than its length field.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ShortPayloads {
+    /// Skip the line as malformed.
+    #[default]
+    Reject,
+    /// Left-pad it with zero bytes, and count it.
+    PadLeadingZeros,
 }
 
 fn auto() -> LogFormat {
@@ -83,6 +99,7 @@ impl Stage for CanRead {
             globs: crate::drive::globset(&self.globs).expect("validated globs"),
             format: self.spec.format,
             batch_rows: self.spec.batch_rows,
+            pad: self.spec.short_payloads == ShortPayloads::PadLeadingZeros,
             files: VecDeque::new(),
             current: None,
         }))
@@ -94,6 +111,7 @@ struct CanSource {
     globs: globset::GlobSet,
     format: LogFormat,
     batch_rows: usize,
+    pad: bool,
     files: VecDeque<PathBuf>,
     current: Option<LogReader>,
 }
@@ -110,7 +128,7 @@ impl Source for CanSource {
             let Some(reader) = self.current.as_mut() else {
                 let Some(path) = self.files.pop_front() else { return Progress::Done };
                 match LogReader::open(&path, self.format, self.batch_rows) {
-                    Ok(r) => self.current = Some(r),
+                    Ok(r) => self.current = Some(r.pad_short_payloads(self.pad)),
                     Err(e) => out.issue(Issue::new(drive, e.code(), e.to_string()).file(&path)),
                 }
                 continue;
@@ -138,6 +156,14 @@ fn finish(drive: &DriveCtx, reader: LogReader, error: Option<ReadError>, out: &m
         out.stat("bad_lines", rep.bad_lines as i64);
         out.issue(Issue::new(drive, Reason::MalformedLines, rep.bad_summary()).file(path).bad_lines(rep.bad_lines));
     }
+    if rep.repaired_lines > 0 {
+        out.stat("repaired_lines", rep.repaired_lines as i64);
+        let msg = format!(
+            "{} lines had a payload shorter than their length field; left-padded with zero bytes (short_payloads: pad_leading_zeros)",
+            rep.repaired_lines
+        );
+        out.issue(Issue::new(drive, Reason::RepairedLines, msg).file(path).bad_lines(rep.repaired_lines));
+    }
     if let Some(e) = error {
         out.fault(Issue::new(drive, e.code(), format!("{e} (frames before it are kept)")).file(path));
     }
@@ -149,7 +175,12 @@ mod tests {
     use crate::stage::harness::{run_source, stat};
 
     fn stage() -> CanRead {
-        let spec = CanReadSpec { files: Vec::new(), format: LogFormat::Auto, batch_rows: 100 };
+        let spec = CanReadSpec {
+            files: Vec::new(),
+            format: LogFormat::Auto,
+            batch_rows: 100,
+            short_payloads: ShortPayloads::Reject,
+        };
         CanRead::new(spec, vec!["*.csv".into(), "*.log".into()])
     }
 
