@@ -30,6 +30,7 @@ pub fn table_schema(table: &str) -> Option<SchemaRef> {
     Some(match table {
         "can_frames" => crate::can::frames_schema(),
         "can_signals" => signals_schema(),
+        "can_signals_labelled" => crate::can::labelled_signals_schema(),
         "kinematics" => kinematics_schema(),
         "quarantine" => quarantine_schema(),
         "video_frames" => default_frames_schema(),
@@ -310,6 +311,7 @@ pub fn event_matches_schema() -> SchemaRef {
 pub const TABLES: &[&str] = &[
     "can_frames",
     "can_signals",
+    "can_signals_labelled",
     "kinematics",
     "quarantine",
     "video_frames",

@@ -176,6 +176,8 @@ pub struct Database {
     dense: Vec<u32>,
     /// Things the loader tolerated (one line each), for the run report.
     pub warnings: Vec<String>,
+    /// Value tables (`VAL_`): by (message index, signal index), raw value to its name.
+    pub choices: HashMap<(usize, usize), HashMap<i64, String>>,
 }
 
 impl Database {
@@ -227,6 +229,7 @@ impl Database {
             .collect();
         let mut messages = Vec::with_capacity(dbc.messages.len());
         let mut by_id = HashMap::new();
+        let mut choices = HashMap::new();
         for m in &dbc.messages {
             let raw = m.id.raw();
             let (id, extended) = (raw & 0x1FFF_FFFF, raw & (1 << 31) != 0);
@@ -289,6 +292,16 @@ impl Database {
                     m.name
                 ));
             }
+            // Value tables, by the signals' short names.
+            for vd in &dbc.value_descriptions {
+                if let can_dbc::ValueDescription::Signal { message_id, name, value_descriptions } = vd
+                    && message_id.raw() == raw
+                    && let Some(si) = signals.iter().position(|s| &s.name == name)
+                {
+                    let table = value_descriptions.iter().map(|d| (d.id, d.description.clone())).collect();
+                    choices.insert((messages.len(), si), table);
+                }
+            }
             // Names longer than 32 characters live in attributes, as cantools reads them.
             for a in dbc.attribute_values_signal.iter().filter(|a| a.message_id.raw() == raw) {
                 if let (true, can_dbc::AttributeValue::String(long)) = (a.name == "SystemSignalLongSymbol", &a.value)
@@ -324,14 +337,14 @@ impl Database {
             }
         }
         let dense = dense_index(&messages);
-        Ok(Self { messages, by_id, dense, warnings })
+        Ok(Self { messages, by_id, dense, warnings, choices })
     }
 
     /// Builds a database from layouts directly (tests, generators).
     pub fn from_messages(messages: Vec<MessageLayout>) -> Self {
         let by_id = messages.iter().enumerate().map(|(i, m)| (m.id, i)).collect();
         let dense = dense_index(&messages);
-        Self { messages, by_id, dense, warnings: Vec::new() }
+        Self { messages, by_id, dense, warnings: Vec::new(), choices: HashMap::new() }
     }
 
     /// Index of the message with this frame id, or `u32::MAX`; no hashing for standard ids.

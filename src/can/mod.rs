@@ -6,6 +6,7 @@ pub mod encode;
 pub mod kinematics;
 pub mod reader;
 
+use std::collections::HashMap;
 use std::sync::{Arc, OnceLock};
 
 use arrow::array::{
@@ -59,6 +60,18 @@ pub fn signals_schema() -> SchemaRef {
     .clone()
 }
 
+/// Schema of the signals table with `label` (`choices: true`): the value table's name of each
+/// value, null where it has none.
+pub fn labelled_signals_schema() -> SchemaRef {
+    static S: OnceLock<SchemaRef> = OnceLock::new();
+    S.get_or_init(|| {
+        let mut f: Vec<Field> = signals_schema().fields().iter().map(|f| f.as_ref().clone()).collect();
+        f.push(Field::new("label", dict_type(), true));
+        Arc::new(Schema::new(f))
+    })
+    .clone()
+}
+
 /// Borrows the columns of a frames batch.
 pub fn frame_view(batch: &RecordBatch) -> FrameView<'_> {
     let data = batch.column(3).as_binary::<i32>();
@@ -78,7 +91,19 @@ pub struct SignalTable {
     message_names: ArrayRef,
     signal_names: ArrayRef,
     signal_base: Vec<i32>,
+    /// With `label`: the value tables' names, and per (message, signal) raw value to a key.
+    labels: Option<Labels>,
 }
+
+struct Labels {
+    names: ArrayRef,
+    /// Per (message, signal): its factor and offset (to take the raw value back from the
+    /// physical one) and raw value to the key of its name.
+    keys: HashMap<(usize, usize), LabelKeys>,
+}
+
+/// A signal's factor, offset, and raw value to the key of its name.
+type LabelKeys = (f64, f64, HashMap<i64, i32>);
 
 impl SignalTable {
     /// Prepares the dictionaries for `db`.
@@ -91,7 +116,44 @@ impl SignalTable {
             base.push(names.len() as i32);
             names.extend(m.signals.iter().map(|s| s.name.as_str()));
         }
-        Self { message_names, signal_names: Arc::new(StringArray::from_iter_values(names)), signal_base: base }
+        Self {
+            message_names,
+            signal_names: Arc::new(StringArray::from_iter_values(names)),
+            signal_base: base,
+            labels: None,
+        }
+    }
+
+    /// As [`SignalTable::new`], with a `label` column: the name the signal's value table
+    /// (`VAL_`) gives its raw value (null where there is none), as cantools' `decode_choices`.
+    pub fn with_labels(db: &Database) -> Self {
+        let mut names: Vec<&str> = Vec::new();
+        let mut keys: HashMap<(usize, usize), LabelKeys> = HashMap::new();
+        let mut tables: Vec<_> = db.choices.iter().collect();
+        tables.sort_by_key(|(k, _)| **k);
+        for (k, table) in tables {
+            let mut entries: Vec<_> = table.iter().collect();
+            entries.sort();
+            let map = entries
+                .into_iter()
+                .map(|(raw, name)| {
+                    names.push(name);
+                    (*raw, names.len() as i32 - 1)
+                })
+                .collect();
+            let s = &db.messages[k.0].signals[k.1];
+            // A float signal's value table would name bit patterns: none is given.
+            if matches!(s.kind, dbc::RawKind::Unsigned | dbc::RawKind::Signed) && s.factor != 0.0 {
+                keys.insert(*k, (s.factor, s.offset, map));
+            }
+        }
+        let labels = Labels { names: Arc::new(StringArray::from_iter_values(names)), keys };
+        Self { labels: Some(labels), ..Self::new(db) }
+    }
+
+    /// The schema of its batches.
+    pub fn schema(&self) -> SchemaRef {
+        if self.labels.is_some() { labelled_signals_schema() } else { signals_schema() }
     }
 
     /// One record batch of all present signal values.
@@ -103,6 +165,7 @@ impl SignalTable {
         let mut msg = Vec::with_capacity(total);
         let mut sig = Vec::with_capacity(total);
         let mut value = Vec::with_capacity(total);
+        let mut label: Vec<Option<i32>> = Vec::new();
         let (mut m_time, mut m_bus) = (Vec::new(), Vec::new());
         for m in decoded {
             // Times and buses of the message's frames, gathered once and copied per signal.
@@ -114,6 +177,7 @@ impl SignalTable {
             for (si, col) in m.signals.iter().enumerate() {
                 let sig_key = self.signal_base[m.message] + si as i32;
                 let before = value.len();
+
                 if let Some(valid) = &col.valid {
                     for (k, &ok) in valid.iter().enumerate() {
                         if ok {
@@ -128,6 +192,15 @@ impl SignalTable {
                     value.extend_from_slice(&col.values);
                 }
                 let n = value.len() - before;
+                if let Some(l) = &self.labels {
+                    match l.keys.get(&(m.message, si)) {
+                        Some((f, o, names)) => label.extend(value[before..].iter().map(|&v| {
+                            let raw = ((v - o) / f).round().clamp(-9e18, 9e18) as i64;
+                            names.get(&raw).copied()
+                        })),
+                        None => label.resize(label.len() + n, None),
+                    }
+                }
                 id.resize(id.len() + n, frame_id);
                 msg.resize(msg.len() + n, m.message as i32);
                 sig.resize(sig.len() + n, sig_key);
@@ -147,6 +220,13 @@ impl SignalTable {
             dict(sig, &self.signal_names),
             Arc::new(Float64Array::from(value)),
         ];
-        RecordBatch::try_new(signals_schema(), cols).expect("signals schema")
+        let mut cols = cols;
+        if let Some(l) = &self.labels {
+            let keys = Int32Array::from(label);
+            cols.push(Arc::new(
+                DictionaryArray::<Int32Type>::try_new(keys, l.names.clone()).expect("label keys in range"),
+            ));
+        }
+        RecordBatch::try_new(self.schema(), cols).expect("signals schema")
     }
 }

@@ -33,6 +33,9 @@ struct RawSpec {
     buses: Option<Vec<u8>>,
     #[serde(default)]
     kinematics: Option<RawKinematics>,
+    /// A `label` column in the signals table: the name the DBC's value table gives each value.
+    #[serde(default)]
+    choices: bool,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -90,6 +93,8 @@ pub struct CanDecodeSpec {
     pub buses: Option<Vec<u8>>,
     /// The kinematics mapping and the buses it reads.
     pub kinematics: Option<(KinematicsMap, Option<Vec<u8>>)>,
+    /// The signals table has a `label` column.
+    pub choices: bool,
 }
 
 fn parse(node: &Node, ctx: &mut Ctx<'_>, _inputs: &[&Port]) -> Option<Arc<dyn Stage>> {
@@ -120,7 +125,13 @@ fn parse(node: &Node, ctx: &mut Ctx<'_>, _inputs: &[&Port]) -> Option<Arc<dyn St
         None => None,
         Some(k) => Some((resolve_kinematics(k, node.get("kinematics").map(|(_, v)| v), &db, ctx)?, k.buses.clone())),
     };
-    Some(Arc::new(CanDecode::new(CanDecodeSpec { dbc_path: path, db, buses: raw.buses, kinematics })))
+    Some(Arc::new(CanDecode::new(CanDecodeSpec {
+        dbc_path: path,
+        db,
+        buses: raw.buses,
+        kinematics,
+        choices: raw.choices,
+    })))
 }
 
 fn locate<'a>(node: Option<&'a Node>, key: &str) -> Option<&'a Node> {
@@ -209,7 +220,11 @@ pub struct CanDecode {
 impl CanDecode {
     /// The stage for `spec`: the `signals` port, and `kinematics` when mapped.
     pub fn new(spec: CanDecodeSpec) -> Self {
-        let mut ports = vec![Port::new("signals", "can_signals", crate::can::signals_schema())];
+        let mut ports = vec![if spec.choices {
+            Port::new("signals", "can_signals_labelled", crate::can::labelled_signals_schema())
+        } else {
+            Port::new("signals", "can_signals", crate::can::signals_schema())
+        }];
         if spec.kinematics.is_some() {
             ports.push(Port::new("kinematics", "kinematics", kinematics::kinematics_schema()));
         }
@@ -238,7 +253,7 @@ pub struct CanDecoder {
 impl CanDecoder {
     /// Builds the decoder.
     pub fn new(spec: CanDecodeSpec) -> Self {
-        let table = SignalTable::new(&spec.db);
+        let table = if spec.choices { SignalTable::with_labels(&spec.db) } else { SignalTable::new(&spec.db) };
         Self { spec, table, lead_state: HashMap::new() }
     }
 
@@ -333,6 +348,7 @@ mod tests {
             db,
             buses: None,
             kinematics: Some((map, None)),
+            choices: false,
         })
     }
 

@@ -14,7 +14,7 @@ fn extended_multiplexing_and_long_names_decode_as_cantools_does() {
     let script = root().join("tests/py/dbc_constructs.py");
     ok(Command::new("python3").arg(&script).arg("make").arg(dir));
     let pipeline = format!(
-        "name: constructs\ndrives:\n  path: {d}\n  can: [\"*.csv\"]\noutput:\n  path: {d}/out\nstages:\n  - id: read\n    type: can_read\n  - id: decode\n    type: can_decode\n    dbc: {d}/constructs.dbc\n  - id: sink\n    type: parquet_sink\n    input: decode.signals\n    table: can_signals\n",
+        "name: constructs\ndrives:\n  path: {d}\n  can: [\"*.csv\"]\noutput:\n  path: {d}/out\nstages:\n  - id: read\n    type: can_read\n  - id: decode\n    type: can_decode\n    dbc: {d}/constructs.dbc\n    choices: true\n  - id: sink\n    type: parquet_sink\n    input: decode.signals\n    table: can_signals\n",
         d = dir.display()
     );
     let p = write_pipeline(dir, "constructs.yaml", &pipeline);

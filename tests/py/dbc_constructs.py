@@ -1,8 +1,9 @@
 #!/usr/bin/env python3
 """DBC constructs against cantools: writes a DBC that uses simple multiplexing, extended
 multiplexing (SG_MUL_VAL_: a signal valid for several values and ranges of its switch, a
-switch that is itself multiplexed, two independent switches in one message) and long names
-(SystemSignalLongSymbol, SystemMessageLongSymbol), and a CAN log of random payloads whose
+switch that is itself multiplexed, two independent switches in one message), long names
+(SystemSignalLongSymbol, SystemMessageLongSymbol) and value tables (VAL_, read with
+`choices: true` into a `label` column), and a CAN log of random payloads whose
 switch values cover every value and range (and values no signal is mapped to); decodes it with
 cantools 45; then checks dashflow's signals table against that, value for value.
 
@@ -65,6 +66,10 @@ BA_DEF_DEF_ "SystemMessageLongSymbol" "";
 BA_ "SystemMessageLongSymbol" BO_ 400 "{LONG_MESSAGE}";
 BA_ "SystemSignalLongSymbol" SG_ 400 Vehicle_Longitudinal_Accelerat "{LONG_SIGNAL}";
 
+VAL_ 100 PAGE 0 "Engine" 1 "Brakes" ;
+VAL_ 200 Y -4 "Minus_one" 0 "Zero" 8 "Two" ;
+VAL_ 400 Vehicle_Longitudinal_Accelerat 0 "At_rest" ;
+
 SG_MUL_VAL_ 200 X SW 1-1, 3-3, 7-9;
 SG_MUL_VAL_ 200 Y SW 4-6;
 SG_MUL_VAL_ 200 SUB SW 2-2;
@@ -111,7 +116,7 @@ def check(d: Path, out: Path) -> None:
     db = cantools.database.load_file(str(d / "constructs.dbc"))
     names = {m.frame_id: m.name for m in db.messages}
     assert names[400] == LONG_MESSAGE, names
-    want = {}
+    want, labels = {}, {}
     rejected = 0
     for line in (d / "drive" / "can.csv").read_text().splitlines()[1:]:
         t, _bus, mid, data, _n = line.split(",")
@@ -121,13 +126,17 @@ def check(d: Path, out: Path) -> None:
         except cantools.database.errors.DecodeError:
             rejected += 1
             continue
+        named = m.decode(bytes.fromhex(data), decode_choices=True, scaling=True, allow_truncated=True)
         for s, v in vals.items():
             want[(round(float(t), 6), m.name, s)] = float(v)
+            n = named[s]
+            labels[(round(float(t), 6), m.name, s)] = n.name if hasattr(n, "name") else None
     t = ds.dataset(out / "can_signals", partitioning="hive").to_table()
     t = t.cast(pa.schema([pa.field(f.name, pa.int64() if pa.types.is_timestamp(f.type) else (pa.string() if pa.types.is_dictionary(f.type) else f.type)) for f in t.schema]))
-    got = {}
+    got, got_labels = {}, {}
     for r in t.to_pylist():
         got[(round(r["time"] / 1e9, 6), r["message"], r["signal"])] = r["value"]
+        got_labels[(round(r["time"] / 1e9, 6), r["message"], r["signal"])] = r.get("label")
     # Frames cantools rejects (a switch value no signal is mapped to) keep their plain signals in
     # dashflow; compare only the frames cantools decodes.
     decoded_times = {k[0] for k in want}
@@ -142,6 +151,10 @@ def check(d: Path, out: Path) -> None:
     for (m, s), n in sorted(per_signal.items()):
         print(f"  {m}.{s}: {n}")
     assert not missing and not extra and not wrong, (missing[:5], extra[:5], wrong[:5])
+    bad_labels = [(k, labels[k], got_labels[k]) for k in want if labels[k] != got_labels[k]]
+    named = sum(1 for k in want if labels[k] is not None)
+    print(f"{named} values named by a value table, every label equal to cantools' decode_choices")
+    assert named > 100 and not bad_labels, bad_labels[:5]
     assert (LONG_MESSAGE, LONG_SIGNAL) in per_signal
     print("every value equals cantools'")
 
