@@ -30,18 +30,6 @@ pub enum DbcLoadError {
         /// What the parser expected.
         message: String,
     },
-    /// The file parsed but describes something the decoder cannot decode.
-    #[error("{path}: message {message} signal {signal}: {reason}")]
-    Layout {
-        /// The DBC file.
-        path: PathBuf,
-        /// Message name.
-        message: String,
-        /// Signal name.
-        signal: String,
-        /// What is wrong.
-        reason: String,
-    },
 }
 
 /// Whether a signal's value is a plain integer or an IEEE float bit pattern.
@@ -235,6 +223,13 @@ impl Database {
             let (id, extended) = (raw & 0x1FFF_FFFF, raw & (1 << 31) != 0);
             // Vector's "VECTOR__INDEPENDENT_SIG_MSG" pseudo-message holds unplaced signals.
             if raw == 0xC000_0000 {
+                if !m.signals.is_empty() {
+                    let names: Vec<&str> = m.signals.iter().map(|s| s.name.as_str()).collect();
+                    warnings.push(format!(
+                        "signals in no message (VECTOR__INDEPENDENT_SIG_MSG): {}; not decoded",
+                        names.join(", ")
+                    ));
+                }
                 continue;
             }
             let mut signals = Vec::with_capacity(m.signals.len());
@@ -271,12 +266,9 @@ impl Database {
                     mux,
                 };
                 if let Err(reason) = layout.check() {
-                    return Err(DbcLoadError::Layout {
-                        path: path.into(),
-                        message: m.name.clone(),
-                        signal: s.name.clone(),
-                        reason,
-                    });
+                    // Never silently missing: the signal is left out, and said so.
+                    warnings.push(format!("message {} signal {}: {reason}; not decoded", m.name, s.name));
+                    continue;
                 }
                 if layout.mux == Mux::Switch && switch.is_none() {
                     switch = Some(signals.len());
@@ -523,6 +515,18 @@ VAL_ 295 GEAR 0 "P" 1 "R" ;
             mux: Mux::Plain,
         };
         assert_eq!(s.byte_span(), (5, 6));
+    }
+
+    #[test]
+    fn a_signal_that_cannot_be_decoded_is_left_out_with_a_warning() {
+        let text = "VERSION \"\"\n\nNS_ :\n\nBS_:\n\nBU_: E\n\nBO_ 1 M: 8 E\n SG_ OK : 0|8@1+ (1,0) [0|255] \"\" E\n SG_ HUGE : 0|65@1+ (1,0) [0|1] \"\" E\n";
+        let db = Database::parse(text, Path::new("x.dbc")).unwrap();
+        assert_eq!(db.messages[0].signals.len(), 1);
+        assert!(
+            db.warnings.iter().any(|w| w.contains("message M signal HUGE: length 65 is outside 1..=64; not decoded")),
+            "{:?}",
+            db.warnings
+        );
     }
 
     #[test]
