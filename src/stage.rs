@@ -86,6 +86,9 @@ reasons! {
     NotAVideo = "not_a_video",
     /// A video file was cut off (power loss, transfer): no index, or it ends early.
     Truncated = "truncated",
+    /// A video file cut before its index, whose frames were salvaged from its data: they are
+    /// kept, and flagged.
+    TruncatedSalvaged = "truncated_salvaged",
     /// No GStreamer plugin for the file's container or codec.
     MissingPlugin = "missing_plugin",
     /// The decoder failed.

@@ -16,6 +16,7 @@ use gstreamer_app as gst_app;
 use crate::stage::Reason;
 
 pub mod encode;
+pub mod salvage;
 
 /// How to decode.
 #[derive(Debug, Clone, PartialEq)]
@@ -139,6 +140,9 @@ struct Segment {
     duration_ns: Option<i64>,
     /// Decoded frames seen.
     pub decoded: u64,
+    /// A file cut before its index, decoded from its `mdat`: the seconds of access units
+    /// found, and where the codec configuration came from.
+    salvaged: Option<(f64, String)>,
 }
 
 /// A chunk of a file: output indices `k0..k1` (`k1` `None`: to the end) of the grid that starts
@@ -161,21 +165,35 @@ impl Segment {
             return Err(fail(Reason::EmptyFile, "the file is empty".into()));
         }
         // An MP4/MOV cut by a power loss has no `moov` index (muxers write it last); qtdemux
-        // does not always say so, so look for it here.
-        if let Some(false) = iso_bmff_has_moov(path) {
-            return Err(fail(
-                Reason::Truncated,
-                "MP4/MOV file without its `moov` index (cut off before the recording was closed)".into(),
-            ));
-        }
+        // does not always say so, so look for it here, and salvage what its `mdat` holds.
+        let salvage = match iso_bmff_has_moov(path) {
+            Some(false) => match salvage::plan(path) {
+                Ok(s) => Some(s),
+                Err(why) => {
+                    return Err(fail(
+                        Reason::Truncated,
+                        format!(
+                            "MP4/MOV file without its `moov` index (cut off before the recording was closed); nothing salvaged: {why}"
+                        ),
+                    ));
+                }
+            },
+            _ => None,
+        };
         let pipeline = gst::Pipeline::new();
         let make = |name: &str| {
             gst::ElementFactory::make(name).build().map_err(|_| {
                 fail(Reason::MissingPlugin, format!("GStreamer element `{name}` is missing ({})", package_for(name)))
             })
         };
-        let src = make("filesrc")?;
-        src.set_property("location", path.to_string_lossy().as_ref());
+        let src = match &salvage {
+            Some(plan) => salvage_source(path, plan),
+            None => {
+                let src = make("filesrc")?;
+                src.set_property("location", path.to_string_lossy().as_ref());
+                src
+            }
+        };
         let decode = make("decodebin")?;
         let convert = make("videoconvert")?;
         let scale = make("videoscale")?;
@@ -361,6 +379,7 @@ impl Segment {
             created_ns: None,
             duration_ns,
             decoded: 0,
+            salvaged: salvage.map(|p| (p.seconds(), p.config_from)),
         })
     }
 
@@ -517,6 +536,17 @@ impl Segment {
             )),
             _ => None,
         });
+        // A salvaged file's frames are kept, and flagged: it is still a cut file.
+        let fault = fault.or_else(|| {
+            let (secs, from) = self.salvaged.as_ref()?;
+            let shown = self.last.as_ref().map_or(0.0, |(rel, _)| *rel as f64 / 1e9);
+            Some((
+                Reason::TruncatedSalvaged,
+                format!(
+                    "MP4/MOV file cut before its `moov` index: {secs:.1} s of video salvaged from its `mdat` (frames to {shown:.1} s; codec configuration from {from})"
+                ),
+            ))
+        });
         self.error = fault.map(|(code, message)| VideoError { path: self.path.clone(), code, message });
         if self.error.is_none() && self.decoded == 0 {
             self.error = Some(VideoError {
@@ -532,6 +562,53 @@ impl Drop for Segment {
     fn drop(&mut self) {
         let _ = self.pipeline.set_state(gst::State::Null);
     }
+}
+
+/// An `appsrc` that feeds the access units of a cut file's `mdat`, timed at the camera's frame
+/// rate from 0, from a thread of its own (bounded: it blocks while 8 MiB wait downstream, and
+/// stops when the pipeline does).
+fn salvage_source(path: &Path, plan: &salvage::Salvage) -> gst::Element {
+    let caps = gst::Caps::builder("video/x-h264")
+        .field("stream-format", "avc")
+        .field("alignment", "au")
+        .field("codec_data", gst::Buffer::from_slice(plan.codec_data.clone()))
+        .field("width", plan.width)
+        .field("height", plan.height)
+        .field("framerate", gst::Fraction::new(plan.fps.0, plan.fps.1))
+        .build();
+    let app = gst_app::AppSrc::builder().caps(&caps).format(gst::Format::Time).block(true).max_bytes(8 << 20).build();
+    let (path, units, fps) = (path.to_path_buf(), plan.units.clone(), plan.fps);
+    let feeder = app.clone();
+    std::thread::spawn(move || {
+        use std::io::{Read, Seek, SeekFrom};
+        let period = 1_000_000_000u64 * fps.1.max(1) as u64 / fps.0.max(1) as u64;
+        let Ok(mut f) = std::fs::File::open(&path) else {
+            let _ = feeder.end_of_stream();
+            return;
+        };
+        for (k, &(a, b, key)) in units.iter().enumerate() {
+            let mut bytes = vec![0u8; (b - a) as usize];
+            if f.seek(SeekFrom::Start(a)).is_err() || f.read_exact(&mut bytes).is_err() {
+                break;
+            }
+            let mut buf = gst::Buffer::from_mut_slice(bytes);
+            {
+                let buf = buf.get_mut().expect("a new buffer is writable");
+                let t = gst::ClockTime::from_nseconds(k as u64 * period);
+                buf.set_pts(t);
+                buf.set_dts(t);
+                buf.set_duration(gst::ClockTime::from_nseconds(period));
+                if !key {
+                    buf.set_flags(gst::BufferFlags::DELTA_UNIT);
+                }
+            }
+            if feeder.push_buffer(buf).is_err() {
+                return; // the pipeline stopped
+            }
+        }
+        let _ = feeder.end_of_stream();
+    });
+    app.upcast()
 }
 
 /// Chunks decoded at once are at least this long (they restart at a key frame, which costs up

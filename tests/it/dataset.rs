@@ -74,7 +74,7 @@ fn generated_drives_become_clips_labelled_with_their_truth() {
     // The missing file and the power cut are reported; the coverage of each drive is in the
     // summary.
     let reasons: Vec<&str> = s["issues"].as_array().unwrap().iter().map(|i| i["reason"].as_str().unwrap()).collect();
-    assert!(reasons.contains(&"video_gap") && reasons.contains(&"truncated"), "{reasons:?}");
+    assert!(reasons.contains(&"video_gap") && reasons.contains(&"truncated_salvaged"), "{reasons:?}");
     assert!(text.contains("coverage:"), "{text}");
     for d in ["drive_000", "drive_001", "drive_002"] {
         assert!(s["coverage"][d]["both_s"].as_f64().unwrap() > 0.0, "{}", s["coverage"]);

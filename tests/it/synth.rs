@@ -134,8 +134,9 @@ fn parquet_parts(dir: &Path) -> Vec<arrow::record_batch::RecordBatch> {
 /// The video stage decodes generated files to the frames and times `synth.json` promises: each
 /// output row at `k / 5 s` of its file shows (by the frame number burned into its corner)
 /// source frame `first_frame + 6 k`, and its absolute time is the file name's start plus that.
-/// A missing file leaves a gap, and the power-cut file without its index is quarantined while
-/// the other files are committed.
+/// A missing file leaves a gap, and the power-cut file without its index is salvaged: its
+/// frames up to the cut come out with the counters the truth expects, flagged
+/// `truncated_salvaged`, and the file has a quarantine row saying how much was recovered.
 #[test]
 fn video_stage_decodes_generated_files_to_the_expected_frames() {
     let tmp = tempfile::tempdir().unwrap();
@@ -177,7 +178,12 @@ fn video_stage_decodes_generated_files_to_the_expected_frames() {
         issues.iter().any(|(f, r, m)| f == "can.log" && r == "malformed_lines" && m.contains("last line cut off")),
         "{issues:?}"
     );
-    assert!(issues.iter().any(|(f, r, _)| f.ends_with(".mp4") && r == "truncated"), "{issues:?}");
+    assert!(
+        issues
+            .iter()
+            .any(|(f, r, m)| f.ends_with(".mp4") && r == "truncated_salvaged" && m.contains("s of video salvaged")),
+        "{issues:?}"
+    );
     let mut checked = 0;
     for drive in ["drive_000", "drive_001"] {
         let meta: serde_json::Value =
@@ -204,14 +210,24 @@ fn video_stage_decodes_generated_files_to_the_expected_frames() {
             let name = f["file"].as_str().unwrap();
             let frames = f["frames"].as_u64().unwrap();
             let (first, start) = (f["first_frame"].as_u64().unwrap(), f["start_ns"].as_i64().unwrap());
-            let lost = f["missing"].as_bool().unwrap() || (drive == "drive_001" && n == 2);
-            assert_eq!(lost, (drive, n) == ("drive_000", 1) || (drive, n) == ("drive_001", 2), "{drive} {name}");
+            let lost = f["missing"].as_bool().unwrap();
+            assert_eq!(lost, (drive, n) == ("drive_000", 1), "{drive} {name}");
             assert!(!lost || !got.keys().any(|(g, _)| g == name), "{drive}: rows from the lost file {name}");
             if lost {
                 continue;
             }
+            // The power cut: the file keeps a third less of its bytes; what is left of its frames
+            // comes out (at least half of them), each one the frame the truth expects.
+            let cut = (drive, n) == ("drive_001", 2);
+            let outputs = if cut {
+                let n = got.keys().filter(|(g, _)| g == name).count() as u64;
+                assert!(n >= frames.div_ceil(6) / 2 && n < frames.div_ceil(6), "{drive} {name}: {n} frames salvaged");
+                n
+            } else {
+                frames.div_ceil(6)
+            };
             // Output k at k * 200 ms shows source frame 6 k (30 fps), while 6 k < frames.
-            for k in 0..frames.div_ceil(6) {
+            for k in 0..outputs {
                 let (pts, time, counter) =
                     got.get(&(name.to_string(), k)).unwrap_or_else(|| panic!("{drive}: {name} has no frame {k}"));
                 assert_eq!(*pts, k as i64 * 200_000_000, "{drive} {name} {k}");

@@ -1,0 +1,324 @@
+//! Salvaging an MP4 / MOV cut before its `moov` index (a power cut while recording): its
+//! `mdat` still holds the H.264 access units, length-prefixed as the muxer wrote them. They
+//! are found by walking the NAL units (stopping at the first that is incomplete or malformed),
+//! grouped into access units, and decoded with the codec configuration (`avcC`) and frame rate
+//! of another file of the same camera in the same folder, or with the parameter sets the
+//! stream carries in-band; frames are timed from the file's start at the camera's frame rate.
+//!
+//! Limits: H.264 only (H.265 files stay `truncated`), and presentation order is taken to be
+//! decode order (true of streams without B-frames, as the generated drives and many dashcams
+//! write).
+
+use std::fs::File;
+use std::io::{Read, Seek, SeekFrom};
+use std::path::{Path, PathBuf};
+
+/// What decoding a cut file needs.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Salvage {
+    /// The `avcC` record (codec configuration) to decode with.
+    pub codec_data: Vec<u8>,
+    /// Frame size.
+    pub width: i32,
+    /// Frame size.
+    pub height: i32,
+    /// Frame rate, as a fraction.
+    pub fps: (i32, i32),
+    /// Each access unit's byte range in the cut file, in decode order; the bool: a key frame.
+    pub units: Vec<(u64, u64, bool)>,
+    /// Where the configuration came from (for the message).
+    pub config_from: String,
+}
+
+impl Salvage {
+    /// Seconds of video recovered.
+    pub fn seconds(&self) -> f64 {
+        self.units.len() as f64 * self.fps.1 as f64 / self.fps.0.max(1) as f64
+    }
+}
+
+/// The codec configuration of a complete file: `avcC`, size and frame rate.
+#[derive(Debug, Clone, PartialEq)]
+struct Config {
+    codec_data: Vec<u8>,
+    width: i32,
+    height: i32,
+    fps: (i32, i32),
+}
+
+/// Top-level boxes of an ISO BMFF file: (type, body start, body end) with `end` clamped to the
+/// file (a cut file's last box says it is longer than what is left).
+fn boxes(f: &mut File, from: u64, to: u64) -> Vec<([u8; 4], u64, u64)> {
+    let mut out = Vec::new();
+    let mut at = from;
+    while at + 8 <= to {
+        let mut h = [0u8; 16];
+        if f.seek(SeekFrom::Start(at)).is_err() || f.read_exact(&mut h[..8]).is_err() {
+            break;
+        }
+        let size = u32::from_be_bytes(h[..4].try_into().expect("4")) as u64;
+        let kind: [u8; 4] = h[4..8].try_into().expect("4");
+        let (body, size) = match size {
+            1 => {
+                if f.read_exact(&mut h[8..16]).is_err() {
+                    break;
+                }
+                (at + 16, u64::from_be_bytes(h[8..16].try_into().expect("8")))
+            }
+            0 => (at + 8, to - at),
+            s => (at + 8, s),
+        };
+        if size < body - at {
+            break;
+        }
+        let end = (at + size).min(to);
+        out.push((kind, body, end));
+        if at + size > to {
+            break;
+        }
+        at += size;
+    }
+    out
+}
+
+fn read_at(f: &mut File, at: u64, len: u64) -> Option<Vec<u8>> {
+    if len > 64 << 20 {
+        return None;
+    }
+    let mut v = vec![0u8; len as usize];
+    f.seek(SeekFrom::Start(at)).ok()?;
+    f.read_exact(&mut v).ok()?;
+    Some(v)
+}
+
+fn child(f: &mut File, (from, to): (u64, u64), kind: &[u8; 4]) -> Option<(u64, u64)> {
+    boxes(f, from, to).into_iter().find(|b| &b.0 == kind).map(|b| (b.1, b.2))
+}
+
+fn be32(b: &[u8], at: usize) -> Option<u32> {
+    Some(u32::from_be_bytes(b.get(at..at + 4)?.try_into().ok()?))
+}
+
+/// The H.264 configuration of the first video track of a complete file.
+fn config_of(path: &Path) -> Option<Config> {
+    let mut f = File::open(path).ok()?;
+    let len = f.metadata().ok()?.len();
+    let moov = boxes(&mut f, 0, len).into_iter().find(|b| &b.0 == b"moov").map(|b| (b.1, b.2))?;
+    for (kind, a, b) in boxes(&mut f, moov.0, moov.1) {
+        if &kind != b"trak" {
+            continue;
+        }
+        let mdia = child(&mut f, (a, b), b"mdia")?;
+        let hdlr = child(&mut f, mdia, b"hdlr")?;
+        if read_at(&mut f, hdlr.0 + 8, 4)? != b"vide" {
+            continue;
+        }
+        let mdhd = child(&mut f, mdia, b"mdhd")?;
+        let head = read_at(&mut f, mdhd.0, (mdhd.1 - mdhd.0).min(32))?;
+        let timescale = if head.first() == Some(&1) { be32(&head, 20)? } else { be32(&head, 12)? };
+        let minf = child(&mut f, mdia, b"minf")?;
+        let stbl = child(&mut f, minf, b"stbl")?;
+        let stts = child(&mut f, stbl, b"stts")?;
+        let stts = read_at(&mut f, stts.0, (stts.1 - stts.0).min(16))?;
+        let delta = be32(&stts, 12)?;
+        let stsd = child(&mut f, stbl, b"stsd")?;
+        let entry = boxes(&mut f, stsd.0 + 8, stsd.1).into_iter().next()?;
+        if &entry.0 != b"avc1" && &entry.0 != b"avc3" {
+            return None;
+        }
+        let head = read_at(&mut f, entry.1, 78)?;
+        let (width, height) = (u16::from_be_bytes([head[24], head[25]]), u16::from_be_bytes([head[26], head[27]]));
+        let avcc = child(&mut f, (entry.1 + 78, entry.2), b"avcC")?;
+        let codec_data = read_at(&mut f, avcc.0, avcc.1 - avcc.0)?;
+        if codec_data.len() < 7 || timescale == 0 || delta == 0 {
+            return None;
+        }
+        let g = gcd(timescale, delta);
+        return Some(Config {
+            codec_data,
+            width: width as i32,
+            height: height as i32,
+            fps: ((timescale / g) as i32, (delta / g) as i32),
+        });
+    }
+    None
+}
+
+fn gcd(a: u32, b: u32) -> u32 {
+    if b == 0 { a } else { gcd(b, a % b) }
+}
+
+/// The other files of the folder with the same extension, nearest by name first (earlier
+/// files before later ones at the same distance).
+fn siblings(path: &Path) -> Vec<PathBuf> {
+    let (Some(dir), Some(ext)) = (path.parent(), path.extension()) else { return Vec::new() };
+    let mut all: Vec<PathBuf> =
+        std::fs::read_dir(dir).map(|r| r.filter_map(|e| e.ok()).map(|e| e.path()).collect()).unwrap_or_default();
+    all.retain(|p| p != path && p.extension().is_some_and(|e| e.eq_ignore_ascii_case(ext)));
+    all.sort();
+    let me = all.partition_point(|p| p.as_path() < path);
+    let mut out = Vec::new();
+    let (mut lo, mut hi) = (me, me);
+    while lo > 0 || hi < all.len() {
+        if lo > 0 {
+            lo -= 1;
+            out.push(all[lo].clone());
+        }
+        if hi < all.len() {
+            out.push(all[hi].clone());
+            hi += 1;
+        }
+    }
+    out
+}
+
+/// The access units of the `mdat` of a cut file, NAL lengths of `len_size` bytes; also the
+/// first SPS and PPS met in-band.
+#[allow(clippy::type_complexity)]
+fn units(path: &Path, len_size: usize) -> Option<(Vec<(u64, u64, bool)>, Option<Vec<u8>>, Option<Vec<u8>>)> {
+    let mut f = File::open(path).ok()?;
+    let len = f.metadata().ok()?.len();
+    let mdat = boxes(&mut f, 0, len).into_iter().find(|b| &b.0 == b"mdat")?;
+    let mut r = std::io::BufReader::with_capacity(1 << 20, f);
+    r.seek(SeekFrom::Start(mdat.1)).ok()?;
+    let (mut at, end) = (mdat.1, mdat.2);
+    let (mut out, mut sps, mut pps) = (Vec::new(), None, None);
+    // The access unit being gathered: start, whether it has a slice yet, whether a key frame.
+    let mut au: Option<(u64, bool, bool)> = None;
+    let mut nal = Vec::new();
+    // Whether the unit being gathered is known to be whole where the data stop.
+    let mut whole = false;
+    loop {
+        let mut l = [0u8; 4];
+        if at + len_size as u64 > end || r.read_exact(&mut l[4 - len_size..]).is_err() {
+            whole = at == end;
+            break;
+        }
+        let n = u32::from_be_bytes(l) as u64;
+        if n == 0 || at + len_size as u64 + n > end {
+            // Cut inside this NAL unit: the unit before is whole if this one would start a
+            // new one (its header is there to read).
+            let mut h = [0u8; 2];
+            whole = n > 0
+                && at + len_size as u64 + 2 <= end
+                && r.read_exact(&mut h).is_ok()
+                && h[0] & 0x80 == 0
+                && (matches!(h[0] & 0x1F, 6..=9 | 14..=18) || (matches!(h[0] & 0x1F, 1 | 5) && h[1] & 0x80 != 0));
+            break;
+        }
+        // Only the first bytes of a NAL are looked at (all of a parameter set).
+        let look = n.min(256) as usize;
+        nal.resize(look, 0);
+        if r.read_exact(&mut nal).is_err() || r.seek_relative((n - look as u64) as i64).is_err() {
+            break;
+        }
+        if nal[0] & 0x80 != 0 {
+            break; // forbidden_zero_bit: not a NAL unit, the data end here
+        }
+        let kind = nal[0] & 0x1F;
+        let vcl = matches!(kind, 1 | 5);
+        let first_slice = vcl && nal.get(1).is_some_and(|b| b & 0x80 != 0);
+        let starts = match au {
+            Some((_, has_slice, _)) => has_slice && (first_slice || matches!(kind, 6..=9 | 14..=18)),
+            None => true,
+        };
+        if starts {
+            if let Some((s, true, key)) = au {
+                out.push((s, at, key));
+            }
+            au = Some((at, false, false));
+        }
+        if let Some(a) = au.as_mut() {
+            a.1 |= vcl;
+            a.2 |= kind == 5;
+        }
+        if kind == 7 && sps.is_none() && n as usize == look {
+            sps = Some(nal.clone());
+        }
+        if kind == 8 && pps.is_none() && n as usize == look {
+            pps = Some(nal.clone());
+        }
+        at += len_size as u64 + n;
+    }
+    if let Some((s, true, key)) = au
+        && whole
+    {
+        out.push((s, at, key));
+    }
+    Some((out, sps, pps))
+}
+
+/// An `avcC` record from in-band parameter sets (4-byte NAL lengths).
+fn avcc(sps: &[u8], pps: &[u8]) -> Option<Vec<u8>> {
+    if sps.len() < 4 || sps.len() > 0xFFFF || pps.len() > 0xFFFF {
+        return None;
+    }
+    let mut v = vec![1, sps[1], sps[2], sps[3], 0xFF, 0xE1];
+    v.extend_from_slice(&(sps.len() as u16).to_be_bytes());
+    v.extend_from_slice(sps);
+    v.push(1);
+    v.extend_from_slice(&(pps.len() as u16).to_be_bytes());
+    v.extend_from_slice(pps);
+    Some(v)
+}
+
+/// How to decode the cut file at `path`, or why it cannot be.
+pub fn plan(path: &Path) -> Result<Salvage, String> {
+    let found = siblings(path).into_iter().find_map(|p| config_of(&p).map(|c| (c, p)));
+    let Some((config, from)) = found else {
+        return Err("no other file of the camera in the folder gives its codec configuration and frame rate".into());
+    };
+    let len_size = (config.codec_data[4] & 0x3) as usize + 1;
+    let (units, sps, pps) = units(path, len_size).ok_or("no `mdat` box with H.264 data")?;
+    if units.is_empty() {
+        return Err("no complete H.264 access unit in its `mdat`".into());
+    }
+    // In-band parameter sets describe this file's stream best; else the other file's.
+    let (codec_data, config_from) = match (sps, pps) {
+        (Some(s), Some(p)) if len_size == 4 => {
+            (avcc(&s, &p).unwrap_or(config.codec_data.clone()), "its in-band parameter sets".to_string())
+        }
+        _ => (config.codec_data.clone(), format!("{}", from.display())),
+    };
+    Ok(Salvage { codec_data, width: config.width, height: config.height, fps: config.fps, units, config_from })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn access_units_group_nal_units_and_stop_at_the_cut() {
+        let tmp = tempfile::tempdir().unwrap();
+        let p = tmp.path().join("cut.mp4");
+        let nal = |kind: u8, first: bool, n: usize| {
+            let mut v = vec![kind, if first { 0x80 } else { 0x00 }];
+            v.resize(n, 0x11);
+            let mut out = (v.len() as u32).to_be_bytes().to_vec();
+            out.extend(v);
+            out
+        };
+        let mut mdat = Vec::new();
+        mdat.extend(nal(7, false, 8)); // SPS
+        mdat.extend(nal(8, false, 4)); // PPS
+        mdat.extend(nal(5, true, 50)); // IDR, first slice
+        mdat.extend(nal(5, false, 50)); // IDR, second slice: same unit
+        mdat.extend(nal(1, true, 30)); // P
+        mdat.extend(nal(1, true, 30)); // P
+        let cut = nal(1, true, 30);
+        mdat.extend(&cut[..20]); // cut off mid-NAL
+        let mut file = vec![0, 0, 0, 16, b'f', b't', b'y', b'p', b'i', b's', b'o', b'm', 0, 0, 0, 0];
+        file.extend(((8 + mdat.len() + 1000) as u32).to_be_bytes());
+        file.extend(b"mdat");
+        file.extend(&mdat);
+        std::fs::write(&p, &file).unwrap();
+        let (units, sps, pps) = units(&p, 4).unwrap();
+        assert_eq!(units.len(), 3, "{units:?}");
+        assert!(units[0].2 && !units[1].2);
+        assert_eq!(units[1].1 - units[1].0, 34);
+        assert_eq!(sps.unwrap().len(), 8);
+        assert_eq!(pps.unwrap().len(), 4);
+        let a = avcc(&[0x67, 0x42, 0xC0, 0x1E], &[0x68, 1]).unwrap();
+        assert_eq!(a[..6], [1, 0x42, 0xC0, 0x1E, 0xFF, 0xE1]);
+    }
+}
