@@ -190,13 +190,41 @@ pub fn files(dir: &Path, globs: &GlobSet) -> std::io::Result<Vec<PathBuf>> {
         let matches = dir.file_name().is_some_and(|n| globs.is_match(n));
         return Ok(if matches { vec![dir.to_path_buf()] } else { Vec::new() });
     }
+    // Everything named like a drive file, regular or not: a dangling link, a folder or a FIFO
+    // with such a name is reported by the stage that reads it (`not_a_file`), never skipped
+    // without a word.
     let mut out: Vec<PathBuf> = std::fs::read_dir(dir)?
         .filter_map(|e| e.ok())
         .map(|e| e.path())
-        .filter(|p| p.is_file() && p.file_name().is_some_and(|n| globs.is_match(n)))
+        .filter(|p| p.file_name().is_some_and(|n| globs.is_match(n)))
         .collect();
     out.sort();
     Ok(out)
+}
+
+/// Why `path` cannot be read as a file (a dangling link, a folder, a FIFO, a socket, a device),
+/// or `None` for a regular file (or a link to one). A FIFO is never opened: opening one blocks
+/// until something writes to it.
+pub fn not_a_file(path: &Path) -> Option<String> {
+    use std::os::unix::fs::FileTypeExt;
+    let link = std::fs::symlink_metadata(path).ok().is_some_and(|m| m.file_type().is_symlink());
+    let t = match std::fs::metadata(path) {
+        Ok(m) => m.file_type(),
+        Err(_) if link => return Some("a symbolic link to nothing".into()),
+        Err(e) => return Some(e.to_string()),
+    };
+    let what = if t.is_file() {
+        return None;
+    } else if t.is_dir() {
+        "a folder"
+    } else if t.is_fifo() {
+        "a FIFO (named pipe)"
+    } else if t.is_socket() {
+        "a socket"
+    } else {
+        "a device"
+    };
+    Some(format!("{what}, not a file"))
 }
 
 #[cfg(test)]

@@ -214,4 +214,40 @@ mod tests {
         assert!(out.batches.is_empty());
         assert_eq!(out.issues[0].reason, Reason::NoCanLogFiles);
     }
+
+    #[test]
+    fn things_named_like_logs_that_are_not_files_are_reported_not_skipped() {
+        let tmp = tempfile::tempdir().unwrap();
+        let d = tmp.path();
+        std::fs::write(d.join("good.csv"), "Time,Bus,MessageID,Message,MessageLength\n1.0,0,180,0011,2\n").unwrap();
+        std::os::unix::fs::symlink(d.join("nowhere.csv"), d.join("dangling.csv")).unwrap();
+        std::fs::create_dir(d.join("folder.csv")).unwrap();
+        assert!(std::process::Command::new("mkfifo").arg(d.join("pipe.csv")).status().unwrap().success());
+        let out = run_source(&stage(), &DriveCtx::new(0, "d", d), 4);
+        assert_eq!(stat(&out, "frames"), 1);
+        let mut said: Vec<(String, String)> = out
+            .issues
+            .iter()
+            .map(|i| {
+                (
+                    std::path::Path::new(i.file.as_deref().unwrap())
+                        .file_name()
+                        .unwrap()
+                        .to_string_lossy()
+                        .into_owned(),
+                    i.message.clone(),
+                )
+            })
+            .collect();
+        said.sort();
+        assert_eq!(
+            said,
+            [
+                ("dangling.csv".to_string(), "named like a can_log but a symbolic link to nothing".to_string()),
+                ("folder.csv".to_string(), "named like a can_log but a folder, not a file".to_string()),
+                ("pipe.csv".to_string(), "named like a can_log but a FIFO (named pipe), not a file".to_string()),
+            ]
+        );
+        assert!(out.issues.iter().all(|i| i.reason == Reason::IoError));
+    }
 }

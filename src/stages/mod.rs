@@ -87,7 +87,12 @@ pub fn source_files(
         out.issue(Issue::new(drive, Reason::IoError, e.to_string()).file(&drive.dir));
         Vec::new()
     });
-    if files.is_empty() {
+    let (files, bad): (Vec<_>, Vec<_>) = files.into_iter().partition(|p| crate::drive::not_a_file(p).is_none());
+    for p in &bad {
+        let why = crate::drive::not_a_file(p).unwrap_or_default();
+        out.issue(Issue::new(drive, Reason::IoError, format!("named like a {what} but {why}")).file(p));
+    }
+    if files.is_empty() && bad.is_empty() {
         out.issue(Issue::new(drive, none, format!("no {what} matches the stage's globs")).file(&drive.dir));
     }
     files

@@ -154,7 +154,12 @@ fn siblings(path: &Path) -> Vec<PathBuf> {
     let (Some(dir), Some(ext)) = (path.parent(), path.extension()) else { return Vec::new() };
     let mut all: Vec<PathBuf> =
         std::fs::read_dir(dir).map(|r| r.filter_map(|e| e.ok()).map(|e| e.path()).collect()).unwrap_or_default();
-    all.retain(|p| p != path && p.extension().is_some_and(|e| e.eq_ignore_ascii_case(ext)));
+    // Regular files only: opening a FIFO named like a video would block.
+    all.retain(|p| {
+        p != path
+            && p.extension().is_some_and(|e| e.eq_ignore_ascii_case(ext))
+            && std::fs::metadata(p).is_ok_and(|m| m.is_file())
+    });
     all.sort();
     let me = all.partition_point(|p| p.as_path() < path);
     let mut out = Vec::new();
