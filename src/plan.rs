@@ -184,7 +184,7 @@ fn top_level<'n>(root: &'n Node, dir: &Path, problems: &mut Problems) -> Option<
                 match from_node::<DrivesSpec>(v) {
                     Ok(mut d) => {
                         let pos = v.get("path").map_or(v.pos, |(_, p)| p.pos);
-                        d.path = if d.path.is_absolute() { d.path } else { dir.join(&d.path) };
+                        d.path = crate::config::normalize(&if d.path.is_absolute() { d.path } else { dir.join(&d.path) });
                         problems.require_path(pos, "drives folder", &d.path, true);
                         for g in d.can.iter().chain(&d.video).chain(&d.include) {
                             if let Err(e) = globset::Glob::new(g) {
@@ -199,7 +199,10 @@ fn top_level<'n>(root: &'n Node, dir: &Path, problems: &mut Problems) -> Option<
             "output" => {
                 has_output = true;
                 match from_node::<OutputSpec>(v) {
-                    Ok(o) => top.output = Some(if o.path.is_absolute() { o.path } else { dir.join(o.path) }),
+                    Ok(o) => {
+                        let p = if o.path.is_absolute() { o.path } else { dir.join(o.path) };
+                        top.output = Some(crate::config::normalize(&p))
+                    }
                     Err(e) => problems.de(e, v),
                 }
             }

@@ -182,25 +182,29 @@ impl Ctx<'_> {
     /// Resolves a path from the pipeline file relative to the file's folder.
     pub fn resolve(&self, p: &Path) -> PathBuf {
         let joined = if p.is_absolute() { p.to_path_buf() } else { self.dir.join(p) };
-        // `./x/./y` reads `x/y` and `pipelines/../data` reads `data` in messages and tables. A
-        // `..` takes back the folder before it only where that folder is not a symbolic link
-        // (through a link, `..` leads to the link target's parent, so it stays).
-        let mut clean = PathBuf::new();
-        for c in joined.components() {
-            use std::path::Component as C;
-            match c {
-                C::CurDir => {}
-                C::ParentDir
-                    if matches!(clean.components().next_back(), Some(C::Normal(_)))
-                        && !std::fs::symlink_metadata(&clean).is_ok_and(|m| m.file_type().is_symlink()) =>
-                {
-                    clean.pop();
-                }
-                c => clean.push(c),
-            }
-        }
-        if clean.as_os_str().is_empty() { PathBuf::from(".") } else { clean }
+        normalize(&joined)
     }
+}
+
+/// `./x/./y` reads `x/y` and `pipelines/../data` reads `data`, in messages and tables. A `..`
+/// takes back the folder before it only where that folder is not a symbolic link (through a
+/// link, `..` leads to the link target's parent, so it stays).
+pub fn normalize(joined: &Path) -> PathBuf {
+    let mut clean = PathBuf::new();
+    for c in joined.components() {
+        use std::path::Component as C;
+        match c {
+            C::CurDir => {}
+            C::ParentDir
+                if matches!(clean.components().next_back(), Some(C::Normal(_)))
+                    && !std::fs::symlink_metadata(&clean).is_ok_and(|m| m.file_type().is_symlink()) =>
+            {
+                clean.pop();
+            }
+            c => clean.push(c),
+        }
+    }
+    if clean.as_os_str().is_empty() { PathBuf::from(".") } else { clean }
 }
 
 /// Parses a stage's own keys (all but `id`, `type`, `input`) into `T`, recording problems.
