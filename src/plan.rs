@@ -184,7 +184,8 @@ fn top_level<'n>(root: &'n Node, dir: &Path, problems: &mut Problems) -> Option<
                 match from_node::<DrivesSpec>(v) {
                     Ok(mut d) => {
                         let pos = v.get("path").map_or(v.pos, |(_, p)| p.pos);
-                        d.path = crate::config::normalize(&if d.path.is_absolute() { d.path } else { dir.join(&d.path) });
+                        d.path =
+                            crate::config::normalize(&if d.path.is_absolute() { d.path } else { dir.join(&d.path) });
                         problems.require_path(pos, "drives folder", &d.path, true);
                         for g in d.can.iter().chain(&d.video).chain(&d.include) {
                             if let Err(e) = globset::Glob::new(g) {

@@ -364,6 +364,15 @@ impl VideoSource {
     fn finish(&mut self, drive: &DriveCtx, mut f: VideoFile, out: &mut Out) {
         out.stat("video_frames", f.frames as i64);
         out.stat("files/videos", 1);
+        // Timestamp jumps inside the file: no frames were filled in across them.
+        for (before, after) in f.reader.take_jumps() {
+            let msg = format!(
+                "the timestamps jump by {:.1} s after {:.1} s of the file (a camera clock reset or a stream discontinuity); its output resumes at the new time, nothing filled in",
+                (after - before) as f64 / 1e9,
+                before as f64 / 1e9
+            );
+            out.issue(Issue::new(drive, Reason::VideoGap, msg).file(f.reader.path()));
+        }
         if let Some(VideoError { path, code, message, .. }) = f.reader.take_error() {
             let kept =
                 if f.frames > 0 { format!(" ({} frames before the fault are kept)", f.frames) } else { String::new() };

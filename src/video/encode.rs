@@ -138,15 +138,21 @@ impl Mp4Writer {
 
     /// Appends one frame (`height * width * 3` RGB bytes, row-major).
     pub fn push(&mut self, rgb: &[u8]) -> Result<(), String> {
+        let pts = self.frames * 1_000_000_000 / self.fps as u64;
+        self.push_at(rgb, pts)
+    }
+
+    /// Appends one frame at presentation time `pts_ns` (increasing; a camera whose clock jumps
+    /// writes such files).
+    pub fn push_at(&mut self, rgb: &[u8], pts_ns: u64) -> Result<(), String> {
         if rgb.len() != self.frame_bytes {
             return Err(err(&self.path, format!("a frame of {} bytes, not {}", rgb.len(), self.frame_bytes)));
         }
-        let pts = |i: u64| i * 1_000_000_000 / self.fps as u64;
         let mut buffer = gst::Buffer::from_slice(rgb.to_vec());
         {
             let b = buffer.get_mut().expect("a new buffer is writable");
-            b.set_pts(gst::ClockTime::from_nseconds(pts(self.frames)));
-            b.set_duration(gst::ClockTime::from_nseconds(pts(self.frames + 1) - pts(self.frames)));
+            b.set_pts(gst::ClockTime::from_nseconds(pts_ns));
+            b.set_duration(gst::ClockTime::from_nseconds(1_000_000_000 / self.fps as u64));
         }
         self.frames += 1;
         self.src.push_buffer(buffer).map_err(|e| err(&self.path, format!("encoding failed: {e:?}")))?;

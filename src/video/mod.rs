@@ -143,7 +143,14 @@ struct Segment {
     /// A file cut before its index, decoded from its `mdat`: the seconds of access units
     /// found, and where the codec configuration came from.
     salvaged: Option<(f64, String)>,
+    /// The shortest interval between two source frames seen (ns).
+    src_period: Option<i64>,
+    /// Forward jumps of the timestamps: (last frame before, first after), relative ns.
+    pub jumps: Vec<(i64, i64)>,
 }
+
+/// A gap between two source frames of more than this many of their periods is a jump.
+const JUMP_FRAMES: i64 = 5;
 
 /// A chunk of a file: output indices `k0..k1` (`k1` `None`: to the end) of the grid that starts
 /// at the file's first frame, presentation time `first_pts` (ns).
@@ -380,6 +387,8 @@ impl Segment {
             duration_ns,
             decoded: 0,
             salvaged: salvage.map(|p| (p.seconds(), p.config_from)),
+            src_period: None,
+            jumps: Vec::new(),
         })
     }
 
@@ -445,6 +454,27 @@ impl Segment {
         (k as u128 * 1_000_000_000u128 * self.opts.fps_den as u128 / self.opts.fps_num.max(1) as u128) as i64
     }
 
+    /// A forward jump of the timestamps (a camera clock reset, a stream discontinuity): more
+    /// than [`JUMP_FRAMES`] source frame periods (and two output periods) since the last
+    /// frame. The last frame is shown for one source period, the output times of the jump are
+    /// skipped rather than filled with copies of it, and the jump is recorded.
+    fn skip_jump(&mut self, rel: i64) {
+        let Some((last, _)) = &self.last else { return };
+        let (last, delta) = (*last, rel - *last);
+        let period = self.src_period.unwrap_or(delta);
+        if delta > 0 && delta <= period.max(1) * 2 {
+            self.src_period = Some(self.src_period.map_or(delta, |p| p.min(delta)));
+        }
+        if delta <= (JUMP_FRAMES * period).max(2 * self.out_time(1)) {
+            return;
+        }
+        self.emit_until(last + period, false);
+        while self.end_index.is_none_or(|end| self.next_index < end) && self.out_time(self.next_index) < rel {
+            self.next_index += 1;
+        }
+        self.jumps.push((last, rel));
+    }
+
     /// Emits every output time before `until` (relative ns), filled with the last frame.
     fn emit_until(&mut self, until: i64, inclusive: bool) {
         let Some((src_pts, pixels)) = self.last.as_ref() else { return };
@@ -495,6 +525,7 @@ impl Segment {
                     self.decoded += 1;
                     let first = *self.first_pts.get_or_insert(pts);
                     let rel = pts - first;
+                    self.skip_jump(rel);
                     self.emit_until(rel, false);
                     self.last = Some((rel, pixels));
                     if self.end_index == Some(self.next_index) {
@@ -636,6 +667,8 @@ pub struct VideoReader {
     created_ns: Option<i64>,
     /// Decoded frames seen.
     pub decoded: u64,
+    /// Forward jumps of the timestamps, from the finished segments.
+    jumps: Vec<(i64, i64)>,
 }
 
 /// How a file is cut into chunks. Every pipeline computes it from its own preroll of the file,
@@ -694,7 +727,10 @@ impl VideoReader {
     /// Starts decoding `path`.
     pub fn open(path: &Path, opts: &VideoOptions) -> Result<Self, VideoError> {
         // Worth cutting into chunks: MP4/MOV (exact seeks) long enough by its header.
-        let parallel = opts.threads >= 2 && mp4_duration_ns(path).is_some_and(|d| d >= 2 * MIN_CHUNK_S * 1_000_000_000);
+        // Not a file whose timestamps jump (its chunks would be cut over the jump's empty time).
+        let parallel = opts.threads >= 2
+            && mp4_duration_ns(path).is_some_and(|d| d >= 2 * MIN_CHUNK_S * 1_000_000_000)
+            && salvage::longest_frame_interval_s(path).is_none_or(|s| s < 1.0);
         let single = VideoOptions { threads: if parallel { 1 } else { opts.threads }, ..opts.clone() };
         // The pipelines of the other chunks open at the same time as the first, each on a
         // thread: opening (plugins, typefinding, the first decode) is most of a second's work
@@ -723,6 +759,7 @@ impl VideoReader {
             error: None,
             created_ns: None,
             decoded: 0,
+            jumps: Vec::new(),
         };
         let plan = if parallel { Plan::new(&first, opts) } else { None };
         if let Some(plan) = plan {
@@ -792,6 +829,7 @@ impl VideoReader {
             }
             self.created_ns = self.created_ns.or(segment.created_ns);
             self.decoded += segment.decoded;
+            self.jumps.append(&mut segment.jumps);
             let error = segment.error.take();
             let done = match self.segments.pop_front() {
                 Some(Slot::Ready(Ok(s))) if s.chunk_done => Some(s),
@@ -821,6 +859,17 @@ impl VideoReader {
             Some(Slot::Ready(Ok(s))) => s.created_ns,
             _ => None,
         })
+    }
+
+    /// The file.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// The forward jumps of the file's timestamps met so far, (last frame before, first after)
+    /// in ns from the file's first frame (once).
+    pub fn take_jumps(&mut self) -> Vec<(i64, i64)> {
+        std::mem::take(&mut self.jumps)
     }
 
     /// The fault the file ended with, if any (once).

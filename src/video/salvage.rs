@@ -144,6 +144,35 @@ fn config_of(path: &Path) -> Option<Config> {
     None
 }
 
+/// The longest time between two consecutive frames of the first video track of a complete
+/// MP4 / MOV, in seconds, from its `stts` table (a camera clock jump shows as one huge entry).
+pub fn longest_frame_interval_s(path: &Path) -> Option<f64> {
+    let mut f = File::open(path).ok()?;
+    let len = f.metadata().ok()?.len();
+    let moov = boxes(&mut f, 0, len).into_iter().find(|b| &b.0 == b"moov").map(|b| (b.1, b.2))?;
+    for (kind, a, b) in boxes(&mut f, moov.0, moov.1) {
+        if &kind != b"trak" {
+            continue;
+        }
+        let mdia = child(&mut f, (a, b), b"mdia")?;
+        let hdlr = child(&mut f, mdia, b"hdlr")?;
+        if read_at(&mut f, hdlr.0 + 8, 4)? != b"vide" {
+            continue;
+        }
+        let mdhd = child(&mut f, mdia, b"mdhd")?;
+        let head = read_at(&mut f, mdhd.0, (mdhd.1 - mdhd.0).min(32))?;
+        let timescale = if head.first() == Some(&1) { be32(&head, 20)? } else { be32(&head, 12)? };
+        let minf = child(&mut f, mdia, b"minf")?;
+        let stbl = child(&mut f, minf, b"stbl")?;
+        let stts = child(&mut f, stbl, b"stts")?;
+        let table = read_at(&mut f, stts.0, stts.1 - stts.0)?;
+        let n = be32(&table, 4)? as usize;
+        let longest = (0..n).filter_map(|i| be32(&table, 12 + 8 * i)).max()?;
+        return (timescale > 0).then(|| longest as f64 / timescale as f64);
+    }
+    None
+}
+
 fn gcd(a: u32, b: u32) -> u32 {
     if b == 0 { a } else { gcd(b, a % b) }
 }

@@ -468,3 +468,84 @@ fn parallel_chunks_of_a_cut_file_end_at_the_cut() {
     assert_eq!(two.len(), one.len());
     assert!(one.iter().zip(&two).all(|(a, b)| a.index == b.index && a.pixels == b.pixels));
 }
+
+/// A camera whose clock jumps by an hour in the middle of a 30 s file: the output stops at the
+/// jump and resumes at the new time (no hour of copies of one frame), `pts_ns` stays monotonic,
+/// every row shows a frame within one output period of its time (by the counter burned into
+/// it), and the jump is reported as a `video_gap`; with several threads too.
+#[test]
+fn a_timestamp_jump_inside_a_file_is_not_filled_with_copies() {
+    use dashflow::synth::render::{Renderer, View};
+    use dashflow::video::encode::{Mp4Spec, Mp4Writer};
+    let tmp = tempfile::tempdir().unwrap();
+    let path = tmp.path().join("jump.mp4");
+    let (w, h, fps) = (320u32, 192u32, 30u32);
+    let mut r = Renderer::new(w as usize, h as usize);
+    let mut frame = vec![0u8; r.frame_bytes()];
+    // The renderer draws I420; the writer takes RGB (BT.601, limited range).
+    let rgb = |yuv: &[u8]| -> Vec<u8> {
+        let (w, h) = (w as usize, h as usize);
+        let (y, rest) = yuv.split_at(w * h);
+        let (u, v) = rest.split_at(w * h / 4);
+        let mut out = Vec::with_capacity(w * h * 3);
+        for j in 0..h {
+            for i in 0..w {
+                let c = (j / 2) * (w / 2) + i / 2;
+                let (yy, uu, vv) = (y[j * w + i] as f32 - 16.0, u[c] as f32 - 128.0, v[c] as f32 - 128.0);
+                let px = |x: f32| (x.round().clamp(0.0, 255.0)) as u8;
+                out.extend([
+                    px(1.164 * yy + 1.596 * vv),
+                    px(1.164 * yy - 0.392 * uu - 0.813 * vv),
+                    px(1.164 * yy + 2.017 * uu),
+                ]);
+            }
+        }
+        out
+    };
+    let mut out = Mp4Writer::create(&path, Mp4Spec { width: w, height: h, fps, gop: 30, bitrate: 1_000_000 }).unwrap();
+    const HOUR: u64 = 3_600_000_000_000;
+    for i in 0..900u32 {
+        let view = View {
+            distance_m: i as f64,
+            heading_rad: 0.0,
+            speed_ms: 20.0,
+            yaw_rate_rads: 0.0,
+            lead_m: None,
+            counter: i,
+        };
+        r.draw(&view, &mut frame);
+        let pts = i as u64 * 1_000_000_000 / fps as u64 + if i >= 450 { HOUR } else { 0 };
+        out.push_at(&rgb(&frame), pts).unwrap();
+    }
+    out.finish().unwrap();
+    for threads in [1, 2] {
+        let mut reader = VideoReader::open(&path, &VideoOptions { threads, ..Default::default() }).unwrap();
+        let mut frames = Vec::new();
+        while let Some(f) = reader.next_frame() {
+            frames.push(f);
+        }
+        assert!(reader.take_error().is_none(), "{threads} threads");
+        let jumps = reader.take_jumps();
+        assert_eq!(jumps.len(), 1, "{threads} threads: {jumps:?}");
+        assert!((jumps[0].1 - jumps[0].0 - HOUR as i64).abs() < 100_000_000, "{jumps:?}");
+        // 15 s before the jump and 15 s after, at 5 fps.
+        assert!((148..=152).contains(&frames.len()), "{threads} threads: {} rows", frames.len());
+        let base = frames[0].pts_ns;
+        for (k, f) in frames.iter().enumerate() {
+            if k > 0 {
+                assert!(f.pts_ns > frames[k - 1].pts_ns, "pts_ns not monotonic at {k}");
+            }
+            assert!(
+                f.pts_ns - f.source_pts_ns < 200_000_000 && f.pts_ns >= f.source_pts_ns,
+                "row {k}: {} vs {}",
+                f.pts_ns,
+                f.source_pts_ns
+            );
+            // The source frame shown: its counter, from its time on the camera's clock.
+            let t = f.source_pts_ns - base;
+            let t = if t >= HOUR as i64 { t - HOUR as i64 } else { t };
+            let want = (t as f64 * fps as f64 / 1e9).round() as u32;
+            assert_eq!(Renderer::read_counter(&f.pixels, 256, 256), Some(want), "row {k} at {t} ns");
+        }
+    }
+}
