@@ -64,6 +64,10 @@ pub struct VideoDecodeSpec {
     /// Which video stream of files with several, from 0 (default: the first).
     #[serde(default)]
     pub video_stream: u32,
+    /// `auto` (default): frames turned as the file's rotation tag says (a phone recording
+    /// upright comes out upright, as players show it); `ignore`: as stored.
+    #[serde(default)]
+    pub rotation: crate::video::Rotation,
 }
 
 /// `threads:` of `video_decode`.
@@ -461,6 +465,7 @@ impl VideoDecodeSpec {
             resize: self.resize,
             encoding: self.encoding,
             video_stream: self.video_stream,
+            rotation: self.rotation,
         }
     }
 }

@@ -41,6 +41,19 @@ pub struct VideoOptions {
     pub encoding: Encoding,
     /// Which video stream of a file with several (0: the first).
     pub video_stream: u32,
+    /// Whether a rotation tag of the file (a phone recording upright) is applied.
+    pub rotation: Rotation,
+}
+
+/// What to do with a file's rotation tag (the MP4 track matrix a phone writes).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Rotation {
+    /// Turn the frames as the tag says, as players (and ffmpeg) show them.
+    #[default]
+    Auto,
+    /// Keep the frames as the camera stored them.
+    Ignore,
 }
 
 /// How frames are stored.
@@ -82,6 +95,7 @@ impl Default for VideoOptions {
             resize: Resize::Stretch,
             encoding: Encoding::Tensor,
             video_stream: 0,
+            rotation: Rotation::Auto,
         }
     }
 }
@@ -232,8 +246,19 @@ impl Segment {
             pre.set_property("add-borders", false);
             let size = make("capsfilter")?;
             pipeline.add_many([&pre, &size]).map_err(|e| fail(Reason::Pipeline, e.to_string()))?;
-            gst::Element::link_many([&pre, &size, &scale]).map_err(|e| fail(Reason::Pipeline, e.to_string()))?;
+            gst::Element::link_many([&pre, &size]).map_err(|e| fail(Reason::Pipeline, e.to_string()))?;
             Some((pre, size))
+        } else {
+            None
+        };
+        // A rotation tag turns the frames (before cropping or scaling to the output: a phone
+        // recording upright comes out upright). After the halving pre-scaler, which works on
+        // the stored frame's size.
+        let flip = if opts.rotation == Rotation::Auto {
+            let f = make("videoflip")?;
+            f.set_property_from_str("video-direction", "auto");
+            pipeline.add(&f).map_err(|e| fail(Reason::Pipeline, e.to_string()))?;
+            Some(f)
         } else {
             None
         };
@@ -247,6 +272,15 @@ impl Segment {
         } else {
             None
         };
+        // The chain into the scaler: [halving ->] [flip ->] [crop ->] scale.
+        let into_scale = crop.clone().unwrap_or_else(|| scale.clone());
+        if let Some(f) = &flip {
+            f.link(&into_scale).map_err(|e| fail(Reason::Pipeline, e.to_string()))?;
+        }
+        let after_halving = flip.clone().unwrap_or_else(|| into_scale.clone());
+        if let Some((_, size)) = &halve {
+            size.link(&after_halving).map_err(|e| fail(Reason::Pipeline, e.to_string()))?;
+        }
         src.link(&decode).map_err(|e| fail(Reason::Pipeline, e.to_string()))?;
         // Scale first, in the decoder's YUV, then convert the small frame to RGB: converting a
         // full 1080p frame before scaling costs more than the decode.
@@ -290,7 +324,7 @@ impl Segment {
         let (fps_num, fps_den) = (opts.fps_num.max(1), opts.fps_den.max(1));
         let gate = Arc::new(std::sync::Mutex::new((None, 0)));
         let probe_gate = gate.clone();
-        let head = crop.clone().or_else(|| halve.as_ref().map(|h| h.0.clone())).unwrap_or_else(|| scale.clone());
+        let head = halve.as_ref().map(|h| h.0.clone()).unwrap_or_else(|| after_halving.clone());
         head.static_pad("sink").expect("the first element has a sink pad").add_probe(
             gst::PadProbeType::BUFFER,
             move |_, info| {

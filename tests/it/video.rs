@@ -549,3 +549,74 @@ fn a_timestamp_jump_inside_a_file_is_not_filled_with_copies() {
         }
     }
 }
+
+/// A phone recording upright writes its frames sideways with a rotation in the track header
+/// (the MP4 matrix `[0 1 -1 0]`: turn 90 degrees clockwise to show it). `rotation: auto` (the
+/// default) turns the frames as players show them; `ignore` keeps them as stored.
+#[test]
+fn a_rotation_tag_is_honoured_unless_ignored() {
+    use dashflow::video::Rotation;
+    use dashflow::video::encode::{Mp4Spec, Mp4Writer};
+    let tmp = tempfile::tempdir().unwrap();
+    let path = tmp.path().join("phone.mp4");
+    let (w, h) = (320usize, 192usize);
+    // A frame that is not symmetric under any turn: a gradient plus a bright block at top left.
+    let mut frame = vec![0u8; w * h * 3];
+    for y in 0..h {
+        for x in 0..w {
+            let p = &mut frame[(y * w + x) * 3..][..3];
+            let block = x < 80 && y < 48;
+            p.copy_from_slice(&[if block { 250 } else { (x * 200 / w) as u8 }, (y * 200 / h) as u8, 60]);
+        }
+    }
+    let mut out =
+        Mp4Writer::create(&path, Mp4Spec { width: w as u32, height: h as u32, fps: 10, gop: 10, bitrate: 2_000_000 })
+            .unwrap();
+    for _ in 0..20 {
+        out.push(&frame).unwrap();
+    }
+    out.finish().unwrap();
+    // The track header's matrix: a = 0, b = 1, c = -1, d = 0 (16.16 fixed point).
+    let mut bytes = std::fs::read(&path).unwrap();
+    let at = bytes.windows(4).position(|b| b == b"tkhd").expect("a tkhd box") + 4;
+    let matrix = at + 4 + 36; // version 0: after flags, times, track id, reserved, duration, ...
+    let entries: [u32; 9] = [0, 0x0001_0000, 0, 0xFFFF_0000, 0, 0, 0, 0, 0x4000_0000];
+    for (i, e) in entries.iter().enumerate() {
+        bytes[matrix + 4 * i..matrix + 4 * i + 4].copy_from_slice(&e.to_be_bytes());
+    }
+    std::fs::write(&path, &bytes).unwrap();
+    let first = |rotation| {
+        let opts = VideoOptions { rotation, width: 96, height: 96, ..Default::default() };
+        let mut r = VideoReader::open(&path, &opts).unwrap();
+        r.next_frame().unwrap().pixels
+    };
+    let (stored, shown) = (first(Rotation::Ignore), first(Rotation::Auto));
+    let n = 96;
+    let at = |img: &[u8], x: usize, y: usize| img[(y * n + x) * 3];
+    // Stored: the block at the top left. Shown turned clockwise: at the top right.
+    assert!(at(&stored, 5, 5) > 200 && at(&stored, 90, 5) < 200, "stored as written");
+    assert!(
+        at(&shown, 90, 5) > 200 && at(&shown, 5, 5) < 200,
+        "turned clockwise: {} {}",
+        at(&shown, 90, 5),
+        at(&shown, 5, 5)
+    );
+    // Everywhere: shown(x, y) = stored(y, n - 1 - x) (a clockwise turn of a square output).
+    let mut worst = 0i32;
+    for y in 0..n {
+        for x in 0..n {
+            worst = worst.max((at(&shown, x, y) as i32 - at(&stored, y, n - 1 - x) as i32).abs());
+        }
+    }
+    assert!(worst < 60, "largest difference from a clockwise turn: {worst}");
+    // ffmpeg shows the file the same way: 192 wide and 320 high, the block at the top right.
+    let ff = Command::new("ffmpeg")
+        .args(["-loglevel", "error", "-i"])
+        .arg(&path)
+        .args(["-frames:v", "1", "-f", "rawvideo", "-pix_fmt", "rgb24", "-"])
+        .output()
+        .unwrap();
+    assert!(ff.status.success() && ff.stdout.len() == 192 * 320 * 3, "{}", String::from_utf8_lossy(&ff.stderr));
+    let ffpx = |x: usize, y: usize| ff.stdout[(y * 192 + x) * 3];
+    assert!(ffpx(186, 5) > 200 && ffpx(5, 5) < 200, "ffmpeg shows it turned clockwise");
+}
