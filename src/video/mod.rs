@@ -350,7 +350,10 @@ impl Segment {
         let (out_w, out_h) = (opts.width as i32, opts.height as i32);
         // decodebin exposes a file's streams together, in the demuxer's order: the n-th video
         // pad is the n-th video stream.
-        let (wanted, seen) = (opts.video_stream, std::sync::atomic::AtomicU32::new(0));
+        let (wanted, seen) = (opts.video_stream, Arc::new(std::sync::atomic::AtomicU32::new(0)));
+        // Streams the file has that are not video (an audio-only file has only those).
+        let others = Arc::new(std::sync::atomic::AtomicU32::new(0));
+        let (seen_after, others_after) = (seen.clone(), others.clone());
         decode.connect_pad_added(move |_, pad| {
             let Some(head) = head_weak.upgrade() else { return };
             let is_video = pad
@@ -358,7 +361,11 @@ impl Segment {
                 .or_else(|| Some(pad.query_caps(None)))
                 .and_then(|c| c.structure(0).map(|s| s.name().starts_with("video/")))
                 .unwrap_or(false);
-            if !is_video || seen.fetch_add(1, std::sync::atomic::Ordering::SeqCst) != wanted {
+            if !is_video {
+                others.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+                return;
+            }
+            if seen.fetch_add(1, std::sync::atomic::Ordering::SeqCst) != wanted {
                 return;
             }
             if let Some(size) = size_weak.as_ref().and_then(|w| w.upgrade()) {
@@ -400,6 +407,27 @@ impl Segment {
                 if timed_out { stuck } else { (Reason::DecodeError, "the pipeline could not start decoding".into()) }
             });
             let _ = pipeline.set_state(gst::State::Null);
+            // Whatever the pipeline said, a file whose streams are all something else has no
+            // video to decode; one with fewer video streams than asked for lacks that one.
+            let (videos, others) = (
+                seen_after.load(std::sync::atomic::Ordering::SeqCst),
+                others_after.load(std::sync::atomic::Ordering::SeqCst),
+            );
+            if videos == 0 && others > 0 {
+                return Err(fail(
+                    Reason::NoVideo,
+                    format!("the file has no video stream (only {others} other stream(s), such as audio)"),
+                ));
+            }
+            if videos > 0 && videos <= opts.video_stream {
+                return Err(fail(
+                    Reason::NoVideo,
+                    format!(
+                        "the file has {videos} video stream(s); `video_stream: {}` asks for another",
+                        opts.video_stream
+                    ),
+                ));
+            }
             return Err(fail(why.0, why.1));
         }
         let duration_ns = pipeline.query_duration::<gst::ClockTime>().map(|d| d.nseconds() as i64);

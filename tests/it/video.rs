@@ -306,6 +306,28 @@ fn second_video_stream_on_request() {
     };
     assert!(mean(0) < 20.0, "{}", mean(0));
     assert!(mean(1) > 200.0, "{}", mean(1));
+    // A stream it does not have is said to be missing.
+    let e = VideoReader::open(&path, &VideoOptions { video_stream: 2, ..Default::default() }).err().unwrap();
+    assert_eq!(
+        (e.code, e.message.contains("has 2 video stream(s)")),
+        (dashflow::stage::Reason::NoVideo, true),
+        "{e:?}"
+    );
+}
+
+/// An audio-only file says it has no video stream (not a decode error).
+#[test]
+fn an_audio_only_file_has_no_video_stream() {
+    let tmp = tempfile::tempdir().unwrap();
+    let path = tmp.path().join("voice.mp4");
+    let desc = format!(
+        "audiotestsrc num-buffers=50 ! audioconvert ! avenc_aac ! mp4mux ! filesink location={}",
+        path.display()
+    );
+    assert!(Command::new("gst-launch-1.0").arg("-q").args(desc.split_whitespace()).status().unwrap().success());
+    let e = VideoReader::open(&path, &VideoOptions::default()).err().expect("no frames");
+    assert_eq!(e.code, dashflow::stage::Reason::NoVideo, "{e:?}");
+    assert!(e.message.contains("no video stream"), "{e:?}");
 }
 
 /// A drive's videos are read in start-time order, not name order.
