@@ -99,8 +99,9 @@ fn be32(b: &[u8], at: usize) -> Option<u32> {
     Some(u32::from_be_bytes(b.get(at..at + 4)?.try_into().ok()?))
 }
 
-/// The H.264 configuration of the first video track of a complete file.
-fn config_of(path: &Path) -> Option<Config> {
+/// The first video track of a complete file: the open file, its media timescale and its
+/// sample table (`stbl`) box.
+fn video_track(path: &Path) -> Option<(File, u32, (u64, u64))> {
     let mut f = File::open(path).ok()?;
     let len = f.metadata().ok()?.len();
     let moov = boxes(&mut f, 0, len).into_iter().find(|b| &b.0 == b"moov").map(|b| (b.1, b.2))?;
@@ -118,59 +119,47 @@ fn config_of(path: &Path) -> Option<Config> {
         let timescale = if head.first() == Some(&1) { be32(&head, 20)? } else { be32(&head, 12)? };
         let minf = child(&mut f, mdia, b"minf")?;
         let stbl = child(&mut f, minf, b"stbl")?;
-        let stts = child(&mut f, stbl, b"stts")?;
-        let stts = read_at(&mut f, stts.0, (stts.1 - stts.0).min(16))?;
-        let delta = be32(&stts, 12)?;
-        let stsd = child(&mut f, stbl, b"stsd")?;
-        let entry = boxes(&mut f, stsd.0 + 8, stsd.1).into_iter().next()?;
-        if &entry.0 != b"avc1" && &entry.0 != b"avc3" {
-            return None;
-        }
-        let head = read_at(&mut f, entry.1, 78)?;
-        let (width, height) = (u16::from_be_bytes([head[24], head[25]]), u16::from_be_bytes([head[26], head[27]]));
-        let avcc = child(&mut f, (entry.1 + 78, entry.2), b"avcC")?;
-        let codec_data = read_at(&mut f, avcc.0, avcc.1 - avcc.0)?;
-        if codec_data.len() < 7 || timescale == 0 || delta == 0 {
-            return None;
-        }
-        let g = gcd(timescale, delta);
-        return Some(Config {
-            codec_data,
-            width: width as i32,
-            height: height as i32,
-            fps: ((timescale / g) as i32, (delta / g) as i32),
-        });
+        return Some((f, timescale, stbl));
     }
     None
+}
+
+/// The H.264 configuration of the first video track of a complete file.
+fn config_of(path: &Path) -> Option<Config> {
+    let (mut f, timescale, stbl) = video_track(path)?;
+    let stts = child(&mut f, stbl, b"stts")?;
+    let stts = read_at(&mut f, stts.0, (stts.1 - stts.0).min(16))?;
+    let delta = be32(&stts, 12)?;
+    let stsd = child(&mut f, stbl, b"stsd")?;
+    let entry = boxes(&mut f, stsd.0 + 8, stsd.1).into_iter().next()?;
+    if &entry.0 != b"avc1" && &entry.0 != b"avc3" {
+        return None;
+    }
+    let head = read_at(&mut f, entry.1, 78)?;
+    let (width, height) = (u16::from_be_bytes([head[24], head[25]]), u16::from_be_bytes([head[26], head[27]]));
+    let avcc = child(&mut f, (entry.1 + 78, entry.2), b"avcC")?;
+    let codec_data = read_at(&mut f, avcc.0, avcc.1 - avcc.0)?;
+    if codec_data.len() < 7 || timescale == 0 || delta == 0 {
+        return None;
+    }
+    let g = gcd(timescale, delta);
+    Some(Config {
+        codec_data,
+        width: width as i32,
+        height: height as i32,
+        fps: ((timescale / g) as i32, (delta / g) as i32),
+    })
 }
 
 /// The longest time between two consecutive frames of the first video track of a complete
 /// MP4 / MOV, in seconds, from its `stts` table (a camera clock jump shows as one huge entry).
 pub fn longest_frame_interval_s(path: &Path) -> Option<f64> {
-    let mut f = File::open(path).ok()?;
-    let len = f.metadata().ok()?.len();
-    let moov = boxes(&mut f, 0, len).into_iter().find(|b| &b.0 == b"moov").map(|b| (b.1, b.2))?;
-    for (kind, a, b) in boxes(&mut f, moov.0, moov.1) {
-        if &kind != b"trak" {
-            continue;
-        }
-        let mdia = child(&mut f, (a, b), b"mdia")?;
-        let hdlr = child(&mut f, mdia, b"hdlr")?;
-        if read_at(&mut f, hdlr.0 + 8, 4)? != b"vide" {
-            continue;
-        }
-        let mdhd = child(&mut f, mdia, b"mdhd")?;
-        let head = read_at(&mut f, mdhd.0, (mdhd.1 - mdhd.0).min(32))?;
-        let timescale = if head.first() == Some(&1) { be32(&head, 20)? } else { be32(&head, 12)? };
-        let minf = child(&mut f, mdia, b"minf")?;
-        let stbl = child(&mut f, minf, b"stbl")?;
-        let stts = child(&mut f, stbl, b"stts")?;
-        let table = read_at(&mut f, stts.0, stts.1 - stts.0)?;
-        let n = be32(&table, 4)? as usize;
-        let longest = (0..n).filter_map(|i| be32(&table, 12 + 8 * i)).max()?;
-        return (timescale > 0).then(|| longest as f64 / timescale as f64);
-    }
-    None
+    let (mut f, timescale, stbl) = video_track(path)?;
+    let stts = child(&mut f, stbl, b"stts")?;
+    let table = read_at(&mut f, stts.0, stts.1 - stts.0)?;
+    let n = be32(&table, 4)? as usize;
+    let longest = (0..n).filter_map(|i| be32(&table, 12 + 8 * i)).max()?;
+    (timescale > 0).then(|| longest as f64 / timescale as f64)
 }
 
 fn gcd(a: u32, b: u32) -> u32 {
