@@ -8,6 +8,7 @@ use std::collections::BTreeMap;
 use std::fs::File;
 use std::path::Path;
 
+use arrow::record_batch::RecordBatch;
 use parquet::arrow::ArrowWriter;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use serde_json::{Value, json};
@@ -117,18 +118,28 @@ impl Report {
 
 /// Reads the clip rows of the metrics table at `table`.
 pub fn read(table: &Path) -> Result<Report, String> {
-    let err = |p: &Path, e: &dyn std::fmt::Display| format!("{}: {e}", p.display());
     let mut report = Report::default();
+    each_batch(table, &mut |batch| {
+        report.add(&crate::metrics::from_batch(batch)?);
+        Ok(())
+    })?;
+    Ok(report)
+}
+
+/// Calls `f` on every record batch of every part file of the table at `table`; an error names
+/// the file.
+pub fn each_batch(table: &Path, f: &mut dyn FnMut(&RecordBatch) -> Result<(), String>) -> Result<(), String> {
+    let err = |p: &Path, e: &dyn std::fmt::Display| format!("{}: {e}", p.display());
     for (_, _, path) in crate::sinks::describe::parts(table).map_err(|e| err(table, &e))? {
         let file = File::open(&path).map_err(|e| err(&path, &e))?;
         let reader =
             ParquetRecordBatchReaderBuilder::try_new(file).and_then(|b| b.build()).map_err(|e| err(&path, &e))?;
         for batch in reader {
             let batch = batch.map_err(|e| err(&path, &e))?;
-            report.add(&crate::metrics::from_batch(&batch).map_err(|e| err(&path, &e))?);
+            f(&batch).map_err(|e| err(&path, &e))?;
         }
     }
-    Ok(report)
+    Ok(())
 }
 
 /// Writes `bytes` to `name` in `table` atomically (a temporary file renamed into place).

@@ -5,14 +5,12 @@
 //! `_report.md` and `_report.json`.
 
 use std::collections::BTreeMap;
-use std::fs::File;
 use std::path::Path;
 use std::sync::Arc;
 
 use arrow::array::{Array, ArrayRef, AsArray, Float64Array, RecordBatch, StringArray, UInt64Array};
 use arrow::datatypes::{DataType, Field, Float64Type, Schema};
 use parquet::arrow::ArrowWriter;
-use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use serde_json::json;
 
 /// The counts and errors of one source and event type.
@@ -197,16 +195,11 @@ impl Report {
 
 /// Reads the matches table at `table`.
 pub fn read(table: &Path) -> Result<Report, String> {
-    let err = |p: &Path, e: &dyn std::fmt::Display| format!("{}: {e}", p.display());
     let mut report = Report::default();
-    for (_, _, path) in crate::sinks::describe::parts(table).map_err(|e| err(table, &e))? {
-        let file = File::open(&path).map_err(|e| err(&path, &e))?;
-        let reader =
-            ParquetRecordBatchReaderBuilder::try_new(file).and_then(|b| b.build()).map_err(|e| err(&path, &e))?;
-        for batch in reader {
-            report.add(&batch.map_err(|e| err(&path, &e))?);
-        }
-    }
+    crate::sinks::bench::each_batch(table, &mut |batch| {
+        report.add(batch);
+        Ok(())
+    })?;
     Ok(report)
 }
 
