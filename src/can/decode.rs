@@ -128,7 +128,9 @@ pub fn decode_message(msg: &MessageLayout, message: usize, frames: &FrameView<'_
     };
     let mut cols: Vec<SignalColumn> = Vec::with_capacity(msg.signals.len());
     let mut raws: Vec<u64> = vec![0; n];
-    let mut presence = Presence { msg, payloads: &payloads, lens: &lens, min_len, memo: vec![None; msg.signals.len()] };
+    let k = msg.signals.len();
+    let mut presence =
+        Presence { msg, payloads: &payloads, lens: &lens, min_len, memo: vec![None; k], raws: vec![None; k] };
     for (i, s) in msg.signals.iter().enumerate() {
         let valid = presence.of(i);
         let values = match word_column(s, &payloads) {
@@ -153,6 +155,8 @@ struct Presence<'a> {
     lens: &'a [u8],
     min_len: usize,
     memo: Vec<Option<Option<Vec<bool>>>>,
+    /// The raw values of the switches, extracted once each however many signals they control.
+    raws: Vec<Option<Vec<u64>>>,
 }
 
 impl Presence<'_> {
@@ -166,12 +170,14 @@ impl Presence<'_> {
         let need = s.byte_span().1 + 1;
         let long_enough = |k: usize| self.lens[k] as usize >= need;
         let under = |this: &mut Self, sw: usize, hit: &dyn Fn(u64) -> bool| -> Option<Vec<bool>> {
-            let parent = this.of(sw);
-            let mut raw = vec![0u64; this.lens.len()];
-            extract_raw(&this.msg.signals[sw], this.payloads, &mut raw);
-            Some(
-                (0..raw.len()).map(|k| long_enough(k) && parent.as_ref().is_none_or(|p| p[k]) && hit(raw[k])).collect(),
-            )
+            this.of(sw);
+            if this.raws[sw].is_none() {
+                let mut raw = vec![0u64; this.lens.len()];
+                extract_raw(&this.msg.signals[sw], this.payloads, &mut raw);
+                this.raws[sw] = Some(raw);
+            }
+            let (parent, raw) = (this.memo[sw].as_ref().and_then(|p| p.as_ref()), this.raws[sw].as_deref()?);
+            Some((0..raw.len()).map(|k| long_enough(k) && parent.is_none_or(|p| p[k]) && hit(raw[k])).collect())
         };
         let v = match (&s.mux, self.msg.switch) {
             (Mux::When(v), Some(sw)) => under(self, sw, &|x| x == *v),
