@@ -127,10 +127,10 @@ struct RuleSpec {
     unless: Vec<String>,
 }
 
-/// The rule-set node of a stage (its own, or the one `rules_from` names), and the file it is
-/// in when that is another one.
-fn rule_set_node(node: &Node, spec: &EventsSpec, ctx: &mut Ctx<'_>) -> Option<(Node, Option<std::path::PathBuf>)> {
-    let Some(from) = &spec.rules_from else { return Some((node.clone(), None)) };
+/// The stage of another file that `rules_from` names, with that file; `Some(None)` where the
+/// stage has its own rules, `None` on a problem (recorded).
+fn rule_set_node(node: &Node, spec: &EventsSpec, ctx: &mut Ctx<'_>) -> Option<Option<(Node, std::path::PathBuf)>> {
+    let Some(from) = &spec.rules_from else { return Some(None) };
     let pos = super::pos_of(node, "rules_from");
     if spec.rate_hz.is_some() || !spec.derive.is_empty() || !spec.rules.is_empty() {
         ctx.problems.at(pos, "give either `rules_from` or `rate_hz`, `derive` and `rules`, not both");
@@ -166,7 +166,7 @@ fn rule_set_node(node: &Node, spec: &EventsSpec, ctx: &mut Ctx<'_>) -> Option<(N
         field("type").as_deref() == Some("events") && id.is_none_or(|id| field("id").as_deref() == Some(id))
     });
     match found {
-        Some(s) => Some((s, Some(path))),
+        Some(s) => Some(Some((s, path))),
         None => {
             let which = id.map_or("an `events` stage".to_string(), |id| format!("an `events` stage `{id}`"));
             ctx.problems.at(pos, format!("`rules_from`: `{}` has no {which}", path.display()));
@@ -192,10 +192,14 @@ impl Names {
     }
 }
 
-/// Compiles the rule set of `rs` (a stage node) against `input`; problems are recorded at the
-/// positions inside `rs`.
-fn compile_rules(rs: &Node, input: &SchemaRef, problems: &mut Problems) -> Option<(RuleSet, RuleSetSpec)> {
-    let spec: EventsSpec = stage_config(rs, problems)?;
+/// Compiles the rule set `spec` read from `rs` (a stage node) against `input`; problems are
+/// recorded at the positions inside `rs`.
+fn compile_rules(
+    rs: &Node,
+    spec: &EventsSpec,
+    input: &SchemaRef,
+    problems: &mut Problems,
+) -> Option<(RuleSet, RuleSetSpec)> {
     let rate_hz = spec.rate_hz.unwrap_or(10.0);
     let mut ok = true;
     if !(rate_hz > 0.0 && rate_hz <= 1000.0) {
@@ -259,7 +263,7 @@ fn compile_rules(rs: &Node, input: &SchemaRef, problems: &mut Problems) -> Optio
     }
     let set = RuleSet { derive, rules, period_s: 1.0 / rate_hz };
     let order = order.into_iter().map(|(_, n)| (n.clone(), spec.derive[&n].clone())).collect();
-    ok.then_some((set, RuleSetSpec { rate_hz, derive: order, rules: spec.rules }))
+    ok.then(|| (set, RuleSetSpec { rate_hz, derive: order, rules: spec.rules.clone() }))
 }
 
 fn compile_rule(r: &RuleSpec, node: &Node, names: &Names, problems: &mut Problems) -> Option<Rule> {
@@ -329,7 +333,7 @@ fn compile_elsewhere(
     ctx: &mut Ctx<'_>,
 ) -> Option<(RuleSet, RuleSetSpec)> {
     let mut theirs = Problems::default();
-    let compiled = compile_rules(rs, input, &mut theirs);
+    let compiled = stage_config(rs, &mut theirs).and_then(|spec| compile_rules(rs, &spec, input, &mut theirs));
     for d in theirs.items {
         let pos = d.pos.map(|p| format!(" line {}, column {}", p.line, p.col)).unwrap_or_default();
         ctx.problems.at(at, format!("`rules_from` `{}`{pos}: {}", file.display(), d.message));
@@ -340,10 +344,9 @@ fn compile_elsewhere(
 fn parse(node: &Node, ctx: &mut Ctx<'_>, inputs: &[&Port]) -> Option<Arc<dyn Stage>> {
     let spec: EventsSpec = stage_config(node, ctx.problems)?;
     let input = inputs.first()?;
-    let (rs, file) = rule_set_node(node, &spec, ctx)?;
-    let compiled = match &file {
-        Some(f) => compile_elsewhere(&rs, f, super::pos_of(node, "rules_from"), &input.schema, ctx),
-        None => compile_rules(&rs, &input.schema, ctx.problems),
+    let compiled = match rule_set_node(node, &spec, ctx)? {
+        Some((rs, f)) => compile_elsewhere(&rs, &f, super::pos_of(node, "rules_from"), &input.schema, ctx),
+        None => compile_rules(node, &spec, &input.schema, ctx.problems),
     };
     let layout = columns(node, &spec, input, ctx);
     let (set, set_spec) = compiled?;
