@@ -287,7 +287,11 @@ pub fn match_events(found: &[Ev], truth: &[Ev], observed: &BTreeMap<String, Vec<
         s.dedup();
         s
     };
-    let seen = |source: &str, t: i64| observed.get(source).is_some_and(|v| v.iter().any(|s| s.0 <= t && t <= s.1));
+    // Whether `source` saw both the start and the end of a reference event.
+    let seen = |source: &str, (a, b): (i64, i64)| {
+        let at = |t: i64| observed.get(source).is_some_and(|v| v.iter().any(|s| s.0 <= t && t <= s.1));
+        at(a) && at(b)
+    };
     for f in found {
         groups.entry((&f.source, &f.event)).or_default().0.push((f.start, f.end));
     }
@@ -315,7 +319,7 @@ pub fn match_events(found: &[Ev], truth: &[Ev], observed: &BTreeMap<String, Vec<
             reference: reference.into(),
             found,
             truth,
-            observed: truth.is_none_or(|t| seen(source, t.0) && seen(source, t.1)),
+            observed: truth.is_none_or(|t| seen(source, t)),
         };
         for (_, i, j) in pairs {
             if !fu[i] && !tu[j] {
@@ -325,9 +329,8 @@ pub fn match_events(found: &[Ev], truth: &[Ev], observed: &BTreeMap<String, Vec<
         }
         // A found event without a match where the reference has an event of any type that the
         // source could not see whole (its data end in the middle of a stop) cannot be judged.
-        let unseen = |a: &(i64, i64)| {
-            truth.iter().any(|t| a.0 <= t.end && t.start <= a.1 && !(seen(source, t.start) && seen(source, t.end)))
-        };
+        let unseen =
+            |a: &(i64, i64)| truth.iter().any(|t| a.0 <= t.end && t.start <= a.1 && !seen(source, (t.start, t.end)));
         out.extend(
             f.iter().zip(&fu).filter(|(_, u)| !**u).map(|(a, _)| Match { observed: !unseen(a), ..row(Some(*a), None) }),
         );
