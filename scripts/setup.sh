@@ -2,7 +2,8 @@
 # Installs what dashflow needs on Debian 12 with Rust already installed. Idempotent: a second
 # run only checks. Debian packages: a C toolchain and pkg-config (zstd is built from source by
 # its crate); GStreamer 1.22 with the base, good, bad and libav plugins (video decoding) and its
-# command-line tools (the tests make small videos with gst-launch-1.0); ffmpeg, the independent
+# command-line tools (the tests make small videos with gst-launch-1.0); fontconfig, FreeType and
+# the DejaVu fonts (the text of `dashflow stats --plot` figures); ffmpeg, the independent
 # decoder the video tests and the comparison script measure against. Python tools for the
 # tests: pyarrow (independent Parquet reader), numpy, cantools (independent CAN decoder for the
 # comparison script and demo-data generator), onnx (writes the reference models) and
@@ -12,7 +13,7 @@
 set -euo pipefail
 
 need_apt=()
-for pkg in build-essential pkg-config python3 python3-pip \
+for pkg in build-essential pkg-config python3 python3-pip libfontconfig1-dev libfreetype-dev fonts-dejavu-core \
   libgstreamer1.0-dev libgstreamer-plugins-base1.0-dev gstreamer1.0-plugins-base \
   gstreamer1.0-plugins-good gstreamer1.0-plugins-bad gstreamer1.0-libav gstreamer1.0-tools ffmpeg; do
   dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q "install ok installed" || need_apt+=("$pkg")

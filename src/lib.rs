@@ -12,6 +12,8 @@ pub mod labels;
 pub mod metrics;
 pub mod offsets;
 pub mod plan;
+pub mod plots;
+pub mod progress;
 pub mod schema;
 pub mod sinks;
 pub mod spill;

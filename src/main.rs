@@ -25,6 +25,27 @@ static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 struct Cli {
     #[command(subcommand)]
     cmd: Cmd,
+    /// No progress display, and only errors logged.
+    #[arg(short, long, global = true)]
+    quiet: bool,
+    /// Log more: -v information (decoding, commits), -vv debugging.
+    #[arg(short, long, global = true, action = clap::ArgAction::Count)]
+    verbose: u8,
+    /// How log lines (and progress lines, when standard error is not a terminal) are written.
+    #[arg(long, global = true, value_enum, default_value_t = LogStyle::Text)]
+    log_format: LogStyle,
+    /// Seconds between two progress lines when standard error is not a terminal (on a terminal,
+    /// live bars are drawn instead).
+    #[arg(long, global = true, default_value_t = 5.0)]
+    progress_every: f64,
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum LogStyle {
+    /// Human-readable lines.
+    Text,
+    /// One JSON object per line.
+    Json,
 }
 
 #[derive(Subcommand)]
@@ -117,6 +138,28 @@ enum Cmd {
         #[arg(long)]
         cruise: bool,
     },
+    /// Label statistics of a dataset (count, mean, std, min, max and histograms per split and
+    /// label) as Markdown; with --plot, PNG figures of the distributions (training against
+    /// validation, linear and log scale) and of ground truth against predictions per clip.
+    Stats {
+        /// A run's output folder (its `frames` table, else its `truth` table), or a table's folder.
+        dataset: PathBuf,
+        /// Write the figures and report.md into this folder.
+        #[arg(long)]
+        plot: Option<PathBuf>,
+        /// The table to describe, under DATASET.
+        #[arg(long)]
+        table: Option<String>,
+        /// A predictions table (default: DATASET/predictions, where it exists).
+        #[arg(long)]
+        predictions: Option<PathBuf>,
+        /// Clips plotted against the predictions.
+        #[arg(long, default_value_t = 4)]
+        clips: usize,
+        /// Print the statistics as JSON instead of Markdown.
+        #[arg(long)]
+        json: bool,
+    },
     /// Print the contract of a table schema (what schemas/<table>.json holds).
     Schema {
         /// Table: can_frames, can_signals, kinematics or quarantine.
@@ -177,7 +220,7 @@ enum Cmd {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    init_logging();
+    init_logging(cli.quiet, cli.verbose, cli.log_format);
     match real_main(cli) {
         Ok(code) => code,
         Err(e) => {
@@ -191,13 +234,44 @@ fn main() -> ExitCode {
 }
 
 /// Logs to stderr through `tracing`, at the level `DASHFLOW_LOG` names (error, warn, info,
-/// debug, trace; default warn).
-fn init_logging() {
-    let level = std::env::var("DASHFLOW_LOG")
-        .ok()
-        .and_then(|l| l.parse::<tracing::Level>().ok())
-        .unwrap_or(tracing::Level::WARN);
-    tracing_subscriber::fmt().with_max_level(level).with_writer(std::io::stderr).with_target(false).init();
+/// debug, trace), else as `--quiet` / `--verbose` say (default warn). Progress lines (target
+/// `dashflow::progress`) pass unless `--quiet`.
+fn init_logging(quiet: bool, verbose: u8, format: LogStyle) {
+    use tracing::Level;
+    use tracing_subscriber::layer::SubscriberExt;
+    use tracing_subscriber::util::SubscriberInitExt;
+    let level =
+        std::env::var("DASHFLOW_LOG").ok().and_then(|l| l.parse::<Level>().ok()).unwrap_or(match (quiet, verbose) {
+            (true, _) => Level::ERROR,
+            (false, 0) => Level::WARN,
+            (false, 1) => Level::INFO,
+            (false, _) => Level::DEBUG,
+        });
+    let mut targets = tracing_subscriber::filter::Targets::new().with_default(level);
+    if !quiet && level < Level::INFO {
+        targets = targets.with_target(dashflow::progress::TARGET, Level::INFO);
+    }
+    let fmt = tracing_subscriber::fmt()
+        .with_max_level(Level::TRACE)
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()));
+    match format {
+        LogStyle::Text => fmt.with_target(false).finish().with(targets).init(),
+        LogStyle::Json => fmt.json().flatten_event(true).finish().with(targets).init(),
+    }
+}
+
+/// The progress display of a run: none with `--quiet`, bars on a terminal, lines otherwise.
+fn progress_display(cli_quiet: bool, every: f64, format: LogStyle) -> dashflow::progress::Display {
+    use dashflow::progress::Display;
+    use std::io::IsTerminal;
+    if cli_quiet {
+        Display::Quiet
+    } else if std::io::stderr().is_terminal() {
+        Display::Bars
+    } else {
+        Display::Log { interval: std::time::Duration::from_secs_f64(every.max(0.1)), fields: format == LogStyle::Json }
+    }
 }
 
 fn is_broken_pipe(e: &anyhow::Error) -> bool {
@@ -205,6 +279,7 @@ fn is_broken_pipe(e: &anyhow::Error) -> bool {
 }
 
 fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
+    let display = progress_display(cli.quiet, cli.progress_every, cli.log_format);
     match cli.cmd {
         Cmd::Validate { pipeline } => match dashflow::plan::load(&pipeline) {
             Ok(p) => {
@@ -260,8 +335,23 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
                 (None, n) => (0..n).map(|i| format!("127.0.0.1:{}", 2101 + i)).collect(),
             };
             let workers = workers.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-            let opts = RunOptions { workers, processes, process, hosts, cores, ..Default::default() };
-            let summary = engine::run(Arc::new(p), &opts).context("run failed")?;
+            let progress = dashflow::progress::RunProgress::new();
+            let opts = RunOptions {
+                workers,
+                processes,
+                process,
+                hosts,
+                cores,
+                progress: Some(progress.clone()),
+                ..Default::default()
+            };
+            let shown = dashflow::progress::spawn(progress.clone(), display);
+            let summary = engine::run(Arc::new(p), &opts);
+            progress.finish();
+            if let Some(h) = shown {
+                let _ = h.join();
+            }
+            let summary = summary.context("run failed")?;
             if process == 0 {
                 println!("{summary}");
             }
@@ -319,6 +409,19 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
                 started.elapsed().as_secs_f64(),
                 out.join("dashflow_synth.dbc").display()
             );
+            Ok(ExitCode::SUCCESS)
+        }
+        Cmd::Stats { dataset, plot, table, predictions, clips, json } => {
+            let s = dashflow::plots::stats(&dataset, table.as_deref(), plot.as_deref(), predictions.as_deref(), clips)
+                .map_err(anyhow::Error::msg)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&s.description).expect("json"));
+            } else {
+                print!("{}", s.markdown);
+            }
+            for f in &s.files {
+                eprintln!("wrote {}", f.display());
+            }
             Ok(ExitCode::SUCCESS)
         }
         Cmd::Schema { table } => match dashflow::schema::table_schema(&table) {

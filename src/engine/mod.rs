@@ -52,6 +52,9 @@ pub struct RunOptions {
     /// inputs of the next drive are read while the current one still streams, in the same
     /// thread.
     pub drives_in_flight: usize,
+    /// Live counters the run updates (drives taken and committed, rows read, issues), for a
+    /// progress display; none by default.
+    pub progress: Option<Arc<crate::progress::RunProgress>>,
 }
 
 impl Default for RunOptions {
@@ -63,6 +66,7 @@ impl Default for RunOptions {
             hosts: Vec::new(),
             cores: None,
             drives_in_flight: DRIVES_IN_FLIGHT,
+            progress: None,
         }
     }
 }
@@ -313,6 +317,11 @@ pub fn run(pipeline: Arc<Pipeline>, opts: &RunOptions) -> Result<Summary, Engine
         (Vec::new(), Vec::new())
     };
     let n_drives = tasks.len() as u64;
+    if let Some(p) = &opts.progress
+        && opts.process == 0
+    {
+        p.set_total(n_drives, tasks.iter().map(|t| t.bytes).sum());
+    }
     let pipeline_output = pipeline.output.clone();
     let queue = Arc::new(Mutex::new(VecDeque::from(tasks)));
     let cores = Arc::new(opts.cores.map(CoreBudget::new).unwrap_or_default());
@@ -339,6 +348,7 @@ pub fn run(pipeline: Arc<Pipeline>, opts: &RunOptions) -> Result<Summary, Engine
         issues: issues.clone(),
         in_flight: opts.drives_in_flight.max(1),
         workers: opts.workers.max(1),
+        progress: opts.progress.clone(),
     };
     let guards = timely::execute(config, move |worker| run_worker(worker, &shared)).map_err(EngineError::Start)?;
     for r in guards.join() {
@@ -384,6 +394,7 @@ struct Shared {
     in_flight: usize,
     /// Worker threads in this process.
     workers: usize,
+    progress: Option<Arc<crate::progress::RunProgress>>,
 }
 
 /// Drives handed to this worker and not yet fed into its dataflow, and the last answer.
@@ -419,8 +430,14 @@ fn run_worker(worker: &mut timely::worker::Worker, shared: &Shared) {
     let probe = worker.dataflow::<u64, _, _>(|scope| {
         let drives = scope.input_from(&mut input);
         let in_flight = in_flight.clone();
-        let done = move |_seq: u64| in_flight.set(in_flight.get() - 1);
-        let all = build_stages(drives, &shared.pipeline, &wctx, done);
+        let progress = shared.progress.clone();
+        let done = move |seq: u64| {
+            in_flight.set(in_flight.get() - 1);
+            if let Some(p) = &progress {
+                p.drive_done(seq);
+            }
+        };
+        let all = build_stages(drives, &shared.pipeline, &wctx, done, shared.progress.clone());
         collect(all, shared.issues.clone(), shared.stats.clone())
     });
     let (mut input, mut requests) = (Some(input), Some(requests));
@@ -445,6 +462,9 @@ fn run_worker(worker: &mut timely::worker::Worker, shared: &Shared) {
         if let Some(inp) = input.as_mut() {
             for t in tasks {
                 tracing::debug!(worker = index, drive = %t.id, seq = t.seq, "drive taken");
+                if let Some(p) = &shared.progress {
+                    p.taken(t.seq, t.bytes);
+                }
                 in_flight.set(in_flight.get() + 1);
                 inp.advance_to(t.seq);
                 inp.send(t);
@@ -544,13 +564,20 @@ fn build_stages<'s>(
     pipeline: &Pipeline,
     wctx: &WorkerCtx,
     done: impl FnMut(u64) + 'static,
+    progress: Option<Arc<crate::progress::RunProgress>>,
 ) -> timely::dataflow::StreamVec<'s, u64, Msg> {
     let scope = drives.scope();
     let (stage_gates, source_gates) = gates(pipeline);
     let mut outputs: Vec<timely::dataflow::StreamVec<'s, u64, Msg>> = Vec::new();
     for (si, decl) in pipeline.stages.iter().enumerate() {
         let out = match decl.stage.instantiate(wctx) {
-            Instance::Source(src) => operators::source(drives.clone(), &decl.id, src, source_gates[si].clone()),
+            Instance::Source(src) => {
+                let out = operators::source(drives.clone(), &decl.id, src, source_gates[si].clone());
+                match &progress {
+                    Some(p) => count_rows(out, p.clone(), decl.stage.outputs()),
+                    None => out,
+                }
+            }
             Instance::Operator(op) => {
                 let inputs = decl
                     .inputs
@@ -573,7 +600,14 @@ fn build_stages<'s>(
                 .flat_map(|m| matches!(m, Msg::Start(_) | Msg::End(_) | Msg::Issue(..) | Msg::Stat(..)).then_some(m))
         })
         .collect();
-    let side = scope.concatenate(side);
+    let mut side = scope.concatenate(side);
+    if let Some(p) = progress {
+        side = side.inspect(move |m| {
+            if let Msg::Issue(..) = m {
+                p.issue();
+            }
+        });
+    }
     let layout = crate::sinks::parquet::Layout {
         root: pipeline.output.clone(),
         table: "quarantine".into(),
@@ -586,6 +620,20 @@ fn build_stages<'s>(
     };
     let quarantine = operators::quarantine_sink(side.clone(), pipeline.stages.len(), layout, done);
     scope.concatenate([side, quarantine])
+}
+
+/// Counts a source's rows into the run's progress, by the table kind of each output port.
+fn count_rows<'s>(
+    out: timely::dataflow::StreamVec<'s, u64, Msg>,
+    progress: Arc<crate::progress::RunProgress>,
+    ports: &[crate::stage::Port],
+) -> timely::dataflow::StreamVec<'s, u64, Msg> {
+    let kinds: Vec<_> = ports.iter().map(|p| crate::progress::Rows::of_table(&p.table)).collect();
+    out.inspect(move |m| {
+        if let Msg::Batch { seq, port, batch } = m {
+            progress.rows(kinds.get(*port).copied().unwrap_or(crate::progress::Rows::Other), *seq, batch);
+        }
+    })
 }
 
 /// The gate of each stage that buffers some inputs and streams others, and for each source the
