@@ -251,7 +251,8 @@ fn wait(progress: &RunProgress, d: Duration) -> bool {
 fn bars(progress: &RunProgress, start: Instant) {
     use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
     let bar = ProgressBar::with_draw_target(Some(0), ProgressDrawTarget::stderr_with_hz(5));
-    let style = ProgressStyle::with_template("{prefix} [{bar:20}] {pos}/{len} drives  {wide_msg}")
+    // Two short lines, so that an 80-column terminal shows them whole.
+    let style = ProgressStyle::with_template("{prefix} [{bar:20}] {pos}/{len} drives\n  {wide_msg}")
         .expect("template")
         .progress_chars("=> ");
     bar.set_style(style);
@@ -269,7 +270,7 @@ fn bars(progress: &RunProgress, start: Instant) {
             r.can_fps,
             r.real_time,
             r.eta_s.map_or("-".into(), |e| clock(Duration::from_secs_f64(e))),
-            s.issues
+            s.issues,
         ));
         if done {
             break;
@@ -337,7 +338,8 @@ mod tests {
         assert_eq!(r.eta_s, Some(4.0), "200 bytes left at 50 bytes/s");
         assert!((r.real_time - 1.75).abs() < 1e-6);
         assert!(
-            s.line(Duration::from_secs(2)).starts_with("1/2 drives, 3 frames/s"),
+            s.line(Duration::from_secs(2))
+                .starts_with("1/2 drives, 2 frames/s, 1 CAN frames/s, 1.8x real time, ETA 0:00:04, 1 quarantined"),
             "{}",
             s.line(Duration::from_secs(2))
         );

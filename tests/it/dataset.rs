@@ -71,6 +71,10 @@ fn generated_drives_become_clips_labelled_with_their_truth() {
     // The README's and docs/DATASET.md's Python examples load it.
     let docs = python("run_doc_examples.py", &[&out, &root().join("README.md"), &root().join("docs/DATASET.md")]);
     eprintln!("{docs}");
+    // `dashflow stats --plot`: the figures are PNGs, the report's numbers are numpy's.
+    let plots = tmp.path().join("plots");
+    ok(dashflow().arg("stats").arg(&out).arg("--plot").arg(&plots));
+    eprintln!("{}", python("check_stats.py", &[&out, &plots, Path::new("frames")]));
     // The missing file and the power cut are reported; the coverage of each drive is in the
     // summary.
     let reasons: Vec<&str> = s["issues"].as_array().unwrap().iter().map(|i| i["reason"].as_str().unwrap()).collect();

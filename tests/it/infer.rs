@@ -103,6 +103,13 @@ fn the_bench_pipeline_scores_every_model_as_numpy_does_and_predicts_as_onnxrunti
     let mut cmd = Command::new("python3");
     cmd.arg(root().join("tests/py/check_bench.py")).arg(&out).arg(models()).arg(out.join("clip_frames"));
     eprintln!("{}", ok(&mut cmd));
+    // `dashflow stats --plot` of the run: label figures from `truth`, and three clips' ground
+    // truth against every model's predictions.
+    let plots = tmp.path().join("plots");
+    ok(dashflow().arg("stats").arg(&out).arg("--plot").arg(&plots).arg("--clips").arg("3"));
+    let mut cmd = Command::new("python3");
+    cmd.arg(root().join("tests/py/check_stats.py")).arg(&out).arg(&plots).arg("truth").arg("--clips").arg("3");
+    eprintln!("{}", ok(&mut cmd));
     // One worker (its session on every core) writes the same bytes as two (one core each).
     let out1 = tmp.path().join("out1");
     let p1 = write_pipeline(tmp.path(), "bench1.yaml", &bench_pipeline(&drives, &out1, ""));

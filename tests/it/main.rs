@@ -12,4 +12,5 @@ mod infer;
 mod reference;
 mod run;
 mod synth;
+mod ux;
 mod video;

@@ -1,0 +1,93 @@
+//! What a user sees while a run goes: live bars under a terminal (a pseudo-terminal made by
+//! `script`), structured progress lines when standard error is a pipe (text or JSON), nothing
+//! with `--quiet`.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::OnceLock;
+
+use crate::common::{dashflow, write_pipeline};
+
+/// Two generated 30 s drives at 320 x 192, made once per test process.
+fn fleet() -> &'static Path {
+    static FLEET: OnceLock<PathBuf> = OnceLock::new();
+    FLEET.get_or_init(|| {
+        let dir = std::env::temp_dir().join(format!("dashflow-ux-fleet-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let video = dashflow::synth::VideoSpec { width: 320, height: 192, fps: 10, file_seconds: 10 };
+        let cfg =
+            dashflow::synth::SynthConfig { drives: 2, minutes: 0.5, seed: 5, video: Some(video), ..Default::default() };
+        dashflow::synth::generate(&dir, &cfg).unwrap();
+        dir
+    })
+}
+
+fn pipeline(dir: &Path) -> PathBuf {
+    let text = format!(
+        "drives:\n  path: {f}\n  can: [\"can.csv\", \"can.log\"]\noutput:\n  path: {o}\nstages:\n  - id: read\n    type: can_read\n  - id: frames\n    type: video_decode\n  - id: can_sink\n    type: parquet_sink\n    input: read\n    table: can_frames\n  - id: sink\n    type: parquet_sink\n    input: frames\n    table: video_frames\n",
+        f = fleet().display(),
+        o = dir.join("out").display()
+    );
+    write_pipeline(dir, "p.yaml", &text)
+}
+
+#[test]
+fn a_run_under_a_terminal_draws_progress_bars() {
+    let tmp = tempfile::tempdir().unwrap();
+    let p = pipeline(tmp.path());
+    let exe = env!("CARGO_BIN_EXE_dashflow");
+    // `script` gives the command a pseudo-terminal and copies what it draws to our stdout.
+    let out = Command::new("script")
+        .arg("-qec")
+        .arg(format!("{exe} run {} --workers 1", p.display()))
+        .arg("/dev/null")
+        .env("TERM", "xterm")
+        .output()
+        .expect("script (util-linux) runs");
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{text}");
+    // The bar's line: drives done of total, rates, ETA, quarantined; redrawn in place.
+    assert!(text.contains("/2 drives"), "{text}");
+    for part in ["frames/s", "CAN/s", "x real time", "ETA", "quarantined 0"] {
+        assert!(text.contains(part), "{part} missing: {text}");
+    }
+    assert!(text.contains("\x1b[2K"), "the bar is redrawn in place: {text}");
+    // Cleared before the summary, which follows it.
+    assert!(text.trim_end().ends_with("rows/s written)"), "{text}");
+}
+
+#[test]
+fn a_run_into_a_pipe_logs_progress_lines_and_quiet_logs_none() {
+    let tmp = tempfile::tempdir().unwrap();
+    let p = pipeline(tmp.path());
+    let out = dashflow()
+        .arg("run")
+        .arg(&p)
+        .args(["--workers", "1", "--progress-every", "0.05", "--log-format", "json"])
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    let lines: Vec<serde_json::Value> = err
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("{e}: not JSON: {l}")))
+        .filter(|v: &serde_json::Value| v["target"] == "dashflow::progress")
+        .collect();
+    assert!(!lines.is_empty(), "no progress line: {err}");
+    let last = lines.last().unwrap();
+    assert_eq!(last["drives_total"], 2, "{last}");
+    assert!(last["video_frames"].as_u64().unwrap() > 0 || last["can_frames"].as_u64().unwrap() > 0, "{last}");
+    for w in lines.windows(2) {
+        assert!(w[1]["video_frames"].as_u64() >= w[0]["video_frames"].as_u64(), "counters only grow: {err}");
+    }
+    // Text lines by default; nothing on stderr with --quiet.
+    let out = dashflow().arg("run").arg(&p).args(["--workers", "1", "--progress-every", "0.05"]).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.lines().any(|l| l.contains("INFO") && l.contains("/2 drives,")), "{err}");
+    assert!(!err.contains('\x1b'), "no colours into a pipe: {err}");
+    let out =
+        dashflow().arg("run").arg(&p).args(["--workers", "1", "--progress-every", "0.05", "--quiet"]).output().unwrap();
+    assert!(out.status.success());
+    assert!(out.stderr.is_empty(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(String::from_utf8_lossy(&out.stdout).contains("drives:"), "the summary is still printed");
+}
