@@ -7,7 +7,8 @@
 # decoder the video tests and the comparison script measure against. Python tools for the
 # tests: pyarrow (independent Parquet reader), numpy, cantools (independent CAN decoder for the
 # comparison script and demo-data generator), onnx (writes the reference models) and
-# onnxruntime 1.31.1, whose wheel ships the libonnxruntime.so.1.31.1 that the `infer` stage loads
+# PyYAML and jsonschema (the pipeline files against `dashflow pipeline-schema`, as an editor
+# checks them); onnxruntime 1.31.1, whose wheel ships the libonnxruntime.so.1.31.1 that the `infer` stage loads
 # (ort is built with `load-dynamic`: nothing is downloaded at build time) and that the tests
 # compare dashflow's outputs against.
 set -euo pipefail
@@ -25,8 +26,8 @@ if [ ${#need_apt[@]} -gt 0 ]; then
 fi
 
 py=python3
-pkgs=("pyarrow>=15" "numpy>=1.24" "cantools==45.1.0" "onnx>=1.16" "onnxruntime==1.31.1")
-if ! $py -c "import pyarrow, numpy, cantools, onnx, onnxruntime; assert onnxruntime.__version__ == '1.31.1'" 2>/dev/null; then
+pkgs=("pyarrow>=15" "numpy>=1.24" "cantools==45.1.0" "onnx>=1.16" "onnxruntime==1.31.1" "pyyaml>=6" "jsonschema>=4")
+if ! $py -c "import pyarrow, numpy, cantools, onnx, onnxruntime, yaml, jsonschema; assert onnxruntime.__version__ == '1.31.1'" 2>/dev/null; then
   # Debian's system Python refuses pip installs without this flag (PEP 668); a pyenv or venv
   # Python ignores it.
   $py -m pip install --quiet --disable-pip-version-check --break-system-packages "${pkgs[@]}" 2>/dev/null \

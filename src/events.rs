@@ -219,7 +219,7 @@ impl Segment {
 }
 
 /// Which value of the peak signal over an event is its peak.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize, serde::Serialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum PeakBy {
     /// The largest.

@@ -160,6 +160,9 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// Print the JSON Schema of pipeline files (for editors: completion and checks of stage
+    /// types and keys as one types; see docs/PIPELINES.md).
+    PipelineSchema,
     /// Print the contract of a table schema (what schemas/<table>.json holds).
     Schema {
         /// Table: can_frames, can_signals, kinematics or quarantine.
@@ -422,6 +425,10 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
             for f in &s.files {
                 eprintln!("wrote {}", f.display());
             }
+            Ok(ExitCode::SUCCESS)
+        }
+        Cmd::PipelineSchema => {
+            println!("{}", serde_json::to_string_pretty(&dashflow::plan::json_schema()).expect("json"));
             Ok(ExitCode::SUCCESS)
         }
         Cmd::Schema { table } => match dashflow::schema::table_schema(&table) {

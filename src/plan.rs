@@ -15,10 +15,71 @@ use crate::config::{Ctx, Diagnostic, Diagnostics, DriveLayout, DrivesSpec, Probl
 use crate::stage::{InputMode, InputSlot, Port, Stage};
 use crate::stages::{self, StageKind};
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 struct OutputSpec {
+    /// The output folder (relative to the pipeline file).
     path: PathBuf,
+}
+
+/// The JSON Schema (draft 07) of a pipeline file, from the configuration types themselves:
+/// the top-level keys, the `drives` and `output` sections, and per stage kind (selected by
+/// `type`) its keys with their types, defaults and allowed values. What `dashflow
+/// pipeline-schema` prints, for editors' YAML language servers.
+pub fn json_schema() -> serde_json::Value {
+    use serde_json::{Value, json};
+    let mut g = schemars::generate::SchemaSettings::draft07().into_generator();
+    let drives = g.subschema_for::<DrivesSpec>().to_value();
+    let output = g.subschema_for::<OutputSpec>().to_value();
+    let kinds = stages::registry();
+    let mut cases = Vec::new();
+    for k in kinds {
+        let mut s = (k.keys)(&mut g).to_value();
+        let obj = s.as_object_mut().expect("a stage's keys are an object");
+        let props = obj.entry("properties").or_insert_with(|| json!({}));
+        let props = props.as_object_mut().expect("properties");
+        props.insert(
+            "id".into(),
+            json!({"type": "string", "description": "The stage's name: what later stages give as their input."}),
+        );
+        props.insert("type".into(), json!({"const": k.name}));
+        let port =
+            json!({"type": "string", "description": "An earlier stage: `stage` (its first output) or `stage.port`."});
+        if k.inputs.len() == 1 {
+            props.insert("input".into(), port.clone());
+        }
+        if !k.inputs.is_empty() {
+            let slots: serde_json::Map<String, Value> =
+                k.inputs.iter().map(|i| (i.name.to_string(), port.clone())).collect();
+            props
+                .insert("inputs".into(), json!({"type": "object", "properties": slots, "additionalProperties": false}));
+        }
+        obj.insert("additionalProperties".into(), Value::Bool(false));
+        obj.insert("title".into(), json!(format!("`{}` stage", k.name)));
+        cases.push(json!({"if": {"properties": {"type": {"const": k.name}}, "required": ["type"]}, "then": s}));
+    }
+    let names: Vec<&str> = kinds.iter().map(|k| k.name).collect();
+    let stage = json!({
+        "type": "object",
+        "required": ["id", "type"],
+        "properties": {"type": {"enum": names, "description": "The stage kind."}},
+        "allOf": cases,
+    });
+    json!({
+        "$schema": "http://json-schema.org/draft-07/schema#",
+        "title": "dashflow pipeline",
+        "type": "object",
+        "additionalProperties": false,
+        "required": ["drives", "output", "stages"],
+        "properties": {
+            "name": {"type": "string"},
+            "description": {"type": "string"},
+            "drives": drives,
+            "output": output,
+            "stages": {"type": "array", "items": stage},
+        },
+        "definitions": g.take_definitions(true),
+    })
 }
 
 /// A reference to a stage's output port: `stage` or `stage.port`.

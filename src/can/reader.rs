@@ -17,7 +17,7 @@ use super::frames_schema;
 pub const KEEP_BAD_LINES: usize = 5;
 
 /// Log formats the readers understand.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum LogFormat {
     /// Detect from the first line.

@@ -117,7 +117,7 @@ fn find_key(node: &Node, key: &str) -> Option<Pos> {
 }
 
 /// Where the drives are and how their files are recognised.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct DrivesSpec {
     /// Folder with one subfolder per drive (relative to the pipeline file).
@@ -141,7 +141,7 @@ pub struct DrivesSpec {
 }
 
 /// How drives are laid out under `drives.path`.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum DriveLayout {
     /// One subfolder per drive.

@@ -5,7 +5,7 @@
 use serde::Deserialize;
 
 /// How a model wants its input laid out.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, schemars::JsonSchema)]
 pub enum Layout {
     /// Images, one per frame: `[N, C, H, W]`.
     #[serde(rename = "NCHW")]
@@ -68,7 +68,7 @@ impl Layout {
 }
 
 /// Colour order of the model's channels.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "lowercase")]
 pub enum Color {
     /// Red, green, blue (what dashflow decodes).

@@ -60,6 +60,7 @@ pub const KIND: StageKind = StageKind {
         InputSlot { name: "kinematics", tables: Some(&["kinematics"]), mode: InputMode::Buffered },
     ],
     parse,
+    keys: super::keys_of::<AlignSpec>,
 };
 
 /// Label options shared with `label_grid`.
@@ -122,7 +123,7 @@ impl LabelSpec {
     }
 }
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 struct AlignSpec {
     #[serde(default)]
@@ -150,7 +151,7 @@ struct AlignSpec {
 }
 
 /// `offset:`: how each drive's offset is found beyond the configured one.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 enum OffsetMode {
     /// Estimated from the data.
@@ -158,7 +159,7 @@ enum OffsetMode {
 }
 
 /// What a drive whose offset could not be estimated gets.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum Fallback {
     /// No offset: its frames are left unlabelled.

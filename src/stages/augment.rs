@@ -37,9 +37,10 @@ pub const KIND: StageKind = StageKind {
         InputSlot { name: "clips", tables: Some(&["clips"]), mode: InputMode::Streamed },
     ],
     parse,
+    keys: super::keys_of::<AugmentSpec>,
 };
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 struct AugmentSpec {
     #[serde(default = "yes")]

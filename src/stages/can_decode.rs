@@ -23,9 +23,10 @@ pub const KIND: StageKind = StageKind {
     name: "can_decode",
     inputs: &[InputSlot { name: "input", tables: Some(&["can_frames"]), mode: InputMode::Streamed }],
     parse,
+    keys: super::keys_of::<RawSpec>,
 };
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 struct RawSpec {
     dbc: PathBuf,
@@ -38,7 +39,7 @@ struct RawSpec {
     choices: bool,
 }
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 struct RawKinematics {
     #[serde(default)]
@@ -55,7 +56,7 @@ struct RawKinematics {
     lead_present: Option<RawLead>,
 }
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 struct RawColumn {
     message: String,
@@ -70,7 +71,7 @@ struct RawColumn {
     offset: f64,
 }
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 struct RawLead {
     message: String,

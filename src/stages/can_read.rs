@@ -13,10 +13,10 @@ use crate::config::{Ctx, stage_config};
 use crate::stage::{DriveCtx, Instance, Issue, Out, Port, Progress, Reason, Source, Stage, WorkerCtx};
 
 /// The registry entry.
-pub const KIND: StageKind = StageKind { name: "can_read", inputs: &[], parse };
+pub const KIND: StageKind = StageKind { name: "can_read", inputs: &[], parse, keys: super::keys_of::<CanReadSpec> };
 
 /// `can_read` configuration.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct CanReadSpec {
     /// Globs of the CAN logs in a drive folder (default: the `drives.can` globs).
@@ -36,7 +36,7 @@ pub struct CanReadSpec {
 }
 
 /// What to do with a payload shorter than its length field.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum ShortPayloads {
     /// Skip the line as malformed.

@@ -36,9 +36,10 @@ pub use crate::schema::{clip_fields, clips_schema};
 use crate::stage::{DriveCtx, InputSlot, Instance, Issue, Operator, Out, Port, Reason, Stage, WorkerCtx};
 
 /// The registry entry.
-pub const KIND: StageKind = StageKind { name: "clip", inputs: &[InputSlot::ANY], parse };
+pub const KIND: StageKind =
+    StageKind { name: "clip", inputs: &[InputSlot::ANY], parse, keys: super::keys_of::<ClipSpec> };
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 struct ClipSpec {
     #[serde(default = "default_seconds")]

@@ -48,7 +48,8 @@ use crate::stage::{
 };
 
 /// The registry entry of the reference reader.
-pub const REFERENCE: StageKind = StageKind { name: "event_reference", inputs: &[], parse: parse_reference };
+pub const REFERENCE: StageKind =
+    StageKind { name: "event_reference", inputs: &[], parse: parse_reference, keys: super::keys_of::<ReferenceSpec> };
 
 /// The registry entry of the evaluation.
 pub const EVAL: StageKind = StageKind {
@@ -59,9 +60,10 @@ pub const EVAL: StageKind = StageKind {
         InputSlot { name: "observed", tables: Some(&["event_spans"]), mode: InputMode::Buffered },
     ],
     parse: parse_eval,
+    keys: super::keys_of::<EvalSpec>,
 };
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 struct ReferenceSpec {
     #[serde(default = "default_file")]
@@ -169,7 +171,7 @@ pub fn read_reference(path: &std::path::Path, source: &str) -> Result<RecordBatc
     RecordBatch::try_new(events_schema(), cols).map_err(|e| e.to_string())
 }
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 struct EvalSpec {
     #[serde(default = "default_tolerance")]

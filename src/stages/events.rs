@@ -63,9 +63,10 @@ pub use crate::schema::{event_spans_schema, events_schema};
 use crate::stage::{DriveCtx, InputSlot, Instance, Issue, Operator, Out, Port, Reason, Stage, WorkerCtx};
 
 /// The registry entry.
-pub const KIND: StageKind = StageKind { name: "events", inputs: &[InputSlot::ANY], parse };
+pub const KIND: StageKind =
+    StageKind { name: "events", inputs: &[InputSlot::ANY], parse, keys: super::keys_of::<EventsSpec> };
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 struct EventsSpec {
     #[serde(default)]
@@ -102,7 +103,7 @@ struct RuleSetSpec {
     rules: Vec<RuleSpec>,
 }
 
-#[derive(Debug, Clone, Deserialize, Serialize)]
+#[derive(Debug, Clone, Deserialize, Serialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 struct RuleSpec {
     event: String,

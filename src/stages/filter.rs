@@ -24,9 +24,10 @@ use crate::config::{Ctx, stage_config};
 use crate::stage::{DriveCtx, InputSlot, Instance, Issue, Operator, Out, Port, Reason, Stage, WorkerCtx};
 
 /// The registry entry.
-pub const KIND: StageKind = StageKind { name: "filter", inputs: &[InputSlot::ANY], parse };
+pub const KIND: StageKind =
+    StageKind { name: "filter", inputs: &[InputSlot::ANY], parse, keys: super::keys_of::<FilterSpec> };
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 struct FilterSpec {
     column: String,

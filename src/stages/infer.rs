@@ -57,9 +57,10 @@ use crate::infer::{self, Model, Provider, Runtime, TensorInfo};
 use crate::stage::{DriveCtx, InputSlot, Instance, Issue, Operator, Out, Port, Reason, Stage, WorkerCtx};
 
 /// The registry entry.
-pub const KIND: StageKind = StageKind { name: "infer", inputs: &[InputSlot::ANY], parse };
+pub const KIND: StageKind =
+    StageKind { name: "infer", inputs: &[InputSlot::ANY], parse, keys: super::keys_of::<InferSpec> };
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 struct InferSpec {
     model: PathBuf,
@@ -81,7 +82,7 @@ struct InferSpec {
     group_by: String,
 }
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 struct Feed {
     name: String,
@@ -97,7 +98,7 @@ struct Feed {
     std: Option<[f32; 3]>,
 }
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 struct OutputSpec {
     #[serde(default)]

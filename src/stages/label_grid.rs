@@ -35,12 +35,13 @@ pub const KIND: StageKind = StageKind {
     name: "label_grid",
     inputs: &[InputSlot { name: "input", tables: Some(&["kinematics"]), mode: InputMode::Streamed }],
     parse,
+    keys: super::keys_of::<GridSpec>,
 };
 
 /// Rows per output batch.
 const BATCH_ROWS: usize = 8192;
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 struct GridSpec {
     #[serde(default = "default_fps")]

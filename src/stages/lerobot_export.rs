@@ -34,9 +34,10 @@ use crate::stage::{DriveCtx, InputSlot, Instance, Issue, Operator, Out, Port, Re
 use crate::video::encode::{Mp4Spec, Mp4Writer};
 
 /// The registry entry.
-pub const KIND: StageKind = StageKind { name: "lerobot_export", inputs: &[InputSlot::ANY], parse };
+pub const KIND: StageKind =
+    StageKind { name: "lerobot_export", inputs: &[InputSlot::ANY], parse, keys: super::keys_of::<ExportSpec> };
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 struct ExportSpec {
     #[serde(default = "default_path")]

@@ -37,6 +37,18 @@ pub struct StageKind {
     pub inputs: &'static [InputSlot],
     /// Builds the stage from its keys.
     pub parse: ParseFn,
+    /// The JSON Schema of its own keys (those besides `id`, `type`, `input` / `inputs`), for
+    /// `dashflow pipeline-schema`.
+    pub keys: KeysFn,
+}
+
+/// Writes the JSON Schema of a stage kind's keys (nested types go to the generator's
+/// definitions).
+pub type KeysFn = fn(&mut schemars::SchemaGenerator) -> schemars::Schema;
+
+/// [`KeysFn`] of a kind whose keys deserialize into `T`.
+pub fn keys_of<T: schemars::JsonSchema>(g: &mut schemars::SchemaGenerator) -> schemars::Schema {
+    T::json_schema(g)
 }
 
 /// Every stage kind, in the order `dashflow validate` lists them.

@@ -16,10 +16,11 @@ use crate::sinks::parquet::{DriveWriter, Layout};
 use crate::stage::{DriveCtx, InputSlot, Instance, Issue, Operator, Out, Port, Reason, Stage, WorkerCtx};
 
 /// The registry entry.
-pub const KIND: StageKind = StageKind { name: "parquet_sink", inputs: &[InputSlot::ANY], parse };
+pub const KIND: StageKind =
+    StageKind { name: "parquet_sink", inputs: &[InputSlot::ANY], parse, keys: super::keys_of::<SinkSpec> };
 
 /// `parquet_sink` configuration.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct SinkSpec {
     /// Table (folder) name under the pipeline's output.

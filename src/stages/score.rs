@@ -29,9 +29,10 @@ use crate::metrics::{PREDICTED, Prediction, Row, Scores, Truth};
 use crate::stage::{DriveCtx, InputSlot, Instance, Issue, Operator, Out, Port, Reason, Stage, WorkerCtx};
 
 /// The registry entry.
-pub const KIND: StageKind = StageKind { name: "score", inputs: &[InputSlot::ANY], parse };
+pub const KIND: StageKind =
+    StageKind { name: "score", inputs: &[InputSlot::ANY], parse, keys: super::keys_of::<ScoreSpec> };
 
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 struct ScoreSpec {
     models: Vec<String>,

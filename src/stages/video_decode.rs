@@ -22,10 +22,11 @@ use crate::stage::{CoreBudget, DriveCtx, Instance, Issue, Out, Port, Progress, R
 use crate::video::{Encoding, Resize, VideoError, VideoOptions, VideoReader};
 
 /// The registry entry.
-pub const KIND: StageKind = StageKind { name: "video_decode", inputs: &[], parse };
+pub const KIND: StageKind =
+    StageKind { name: "video_decode", inputs: &[], parse, keys: super::keys_of::<VideoDecodeSpec> };
 
 /// `video_decode` configuration.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct VideoDecodeSpec {
     /// Globs of the video files in a drive folder (default: the `drives.video` globs).
@@ -78,6 +79,19 @@ pub enum Threads {
     Auto,
     /// Fixed.
     Fixed(u32),
+}
+
+impl schemars::JsonSchema for Threads {
+    fn schema_name() -> std::borrow::Cow<'static, str> {
+        "Threads".into()
+    }
+
+    fn json_schema(_: &mut schemars::SchemaGenerator) -> schemars::Schema {
+        schemars::json_schema!({
+            "description": "`auto` (from the run's core budget, per file) or a number of decoder threads",
+            "anyOf": [{"const": "auto"}, {"type": "integer", "minimum": 0}]
+        })
+    }
 }
 
 impl<'de> Deserialize<'de> for Threads {

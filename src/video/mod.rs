@@ -46,7 +46,7 @@ pub struct VideoOptions {
 }
 
 /// What to do with a file's rotation tag (the MP4 track matrix a phone writes).
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Deserialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum Rotation {
     /// Turn the frames as the tag says, as players (and ffmpeg) show them.
@@ -57,7 +57,7 @@ pub enum Rotation {
 }
 
 /// How frames are stored.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Deserialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum Encoding {
     /// Raw RGB bytes, `height * width * 3`.
@@ -70,7 +70,7 @@ pub enum Encoding {
 }
 
 /// How a frame is fitted to the output size.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Deserialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum Resize {
     /// Stretched to the output size, like the paper's square frames.

@@ -91,3 +91,48 @@ fn a_run_into_a_pipe_logs_progress_lines_and_quiet_logs_none() {
     assert!(out.stderr.is_empty(), "{}", String::from_utf8_lossy(&out.stderr));
     assert!(String::from_utf8_lossy(&out.stdout).contains("drives:"), "the summary is still printed");
 }
+
+/// `dashflow pipeline-schema`: every shipped pipeline validates against it (Python `jsonschema`,
+/// the way an editor's YAML language server checks a file), and mistakes that
+/// `dashflow validate` refuses are refused by the schema too.
+#[test]
+fn the_pipeline_schema_accepts_the_shipped_pipelines_and_refuses_mistakes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let schema = tmp.path().join("pipeline.schema.json");
+    std::fs::write(&schema, crate::common::ok(dashflow().arg("pipeline-schema"))).unwrap();
+    let mut good: Vec<PathBuf> = std::fs::read_dir(crate::common::root().join("pipelines"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "yaml"))
+        .collect();
+    good.sort();
+    assert!(good.len() >= 9, "{good:?}");
+    let head = "drives:\n  path: d\noutput:\n  path: o\nstages:\n";
+    let mistakes = [
+        ("typo_key", "  - id: v\n    type: video_decode\n  - id: s\n    type: parquet_sink\n    input: v\n    tabel: t\n"),
+        ("wrong_type", "  - id: v\n    type: video_decode\n    fps: five\n"),
+        ("unknown_kind", "  - id: v\n    type: video_decoder\n"),
+        ("bad_choice", "  - id: r\n    type: can_read\n    format: xml\n"),
+        ("two_inputs", "  - id: v\n    type: video_decode\n  - id: a\n    type: align\n    inputs: { frames: v, kinematic: v }\n"),
+    ];
+    let mut bad = Vec::new();
+    for (name, stages) in mistakes {
+        let p = write_pipeline(tmp.path(), &format!("{name}.yaml"), &format!("{head}{stages}"));
+        let v = dashflow().arg("validate").arg(&p).output().unwrap();
+        assert_eq!(v.status.code(), Some(2), "{name}: dashflow validate accepts it");
+        bad.push(p);
+    }
+    let top = write_pipeline(tmp.path(), "top_typo.yaml", &format!("{head}  - id: r\n    type: can_read\nstage: []\n"));
+    bad.push(top);
+    let out = Command::new("python3")
+        .arg(crate::common::root().join("tests/py/check_pipeline_schema.py"))
+        .arg(&schema)
+        .args(&good)
+        .arg("--bad")
+        .args(&bad)
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{text}{}", String::from_utf8_lossy(&out.stderr));
+    eprintln!("{text}");
+}
