@@ -8,6 +8,7 @@ pub mod engine;
 pub mod events;
 pub mod expr;
 pub mod infer;
+pub mod inspect;
 pub mod labels;
 pub mod metrics;
 pub mod offsets;

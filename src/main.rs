@@ -160,6 +160,26 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// What a drive, a folder of drives or one file holds: per video file its container, codec,
+    /// size, frame rate, duration, start time (and where it came from) and faults; per CAN log
+    /// its format, frames, time span, message ids with their rates, and gaps; per drive the
+    /// overlap of video and CAN.
+    Inspect {
+        /// A video file, a CAN log, a drive folder or a folder of drives.
+        path: PathBuf,
+        /// Check the CAN ids against this DBC.
+        #[arg(long)]
+        dbc: Option<PathBuf>,
+        /// Check the CAN ids against the DBC of this pipeline's `can_decode` stage.
+        #[arg(long, conflicts_with = "dbc")]
+        pipeline: Option<PathBuf>,
+        /// A silence between two CAN frames longer than this is a gap (seconds).
+        #[arg(long, default_value_t = 1.0)]
+        gap_s: f64,
+        /// Print JSON instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
     /// Print the JSON Schema of pipeline files (for editors: completion and checks of stage
     /// types and keys as one types; see docs/PIPELINES.md).
     PipelineSchema,
@@ -424,6 +444,25 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
             }
             for f in &s.files {
                 eprintln!("wrote {}", f.display());
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Cmd::Inspect { path, dbc, pipeline, gap_s, json } => {
+            let dbc = match (dbc, pipeline) {
+                (Some(d), _) => Some(d),
+                (None, Some(p)) => Some(dashflow::plan::dbc_of(&p).map_err(anyhow::Error::msg)?),
+                (None, None) => None,
+            };
+            let dbc = match dbc {
+                Some(d) => Some(Arc::new(Database::load(&d).with_context(|| format!("loading {}", d.display()))?)),
+                None => None,
+            };
+            let opts = dashflow::inspect::Options { dbc, gap_s, ..Default::default() };
+            let report = dashflow::inspect::inspect(&path, &opts).map_err(anyhow::Error::msg)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report).expect("json"));
+            } else {
+                print!("{report}");
             }
             Ok(ExitCode::SUCCESS)
         }

@@ -22,6 +22,27 @@ struct OutputSpec {
     path: PathBuf,
 }
 
+/// The DBC file of the first `can_decode` stage of the pipeline at `path` (environment
+/// variables expanded, resolved against the file's folder), without validating the rest.
+pub fn dbc_of(path: &Path) -> Result<PathBuf, String> {
+    let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let mut node = yaml::parse(&text)
+        .map_err(|e| format!("{}:{}:{}: {}", path.display(), e.pos.line, e.pos.col, e.message))?
+        .ok_or_else(|| format!("{}: empty pipeline file", path.display()))?;
+    yaml::expand_env(&mut node, &|k| std::env::var(k).ok(), &mut Vec::new());
+    let stages: &[Node] = match node.get("stages").map(|(_, v)| &v.kind) {
+        Some(NodeKind::Seq(items)) => items,
+        _ => &[],
+    };
+    let dbc = stages
+        .iter()
+        .filter(|s| s.get("type").and_then(|(_, t)| t.as_str()) == Some("can_decode"))
+        .find_map(|s| s.get("dbc").and_then(|(_, d)| d.as_str().map(String::from)))
+        .ok_or_else(|| format!("{}: no `can_decode` stage with a `dbc`", path.display()))?;
+    let dir = path.parent().unwrap_or(Path::new("."));
+    Ok(crate::config::normalize(&dir.join(dbc)))
+}
+
 /// The JSON Schema (draft 07) of a pipeline file, from the configuration types themselves:
 /// the top-level keys, the `drives` and `output` sections, and per stage kind (selected by
 /// `type`) its keys with their types, defaults and allowed values. What `dashflow

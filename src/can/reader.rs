@@ -300,6 +300,14 @@ impl LogReader {
         &self.report
     }
 
+    /// The format of the file (as detected, or as given).
+    pub fn format(&self) -> LogFormat {
+        match self.format {
+            Parsed::Strym(..) => LogFormat::StrymCsv,
+            Parsed::Candump => LogFormat::Candump,
+        }
+    }
+
     /// The file being read.
     pub fn path(&self) -> &Path {
         &self.path

@@ -1017,7 +1017,7 @@ fn moov_box(path: &Path) -> Option<(std::fs::File, Option<std::ops::Range<u64>>)
 
 /// For an ISO base media file, whether a top-level `moov` box is present; `None` for other
 /// files.
-fn iso_bmff_has_moov(path: &Path) -> Option<bool> {
+pub fn iso_bmff_has_moov(path: &Path) -> Option<bool> {
     moov_box(path).map(|(_, moov)| moov.is_some())
 }
 

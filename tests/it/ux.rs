@@ -109,11 +109,17 @@ fn the_pipeline_schema_accepts_the_shipped_pipelines_and_refuses_mistakes() {
     assert!(good.len() >= 9, "{good:?}");
     let head = "drives:\n  path: d\noutput:\n  path: o\nstages:\n";
     let mistakes = [
-        ("typo_key", "  - id: v\n    type: video_decode\n  - id: s\n    type: parquet_sink\n    input: v\n    tabel: t\n"),
+        (
+            "typo_key",
+            "  - id: v\n    type: video_decode\n  - id: s\n    type: parquet_sink\n    input: v\n    tabel: t\n",
+        ),
         ("wrong_type", "  - id: v\n    type: video_decode\n    fps: five\n"),
         ("unknown_kind", "  - id: v\n    type: video_decoder\n"),
         ("bad_choice", "  - id: r\n    type: can_read\n    format: xml\n"),
-        ("two_inputs", "  - id: v\n    type: video_decode\n  - id: a\n    type: align\n    inputs: { frames: v, kinematic: v }\n"),
+        (
+            "two_inputs",
+            "  - id: v\n    type: video_decode\n  - id: a\n    type: align\n    inputs: { frames: v, kinematic: v }\n",
+        ),
     ];
     let mut bad = Vec::new();
     for (name, stages) in mistakes {
@@ -135,4 +141,84 @@ fn the_pipeline_schema_accepts_the_shipped_pipelines_and_refuses_mistakes() {
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{text}{}", String::from_utf8_lossy(&out.stderr));
     eprintln!("{text}");
+}
+
+/// `dashflow inspect` on generated drives with faults, against what the generator wrote
+/// (`synth.json`) and what ffprobe reads from the same files.
+#[test]
+fn inspect_reports_what_the_drives_hold_and_their_faults() {
+    let tmp = tempfile::tempdir().unwrap();
+    let fleet = tmp.path().join("fleet");
+    let video = dashflow::synth::VideoSpec { width: 320, height: 192, fps: 10, file_seconds: 10 };
+    let cfg = dashflow::synth::SynthConfig {
+        drives: 2,
+        minutes: 0.5,
+        seed: 8,
+        faults: true,
+        video: Some(video),
+        ..Default::default()
+    };
+    dashflow::synth::generate(&fleet, &cfg).unwrap();
+    let dbc = fleet.join("dashflow_synth.dbc");
+    let text = crate::common::ok(dashflow().arg("inspect").arg(&fleet).arg("--dbc").arg(&dbc).arg("--json"));
+    let report: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let drives = report["drives"].as_array().unwrap();
+    assert_eq!(drives.len(), 2, "{text}");
+    for d in drives {
+        let dir = PathBuf::from(d["dir"].as_str().unwrap());
+        let truth: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("synth.json")).unwrap()).unwrap();
+        assert_eq!(d["camera_offset_ns"], truth["camera_offset_ns"]);
+        let files: Vec<&serde_json::Value> =
+            truth["video"]["files"].as_array().unwrap().iter().filter(|f| f["missing"] != true).collect();
+        let videos = d["videos"].as_array().unwrap();
+        assert_eq!(videos.len(), files.len(), "{d}");
+        for (v, f) in videos.iter().zip(&files) {
+            assert!(v["path"].as_str().unwrap().ends_with(f["file"].as_str().unwrap()), "start order: {d}");
+            assert_eq!(v["start_ns"], f["start_ns"], "{v}");
+            assert_eq!(v["start_from"], "file name");
+            let faults = v["faults"].as_array().unwrap();
+            let cut = faults.iter().any(|x| x.as_str().unwrap().starts_with("no moov index"));
+            if cut {
+                continue;
+            }
+            assert!(faults.is_empty(), "{v}");
+            // What ffprobe reads from the file.
+            let probe = std::process::Command::new("ffprobe")
+                .args(["-v", "error", "-select_streams", "v:0", "-show_entries"])
+                .args(["stream=width,height,avg_frame_rate:format=duration", "-of", "json"])
+                .arg(v["path"].as_str().unwrap())
+                .output()
+                .unwrap();
+            let p: serde_json::Value = serde_json::from_slice(&probe.stdout).unwrap();
+            assert_eq!(v["width"], p["streams"][0]["width"], "{v}");
+            assert_eq!(v["height"], p["streams"][0]["height"], "{v}");
+            let (n, den) = p["streams"][0]["avg_frame_rate"].as_str().unwrap().split_once('/').unwrap();
+            let fps = n.parse::<f64>().unwrap() / den.parse::<f64>().unwrap();
+            assert!((v["fps"].as_f64().unwrap() - fps).abs() < 0.01, "{v} / {p}");
+            let dur: f64 = p["format"]["duration"].as_str().unwrap().parse().unwrap();
+            assert!((v["duration_s"].as_f64().unwrap() - dur).abs() < 0.15, "{v} / {p}");
+            assert!(v["codec"].as_str().unwrap().starts_with("H.264"), "{v}");
+        }
+        let can = &d["can_logs"][0];
+        assert!(can["bad_lines"].as_u64().unwrap() > 0, "the faults' malformed lines: {can}");
+        let known = can["ids_known"].as_u64().unwrap();
+        assert!(known >= 3 && known <= can["ids"].as_array().unwrap().len() as u64, "{can}");
+        let ids = can["ids"].as_array().unwrap();
+        let speed = ids.iter().find(|i| i["message"] == "SPEED").unwrap();
+        assert!(speed["rate_hz"].as_f64().unwrap() > 1.0, "{speed}");
+        let frames: u64 = ids.iter().map(|i| i["frames"].as_u64().unwrap()).sum();
+        assert_eq!(frames, can["frames"].as_u64().unwrap());
+        assert!(d["overlap_s"].as_f64().unwrap() > 10.0, "{d}");
+    }
+    // The first drive's missing file is a gap between its files; the last drive's cut file is
+    // reported with what a run would salvage.
+    assert!(!drives[0]["video_gaps"].as_array().unwrap().is_empty(), "{}", drives[0]);
+    let last = drives[1]["videos"].as_array().unwrap().last().unwrap();
+    assert!(last["faults"][0].as_str().unwrap().contains("can be salvaged"), "{last}");
+    // The table form names the same things.
+    let table = crate::common::ok(dashflow().arg("inspect").arg(&fleet).arg("--dbc").arg(&dbc));
+    for part in ["drive drive_000", "H.264", "(file name)", "no video for", "no moov index", "SPEED"] {
+        assert!(table.contains(part), "{part}: {table}");
+    }
 }
