@@ -139,6 +139,9 @@ pub struct DriveReport {
     /// Silences of more than a second between one video file's end and the next one's start
     /// (camera clock).
     pub video_gaps: Vec<Gap>,
+    /// The spans where both exist, on the CAN clock, ns: video files less than a second apart
+    /// joined, cut to the CAN logs' spans.
+    pub both: Vec<(i64, i64)>,
 }
 
 /// What a path holds.
@@ -220,7 +223,8 @@ fn metadata_value(dir: &Path, opts: &Options, key: &str) -> Option<serde_json::V
     })
 }
 
-fn drive(dir: &Path, files: Vec<PathBuf>, opts: &Options) -> DriveReport {
+/// The report of the drive in `dir` made of `files` (video files and CAN logs, by extension).
+pub fn drive(dir: &Path, files: Vec<PathBuf>, opts: &Options) -> DriveReport {
     let mut r = DriveReport {
         drive: dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
         dir: dir.to_path_buf(),
@@ -255,9 +259,21 @@ fn drive(dir: &Path, files: Vec<PathBuf>, opts: &Options) -> DriveReport {
     // (+ 0.0: an empty sum is -0.0.)
     r.video_s = r.videos.iter().filter_map(|v| v.duration_s).sum::<f64>() + 0.0;
     r.can_s = can.iter().map(|(a, b)| (b - a) as f64 / 1e9).sum::<f64>() + 0.0;
+    // Video files less than a second apart make one span.
+    let mut joined: Vec<(i64, i64)> = Vec::new();
+    for &(a, b) in &video {
+        match joined.last_mut() {
+            Some(last) if a - last.1 <= 1_000_000_000 => last.1 = last.1.max(b),
+            _ => joined.push((a, b)),
+        }
+    }
+    r.both = joined
+        .iter()
+        .flat_map(|v| can.iter().map(move |c| (v.0.max(c.0), v.1.min(c.1))))
+        .filter(|(a, b)| b > a)
+        .collect();
     if !video.is_empty() && !can.is_empty() {
-        let ns: i64 = video.iter().flat_map(|v| can.iter().map(move |c| (v.1.min(c.1) - v.0.max(c.0)).max(0))).sum();
-        r.overlap_s = Some(ns as f64 / 1e9);
+        r.overlap_s = Some(r.both.iter().map(|(a, b)| (b - a) as f64 / 1e9).sum::<f64>() + 0.0);
     }
     r
 }

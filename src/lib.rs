@@ -7,6 +7,7 @@ pub mod drive;
 pub mod engine;
 pub mod events;
 pub mod expr;
+pub mod forecast;
 pub mod infer;
 pub mod inspect;
 pub mod labels;

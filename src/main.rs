@@ -76,6 +76,22 @@ enum Cmd {
         #[arg(long)]
         cores: Option<usize>,
     },
+    /// A dry run: list the drives with their seconds of video and CAN, the frames and clips the
+    /// pipeline will make, and (from a run over its smallest drive into a temporary folder) the
+    /// estimated output size and run time and the problems met, before any work starts.
+    Plan {
+        /// The pipeline YAML.
+        pipeline: PathBuf,
+        /// Workers the estimate is for (default: the number of cores).
+        #[arg(short, long)]
+        workers: Option<usize>,
+        /// Do not run the sample drive (no estimates).
+        #[arg(long)]
+        no_sample: bool,
+        /// Print JSON instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
     /// Estimate every drive's camera-to-CAN clock offset (the pipeline's `align` stage with
     /// `offset: auto`) and print them, without building the dataset.
     Align {
@@ -377,6 +393,20 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
             let summary = summary.context("run failed")?;
             if process == 0 {
                 println!("{summary}");
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Cmd::Plan { pipeline, workers, no_sample, json } => {
+            if let Err(d) = dashflow::plan::load(&pipeline) {
+                eprintln!("{d}");
+                return Ok(ExitCode::from(2));
+            }
+            let workers = workers.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+            let f = dashflow::forecast::forecast(&pipeline, workers, !no_sample).map_err(anyhow::Error::msg)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&f).expect("json"));
+            } else {
+                print!("{f}");
             }
             Ok(ExitCode::SUCCESS)
         }

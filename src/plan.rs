@@ -25,15 +25,7 @@ struct OutputSpec {
 /// The DBC file of the first `can_decode` stage of the pipeline at `path` (environment
 /// variables expanded, resolved against the file's folder), without validating the rest.
 pub fn dbc_of(path: &Path) -> Result<PathBuf, String> {
-    let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
-    let mut node = yaml::parse(&text)
-        .map_err(|e| format!("{}:{}:{}: {}", path.display(), e.pos.line, e.pos.col, e.message))?
-        .ok_or_else(|| format!("{}: empty pipeline file", path.display()))?;
-    yaml::expand_env(&mut node, &|k| std::env::var(k).ok(), &mut Vec::new());
-    let stages: &[Node] = match node.get("stages").map(|(_, v)| &v.kind) {
-        Some(NodeKind::Seq(items)) => items,
-        _ => &[],
-    };
+    let stages = stage_nodes(path)?;
     let dbc = stages
         .iter()
         .filter(|s| s.get("type").and_then(|(_, t)| t.as_str()) == Some("can_decode"))
@@ -41,6 +33,20 @@ pub fn dbc_of(path: &Path) -> Result<PathBuf, String> {
         .ok_or_else(|| format!("{}: no `can_decode` stage with a `dbc`", path.display()))?;
     let dir = path.parent().unwrap_or(Path::new("."));
     Ok(crate::config::normalize(&dir.join(dbc)))
+}
+
+/// The stages of the pipeline file at `path` as YAML nodes (environment variables expanded),
+/// without validating them.
+pub fn stage_nodes(path: &Path) -> Result<Vec<Node>, String> {
+    let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let mut node = yaml::parse(&text)
+        .map_err(|e| format!("{}:{}:{}: {}", path.display(), e.pos.line, e.pos.col, e.message))?
+        .ok_or_else(|| format!("{}: empty pipeline file", path.display()))?;
+    yaml::expand_env(&mut node, &|k| std::env::var(k).ok(), &mut Vec::new());
+    Ok(match node.get("stages").map(|(_, v)| v.kind.clone()) {
+        Some(NodeKind::Seq(items)) => items,
+        _ => Vec::new(),
+    })
 }
 
 /// The JSON Schema (draft 07) of a pipeline file, from the configuration types themselves:
@@ -163,8 +169,37 @@ struct Top<'n> {
     stages: Option<&'n Node>,
 }
 
+/// Changes to a pipeline file's `output` and `drives` made when loading it (for a dry run over a
+/// sample of its drives).
+#[derive(Debug, Clone, Default)]
+pub struct Overrides {
+    /// Another output folder.
+    pub output: Option<PathBuf>,
+    /// Only these drives (globs over drive folder or file names), instead of `drives.include`.
+    pub include: Option<Vec<String>>,
+}
+
+/// [`load`] with `overrides` applied.
+pub fn load_with(file: &Path, overrides: &Overrides) -> Result<Pipeline, Diagnostics> {
+    let text = std::fs::read_to_string(file).map_err(|e| Diagnostics {
+        file: file.into(),
+        items: vec![Diagnostic { pos: None, stage: None, message: format!("cannot read the pipeline file: {e}") }],
+    })?;
+    load_str_with(&text, file, &|k| std::env::var(k).ok(), overrides)
+}
+
 /// Validates pipeline text; `file` locates relative paths and names the file in messages.
 pub fn load_str(text: &str, file: &Path, env: &dyn Fn(&str) -> Option<String>) -> Result<Pipeline, Diagnostics> {
+    load_str_with(text, file, env, &Overrides::default())
+}
+
+/// [`load_str`] with `overrides` applied.
+pub fn load_str_with(
+    text: &str,
+    file: &Path,
+    env: &dyn Fn(&str) -> Option<String>,
+    overrides: &Overrides,
+) -> Result<Pipeline, Diagnostics> {
     let mut problems = Problems::default();
     let fail = |problems: Problems| Diagnostics { file: file.into(), items: problems.items };
     let mut root = match yaml::parse(text) {
@@ -189,7 +224,13 @@ pub fn load_str(text: &str, file: &Path, env: &dyn Fn(&str) -> Option<String>) -
     }
     let dir = file.parent().map(Path::to_path_buf).unwrap_or_default();
     let dir = if dir.as_os_str().is_empty() { PathBuf::from(".") } else { dir };
-    let Some(top) = top_level(&root, &dir, &mut problems) else { return Err(fail(problems)) };
+    let Some(mut top) = top_level(&root, &dir, &mut problems) else { return Err(fail(problems)) };
+    if let Some(o) = &overrides.output {
+        top.output = Some(o.clone());
+    }
+    if let (Some(inc), Some(d)) = (&overrides.include, top.drives.as_mut()) {
+        d.include = inc.clone();
+    }
     let start = Pos { line: 1, col: 1 };
     let drives = top.drives.clone().unwrap_or_else(placeholder_drives);
     let output = top.output.clone().unwrap_or_default();

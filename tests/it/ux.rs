@@ -222,3 +222,101 @@ fn inspect_reports_what_the_drives_hold_and_their_faults() {
         assert!(table.contains(part), "{part}: {table}");
     }
 }
+
+/// Rows of the part files of `table` for `drive` (any split).
+fn drive_rows(table: &Path, drive: &str) -> usize {
+    let mut n = 0;
+    let mut dirs = vec![table.to_path_buf()];
+    while let Some(d) = dirs.pop() {
+        for e in std::fs::read_dir(&d).unwrap().map(|e| e.unwrap().path()) {
+            if e.is_dir() {
+                dirs.push(e);
+            } else if e.extension().is_some_and(|x| x == "parquet") && d.ends_with(format!("drive={drive}")) {
+                let r = parquet::file::reader::SerializedFileReader::new(std::fs::File::open(&e).unwrap()).unwrap();
+                n += parquet::file::reader::FileReader::metadata(&r).file_metadata().num_rows() as usize;
+            }
+        }
+    }
+    n
+}
+
+/// `dashflow plan` of the shipped dataset pipeline over generated drives with faults, then the
+/// real run: the plan's sample drive wrote what the run writes for that drive, its problems are
+/// the run's for that drive, and no drive makes more clips than the plan allows.
+#[test]
+fn plan_forecasts_the_run_from_a_sample_drive() {
+    let tmp = tempfile::tempdir().unwrap();
+    let fleet = tmp.path().join("fleet");
+    let video = dashflow::synth::VideoSpec { width: 320, height: 192, fps: 10, file_seconds: 30 };
+    let cfg = dashflow::synth::SynthConfig {
+        drives: 3,
+        minutes: 1.5,
+        seed: 12,
+        faults: true,
+        video: Some(video),
+        ..Default::default()
+    };
+    dashflow::synth::generate(&fleet, &cfg).unwrap();
+    let out = tmp.path().join("out");
+    let shipped = crate::common::root().join("pipelines/dataset.yaml");
+    let env = |c: &mut Command| {
+        c.env("DASHFLOW_SYNTH", &fleet).env("DASHFLOW_OUT", &out);
+    };
+    let mut plan = dashflow();
+    env(plan.arg("plan").arg(&shipped).arg("--json"));
+    let text = crate::common::ok(&mut plan);
+    let f: serde_json::Value = serde_json::from_str(&text).unwrap();
+    assert!(!out.exists(), "a plan writes nothing into the output");
+    let drives = f["drives"].as_array().unwrap();
+    assert_eq!(drives.len(), 3, "{text}");
+    let mut run = dashflow();
+    env(run.arg("run").arg(&shipped));
+    crate::common::ok(&mut run);
+    let s = crate::common::summary(&out);
+    for d in drives {
+        let video_s = d["video_s"].as_f64().unwrap();
+        assert_eq!(d["frames"].as_u64().unwrap(), (video_s * 5.0).floor() as u64, "{d}");
+    }
+    // Full windows inside the seconds of both: at most what the plan counts (a gap splits a
+    // span into blocks, which can only lose windows).
+    let planned: u64 = drives.iter().map(|d| d["clips"].as_u64().unwrap()).sum();
+    let made = s["clips"].as_u64().unwrap_or_else(|| panic!("{s}"));
+    assert!(made > 0 && made <= planned, "{made} clips made, {planned} planned: {text}");
+    let sample = &f["sample"];
+    let id = sample["drive"].as_str().unwrap();
+    for table in ["frames", "clips", "coverage"] {
+        assert_eq!(
+            sample["rows"][table].as_u64().unwrap_or(0) as usize,
+            drive_rows(&out.join(table), id),
+            "{table}: {sample}"
+        );
+    }
+    let mut reasons: Vec<String> = sample["problems"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| p.as_str().unwrap().split(':').next().unwrap().to_string())
+        .collect();
+    let mut run_reasons: Vec<String> = s["issues"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|i| i["drive"] == id)
+        .map(|i| i["reason"].as_str().unwrap().to_string())
+        .collect();
+    reasons.sort();
+    run_reasons.sort();
+    assert_eq!(reasons, run_reasons, "{sample}");
+    assert!(
+        f["estimated_wall_s"].as_f64().unwrap() > 0.0 && f["estimated_output_bytes"].as_u64().unwrap() > 0,
+        "{text}"
+    );
+    // The table form.
+    let mut plan = dashflow();
+    env(plan.arg("plan").arg(&shipped));
+    let table = crate::common::ok(&mut plan);
+    eprintln!("{table}");
+    for part in ["drive_000", "video frames, at most", "sample: ", "estimate: "] {
+        assert!(table.contains(part), "{part}: {table}");
+    }
+}
