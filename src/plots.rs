@@ -84,7 +84,7 @@ pub fn label_figures(desc: &Value, dir: &Path) -> Result<Vec<PathBuf>, String> {
 fn histogram_figure(desc: &Value, label: &str, unit: &str, path: &Path) -> Result<bool, String> {
     let series: Vec<(&str, Vec<f64>, Vec<f64>)> =
         splits(desc).into_iter().filter_map(|(s, v)| shares(&v["labels"][label]).map(|(e, f)| (s, e, f))).collect();
-    let Some((_, edges, _)) = series.first() else { return Ok(false) };
+    let Some((_, edges, _)) = series.first() else { return empty_figure(label, path) };
     let (x0, x1) = (edges[0], *edges.last().expect("edges"));
     let top = series.iter().flat_map(|s| s.2.iter().copied()).fold(0.0, f64::max).max(1e-6) * 1.1;
     let floor = series.iter().flat_map(|s| s.2.iter().copied()).filter(|f| *f > 0.0).fold(1.0, f64::min) / 2.0;
@@ -146,6 +146,18 @@ fn histogram_figure(desc: &Value, label: &str, unit: &str, path: &Path) -> Resul
     Ok(true)
 }
 
+/// A label no split has a value of: a figure that says so (one figure per label, always).
+fn empty_figure(label: &str, path: &Path) -> Result<bool, String> {
+    let root = BitMapBackend::new(path, FIGURE).into_drawing_area();
+    let e = draw_err(path);
+    root.fill(&WHITE).map_err(&e)?;
+    let style = ("sans-serif", 24).into_font().color(&BLACK);
+    root.draw_text(&format!("{label}: no frame has a value (no split)"), &style, (40, FIGURE.1 as i32 / 2))
+        .map_err(&e)?;
+    root.present().map_err(&e)?;
+    Ok(true)
+}
+
 /// Lead present: the share of frames with and without a lead car, per split, linear and log.
 fn lead_figure(desc: &Value, path: &Path) -> Result<bool, String> {
     let bars: Vec<(&str, f64, f64)> = splits(desc)
@@ -157,7 +169,7 @@ fn lead_figure(desc: &Value, path: &Path) -> Result<bool, String> {
         })
         .collect();
     if bars.is_empty() {
-        return Ok(false);
+        return empty_figure("lead_present", path);
     }
     let floor = bars.iter().flat_map(|b| [b.1, b.2]).filter(|f| *f > 0.0).fold(1.0, f64::min) / 2.0;
     let root = BitMapBackend::new(path, FIGURE).into_drawing_area();

@@ -14,3 +14,4 @@ mod run;
 mod synth;
 mod ux;
 mod video;
+mod walkthrough;
