@@ -16,6 +16,7 @@ pub mod offsets;
 pub mod plan;
 pub mod plots;
 pub mod progress;
+pub mod reference;
 pub mod schema;
 pub mod sinks;
 pub mod spill;

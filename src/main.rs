@@ -198,7 +198,11 @@ enum Cmd {
     },
     /// Print the JSON Schema of pipeline files (for editors: completion and checks of stage
     /// types and keys as one types; see docs/PIPELINES.md).
-    PipelineSchema,
+    PipelineSchema {
+        /// Print the reference of every stage kind and key as Markdown instead.
+        #[arg(long)]
+        markdown: bool,
+    },
     /// Print the contract of a table schema (what schemas/<table>.json holds).
     Schema {
         /// Table: can_frames, can_signals, kinematics or quarantine.
@@ -496,7 +500,11 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
-        Cmd::PipelineSchema => {
+        Cmd::PipelineSchema { markdown: true } => {
+            print!("{}", dashflow::reference::markdown());
+            Ok(ExitCode::SUCCESS)
+        }
+        Cmd::PipelineSchema { markdown: false } => {
             println!("{}", serde_json::to_string_pretty(&dashflow::plan::json_schema()).expect("json"));
             Ok(ExitCode::SUCCESS)
         }

@@ -15,6 +15,7 @@ use crate::config::{Ctx, Diagnostic, Diagnostics, DriveLayout, DrivesSpec, Probl
 use crate::stage::{InputMode, InputSlot, Port, Stage};
 use crate::stages::{self, StageKind};
 
+/// The `output` section.
 #[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 struct OutputSpec {
@@ -56,8 +57,10 @@ pub fn stage_nodes(path: &Path) -> Result<Vec<Node>, String> {
 pub fn json_schema() -> serde_json::Value {
     use serde_json::{Value, json};
     let mut g = schemars::generate::SchemaSettings::draft07().into_generator();
-    let drives = g.subschema_for::<DrivesSpec>().to_value();
-    let output = g.subschema_for::<OutputSpec>().to_value();
+    let mut drives = g.subschema_for::<DrivesSpec>().to_value();
+    drives["description"] = json!("Where the drives are and how their files are recognised.");
+    let mut output = g.subschema_for::<OutputSpec>().to_value();
+    output["description"] = json!("Where the tables are written.");
     let kinds = stages::registry();
     let mut cases = Vec::new();
     for k in kinds {
@@ -78,8 +81,12 @@ pub fn json_schema() -> serde_json::Value {
         if !k.inputs.is_empty() {
             let slots: serde_json::Map<String, Value> =
                 k.inputs.iter().map(|i| (i.name.to_string(), port.clone())).collect();
-            props
-                .insert("inputs".into(), json!({"type": "object", "properties": slots, "additionalProperties": false}));
+            let names: Vec<&str> = k.inputs.iter().map(|i| i.name).collect();
+            let about = format!("The inputs by name ({}): each an earlier stage's output.", names.join(", "));
+            props.insert(
+                "inputs".into(),
+                json!({"type": "object", "properties": slots, "additionalProperties": false, "description": about}),
+            );
         }
         obj.insert("additionalProperties".into(), Value::Bool(false));
         obj.insert("title".into(), json!(format!("`{}` stage", k.name)));
@@ -99,11 +106,11 @@ pub fn json_schema() -> serde_json::Value {
         "additionalProperties": false,
         "required": ["drives", "output", "stages"],
         "properties": {
-            "name": {"type": "string"},
-            "description": {"type": "string"},
+            "name": {"type": "string", "description": "The pipeline's name (default: the file's stem)."},
+            "description": {"type": "string", "description": "What the pipeline is for."},
             "drives": drives,
             "output": output,
-            "stages": {"type": "array", "items": stage},
+            "stages": {"type": "array", "items": stage, "description": "The stages, in order: each reads the drives or earlier stages' outputs."},
         },
         "definitions": g.take_definitions(true),
     })

@@ -126,26 +126,37 @@ impl LabelSpec {
 #[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 struct AlignSpec {
+    /// Camera clock minus CAN clock, seconds, for every drive (a drive's own `camera_offset_ns` in its offset file wins).
     #[serde(default)]
     camera_offset_s: f64,
+    /// Per-drive JSON file with `camera_offset_ns` (default: `drives.metadata`).
     #[serde(default)]
     offset_file: Option<String>,
+    /// Frame rate of the input frames (default: what the frames' schema says).
     #[serde(default)]
     fps: Option<f64>,
+    /// A label is null where its samples are further apart than this many of its mean periods.
     #[serde(default = "default_gap_periods")]
     gap_periods: f64,
+    /// Or one threshold for every label, seconds (instead of `gap_periods`).
     #[serde(default)]
     max_gap_s: Option<f64>,
+    /// A relative speed of magnitude below this is `steady` in `lead_rel_speed_class`, km/h.
     #[serde(default = "default_class_kmh")]
     rel_speed_class_kmh: f64,
+    /// No kinematics row for longer than this ends a usable block, seconds.
     #[serde(default = "default_can_gap_s")]
     can_gap_s: f64,
+    /// `auto`: estimate each drive's camera offset from its frames and CAN.
     #[serde(default)]
     offset: Option<OffsetMode>,
+    /// With `offset: auto`: the search range around `camera_offset_s`, seconds.
     #[serde(default = "default_search_s")]
     search_s: f64,
+    /// With `offset: auto`: an estimate is applied only above this confidence.
     #[serde(default = "default_min_confidence")]
     min_confidence: f64,
+    /// With `offset: auto`, for a drive whose estimate is not confident: `none` (its frames stay unlabelled) or `configured` (`camera_offset_s`).
     #[serde(default)]
     fallback: Fallback,
 }

@@ -43,10 +43,13 @@ pub const KIND: StageKind = StageKind {
 #[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 struct AugmentSpec {
+    /// Add each clip mirrored left to right, yaw rate negated.
     #[serde(default = "yes")]
     flip: bool,
+    /// Add each clip in reverse frame order, only `lead_present` and `lead_distance_m` kept.
     #[serde(default = "yes")]
     reverse: bool,
+    /// Augment only the clips of these splits (default: every clip).
     #[serde(default)]
     splits: Option<Vec<String>>,
 }

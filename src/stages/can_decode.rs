@@ -29,9 +29,12 @@ pub const KIND: StageKind = StageKind {
 #[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 struct RawSpec {
+    /// The DBC file (relative to the pipeline file).
     dbc: PathBuf,
+    /// Decode only frames of these buses (default: all).
     #[serde(default)]
     buses: Option<Vec<u8>>,
+    /// Build the paper's kinematics table: which message and signal gives each label.
     #[serde(default)]
     kinematics: Option<RawKinematics>,
     /// A `label` column in the signals table: the name the DBC's value table gives each value.
@@ -42,16 +45,22 @@ struct RawSpec {
 #[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 struct RawKinematics {
+    /// Take the kinematics only from these buses (default: the stage's `buses`).
     #[serde(default)]
     buses: Option<Vec<u8>>,
+    /// The signal of the car's speed.
     #[serde(default)]
     speed_kmh: Option<RawColumn>,
+    /// The signal of the yaw rate.
     #[serde(default)]
     yaw_rate_dps: Option<RawColumn>,
+    /// The signal of the distance to the lead car.
     #[serde(default)]
     lead_distance_m: Option<RawColumn>,
+    /// The signal of the lead car's speed relative to the car's.
     #[serde(default)]
     lead_rel_speed_kmh: Option<RawColumn>,
+    /// The signal whose value says whether a lead car is present.
     #[serde(default)]
     lead_present: Option<RawLead>,
 }
@@ -59,7 +68,9 @@ struct RawKinematics {
 #[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 struct RawColumn {
+    /// The DBC message.
     message: String,
+    /// The signal of that message.
     signal: String,
     /// The unit the signal is in (default: the DBC's); converted to the column's unit.
     #[serde(default)]
@@ -67,6 +78,7 @@ struct RawColumn {
     /// Extra factor applied after unit conversion (for example -1 to flip a sign convention).
     #[serde(default = "one")]
     scale: f64,
+    /// Added after the unit conversion and `scale`.
     #[serde(default)]
     offset: f64,
 }
@@ -74,8 +86,11 @@ struct RawColumn {
 #[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 struct RawLead {
+    /// The DBC message.
     message: String,
+    /// The signal of that message.
     signal: String,
+    /// No lead car where the signal is at least this (the radar's "nothing" distance).
     no_lead_at_least: f64,
 }
 

@@ -42,10 +42,13 @@ pub const KIND: StageKind =
 #[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 struct ClipSpec {
+    /// Window length, seconds (the paper's 40 s).
     #[serde(default = "default_seconds")]
     seconds: f64,
+    /// Seconds from one window's start to the next (default: `seconds`, no overlap).
     #[serde(default)]
     stride_s: Option<f64>,
+    /// Frame rate of the input (default: what the frames' schema says).
     #[serde(default)]
     fps: Option<f64>,
 }

@@ -66,8 +66,10 @@ pub const EVAL: StageKind = StageKind {
 #[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 struct ReferenceSpec {
+    /// The reference events file in each drive's folder (`event`, `start`, `end`).
     #[serde(default = "default_file")]
     file: String,
+    /// The reference's name in the matches table.
     #[serde(default = "default_source")]
     source: String,
 }
@@ -174,6 +176,7 @@ pub fn read_reference(path: &std::path::Path, source: &str) -> Result<RecordBatc
 #[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 struct EvalSpec {
+    /// Start and end errors up to this many seconds count as on time.
     #[serde(default = "default_tolerance")]
     tolerance_s: f64,
 }

@@ -69,24 +69,34 @@ pub const KIND: StageKind =
 #[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 struct EventsSpec {
+    /// Take `rate_hz`, `derive` and `rules` from the first `events` stage of another pipeline file (`file.yaml`, or `file.yaml#id` for a stage by id).
     #[serde(default)]
     rules_from: Option<String>,
+    /// The grid the rules run on, instants per second.
     #[serde(default)]
     rate_hz: Option<f64>,
+    /// The time column (default: `can_time` where the input has it, else `time`).
     #[serde(default)]
     time: Option<String>,
+    /// One event stream per value of this column (a predictions table's `model`).
     #[serde(default)]
     group_by: Option<String>,
+    /// The `source` column's value where there is no `group_by`.
     #[serde(default)]
     source: Option<String>,
+    /// No signal is interpolated across more than this many of its mean sample periods.
     #[serde(default = "super::align::default_gap_periods")]
     gap_periods: f64,
+    /// Or across more than this many seconds.
     #[serde(default)]
     max_gap_s: Option<f64>,
+    /// No row at all for longer than this cuts the grid, seconds.
     #[serde(default = "default_segment_gap_s")]
     segment_gap_s: f64,
+    /// Derived signals by name, in order: expressions over the input's columns and earlier derived signals.
     #[serde(default)]
     derive: BTreeMap<String, String>,
+    /// The rules, one event type each.
     #[serde(default)]
     rules: Vec<RuleSpec>,
 }
@@ -106,24 +116,35 @@ struct RuleSetSpec {
 #[derive(Debug, Clone, Deserialize, Serialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 struct RuleSpec {
+    /// The event's name.
     event: String,
+    /// The condition that starts the event.
     enter: String,
+    /// The condition that ends it (default: `NOT enter`).
     #[serde(default)]
     exit: Option<String>,
+    /// The start moves back over the instants before it where this holds.
     #[serde(default)]
     start_while: Option<String>,
+    /// The event is kept only where this holds at its end.
     #[serde(default)]
     ends_with: Option<String>,
+    /// `enter` must hold this long before the event starts, seconds.
     #[serde(default)]
     enter_for_s: f64,
+    /// Shorter events are dropped, seconds.
     #[serde(default)]
     min_duration_s: f64,
+    /// Events of the rule closer than this are joined, seconds.
     #[serde(default)]
     merge_gap_s: f64,
+    /// The rule's main signal, whose peak the event reports (default: the first number `enter` compares).
     #[serde(default)]
     peak: Option<String>,
+    /// `max`, `min` or `abs`: which extreme of `peak` is the peak.
     #[serde(default)]
     peak_by: PeakBy,
+    /// The event is dropped where it overlaps one of these events.
     #[serde(default)]
     unless: Vec<String>,
 }

@@ -30,7 +30,9 @@ pub const KIND: StageKind =
 #[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 struct FilterSpec {
+    /// A string column.
     column: String,
+    /// Rows with one of these values are kept; the others (and nulls) are left out and counted.
     values: Vec<String>,
 }
 

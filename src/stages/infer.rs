@@ -63,21 +63,31 @@ pub const KIND: StageKind =
 #[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 struct InferSpec {
+    /// The ONNX model file.
     model: PathBuf,
+    /// The model's name in statistics (default: the file's stem).
     #[serde(default)]
     name: Option<String>,
+    /// The ONNX Runtime library (default: `ORT_DYLIB_PATH`, then the wheel `python3` imports, then /usr/local/lib, /usr/lib).
     #[serde(default)]
     runtime: Option<PathBuf>,
+    /// `cpu` or `cuda`.
     #[serde(default = "cpu")]
     provider: Provider,
+    /// Intra-op threads (default: this worker's share of the cores).
     #[serde(default)]
     threads: Option<usize>,
+    /// Frames (or clips) per run, gathered across record batches.
     #[serde(default = "default_batch")]
     batch: usize,
+    /// The model's input: the contract it was trained with.
     feed: Feed,
+    /// Model output name to the columns it becomes.
     outputs: BTreeMap<String, OutputSpec>,
+    /// Input columns not passed on.
     #[serde(default)]
     drop: Vec<String>,
+    /// In the clip layouts, the column whose rows make one clip.
     #[serde(default = "default_group")]
     group_by: String,
 }
@@ -85,26 +95,37 @@ struct InferSpec {
 #[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 struct Feed {
+    /// The model's input name.
     name: String,
+    /// The column fed: decoded RGB pixels, or a float list (latents).
     from: String,
+    /// `NCHW`, `NHWC`, `NC` (a vector per frame); `BTC`, `BTCHW`, `BTHWC` (clips).
     layout: Layout,
+    /// `rgb` or `bgr`.
     #[serde(default = "rgb")]
     color: Color,
+    /// Pixels are multiplied by this (1/255 for [0, 1]).
     #[serde(default = "default_scale")]
     scale: f32,
+    /// Per channel, subtracted after `scale`.
     #[serde(default)]
     mean: Option<[f32; 3]>,
+    /// Per channel, divided by after `mean`.
     #[serde(default)]
     std: Option<[f32; 3]>,
 }
 
 #[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
+#[schemars(rename = "ModelOutput")]
 struct OutputSpec {
+    /// One fixed-size list column of floats.
     #[serde(default)]
     column: Option<String>,
+    /// One float column per element of the last dimension, named `prefix` + each name.
     #[serde(default)]
     columns: Option<Vec<String>>,
+    /// Prefix of the `columns`.
     #[serde(default)]
     prefix: String,
 }

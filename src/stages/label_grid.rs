@@ -44,14 +44,19 @@ const BATCH_ROWS: usize = 8192;
 #[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 struct GridSpec {
+    /// Instants per second, on whole multiples of the period.
     #[serde(default = "default_fps")]
     fps: f64,
+    /// As in `align`.
     #[serde(default = "default_gap_periods")]
     gap_periods: f64,
+    /// As in `align`.
     #[serde(default)]
     max_gap_s: Option<f64>,
+    /// As in `align`.
     #[serde(default = "default_class_kmh")]
     rel_speed_class_kmh: f64,
+    /// As in `align`.
     #[serde(default = "default_can_gap_s")]
     can_gap_s: f64,
 }

@@ -40,12 +40,16 @@ pub const KIND: StageKind =
 #[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 struct ExportSpec {
+    /// The dataset's folder, under the pipeline's output.
     #[serde(default = "default_path")]
     path: PathBuf,
+    /// Frames from one key frame to the next in the episodes' videos.
     #[serde(default = "default_gop")]
     gop: u32,
+    /// The episodes' video bitrate.
     #[serde(default = "default_kbps")]
     bitrate_kbps: u32,
+    /// `robot_type` in `meta/info.json`.
     #[serde(default = "default_robot")]
     robot_type: String,
 }

@@ -35,7 +35,9 @@ pub const KIND: StageKind =
 #[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 struct ScoreSpec {
+    /// The models scored: their columns are `{model}_speed_kmh`, `{model}_yaw_rate_dps`, `{model}_lead_present_logit`, `{model}_lead_distance_m`, `{model}_lead_rel_speed_kmh`.
     models: Vec<String>,
+    /// As the align stage's (the labels' classes).
     #[serde(default = "super::align::default_class_kmh")]
     rel_speed_class_kmh: f64,
 }

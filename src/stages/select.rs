@@ -28,8 +28,10 @@ pub const KIND: StageKind =
 #[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 struct SelectSpec {
+    /// Columns kept, in this order (default: all).
     #[serde(default)]
     columns: Option<Vec<String>>,
+    /// Old name to new name.
     #[serde(default)]
     rename: HashMap<String, String>,
 }

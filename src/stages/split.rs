@@ -39,20 +39,26 @@ pub const KIND: StageKind =
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 enum By {
+    /// Each drive by a hash of its id: a drive's split never changes when others are added.
     #[default]
     Drive,
+    /// Balance the hours of the splits.
     Duration,
 }
 
 #[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 struct SplitSpec {
+    /// Split name to its share (the paper's 86 / 14).
     #[serde(default = "default_fractions")]
     fractions: BTreeMap<String, f64>,
+    /// `drive`: each drive by a hash of its id; `duration`: balance the hours.
     #[serde(default)]
     by: By,
+    /// Another salt draws another split.
     #[serde(default)]
     salt: String,
+    /// Per-drive overrides: drive id to split.
     #[serde(default)]
     drives: BTreeMap<String, String>,
 }

@@ -66,9 +66,9 @@ fn the_walkthrough_runs_as_written() {
     let report = std::fs::read_to_string(w.join("bench/metrics/_report.md")).unwrap();
     assert!(report.contains("| Score | baseline | gru | lstm | transformer |"), "{report}");
     assert!(stdout.contains("| Score | baseline | gru | lstm | transformer |"), "cat printed the report");
-    let clips = std::fs::read_dir(w.join("bench_plots")).unwrap().filter(|e| {
-        e.as_ref().unwrap().file_name().to_string_lossy().starts_with("clip_")
-    });
+    let clips = std::fs::read_dir(w.join("bench_plots"))
+        .unwrap()
+        .filter(|e| e.as_ref().unwrap().file_name().to_string_lossy().starts_with("clip_"));
     // Up to two clips (as many as have predictions).
     let n = clips.count();
     assert!((1..=2).contains(&n), "{n} clip figures");
