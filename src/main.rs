@@ -205,8 +205,12 @@ enum Cmd {
     },
     /// Print the contract of a table schema (what schemas/<table>.json holds).
     Schema {
-        /// Table: can_frames, can_signals, kinematics or quarantine.
-        table: String,
+        /// Table: can_frames, can_signals, kinematics, quarantine, ... (see docs/TABLES.md).
+        #[arg(required_unless_present = "markdown")]
+        table: Option<String>,
+        /// Print every table's columns as Markdown (docs/TABLES.md) instead.
+        #[arg(long)]
+        markdown: bool,
     },
     /// Measure decoding one video to 256 x 256 RGB at 5 fps (output frames/s), for scripts/compare_ffmpeg.py.
     BenchVideo {
@@ -508,13 +512,22 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
             println!("{}", serde_json::to_string_pretty(&dashflow::plan::json_schema()).expect("json"));
             Ok(ExitCode::SUCCESS)
         }
-        Cmd::Schema { table } => match dashflow::schema::table_schema(&table) {
+        Cmd::Schema { markdown: true, .. } => {
+            print!("{}", dashflow::schema::tables_markdown());
+            Ok(ExitCode::SUCCESS)
+        }
+        Cmd::Schema { table, .. } => match table.as_deref().and_then(dashflow::schema::table_schema) {
             Some(s) => {
+                let table = table.expect("given");
                 std::io::stdout().write_all(dashflow::schema::contract_json(&table, &s).as_bytes())?;
                 Ok(ExitCode::SUCCESS)
             }
             None => {
-                eprintln!("error: unknown table `{table}`; tables: {}", dashflow::schema::TABLES.join(", "));
+                eprintln!(
+                    "error: unknown table `{}`; tables: {}",
+                    table.unwrap_or_default(),
+                    dashflow::schema::TABLES.join(", ")
+                );
                 Ok(ExitCode::from(2))
             }
         },
