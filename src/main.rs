@@ -40,6 +40,38 @@ struct Cli {
     progress_every: f64,
 }
 
+/// How a run treats the drives its output's manifest says are committed.
+#[derive(clap::Args, Debug, Clone, Copy)]
+struct IncrementalArgs {
+    /// Redo every drive (default: skip drives committed with the same inputs and configuration).
+    #[arg(long, conflicts_with = "only_failed")]
+    force: bool,
+    /// Redo only drives that have quarantine rows (and drives an earlier run left unfinished).
+    #[arg(long)]
+    only_failed: bool,
+    /// Keep the output of drives whose input files are gone (default: removed).
+    #[arg(long)]
+    keep_missing: bool,
+}
+
+impl IncrementalArgs {
+    fn options(self) -> dashflow::manifest::Options {
+        dashflow::manifest::Options { force: self.force, only_failed: self.only_failed, keep_missing: self.keep_missing }
+    }
+}
+
+/// A stop flag set by the first SIGINT or SIGTERM (drives in flight are abandoned, committed
+/// ones stay); a second one exits at once with 130.
+fn stop_on_signals() -> anyhow::Result<dashflow::stage::StopFlag> {
+    use signal_hook::consts::{SIGINT, SIGTERM};
+    let flag = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    for sig in [SIGINT, SIGTERM] {
+        signal_hook::flag::register_conditional_shutdown(sig, 130, flag.clone()).context("installing signal handlers")?;
+        signal_hook::flag::register(sig, flag.clone()).context("installing signal handlers")?;
+    }
+    Ok(dashflow::stage::StopFlag::from_atomic(flag))
+}
+
 #[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 enum LogStyle {
     /// Human-readable lines.
@@ -75,6 +107,34 @@ enum Cmd {
         /// chunks (default: the number of cores).
         #[arg(long)]
         cores: Option<usize>,
+        #[command(flatten)]
+        incremental: IncrementalArgs,
+    },
+    /// Ingest drives as they appear in the drives folder: each complete drive (its folder holds
+    /// the marker file, or nothing in it changed for the quiet period) is run once, with the
+    /// manifest keeping what is done; stops cleanly on Ctrl-C (SIGINT) or SIGTERM.
+    Watch {
+        /// The pipeline YAML.
+        pipeline: PathBuf,
+        /// Worker threads (default: the number of cores).
+        #[arg(short, long)]
+        workers: Option<usize>,
+        /// Cores the run's threads share (default: the number of cores).
+        #[arg(long)]
+        cores: Option<usize>,
+        /// A drive is complete when its folder holds a file of this name (for example `DONE`).
+        #[arg(long)]
+        marker: Option<String>,
+        /// Without --marker: a drive is complete when none of its files changed for this many
+        /// seconds.
+        #[arg(long, default_value_t = 30.0)]
+        quiet_s: f64,
+        /// Seconds between two looks at the drives folder.
+        #[arg(long, default_value_t = 2.0)]
+        poll_s: f64,
+        /// Keep the output of drives whose files are gone (default: removed).
+        #[arg(long)]
+        keep_missing: bool,
     },
     /// A dry run: list the drives with their seconds of video and CAN, the frames and clips the
     /// pipeline will make, and (from a run over its smallest drive into a temporary folder) the
@@ -346,7 +406,7 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
                 Ok(ExitCode::from(2))
             }
         },
-        Cmd::Run { pipeline, workers, processes, process, hostfile, cores } => {
+        Cmd::Run { pipeline, workers, processes, process, hostfile, cores, incremental } => {
             let p = match dashflow::plan::load(&pipeline) {
                 Ok(p) => p,
                 Err(d) => {
@@ -390,6 +450,8 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
                 hosts,
                 cores,
                 progress: Some(progress.clone()),
+                manifest: Some(incremental.options()),
+                stop: stop_on_signals()?,
                 ..Default::default()
             };
             let shown = dashflow::progress::spawn(progress.clone(), display);
@@ -402,6 +464,34 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
             if process == 0 {
                 println!("{summary}");
             }
+            Ok(if summary.incremental.stopped { ExitCode::from(130) } else { ExitCode::SUCCESS })
+        }
+        Cmd::Watch { pipeline, workers, cores, marker, quiet_s, poll_s, keep_missing } => {
+            let p = match dashflow::plan::load(&pipeline) {
+                Ok(p) => p,
+                Err(d) => {
+                    eprintln!("{d}");
+                    return Ok(ExitCode::from(2));
+                }
+            };
+            let workers = workers.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+            let opts = dashflow::watch::WatchOptions {
+                readiness: dashflow::watch::Readiness {
+                    marker,
+                    quiet: std::time::Duration::from_secs_f64(quiet_s.max(0.0)),
+                },
+                poll: std::time::Duration::from_secs_f64(poll_s.max(0.05)),
+                run: RunOptions {
+                    workers,
+                    cores,
+                    manifest: Some(dashflow::manifest::Options { keep_missing, ..Default::default() }),
+                    stop: stop_on_signals()?,
+                    ..Default::default()
+                },
+            };
+            eprintln!("watching {} (Ctrl-C stops)", p.drives.path.display());
+            let runs = dashflow::watch::watch(Arc::new(p), &opts, |s| println!("{s}\n"))?;
+            eprintln!("stopped after {runs} runs");
             Ok(ExitCode::SUCCESS)
         }
         Cmd::Plan { pipeline, workers, no_sample, json } => {

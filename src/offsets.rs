@@ -145,7 +145,8 @@ pub fn estimate(p: &Pipeline, opts: &RunOptions) -> Result<Option<Report>, Engin
         tables.push(table);
     }
     let reduced = Pipeline { output: out.clone(), stages, ..p.clone() };
-    let summary = engine::run(Arc::new(reduced), opts);
+    // Estimates only: nothing is committed for good, so the manifest is not used.
+    let summary = engine::run(Arc::new(reduced), &engine::RunOptions { manifest: None, ..opts.clone() });
     let report = summary.map(|s| {
         let mut rows = Vec::new();
         for t in &tables {

@@ -155,6 +155,9 @@ pub struct Pipeline {
     pub stages: Vec<StageDecl>,
     /// Warnings found while validating (DBC constructs not decoded, ...), for the run summary.
     pub warnings: Vec<String>,
+    /// Fingerprint of what the pipeline does to a drive (its stages' settings and the files
+    /// they name, `manifest::fingerprint`): a committed drive made under another is redone.
+    pub fingerprint: String,
 }
 
 const TOP_KEYS: &[&str] = &["name", "description", "drives", "output", "stages"];
@@ -270,6 +273,7 @@ pub fn load_str_with(
     }
     let name =
         top.name.unwrap_or_else(|| file.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default());
+    let fingerprint = crate::manifest::fingerprint(top.stages.expect("checked"), &drives, &dir);
     warnings.sort();
     warnings.dedup();
     Ok(Pipeline {
@@ -279,6 +283,7 @@ pub fn load_str_with(
         output: top.output.expect("checked"),
         stages,
         warnings,
+        fingerprint,
     })
 }
 

@@ -381,6 +381,31 @@ pub struct WorkerCtx {
     pub local: usize,
     /// This process's cores.
     pub cores: Arc<CoreBudget>,
+    /// Set when the run is asked to stop (SIGINT / SIGTERM): sources end their drive early
+    /// and sinks abandon a drive instead of committing it.
+    pub stop: StopFlag,
+}
+
+/// A run's request to stop, shared by the engine and every stage instance: once set, drives in
+/// flight are abandoned (their temporary files removed), nothing more is committed.
+#[derive(Debug, Clone, Default)]
+pub struct StopFlag(Arc<std::sync::atomic::AtomicBool>);
+
+impl StopFlag {
+    /// A flag that a signal handler sets (`signal_hook::flag::register`).
+    pub fn from_atomic(flag: Arc<std::sync::atomic::AtomicBool>) -> Self {
+        Self(flag)
+    }
+
+    /// Asks the run to stop.
+    pub fn set(&self) {
+        self.0.store(true, Ordering::SeqCst);
+    }
+
+    /// Whether the run was asked to stop.
+    pub fn is_set(&self) -> bool {
+        self.0.load(Ordering::Relaxed)
+    }
 }
 
 impl WorkerCtx {
@@ -393,7 +418,7 @@ impl WorkerCtx {
 
 impl Default for WorkerCtx {
     fn default() -> Self {
-        Self { index: 0, peers: 1, local: 1, cores: Arc::new(CoreBudget::default()) }
+        Self { index: 0, peers: 1, local: 1, cores: Arc::new(CoreBudget::default()), stop: StopFlag::default() }
     }
 }
 

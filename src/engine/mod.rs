@@ -26,9 +26,10 @@ use timely::dataflow::operators::vec::Map;
 use timely::dataflow::operators::{Concatenate, Exchange, Inspect, Probe};
 
 use crate::drive::{self, DriveTask};
+use crate::manifest;
 use crate::plan::Pipeline;
-use crate::stage::{CoreBudget, InputMode, Instance, Issue, WorkerCtx};
-use operators::{Gate, Msg};
+use crate::stage::{CoreBudget, InputMode, Instance, Issue, StopFlag, WorkerCtx};
+use operators::{DriveDone, Gate, Msg};
 
 /// Drives a worker holds at once, by default. A worker is one thread, so a second drive adds
 /// no parallelism, and a drive held by a busy worker is one an idle worker cannot take; the
@@ -55,6 +56,25 @@ pub struct RunOptions {
     /// Live counters the run updates (drives taken and committed, rows read, issues), for a
     /// progress display; none by default.
     pub progress: Option<Arc<crate::progress::RunProgress>>,
+    /// How the manifest of committed drives is used (`OUT/_manifest/`): by default a drive
+    /// committed with the same inputs and configuration is skipped; `None` runs every drive
+    /// and records nothing.
+    pub manifest: Option<manifest::Options>,
+    /// Only drives for which this says yes are considered (watch mode: drives complete on
+    /// disk); the others are neither run nor removed.
+    pub ready: Option<DriveFilter>,
+    /// Set to stop the run: no more drives are handed out, drives in flight are abandoned.
+    pub stop: StopFlag,
+}
+
+/// Which drives a run considers (watch mode: those complete on disk).
+#[derive(Clone)]
+pub struct DriveFilter(pub Arc<dyn Fn(&DriveTask) -> bool + Send + Sync>);
+
+impl std::fmt::Debug for DriveFilter {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("DriveFilter")
+    }
 }
 
 impl Default for RunOptions {
@@ -67,6 +87,9 @@ impl Default for RunOptions {
             cores: None,
             drives_in_flight: DRIVES_IN_FLIGHT,
             progress: None,
+            manifest: Some(manifest::Options::default()),
+            ready: None,
+            stop: StopFlag::default(),
         }
     }
 }
@@ -86,6 +109,49 @@ pub struct Summary {
     pub warnings: Vec<String>,
     /// What stages did after the run (`described OUT/frames/_dataset.json`).
     pub notes: Vec<String>,
+    /// What the run did against the manifest of committed drives.
+    pub incremental: Incremental,
+}
+
+/// What a run did with the drives found, against the manifest of committed drives.
+#[derive(Debug, Clone, Default)]
+pub struct Incremental {
+    /// Drives run, by why (`new`, `inputs changed`, `configuration changed`, ...).
+    pub run: BTreeMap<&'static str, usize>,
+    /// Drives skipped: committed before, inputs and configuration unchanged.
+    pub skipped: usize,
+    /// New or changed drives that `--only-failed` left for a later run.
+    pub pending: usize,
+    /// Drives whose input files are gone and whose output was removed.
+    pub removed: Vec<String>,
+    /// Drives whose input files are gone and whose output was kept (`--keep-missing`).
+    pub kept_missing: Vec<String>,
+    /// Drives this run committed.
+    pub committed: usize,
+    /// Drives left to do: abandoned on a stop, failed to commit, or never handed out.
+    pub left: Vec<String>,
+    /// The run was asked to stop (SIGINT / SIGTERM).
+    pub stopped: bool,
+}
+
+impl Incremental {
+    /// Drives run.
+    pub fn ran(&self) -> usize {
+        self.run.values().sum()
+    }
+
+    fn to_json(&self) -> serde_json::Value {
+        serde_json::json!({
+            "run": self.run,
+            "skipped": self.skipped,
+            "pending": self.pending,
+            "removed": self.removed,
+            "kept_missing": self.kept_missing,
+            "committed": self.committed,
+            "left": self.left,
+            "stopped": self.stopped,
+        })
+    }
 }
 
 impl Summary {
@@ -153,6 +219,7 @@ impl Summary {
             self.stats.iter().filter_map(|(k, v)| Some((k.strip_prefix("files/")?, *v))).collect();
         serde_json::json!({
             "drives": self.drives,
+            "incremental": self.incremental.to_json(),
             "rows": rows,
             "files": files,
             "frames": self.stats.get("frames").copied().unwrap_or(0),
@@ -183,7 +250,33 @@ impl Summary {
 impl std::fmt::Display for Summary {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         let secs = self.wall.as_secs_f64();
-        writeln!(f, "drives:      {}", self.drives)?;
+        let inc = &self.incremental;
+        let mut line = format!("drives:      {} found", self.drives);
+        let why: Vec<String> = inc.run.iter().map(|(w, n)| format!("{n} {w}")).collect();
+        let why = if why.is_empty() { String::new() } else { format!(" ({})", why.join(", ")) };
+        line += &format!(": {} run{why}, {} unchanged (skipped)", inc.ran(), inc.skipped);
+        if inc.pending > 0 {
+            line += &format!(", {} new or changed left for a full run", inc.pending);
+        }
+        if !inc.removed.is_empty() {
+            line += &format!(", {} gone (output removed)", inc.removed.len());
+        }
+        if !inc.kept_missing.is_empty() {
+            line += &format!(", {} gone (output kept)", inc.kept_missing.len());
+        }
+        writeln!(f, "{line}")?;
+        if inc.stopped || !inc.left.is_empty() {
+            let names: Vec<&str> = inc.left.iter().take(10).map(String::as_str).collect();
+            let more = if inc.left.len() > 10 { format!(" and {} more", inc.left.len() - 10) } else { String::new() };
+            let what = if inc.stopped { "stopped:     asked to stop; " } else { "left:        " };
+            writeln!(
+                f,
+                "{what}{} drives committed, {} left to do (a rerun does them): {}{more}",
+                inc.committed,
+                inc.left.len(),
+                names.join(", ")
+            )?;
+        }
         for (k, v) in &self.stats {
             if let Some(t) = k.strip_prefix("rows/") {
                 let files = self.stats.get(&format!("files/{t}")).copied().unwrap_or(0);
@@ -304,23 +397,23 @@ pub fn run(pipeline: Arc<Pipeline>, opts: &RunOptions) -> Result<Summary, Engine
     }
     std::fs::create_dir_all(&pipeline.output)
         .map_err(|source| EngineError::Output { path: pipeline.output.clone(), source })?;
-    let (tasks, mut warnings) = if opts.process == 0 {
-        let found = drive::discover_spec(&pipeline.drives)?;
+    let (tasks, mut warnings, mut incremental) = if opts.process == 0 {
+        let (found, warnings) = drive::discover_spec(&pipeline.drives)?;
         // Process 0 hands out every drive, so nothing is written before this.
         let removed = crate::sinks::parquet::clean_leftovers(&pipeline.output)
             .map_err(|source| EngineError::Output { path: pipeline.output.clone(), source })?;
         for r in removed {
             tracing::info!("removed {} left by an interrupted run", r.display());
         }
-        found
+        select_drives(&pipeline, opts, found, warnings)?
     } else {
-        (Vec::new(), Vec::new())
+        (Vec::new(), Vec::new(), Incremental::default())
     };
-    let n_drives = tasks.len() as u64;
+    let n_found = tasks.len() as u64 + incremental.skipped as u64 + incremental.pending as u64;
     if let Some(p) = &opts.progress
         && opts.process == 0
     {
-        p.set_total(n_drives, tasks.iter().map(|t| t.bytes).sum());
+        p.set_total(tasks.len() as u64, tasks.iter().map(|t| t.bytes).sum());
     }
     let pipeline_output = pipeline.output.clone();
     let queue = Arc::new(Mutex::new(VecDeque::from(tasks)));
@@ -340,9 +433,13 @@ pub fn run(pipeline: Arc<Pipeline>, opts: &RunOptions) -> Result<Summary, Engine
         }
     };
     let config = timely::Config { communication, worker: timely::WorkerConfig::default() };
+    let ended: Arc<Mutex<Vec<(String, bool)>>> = Arc::default();
     let shared = Shared {
         pipeline: pipeline.clone(),
-        queue,
+        queue: queue.clone(),
+        ended: ended.clone(),
+        manifest: opts.manifest.is_some(),
+        stop: opts.stop.clone(),
         cores,
         stats: stats.clone(),
         issues: issues.clone(),
@@ -355,7 +452,15 @@ pub fn run(pipeline: Arc<Pipeline>, opts: &RunOptions) -> Result<Summary, Engine
         r.map_err(EngineError::Worker)?;
     }
     warnings.splice(0..0, pipeline.warnings.iter().cloned());
-    let mut summary = Summary { drives: n_drives, wall: Duration::ZERO, warnings, ..Default::default() };
+    if opts.process == 0 {
+        let ended = ended.lock().expect("ended");
+        incremental.committed = ended.iter().filter(|(_, ok)| *ok).count();
+        incremental.left = ended.iter().filter(|(_, ok)| !ok).map(|(d, _)| d.clone()).collect();
+        incremental.left.extend(queue.lock().expect("queue").drain(..).map(|t| t.id));
+        incremental.left.sort();
+        incremental.stopped = opts.stop.is_set();
+    }
+    let mut summary = Summary { drives: n_found, wall: Duration::ZERO, warnings, incremental, ..Default::default() };
     for ((k, total), net) in stats.lock().expect("stats").iter() {
         if *net > 0 {
             summary.stats.insert(k.clone(), *total);
@@ -364,7 +469,7 @@ pub fn run(pipeline: Arc<Pipeline>, opts: &RunOptions) -> Result<Summary, Engine
     let mut issues = std::mem::take(&mut *issues.lock().expect("issues"));
     issues.sort_by(|a, b| (&a.drive, &a.file, &a.stage).cmp(&(&b.drive, &b.file, &b.stage)));
     summary.issues = issues;
-    if opts.process == 0 {
+    if opts.process == 0 && !opts.stop.is_set() {
         for decl in &pipeline.stages {
             match decl.stage.finish_run() {
                 Ok(Some(note)) => summary.notes.push(note),
@@ -382,11 +487,67 @@ pub fn run(pipeline: Arc<Pipeline>, opts: &RunOptions) -> Result<Summary, Engine
     Ok(summary)
 }
 
+/// The drives this run hands out, against the manifest: new and changed ones (all of them with
+/// `--force`, those with quarantine rows with `--only-failed`); the output of drives whose
+/// inputs are gone is removed here, and every drive handed out is first marked `started`.
+fn select_drives(
+    pipeline: &Pipeline,
+    opts: &RunOptions,
+    found: Vec<DriveTask>,
+    mut warnings: Vec<String>,
+) -> Result<(Vec<DriveTask>, Vec<String>, Incremental), EngineError> {
+    let found: Vec<DriveTask> = match &opts.ready {
+        Some(ready) => found.into_iter().filter(|t| (ready.0)(t)).collect(),
+        None => found,
+    };
+    let mut inc = Incremental::default();
+    let Some(mopts) = opts.manifest else {
+        inc.run.insert(manifest::Why::New.as_str(), found.len());
+        return Ok((found, warnings, inc));
+    };
+    let out = &pipeline.output;
+    let werr = |path: PathBuf| move |source| EngineError::Output { path, source };
+    let (entries, w) = manifest::load(out);
+    warnings.extend(w);
+    let old: BTreeMap<String, manifest::Entry> =
+        entries.iter().filter(|(id, _)| found.iter().any(|t| &t.id == *id)).map(|(k, v)| (k.clone(), v.clone())).collect();
+    let d = manifest::decide(found, entries, &pipeline.fingerprint, mopts);
+    warnings.extend(d.warnings);
+    for e in d.gone {
+        if mopts.keep_missing {
+            inc.kept_missing.push(e.drive);
+            continue;
+        }
+        let parts = manifest::remove_drive(out, &e.drive).map_err(werr(out.join(manifest::DIR)))?;
+        tracing::info!(drive = %e.drive, partitions = parts.len(), "inputs gone: output removed");
+        inc.removed.push(e.drive);
+    }
+    for e in &d.touched {
+        manifest::write(out, e).map_err(werr(out.join(manifest::DIR)))?;
+    }
+    let mut tasks = Vec::with_capacity(d.run.len());
+    for (t, why) in d.run {
+        manifest::write(out, &manifest::started(&t, old.get(&t.id), &pipeline.fingerprint))
+            .map_err(werr(out.join(manifest::DIR)))?;
+        tracing::debug!(drive = %t.id, why = why.as_str(), "to run");
+        *inc.run.entry(why.as_str()).or_default() += 1;
+        tasks.push(t);
+    }
+    inc.skipped = d.skipped.len();
+    inc.pending = d.pending.len();
+    Ok((tasks, warnings, inc))
+}
+
 /// What every worker of a process shares.
 struct Shared {
     pipeline: Arc<Pipeline>,
     /// The drives not yet handed out (filled on process 0 only; served by worker 0).
     queue: Arc<Mutex<VecDeque<DriveTask>>>,
+    /// Drives ended on this process's workers, and whether every table committed them.
+    ended: Arc<Mutex<Vec<(String, bool)>>>,
+    /// Committed drives are recorded in the manifest.
+    manifest: bool,
+    stop: StopFlag,
     cores: Arc<CoreBudget>,
     stats: Arc<Mutex<BTreeMap<(String, i64), i64>>>,
     issues: Arc<Mutex<Vec<Issue>>>,
@@ -422,20 +583,41 @@ enum Reply {
 
 fn run_worker(worker: &mut timely::worker::Worker, shared: &Shared) {
     let index = worker.index();
-    let wctx = WorkerCtx { index, peers: worker.peers(), local: shared.workers, cores: shared.cores.clone() };
+    let wctx = WorkerCtx {
+        index,
+        peers: worker.peers(),
+        local: shared.workers,
+        cores: shared.cores.clone(),
+        stop: shared.stop.clone(),
+    };
     let inbox: Rc<RefCell<Inbox>> = Rc::default();
     let in_flight: Rc<Cell<usize>> = Rc::default();
-    let requests = dispatch_dataflow(worker, shared.queue.clone(), inbox.clone());
+    // The drives this worker holds, by timestamp, for their manifest entries.
+    let held: Rc<RefCell<BTreeMap<u64, DriveTask>>> = Rc::default();
+    let requests = dispatch_dataflow(worker, shared.queue.clone(), inbox.clone(), shared.stop.clone());
     let mut input: InputHandleVec<u64, DriveTask> = InputHandleVec::new();
     let probe = worker.dataflow::<u64, _, _>(|scope| {
         let drives = scope.input_from(&mut input);
         let in_flight = in_flight.clone();
         let progress = shared.progress.clone();
-        let done = move |seq: u64| {
+        let (held, ended, record) = (held.clone(), shared.ended.clone(), shared.manifest);
+        let (out, config) = (shared.pipeline.output.clone(), shared.pipeline.fingerprint.clone());
+        let done = move |d: DriveDone| {
             in_flight.set(in_flight.get() - 1);
             if let Some(p) = &progress {
-                p.drive_done(seq);
+                p.drive_done(d.seq);
             }
+            let Some(task) = held.borrow_mut().remove(&d.seq) else { return };
+            let mut ok = d.committed;
+            if ok && record {
+                // After every table committed the drive: a kill before this line redoes it.
+                let written = manifest::committed(&out, &task, &config, d.issues).and_then(|e| manifest::write(&out, &e));
+                if let Err(e) = written {
+                    tracing::error!(drive = %task.id, "cannot record the drive in the manifest: {e}; a rerun redoes it");
+                    ok = false;
+                }
+            }
+            ended.lock().expect("ended").push((task.id, ok));
         };
         let all = build_stages(drives, &shared.pipeline, &wctx, done, shared.progress.clone());
         collect(all, shared.issues.clone(), shared.stats.clone())
@@ -466,6 +648,7 @@ fn run_worker(worker: &mut timely::worker::Worker, shared: &Shared) {
                     p.taken(t.seq, t.bytes);
                 }
                 in_flight.set(in_flight.get() + 1);
+                held.borrow_mut().insert(t.seq, t.clone());
                 inp.advance_to(t.seq);
                 inp.send(t);
             }
@@ -514,6 +697,7 @@ fn dispatch_dataflow(
     worker: &mut timely::worker::Worker,
     queue: Arc<Mutex<VecDeque<DriveTask>>>,
     inbox: Rc<RefCell<Inbox>>,
+    stop: StopFlag,
 ) -> InputHandleVec<u64, (usize, usize)> {
     let peers = worker.peers();
     let mut requests: InputHandleVec<u64, (usize, usize)> = InputHandleVec::new();
@@ -530,7 +714,8 @@ fn dispatch_dataflow(
                             let mut q = queue.lock().expect("drive queue");
                             let mut s = output.session(&cap);
                             for (w, held) in data.drain(..) {
-                                let reply = if q.is_empty() {
+                                // Asked to stop: what is queued stays for the next run.
+                                let reply = if q.is_empty() || stop.is_set() {
                                     Reply::Done
                                 } else if held == 0 || q.len() > peers {
                                     Reply::Drive(q.pop_front().expect("not empty"))
@@ -563,7 +748,7 @@ fn build_stages<'s>(
     drives: timely::dataflow::StreamVec<'s, u64, DriveTask>,
     pipeline: &Pipeline,
     wctx: &WorkerCtx,
-    done: impl FnMut(u64) + 'static,
+    done: impl FnMut(DriveDone) + 'static,
     progress: Option<Arc<crate::progress::RunProgress>>,
 ) -> timely::dataflow::StreamVec<'s, u64, Msg> {
     let scope = drives.scope();
@@ -572,7 +757,8 @@ fn build_stages<'s>(
     for (si, decl) in pipeline.stages.iter().enumerate() {
         let out = match decl.stage.instantiate(wctx) {
             Instance::Source(src) => {
-                let out = operators::source(drives.clone(), &decl.id, src, source_gates[si].clone());
+                let out =
+                    operators::source(drives.clone(), &decl.id, src, source_gates[si].clone(), wctx.stop.clone());
                 match &progress {
                     Some(p) => count_rows(out, p.clone(), decl.stage.outputs()),
                     None => out,
@@ -618,7 +804,7 @@ fn build_stages<'s>(
         kind: "quarantine".into(),
         partition_by: None,
     };
-    let quarantine = operators::quarantine_sink(side.clone(), pipeline.stages.len(), layout, done);
+    let quarantine = operators::quarantine_sink(side.clone(), pipeline.stages.len(), layout, wctx.stop.clone(), done);
     scope.concatenate([side, quarantine])
 }
 

@@ -22,7 +22,7 @@ use timely::scheduling::Activator;
 use crate::drive::DriveTask;
 use crate::schema::quarantine_schema;
 use crate::sinks::parquet::{DriveWriter, Layout};
-use crate::stage::{DriveCtx, InputMode, Issue, Operator, Out, Progress, Source};
+use crate::stage::{DriveCtx, InputMode, Issue, Operator, Out, Progress, Reason, Source, StopFlag};
 
 /// Batches a source emits per activation before yielding to downstream operators.
 pub const BATCHES_PER_ACTIVATION: usize = 4;
@@ -122,6 +122,7 @@ pub fn source<'s>(
     id: &str,
     mut src: Box<dyn Source>,
     gates: Vec<Gate>,
+    stop: StopFlag,
 ) -> StreamVec<'s, u64, Msg> {
     let stage = id.to_string();
     let scope = drives.scope();
@@ -148,12 +149,14 @@ pub fn source<'s>(
                     cur.started = true;
                     src.start_drive(&cur.ctx, &mut out);
                 }
-                if gates.iter().any(|g| !g.is_open(cur.ctx.seq)) {
+                // Asked to stop: the drive ends here (its sinks abandon it).
+                let stopping = stop.is_set();
+                if !stopping && gates.iter().any(|g| !g.is_open(cur.ctx.seq)) {
                     output.session(&cur.cap).give_iterator(messages(cur.ctx.seq, out));
                     // Woken by the gate.
                     return;
                 }
-                let progress = src.poll(&cur.ctx, budget, &mut out);
+                let progress = if stopping { Progress::Done } else { src.poll(&cur.ctx, budget, &mut out) };
                 budget = budget.saturating_sub(out.batches.len().max(1));
                 output.session(&cur.cap).give_iterator(messages(cur.ctx.seq, out));
                 if progress == Progress::Done {
@@ -318,12 +321,14 @@ struct QDrive {
 /// Writes the run's issues into the `quarantine` table, one partition per drive, committed
 /// like any table once every stage (`stages` of them, each a concatenated input) has ended the
 /// drive: a drive without issues commits an empty partition, which removes the rows of an
-/// earlier run. `done` is told each drive that is complete on this worker.
+/// earlier run. `done` is told each drive that is complete on this worker. Once the run is
+/// asked to stop, a drive's rows are abandoned instead.
 pub fn quarantine_sink<'s>(
     input: StreamVec<'s, u64, Msg>,
     stages: usize,
     layout: Layout,
-    mut done: impl FnMut(u64) + 'static,
+    stop: StopFlag,
+    mut done: impl FnMut(DriveDone) + 'static,
 ) -> StreamVec<'s, u64, Msg> {
     let mut drives: HashMap<u64, QDrive> = HashMap::new();
     input.unary_frontier(Pipeline, "quarantine", move |_cap, _info| {
@@ -359,21 +364,43 @@ pub fn quarantine_sink<'s>(
                     let d = drives.remove(&seq).expect("present");
                     let mut s = output.session(&d.cap);
                     let mut w = DriveWriter::new(layout.clone(), &d.ctx.id);
+                    // A drive a sink could not write is not committed, whatever else was.
+                    let mut committed = !d.issues.iter().any(|i| matches!(i.reason, Reason::WriteFailed | Reason::CommitFailed));
                     let res = if d.issues.is_empty() { Ok(()) } else { w.write(&issues_batch(&d.issues)) };
-                    match res.and_then(|_| w.commit()) {
-                        Ok((rows, files)) => {
-                            s.give(Msg::Stat("rows/quarantine".into(), rows as i64));
-                            s.give(Msg::Stat("files/quarantine".into(), files as i64));
+                    if stop.is_set() {
+                        w.abort();
+                        committed = false;
+                        tracing::info!(drive = %d.ctx.id, "drive abandoned: the run was asked to stop");
+                    } else {
+                        match res.and_then(|_| w.commit()) {
+                            Ok((rows, files)) => {
+                                s.give(Msg::Stat("rows/quarantine".into(), rows as i64));
+                                s.give(Msg::Stat("files/quarantine".into(), files as i64));
+                            }
+                            // Reported, not re-quarantined: the summary still lists every issue.
+                            Err(e) => {
+                                committed = false;
+                                tracing::error!(drive = %d.ctx.id, "cannot write the quarantine rows: {e}")
+                            }
                         }
-                        // Reported, not re-quarantined: the summary still lists every issue.
-                        Err(e) => tracing::error!(drive = %d.ctx.id, "cannot write the quarantine rows: {e}"),
                     }
-                    tracing::debug!(drive = %d.ctx.id, "drive done");
-                    done(seq);
+                    tracing::debug!(drive = %d.ctx.id, committed, "drive done");
+                    done(DriveDone { seq, issues: d.issues.len(), committed });
                 }
             });
         }
     })
+}
+
+/// How a drive ended on the worker that held it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct DriveDone {
+    /// The drive's dataflow timestamp.
+    pub seq: u64,
+    /// Quarantine rows it got.
+    pub issues: usize,
+    /// Every table committed it (not abandoned on a stop, no write failed).
+    pub committed: bool,
 }
 
 fn issues_batch(issues: &[Arc<Issue>]) -> RecordBatch {

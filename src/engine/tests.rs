@@ -216,6 +216,7 @@ fn paced_join_pipeline(
         output: root.join("out"),
         stages,
         warnings: Vec::new(),
+        fingerprint: String::new(),
     }
 }
 
@@ -306,7 +307,10 @@ fn files(dir: &Path) -> Vec<(std::path::PathBuf, Vec<u8>)> {
         for e in std::fs::read_dir(&d).unwrap() {
             let p = e.unwrap().path();
             if p.is_dir() {
-                stack.push(p);
+                // The manifest's entries name the drive folders and the time they were written.
+                if p.file_name().unwrap() != "_manifest" {
+                    stack.push(p);
+                }
             } else if p.file_name().unwrap() != "_dashflow_summary.json" {
                 out.push((p.strip_prefix(dir).unwrap().to_path_buf(), std::fs::read(&p).unwrap()));
             }
@@ -380,6 +384,7 @@ fn held_rows_are_drained_a_few_at_a_time_before_the_drive_ends() {
         output: tmp.path().join("out"),
         stages,
         warnings: Vec::new(),
+        fingerprint: String::new(),
     };
     run(Arc::new(p), &RunOptions { workers: 1, ..Default::default() }).unwrap();
     let log = log.lock().unwrap().clone();

@@ -301,6 +301,7 @@ impl DriveWriter {
                 fs::create_dir_all(parent).map_err(io(parent))?;
             }
             replace_dir(&self.tmp, &dest)?;
+            pause_after_commit(&self.layout);
         } else if dest.exists() {
             stale.push(dest);
         }
@@ -316,6 +317,19 @@ impl DriveWriter {
     pub fn abort(mut self) {
         self.writer = None;
         let _ = fs::remove_dir_all(&self.tmp);
+    }
+}
+
+/// Test hook for crash tests: with `DASHFLOW_TEST_PAUSE_AFTER_COMMIT=<table>`, the process
+/// halts for good right after it commits a drive of that table (before the drive's other
+/// tables and its manifest entry), once `OUT/.paused` is written, so a test can SIGKILL it in
+/// the middle of a drive's commit.
+fn pause_after_commit(layout: &Layout) {
+    if std::env::var_os("DASHFLOW_TEST_PAUSE_AFTER_COMMIT").is_some_and(|t| t == layout.table.as_str()) {
+        let _ = fs::write(layout.root.join(".paused"), &layout.table);
+        loop {
+            std::thread::sleep(std::time::Duration::from_secs(3600));
+        }
     }
 }
 
@@ -398,22 +412,32 @@ fn replace_dir_fallback(src: &Path, dest: &Path) -> Result<(), SinkError> {
     Ok(())
 }
 
-/// Removes what a crashed run left in the tables under `root`: temporary folders of drives it
-/// was writing (`.drive=*.tmp-*`) and old folders it was replacing (`.drive=*.old-*`). Called
-/// before any drive of a run is written. Returns the folders removed.
+/// Removes what a crashed run left under `root`: temporary folders of drives it was writing
+/// (`.drive=*.tmp-*`, in a table, `.spill`, a table's `.staging` or the manifest) and old
+/// folders it was replacing (`.drive=*.old-*`). Called before any drive of a run is written.
+/// Returns what was removed.
 pub fn clean_leftovers(root: &Path) -> std::io::Result<Vec<PathBuf>> {
     let mut removed = Vec::new();
-    let Ok(tables) = fs::read_dir(root) else { return Ok(removed) };
-    for table in tables.filter_map(|e| e.ok()).map(|e| e.path()).filter(|p| p.is_dir()) {
-        for entry in fs::read_dir(&table)?.filter_map(|e| e.ok()) {
-            let name = entry.file_name().to_string_lossy().into_owned();
-            if name.starts_with(".drive=") && (name.contains(".tmp-") || name.contains(".old-")) {
-                fs::remove_dir_all(entry.path())?;
-                removed.push(entry.path());
-            }
+    clean_level(root, 2, &mut removed)?;
+    Ok(removed)
+}
+
+fn clean_level(dir: &Path, depth: usize, removed: &mut Vec<PathBuf>) -> std::io::Result<()> {
+    let Ok(entries) = fs::read_dir(dir) else { return Ok(()) };
+    for entry in entries.filter_map(|e| e.ok()) {
+        let name = entry.file_name().to_string_lossy().into_owned();
+        let path = entry.path();
+        let is_dir = entry.file_type().is_ok_and(|t| t.is_dir());
+        if name.starts_with(".drive=") && (name.contains(".tmp-") || name.contains(".old-")) {
+            if is_dir { fs::remove_dir_all(&path)? } else { fs::remove_file(&path)? }
+            removed.push(path);
+        } else if is_dir && depth > 0 && (depth == 2 || name.starts_with('.') || name.starts_with('_')) {
+            // Tables at the top; below a table only its hidden folders (`.staging`), never
+            // the partitions themselves.
+            clean_level(&path, depth - 1, removed)?;
         }
     }
-    Ok(removed)
+    Ok(())
 }
 
 #[cfg(test)]
@@ -502,12 +526,16 @@ mod tests {
     #[test]
     fn leftovers_of_a_crashed_run_are_cleaned() {
         let tmp = tempfile::tempdir().unwrap();
-        for d in ["t/.drive=a.tmp-123", "t/.drive=b.old-9", "t/drive=c"] {
+        for d in ["t/.drive=a.tmp-123", "t/.drive=b.old-9", "t/drive=c", "l/.staging/.drive=e.tmp-4", "t/split=x"] {
             fs::create_dir_all(tmp.path().join(d)).unwrap();
         }
+        fs::create_dir_all(tmp.path().join("_manifest")).unwrap();
+        fs::write(tmp.path().join("_manifest/.drive=c.tmp-5.json"), "{").unwrap();
+        fs::write(tmp.path().join("_manifest/drive=c.json"), "{}").unwrap();
         let removed = clean_leftovers(tmp.path()).unwrap();
-        assert_eq!(removed.len(), 2);
+        assert_eq!(removed.len(), 4, "{removed:?}");
         assert!(tmp.path().join("t/drive=c").is_dir());
+        assert!(tmp.path().join("_manifest/drive=c.json").is_file());
     }
 
     #[test]

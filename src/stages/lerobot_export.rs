@@ -136,8 +136,13 @@ impl Stage for LerobotExport {
         &self.ports
     }
 
-    fn instantiate(&self, _worker: &WorkerCtx) -> Instance {
-        Instance::Operator(Box::new(ExportOp { root: self.root.clone(), mp4: self.mp4, drives: HashMap::new() }))
+    fn instantiate(&self, worker: &WorkerCtx) -> Instance {
+        Instance::Operator(Box::new(ExportOp {
+            root: self.root.clone(),
+            mp4: self.mp4,
+            drives: HashMap::new(),
+            stop: worker.stop.clone(),
+        }))
     }
 
     fn finish_run(&self) -> Result<Option<String>, String> {
@@ -166,6 +171,7 @@ struct ExportOp {
     root: PathBuf,
     mp4: Mp4Spec,
     drives: HashMap<u64, Staging>,
+    stop: crate::stage::StopFlag,
 }
 
 impl ExportOp {
@@ -258,7 +264,7 @@ impl Operator for ExportOp {
         let Some(mut s) = self.drives.remove(&drive.seq) else { return };
         let dest = self.root.join(".staging").join(format!("drive={}", partition_value(&drive.id)));
         let result = (|| {
-            if s.failed {
+            if s.failed || self.stop.is_set() {
                 return Err(String::new());
             }
             if let Some(c) = s.clip.take() {

@@ -163,8 +163,12 @@ impl Stage for ParquetSink {
         Ok(Some(format!("described {}", path.display())))
     }
 
-    fn instantiate(&self, _worker: &WorkerCtx) -> Instance {
-        Instance::Operator(Box::new(SinkOp { layout: self.layout.clone(), drives: HashMap::new() }))
+    fn instantiate(&self, worker: &WorkerCtx) -> Instance {
+        Instance::Operator(Box::new(SinkOp {
+            layout: self.layout.clone(),
+            drives: HashMap::new(),
+            stop: worker.stop.clone(),
+        }))
     }
 }
 
@@ -179,6 +183,7 @@ struct Open {
 struct SinkOp {
     layout: Layout,
     drives: HashMap<u64, Open>,
+    stop: crate::stage::StopFlag,
 }
 
 impl SinkOp {
@@ -220,7 +225,8 @@ impl Operator for SinkOp {
 
     fn on_drive_end(&mut self, drive: &DriveCtx, out: &mut Out) {
         let Some(mut d) = self.drives.remove(&drive.seq) else { return };
-        if d.failed {
+        // A failed drive, or one in flight when the run was asked to stop, leaves nothing.
+        if d.failed || self.stop.is_set() {
             d.writer.abort();
             return;
         }

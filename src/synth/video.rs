@@ -79,7 +79,7 @@ pub(crate) fn encode(job: &FileJob, spec: &VideoSpec) -> Result<(), SynthError> 
     let pipeline = gst::Pipeline::new();
     pipeline.add_many([src.upcast_ref(), &enc, &parse, &mux, &sink]).map_err(|e| err(path, e))?;
     gst::Element::link_many([src.upcast_ref(), &enc, &parse, &mux, &sink]).map_err(|e| err(path, e))?;
-    let encoded = crate::video::encode::count_encoded(&enc);
+    let encoded = crate::video::encode::count_encoded(&enc, &parse);
     let pool = gst::BufferPool::new();
     let mut renderer = Renderer::new(spec.width, spec.height);
     let size = renderer.frame_bytes();

@@ -17,7 +17,7 @@ pub struct Mp4Writer {
     pipeline: gst::Pipeline,
     src: gst_app::AppSrc,
     parse: gst::Element,
-    encoded: Arc<AtomicU64>,
+    encoded: Arc<Encoded>,
     frames: u64,
     fps: u32,
     frame_bytes: usize,
@@ -49,33 +49,61 @@ pub(crate) fn element(name: &str) -> Result<gst::Element, String> {
         .map_err(|_| format!("GStreamer element `{name}` is missing ({})", super::package_for(name)))
 }
 
-/// Counts the buffers an encoder puts out, for [`finish_after_encoder`].
-pub(crate) fn count_encoded(enc: &gst::Element) -> Arc<AtomicU64> {
-    let encoded = Arc::new(AtomicU64::new(0));
-    let seen = encoded.clone();
-    enc.static_pad("src").expect("an encoder has a src pad").add_probe(gst::PadProbeType::BUFFER, move |_, _| {
-        seen.fetch_add(1, Ordering::Release);
-        gst::PadProbeReturn::Ok
-    });
-    encoded
+/// Counts the buffers an encoding chain puts out, for [`finish_after_encoder`]: those leaving
+/// the encoder and those leaving the parser after it.
+#[derive(Debug, Default)]
+pub(crate) struct Encoded {
+    encoder: AtomicU64,
+    parser: AtomicU64,
 }
 
-/// Ends an encoding pipeline once the encoder has put out all `frames` (`encoded` counts
-/// them) and waits for the file: end-of-stream goes in after the encoder (at `parse`), not
+/// Counts the buffers leaving `enc` and `parse` (the element after it).
+pub(crate) fn count_encoded(enc: &gst::Element, parse: &gst::Element) -> Arc<Encoded> {
+    let counts = Arc::new(Encoded::default());
+    for (element, which) in [(enc, 0), (parse, 1)] {
+        let seen = counts.clone();
+        let pad = element.static_pad("src").expect("an encoder and a parser have a src pad");
+        pad.add_probe(gst::PadProbeType::BUFFER, move |_, _| {
+            let c = if which == 0 { &seen.encoder } else { &seen.parser };
+            c.fetch_add(1, Ordering::Release);
+            gst::PadProbeReturn::Ok
+        });
+    }
+    counts
+}
+
+/// How long the parser may sit on frames the encoder has put out before end-of-stream is sent
+/// anyway (it drains what it holds on end-of-stream).
+const PARSER_HOLD: std::time::Duration = std::time::Duration::from_millis(500);
+
+/// Ends an encoding pipeline once all `frames` went through the encoder and the parser after
+/// it, and waits for the file: end-of-stream goes in after the encoder (at `parse`), not
 /// through it, because openh264enc's drain at end-of-stream makes libopenh264 print a spurious
 /// "cmInitParaError", and the encoder has no look-ahead, so nothing is left to drain.
+///
+/// It waits for the parser's count, not only the encoder's: the encoder's count goes up as a
+/// buffer leaves it, before the parser has taken it, and an end-of-stream sent in between
+/// overtakes the last frame (a 199-frame file for 200 frames, now and then). Once the parser
+/// has put a buffer out it holds the stream lock that the end-of-stream waits for.
 pub(crate) fn finish_after_encoder(
     pipeline: &gst::Pipeline,
     parse: &gst::Element,
-    encoded: &AtomicU64,
+    encoded: &Encoded,
     frames: u64,
 ) -> Result<(), String> {
     let bus = pipeline.bus().expect("a pipeline has a bus");
     let mut eos_sent = false;
+    let mut all_encoded_at: Option<std::time::Instant> = None;
     loop {
-        if !eos_sent && encoded.load(Ordering::Acquire) >= frames {
-            parse.static_pad("sink").expect("a parser has a sink pad").send_event(gst::event::Eos::new());
-            eos_sent = true;
+        if !eos_sent {
+            let parsed = encoded.parser.load(Ordering::Acquire) >= frames;
+            if all_encoded_at.is_none() && encoded.encoder.load(Ordering::Acquire) >= frames {
+                all_encoded_at = Some(std::time::Instant::now());
+            }
+            if parsed || all_encoded_at.is_some_and(|t| t.elapsed() >= PARSER_HOLD) {
+                parse.static_pad("sink").expect("a parser has a sink pad").send_event(gst::event::Eos::new());
+                eos_sent = true;
+            }
         }
         let wait = if eos_sent { gst::ClockTime::NONE } else { Some(gst::ClockTime::from_mseconds(2)) };
         match bus.timed_pop_filtered(wait, &[gst::MessageType::Eos, gst::MessageType::Error]) {
@@ -122,7 +150,7 @@ impl Mp4Writer {
         let chain = [src.upcast_ref(), &convert, &i420, &enc, &parse, &mux, &sink];
         pipeline.add_many(chain).map_err(|e| err(path, e))?;
         gst::Element::link_many(chain).map_err(|e| err(path, e))?;
-        let encoded = count_encoded(&enc);
+        let encoded = count_encoded(&enc, &parse);
         pipeline.set_state(gst::State::Playing).map_err(|e| err(path, e))?;
         Ok(Self {
             path: path.to_path_buf(),

@@ -35,13 +35,16 @@ pub fn ok(cmd: &mut Command) -> String {
     text
 }
 
-/// Every file under `dir` (relative path, bytes), sorted, skipping the run summary.
+/// Every file under `dir` (relative path, bytes), sorted, skipping the run summary and the
+/// manifest (whose entries carry the time they were written).
 pub fn tree(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
     fn walk(base: &Path, dir: &Path, out: &mut Vec<(PathBuf, Vec<u8>)>) {
         for e in std::fs::read_dir(dir).unwrap() {
             let p = e.unwrap().path();
             if p.is_dir() {
-                walk(base, &p, out);
+                if p.file_name().unwrap() != "_manifest" {
+                    walk(base, &p, out);
+                }
             } else if p.file_name().unwrap() != "_dashflow_summary.json" {
                 out.push((p.strip_prefix(base).unwrap().to_path_buf(), std::fs::read(&p).unwrap()));
             }

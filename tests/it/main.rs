@@ -8,6 +8,7 @@ mod dbc;
 mod decode_oracle;
 mod events;
 mod fuzz;
+mod incremental;
 mod infer;
 mod reference;
 mod run;

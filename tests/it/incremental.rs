@@ -1,0 +1,318 @@
+//! Incremental runs: the manifest of committed drives. A rerun with nothing changed decodes
+//! nothing; a changed CAN log redoes its drive only; a changed setting redoes every drive; a
+//! drive whose folder is gone leaves no rows; a run killed with SIGKILL at any point (while
+//! decoding, in the middle of a drive's commit, between drives) and rerun ends with the files
+//! of an uninterrupted run; SIGTERM stops cleanly; `watch` commits drives copied in one by one.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::OnceLock;
+use std::time::{Duration, Instant};
+
+use crate::common::{dashflow, ok, root, summary, tree, write_pipeline};
+
+/// Five generated 1-minute drives at 320 x 192 with faults (so some have quarantine rows),
+/// made once per test process; tests copy it when they change it.
+fn fleet() -> &'static Path {
+    static FLEET: OnceLock<PathBuf> = OnceLock::new();
+    FLEET.get_or_init(|| {
+        let dir = std::env::temp_dir().join(format!("dashflow-incremental-fleet-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let video = dashflow::synth::VideoSpec { width: 320, height: 192, fps: 10, file_seconds: 20 };
+        let cfg = dashflow::synth::SynthConfig {
+            drives: 5,
+            minutes: 1.0,
+            seed: 23,
+            faults: true,
+            video: Some(video),
+            ..Default::default()
+        };
+        dashflow::synth::generate(&dir, &cfg).unwrap();
+        dir
+    })
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let p = e.unwrap().path();
+        let dest = to.join(p.file_name().unwrap());
+        if p.is_dir() {
+            copy_dir(&p, &dest);
+        } else {
+            std::fs::copy(&p, &dest).unwrap();
+        }
+    }
+}
+
+/// The shipped dataset pipeline (clips 20 s, so 1-minute drives make some) over `drives`.
+fn pipeline(dir: &Path, drives: &Path, out: &Path, gap_periods: u32) -> PathBuf {
+    let shipped = std::fs::read_to_string(root().join("pipelines/dataset.yaml")).unwrap();
+    let stages = &shipped[shipped.find("stages:").unwrap()..];
+    let stages = stages
+        .replace("${DASHFLOW_SYNTH:-../out/synth}", &drives.display().to_string())
+        .replace("seconds: 40", "seconds: 20")
+        .replace("gap_periods: 5", &format!("gap_periods: {gap_periods}"));
+    let text = format!(
+        "name: incremental\ndrives:\n  path: {d}\n  can: [\"can.csv\", \"can.log\"]\noutput:\n  path: {o}\n{stages}",
+        d = drives.display(),
+        o = out.display()
+    );
+    write_pipeline(dir, &format!("dataset-{gap_periods}.yaml"), &text)
+}
+
+/// Runs a pipeline to the end with 2 workers; the summary it wrote.
+fn run(p: &Path, extra: &[&str]) -> serde_json::Value {
+    ok(dashflow().args(["--quiet", "run"]).arg(p).args(["--workers", "2"]).args(extra));
+    let text = std::fs::read_to_string(p).unwrap();
+    let out = text.split("output:\n  path: ").nth(1).unwrap().lines().next().unwrap().to_string();
+    summary(Path::new(&out))
+}
+
+fn ran(s: &serde_json::Value) -> serde_json::Value {
+    s["incremental"]["run"].clone()
+}
+
+fn drive_dirs(drives: &Path) -> Vec<String> {
+    let mut v: Vec<String> = std::fs::read_dir(drives)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| e.path().is_dir())
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .collect();
+    v.sort();
+    v
+}
+
+/// Every file of the output but the manifest and the run summary.
+fn tables(out: &Path) -> Vec<(PathBuf, Vec<u8>)> {
+    tree(out)
+}
+
+#[test]
+fn a_rerun_redoes_only_what_changed_and_ends_as_a_fresh_run_would() {
+    let tmp = tempfile::tempdir().unwrap();
+    let drives = tmp.path().join("drives");
+    copy_dir(fleet(), &drives);
+    let out = tmp.path().join("out");
+    let p = pipeline(tmp.path(), &drives, &out, 5);
+
+    let first = run(&p, &[]);
+    assert_eq!(ran(&first), serde_json::json!({"new": 5}), "{first:#}");
+    let with_issues = first["issues"].as_array().unwrap().iter().map(|i| i["drive"].as_str().unwrap().to_string());
+    let mut failed: Vec<String> = with_issues.collect();
+    failed.sort();
+    failed.dedup();
+    assert!(!failed.is_empty() && failed.len() < 5, "the fleet's faults give some drives issues: {failed:?}");
+    let files = tables(&out);
+    let entries = std::fs::read_dir(out.join("_manifest")).unwrap().count();
+    assert_eq!(entries, 5);
+
+    // Nothing changed: nothing decoded, every drive skipped, the files untouched.
+    let again = run(&p, &[]);
+    assert_eq!(ran(&again), serde_json::json!({}));
+    assert_eq!(again["incremental"]["skipped"], 5);
+    assert_eq!(again["video_frames"], 0, "decoded on a rerun: {again:#}");
+    assert_eq!(again["frames"], 0);
+    assert!(tables(&out) == files, "a skipped rerun changed files");
+
+    // One drive's CAN log changes: only that drive is redone.
+    let names = drive_dirs(&drives);
+    let log = drives.join(&names[1]).join("can.csv");
+    let text = std::fs::read_to_string(&log).unwrap();
+    let keep = text.lines().count() * 9 / 10;
+    let cut: Vec<&str> = text.lines().take(keep).collect();
+    std::fs::write(&log, cut.join("\n") + "\n").unwrap();
+    let changed = run(&p, &[]);
+    assert_eq!(ran(&changed), serde_json::json!({"inputs changed": 1}), "{changed:#}");
+    assert_eq!(changed["incremental"]["skipped"], 4);
+
+    // `--only-failed`: the drives with quarantine rows, nothing else.
+    let retried = run(&p, &["--only-failed"]);
+    let n: u64 = ran(&retried).as_object().unwrap().values().map(|v| v.as_u64().unwrap()).sum();
+    assert!(n >= 1 && n < 5, "{retried:#}");
+    assert!(ran(&retried).get("failed before").is_some(), "{retried:#}");
+
+    // A stage's setting changes: every drive is redone.
+    let p6 = pipeline(tmp.path(), &drives, &out, 6);
+    let reconfigured = run(&p6, &[]);
+    assert_eq!(ran(&reconfigured), serde_json::json!({"configuration changed": 5}), "{reconfigured:#}");
+
+    // A drive's folder is removed: its rows go from every table.
+    std::fs::remove_dir_all(drives.join(&names[3])).unwrap();
+    let removed = run(&p6, &[]);
+    assert_eq!(removed["incremental"]["removed"].as_array().unwrap().len(), 1, "{removed:#}");
+    assert_eq!(removed["incremental"]["skipped"], 4);
+
+    // The output is what a fresh run over the final drives writes.
+    let fresh = tmp.path().join("fresh");
+    std::fs::create_dir_all(tmp.path().join("x")).unwrap();
+    let pf = pipeline(&tmp.path().join("x"), &drives, &fresh, 6);
+    run(&pf, &[]);
+    let (a, b) = (tables(&out), tables(&fresh));
+    let names_of = |t: &[(PathBuf, Vec<u8>)]| t.iter().map(|(p, _)| p.clone()).collect::<Vec<_>>();
+    assert_eq!(names_of(&a), names_of(&b));
+    for ((pa, ba), (_, bb)) in a.iter().zip(&b) {
+        assert!(ba == bb, "{} differs from a fresh run's", pa.display());
+    }
+}
+
+fn spawn(p: &Path, env: &[(&str, &str)]) -> Child {
+    let mut cmd = dashflow();
+    cmd.args(["--quiet", "run"]).arg(p).args(["--workers", "2"]).stdout(Stdio::piped()).stderr(Stdio::piped());
+    for (k, v) in env {
+        cmd.env(k, v);
+    }
+    cmd.spawn().unwrap()
+}
+
+fn wait_for(child: &mut Child, what: &str, cond: impl Fn() -> bool) {
+    let start = Instant::now();
+    while !cond() {
+        if let Some(status) = child.try_wait().unwrap() {
+            panic!("the run ended ({status}) before {what}");
+        }
+        assert!(start.elapsed() < Duration::from_secs(120), "timed out waiting for {what}");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+fn committed_entries(out: &Path) -> usize {
+    let Ok(rd) = std::fs::read_dir(out.join("_manifest")) else { return 0 };
+    rd.filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().starts_with("drive="))
+        .filter(|e| std::fs::read_to_string(e.path()).is_ok_and(|t| t.contains("\"state\": \"committed\"")))
+        .count()
+}
+
+fn writing(out: &Path) -> bool {
+    std::fs::read_dir(out.join("frames"))
+        .map(|rd| rd.filter_map(|e| e.ok()).any(|e| e.file_name().to_string_lossy().contains(".tmp-")))
+        .unwrap_or(false)
+}
+
+fn kill(child: &mut Child) {
+    child.kill().unwrap(); // SIGKILL
+    child.wait().unwrap();
+}
+
+fn assert_same(out: &Path, reference: &[(PathBuf, Vec<u8>)], when: &str) {
+    let got = tables(out);
+    let names = |t: &[(PathBuf, Vec<u8>)]| t.iter().map(|(p, _)| p.display().to_string()).collect::<Vec<_>>();
+    assert_eq!(names(&got), names(reference), "killed {when}: other files");
+    for ((p, a), (_, b)) in got.iter().zip(reference) {
+        assert!(a == b, "killed {when}: {} differs from the uninterrupted run's", p.display());
+    }
+}
+
+#[test]
+fn a_run_killed_at_any_point_and_rerun_writes_what_an_uninterrupted_run_does() {
+    let tmp = tempfile::tempdir().unwrap();
+    let reference_out = tmp.path().join("reference");
+    let p = pipeline(tmp.path(), fleet(), &reference_out, 5);
+    run(&p, &[]);
+    let reference = tables(&reference_out);
+    type Point = (&'static str, &'static [(&'static str, &'static str)], fn(&Path) -> bool);
+    let points: [Point; 4] = [
+        ("while decoding the first drives", &[], |out| writing(out)),
+        ("between drives", &[], |out| committed_entries(out) >= 1),
+        ("in the middle of a drive's commit", &[("DASHFLOW_TEST_PAUSE_AFTER_COMMIT", "clips")], |out| {
+            out.join(".paused").exists()
+        }),
+        ("late in the run", &[], |out| committed_entries(out) >= 3),
+    ];
+    for (i, (when, env, cond)) in points.into_iter().enumerate() {
+        let dir = tmp.path().join(format!("k{i}"));
+        std::fs::create_dir_all(&dir).unwrap();
+        let out = dir.join("out");
+        let p = pipeline(&dir, fleet(), &out, 5);
+        let mut child = spawn(&p, env);
+        wait_for(&mut child, when, || cond(&out));
+        kill(&mut child);
+        let _ = std::fs::remove_file(out.join(".paused"));
+        let resumed = run(&p, &[]);
+        if i == 1 || i == 3 {
+            assert!(resumed["incremental"]["skipped"].as_u64().unwrap() >= 1, "killed {when}: {resumed:#}");
+        }
+        assert_same(&out, &reference, when);
+    }
+}
+
+#[test]
+fn sigterm_abandons_the_drives_in_flight_and_a_rerun_finishes_the_rest() {
+    let tmp = tempfile::tempdir().unwrap();
+    let reference_out = tmp.path().join("reference");
+    run(&pipeline(tmp.path(), fleet(), &reference_out, 5), &[]);
+    let dir = tmp.path().join("t");
+    std::fs::create_dir_all(&dir).unwrap();
+    let out = dir.join("out");
+    let p = pipeline(&dir, fleet(), &out, 5);
+    let mut child = spawn(&p, &[]);
+    wait_for(&mut child, "the first commit", || committed_entries(&out) >= 1);
+    let pid = child.id().to_string();
+    ok(Command::new("kill").args(["-TERM", &pid]));
+    let output = child.wait_with_output().unwrap();
+    let text = String::from_utf8_lossy(&output.stdout);
+    if output.status.code() == Some(0) {
+        // The run was already past its last hand-out: nothing was left to stop.
+        assert!(!text.contains("stopped:"), "{text}");
+    } else {
+        assert_eq!(output.status.code(), Some(130), "{text}{}", String::from_utf8_lossy(&output.stderr));
+        assert!(text.contains("stopped:     asked to stop;"), "{text}");
+        let s = summary(&out);
+        assert_eq!(s["incremental"]["stopped"], true);
+        let left = s["incremental"]["left"].as_array().unwrap().len();
+        assert!(left >= 1, "{s:#}");
+        assert_eq!(left + s["incremental"]["committed"].as_u64().unwrap() as usize, 5, "{s:#}");
+    }
+    // Nothing half-written is left for a reader.
+    let leftovers: Vec<_> =
+        tree(&out).into_iter().filter(|(p, _)| p.display().to_string().contains(".tmp-")).map(|(p, _)| p).collect();
+    assert!(leftovers.is_empty(), "{leftovers:?}");
+    let resumed = run(&p, &[]);
+    assert!(resumed["incremental"]["skipped"].as_u64().unwrap() >= 1);
+    assert_same(&out, &tables(&reference_out), "by SIGTERM");
+}
+
+#[test]
+fn watch_commits_each_drive_copied_in_once_and_ends_as_a_batch_run() {
+    let tmp = tempfile::tempdir().unwrap();
+    let drives = tmp.path().join("drives");
+    std::fs::create_dir_all(&drives).unwrap();
+    // The DBC the pipeline names lives beside the drives.
+    std::fs::copy(fleet().join("dashflow_synth.dbc"), drives.join("dashflow_synth.dbc")).unwrap();
+    let out = tmp.path().join("out");
+    let p = pipeline(tmp.path(), &drives, &out, 5);
+    let mut child = dashflow()
+        .args(["--quiet", "watch"])
+        .arg(&p)
+        .args(["--workers", "2", "--marker", "DONE", "--poll-s", "0.2"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let names = drive_dirs(fleet());
+    for (k, name) in names.iter().enumerate() {
+        // Copied in under its name, the marker last, as a copy tool would.
+        copy_dir(&fleet().join(name), &drives.join(name));
+        std::fs::write(drives.join(name).join("DONE"), "").unwrap();
+        wait_for(&mut child, &format!("drive {name} committed"), || committed_entries(&out) == k + 1);
+    }
+    let pid = child.id().to_string();
+    ok(Command::new("kill").args(["-INT", &pid]));
+    let output = child.wait_with_output().unwrap();
+    let text = String::from_utf8_lossy(&output.stdout);
+    assert!(output.status.success(), "{text}{}", String::from_utf8_lossy(&output.stderr));
+    // Each drive was run once: every run's summary says how many it ran.
+    let runs: Vec<&str> = text.lines().filter(|l| l.starts_with("drives:")).collect();
+    let total: usize = runs
+        .iter()
+        .map(|l| l.split(" found: ").nth(1).and_then(|r| r.split(' ').next()).unwrap().parse::<usize>().unwrap())
+        .sum();
+    assert_eq!(total, names.len(), "{text}");
+    // The marker files are inputs of their drives: the batch run reads the same folders.
+    let batch_out = tmp.path().join("batch");
+    std::fs::create_dir_all(tmp.path().join("b")).unwrap();
+    run(&pipeline(&tmp.path().join("b"), &drives, &batch_out, 5), &[]);
+    assert_same(&out, &tables(&batch_out), "never (watch)");
+}
