@@ -11,8 +11,8 @@ use std::time::{Duration, Instant};
 
 use crate::common::{dashflow, ok, root, summary, tree, write_pipeline};
 
-/// Five generated 1-minute drives at 320 x 192 with faults (so some have quarantine rows),
-/// made once per test process; tests copy it when they change it.
+/// Five generated 1-minute drives at 320 x 192, made once per test process; tests copy it
+/// when they change it.
 fn fleet() -> &'static Path {
     static FLEET: OnceLock<PathBuf> = OnceLock::new();
     FLEET.get_or_init(|| {
@@ -23,7 +23,6 @@ fn fleet() -> &'static Path {
             drives: 5,
             minutes: 1.0,
             seed: 23,
-            faults: true,
             video: Some(video),
             ..Default::default()
         };
@@ -84,6 +83,11 @@ fn drive_dirs(drives: &Path) -> Vec<String> {
     v
 }
 
+/// A generated drive's CAN log (`can.csv` or `can.log`: the generator alternates formats).
+fn can_log(drive: &Path) -> PathBuf {
+    ["can.csv", "can.log"].iter().map(|n| drive.join(n)).find(|p| p.exists()).expect("a CAN log")
+}
+
 /// Every file of the output but the manifest and the run summary.
 fn tables(out: &Path) -> Vec<(PathBuf, Vec<u8>)> {
     tree(out)
@@ -96,14 +100,19 @@ fn a_rerun_redoes_only_what_changed_and_ends_as_a_fresh_run_would() {
     copy_dir(fleet(), &drives);
     let out = tmp.path().join("out");
     let p = pipeline(tmp.path(), &drives, &out, 5);
+    // One drive gets a malformed CAN line: a quarantine row.
+    let names = drive_dirs(&drives);
+    let bad = can_log(&drives.join(&names[2]));
+    let mut text = std::fs::read_to_string(&bad).unwrap();
+    text.push_str("not,a,can,line\n");
+    std::fs::write(&bad, text).unwrap();
 
     let first = run(&p, &[]);
     assert_eq!(ran(&first), serde_json::json!({"new": 5}), "{first:#}");
     let with_issues = first["issues"].as_array().unwrap().iter().map(|i| i["drive"].as_str().unwrap().to_string());
     let mut failed: Vec<String> = with_issues.collect();
-    failed.sort();
     failed.dedup();
-    assert!(!failed.is_empty() && failed.len() < 5, "the fleet's faults give some drives issues: {failed:?}");
+    assert_eq!(failed, vec![names[2].clone()], "{first:#}");
     let files = tables(&out);
     let entries = std::fs::read_dir(out.join("_manifest")).unwrap().count();
     assert_eq!(entries, 5);
@@ -117,8 +126,7 @@ fn a_rerun_redoes_only_what_changed_and_ends_as_a_fresh_run_would() {
     assert!(tables(&out) == files, "a skipped rerun changed files");
 
     // One drive's CAN log changes: only that drive is redone.
-    let names = drive_dirs(&drives);
-    let log = drives.join(&names[1]).join("can.csv");
+    let log = can_log(&drives.join(&names[1]));
     let text = std::fs::read_to_string(&log).unwrap();
     let keep = text.lines().count() * 9 / 10;
     let cut: Vec<&str> = text.lines().take(keep).collect();
@@ -129,9 +137,8 @@ fn a_rerun_redoes_only_what_changed_and_ends_as_a_fresh_run_would() {
 
     // `--only-failed`: the drives with quarantine rows, nothing else.
     let retried = run(&p, &["--only-failed"]);
-    let n: u64 = ran(&retried).as_object().unwrap().values().map(|v| v.as_u64().unwrap()).sum();
-    assert!(n >= 1 && n < 5, "{retried:#}");
-    assert!(ran(&retried).get("failed before").is_some(), "{retried:#}");
+    assert_eq!(ran(&retried), serde_json::json!({"failed before": 1}), "{retried:#}");
+    assert_eq!(retried["incremental"]["skipped"], 4);
 
     // A stage's setting changes: every drive is redone.
     let p6 = pipeline(tmp.path(), &drives, &out, 6);
