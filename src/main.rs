@@ -56,7 +56,11 @@ struct IncrementalArgs {
 
 impl IncrementalArgs {
     fn options(self) -> dashflow::manifest::Options {
-        dashflow::manifest::Options { force: self.force, only_failed: self.only_failed, keep_missing: self.keep_missing }
+        dashflow::manifest::Options {
+            force: self.force,
+            only_failed: self.only_failed,
+            keep_missing: self.keep_missing,
+        }
     }
 }
 
@@ -66,7 +70,8 @@ fn stop_on_signals() -> anyhow::Result<dashflow::stage::StopFlag> {
     use signal_hook::consts::{SIGINT, SIGTERM};
     let flag = Arc::new(std::sync::atomic::AtomicBool::new(false));
     for sig in [SIGINT, SIGTERM] {
-        signal_hook::flag::register_conditional_shutdown(sig, 130, flag.clone()).context("installing signal handlers")?;
+        signal_hook::flag::register_conditional_shutdown(sig, 130, flag.clone())
+            .context("installing signal handlers")?;
         signal_hook::flag::register(sig, flag.clone()).context("installing signal handlers")?;
     }
     Ok(dashflow::stage::StopFlag::from_atomic(flag))

@@ -101,6 +101,9 @@ pub enum Why {
     InputsChanged,
     /// The pipeline's configuration (a stage's settings, a DBC or model file) changed.
     ConfigChanged,
+    /// Its committed partitions are not what the manifest says (a part file removed, added or
+    /// changed by hand).
+    OutputChanged,
     /// An earlier run handed it out and did not commit it.
     Unfinished,
     /// It has quarantine rows (`--only-failed`).
@@ -116,6 +119,7 @@ impl Why {
             Why::New => "new",
             Why::InputsChanged => "inputs changed",
             Why::ConfigChanged => "configuration changed",
+            Why::OutputChanged => "output changed",
             Why::Unfinished => "unfinished",
             Why::Failed => "failed before",
             Why::Forced => "forced",
@@ -231,13 +235,16 @@ pub fn load(out: &Path) -> (BTreeMap<String, Entry>, Vec<String>) {
         if !name.starts_with("drive=") || !name.ends_with(".json") {
             continue;
         }
-        match fs::read(e.path()).map_err(|e| e.to_string()).and_then(|b| {
-            serde_json::from_slice::<Entry>(&b).map_err(|e| e.to_string())
-        }) {
+        match fs::read(e.path())
+            .map_err(|e| e.to_string())
+            .and_then(|b| serde_json::from_slice::<Entry>(&b).map_err(|e| e.to_string()))
+        {
             Ok(entry) => {
                 entries.insert(entry.drive.clone(), entry);
             }
-            Err(err) => warnings.push(format!("{}: unreadable manifest entry ({err}); the drive is redone", e.path().display())),
+            Err(err) => {
+                warnings.push(format!("{}: unreadable manifest entry ({err}); the drive is redone", e.path().display()))
+            }
         }
     }
     (entries, warnings)
@@ -357,8 +364,15 @@ pub fn remove_drive(out: &Path, drive: &str) -> std::io::Result<Vec<String>> {
     Ok(removed)
 }
 
-/// Sorts the drives found into those to run and those to skip, against the manifest.
-pub fn decide(tasks: Vec<DriveTask>, mut entries: BTreeMap<String, Entry>, config: &str, opts: Options) -> Decision {
+/// Sorts the drives found into those to run and those to skip, against the manifest of the
+/// output `out`.
+pub fn decide(
+    out: &Path,
+    tasks: Vec<DriveTask>,
+    mut entries: BTreeMap<String, Entry>,
+    config: &str,
+    opts: Options,
+) -> Decision {
     let mut d = Decision::default();
     for task in tasks {
         let Some(entry) = entries.remove(&task.id) else {
@@ -386,6 +400,8 @@ pub fn decide(tasks: Vec<DriveTask>, mut entries: BTreeMap<String, Entry>, confi
             Some(Why::InputsChanged)
         } else if entry.config != config {
             Some(Why::ConfigChanged)
+        } else if partitions(out, &task.id) != entry.tables {
+            Some(Why::OutputChanged)
         } else {
             None
         };
@@ -453,8 +469,10 @@ fn canonical(node: &Node, dir: &Path, files: &mut BTreeMap<PathBuf, String>) -> 
             format!("[{}]", parts.join(","))
         }
         NodeKind::Map(entries) => {
-            let mut parts: Vec<String> =
-                entries.iter().map(|(k, v)| format!("{}:{}", canonical(k, dir, files), canonical(v, dir, files))).collect();
+            let mut parts: Vec<String> = entries
+                .iter()
+                .map(|(k, v)| format!("{}:{}", canonical(k, dir, files), canonical(v, dir, files)))
+                .collect();
             parts.sort();
             format!("{{{}}}", parts.join(","))
         }
@@ -486,7 +504,7 @@ mod tests {
         let decide_now = |opts| {
             let (entries, w) = load(&out);
             assert!(w.is_empty(), "{w:?}");
-            let d = decide(vec![a.clone(), b.clone()], entries, "cfg", opts);
+            let d = decide(&out, vec![a.clone(), b.clone()], entries, "cfg", opts);
             let run: Vec<(String, Why)> = d.run.iter().map(|(t, w)| (t.id.clone(), *w)).collect();
             (run, d)
         };
@@ -515,7 +533,7 @@ mod tests {
         assert_eq!(decide_now(Options::default()).0, vec![("a".into(), Why::InputsChanged)]);
         write(&out, &committed(&out, &a, "cfg", 0).unwrap()).unwrap();
         // Another configuration redoes both; --only-failed only the one with issues.
-        let d = decide(vec![a.clone(), b.clone()], load(&out).0, "other", Options::default());
+        let d = decide(&out, vec![a.clone(), b.clone()], load(&out).0, "other", Options::default());
         assert_eq!(d.run.iter().map(|(_, w)| *w).collect::<Vec<_>>(), vec![Why::ConfigChanged; 2]);
         let (run, _) = decide_now(Options { only_failed: true, ..Default::default() });
         assert_eq!(run, vec![("b".into(), Why::Failed)]);
@@ -523,7 +541,11 @@ mod tests {
         assert_eq!(run.len(), 2);
         // A drive whose folder is gone; one only left out is kept.
         fs::remove_dir_all(root.join("b")).unwrap();
-        let d = decide(vec![], load(&out).0, "cfg", Options::default());
+        // Output changed by hand.
+        fs::create_dir_all(out.join("t/drive=a")).unwrap();
+        let d = decide(&out, vec![a.clone()], load(&out).0, "cfg", Options::default());
+        assert_eq!(d.run.iter().map(|(_, w)| *w).collect::<Vec<_>>(), vec![Why::OutputChanged]);
+        let d = decide(&out, vec![], load(&out).0, "cfg", Options::default());
         assert_eq!(d.gone.iter().map(|e| e.drive.as_str()).collect::<Vec<_>>(), vec!["b"]);
     }
 
@@ -531,7 +553,9 @@ mod tests {
     fn partitions_are_found_under_every_table_and_removed_whole() {
         let tmp = tempfile::tempdir().unwrap();
         let out = tmp.path();
-        for p in ["frames/drive=d%201", "clips/split=train/drive=d%201", "lerobot/.staging/drive=d%201", "frames/drive=e"] {
+        for p in
+            ["frames/drive=d%201", "clips/split=train/drive=d%201", "lerobot/.staging/drive=d%201", "frames/drive=e"]
+        {
             fs::create_dir_all(out.join(p)).unwrap();
             fs::write(out.join(p).join("part-0.parquet"), "x").unwrap();
         }

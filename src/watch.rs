@@ -57,7 +57,7 @@ pub fn work_waiting(pipeline: &Pipeline, opts: &WatchOptions) -> Result<usize, e
     let ready: Vec<DriveTask> = found.into_iter().filter(|t| opts.readiness.ready(t, now)).collect();
     let (entries, _) = manifest::load(&pipeline.output);
     let mopts = opts.run.manifest.unwrap_or_default();
-    let d = manifest::decide(ready, entries, &pipeline.fingerprint, mopts);
+    let d = manifest::decide(&pipeline.output, ready, entries, &pipeline.fingerprint, mopts);
     let gone = if mopts.keep_missing { 0 } else { d.gone.len() };
     Ok(d.run.len() + gone)
 }

@@ -509,9 +509,12 @@ fn select_drives(
     let werr = |path: PathBuf| move |source| EngineError::Output { path, source };
     let (entries, w) = manifest::load(out);
     warnings.extend(w);
-    let old: BTreeMap<String, manifest::Entry> =
-        entries.iter().filter(|(id, _)| found.iter().any(|t| &t.id == *id)).map(|(k, v)| (k.clone(), v.clone())).collect();
-    let d = manifest::decide(found, entries, &pipeline.fingerprint, mopts);
+    let old: BTreeMap<String, manifest::Entry> = entries
+        .iter()
+        .filter(|(id, _)| found.iter().any(|t| &t.id == *id))
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect();
+    let d = manifest::decide(out, found, entries, &pipeline.fingerprint, mopts);
     warnings.extend(d.warnings);
     for e in d.gone {
         if mopts.keep_missing {
@@ -757,8 +760,7 @@ fn build_stages<'s>(
     for (si, decl) in pipeline.stages.iter().enumerate() {
         let out = match decl.stage.instantiate(wctx) {
             Instance::Source(src) => {
-                let out =
-                    operators::source(drives.clone(), &decl.id, src, source_gates[si].clone(), wctx.stop.clone());
+                let out = operators::source(drives.clone(), &decl.id, src, source_gates[si].clone(), wctx.stop.clone());
                 match &progress {
                     Some(p) => count_rows(out, p.clone(), decl.stage.outputs()),
                     None => out,

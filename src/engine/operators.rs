@@ -365,7 +365,8 @@ pub fn quarantine_sink<'s>(
                     let mut s = output.session(&d.cap);
                     let mut w = DriveWriter::new(layout.clone(), &d.ctx.id);
                     // A drive a sink could not write is not committed, whatever else was.
-                    let mut committed = !d.issues.iter().any(|i| matches!(i.reason, Reason::WriteFailed | Reason::CommitFailed));
+                    let mut committed =
+                        !d.issues.iter().any(|i| matches!(i.reason, Reason::WriteFailed | Reason::CommitFailed));
                     let res = if d.issues.is_empty() { Ok(()) } else { w.write(&issues_batch(&d.issues)) };
                     if stop.is_set() {
                         w.abort();

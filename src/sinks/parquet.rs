@@ -429,7 +429,11 @@ fn clean_level(dir: &Path, depth: usize, removed: &mut Vec<PathBuf>) -> std::io:
         let path = entry.path();
         let is_dir = entry.file_type().is_ok_and(|t| t.is_dir());
         if name.starts_with(".drive=") && (name.contains(".tmp-") || name.contains(".old-")) {
-            if is_dir { fs::remove_dir_all(&path)? } else { fs::remove_file(&path)? }
+            if is_dir {
+                fs::remove_dir_all(&path)?
+            } else {
+                fs::remove_file(&path)?
+            }
             removed.push(path);
         } else if is_dir && depth > 0 && (depth == 2 || name.starts_with('.') || name.starts_with('_')) {
             // Tables at the top; below a table only its hidden folders (`.staging`), never

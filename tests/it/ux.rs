@@ -81,12 +81,18 @@ fn a_run_into_a_pipe_logs_progress_lines_and_quiet_logs_none() {
         assert!(w[1]["video_frames"].as_u64() >= w[0]["video_frames"].as_u64(), "counters only grow: {err}");
     }
     // Text lines by default; nothing on stderr with --quiet.
-    let out = dashflow().arg("run").arg(&p).args(["--workers", "1", "--progress-every", "0.05"]).output().unwrap();
+    // (`--force`: the drives are committed, and a plain rerun would skip them.)
+    let out =
+        dashflow().arg("run").arg(&p).args(["--workers", "1", "--progress-every", "0.05", "--force"]).output().unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.lines().any(|l| l.contains("INFO") && l.contains("/2 drives,")), "{err}");
     assert!(!err.contains('\x1b'), "no colours into a pipe: {err}");
-    let out =
-        dashflow().arg("run").arg(&p).args(["--workers", "1", "--progress-every", "0.05", "--quiet"]).output().unwrap();
+    let out = dashflow()
+        .arg("run")
+        .arg(&p)
+        .args(["--workers", "1", "--progress-every", "0.05", "--quiet", "--force"])
+        .output()
+        .unwrap();
     assert!(out.status.success());
     assert!(out.stderr.is_empty(), "{}", String::from_utf8_lossy(&out.stderr));
     assert!(String::from_utf8_lossy(&out.stdout).contains("drives:"), "the summary is still printed");
