@@ -20,6 +20,17 @@ use arrow::datatypes::TimestampNanosecondType;
 /// The labels, in the order of the output columns.
 pub const LABELS: [&str; 5] = ["speed_kmh", "yaw_rate_dps", "lead_present", "lead_distance_m", "lead_rel_speed_kmh"];
 
+/// Histogram bins of a numeric label, as the dataset description and the statistics table use
+/// them: (first edge, bin width, bins).
+pub fn histogram_bins(label: &str) -> (f64, f64, usize) {
+    match label {
+        "speed_kmh" => (0.0, 5.0, 32),
+        "yaw_rate_dps" => (-40.0, 2.5, 32),
+        "lead_distance_m" => (0.0, 5.0, 32),
+        _ => (-40.0, 2.5, 32),
+    }
+}
+
 /// The unit of each label of [`LABELS`].
 pub const UNITS: [&str; 5] = ["km/h", "deg/s", "bool", "m", "km/h"];
 

@@ -23,6 +23,7 @@ pub mod sinks;
 pub mod spill;
 pub mod stage;
 pub mod stages;
+pub mod stats;
 pub mod synth;
 pub mod video;
 pub mod watch;

@@ -75,6 +75,9 @@ pub struct Entry {
     pub tables: Vec<Partition>,
     /// Its quarantine rows.
     pub issues: usize,
+    /// Its contribution to the dataset statistics (`stats::drive_stats`).
+    #[serde(default)]
+    pub stats: Vec<(crate::stats::Key, crate::stats::Part)>,
     /// When the entry was written, in ms since the Unix epoch.
     pub written_unix_ms: u64,
     /// The dashflow version that wrote it.
@@ -287,22 +290,27 @@ pub fn started(task: &DriveTask, old: Option<&Entry>, config: &str) -> Entry {
         inputs,
         tables: old.map(|o| o.tables.clone()).unwrap_or_default(),
         issues: old.map_or(0, |o| o.issues),
+        stats: Vec::new(),
         written_unix_ms: now_ms(),
         dashflow: env!("CARGO_PKG_VERSION").into(),
     }
 }
 
 /// The entry of a drive every table has committed: its inputs hashed now, its partitions as
-/// they are on disk.
+/// they are on disk, and its part of the dataset statistics read from them.
 pub fn committed(out: &Path, task: &DriveTask, config: &str, issues: usize) -> std::io::Result<Entry> {
+    let tables = partitions(out, &task.id);
+    let paths: Vec<String> = tables.iter().map(|p| p.path.clone()).collect();
+    let stats = crate::stats::drive_stats(out, &task.id, &paths).map_err(std::io::Error::other)?;
     Ok(Entry {
         drive: task.id.clone(),
         dir: task.dir.clone(),
         state: State::Committed,
         config: config.into(),
         inputs: hash_inputs(task)?,
-        tables: partitions(out, &task.id),
+        tables,
         issues,
+        stats,
         written_unix_ms: now_ms(),
         dashflow: env!("CARGO_PKG_VERSION").into(),
     })
@@ -322,7 +330,7 @@ pub fn partitions(out: &Path, drive: &str) -> Vec<Partition> {
     let mut found = Vec::new();
     for table in subdirs(out) {
         let t = table.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-        if t == DIR || t.starts_with('.') {
+        if t == DIR || t == crate::stats::DIR || t.starts_with('.') {
             continue;
         }
         let mut candidates = vec![table.join(&name), table.join(".staging").join(&name)];

@@ -6,6 +6,7 @@
 //! Run statistics are kept as a differential collection that updates as drives complete.
 
 pub mod operators;
+pub mod stats;
 #[cfg(test)]
 mod tests;
 
@@ -397,7 +398,7 @@ pub fn run(pipeline: Arc<Pipeline>, opts: &RunOptions) -> Result<Summary, Engine
     }
     std::fs::create_dir_all(&pipeline.output)
         .map_err(|source| EngineError::Output { path: pipeline.output.clone(), source })?;
-    let (tasks, mut warnings, mut incremental) = if opts.process == 0 {
+    let (tasks, mut warnings, mut incremental, before) = if opts.process == 0 {
         let (found, warnings) = drive::discover_spec(&pipeline.drives)?;
         // Process 0 hands out every drive, so nothing is written before this.
         let removed = crate::sinks::parquet::clean_leftovers(&pipeline.output)
@@ -405,9 +406,10 @@ pub fn run(pipeline: Arc<Pipeline>, opts: &RunOptions) -> Result<Summary, Engine
         for r in removed {
             tracing::info!("removed {} left by an interrupted run", r.display());
         }
-        select_drives(&pipeline, opts, found, warnings)?
+        let s = select_drives(&pipeline, opts, found, warnings)?;
+        (s.tasks, s.warnings, s.incremental, s.before)
     } else {
-        (Vec::new(), Vec::new(), Incremental::default())
+        (Vec::new(), Vec::new(), Incremental::default(), None)
     };
     let n_found = tasks.len() as u64 + incremental.skipped as u64 + incremental.pending as u64;
     if let Some(p) = &opts.progress
@@ -478,6 +480,12 @@ pub fn run(pipeline: Arc<Pipeline>, opts: &RunOptions) -> Result<Summary, Engine
             }
         }
     }
+    if let Some(before) = before {
+        match update_stats(&pipeline.output, before) {
+            Ok(note) => summary.notes.push(note),
+            Err(e) => summary.warnings.push(format!("statistics: {e}")),
+        }
+    }
     summary.wall = start.elapsed();
     if opts.process == 0 {
         let path = pipeline_output.join("_dashflow_summary.json");
@@ -495,7 +503,7 @@ fn select_drives(
     opts: &RunOptions,
     found: Vec<DriveTask>,
     mut warnings: Vec<String>,
-) -> Result<(Vec<DriveTask>, Vec<String>, Incremental), EngineError> {
+) -> Result<Selected, EngineError> {
     let found: Vec<DriveTask> = match &opts.ready {
         Some(ready) => found.into_iter().filter(|t| (ready.0)(t)).collect(),
         None => found,
@@ -503,12 +511,13 @@ fn select_drives(
     let mut inc = Incremental::default();
     let Some(mopts) = opts.manifest else {
         inc.run.insert(manifest::Why::New.as_str(), found.len());
-        return Ok((found, warnings, inc));
+        return Ok(Selected { tasks: found, warnings, incremental: inc, before: None });
     };
     let out = &pipeline.output;
     let werr = |path: PathBuf| move |source| EngineError::Output { path, source };
     let (entries, w) = manifest::load(out);
     warnings.extend(w);
+    let before = committed_stats(&entries);
     let old: BTreeMap<String, manifest::Entry> = entries
         .iter()
         .filter(|(id, _)| found.iter().any(|t| &t.id == *id))
@@ -538,7 +547,40 @@ fn select_drives(
     }
     inc.skipped = d.skipped.len();
     inc.pending = d.pending.len();
-    Ok((tasks, warnings, inc))
+    Ok(Selected { tasks, warnings, incremental: inc, before: Some(before) })
+}
+
+/// What [`select_drives`] found.
+struct Selected {
+    tasks: Vec<DriveTask>,
+    warnings: Vec<String>,
+    incremental: Incremental,
+    /// Each committed drive's statistics when the run started (with a manifest).
+    before: Option<stats::DriveParts>,
+}
+
+/// The statistic parts of the committed entries.
+fn committed_stats(entries: &BTreeMap<String, manifest::Entry>) -> stats::DriveParts {
+    entries
+        .iter()
+        .filter(|(_, e)| e.state == manifest::State::Committed)
+        .map(|(d, e)| (d.clone(), e.stats.clone()))
+        .collect()
+}
+
+/// The dataset statistics after the run, from the manifest's parts by differences
+/// ([`stats::maintain`]), written to `OUT/_stats/`; returns the summary's note.
+fn update_stats(out: &std::path::Path, before: stats::DriveParts) -> Result<String, String> {
+    let (entries, _) = manifest::load(out);
+    let after = committed_stats(&entries);
+    let drives = after.len();
+    let (rows, changed) = stats::maintain(before, after);
+    let path = crate::stats::write(out, &rows)?;
+    Ok(format!(
+        "statistics:  {} keys over {drives} drives in {} ({changed} changed by this run)",
+        rows.len(),
+        path.display()
+    ))
 }
 
 /// What every worker of a process shares.

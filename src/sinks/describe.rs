@@ -18,15 +18,7 @@ use serde_json::{Value, json};
 
 use crate::labels::{LABELS, UNITS};
 
-/// Histogram bins of a numeric label: (first edge, bin width, bins).
-fn bins(label: &str) -> (f64, f64, usize) {
-    match label {
-        "speed_kmh" => (0.0, 5.0, 32),
-        "yaw_rate_dps" => (-40.0, 2.5, 32),
-        "lead_distance_m" => (0.0, 5.0, 32),
-        _ => (-40.0, 2.5, 32),
-    }
-}
+use crate::labels::histogram_bins as bins;
 
 /// Running statistics of one numeric label.
 #[derive(Debug, Clone)]

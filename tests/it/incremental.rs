@@ -1,6 +1,7 @@
 //! Incremental runs: the manifest of committed drives. A rerun with nothing changed decodes
 //! nothing; a changed CAN log redoes its drive only; a changed setting redoes every drive; a
-//! drive whose folder is gone leaves no rows; a run killed with SIGKILL at any point (while
+//! drive whose folder is gone leaves no rows; the statistics kept by differences equal numpy's
+//! over the final dataset; a run killed with SIGKILL at any point (while
 //! decoding, in the middle of a drive's commit, between drives) and rerun ends with the files
 //! of an uninterrupted run; SIGTERM stops cleanly; `watch` commits drives copied in one by one.
 
@@ -83,6 +84,13 @@ fn drive_dirs(drives: &Path) -> Vec<String> {
     v
 }
 
+/// The statistics kept by differences equal numpy's over the dataset on disk.
+fn stats_match(out: &Path) {
+    let mut cmd = Command::new("python3");
+    cmd.arg(root().join("tests/py/check_incremental_stats.py")).arg(out);
+    println!("{}", ok(&mut cmd));
+}
+
 /// A generated drive's CAN log (`can.csv` or `can.log`: the generator alternates formats).
 fn can_log(drive: &Path) -> PathBuf {
     ["can.csv", "can.log"].iter().map(|n| drive.join(n)).find(|p| p.exists()).expect("a CAN log")
@@ -97,30 +105,34 @@ fn tables(out: &Path) -> Vec<(PathBuf, Vec<u8>)> {
 fn a_rerun_redoes_only_what_changed_and_ends_as_a_fresh_run_would() {
     let tmp = tempfile::tempdir().unwrap();
     let drives = tmp.path().join("drives");
+    // Four of the five drives; the fifth is added later.
     copy_dir(fleet(), &drives);
+    let names = drive_dirs(&drives);
+    let later = tmp.path().join("later");
+    std::fs::rename(drives.join(&names[4]), &later).unwrap();
     let out = tmp.path().join("out");
     let p = pipeline(tmp.path(), &drives, &out, 5);
     // One drive gets a malformed CAN line: a quarantine row.
-    let names = drive_dirs(&drives);
     let bad = can_log(&drives.join(&names[2]));
     let mut text = std::fs::read_to_string(&bad).unwrap();
     text.push_str("not,a,can,line\n");
     std::fs::write(&bad, text).unwrap();
 
     let first = run(&p, &[]);
-    assert_eq!(ran(&first), serde_json::json!({"new": 5}), "{first:#}");
+    assert_eq!(ran(&first), serde_json::json!({"new": 4}), "{first:#}");
     let with_issues = first["issues"].as_array().unwrap().iter().map(|i| i["drive"].as_str().unwrap().to_string());
     let mut failed: Vec<String> = with_issues.collect();
     failed.dedup();
     assert_eq!(failed, vec![names[2].clone()], "{first:#}");
     let files = tables(&out);
     let entries = std::fs::read_dir(out.join("_manifest")).unwrap().count();
-    assert_eq!(entries, 5);
+    assert_eq!(entries, 4);
+    stats_match(&out);
 
     // Nothing changed: nothing decoded, every drive skipped, the files untouched.
     let again = run(&p, &[]);
     assert_eq!(ran(&again), serde_json::json!({}));
-    assert_eq!(again["incremental"]["skipped"], 5);
+    assert_eq!(again["incremental"]["skipped"], 4);
     assert_eq!(again["video_frames"], 0, "decoded on a rerun: {again:#}");
     assert_eq!(again["frames"], 0);
     assert!(tables(&out) == files, "a skipped rerun changed files");
@@ -133,7 +145,15 @@ fn a_rerun_redoes_only_what_changed_and_ends_as_a_fresh_run_would() {
     std::fs::write(&log, cut.join("\n") + "\n").unwrap();
     let changed = run(&p, &[]);
     assert_eq!(ran(&changed), serde_json::json!({"inputs changed": 1}), "{changed:#}");
-    assert_eq!(changed["incremental"]["skipped"], 4);
+    assert_eq!(changed["incremental"]["skipped"], 3);
+    stats_match(&out);
+
+    // A drive is added: only it runs.
+    std::fs::rename(&later, drives.join(&names[4])).unwrap();
+    let added = run(&p, &[]);
+    assert_eq!(ran(&added), serde_json::json!({"new": 1}), "{added:#}");
+    assert_eq!(added["incremental"]["skipped"], 4);
+    stats_match(&out);
 
     // `--only-failed`: the drives with quarantine rows, nothing else.
     let retried = run(&p, &["--only-failed"]);
@@ -150,6 +170,9 @@ fn a_rerun_redoes_only_what_changed_and_ends_as_a_fresh_run_would() {
     let removed = run(&p6, &[]);
     assert_eq!(removed["incremental"]["removed"].as_array().unwrap().len(), 1, "{removed:#}");
     assert_eq!(removed["incremental"]["skipped"], 4);
+    stats_match(&out);
+    let notes = removed["notes"].as_array().unwrap();
+    assert!(notes.iter().any(|n| n.as_str().unwrap().contains("keys over 4 drives")), "{notes:?}");
 
     // The output is what a fresh run over the final drives writes.
     let fresh = tmp.path().join("fresh");
