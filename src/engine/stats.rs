@@ -19,11 +19,14 @@ use crate::stats::{Key, Part};
 /// Each drive's statistic parts.
 pub type DriveParts = BTreeMap<String, Vec<(Key, Part)>>;
 
+/// An update of the merged statistics: (key, part), time, difference.
+type Update = ((Key, Part), u32, isize);
+
 /// The statistics after the run (every key with its merged part, in key order) and the number
 /// of keys whose statistics changed from `before` to `after`.
 pub fn maintain(before: DriveParts, after: DriveParts) -> (Vec<(Key, Part)>, usize) {
     timely::execute_directly(move |worker| {
-        let updates: Rc<RefCell<Vec<((Key, Part), u32, isize)>>> = Rc::default();
+        let updates: Rc<RefCell<Vec<Update>>> = Rc::default();
         let seen = updates.clone();
         let (mut input, probe) = worker.dataflow::<u32, _, _>(|scope| {
             let (input, parts) = scope.new_collection::<(Key, (String, Part)), isize>();
@@ -40,7 +43,7 @@ pub fn maintain(before: DriveParts, after: DriveParts) -> (Vec<(Key, Part)>, usi
                     out.extend(total.map(|t| (t, 1)));
                 })
                 .inner
-                .inspect(move |(kv, t, d): &((Key, Part), u32, isize)| seen.borrow_mut().push((kv.clone(), *t, *d)))
+                .inspect(move |(kv, t, d): &Update| seen.borrow_mut().push((kv.clone(), *t, *d)))
                 .probe()
                 .0;
             (input, probe)
