@@ -339,9 +339,105 @@ pub fn write(out: &Path, rows: &[(Key, Part)]) -> Result<PathBuf, String> {
     Ok(path)
 }
 
+/// Adds the statistics of each table to its dataset description (`<table>/_dataset.json`,
+/// where a sink wrote one) under `statistics_by_differences`: per group and label the count,
+/// mean, std, min and max. Returns the descriptions updated.
+pub fn annotate_descriptions(out: &Path, rows: &[(Key, Part)]) -> Result<Vec<PathBuf>, String> {
+    let mut by_table: std::collections::BTreeMap<&str, serde_json::Map<String, serde_json::Value>> =
+        std::collections::BTreeMap::new();
+    for (k, p) in rows {
+        let (mean, std, min, max) = p.moments();
+        let num = |v: f64| if v.is_nan() { serde_json::Value::Null } else { serde_json::json!(v) };
+        let group =
+            by_table.entry(&k.table).or_default().entry(k.group.clone()).or_insert_with(|| serde_json::json!({}));
+        group[&k.label] =
+            serde_json::json!({"count": p.count, "mean": num(mean), "std": num(std), "min": num(min), "max": num(max)});
+    }
+    let mut updated = Vec::new();
+    for (table, stats) in by_table {
+        let path = out.join(table).join("_dataset.json");
+        let Ok(text) = std::fs::read_to_string(&path) else { continue };
+        let mut v: serde_json::Value = serde_json::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))?;
+        v["statistics_by_differences"] = serde_json::Value::Object(stats);
+        let tmp = out.join(table).join(format!("._dataset.json.tmp-{}", std::process::id()));
+        std::fs::write(&tmp, serde_json::to_string_pretty(&v).expect("json") + "\n")
+            .map_err(|e| format!("{}: {e}", tmp.display()))?;
+        std::fs::rename(&tmp, &path).map_err(|e| format!("{}: {e}", path.display()))?;
+        updated.push(path);
+    }
+    Ok(updated)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn write_parquet(path: &Path, cols: Vec<(&str, ArrayRef)>) {
+        std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+        let b = RecordBatch::try_from_iter(cols).unwrap();
+        let mut w = parquet::arrow::ArrowWriter::try_new(File::create(path).unwrap(), b.schema(), None).unwrap();
+        w.write(&b).unwrap();
+        w.close().unwrap();
+    }
+
+    #[test]
+    fn a_drive_part_holds_labels_of_original_frames_coverage_and_event_counts() {
+        let tmp = tempfile::tempdir().unwrap();
+        let out = tmp.path();
+        let f64s = |v: Vec<Option<f64>>| -> ArrayRef { Arc::new(Float64Array::from(v)) };
+        let strs = |v: Vec<Option<&str>>| -> ArrayRef { Arc::new(StringArray::from(v)) };
+        write_parquet(
+            &out.join("frames/split=train/drive=d/part-00000.parquet"),
+            vec![
+                ("speed_kmh", f64s(vec![Some(10.0), Some(20.0), None, Some(99.0)])),
+                (
+                    "lead_present",
+                    Arc::new(arrow::array::BooleanArray::from(vec![Some(true), Some(false), Some(true), Some(true)])),
+                ),
+                ("augmentation", strs(vec![None, None, None, Some("flip")])),
+            ],
+        );
+        write_parquet(
+            &out.join("coverage/drive=d/part-00000.parquet"),
+            vec![
+                ("video_s", f64s(vec![Some(60.0)])),
+                ("can_s", f64s(vec![Some(58.0)])),
+                ("both_s", f64s(vec![Some(57.5)])),
+            ],
+        );
+        write_parquet(
+            &out.join("events/drive=d/part-00000.parquet"),
+            vec![
+                ("event", strs(vec![Some("stop"), Some("left_turn"), Some("stop")])),
+                ("duration_s", f64s(vec![Some(3.0), Some(4.0), Some(5.0)])),
+            ],
+        );
+        let parts: Vec<String> = ["coverage/drive=d", "events/drive=d", "frames/split=train/drive=d"]
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
+        let got = drive_stats(out, "d", &parts).unwrap();
+        let get = |t: &str, g: &str, l: &str| {
+            got.iter()
+                .find(|(k, _)| (k.table.as_str(), k.group.as_str(), k.label.as_str()) == (t, g, l))
+                .map(|(_, p)| p)
+        };
+        let speed = get("frames", "train", "speed_kmh").unwrap();
+        assert_eq!((speed.count, speed.moments().0), (2, 15.0), "the flipped copy is not described");
+        assert_eq!(speed.hist[2] + speed.hist[4], 2);
+        let lead = get("frames", "train", "lead_present").unwrap();
+        assert_eq!((lead.count, f64::from_bits(lead.sum)), (3, 2.0));
+        assert_eq!(f64::from_bits(get("coverage", "d", "both_s").unwrap().sum), 57.5);
+        assert_eq!(get("coverage", "all", "video_s").unwrap().count, 1);
+        assert_eq!(get("events", "all", "stop").unwrap().count, 2);
+        assert_eq!(get("events", "all", "left_turn").unwrap().count, 1);
+        std::fs::write(out.join("frames/_dataset.json"), "{\"table\": \"frames\"}").unwrap();
+        assert_eq!(annotate_descriptions(out, &got).unwrap().len(), 1);
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("frames/_dataset.json")).unwrap()).unwrap();
+        assert_eq!(v["statistics_by_differences"]["train"]["speed_kmh"]["count"], 2);
+        assert_eq!(v["table"], "frames");
+    }
 
     #[test]
     fn parts_merge_to_what_one_part_of_all_values_is() {

@@ -576,6 +576,7 @@ fn update_stats(out: &std::path::Path, before: stats::DriveParts) -> Result<Stri
     let drives = after.len();
     let (rows, changed) = stats::maintain(before, after);
     let path = crate::stats::write(out, &rows)?;
+    crate::stats::annotate_descriptions(out, &rows)?;
     Ok(format!(
         "statistics:  {} keys over {drives} drives in {} ({changed} changed by this run)",
         rows.len(),

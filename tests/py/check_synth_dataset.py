@@ -282,6 +282,10 @@ def check_description(out):
             want, _ = np.histogram(x[inside], bins=h["edges"])
             if want.tolist() != h["counts"]:
                 fail(f"_dataset.json: {split} {l} histogram {h['counts']} != numpy {want.tolist()}")
+            # The statistics the run kept by differences, written into the same description.
+            kept = d["statistics_by_differences"][split][l]
+            if kept["count"] != len(x) or abs(kept["mean"] - x.mean()) > 1e-9 or abs(kept["std"] - x.std(ddof=1)) > 1e-6:
+                fail(f"_dataset.json: {split} {l} statistics_by_differences {kept}, numpy {len(x)} {x.mean()} {x.std(ddof=1)}")
     print(f"_dataset.json: {sorted((k, v['clips']) for k, v in d['splits'].items())} agree with the tables")
 
 
