@@ -471,7 +471,9 @@ pub fn run(pipeline: Arc<Pipeline>, opts: &RunOptions) -> Result<Summary, Engine
     let mut issues = std::mem::take(&mut *issues.lock().expect("issues"));
     issues.sort_by(|a, b| (&a.drive, &a.file, &a.stage).cmp(&(&b.drive, &b.file, &b.stage)));
     summary.issues = issues;
-    if opts.process == 0 && !opts.stop.is_set() {
+    // Also after a stop: what is computed over the output (descriptions, the LeRobot layout)
+    // describes what is committed, never a state older than that.
+    if opts.process == 0 {
         for decl in &pipeline.stages {
             match decl.stage.finish_run() {
                 Ok(Some(note)) => summary.notes.push(note),
