@@ -96,11 +96,6 @@ fn can_log(drive: &Path) -> PathBuf {
     ["can.csv", "can.log"].iter().map(|n| drive.join(n)).find(|p| p.exists()).expect("a CAN log")
 }
 
-/// Every file of the output but the manifest and the run summary.
-fn tables(out: &Path) -> Vec<(PathBuf, Vec<u8>)> {
-    tree(out)
-}
-
 #[test]
 fn a_rerun_redoes_only_what_changed_and_ends_as_a_fresh_run_would() {
     let tmp = tempfile::tempdir().unwrap();
@@ -124,7 +119,7 @@ fn a_rerun_redoes_only_what_changed_and_ends_as_a_fresh_run_would() {
     let mut failed: Vec<String> = with_issues.collect();
     failed.dedup();
     assert_eq!(failed, vec![names[2].clone()], "{first:#}");
-    let files = tables(&out);
+    let files = tree(&out);
     let entries = std::fs::read_dir(out.join("_manifest")).unwrap().count();
     assert_eq!(entries, 4);
     stats_match(&out);
@@ -135,7 +130,7 @@ fn a_rerun_redoes_only_what_changed_and_ends_as_a_fresh_run_would() {
     assert_eq!(again["incremental"]["skipped"], 4);
     assert_eq!(again["video_frames"], 0, "decoded on a rerun: {again:#}");
     assert_eq!(again["frames"], 0);
-    assert!(tables(&out) == files, "a skipped rerun changed files");
+    assert!(tree(&out) == files, "a skipped rerun changed files");
 
     // One drive's CAN log changes: only that drive is redone.
     let log = can_log(&drives.join(&names[1]));
@@ -179,7 +174,7 @@ fn a_rerun_redoes_only_what_changed_and_ends_as_a_fresh_run_would() {
     std::fs::create_dir_all(tmp.path().join("x")).unwrap();
     let pf = pipeline(&tmp.path().join("x"), &drives, &fresh, 6);
     run(&pf, &[]);
-    let (a, b) = (tables(&out), tables(&fresh));
+    let (a, b) = (tree(&out), tree(&fresh));
     let names_of = |t: &[(PathBuf, Vec<u8>)]| t.iter().map(|(p, _)| p.clone()).collect::<Vec<_>>();
     assert_eq!(names_of(&a), names_of(&b));
     for ((pa, ba), (_, bb)) in a.iter().zip(&b) {
@@ -227,7 +222,7 @@ fn kill(child: &mut Child) {
 }
 
 fn assert_same(out: &Path, reference: &[(PathBuf, Vec<u8>)], when: &str) {
-    let got = tables(out);
+    let got = tree(out);
     let names = |t: &[(PathBuf, Vec<u8>)]| t.iter().map(|(p, _)| p.display().to_string()).collect::<Vec<_>>();
     assert_eq!(names(&got), names(reference), "killed {when}: other files");
     for ((p, a), (_, b)) in got.iter().zip(reference) {
@@ -241,7 +236,7 @@ fn a_run_killed_at_any_point_and_rerun_writes_what_an_uninterrupted_run_does() {
     let reference_out = tmp.path().join("reference");
     let p = pipeline(tmp.path(), fleet(), &reference_out, 5);
     run(&p, &[]);
-    let reference = tables(&reference_out);
+    let reference = tree(&reference_out);
     type Point = (&'static str, &'static [(&'static str, &'static str)], fn(&Path) -> bool);
     let points: [Point; 4] = [
         ("while decoding the first drives", &[], |out| writing(out)),
@@ -301,7 +296,7 @@ fn sigterm_abandons_the_drives_in_flight_and_a_rerun_finishes_the_rest() {
     assert!(leftovers.is_empty(), "{leftovers:?}");
     let resumed = run(&p, &[]);
     assert!(resumed["incremental"]["skipped"].as_u64().unwrap() >= 1);
-    assert_same(&out, &tables(&reference_out), "by SIGTERM");
+    assert_same(&out, &tree(&reference_out), "by SIGTERM");
 }
 
 #[test]
@@ -344,5 +339,5 @@ fn watch_commits_each_drive_copied_in_once_and_ends_as_a_batch_run() {
     let batch_out = tmp.path().join("batch");
     std::fs::create_dir_all(tmp.path().join("b")).unwrap();
     run(&pipeline(&tmp.path().join("b"), &drives, &batch_out, 5), &[]);
-    assert_same(&out, &tables(&batch_out), "never (watch)");
+    assert_same(&out, &tree(&batch_out), "never (watch)");
 }
