@@ -63,6 +63,7 @@ pub fn encoded_frames_schema(height: u32, width: u32, encoding: Encoding) -> Sch
     let mut fields: Vec<Field> = base.fields()[..5].iter().map(|f| f.as_ref().clone()).collect();
     fields.push(image);
     fields.push(file_fault_field());
+    fields.push(frame_fault_field());
     Arc::new(Schema::new(fields))
 }
 
@@ -95,6 +96,7 @@ pub fn frames_schema(height: u32, width: u32) -> SchemaRef {
         Field::new("time", time_type(), true),
         pixels,
         file_fault_field(),
+        frame_fault_field(),
     ]))
 }
 
@@ -103,6 +105,14 @@ pub fn frames_schema(height: u32, width: u32) -> SchemaRef {
 /// when the drive is committed).
 fn file_fault_field() -> Field {
     Field::new("file_fault", DataType::Utf8, true)
+}
+
+/// `frame_fault`: null for a clean picture of the row's time, else why not: `decode_errors`
+/// (decoded after decoder errors, until the next key frame) or `frozen` (the frame shown is
+/// more than three source frame periods older than the row's time: frames dropped by the
+/// decoder, or a stream that stopped updating).
+fn frame_fault_field() -> Field {
+    Field::new("frame_fault", DataType::Utf8, true)
 }
 
 /// The contract schema (default 256 x 256).

@@ -97,6 +97,12 @@ reasons! {
     Stalled = "stalled",
     /// A file holds no video frames.
     NoVideo = "no_video",
+    /// Frames of a video file were decoded after decoder errors (a damaged stream, concealed
+    /// by the decoder), up to the next key frame: the rows are flagged in `frame_fault`.
+    DecodeErrors = "decode_errors",
+    /// Rows of a video file show a frame much older than their time (frames the decoder
+    /// dropped, or a stream that stopped updating): flagged in `frame_fault`.
+    Frozen = "frozen",
     /// A drive's video has a gap between files (a file missing or failed).
     VideoGap = "video_gap",
     /// GStreamer could not be initialised.

@@ -391,6 +391,23 @@ impl VideoSource {
             );
             out.issue(Issue::new(drive, Reason::VideoGap, msg).file(f.reader.path()));
         }
+        let damage = f.reader.damage();
+        if damage.decode_error_rows + damage.frozen_rows > 0 {
+            let (code, what) = if damage.decode_error_rows > 0 {
+                (Reason::DecodeErrors, "damaged stream")
+            } else {
+                (Reason::Frozen, "frames missing from the stream")
+            };
+            let msg = format!(
+                "{what}: {} of {} rows decoded after decoder errors ({} errors logged by the decoder), {} frozen (showing a frame over {} source frame periods old); flagged in `frame_fault`",
+                damage.decode_error_rows,
+                f.frames,
+                damage.decoder_errors,
+                damage.frozen_rows,
+                crate::video::FROZEN_PERIODS
+            );
+            out.issue(Issue::new(drive, code, msg).file(f.reader.path()));
+        }
         if let Some(VideoError { path, code, message, .. }) = f.reader.take_error() {
             let kept =
                 if f.frames > 0 { format!(" ({} frames before the fault are kept)", f.frames) } else { String::new() };
@@ -457,6 +474,7 @@ fn next_batch(f: &mut VideoFile, schema: &SchemaRef, batch_frames: usize) -> Opt
         ),
         image,
         arrow::array::new_null_array(&DataType::Utf8, n),
+        Arc::new(StringArray::from_iter(frames.iter().map(|fr| fr.fault.map(|r| r.as_str())))),
     ];
     Some(RecordBatch::try_new(schema.clone(), cols).expect("frames schema"))
 }

@@ -5,8 +5,11 @@
 //! latest decoded frame whose timestamp is at or before it, so variable frame rates and dropped
 //! frames never shift the output clock. The last output time is at or before the last frame.
 
+use std::cell::RefCell;
+use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
-use std::sync::{Arc, OnceLock};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, OnceLock};
 use std::time::{Duration, Instant};
 
 use gstreamer as gst;
@@ -124,11 +127,139 @@ pub struct Frame {
     /// RGB bytes (`height * width * 3`), or the encoded image with [`Encoding::Jpeg`] or
     /// [`Encoding::Png`].
     pub pixels: Vec<u8>,
+    /// Why the row is not a clean picture of its time: [`Reason::DecodeErrors`] (decoded after
+    /// decoder errors, until the next key frame) or [`Reason::Frozen`] (the frame shown is more
+    /// than [`FROZEN_PERIODS`] source frame periods older than `pts_ns`).
+    pub fault: Option<Reason>,
 }
+
+/// Damaged rows of a file: see [`Frame::fault`].
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Damage {
+    /// Errors the decoder logged.
+    pub decoder_errors: u64,
+    /// Rows flagged `decode_errors`.
+    pub decode_error_rows: u64,
+    /// Rows flagged `frozen`.
+    pub frozen_rows: u64,
+}
+
+impl Damage {
+    fn add(&mut self, o: Damage) {
+        self.decoder_errors += o.decoder_errors;
+        self.decode_error_rows += o.decode_error_rows;
+        self.frozen_rows += o.frozen_rows;
+    }
+}
+
+/// A row showing a frame more than this many source frame periods older than its time is
+/// flagged [`Reason::Frozen`].
+pub const FROZEN_PERIODS: i64 = 3;
 
 pub(crate) fn init() -> Result<(), String> {
     static INIT: OnceLock<Result<(), String>> = OnceLock::new();
-    INIT.get_or_init(|| gst::init().map_err(|e| e.to_string())).clone()
+    INIT.get_or_init(|| {
+        gst::init().map_err(|e| e.to_string())?;
+        count_decoder_errors();
+        Ok(())
+    })
+    .clone()
+}
+
+thread_local! {
+    /// The decoder error counter of the pipeline whose decoder last took a buffer on this
+    /// thread (set by a probe on the decoder's input).
+    static DECODER_ERRORS: RefCell<Option<Arc<AtomicU64>>> = const { RefCell::new(None) };
+}
+
+/// libav reports a damaged stream (concealed macroblocks, missing references) only in its log,
+/// which gst-libav forwards to GStreamer's debug log without naming the element, from the
+/// thread that decodes. A log function counts those errors for the pipeline whose decoder
+/// runs on that thread: exact for single-threaded decoders (each chunk of a file decoded in
+/// parallel, and every file when the workers keep the cores busy); errors that libav's own
+/// frame threads log are not attributed. Without `GST_DEBUG` set, the default log function
+/// (printing to standard error) is removed, so enabling libav's errors prints nothing.
+///
+/// It also sees every error an element raises (GStreamer logs it before posting it), which
+/// matters because decodebin drops an error raised by an element while it is still bringing
+/// that element up (a race: a demuxer that fails at once on a damaged file, now and then): the
+/// error is kept for the element's pipeline (see [`ELEMENT_ERRORS`]) and ends its preroll.
+fn count_decoder_errors() {
+    if std::env::var_os("GST_DEBUG").is_none() {
+        gst::log::remove_default_log_function();
+        gst::log::set_threshold_for_name("libav", gst::DebugLevel::Error);
+        gst::log::set_threshold_for_name("GST_ERROR_SYSTEM", gst::DebugLevel::Warning);
+        gst::log::set_active(true);
+    }
+    gst::log::add_log_function(|cat, level, _, _, _, object, message| {
+        if level == gst::DebugLevel::Error && cat.name() == "libav" {
+            DECODER_ERRORS.with(|d| {
+                if let Some(c) = d.borrow().as_ref() {
+                    c.fetch_add(1, Ordering::Relaxed);
+                }
+            });
+        } else if level == gst::DebugLevel::Warning
+            && cat.name() == "GST_ERROR_SYSTEM"
+            && let (Some(object), Some(text)) = (object, message.get())
+            && let Some(text) = text.as_str().strip_prefix("error: ")
+        {
+            let watched = ELEMENT_ERRORS.lock().ok().and_then(|m| {
+                let w = m.get(&object.to_string())?;
+                Some((w.slot.upgrade()?, w.code))
+            });
+            if let Some((slot, code)) = watched {
+                slot.lock().expect("error slot").get_or_insert((code, text.to_string()));
+            }
+        }
+    });
+}
+
+/// An error an element of a pipeline raised: its reason code and message.
+type ErrorSlot = Arc<Mutex<Option<(Reason, String)>>>;
+
+/// An element of a decoding pipeline: where its error goes, and the reason code it gets.
+struct Watched {
+    slot: std::sync::Weak<Mutex<Option<(Reason, String)>>>,
+    code: Reason,
+}
+
+/// The elements of the decoding pipelines by name (GStreamer names them uniquely in a process),
+/// with their pipeline's error slot and the reason code their errors get: a demuxer's error
+/// is what [`classify`] makes of it (`truncated`, for a file it cannot read), others'
+/// `decode_error`.
+static ELEMENT_ERRORS: std::sync::LazyLock<Mutex<std::collections::HashMap<String, Watched>>> =
+    std::sync::LazyLock::new(Default::default);
+
+/// Registers `element` of a pipeline whose error slot is `slot`.
+fn watch_element_errors(element: &gst::Element, slot: &ErrorSlot) {
+    let klass = element.factory().map(|f| f.klass().to_string()).unwrap_or_default();
+    let code = if klass.contains("Demux") { Reason::Truncated } else { Reason::DecodeError };
+    let Ok(mut m) = ELEMENT_ERRORS.lock() else { return };
+    if m.len() >= 4096 {
+        m.retain(|_, w| w.slot.strong_count() > 0);
+    }
+    m.insert(element.name().to_string(), Watched { slot: Arc::downgrade(slot), code });
+}
+
+/// State shared with the pad probes of a segment's pipeline.
+#[derive(Debug, Default)]
+struct Gate {
+    /// The output grid's origin (the first frame's pts) and the next output index.
+    first: Option<u64>,
+    next: u64,
+    /// The previous decoded frame's pts.
+    prev: Option<u64>,
+    /// The frames' stated durations are shorter than the time to the next frame (a variable
+    /// frame rate stream with a bogus nominal rate): no frame is dropped by its duration.
+    untrusted_durations: bool,
+    /// Decoder errors seen, and whether the frames are damaged (since an error, until a key
+    /// frame decodes without one).
+    seen_errors: u64,
+    damaged: bool,
+    /// The pts of damaged frames passed on, in order.
+    damaged_pts: VecDeque<u64>,
+    /// The pts of the key frames going into the decoder.
+    keys: VecDeque<u64>,
 }
 
 /// One decoding pipeline over a file, or over one chunk of it.
@@ -138,13 +269,27 @@ struct Segment {
     pipeline: gst::Pipeline,
     sink: gst_app::AppSink,
     first_pts: Option<i64>,
-    last: Option<(i64, Vec<u8>)>,
+    /// The latest decoded frame: its time relative to `first_pts`, its pixels, and whether it
+    /// was decoded after decoder errors.
+    last: Option<(i64, Vec<u8>, bool)>,
     next_index: u64,
     ready: std::collections::VecDeque<Frame>,
     /// Output indices from this one on belong to the next chunk.
     end_index: Option<u64>,
-    /// The pre-scaler probe's state: the grid's origin and the next output index.
-    gate: Arc<std::sync::Mutex<(Option<u64>, u64)>>,
+    /// The probes' state.
+    gate: Arc<Mutex<Gate>>,
+    /// Errors the decoder logged (see [`count_decoder_errors`]).
+    errors: Arc<AtomicU64>,
+    /// Stream time minus presentation time (ns), from the first frame's segment: an MP4 edit
+    /// list that starts the media after B-frame reordering delay puts the first frame at 0,
+    /// as players (and ffmpeg) do.
+    shift: Option<i64>,
+    /// Damaged rows so far.
+    damage: Damage,
+    /// The pipeline was stopped, or left to stop on its own (a read that does not return).
+    stopped: bool,
+    /// An MP4/MOV whose boxes tile the file to its last byte: whatever it lacks is not cut off.
+    complete: bool,
     /// The segment stopped at its chunk's end (not at the end of the file): it can be reused.
     chunk_done: bool,
     eos: bool,
@@ -162,6 +307,98 @@ struct Segment {
     /// Forward jumps of the timestamps: (last frame before, first after), relative ns.
     pub jumps: Vec<(i64, i64)>,
 }
+
+/// The pre-scaler probe's decision for a decoded frame at `pts` lasting `duration` (ns): true
+/// drops it, because no output time falls within it. A frame is kept when an output time lies
+/// within `[pts, pts + duration)`, which on a constant frame rate is exactly "the latest frame
+/// at or before"; a frame without a duration is always kept, and so is every frame once the
+/// durations proved shorter than the time between frames (a variable frame rate stream whose
+/// nominal rate, such as 1000/1, is far above its real one). It also tracks the damage:
+/// `errors` is the decoder's error count, and a frame decoded after a new error, and every one
+/// after it until a key frame decodes cleanly, is recorded in `damaged_pts`.
+fn gate_drops(g: &mut Gate, pts: u64, duration: Option<u64>, errors: u64, (fps_num, fps_den): (u64, u64)) -> bool {
+    while g.keys.front().is_some_and(|&k| k < pts) {
+        g.keys.pop_front();
+    }
+    let key = g.keys.front() == Some(&pts);
+    if errors > g.seen_errors {
+        g.seen_errors = errors;
+        g.damaged = true;
+    } else if key {
+        g.damaged = false;
+    }
+    if let (Some(prev), Some(d)) = (g.prev, duration) {
+        let delta = pts.saturating_sub(prev);
+        // Not across a jump of the timestamps (a second or more), which is handled on its own.
+        if delta > d + d / 2 && delta < 1_000_000_000 {
+            g.untrusted_durations = true;
+        }
+    }
+    g.prev = Some(pts);
+    let first = *g.first.get_or_insert(pts);
+    if let Some(d) = duration.filter(|_| !g.untrusted_durations) {
+        let end = (pts.saturating_sub(first) + d) as u128;
+        let out_time = |k: u64| k as u128 * 1_000_000_000 * fps_den as u128 / fps_num as u128;
+        if out_time(g.next) >= end && pts != first {
+            return true;
+        }
+        while out_time(g.next) < end {
+            g.next += 1;
+        }
+    }
+    if g.damaged {
+        g.damaged_pts.push_back(pts);
+    }
+    false
+}
+
+/// A probe on a video decoder's input: points this thread's [`DECODER_ERRORS`] at the
+/// pipeline's counter (the decoder decodes on the thread that gives it a buffer), and records
+/// the pts of key frames.
+fn watch_decoder_input(decoder: &gst::Element, gate: Arc<Mutex<Gate>>, errors: Arc<AtomicU64>) {
+    let Some(pad) = decoder.static_pad("sink") else { return };
+    pad.add_probe(gst::PadProbeType::BUFFER, move |_, info| {
+        DECODER_ERRORS.with(|d| {
+            let mut d = d.borrow_mut();
+            if !d.as_ref().is_some_and(|c| Arc::ptr_eq(c, &errors)) {
+                *d = Some(errors.clone());
+            }
+        });
+        if let Some(buf) = info.buffer()
+            && !buf.flags().contains(gst::BufferFlags::DELTA_UNIT)
+            && let Some(pts) = buf.pts()
+        {
+            let mut g = gate.lock().expect("gate");
+            if g.keys.len() < 4096 {
+                g.keys.push_back(pts.nseconds());
+            }
+        }
+        gst::PadProbeReturn::Ok
+    });
+}
+
+/// Stops a pipeline, waiting up to `wait` for it: a pipeline whose source is blocked in a read
+/// that does not return (a hung network mount) cannot stop until the read does, so it is left
+/// to stop on a thread of its own.
+fn stop_pipeline(pipeline: &gst::Pipeline, wait: Duration) {
+    let (tx, rx) = std::sync::mpsc::channel();
+    let p = pipeline.clone();
+    let spawned = std::thread::Builder::new().name("video-stop".into()).spawn(move || {
+        let _ = p.set_state(gst::State::Null);
+        let _ = tx.send(());
+    });
+    match spawned {
+        Ok(_) => {
+            let _ = rx.recv_timeout(wait);
+        }
+        Err(_) => {
+            let _ = pipeline.set_state(gst::State::Null);
+        }
+    }
+}
+
+/// How long a pipeline that is not stuck may take to stop.
+const STOP_WAIT: Duration = Duration::from_secs(2);
 
 /// A gap between two source frames of more than this many of their periods is a jump.
 const JUMP_FRAMES: i64 = 5;
@@ -182,12 +419,22 @@ impl Segment {
         let fail = |code, message: String| VideoError { path: path.into(), code, message };
         init().map_err(|e| fail(Reason::GstreamerInit, e))?;
         let meta = std::fs::metadata(path).map_err(|e| fail(Reason::IoError, e.to_string()))?;
-        if meta.len() == 0 {
+        if meta.is_file() && meta.len() == 0 {
             return Err(fail(Reason::EmptyFile, "the file is empty".into()));
         }
         // An MP4/MOV cut by a power loss has no `moov` index (muxers write it last); qtdemux
         // does not always say so, so look for it here, and salvage what its `mdat` holds.
-        let salvage = match iso_bmff_has_moov(path) {
+        let layout = iso_layout(path);
+        if let Some((size, present)) = layout.as_ref().and_then(|l| l.moov_cut) {
+            return Err(fail(
+                Reason::Truncated,
+                format!(
+                    "the file was cut inside its `moov` index: {present} of its {size} bytes are in the file (cut while being written or copied)"
+                ),
+            ));
+        }
+        let complete = layout.as_ref().is_some_and(|l| l.complete && l.moov.is_some());
+        let salvage = match layout.map(|l| l.moov.is_some()) {
             Some(false) => match salvage::plan(path) {
                 Ok(s) => Some(s),
                 Err(why) => {
@@ -300,17 +547,24 @@ impl Segment {
             gst::Element::link_many([&scale, &convert, &filter, sink.upcast_ref()])
         }
         .map_err(|e| fail(Reason::Pipeline, e.to_string()))?;
+        let (gate, errors) = (Arc::new(Mutex::new(Gate::default())), Arc::new(AtomicU64::new(0)));
+        let hidden: ErrorSlot = Arc::default();
         let threads = opts.threads;
+        let (dec_gate, dec_errors, dec_hidden) = (gate.clone(), errors.clone(), hidden.clone());
         decode.connect("deep-element-added", false, move |args| {
+            let el = args.get(2).and_then(|v| v.get::<gst::Element>().ok())?;
+            watch_element_errors(&el, &dec_hidden);
             // Decoder threads: libav decoders call it max-threads, others n-threads.
-            if let Some(el) = args.get(2).and_then(|v| v.get::<gst::Element>().ok())
-                && threads > 0
-            {
+            if threads > 0 {
                 if el.find_property("max-threads").is_some() {
                     el.set_property_from_str("max-threads", &threads.to_string());
                 } else if el.find_property("n-threads").is_some() {
                     el.set_property_from_str("n-threads", &threads.to_string());
                 }
+            }
+            let klass = el.factory().map(|f| f.klass().to_string()).unwrap_or_default();
+            if klass.contains("Decoder") && klass.contains("Video") {
+                watch_decoder_input(&el, dec_gate.clone(), dec_errors.clone());
             }
             None
         });
@@ -322,25 +576,18 @@ impl Segment {
         // always kept. (On a variable frame rate with gaps longer than a frame's stated
         // duration, a gap's output times show the frame before; see docs/ARCHITECTURE.md.)
         let (fps_num, fps_den) = (opts.fps_num.max(1), opts.fps_den.max(1));
-        let gate = Arc::new(std::sync::Mutex::new((None, 0)));
-        let probe_gate = gate.clone();
+        let (probe_gate, probe_errors) = (gate.clone(), errors.clone());
         let head = halve.as_ref().map(|h| h.0.clone()).unwrap_or_else(|| after_halving.clone());
         head.static_pad("sink").expect("the first element has a sink pad").add_probe(
             gst::PadProbeType::BUFFER,
             move |_, info| {
                 let Some(buf) = info.buffer() else { return gst::PadProbeReturn::Ok };
-                let (Some(pts), Some(dur)) = (buf.pts(), buf.duration()) else { return gst::PadProbeReturn::Ok };
+                let Some(pts) = buf.pts().map(|p| p.nseconds()) else { return gst::PadProbeReturn::Ok };
                 let mut g = probe_gate.lock().expect("gate");
-                let first = *g.0.get_or_insert(pts.nseconds());
-                let end = (pts.nseconds().saturating_sub(first) + dur.nseconds()) as u128;
-                let out_time = |k: u64| k as u128 * 1_000_000_000 * fps_den as u128 / fps_num as u128;
-                if out_time(g.1) >= end && pts.nseconds() != first {
+                if gate_drops(&mut g, pts, buf.duration().map(|d| d.nseconds()), probe_errors.load(Ordering::Relaxed), (fps_num, fps_den)) {
                     // Consume the buffer here (dropping it unrefs it) and tell GStreamer so.
                     info.data = None;
                     return gst::PadProbeReturn::Handled;
-                }
-                while out_time(g.1) < end {
-                    g.1 += 1;
                 }
                 gst::PadProbeReturn::Ok
             },
@@ -390,23 +637,34 @@ impl Segment {
         });
         // Wait for preroll (the first frame at the sink, or a failure) so that files that
         // cannot be played fail here, with the bus's reason.
-        let wait = gst::ClockTime::from_nseconds(opts.stall_timeout.as_nanos() as u64);
-        let state = match pipeline.set_state(gst::State::Paused) {
-            Ok(_) => pipeline.state(wait).0,
-            Err(e) => Err(e),
+        // The bus is watched while waiting, so a file GStreamer rejects fails as soon as it says
+        // why, however long the pipeline's state change would take to give up.
+        let mut created_ns = None;
+        let preroll = match pipeline.set_state(gst::State::Paused) {
+            Ok(gst::StateChangeSuccess::Async) => {
+                wait_preroll(&pipeline, opts.stall_timeout, &mut created_ns, &errors, &hidden)
+            }
+            Ok(_) => Preroll::Done,
+            Err(_) => Preroll::Failed(bus_error_wait(&pipeline, Duration::from_secs(1))),
         };
-        // `Async` after the wait: the pipeline neither prerolled nor failed in time.
-        let (started, timed_out) = match state {
-            Ok(gst::StateChangeSuccess::Async) => (false, true),
-            Ok(_) => (true, false),
-            Err(_) => (false, false),
-        };
-        if !started {
-            let stuck = (Reason::Stalled, format!("no frame within {:?}: the decoder was stopped", opts.stall_timeout));
-            let why = bus_error_wait(&pipeline, Duration::from_secs(1)).unwrap_or_else(|| {
-                if timed_out { stuck } else { (Reason::DecodeError, "the pipeline could not start decoding".into()) }
-            });
-            let _ = pipeline.set_state(gst::State::Null);
+        if !matches!(preroll, Preroll::Done) {
+            let timed_out = matches!(preroll, Preroll::TimedOut);
+            let why = match preroll {
+                // A demuxer that gives up on a file whose boxes are all there: its index is
+                // damaged, the file is not cut off.
+                Preroll::Failed(Some((Reason::Truncated, msg))) if complete => (
+                    Reason::DecodeError,
+                    format!("{msg} (the file is complete, to its last box: its `moov` index is damaged)"),
+                ),
+                Preroll::Failed(Some(why)) => why,
+                Preroll::TimedOut => (
+                    Reason::Stalled,
+                    format!("no frame within {:?}: the file was abandoned (do its reads block?)", opts.stall_timeout),
+                ),
+                _ => (Reason::DecodeError, "the pipeline could not start decoding".into()),
+            };
+            // A pipeline that did not preroll in time may be blocked in a read: left to stop.
+            stop_pipeline(&pipeline, if timed_out { Duration::ZERO } else { STOP_WAIT });
             // Whatever the pipeline said, a file whose streams are all something else has no
             // video to decode; one with fewer video streams than asked for lacks that one.
             let (videos, others) = (
@@ -441,11 +699,16 @@ impl Segment {
             next_index: 0,
             end_index: None,
             gate,
+            errors,
+            shift: None,
+            damage: Damage::default(),
+            stopped: false,
+            complete,
             chunk_done: false,
             ready: Default::default(),
             eos: false,
             error: None,
-            created_ns: None,
+            created_ns,
             duration_ns,
             decoded: 0,
             salvaged: salvage.map(|p| (p.seconds(), p.config_from)),
@@ -496,7 +759,12 @@ impl Segment {
     /// Reuses a segment that finished its chunk for another chunk of the same file (cheaper
     /// than a new pipeline, and memory stays put).
     fn restart(&mut self, chunk: Chunk, stream_offset: i64) -> bool {
-        *self.gate.lock().expect("gate") = (Some(chunk.first_pts as u64), chunk.k0);
+        *self.gate.lock().expect("gate") = Gate {
+            first: Some(chunk.first_pts as u64),
+            next: chunk.k0,
+            seen_errors: self.errors.load(Ordering::Relaxed),
+            ..Gate::default()
+        };
         self.first_pts = Some(chunk.first_pts);
         self.next_index = chunk.k0;
         self.last = None;
@@ -519,15 +787,17 @@ impl Segment {
     /// A forward jump of the timestamps (a camera clock reset, a stream discontinuity): more
     /// than [`JUMP_FRAMES`] source frame periods (and two output periods) since the last
     /// frame. The last frame is shown for one source period, the output times of the jump are
-    /// skipped rather than filled with copies of it, and the jump is recorded.
-    fn skip_jump(&mut self, rel: i64) {
-        let Some((last, _)) = &self.last else { return };
+    /// skipped rather than filled with copies of it, and the jump is recorded. Not when the
+    /// frame after the gap comes after decoder errors (`damaged`): then the frames between were
+    /// lost to damage, and the gap's rows show the last frame, flagged `frozen`.
+    fn skip_jump(&mut self, rel: i64, damaged: bool) {
+        let Some((last, _, _)) = &self.last else { return };
         let (last, delta) = (*last, rel - *last);
         let period = self.src_period.unwrap_or(delta);
         if delta > 0 && delta <= period.max(1) * 2 {
             self.src_period = Some(self.src_period.map_or(delta, |p| p.min(delta)));
         }
-        if delta <= (JUMP_FRAMES * period).max(2 * self.out_time(1)) {
+        if damaged || delta <= (JUMP_FRAMES * period).max(2 * self.out_time(1)) {
             return;
         }
         self.emit_until(last + period, false);
@@ -539,16 +809,27 @@ impl Segment {
 
     /// Emits every output time before `until` (relative ns), filled with the last frame.
     fn emit_until(&mut self, until: i64, inclusive: bool) {
-        let Some((src_pts, pixels)) = self.last.as_ref() else { return };
-        let first = self.first_pts.unwrap_or(0);
+        let Some((src_pts, pixels, damaged)) = self.last.as_ref() else { return };
+        let first = self.first_pts.unwrap_or(0) + self.shift.unwrap_or(0);
         while self.end_index.is_none_or(|end| self.next_index < end) {
             let t = self.out_time(self.next_index);
             if t < until || (inclusive && t == until) {
+                let frozen = self.src_period.is_some_and(|p| t - src_pts > FROZEN_PERIODS * p);
+                let fault = if *damaged {
+                    self.damage.decode_error_rows += 1;
+                    Some(Reason::DecodeErrors)
+                } else if frozen {
+                    self.damage.frozen_rows += 1;
+                    Some(Reason::Frozen)
+                } else {
+                    None
+                };
                 self.ready.push_back(Frame {
                     index: self.next_index,
                     pts_ns: first + t,
                     source_pts_ns: first + *src_pts,
                     pixels: pixels.clone(),
+                    fault,
                 });
                 self.next_index += 1;
             } else {
@@ -567,7 +848,7 @@ impl Segment {
             if self.eos {
                 return None;
             }
-            if let Some((code, message)) = drain_bus(&self.pipeline, &mut self.created_ns) {
+            if let Some((code, message)) = drain_bus(&self.pipeline, &mut self.created_ns, &self.errors) {
                 self.finish(Some((code, message)));
                 continue;
             }
@@ -576,7 +857,18 @@ impl Segment {
                     waited = Instant::now();
                     let Some(buffer) = sample.buffer() else { continue };
                     let Some(pts) = buffer.pts() else { continue };
+                    if self.shift.is_none() {
+                        let stream = sample.segment().and_then(|s| s.downcast_ref::<gst::ClockTime>()?.to_stream_time(pts));
+                        self.shift = Some(stream.map_or(0, |t| t.nseconds() as i64 - pts.nseconds() as i64));
+                    }
                     let pts = pts.nseconds() as i64;
+                    let damaged = {
+                        let mut g = self.gate.lock().expect("gate");
+                        while g.damaged_pts.front().is_some_and(|&d| d < pts as u64) {
+                            g.damaged_pts.pop_front();
+                        }
+                        g.damaged_pts.front() == Some(&(pts as u64))
+                    };
                     let Ok(map) = buffer.map_readable() else { continue };
                     let (w, h) = (self.opts.width as usize, self.opts.height as usize);
                     let pixels = if map.len() == w * h * 3 || self.opts.encoding != Encoding::Tensor {
@@ -587,9 +879,9 @@ impl Segment {
                     self.decoded += 1;
                     let first = *self.first_pts.get_or_insert(pts);
                     let rel = pts - first;
-                    self.skip_jump(rel);
+                    self.skip_jump(rel, damaged);
                     self.emit_until(rel, false);
-                    self.last = Some((rel, pixels));
+                    self.last = Some((rel, pixels, damaged));
                     if self.end_index == Some(self.next_index) {
                         // The rest belongs to the next chunk: pause, to be reused.
                         self.eos = true;
@@ -599,7 +891,14 @@ impl Segment {
                 }
                 None if self.sink.is_eos() => self.finish(None),
                 None if waited.elapsed() > self.opts.stall_timeout => {
-                    let why = format!("no frame for {:?}: the decoder was stopped", self.opts.stall_timeout);
+                    // The pipeline may be blocked in a read that does not return: left to stop
+                    // on its own, so the drive goes on to its other files.
+                    let why = format!(
+                        "no frame for {:?}: the file was abandoned there (do its reads block?)",
+                        self.opts.stall_timeout
+                    );
+                    self.stopped = true;
+                    stop_pipeline(&self.pipeline, Duration::ZERO);
                     self.finish(Some((Reason::Stalled, why)));
                 }
                 None => {}
@@ -609,15 +908,19 @@ impl Segment {
 
     fn finish(&mut self, fault: Option<(Reason, String)>) {
         self.eos = true;
-        if let Some((rel, _)) = &self.last {
+        if let Some((rel, _, _)) = &self.last {
             let rel = *rel;
             self.emit_until(rel, true);
         }
-        let _ = self.pipeline.set_state(gst::State::Null);
+        self.damage.decoder_errors = self.errors.load(Ordering::Relaxed);
+        if !self.stopped {
+            stop_pipeline(&self.pipeline, STOP_WAIT);
+            self.stopped = true;
+        }
         // A stream that ends well before the duration its container states was cut off (a
         // file cut in transfer, or a recorder's index written ahead of its data); tolerance
         // for an audio track that outlasts the video: a second, and 5 %.
-        let last_end = self.last.as_ref().map(|(rel, _)| self.first_pts.unwrap_or(0) + rel);
+        let last_end = self.last.as_ref().map(|(rel, _, _)| self.first_pts.unwrap_or(0) + self.shift.unwrap_or(0) + rel);
         let fault = fault.or_else(|| match (self.duration_ns, last_end) {
             (Some(d), Some(end)) if d - end > (d / 20).max(1_000_000_000) => Some((
                 Reason::Truncated,
@@ -632,7 +935,7 @@ impl Segment {
         // A salvaged file's frames are kept, and flagged: it is still a cut file.
         let fault = fault.or_else(|| {
             let (secs, from) = self.salvaged.as_ref()?;
-            let shown = self.last.as_ref().map_or(0.0, |(rel, _)| *rel as f64 / 1e9);
+            let shown = self.last.as_ref().map_or(0.0, |(rel, _, _)| *rel as f64 / 1e9);
             Some((
                 Reason::TruncatedSalvaged,
                 format!(
@@ -640,20 +943,40 @@ impl Segment {
                 ),
             ))
         });
+        // A file whose boxes are all there was not cut off: its index does not match its data.
+        let fault = fault.map(|(code, message)| match code {
+            Reason::Truncated if self.complete => (
+                Reason::DecodeError,
+                format!("{message}; but the file is complete, to its last box: its `moov` index is damaged"),
+            ),
+            _ => (code, message),
+        });
         self.error = fault.map(|(code, message)| VideoError { path: self.path.clone(), code, message });
         if self.error.is_none() && self.decoded == 0 {
-            self.error = Some(VideoError {
-                path: self.path.clone(),
-                code: Reason::NoVideo,
-                message: "no video frames in the file".into(),
-            });
+            // A header that states a duration, and not one frame: the file was cut off
+            // before its first frame.
+            let (code, message) = match self.duration_ns.filter(|&d| d > 0) {
+                Some(d) if self.complete => (
+                    Reason::DecodeError,
+                    format!("no frame could be decoded of the {:.2} s the header states, though the file is complete, to its last box: its `moov` index is damaged", d as f64 / 1e9),
+                ),
+                Some(d) => (
+                    Reason::Truncated,
+                    format!("the file ends before its first frame, of the {:.2} s its header states (cut off)", d as f64 / 1e9),
+                ),
+                None => (Reason::NoVideo, "no video frames in the file".into()),
+            };
+            self.error = Some(VideoError { path: self.path.clone(), code, message });
         }
     }
 }
 
 impl Drop for Segment {
     fn drop(&mut self) {
-        let _ = self.pipeline.set_state(gst::State::Null);
+        if !self.stopped {
+            stop_pipeline(&self.pipeline, STOP_WAIT);
+            self.stopped = true;
+        }
     }
 }
 
@@ -731,6 +1054,8 @@ pub struct VideoReader {
     pub decoded: u64,
     /// Forward jumps of the timestamps, from the finished segments.
     jumps: Vec<(i64, i64)>,
+    /// Damaged rows, from the finished segments.
+    damage: Damage,
 }
 
 /// How a file is cut into chunks. Every pipeline computes it from its own preroll of the file,
@@ -786,8 +1111,32 @@ impl Plan {
 }
 
 impl VideoReader {
-    /// Starts decoding `path`.
+    /// Starts decoding `path`. Opening runs on a thread of its own: a file whose reads do not
+    /// return (a hung network mount) is abandoned after twice `stall_timeout` and a second, and
+    /// reported `stalled`, while its thread is left to finish on its own.
     pub fn open(path: &Path, opts: &VideoOptions) -> Result<Self, VideoError> {
+        let (tx, rx) = std::sync::mpsc::channel();
+        let (p, o) = (path.to_path_buf(), opts.clone());
+        std::thread::Builder::new()
+            .name("video-open".into())
+            .spawn(move || {
+                let _ = tx.send(Self::open_here(&p, &o));
+            })
+            .map_err(|_| thread_failed(path))?;
+        let limit = opts.stall_timeout * 2 + Duration::from_secs(1);
+        match rx.recv_timeout(limit) {
+            Ok(r) => r,
+            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => Err(VideoError {
+                path: path.into(),
+                code: Reason::Stalled,
+                message: format!("opening the file took more than {limit:?}: abandoned (do its reads block?)"),
+            }),
+            Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => Err(thread_failed(path)),
+        }
+    }
+
+    /// [`Self::open`], on this thread.
+    fn open_here(path: &Path, opts: &VideoOptions) -> Result<Self, VideoError> {
         // Worth cutting into chunks: MP4/MOV (exact seeks) long enough by its header.
         // Not a file whose timestamps jump (its chunks would be cut over the jump's empty time).
         let parallel = opts.threads >= 2
@@ -822,6 +1171,7 @@ impl VideoReader {
             created_ns: None,
             decoded: 0,
             jumps: Vec::new(),
+            damage: Damage::default(),
         };
         let plan = if parallel { Plan::new(&first, opts) } else { None };
         if let Some(plan) = plan {
@@ -892,6 +1242,7 @@ impl VideoReader {
             self.created_ns = self.created_ns.or(segment.created_ns);
             self.decoded += segment.decoded;
             self.jumps.append(&mut segment.jumps);
+            self.damage.add(std::mem::take(&mut segment.damage));
             let error = segment.error.take();
             let done = match self.segments.pop_front() {
                 Some(Slot::Ready(Ok(s))) if s.chunk_done => Some(s),
@@ -932,6 +1283,12 @@ impl VideoReader {
     /// in ns from the file's first frame (once).
     pub fn take_jumps(&mut self) -> Vec<(i64, i64)> {
         std::mem::take(&mut self.jumps)
+    }
+
+    /// The rows flagged as damaged so far, and the decoder's errors, over the finished parts
+    /// of the file (all of it after the last frame).
+    pub fn damage(&self) -> Damage {
+        self.damage
     }
 
     /// The fault the file ended with, if any (once).
@@ -981,17 +1338,33 @@ fn thread_failed(path: &Path) -> VideoError {
     VideoError { path: path.into(), code: Reason::DecodeError, message: "the thread opening a chunk failed".into() }
 }
 
-/// For an ISO base media file (MP4, MOV: starts with an `ftyp` box): the open file and where
-/// its top-level `moov` box's body lies (`None` without one); `None` for other files.
-fn moov_box(path: &Path) -> Option<(std::fs::File, Option<std::ops::Range<u64>>)> {
+/// The top-level layout of an ISO base media file (MP4, MOV: starts with an `ftyp` box).
+struct IsoLayout {
+    file: std::fs::File,
+    /// Where the `moov` box's body lies (cut at the end of the file), if there is one.
+    moov: Option<std::ops::Range<u64>>,
+    /// The `moov` box's stated size, when it runs past the end of the file (the file was cut
+    /// inside its index), and the bytes of it present.
+    moov_cut: Option<(u64, u64)>,
+    /// The boxes tile the file exactly, to its last byte: nothing is cut off.
+    complete: bool,
+}
+
+/// The layout of an ISO base media file; `None` for other files (and for what is not a regular
+/// file, such as a pipe, whose bytes are read once, by the decoder).
+fn iso_layout(path: &Path) -> Option<IsoLayout> {
     use std::io::{Read, Seek, SeekFrom};
-    let mut f = std::fs::File::open(path).ok()?;
-    let len = f.metadata().ok()?.len();
-    let mut pos = 0u64;
+    let mut file = std::fs::File::open(path).ok()?;
+    let meta = file.metadata().ok()?;
+    if !meta.is_file() {
+        return None;
+    }
+    let len = meta.len();
+    let (mut pos, mut moov, mut moov_cut) = (0u64, None, None);
     while pos + 8 <= len {
-        f.seek(SeekFrom::Start(pos)).ok()?;
+        file.seek(SeekFrom::Start(pos)).ok()?;
         let mut h = [0u8; 16];
-        f.read_exact(&mut h[..8]).ok()?;
+        file.read_exact(&mut h[..8]).ok()?;
         let kind: [u8; 4] = h[4..8].try_into().ok()?;
         if pos == 0 && &kind != b"ftyp" {
             return None;
@@ -999,20 +1372,29 @@ fn moov_box(path: &Path) -> Option<(std::fs::File, Option<std::ops::Range<u64>>)
         let (size, header) = match u32::from_be_bytes(h[..4].try_into().ok()?) as u64 {
             0 => (len - pos, 8),
             1 => {
-                f.read_exact(&mut h[8..16]).ok()?;
+                file.read_exact(&mut h[8..16]).ok()?;
                 (u64::from_be_bytes(h[8..16].try_into().ok()?), 16)
             }
             s => (s, 8),
         };
-        if &kind == b"moov" {
-            return Some((f, Some(pos + header..(pos + size).min(len))));
+        if &kind == b"moov" && moov.is_none() {
+            moov = Some(pos + header..(pos + size).min(len));
+            if pos + size > len {
+                moov_cut = Some((size, len - pos));
+            }
         }
-        if size < 8 {
-            break;
+        if size < header {
+            return Some(IsoLayout { file, moov, moov_cut, complete: false });
         }
-        pos += size;
+        pos = pos.saturating_add(size);
     }
-    Some((f, None))
+    Some(IsoLayout { file, moov, moov_cut, complete: pos == len })
+}
+
+/// For an ISO base media file: the open file and where its top-level `moov` box's body lies
+/// (`None` without one); `None` for other files.
+fn moov_box(path: &Path) -> Option<(std::fs::File, Option<std::ops::Range<u64>>)> {
+    iso_layout(path).map(|l| (l.file, l.moov))
 }
 
 /// For an ISO base media file, whether a top-level `moov` box is present; `None` for other
@@ -1082,43 +1464,122 @@ fn bus_error_wait(pipeline: &gst::Pipeline, wait: Duration) -> Option<(Reason, S
 
 /// The first error on the pipeline's bus, classified.
 fn bus_error(pipeline: &gst::Pipeline) -> Option<(Reason, String)> {
-    drain_bus(pipeline, &mut None)
+    drain_bus(pipeline, &mut None, &AtomicU64::new(0))
 }
 
 /// Reads the bus: returns the first error, classified; records a container creation time
-/// (the `datetime` tag, for example an MP4's `creation_time`) in `created_ns`.
-fn drain_bus(pipeline: &gst::Pipeline, created_ns: &mut Option<i64>) -> Option<(Reason, String)> {
+/// (the `datetime` tag, for example an MP4's `creation_time`) in `created_ns`, and counts a
+/// decoder's warnings and QoS messages (frames it could not decode) in `errors`.
+fn drain_bus(pipeline: &gst::Pipeline, created_ns: &mut Option<i64>, errors: &AtomicU64) -> Option<(Reason, String)> {
     let bus = pipeline.bus()?;
-    while let Some(msg) = bus.pop_filtered(&[gst::MessageType::Error, gst::MessageType::Element, gst::MessageType::Tag])
-    {
-        match msg.view() {
-            gst::MessageView::Tag(t) => {
-                if let Some(dt) = t.tags().get::<gst::tags::DateTime>()
-                    && let Ok(g) = dt.get().to_g_date_time()
-                {
-                    created_ns.get_or_insert(g.to_unix() * 1_000_000_000 + g.microsecond() as i64 * 1000);
-                }
-            }
-            gst::MessageView::Error(e) => {
-                let details = e.debug().map(|d| d.to_string()).unwrap_or_default();
-                let (code, message) = classify(&e.error(), &details);
-                tracing::debug!("GStreamer error: {message} ({details})");
-                return Some((code, message));
-            }
-            gst::MessageView::Element(el) => {
-                if let Some(s) = el.structure()
-                    && s.name() == "missing-plugin"
-                {
-                    let detail = s.get::<String>("name").unwrap_or_default();
-                    let caps = s.get::<gst::Caps>("detail").map(|c| c.to_string()).unwrap_or_default();
-                    return Some((
-                        Reason::MissingPlugin,
-                        format!("no GStreamer plugin for {detail} {caps}: install {}", package_for(&caps)),
-                    ));
-                }
-            }
-            _ => {}
+    while let Some(msg) = bus.pop_filtered(BUS_TYPES) {
+        if let Some(fault) = read_message(&msg, created_ns, errors) {
+            return Some(fault);
         }
+    }
+    None
+}
+
+/// The bus messages [`read_message`] reads.
+const BUS_TYPES: &[gst::MessageType] = &[
+    gst::MessageType::Error,
+    gst::MessageType::Element,
+    gst::MessageType::Tag,
+    gst::MessageType::Warning,
+    gst::MessageType::Qos,
+];
+
+/// How a preroll ended.
+enum Preroll {
+    Done,
+    Failed(Option<(Reason, String)>),
+    TimedOut,
+}
+
+/// Waits up to `timeout` for the pipeline to preroll, reading its bus meanwhile: an error
+/// ends the wait at once.
+fn wait_preroll(
+    pipeline: &gst::Pipeline,
+    timeout: Duration,
+    created_ns: &mut Option<i64>,
+    errors: &AtomicU64,
+    hidden: &ErrorSlot,
+) -> Preroll {
+    let Some(bus) = pipeline.bus() else { return Preroll::Failed(None) };
+    let deadline = Instant::now() + timeout;
+    let mut types = BUS_TYPES.to_vec();
+    types.push(gst::MessageType::AsyncDone);
+    loop {
+        // An error that decodebin dropped (see [`count_decoder_errors`]) is looked for every
+        // 50 ms.
+        if let Some(fault) = hidden.lock().expect("error slot").take() {
+            return Preroll::Failed(Some(fault));
+        }
+        let left = deadline.saturating_duration_since(Instant::now());
+        if left.is_zero() {
+            return match pipeline.state(gst::ClockTime::ZERO).0 {
+                Ok(gst::StateChangeSuccess::Success | gst::StateChangeSuccess::NoPreroll) => Preroll::Done,
+                _ => Preroll::TimedOut,
+            };
+        }
+        let wait = left.min(Duration::from_millis(50));
+        let Some(msg) = bus.timed_pop_filtered(gst::ClockTime::from_nseconds(wait.as_nanos() as u64), &types) else {
+            continue;
+        };
+        if let gst::MessageView::AsyncDone(_) = msg.view() {
+            if msg.src().is_some_and(|s| s == pipeline.upcast_ref::<gst::Object>()) {
+                return Preroll::Done;
+            }
+            continue;
+        }
+        if let Some(fault) = read_message(&msg, created_ns, errors) {
+            return Preroll::Failed(Some(fault));
+        }
+    }
+}
+
+/// One bus message: an error (classified) or a missing plugin is returned; a creation time
+/// tag is recorded; a decoder's warning or QoS message counts as a decoder error.
+fn read_message(msg: &gst::Message, created_ns: &mut Option<i64>, errors: &AtomicU64) -> Option<(Reason, String)> {
+    let from_decoder = || {
+        msg.src()
+            .and_then(|s| s.downcast_ref::<gst::Element>().and_then(|e| e.factory()))
+            .is_some_and(|f| f.klass().contains("Decoder"))
+    };
+    match msg.view() {
+        gst::MessageView::Tag(t) => {
+            if let Some(dt) = t.tags().get::<gst::tags::DateTime>()
+                && let Ok(g) = dt.get().to_g_date_time()
+            {
+                created_ns.get_or_insert(g.to_unix() * 1_000_000_000 + g.microsecond() as i64 * 1000);
+            }
+        }
+        gst::MessageView::Error(e) => {
+            let details = e.debug().map(|d| d.to_string()).unwrap_or_default();
+            let (code, message) = classify(&e.error(), &details);
+            tracing::debug!("GStreamer error: {message} ({details})");
+            return Some((code, message));
+        }
+        gst::MessageView::Warning(w) if from_decoder() => {
+            tracing::debug!("decoder warning: {}", w.error());
+            errors.fetch_add(1, Ordering::Relaxed);
+        }
+        gst::MessageView::Qos(_) if from_decoder() => {
+            errors.fetch_add(1, Ordering::Relaxed);
+        }
+        gst::MessageView::Element(el) => {
+            if let Some(s) = el.structure()
+                && s.name() == "missing-plugin"
+            {
+                let detail = s.get::<String>("name").unwrap_or_default();
+                let caps = s.get::<gst::Caps>("detail").map(|c| c.to_string()).unwrap_or_default();
+                return Some((
+                    Reason::MissingPlugin,
+                    format!("no GStreamer plugin for {detail} {caps}: install {}", package_for(&caps)),
+                ));
+            }
+        }
+        _ => {}
     }
     None
 }
