@@ -180,15 +180,17 @@ thread_local! {
 /// frame threads log are not attributed. Without `GST_DEBUG` set, the default log function
 /// (printing to standard error) is removed, so enabling libav's errors prints nothing.
 ///
-/// It also sees every error an element raises (GStreamer logs it before posting it), which
+/// It also sees every error an element raises (GStreamer logs it as a warning, "error: ...",
+/// in the element's category, before posting it), which
 /// matters because decodebin drops an error raised by an element while it is still bringing
 /// that element up (a race: a demuxer that fails at once on a damaged file, now and then): the
 /// error is kept for the element's pipeline (see [`ELEMENT_ERRORS`]) and ends its preroll.
 fn count_decoder_errors() {
     if std::env::var_os("GST_DEBUG").is_none() {
         gst::log::remove_default_log_function();
-        gst::log::set_threshold_for_name("libav", gst::DebugLevel::Error);
-        gst::log::set_threshold_for_name("GST_ERROR_SYSTEM", gst::DebugLevel::Warning);
+        // Warnings and errors of every category: an element's error is logged as a warning
+        // of its own category.
+        gst::log::set_default_threshold(gst::DebugLevel::Warning);
         gst::log::set_active(true);
     }
     gst::log::add_log_function(|cat, level, _, _, _, object, message| {
@@ -199,8 +201,8 @@ fn count_decoder_errors() {
                 }
             });
         } else if level == gst::DebugLevel::Warning
-            && cat.name() == "GST_ERROR_SYSTEM"
-            && let (Some(object), Some(text)) = (object, message.get())
+            && let Some(object) = object
+            && let Some(text) = message.get()
             && let Some(text) = text.as_str().strip_prefix("error: ")
         {
             let watched = ELEMENT_ERRORS.lock().ok().and_then(|m| {
