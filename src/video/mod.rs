@@ -586,7 +586,13 @@ impl Segment {
                 let Some(buf) = info.buffer() else { return gst::PadProbeReturn::Ok };
                 let Some(pts) = buf.pts().map(|p| p.nseconds()) else { return gst::PadProbeReturn::Ok };
                 let mut g = probe_gate.lock().expect("gate");
-                if gate_drops(&mut g, pts, buf.duration().map(|d| d.nseconds()), probe_errors.load(Ordering::Relaxed), (fps_num, fps_den)) {
+                if gate_drops(
+                    &mut g,
+                    pts,
+                    buf.duration().map(|d| d.nseconds()),
+                    probe_errors.load(Ordering::Relaxed),
+                    (fps_num, fps_den),
+                ) {
                     // Consume the buffer here (dropping it unrefs it) and tell GStreamer so.
                     info.data = None;
                     return gst::PadProbeReturn::Handled;
@@ -860,7 +866,8 @@ impl Segment {
                     let Some(buffer) = sample.buffer() else { continue };
                     let Some(pts) = buffer.pts() else { continue };
                     if self.shift.is_none() {
-                        let stream = sample.segment().and_then(|s| s.downcast_ref::<gst::ClockTime>()?.to_stream_time(pts));
+                        let stream =
+                            sample.segment().and_then(|s| s.downcast_ref::<gst::ClockTime>()?.to_stream_time(pts));
                         self.shift = Some(stream.map_or(0, |t| t.nseconds() as i64 - pts.nseconds() as i64));
                     }
                     let pts = pts.nseconds() as i64;
@@ -922,7 +929,8 @@ impl Segment {
         // A stream that ends well before the duration its container states was cut off (a
         // file cut in transfer, or a recorder's index written ahead of its data); tolerance
         // for an audio track that outlasts the video: a second, and 5 %.
-        let last_end = self.last.as_ref().map(|(rel, _, _)| self.first_pts.unwrap_or(0) + self.shift.unwrap_or(0) + rel);
+        let last_end =
+            self.last.as_ref().map(|(rel, _, _)| self.first_pts.unwrap_or(0) + self.shift.unwrap_or(0) + rel);
         let fault = fault.or_else(|| match (self.duration_ns, last_end) {
             (Some(d), Some(end)) if d - end > (d / 20).max(1_000_000_000) => Some((
                 Reason::Truncated,
@@ -960,11 +968,17 @@ impl Segment {
             let (code, message) = match self.duration_ns.filter(|&d| d > 0) {
                 Some(d) if self.complete => (
                     Reason::DecodeError,
-                    format!("no frame could be decoded of the {:.2} s the header states, though the file is complete, to its last box: its `moov` index is damaged", d as f64 / 1e9),
+                    format!(
+                        "no frame could be decoded of the {:.2} s the header states, though the file is complete, to its last box: its `moov` index is damaged",
+                        d as f64 / 1e9
+                    ),
                 ),
                 Some(d) => (
                     Reason::Truncated,
-                    format!("the file ends before its first frame, of the {:.2} s its header states (cut off)", d as f64 / 1e9),
+                    format!(
+                        "the file ends before its first frame, of the {:.2} s its header states (cut off)",
+                        d as f64 / 1e9
+                    ),
                 ),
                 None => (Reason::NoVideo, "no video frames in the file".into()),
             };
@@ -1356,11 +1370,12 @@ struct IsoLayout {
 /// file, such as a pipe, whose bytes are read once, by the decoder).
 fn iso_layout(path: &Path) -> Option<IsoLayout> {
     use std::io::{Read, Seek, SeekFrom};
-    let mut file = std::fs::File::open(path).ok()?;
-    let meta = file.metadata().ok()?;
+    // Not opened unless regular: opening a pipe to look would take its bytes from the decoder.
+    let meta = std::fs::metadata(path).ok()?;
     if !meta.is_file() {
         return None;
     }
+    let mut file = std::fs::File::open(path).ok()?;
     let len = meta.len();
     let (mut pos, mut moov, mut moov_cut) = (0u64, None, None);
     while pos + 8 <= len {

@@ -3,6 +3,7 @@
 mod alignment;
 mod common;
 mod config_errors;
+mod damage;
 mod dataset;
 mod dbc;
 mod decode_oracle;
