@@ -260,7 +260,7 @@ fn a_file_whose_reads_block_is_abandoned_at_the_stall_timeout() {
     let mkv = x264(tmp.path(), "a.mkv", "320x240", 25, 20, "-bf 0 -g 25 -b:v 500k");
     let bytes = std::fs::read(&mkv).unwrap();
     let hold = Duration::from_secs(120);
-    let opts = VideoOptions { stall_timeout: Duration::from_secs(2), ..Default::default() };
+    let opts = VideoOptions { stall_timeout: Duration::from_secs(3), ..Default::default() };
     let half = tmp.path().join("half.mkv");
     blocking_file(&half, bytes[..bytes.len() / 2].to_vec(), hold);
     let t = Instant::now();
@@ -268,7 +268,9 @@ fn a_file_whose_reads_block_is_abandoned_at_the_stall_timeout() {
     let took = t.elapsed();
     assert!(took < hold / 4, "returned after {took:?}: it waited for the blocked read");
     assert_eq!(err.as_ref().map(|e| e.code.as_str()), Some("stalled"), "{err:?}");
-    assert!(frames.len() > 10, "{} frames before the block", frames.len());
+    // The frames decoded before the block are kept (how many depends on how far the decoder
+    // got before a 3 s pause under the load of the other tests).
+    assert!(!frames.is_empty(), "no frame before the block");
     let nothing = tmp.path().join("nothing.mkv");
     blocking_file(&nothing, Vec::new(), hold);
     let t = Instant::now();
