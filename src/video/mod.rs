@@ -262,6 +262,11 @@ struct Gate {
     damaged_pts: VecDeque<u64>,
     /// The pts of the key frames going into the decoder.
     keys: VecDeque<u64>,
+    /// A salvaged file's frame period (ns): its frames are fed in decode order, and decoders
+    /// put them out in presentation order, so the n-th frame out is given time `n * period`.
+    retime: Option<u64>,
+    /// Decoded frames seen by the probe.
+    seen: u64,
 }
 
 /// One decoding pipeline over a file, or over one chunk of it.
@@ -549,7 +554,8 @@ impl Segment {
             gst::Element::link_many([&scale, &convert, &filter, sink.upcast_ref()])
         }
         .map_err(|e| fail(Reason::Pipeline, e.to_string()))?;
-        let (gate, errors) = (Arc::new(Mutex::new(Gate::default())), Arc::new(AtomicU64::new(0)));
+        let retime = salvage.as_ref().map(|p| 1_000_000_000u64 * p.fps.1.max(1) as u64 / p.fps.0.max(1) as u64);
+        let (gate, errors) = (Arc::new(Mutex::new(Gate { retime, ..Gate::default() })), Arc::new(AtomicU64::new(0)));
         let hidden: ErrorSlot = Arc::default();
         let threads = opts.threads;
         let (dec_gate, dec_errors, dec_hidden) = (gate.clone(), errors.clone(), hidden.clone());
@@ -583,9 +589,16 @@ impl Segment {
         head.static_pad("sink").expect("the first element has a sink pad").add_probe(
             gst::PadProbeType::BUFFER,
             move |_, info| {
+                let mut g = probe_gate.lock().expect("gate");
+                if let Some(period) = g.retime
+                    && let Some(buf) = info.buffer_mut()
+                {
+                    // A shallow copy at most: the frame's memory is shared.
+                    buf.make_mut().set_pts(gst::ClockTime::from_nseconds(g.seen * period));
+                }
+                g.seen += 1;
                 let Some(buf) = info.buffer() else { return gst::PadProbeReturn::Ok };
                 let Some(pts) = buf.pts().map(|p| p.nseconds()) else { return gst::PadProbeReturn::Ok };
-                let mut g = probe_gate.lock().expect("gate");
                 if gate_drops(
                     &mut g,
                     pts,
@@ -767,12 +780,15 @@ impl Segment {
     /// Reuses a segment that finished its chunk for another chunk of the same file (cheaper
     /// than a new pipeline, and memory stays put).
     fn restart(&mut self, chunk: Chunk, stream_offset: i64) -> bool {
-        *self.gate.lock().expect("gate") = Gate {
+        let mut gate = self.gate.lock().expect("gate");
+        *gate = Gate {
+            retime: gate.retime,
             first: Some(chunk.first_pts as u64),
             next: chunk.k0,
             seen_errors: self.errors.load(Ordering::Relaxed),
             ..Gate::default()
         };
+        drop(gate);
         self.first_pts = Some(chunk.first_pts);
         self.next_index = chunk.k0;
         self.last = None;
@@ -1000,8 +1016,8 @@ impl Drop for Segment {
 /// rate from 0, from a thread of its own (bounded: it blocks while 8 MiB wait downstream, and
 /// stops when the pipeline does).
 fn salvage_source(path: &Path, plan: &salvage::Salvage) -> gst::Element {
-    let caps = gst::Caps::builder("video/x-h264")
-        .field("stream-format", "avc")
+    let caps = gst::Caps::builder(plan.codec.caps_name())
+        .field("stream-format", plan.stream_format)
         .field("alignment", "au")
         .field("codec_data", gst::Buffer::from_slice(plan.codec_data.clone()))
         .field("width", plan.width)
@@ -1026,6 +1042,8 @@ fn salvage_source(path: &Path, plan: &salvage::Salvage) -> gst::Element {
             let mut buf = gst::Buffer::from_mut_slice(bytes);
             {
                 let buf = buf.get_mut().expect("a new buffer is writable");
+                // Times in decode order: with B-frames presentation order differs, so the
+                // decoded frames are retimed as they come out (see `Gate::retime`).
                 let t = gst::ClockTime::from_nseconds(k as u64 * period);
                 buf.set_pts(t);
                 buf.set_dts(t);

@@ -5,18 +5,93 @@
 //! of another file of the same camera in the same folder, or with the parameter sets the
 //! stream carries in-band; frames are timed from the file's start at the camera's frame rate.
 //!
-//! Limits: H.264 only (H.265 files stay `truncated`), and presentation order is taken to be
-//! decode order (true of streams without B-frames, as the generated drives and many dashcams
-//! write).
+//! H.264 and H.265 (`avcC` / `hvcC`). Access units are fed in decode order with decode-order
+//! times; the decoder reorders B-frames into presentation order and the frames come out at
+//! the camera's frame rate (a test compares a cut B-frame file's frames with the whole
+//! file's). Limits: in-band parameter sets are used for H.264 only (an H.265 file needs a
+//! neighbour of the same camera for its `hvcC`).
 
 use std::fs::File;
 use std::io::{Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
 
+/// The codec of a salvaged stream.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Codec {
+    /// H.264 (`avc1` / `avc3`, with `avcC`).
+    H264,
+    /// H.265 (`hvc1` / `hev1`, with `hvcC`).
+    H265,
+}
+
+impl Codec {
+    /// The NAL unit type, from a NAL unit's first byte.
+    fn kind(self, b0: u8) -> u8 {
+        match self {
+            Codec::H264 => b0 & 0x1F,
+            Codec::H265 => (b0 >> 1) & 0x3F,
+        }
+    }
+
+    /// The bytes of a NAL unit's header: the first slice flag is the top bit of the next.
+    fn header_len(self) -> usize {
+        match self {
+            Codec::H264 => 1,
+            Codec::H265 => 2,
+        }
+    }
+
+    /// A slice of a picture.
+    fn is_vcl(self, kind: u8) -> bool {
+        match self {
+            Codec::H264 => matches!(kind, 1 | 5),
+            Codec::H265 => kind <= 31,
+        }
+    }
+
+    /// A slice of a key frame (IDR; for H.265 any IRAP picture).
+    fn is_key(self, kind: u8) -> bool {
+        match self {
+            Codec::H264 => kind == 5,
+            Codec::H265 => (16..=23).contains(&kind),
+        }
+    }
+
+    /// A NAL unit that, after a slice, starts the next access unit (delimiters, parameter sets,
+    /// prefix SEI and the types reserved for them).
+    fn starts_unit(self, kind: u8) -> bool {
+        match self {
+            Codec::H264 => matches!(kind, 6..=9 | 14..=18),
+            Codec::H265 => matches!(kind, 32..=39 | 41..=44 | 48..=55),
+        }
+    }
+
+    /// The GStreamer caps name.
+    pub fn caps_name(self) -> &'static str {
+        match self {
+            Codec::H264 => "video/x-h264",
+            Codec::H265 => "video/x-h265",
+        }
+    }
+
+    /// The position of the NAL length size (minus one, low two bits) in the configuration
+    /// record.
+    fn length_size_at(self) -> usize {
+        match self {
+            Codec::H264 => 4,
+            Codec::H265 => 21,
+        }
+    }
+}
+
 /// What decoding a cut file needs.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Salvage {
-    /// The `avcC` record (codec configuration) to decode with.
+    /// The codec.
+    pub codec: Codec,
+    /// The sample entry's stream format for the caps: `avc` / `avc3` or `hvc1` / `hev1`.
+    pub stream_format: &'static str,
+    /// The `avcC` / `hvcC` record (codec configuration) to decode with.
     pub codec_data: Vec<u8>,
     /// Frame size.
     pub width: i32,
@@ -37,9 +112,11 @@ impl Salvage {
     }
 }
 
-/// The codec configuration of a complete file: `avcC`, size and frame rate.
+/// The codec configuration of a complete file: `avcC` / `hvcC`, size and frame rate.
 #[derive(Debug, Clone, PartialEq)]
 struct Config {
+    codec: Codec,
+    stream_format: &'static str,
     codec_data: Vec<u8>,
     width: i32,
     height: i32,
@@ -124,7 +201,7 @@ fn video_track(path: &Path) -> Option<(File, u32, (u64, u64))> {
     None
 }
 
-/// The H.264 configuration of the first video track of a complete file.
+/// The H.264 or H.265 configuration of the first video track of a complete file.
 fn config_of(path: &Path) -> Option<Config> {
     let (mut f, timescale, stbl) = video_track(path)?;
     let stts = child(&mut f, stbl, b"stts")?;
@@ -132,18 +209,24 @@ fn config_of(path: &Path) -> Option<Config> {
     let delta = be32(&stts, 12)?;
     let stsd = child(&mut f, stbl, b"stsd")?;
     let entry = boxes(&mut f, stsd.0 + 8, stsd.1).into_iter().next()?;
-    if &entry.0 != b"avc1" && &entry.0 != b"avc3" {
-        return None;
-    }
+    let (codec, stream_format, record) = match &entry.0 {
+        b"avc1" => (Codec::H264, "avc", b"avcC"),
+        b"avc3" => (Codec::H264, "avc3", b"avcC"),
+        b"hvc1" => (Codec::H265, "hvc1", b"hvcC"),
+        b"hev1" => (Codec::H265, "hev1", b"hvcC"),
+        _ => return None,
+    };
     let head = read_at(&mut f, entry.1, 78)?;
     let (width, height) = (u16::from_be_bytes([head[24], head[25]]), u16::from_be_bytes([head[26], head[27]]));
-    let avcc = child(&mut f, (entry.1 + 78, entry.2), b"avcC")?;
-    let codec_data = read_at(&mut f, avcc.0, avcc.1 - avcc.0)?;
-    if codec_data.len() < 7 || timescale == 0 || delta == 0 {
+    let rec = child(&mut f, (entry.1 + 78, entry.2), record)?;
+    let codec_data = read_at(&mut f, rec.0, rec.1 - rec.0)?;
+    if codec_data.len() <= codec.length_size_at() + 2 || timescale == 0 || delta == 0 {
         return None;
     }
     let g = gcd(timescale, delta);
     Some(Config {
+        codec,
+        stream_format,
         codec_data,
         width: width as i32,
         height: height as i32,
@@ -196,9 +279,13 @@ fn siblings(path: &Path) -> Vec<PathBuf> {
 }
 
 /// The access units of the `mdat` of a cut file, NAL lengths of `len_size` bytes; also the
-/// first SPS and PPS met in-band.
+/// first SPS and PPS met in-band (H.264).
 #[allow(clippy::type_complexity)]
-fn units(path: &Path, len_size: usize) -> Option<(Vec<(u64, u64, bool)>, Option<Vec<u8>>, Option<Vec<u8>>)> {
+fn units(
+    path: &Path,
+    codec: Codec,
+    len_size: usize,
+) -> Option<(Vec<(u64, u64, bool)>, Option<Vec<u8>>, Option<Vec<u8>>)> {
     let mut f = File::open(path).ok()?;
     let len = f.metadata().ok()?.len();
     let mdat = boxes(&mut f, 0, len).into_iter().find(|b| &b.0 == b"mdat")?;
@@ -221,12 +308,16 @@ fn units(path: &Path, len_size: usize) -> Option<(Vec<(u64, u64, bool)>, Option<
         if n == 0 || at + len_size as u64 + n > end {
             // Cut inside this NAL unit: the unit before is whole if this one would start a
             // new one (its header is there to read).
-            let mut h = [0u8; 2];
+            let mut h = [0u8; 3];
+            let hl = codec.header_len();
             whole = n > 0
-                && at + len_size as u64 + 2 <= end
-                && r.read_exact(&mut h).is_ok()
+                && at + len_size as u64 + hl as u64 + 1 <= end
+                && r.read_exact(&mut h[..hl + 1]).is_ok()
                 && h[0] & 0x80 == 0
-                && (matches!(h[0] & 0x1F, 6..=9 | 14..=18) || (matches!(h[0] & 0x1F, 1 | 5) && h[1] & 0x80 != 0));
+                && {
+                    let kind = codec.kind(h[0]);
+                    codec.starts_unit(kind) || (codec.is_vcl(kind) && h[hl] & 0x80 != 0)
+                };
             break;
         }
         // Only the first bytes of a NAL are looked at (all of a parameter set).
@@ -238,11 +329,11 @@ fn units(path: &Path, len_size: usize) -> Option<(Vec<(u64, u64, bool)>, Option<
         if nal[0] & 0x80 != 0 {
             break; // forbidden_zero_bit: not a NAL unit, the data end here
         }
-        let kind = nal[0] & 0x1F;
-        let vcl = matches!(kind, 1 | 5);
-        let first_slice = vcl && nal.get(1).is_some_and(|b| b & 0x80 != 0);
+        let kind = codec.kind(nal[0]);
+        let vcl = codec.is_vcl(kind);
+        let first_slice = vcl && nal.get(codec.header_len()).is_some_and(|b| b & 0x80 != 0);
         let starts = match au {
-            Some((_, has_slice, _)) => has_slice && (first_slice || matches!(kind, 6..=9 | 14..=18)),
+            Some((_, has_slice, _)) => has_slice && (first_slice || codec.starts_unit(kind)),
             None => true,
         };
         if starts {
@@ -253,12 +344,12 @@ fn units(path: &Path, len_size: usize) -> Option<(Vec<(u64, u64, bool)>, Option<
         }
         if let Some(a) = au.as_mut() {
             a.1 |= vcl;
-            a.2 |= kind == 5;
+            a.2 |= codec.is_key(kind);
         }
-        if kind == 7 && sps.is_none() && n as usize == look {
+        if codec == Codec::H264 && kind == 7 && sps.is_none() && n as usize == look {
             sps = Some(nal.clone());
         }
-        if kind == 8 && pps.is_none() && n as usize == look {
+        if codec == Codec::H264 && kind == 8 && pps.is_none() && n as usize == look {
             pps = Some(nal.clone());
         }
         at += len_size as u64 + n;
@@ -291,10 +382,12 @@ pub fn plan(path: &Path) -> Result<Salvage, String> {
     let Some((config, from)) = found else {
         return Err("no other file of the camera in the folder gives its codec configuration and frame rate".into());
     };
-    let len_size = (config.codec_data[4] & 0x3) as usize + 1;
-    let (units, sps, pps) = units(path, len_size).ok_or("no `mdat` box with H.264 data")?;
+    let codec = config.codec;
+    let len_size = (config.codec_data[codec.length_size_at()] & 0x3) as usize + 1;
+    let name = if codec == Codec::H264 { "H.264" } else { "H.265" };
+    let (units, sps, pps) = units(path, codec, len_size).ok_or(format!("no `mdat` box with {name} data"))?;
     if units.is_empty() {
-        return Err("no complete H.264 access unit in its `mdat`".into());
+        return Err(format!("no complete {name} access unit in its `mdat`"));
     }
     // In-band parameter sets describe this file's stream best; else the other file's.
     let (codec_data, config_from) = match (sps, pps) {
@@ -303,7 +396,16 @@ pub fn plan(path: &Path) -> Result<Salvage, String> {
         }
         _ => (config.codec_data.clone(), format!("{}", from.display())),
     };
-    Ok(Salvage { codec_data, width: config.width, height: config.height, fps: config.fps, units, config_from })
+    Ok(Salvage {
+        codec,
+        stream_format: config.stream_format,
+        codec_data,
+        width: config.width,
+        height: config.height,
+        fps: config.fps,
+        units,
+        config_from,
+    })
 }
 
 #[cfg(test)]
@@ -335,7 +437,7 @@ mod tests {
         file.extend(b"mdat");
         file.extend(&mdat);
         std::fs::write(&p, &file).unwrap();
-        let (units, sps, pps) = units(&p, 4).unwrap();
+        let (units, sps, pps) = units(&p, Codec::H264, 4).unwrap();
         assert_eq!(units.len(), 3, "{units:?}");
         assert!(units[0].2 && !units[1].2);
         assert_eq!(units[1].1 - units[1].0, 34);

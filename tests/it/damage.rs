@@ -280,3 +280,37 @@ fn a_file_whose_reads_block_is_abandoned_at_the_stall_timeout() {
     assert!(frames.is_empty());
     assert_eq!(err.as_ref().map(|e| e.code.as_str()), Some("stalled"), "{err:?}");
 }
+
+/// A recording cut before its `moov` index (the power went off), with B-frames, in H.264 and
+/// in H.265: the salvaged frames are the whole recording's frames, row for row, at the
+/// camera's full rate (B-frames reordered by the decoder, times from the file's start).
+#[test]
+fn cut_recordings_with_b_frames_in_h264_and_h265_are_salvaged_frame_for_frame() {
+    let tmp = tempfile::tempdir().unwrap();
+    for (codec, opts) in
+        [("h264", "-c:v libx264 -bf 2"), ("h265", "-c:v libx265 -x265-params log-level=error:bframes=3")]
+    {
+        let dir = tmp.path().join(codec);
+        std::fs::create_dir_all(&dir).unwrap();
+        let whole = dir.join("cam_2020-02-03_14-31-11.mp4");
+        ffmpeg(&format!(
+            "-f lavfi -i testsrc2=size=320x240:rate=25 -t 12 -g 25 -pix_fmt yuv420p {opts} {}",
+            whole.display()
+        ));
+        let bytes = std::fs::read(&whole).unwrap();
+        let cut = dir.join("cam_2020-02-03_14-31-23.mp4");
+        std::fs::write(&cut, &bytes[..bytes.len() * 6 / 10]).unwrap();
+        let opts = VideoOptions { fps_num: 25, width: 160, height: 120, threads: 1, ..Default::default() };
+        let (all, err, _) = decode(&whole, &opts);
+        assert!(err.is_none(), "{codec}: {err:?}");
+        assert_eq!(all.len(), 300, "{codec}");
+        let (salvaged, err, _) = decode(&cut, &opts);
+        assert_eq!(err.as_ref().map(|e| e.code.as_str()), Some("truncated_salvaged"), "{codec}: {err:?}");
+        assert!(salvaged.len() >= 150, "{codec}: {} frames salvaged", salvaged.len());
+        for (a, b) in all.iter().zip(&salvaged) {
+            assert_eq!((a.index, a.pts_ns, a.source_pts_ns), (b.index, b.pts_ns, b.source_pts_ns), "{codec}");
+            let diff: u64 = a.pixels.iter().zip(&b.pixels).map(|(x, y)| x.abs_diff(*y) as u64).sum();
+            assert!(diff < a.pixels.len() as u64, "{codec}: frame {} differs ({diff})", a.index);
+        }
+    }
+}
