@@ -107,10 +107,19 @@ fn damaged_files_are_reported_and_keep_what_decoded() {
     assert!(!frames.is_empty() && frames.len() < 20, "{}", frames.len());
     // The stream ends well before the duration in the file's header.
     assert_eq!(err.expect("a fault").code, "truncated");
-    // An MP4 without its moov atom (written last by mp4mux) cannot be played at all.
+    // An MP4 without its moov atom (written last by mp4mux) cannot be played by GStreamer;
+    // its H.265 frames are salvaged with the configuration of the complete file beside it.
     let mp4 = make_video(tmp.path(), "good.mp4", "x265enc ! h265parse ! mp4mux !", 2, 25);
     let bytes = std::fs::read(&mp4).unwrap();
     let nomoov = tmp.path().join("nomoov.mp4");
+    std::fs::write(&nomoov, &bytes[..bytes.len() * 2 / 3]).unwrap();
+    let (frames, err) = decode_all(&nomoov);
+    assert!(!frames.is_empty() && frames.len() < 10, "{} frames", frames.len());
+    let err = err.expect("an error");
+    assert_eq!(err.code, "truncated_salvaged", "{err:?}");
+    // Alone in its folder, nothing gives its configuration: it stays truncated.
+    let alone = tempfile::tempdir().unwrap();
+    let nomoov = alone.path().join("nomoov.mp4");
     std::fs::write(&nomoov, &bytes[..bytes.len() * 2 / 3]).unwrap();
     let (frames, err) = decode_all(&nomoov);
     assert!(frames.is_empty());
