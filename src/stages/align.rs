@@ -882,6 +882,7 @@ mod tests {
             Arc::new(TimestampNanosecondArray::from(times.to_vec()).with_timezone("UTC")),
             Arc::new(arrow::array::FixedSizeBinaryArray::try_from_iter((0..n).map(|_| vec![0u8; 12])).unwrap()),
             arrow::array::new_null_array(&DataType::Utf8, n),
+            arrow::array::new_null_array(&DataType::Utf8, n),
         ];
         RecordBatch::try_new(frames_port().schema, cols).unwrap()
     }

@@ -1673,3 +1673,49 @@ pub fn package_for(what: &str) -> &'static str {
         "gstreamer1.0-plugins-good, gstreamer1.0-plugins-bad and gstreamer1.0-libav"
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const MS: u64 = 1_000_000;
+
+    /// Frames of 30 fps at 5 fps out: one in six kept, by their stated durations.
+    #[test]
+    fn the_gate_keeps_the_frame_each_output_time_falls_on() {
+        let mut g = Gate::default();
+        let kept: Vec<u64> =
+            (0..30u64).filter(|&i| !gate_drops(&mut g, i * 100 * MS / 3, Some(100 * MS / 3), 0, (5, 1))).collect();
+        assert_eq!(kept, vec![0, 6, 12, 18, 24]);
+        assert!(!g.untrusted_durations);
+    }
+
+    /// Durations of 1 ms on frames 33 ms apart (a bogus nominal rate of 1000/1): after the
+    /// second frame shows it, every frame is kept, so the latest one is there at each output
+    /// time. A jump of the timestamps (a second or more) does not count.
+    #[test]
+    fn durations_shorter_than_the_time_between_frames_keep_every_frame() {
+        let mut g = Gate::default();
+        let dropped = (0..30u64).filter(|&i| gate_drops(&mut g, i * 33 * MS, Some(MS), 0, (5, 1))).count();
+        assert_eq!(dropped, 0);
+        assert!(g.untrusted_durations);
+        let mut g = Gate::default();
+        for (i, pts) in [0, 200 * MS, 3_600_000 * MS].into_iter().enumerate() {
+            gate_drops(&mut g, pts, Some(200 * MS), 0, (5, 1));
+            assert!(!g.untrusted_durations, "frame {i}");
+        }
+    }
+
+    /// A frame decoded after a new decoder error is damaged, and so is every one after it
+    /// until a key frame decodes without a new error.
+    #[test]
+    fn damage_lasts_from_an_error_to_the_next_clean_key_frame() {
+        let mut g = Gate { keys: VecDeque::from([0, 10 * 40 * MS]), ..Gate::default() };
+        let errors = |i: u64| if i >= 3 { 5 } else { 0 };
+        for i in 0..15u64 {
+            gate_drops(&mut g, i * 40 * MS, None, errors(i), (25, 1));
+        }
+        let damaged: Vec<u64> = g.damaged_pts.iter().map(|p| p / (40 * MS)).collect();
+        assert_eq!(damaged, vec![3, 4, 5, 6, 7, 8, 9]);
+    }
+}
