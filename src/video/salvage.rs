@@ -311,7 +311,7 @@ fn units(
             let mut h = [0u8; 3];
             let hl = codec.header_len();
             whole = n > 0
-                && at + len_size as u64 + hl as u64 + 1 <= end
+                && at + len_size as u64 + (hl as u64) < end
                 && r.read_exact(&mut h[..hl + 1]).is_ok()
                 && h[0] & 0x80 == 0
                 && {
