@@ -384,11 +384,19 @@ impl VideoSource {
         out.stat("files/videos", 1);
         // Timestamp jumps inside the file: no frames were filled in across them.
         for (before, after) in f.reader.take_jumps() {
-            let msg = format!(
-                "the timestamps jump by {:.1} s after {:.1} s of the file (a camera clock reset or a stream discontinuity); its output resumes at the new time, nothing filled in",
-                (after - before) as f64 / 1e9,
-                before as f64 / 1e9
-            );
+            let msg = if after < before {
+                format!(
+                    "the timestamps jump back by {:.1} s after {:.1} s of the file (a camera clock reset); its output goes on after the last frame, nothing dropped",
+                    (before - after) as f64 / 1e9,
+                    before as f64 / 1e9
+                )
+            } else {
+                format!(
+                    "the timestamps jump by {:.1} s after {:.1} s of the file (a camera clock reset or a stream discontinuity); its output resumes at the new time, nothing filled in",
+                    (after - before) as f64 / 1e9,
+                    before as f64 / 1e9
+                )
+            };
             out.issue(Issue::new(drive, Reason::VideoGap, msg).file(f.reader.path()));
         }
         let damage = f.reader.damage();

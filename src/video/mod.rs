@@ -267,6 +267,28 @@ struct Gate {
     retime: Option<u64>,
     /// Decoded frames seen by the probe.
     seen: u64,
+    /// Added to the frames' pts since a backward jump of the timestamps (ns).
+    offset: i64,
+    /// Backward jumps: (the last frame's pts before, the pts it jumped to), ns.
+    back_jumps: Vec<(u64, u64)>,
+}
+
+/// A backward jump of the timestamps (a camera clock reset inside a file, a PTS wrap the
+/// demuxer did not unwrap): a frame more than a second before the previous one. The frames
+/// from there on continue one frame after the previous one (an offset kept for the rest of
+/// the segment), so none is dropped as too early and `pts_ns` stays monotonic; the jump is
+/// recorded. Returns the frame's pts to use.
+fn rebase(g: &mut Gate, raw: u64, duration: Option<u64>) -> u64 {
+    let pts = (raw as i64).saturating_add(g.offset).max(0) as u64;
+    match g.prev {
+        Some(prev) if pts + 1_000_000_000 < prev => {
+            let next = prev + duration.filter(|&d| d > 0).unwrap_or(1_000_000_000 / 30);
+            g.offset += next as i64 - pts as i64;
+            g.back_jumps.push((prev, pts));
+            next
+        }
+        _ => pts,
+    }
 }
 
 /// One decoding pipeline over a file, or over one chunk of it.
@@ -311,7 +333,8 @@ struct Segment {
     salvaged: Option<(f64, String)>,
     /// The shortest interval between two source frames seen (ns).
     src_period: Option<i64>,
-    /// Forward jumps of the timestamps: (last frame before, first after), relative ns.
+    /// Jumps of the timestamps: (last frame before, first after), relative ns; `after` is the
+    /// smaller for a backward jump.
     pub jumps: Vec<(i64, i64)>,
 }
 
@@ -598,7 +621,14 @@ impl Segment {
                 }
                 g.seen += 1;
                 let Some(buf) = info.buffer() else { return gst::PadProbeReturn::Ok };
-                let Some(pts) = buf.pts().map(|p| p.nseconds()) else { return gst::PadProbeReturn::Ok };
+                let Some(raw) = buf.pts().map(|p| p.nseconds()) else { return gst::PadProbeReturn::Ok };
+                let pts = rebase(&mut g, raw, buf.duration().map(|d| d.nseconds()));
+                if pts != raw
+                    && let Some(buf) = info.buffer_mut()
+                {
+                    buf.make_mut().set_pts(gst::ClockTime::from_nseconds(pts));
+                }
+                let Some(buf) = info.buffer() else { return gst::PadProbeReturn::Ok };
                 if gate_drops(
                     &mut g,
                     pts,
@@ -938,6 +968,10 @@ impl Segment {
             self.emit_until(rel, true);
         }
         self.damage.decoder_errors = self.errors.load(Ordering::Relaxed);
+        // Backward jumps, relative to the first frame: (before, after) with after < before.
+        let first = self.first_pts.unwrap_or(0);
+        let back = std::mem::take(&mut self.gate.lock().expect("gate").back_jumps);
+        self.jumps.extend(back.into_iter().map(|(b, a)| (b as i64 - first, a as i64 - first)));
         if !self.stopped {
             stop_pipeline(&self.pipeline, STOP_WAIT);
             self.stopped = true;
@@ -1313,7 +1347,8 @@ impl VideoReader {
         &self.path
     }
 
-    /// The forward jumps of the file's timestamps met so far, (last frame before, first after)
+    /// The jumps of the file's timestamps met so far (forward, or backward where `after` is
+    /// the smaller), (last frame before, first after)
     /// in ns from the file's first frame (once).
     pub fn take_jumps(&mut self) -> Vec<(i64, i64)> {
         std::mem::take(&mut self.jumps)
@@ -1704,6 +1739,24 @@ mod tests {
             gate_drops(&mut g, pts, Some(200 * MS), 0, (5, 1));
             assert!(!g.untrusted_durations, "frame {i}");
         }
+    }
+
+    /// A clock reset inside a file (the timestamps go back an hour): the frames after it go on
+    /// one frame after the last one, in order, and the jump is recorded.
+    #[test]
+    fn a_backward_jump_continues_after_the_last_frame() {
+        let mut g = Gate::default();
+        let hour = 3_600_000 * MS;
+        let raw: Vec<u64> = (0..10u64).map(|i| i * 40 * MS + hour).chain((0..10u64).map(|i| i * 40 * MS)).collect();
+        let mut out = Vec::new();
+        for &r in &raw {
+            let p = rebase(&mut g, r, Some(40 * MS));
+            gate_drops(&mut g, p, Some(40 * MS), 0, (25, 1));
+            out.push(p);
+        }
+        let want: Vec<u64> = (0..20u64).map(|i| i * 40 * MS + hour).collect();
+        assert_eq!(out, want);
+        assert_eq!(g.back_jumps, vec![(hour + 9 * 40 * MS, 0)]);
     }
 
     /// A frame decoded after a new decoder error is damaged, and so is every one after it
