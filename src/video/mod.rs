@@ -232,10 +232,14 @@ struct Watched {
 static ELEMENT_ERRORS: std::sync::LazyLock<Mutex<std::collections::HashMap<String, Watched>>> =
     std::sync::LazyLock::new(Default::default);
 
+/// An element's factory class (`Codec/Decoder/Video`, `Codec/Demuxer`, ...), or "".
+fn klass_of(element: &gst::Element) -> String {
+    element.factory().map(|f| f.klass().to_string()).unwrap_or_default()
+}
+
 /// Registers `element` of a pipeline whose error slot is `slot`.
 fn watch_element_errors(element: &gst::Element, slot: &ErrorSlot) {
-    let klass = element.factory().map(|f| f.klass().to_string()).unwrap_or_default();
-    let code = if klass.contains("Demux") { Reason::Truncated } else { Reason::DecodeError };
+    let code = if klass_of(element).contains("Demux") { Reason::Truncated } else { Reason::DecodeError };
     let Ok(mut m) = ELEMENT_ERRORS.lock() else { return };
     if m.len() >= 4096 {
         m.retain(|_, w| w.slot.strong_count() > 0);
@@ -593,7 +597,7 @@ impl Segment {
                     el.set_property_from_str("n-threads", &threads.to_string());
                 }
             }
-            let klass = el.factory().map(|f| f.klass().to_string()).unwrap_or_default();
+            let klass = klass_of(&el);
             if klass.contains("Decoder") && klass.contains("Video") {
                 watch_decoder_input(&el, dec_gate.clone(), dec_errors.clone());
             }
@@ -1611,11 +1615,8 @@ fn wait_preroll(
 /// One bus message: an error (classified) or a missing plugin is returned; a creation time
 /// tag is recorded; a decoder's warning or QoS message counts as a decoder error.
 fn read_message(msg: &gst::Message, created_ns: &mut Option<i64>, errors: &AtomicU64) -> Option<(Reason, String)> {
-    let from_decoder = || {
-        msg.src()
-            .and_then(|s| s.downcast_ref::<gst::Element>().and_then(|e| e.factory()))
-            .is_some_and(|f| f.klass().contains("Decoder"))
-    };
+    let from_decoder =
+        || msg.src().and_then(|s| s.downcast_ref::<gst::Element>()).is_some_and(|e| klass_of(e).contains("Decoder"));
     match msg.view() {
         gst::MessageView::Tag(t) => {
             if let Some(dt) = t.tags().get::<gst::tags::DateTime>()
