@@ -20,7 +20,8 @@ better) and the speed-up of W workers over 1 (goal: at least 1.8 for 2).
 import argparse, concurrent.futures, glob, json, os, resource, shutil, subprocess, sys, time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-EXE = os.path.join(ROOT, "target", "release", "dashflow")
+# DASHFLOW_EXE: another build to measure (an A/B against an older commit); default the release build.
+EXE = os.environ.get("DASHFLOW_EXE") or os.path.join(ROOT, "target", "release", "dashflow")
 CACHE = os.path.join(ROOT, "target", "bench-fleet")
 SHARED = os.environ.get("DASHFLOW_DATA", os.path.join(ROOT, "..", "shared", "data"))
 

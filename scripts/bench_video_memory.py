@@ -18,6 +18,8 @@ import argparse, os, re, shutil, subprocess, tempfile
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CACHE = os.path.join(ROOT, "target", "bench-videos")
+# DASHFLOW_EXE: another build to measure (an A/B against an older commit); default the release build.
+EXE = os.environ.get("DASHFLOW_EXE") or os.path.join(ROOT, "target", "release", "dashflow")
 
 
 def noise_video(seconds, short):
@@ -70,7 +72,7 @@ def peak(videos, drives_n, tmp, workers, threads):
     open(p, "w").write(f"drives:\n  path: {drives}\n  can: []\noutput:\n  path: {out}\nstages:\n"
                        f"  - id: frames\n    type: video_decode\n    threads: {threads}\n"
                        "  - id: sink\n    type: parquet_sink\n    table: video_frames\n")
-    r = subprocess.run(["/usr/bin/time", "-v", os.path.join(ROOT, "target", "release", "dashflow"), "run", p,
+    r = subprocess.run(["/usr/bin/time", "-v", EXE, "run", p,
                         "--workers", str(workers)], capture_output=True, text=True, check=True)
     kb = int(re.search(r"Maximum resident set size \(kbytes\): (\d+)", r.stderr).group(1))
     frames = int(re.search(r"video_frames: (\d+)", r.stdout).group(1))

@@ -12,6 +12,7 @@ pub mod infer;
 pub mod inspect;
 pub mod labels;
 pub mod manifest;
+pub mod memory;
 pub mod metrics;
 pub mod offsets;
 pub mod plan;

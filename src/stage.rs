@@ -333,16 +333,31 @@ impl Port {
 
 /// The cores of one process, shared by everything that runs threads of its own (workers,
 /// video decoders and their parallel chunks, later inference), so they do not oversubscribe.
+///
+/// A busy worker's share counts the idle workers that are about to get a drive too: while the
+/// dispatcher still holds drives, a worker that is between two drives (or has not got its
+/// first yet) is as good as busy. Otherwise the first drive of a run, and every file opened
+/// while another worker changes drives, would be decoded in parallel chunks on cores that the
+/// next moment's drives need (extra pipelines and queued chunks, for no gain in throughput).
 #[derive(Debug)]
 pub struct CoreBudget {
     cores: usize,
     busy: AtomicUsize,
+    /// Worker threads of this process.
+    workers: usize,
+    /// Drives the dispatcher had not handed out at its last answer to this process.
+    left: AtomicUsize,
 }
 
 impl CoreBudget {
-    /// A budget of `cores`.
+    /// A budget of `cores` for one worker.
     pub fn new(cores: usize) -> Self {
-        Self { cores: cores.max(1), busy: AtomicUsize::new(0) }
+        Self::for_workers(cores, 1)
+    }
+
+    /// A budget of `cores` shared by `workers` worker threads.
+    pub fn for_workers(cores: usize, workers: usize) -> Self {
+        Self { cores: cores.max(1), busy: AtomicUsize::new(0), workers: workers.max(1), left: AtomicUsize::new(0) }
     }
 
     /// The process's cores.
@@ -364,9 +379,17 @@ impl CoreBudget {
         self.busy.load(Ordering::Relaxed)
     }
 
-    /// The cores one busy worker may use now: all of them divided among the busy workers.
+    /// The dispatcher's last answer: `left` drives are still to be handed out.
+    pub fn set_left(&self, left: usize) {
+        self.left.store(left, Ordering::Relaxed);
+    }
+
+    /// The cores one busy worker may use now: all of them divided among the busy workers and
+    /// the idle ones that drives still to be handed out will keep busy.
     pub fn share(&self) -> usize {
-        (self.cores / self.busy().max(1)).max(1)
+        let busy = self.busy();
+        let soon = busy + self.left.load(Ordering::Relaxed).min(self.workers.saturating_sub(busy));
+        (self.cores / soon.max(1)).max(1)
     }
 }
 
@@ -569,5 +592,19 @@ mod tests {
             b.set_busy(true);
         }
         assert_eq!(b.share(), 1);
+    }
+
+    #[test]
+    fn core_budget_counts_the_idle_workers_that_drives_left_will_keep_busy() {
+        let b = CoreBudget::for_workers(4, 2);
+        b.set_busy(true);
+        assert_eq!(b.share(), 4, "one drive in all: every core for it");
+        b.set_left(5);
+        assert_eq!(b.share(), 2, "the other worker gets one of the five next");
+        b.set_busy(true);
+        assert_eq!(b.share(), 2, "no more workers than there are");
+        b.set_busy(false);
+        b.set_left(0);
+        assert_eq!(b.share(), 4, "the queue is dry: the last drive gets the idle worker's cores");
     }
 }

@@ -419,7 +419,8 @@ pub fn run(pipeline: Arc<Pipeline>, opts: &RunOptions) -> Result<Summary, Engine
     }
     let pipeline_output = pipeline.output.clone();
     let queue = Arc::new(Mutex::new(VecDeque::from(tasks)));
-    let cores = Arc::new(opts.cores.map(CoreBudget::new).unwrap_or_default());
+    let cores = opts.cores.unwrap_or_else(|| CoreBudget::default().cores());
+    let cores = Arc::new(CoreBudget::for_workers(cores, opts.workers));
     let stats: Arc<Mutex<BTreeMap<(String, i64), i64>>> = Arc::default();
     let issues: Arc<Mutex<Vec<Issue>>> = Arc::default();
 
@@ -621,8 +622,8 @@ struct Inbox {
 /// Worker 0's answer to a request for a drive.
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 enum Reply {
-    /// The next drive.
-    Drive(DriveTask),
+    /// The next drive, and how many are left after it (for the core budget).
+    Drive(DriveTask, usize),
     /// None now: the drives left are for idle workers; ask again when idle.
     Later,
     /// No drives left.
@@ -642,7 +643,8 @@ fn run_worker(worker: &mut timely::worker::Worker, shared: &Shared) {
     let in_flight: Rc<Cell<usize>> = Rc::default();
     // The drives this worker holds, by timestamp, for their manifest entries.
     let held: Rc<RefCell<BTreeMap<u64, DriveTask>>> = Rc::default();
-    let requests = dispatch_dataflow(worker, shared.queue.clone(), inbox.clone(), shared.stop.clone());
+    let requests =
+        dispatch_dataflow(worker, shared.queue.clone(), inbox.clone(), shared.stop.clone(), shared.cores.clone());
     let mut input: InputHandleVec<u64, DriveTask> = InputHandleVec::new();
     let probe = worker.dataflow::<u64, _, _>(|scope| {
         let drives = scope.input_from(&mut input);
@@ -666,6 +668,9 @@ fn run_worker(worker: &mut timely::worker::Worker, shared: &Shared) {
                 }
             }
             ended.lock().expect("ended").push((task.id, ok));
+            // What the drive's stages freed goes back to the kernel, so that memory stays flat
+            // over a fleet (see `memory`).
+            crate::memory::release_free_memory();
         };
         let all = build_stages(drives, &shared.pipeline, &wctx, done, shared.progress.clone());
         collect(all, shared.issues.clone(), shared.stats.clone())
@@ -730,6 +735,7 @@ fn run_worker(worker: &mut timely::worker::Worker, shared: &Shared) {
         if input.is_none() && probe.done() {
             break;
         }
+        crate::memory::release_now_and_then();
         worker.step_or_park(Some(Duration::from_millis(20)));
     }
     if busy {
@@ -746,6 +752,7 @@ fn dispatch_dataflow(
     queue: Arc<Mutex<VecDeque<DriveTask>>>,
     inbox: Rc<RefCell<Inbox>>,
     stop: StopFlag,
+    cores: Arc<CoreBudget>,
 ) -> InputHandleVec<u64, (usize, usize)> {
     let peers = worker.peers();
     let mut requests: InputHandleVec<u64, (usize, usize)> = InputHandleVec::new();
@@ -766,7 +773,8 @@ fn dispatch_dataflow(
                                 let reply = if q.is_empty() || stop.is_set() {
                                     Reply::Done
                                 } else if held == 0 || q.len() > peers {
-                                    Reply::Drive(q.pop_front().expect("not empty"))
+                                    let task = q.pop_front().expect("not empty");
+                                    Reply::Drive(task, q.len())
                                 } else {
                                     Reply::Later
                                 };
@@ -781,9 +789,15 @@ fn dispatch_dataflow(
                 let mut b = inbox.borrow_mut();
                 b.answered = true;
                 match reply {
-                    Reply::Drive(t) => b.tasks.push_back(t.clone()),
+                    Reply::Drive(t, left) => {
+                        cores.set_left(*left);
+                        b.tasks.push_back(t.clone());
+                    }
                     Reply::Later => b.later = true,
-                    Reply::Done => b.done = true,
+                    Reply::Done => {
+                        cores.set_left(0);
+                        b.done = true;
+                    }
                 }
             });
     });

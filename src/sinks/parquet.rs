@@ -12,7 +12,7 @@ use arrow::record_batch::RecordBatch;
 use parquet::arrow::ArrowWriter;
 use parquet::basic::{Compression, ZstdLevel};
 use parquet::file::metadata::KeyValue;
-use parquet::file::properties::WriterProperties;
+use parquet::file::properties::{EnabledStatistics, WriterProperties};
 use parquet::schema::types::ColumnPath;
 
 use crate::drive::partition_value;
@@ -190,9 +190,14 @@ impl DriveWriter {
             ]));
         // Pixels and image bytes repeat nothing a dictionary could use: dictionary encoding
         // them only costs hashing before falling back. They are most of a frames table's bytes,
-        // and zstd's fastest level compresses them nearly as well as the default.
+        // and zstd's fastest level compresses them nearly as well as the default. Nor do they
+        // get statistics: the minimum and maximum of a `fixed_size_binary` column cannot be
+        // truncated, so every page's would be a whole frame, kept in memory for the file's page
+        // index until the file closes (16 MiB over a 10-minute drive at 256 x 256) and written
+        // into it, for values no reader filters on.
         for path in byte_columns(schema) {
             b = b.set_column_dictionary_enabled(path.clone(), false);
+            b = b.set_column_statistics_enabled(path.clone(), EnabledStatistics::None);
             b = b.set_column_compression(
                 path,
                 Compression::ZSTD(ZstdLevel::try_new(BYTES_ZSTD_LEVEL).unwrap_or_default()),

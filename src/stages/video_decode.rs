@@ -354,6 +354,8 @@ impl Source for VideoSource {
                 None => {
                     let done = self.current.take().expect("open file");
                     self.finish(drive, done, out);
+                    // The file's pipeline is gone: what its threads freed goes back.
+                    crate::memory::release_free_memory();
                 }
             }
         }

@@ -896,6 +896,12 @@ impl Segment {
         }
     }
 
+    /// Output frames passed on by the pre-scaler probe and not yet taken by the consumer.
+    fn queued(&self) -> u64 {
+        let passed = self.gate.lock().expect("gate").next;
+        passed.saturating_sub(self.next_index) + self.ready.len() as u64
+    }
+
     /// The next output frame; `None` at the end of the segment or at a fault.
     fn next_frame(&mut self) -> Option<Frame> {
         let mut waited = Instant::now();
@@ -1120,6 +1126,9 @@ pub struct VideoReader {
     plan: Option<Plan>,
     /// The first chunk not opened yet.
     next_chunk: u64,
+    /// A pipeline that finished its chunk (or `None`: a new one), to decode the next chunk as
+    /// soon as the queues ahead of it have drained (see [`Self::open_when_drained`]).
+    deferred: Option<Option<Segment>>,
     error: Option<VideoError>,
     created_ns: Option<i64>,
     /// Decoded frames seen.
@@ -1239,6 +1248,7 @@ impl VideoReader {
             segments: Default::default(),
             plan: None,
             next_chunk: 0,
+            deferred: None,
             error: None,
             created_ns: None,
             decoded: 0,
@@ -1300,6 +1310,7 @@ impl VideoReader {
     /// before it is good (a truncated file keeps what was decoded).
     pub fn next_frame(&mut self) -> Option<Frame> {
         loop {
+            self.open_when_drained();
             let segment = match self.segments.front_mut()?.get(&self.path) {
                 Ok(s) => s,
                 Err(e) => {
@@ -1333,7 +1344,30 @@ impl VideoReader {
                 self.error = Some(e);
                 return None;
             }
-            self.open_next_chunk(done);
+            self.deferred = Some(done);
+        }
+    }
+
+    /// Opens the deferred next chunk once the frames queued by the pipelines ahead of it are
+    /// down to a quarter chunk (with 2 threads; one chunk more per thread above 2). A pipeline
+    /// that finishes its chunk while the consumer is behind would otherwise queue a whole new
+    /// chunk beside the whole one the consumer is still reading: twice the memory, for frames
+    /// the consumer cannot take any sooner. When decoding is the slower side the queues are
+    /// short and the next chunk opens at once.
+    fn open_when_drained(&mut self) {
+        let (Some(plan), Some(_)) = (self.plan, self.deferred.as_ref()) else { return };
+        let queued: u64 = self
+            .segments
+            .iter()
+            .map(|s| match s {
+                Slot::Ready(Ok(s)) => s.queued(),
+                _ => 0,
+            })
+            .sum();
+        let limit = (self.opts.threads as u64).saturating_sub(2) * plan.per_chunk + plan.per_chunk / 4;
+        if queued <= limit || self.segments.is_empty() {
+            let reuse = self.deferred.take().expect("checked above");
+            self.open_next_chunk(reuse);
         }
     }
 
