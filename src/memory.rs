@@ -41,7 +41,7 @@ fn now_ms() -> u64 {
     START.get_or_init(Instant::now).elapsed().as_millis() as u64
 }
 
-/// Releases free memory if nobody did for [`PERIOD`]: cheap to call from a loop (one atomic
+/// Releases free memory if nobody did for 5 s: cheap to call from a loop (one atomic
 /// load), and one thread of many does the release.
 pub fn release_now_and_then() {
     let (now, last) = (now_ms(), LAST_MS.load(Ordering::Relaxed));
