@@ -54,10 +54,14 @@ fn default_max_rows() -> usize {
 fn default_row_group() -> usize {
     1 << 20
 }
-/// A sink holds its row group in memory until it is flushed: with frames, this is what bounds
-/// a worker's memory (16 MiB is about 85 frames of 256 x 256; `bench_video_memory.py`).
+/// A sink holds its row group in memory until it is flushed. With frames, this is what bounds
+/// a worker's memory: 4 MiB is about 25 frames of 256 x 256, written as row groups of about
+/// 5 MiB (the writer's estimate leaves out the page being filled). With 16 MiB, dashflow's
+/// heap stayed flat over a one-minute drive but grew by a third over a ten-minute one
+/// (mimalloc's peak commit 63 against 96 MiB; 4 MiB: 64 against 64 MiB;
+/// `bench_video_memory.py`).
 fn default_row_group_bytes() -> usize {
-    16 << 20
+    4 << 20
 }
 fn default_level() -> i32 {
     3

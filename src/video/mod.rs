@@ -896,12 +896,6 @@ impl Segment {
         }
     }
 
-    /// Output frames passed on by the pre-scaler probe and not yet taken by the consumer.
-    fn queued(&self) -> u64 {
-        let passed = self.gate.lock().expect("gate").next;
-        passed.saturating_sub(self.next_index) + self.ready.len() as u64
-    }
-
     /// The next output frame; `None` at the end of the segment or at a fault.
     fn next_frame(&mut self) -> Option<Frame> {
         let mut waited = Instant::now();
@@ -1106,7 +1100,8 @@ fn salvage_source(path: &Path, plan: &salvage::Salvage) -> gst::Element {
 }
 
 /// Chunks decoded at once are at least this long (they restart at a key frame, which costs up
-/// to a GOP each) and at most [`MAX_CHUNK_S`] (each is queued whole: the memory bound).
+/// to a GOP each) and at most [`MAX_CHUNK_S`] (the pipelines ahead of the one being read queue
+/// up to a chunk between them: the memory bound).
 const MIN_CHUNK_S: i64 = 10;
 const MAX_CHUNK_S: i64 = 30;
 
@@ -1126,9 +1121,6 @@ pub struct VideoReader {
     plan: Option<Plan>,
     /// The first chunk not opened yet.
     next_chunk: u64,
-    /// A pipeline that finished its chunk (or `None`: a new one), to decode the next chunk as
-    /// soon as the queues ahead of it have drained (see [`Self::open_when_drained`]).
-    deferred: Option<Option<Segment>>,
     error: Option<VideoError>,
     created_ns: Option<i64>,
     /// Decoded frames seen.
@@ -1141,11 +1133,19 @@ pub struct VideoReader {
 
 /// How a file is cut into chunks. Every pipeline computes it from its own preroll of the file,
 /// so they agree.
+///
+/// The first `threads - 1` chunks are shorter (chunk `i` is `(i + 1) / threads` of a chunk),
+/// so that the pipelines, which all start together, finish their chunks one after the other
+/// instead of all at once. Started in step, the pipelines behind the one being read would each
+/// queue a whole chunk before the reader reached it; staggered, they queue half of that on
+/// average (one drive of 600 s: 21 chunks against 20).
 #[derive(Debug, Clone, Copy)]
 struct Plan {
     chunks: u64,
-    /// Output frames per chunk.
+    /// Output frames per (full) chunk.
     per_chunk: u64,
+    /// Pipelines decoding at once: the stagger.
+    threads: u64,
     /// The first frame's presentation time, ns: the output grid's origin.
     first_pts: i64,
     /// Stream time minus presentation time, ns.
@@ -1160,33 +1160,64 @@ impl Plan {
             return None;
         }
         let period = 1e9 * opts.fps_den.max(1) as f64 / opts.fps_num.max(1) as f64;
-        let chunk_s = (duration / 1_000_000_000 / opts.threads.max(1) as i64).clamp(MIN_CHUNK_S, MAX_CHUNK_S);
+        let threads = opts.threads.max(1) as u64;
+        let chunk_s = (duration / 1_000_000_000 / threads as i64).clamp(MIN_CHUNK_S, MAX_CHUNK_S);
         let per_chunk = ((chunk_s as f64 * 1e9) / period).round().max(1.0) as u64;
-        // An estimate: the last chunk runs to the end of the file whatever its length.
-        let chunks = (duration as f64 / period / per_chunk as f64).round().max(1.0) as u64;
-        (chunks > 1).then_some(Self { chunks, per_chunk, first_pts: pts, offset: stream - pts })
+        let frames = (duration as f64 / period).round() as u64;
+        let plan = Self::cut(frames, per_chunk, threads, pts, stream - pts);
+        (plan.chunks > 1).then_some(plan)
+    }
+
+    /// The plan for `frames` output frames (an estimate, from the header's duration: the last
+    /// chunk runs to the end of the file whatever its length). A chunk is cut when at least
+    /// half of it is left.
+    fn cut(frames: u64, per_chunk: u64, threads: u64, first_pts: i64, offset: i64) -> Self {
+        let mut plan = Self { chunks: 1, per_chunk, threads: threads.max(1), first_pts, offset };
+        while plan.first_frame(plan.chunks) + plan.len(plan.chunks).div_ceil(2) <= frames {
+            plan.chunks += 1;
+        }
+        plan
+    }
+
+    /// The first output frame of chunk `c`.
+    fn first_frame(&self, c: u64) -> u64 {
+        let t = self.threads;
+        if c < t {
+            self.per_chunk * c * (c + 1) / (2 * t)
+        } else {
+            self.per_chunk * (t - 1) / 2 + (c + 1 - t) * self.per_chunk
+        }
+    }
+
+    /// Output frames in chunk `c` (as planned: the last one runs to the end of the file).
+    fn len(&self, c: u64) -> u64 {
+        self.first_frame(c + 1) - self.first_frame(c)
     }
 
     /// Chunk `c`.
     fn chunk(&self, c: u64) -> Chunk {
         Chunk {
             first_pts: self.first_pts,
-            k0: c * self.per_chunk,
-            k1: (c + 1 < self.chunks).then_some((c + 1) * self.per_chunk),
+            k0: self.first_frame(c),
+            k1: (c + 1 < self.chunks).then(|| self.first_frame(c + 1)),
         }
     }
 
-    /// Starts `seg` decoding chunk `c`, its queue large enough to hold the whole chunk so that
-    /// it never waits for the consumer.
+    /// Starts `seg` decoding chunk `c`. Its queue holds `(threads - 1) / threads` of a chunk:
+    /// what a pipeline decodes ahead of the one being read while they are staggered, so that
+    /// it does not wait while decoding is the slower side. When reading is the slower side,
+    /// the pipelines ahead wait on their full queues (and the stagger comes back): this, and
+    /// not the chunk length, bounds the frames a file holds in memory.
     fn start(&self, mut seg: Segment, c: u64) -> Result<Segment, VideoError> {
-        seg.sink.set_max_buffers(seg.opts.max_buffers.max(self.per_chunk as u32 + 2));
+        let ahead = self.per_chunk * (self.threads - 1) / self.threads + 2;
+        seg.sink.set_max_buffers(seg.opts.max_buffers.max(ahead as u32));
         if seg.restart(self.chunk(c), self.offset) {
             return Ok(seg);
         }
         Err(VideoError {
             path: seg.path.clone(),
             code: Reason::DecodeError,
-            message: format!("could not seek to output frame {}", c * self.per_chunk),
+            message: format!("could not seek to output frame {}", self.first_frame(c)),
         })
     }
 }
@@ -1248,7 +1279,6 @@ impl VideoReader {
             segments: Default::default(),
             plan: None,
             next_chunk: 0,
-            deferred: None,
             error: None,
             created_ns: None,
             decoded: 0,
@@ -1291,6 +1321,7 @@ impl VideoReader {
         }
         let c = self.next_chunk;
         self.next_chunk += 1;
+        tracing::trace!(file = %self.path.display(), chunk = c, reused = reuse.is_some(), "opening a chunk");
         let (path, opts) = (self.path.clone(), VideoOptions { threads: 1, ..self.opts.clone() });
         // Opened (or re-seeked) on a thread of its own: a pipeline takes tens of milliseconds
         // to preroll and seek, time the consumer spends reading the chunk before.
@@ -1310,7 +1341,6 @@ impl VideoReader {
     /// before it is good (a truncated file keeps what was decoded).
     pub fn next_frame(&mut self) -> Option<Frame> {
         loop {
-            self.open_when_drained();
             let segment = match self.segments.front_mut()?.get(&self.path) {
                 Ok(s) => s,
                 Err(e) => {
@@ -1344,30 +1374,7 @@ impl VideoReader {
                 self.error = Some(e);
                 return None;
             }
-            self.deferred = Some(done);
-        }
-    }
-
-    /// Opens the deferred next chunk once the frames queued by the pipelines ahead of it are
-    /// down to a quarter chunk (with 2 threads; one chunk more per thread above 2). A pipeline
-    /// that finishes its chunk while the consumer is behind would otherwise queue a whole new
-    /// chunk beside the whole one the consumer is still reading: twice the memory, for frames
-    /// the consumer cannot take any sooner. When decoding is the slower side the queues are
-    /// short and the next chunk opens at once.
-    fn open_when_drained(&mut self) {
-        let (Some(plan), Some(_)) = (self.plan, self.deferred.as_ref()) else { return };
-        let queued: u64 = self
-            .segments
-            .iter()
-            .map(|s| match s {
-                Slot::Ready(Ok(s)) => s.queued(),
-                _ => 0,
-            })
-            .sum();
-        let limit = (self.opts.threads as u64).saturating_sub(2) * plan.per_chunk + plan.per_chunk / 4;
-        if queued <= limit || self.segments.is_empty() {
-            let reuse = self.deferred.take().expect("checked above");
-            self.open_next_chunk(reuse);
+            self.open_next_chunk(done);
         }
     }
 
@@ -1749,6 +1756,25 @@ mod tests {
     use super::*;
 
     const MS: u64 = 1_000_000;
+
+    /// Chunks tile the frames in order; the first `threads - 1` are a share of a chunk each,
+    /// so the pipelines that start together finish one after the other.
+    #[test]
+    fn chunks_are_staggered_then_full() {
+        let starts = |p: &Plan| (0..p.chunks).map(|c| p.chunk(c).k0).collect::<Vec<_>>();
+        // 60 s at 5 fps on 2 threads: half a chunk, a chunk, and the half left.
+        let p = Plan::cut(300, 150, 2, 0, 0);
+        assert_eq!(starts(&p), vec![0, 75, 225]);
+        assert_eq!(p.chunk(2).k1, None);
+        assert_eq!(p.chunk(1).k1, Some(225));
+        // 600 s: 21 chunks, the last one half.
+        assert_eq!(Plan::cut(3000, 150, 2, 0, 0).chunks, 21);
+        // 3 threads: a third, two thirds, then full chunks.
+        let p = Plan::cut(235, 75, 3, 0, 0);
+        assert_eq!(starts(&p), vec![0, 25, 75, 150]);
+        // Less than half a chunk left is not a chunk of its own.
+        assert_eq!(starts(&Plan::cut(299, 150, 2, 0, 0)), vec![0, 75]);
+    }
 
     /// Frames of 30 fps at 5 fps out: one in six kept, by their stated durations.
     #[test]
