@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Fleet throughput: `dashflow run` of a frames pipeline against ffmpeg on the same files.
 
-usage: scripts/bench_fleet.py [--minutes 8,1,3,5,2,7,1,4,6,3] [--workers 2] [--fleet synth|x264|both]
+usage: scripts/bench_fleet.py [--minutes 8,1,3,5,2,7,1,4,6,3] [--workers 2] [--fleet synth|x264|both] [--repeat N]
 
 Two fleets of drives of uneven length (one drive per entry of --minutes, one-minute files),
 made once under target/bench-fleet:
@@ -11,7 +11,8 @@ made once under target/bench-fleet:
          B-frames (what dashcams record).
 For each fleet it runs
   dashflow run  (video_decode 256 x 256 at 5 fps, default `threads: auto`, into a Parquet
-                frames table) with --workers W, and with --workers 1 --cores 1 (scaling);
+                frames table) with --workers W, and with --workers 1 --cores 1 pinned to one
+                CPU with taskset (scaling);
   ffmpeg        -threads 1 -i FILE -vf fps=5,scale=256:256 -pix_fmt rgb24 -f null -, one
                 single-threaded process per core over all the fleet's files (a pool of W);
 and prints wall times, frames per second, the ratio ffmpeg wall / dashflow wall (goal: 1.0 or
@@ -88,13 +89,17 @@ def files_of(fleet):
     return sorted(glob.glob(os.path.join(fleet, "*", "*.mp4")))
 
 
-def run_dashflow(fleet, workers, out, extra=()):
+def run_dashflow(fleet, workers, out, extra=(), pin=None):
+    """(wall, cpu, frames, issues) of a run; `pin`: the CPU list it runs on (taskset)."""
     shutil.rmtree(out, ignore_errors=True)
     p = os.path.join(os.path.dirname(out), "fleet.yaml")
     open(p, "w").write(f"drives:\n  path: {fleet}\n  can: []\noutput:\n  path: {out}\nstages:\n"
                        "  - id: frames\n    type: video_decode\n    fps: 5\n    width: 256\n    height: 256\n"
                        "  - id: sink\n    type: parquet_sink\n    table: video_frames\n")
-    wall, cpu, _ = timed(lambda: sh([EXE, "run", p, "--workers", str(workers), *extra]))
+    cmd = [EXE, "run", p, "--workers", str(workers), *extra]
+    if pin is not None and shutil.which("taskset"):
+        cmd = ["taskset", "-c", pin, *cmd]
+    wall, cpu, _ = timed(lambda: sh(cmd))
     s = json.load(open(os.path.join(out, "_dashflow_summary.json")))
     return wall, cpu, s["rows"].get("video_frames", 0), len(s["issues"])
 
@@ -115,6 +120,7 @@ def main():
     ap.add_argument("--minutes", default="8,1,3,5,2,7,1,4,6,3")
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 2)
     ap.add_argument("--fleet", default="both", choices=["synth", "x264", "both"])
+    ap.add_argument("--repeat", type=int, default=1, help="interleaved rounds; the fastest run of each is printed")
     a = ap.parse_args()
     minutes = [int(m) for m in a.minutes.split(",")]
     sh(["cargo", "build", "--release", "--locked", "-q"], cwd=ROOT)
@@ -126,19 +132,32 @@ def main():
     for kind in kinds:
         fleet = synth_fleet(minutes) if kind == "synth" else x264_fleet(minutes)
         files = files_of(fleet)
-        ff, ffc = run_ffmpeg(files, a.workers)
-        dw, dwc, frames, issues = run_dashflow(fleet, a.workers, os.path.join(work, "out"))
-        # Scaling by workers: one worker on one core (single-threaded decoding), against W
-        # workers on W cores.
-        d1, d1c, frames1, _ = run_dashflow(fleet, 1, os.path.join(work, "out"), ["--cores", "1"])
+        out = os.path.join(work, "out")
+        # Interleaved rounds, each configuration's fastest kept: the machine's speed drifts by
+        # more than the differences measured (a shared 2-core VM: ±15 % from run to run).
+        best = {}
+        for _ in range(a.repeat):
+            runs = {
+                "ffmpeg": lambda: (*run_ffmpeg(files, a.workers), None, None),
+                "dashflow": lambda: run_dashflow(fleet, a.workers, out),
+                # Scaling by workers: one worker on one core (single-threaded decoding, and
+                # GStreamer's and the sink's threads on that core too), against W workers on
+                # W cores.
+                "one": lambda: run_dashflow(fleet, 1, out, ["--cores", "1"], pin="0"),
+            }
+            for k, f in runs.items():
+                r = f()
+                if k not in best or r[0] < best[k][0]:
+                    best[k] = r
+        (ff, ffc, _, _), (dw, dwc, frames, issues), (d1, d1c, frames1, _) = best["ffmpeg"], best["dashflow"], best["one"]
         assert frames == frames1, (frames, frames1)
-        print(f"{kind}: {len(files)} files, {frames} frames out ({issues} issues)\n"
+        rounds = f", fastest of {a.repeat} interleaved rounds" if a.repeat > 1 else ""
+        print(f"{kind}: {len(files)} files, {frames} frames out ({issues} issues){rounds}\n"
               f"  ffmpeg x{a.workers}:          wall {ff:7.1f} s  cpu {ffc:7.1f} s  {frames / ff:7.1f} frames/s\n"
               f"  dashflow {a.workers} workers:    wall {dw:7.1f} s  cpu {dwc:7.1f} s  {frames / dw:7.1f} frames/s  "
               f"ratio {ff / dw:.2f} (ffmpeg wall / dashflow wall), cpu ratio {ffc / dwc:.2f}\n"
               f"  dashflow 1 worker, 1 core: wall {d1:7.1f} s  cpu {d1c:7.1f} s  {frames / d1:7.1f} frames/s  "
               f"{a.workers} workers / 1: {d1 / dw:.2f}x", flush=True)
-
 
 if __name__ == "__main__":
     main()
