@@ -1101,7 +1101,7 @@ fn salvage_source(path: &Path, plan: &salvage::Salvage) -> gst::Element {
 
 /// Chunks decoded at once are at least this long (they restart at a key frame, which costs up
 /// to a GOP each) and at most [`MAX_CHUNK_S`] (the pipelines ahead of the one being read queue
-/// up to a chunk between them: the memory bound).
+/// at most `(threads - 1)^2 / threads` chunks between them: the memory bound).
 const MIN_CHUNK_S: i64 = 10;
 const MAX_CHUNK_S: i64 = 30;
 
