@@ -15,6 +15,21 @@ use dashflow::can::reader::{LogFormat, LogReader};
 use dashflow::can::{SignalTable, decode, frame_view};
 use dashflow::engine::{self, RunOptions};
 
+/// `println!` that returns the error instead of panicking when standard output is closed
+/// (`dashflow run ... | head`); `main` turns a broken pipe into a normal exit.
+macro_rules! outln {
+    ($($arg:tt)*) => {
+        writeln!(std::io::stdout().lock(), $($arg)*)?
+    };
+}
+
+/// `print!` as [`outln!`] does it.
+macro_rules! out {
+    ($($arg:tt)*) => {
+        write!(std::io::stdout().lock(), $($arg)*)?
+    };
+}
+
 // Batches are allocated and freed at a high rate; mimalloc keeps freed pages instead of returning
 // them to the kernel, which with glibc costs a page fault per page of every new batch.
 #[global_allocator]
@@ -395,14 +410,14 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.cmd {
         Cmd::Validate { pipeline } => match dashflow::plan::load(&pipeline) {
             Ok(p) => {
-                println!(
+                outln!(
                     "{}: ok ({} stages: {})",
                     pipeline.display(),
                     p.stages.len(),
                     p.stages.iter().map(|s| s.id.as_str()).collect::<Vec<_>>().join(" -> ")
                 );
                 for w in &p.warnings {
-                    println!("warning: {w}");
+                    outln!("warning: {w}");
                 }
                 Ok(ExitCode::SUCCESS)
             }
@@ -467,7 +482,7 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
             }
             let summary = summary.context("run failed")?;
             if process == 0 {
-                println!("{summary}");
+                outln!("{summary}");
             }
             Ok(if summary.incremental.stopped { ExitCode::from(130) } else { ExitCode::SUCCESS })
         }
@@ -495,7 +510,10 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
                 },
             };
             eprintln!("watching {} (Ctrl-C stops)", p.drives.path.display());
-            let runs = dashflow::watch::watch(Arc::new(p), &opts, |s| println!("{s}\n"))?;
+            let runs = dashflow::watch::watch(Arc::new(p), &opts, |s| {
+                // A closed standard output does not stop the watch: its summaries are in the output folder.
+                let _ = writeln!(std::io::stdout().lock(), "{s}\n");
+            })?;
             eprintln!("stopped after {runs} runs");
             Ok(ExitCode::SUCCESS)
         }
@@ -507,9 +525,9 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
             let workers = workers.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
             let f = dashflow::forecast::forecast(&pipeline, workers, !no_sample).map_err(anyhow::Error::msg)?;
             if json {
-                println!("{}", serde_json::to_string_pretty(&f).expect("json"));
+                outln!("{}", serde_json::to_string_pretty(&f).expect("json"));
             } else {
-                print!("{f}");
+                out!("{f}");
             }
             Ok(ExitCode::SUCCESS)
         }
@@ -529,9 +547,9 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
                 }
                 Some(report) => {
                     if json {
-                        println!("{}", serde_json::to_string_pretty(&report.to_json()).expect("json"));
+                        outln!("{}", serde_json::to_string_pretty(&report.to_json()).expect("json"));
                     } else {
-                        print!("{report}");
+                        out!("{report}");
                     }
                     Ok(ExitCode::SUCCESS)
                 }
@@ -558,7 +576,7 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
                 dashflow::synth::SynthConfig { drives, minutes, seed, dbc, faults, video, can_format, threads, cruise };
             let started = std::time::Instant::now();
             let dirs = dashflow::synth::generate(&out, &cfg)?;
-            println!(
+            outln!(
                 "{} drives in {} in {:.1} s (DBC: {})",
                 dirs.len(),
                 out.display(),
@@ -571,9 +589,9 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
             let s = dashflow::plots::stats(&dataset, table.as_deref(), plot.as_deref(), predictions.as_deref(), clips)
                 .map_err(anyhow::Error::msg)?;
             if json {
-                println!("{}", serde_json::to_string_pretty(&s.description).expect("json"));
+                outln!("{}", serde_json::to_string_pretty(&s.description).expect("json"));
             } else {
-                print!("{}", s.markdown);
+                out!("{}", s.markdown);
             }
             for f in &s.files {
                 eprintln!("wrote {}", f.display());
@@ -593,22 +611,22 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
             let opts = dashflow::inspect::Options { dbc, gap_s, ..Default::default() };
             let report = dashflow::inspect::inspect(&path, &opts).map_err(anyhow::Error::msg)?;
             if json {
-                println!("{}", serde_json::to_string_pretty(&report).expect("json"));
+                outln!("{}", serde_json::to_string_pretty(&report).expect("json"));
             } else {
-                print!("{report}");
+                out!("{report}");
             }
             Ok(ExitCode::SUCCESS)
         }
         Cmd::PipelineSchema { markdown: true } => {
-            print!("{}", dashflow::reference::markdown());
+            out!("{}", dashflow::reference::markdown());
             Ok(ExitCode::SUCCESS)
         }
         Cmd::PipelineSchema { markdown: false } => {
-            println!("{}", serde_json::to_string_pretty(&dashflow::plan::json_schema()).expect("json"));
+            outln!("{}", serde_json::to_string_pretty(&dashflow::plan::json_schema()).expect("json"));
             Ok(ExitCode::SUCCESS)
         }
         Cmd::Schema { markdown: true, .. } => {
-            print!("{}", dashflow::schema::tables_markdown());
+            out!("{}", dashflow::schema::tables_markdown());
             Ok(ExitCode::SUCCESS)
         }
         Cmd::Schema { table, .. } => match table.as_deref().and_then(dashflow::schema::table_schema) {
@@ -645,7 +663,7 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
                 anyhow::bail!(e);
             }
             let s = t.elapsed().as_secs_f64();
-            println!("frames={frames} decoded={} seconds={s:.4} frames_per_s={:.1}", r.decoded, frames as f64 / s);
+            outln!("frames={frames} decoded={} seconds={s:.4} frames_per_s={:.1}", r.decoded, frames as f64 / s);
             Ok(ExitCode::SUCCESS)
         }
         Cmd::BenchInfer { model, frames, size, batch, threads, repeat, input, output } => {
@@ -685,7 +703,7 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
                 }
                 best_decode = best_decode.min(t.elapsed().as_secs_f64());
             }
-            println!(
+            outln!(
                 "frames={frames} values={values} seconds={best:.6} frames_per_s={:.0} decode_seconds={best_decode:.6} decode_frames_per_s={:.0}",
                 frames as f64 / best,
                 frames as f64 / best_decode
@@ -740,7 +758,7 @@ fn bench_infer(
             best = r;
         }
     }
-    println!(
+    outln!(
         "frames={n} batch={batch} threads={threads} seconds={:.4} frames_per_s={:.2} run_seconds={:.4} checksum={:.6e} runtime={}",
         best.0,
         n as f64 / best.0,

@@ -182,7 +182,7 @@ thread_local! {
 ///
 /// It also sees every error an element raises (GStreamer logs it as a warning, "error: ...",
 /// in the element's category, before posting it), which
-/// matters because decodebin drops an error raised by an element while it is still bringing
+/// matters because parsebin drops an error raised by an element while it is still bringing
 /// that element up (a race: a demuxer that fails at once on a damaged file, now and then): the
 /// error is kept for the element's pipeline (see [`ELEMENT_ERRORS`]) and ends its preroll.
 fn count_decoder_errors() {
@@ -411,6 +411,72 @@ fn watch_decoder_input(decoder: &gst::Element, gate: Arc<Mutex<Gate>>, errors: A
     });
 }
 
+/// What the decoder of a segment's pipeline is set up with: its threads, and the probes that
+/// watch its input and errors.
+struct Plug {
+    threads: u32,
+    gate: Arc<Mutex<Gate>>,
+    errors: Arc<AtomicU64>,
+    hidden: ErrorSlot,
+}
+
+impl Plug {
+    /// Links `pad`, a parsed video stream of `parsebin` with `caps`, to `into` through the
+    /// highest-ranked decoder that takes those caps and links (as decodebin chooses one: the
+    /// `GST_PLUGIN_FEATURE_RANK` environment variable reorders or hides decoders); raw video
+    /// is linked as it is. Without a decoder, a missing-plugin message and an error are posted.
+    fn link(
+        &self,
+        pipeline: &gst::Pipeline,
+        parsebin: &gst::Element,
+        pad: &gst::Pad,
+        caps: &gst::Caps,
+        into: &gst::Pad,
+    ) {
+        if caps.structure(0).is_some_and(|s| s.name() == "video/x-raw") {
+            let _ = pad.link(into);
+            return;
+        }
+        let mut factories: Vec<gst::ElementFactory> = gst::ElementFactory::factories_with_type(
+            gst::ElementFactoryType::DECODER
+                | gst::ElementFactoryType::MEDIA_VIDEO
+                | gst::ElementFactoryType::MEDIA_IMAGE,
+            gst::Rank::MARGINAL,
+        )
+        .into_iter()
+        .filter(|f| f.can_sink_any_caps(caps))
+        .collect();
+        factories.sort_by(|a, b| b.rank().cmp(&a.rank()).then_with(|| a.name().cmp(&b.name())));
+        for factory in factories {
+            let Ok(dec) = factory.create().build() else { continue };
+            // Decoder threads: libav decoders call it max-threads, others n-threads.
+            if self.threads > 0 {
+                if dec.find_property("max-threads").is_some() {
+                    dec.set_property_from_str("max-threads", &self.threads.to_string());
+                } else if dec.find_property("n-threads").is_some() {
+                    dec.set_property_from_str("n-threads", &self.threads.to_string());
+                }
+            }
+            if pipeline.add(&dec).is_err() {
+                continue;
+            }
+            let linked = dec.static_pad("src").is_some_and(|src| src.link(into).is_ok())
+                && dec.sync_state_with_parent().is_ok()
+                && dec.static_pad("sink").is_some_and(|sink| pad.link(&sink).is_ok());
+            if linked {
+                watch_element_errors(&dec, &self.hidden);
+                watch_decoder_input(&dec, self.gate.clone(), self.errors.clone());
+                return;
+            }
+            let _ = dec.set_state(gst::State::Null);
+            let _ = pipeline.remove(&dec);
+        }
+        let _ = parsebin
+            .post_message(gstreamer_pbutils::MissingPluginMessage::builder_for_decoder(caps).src(parsebin).build());
+        gst::element_error!(parsebin, gst::CoreError::MissingPlugin, ("no decoder for {}", caps));
+    }
+}
+
 /// Stops a pipeline, waiting up to `wait` for it: a pipeline whose source is blocked in a read
 /// that does not return (a hung network mount) cannot stop until the read does, so it is left
 /// to stop on a thread of its own.
@@ -496,7 +562,11 @@ impl Segment {
                 src
             }
         };
-        let decode = make("decodebin")?;
+        // parsebin (demuxer and parser) and a decoder linked to it in the same streaming thread:
+        // decodebin puts a multiqueue between the two, and handing every compressed frame from
+        // the demuxer's thread to the decoder's cost 15 to 20 % of the CPU of decoding 720p
+        // H.264 (thread wake-ups; more under a hypervisor).
+        let decode = make("parsebin")?;
         let convert = make("videoconvert")?;
         let scale = make("videoscale")?;
         // videoscale letterboxes when asked to keep the display aspect ratio, else stretches.
@@ -584,25 +654,13 @@ impl Segment {
         let retime = salvage.as_ref().map(|p| 1_000_000_000u64 * p.fps.1.max(1) as u64 / p.fps.0.max(1) as u64);
         let (gate, errors) = (Arc::new(Mutex::new(Gate { retime, ..Gate::default() })), Arc::new(AtomicU64::new(0)));
         let hidden: ErrorSlot = Arc::default();
-        let threads = opts.threads;
-        let (dec_gate, dec_errors, dec_hidden) = (gate.clone(), errors.clone(), hidden.clone());
+        let dec_hidden = hidden.clone();
         decode.connect("deep-element-added", false, move |args| {
             let el = args.get(2).and_then(|v| v.get::<gst::Element>().ok())?;
             watch_element_errors(&el, &dec_hidden);
-            // Decoder threads: libav decoders call it max-threads, others n-threads.
-            if threads > 0 {
-                if el.find_property("max-threads").is_some() {
-                    el.set_property_from_str("max-threads", &threads.to_string());
-                } else if el.find_property("n-threads").is_some() {
-                    el.set_property_from_str("n-threads", &threads.to_string());
-                }
-            }
-            let klass = klass_of(&el);
-            if klass.contains("Decoder") && klass.contains("Video") {
-                watch_decoder_input(&el, dec_gate.clone(), dec_errors.clone());
-            }
             None
         });
+        let plug = Plug { threads: opts.threads, gate: gate.clone(), errors: errors.clone(), hidden: hidden.clone() };
         // Only the first video stream is linked; audio (which may come first) and further video
         // streams stay unlinked, which demuxers accept while one stream flows.
         // Frames no output time falls on are dropped before scaling and conversion: a frame
@@ -650,19 +708,19 @@ impl Segment {
         let head_weak = head.downgrade();
         let size_weak = halve.as_ref().map(|h| h.1.downgrade());
         let (out_w, out_h) = (opts.width as i32, opts.height as i32);
-        // decodebin exposes a file's streams together, in the demuxer's order: the n-th video
+        // parsebin exposes a file's streams together, in the demuxer's order: the n-th video
         // pad is the n-th video stream.
         let (wanted, seen) = (opts.video_stream, Arc::new(std::sync::atomic::AtomicU32::new(0)));
         // Streams the file has that are not video (an audio-only file has only those).
         let others = Arc::new(std::sync::atomic::AtomicU32::new(0));
         let (seen_after, others_after) = (seen.clone(), others.clone());
-        decode.connect_pad_added(move |_, pad| {
-            let Some(head) = head_weak.upgrade() else { return };
-            let is_video = pad
-                .current_caps()
-                .or_else(|| Some(pad.query_caps(None)))
-                .and_then(|c| c.structure(0).map(|s| s.name().starts_with("video/")))
-                .unwrap_or(false);
+        let pipeline_weak = pipeline.downgrade();
+        decode.connect_pad_added(move |parsebin, pad| {
+            let (Some(head), Some(pipeline)) = (head_weak.upgrade(), pipeline_weak.upgrade()) else { return };
+            let caps = pad.current_caps().unwrap_or_else(|| pad.query_caps(None));
+            // Parsed streams: compressed video, images (Motion JPEG), or raw video.
+            let is_video =
+                caps.structure(0).is_some_and(|s| s.name().starts_with("video/") || s.name().starts_with("image/"));
             if !is_video {
                 others.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
                 return;
@@ -671,10 +729,9 @@ impl Segment {
                 return;
             }
             if let Some(size) = size_weak.as_ref().and_then(|w| w.upgrade()) {
-                let dims = pad.current_caps().and_then(|c| {
-                    let st = c.structure(0)?;
-                    Some((st.get::<i32>("width").ok()?, st.get::<i32>("height").ok()?))
-                });
+                let dims = caps
+                    .structure(0)
+                    .and_then(|st| Some((st.get::<i32>("width").ok()?, st.get::<i32>("height").ok()?)));
                 // Otherwise the same size: the halving scaler passes frames through untouched.
                 let half = |x: i32, out: i32| if x >= 4 * out { x / 2 } else { x };
                 let caps = match dims {
@@ -687,7 +744,7 @@ impl Segment {
             }
             let sinkpad = head.static_pad("sink").expect("the first element has a sink pad");
             if !sinkpad.is_linked() {
-                let _ = pad.link(&sinkpad);
+                plug.link(&pipeline, parsebin, pad, &caps, &sinkpad);
             }
         });
         // Wait for preroll (the first frame at the sink, or a failure) so that files that
@@ -1625,7 +1682,7 @@ fn wait_preroll(
     let mut types = BUS_TYPES.to_vec();
     types.push(gst::MessageType::AsyncDone);
     loop {
-        // An error that decodebin dropped (see [`count_decoder_errors`]) is looked for every
+        // An error that parsebin dropped (see [`count_decoder_errors`]) is looked for every
         // 50 ms.
         if let Some(fault) = hidden.lock().expect("error slot").take() {
             return Preroll::Failed(Some(fault));
@@ -1736,7 +1793,11 @@ pub fn package_for(what: &str) -> &'static str {
     let w = what.to_lowercase();
     if w.contains("h264") || w.contains("h265") || w.contains("hevc") || w.contains("mpeg") || w.contains("av1") {
         "gstreamer1.0-libav"
-    } else if w.contains("decodebin") || w.contains("videoconvert") || w.contains("videoscale") || w.contains("theora")
+    } else if w.contains("parsebin")
+        || w.contains("decodebin")
+        || w.contains("videoconvert")
+        || w.contains("videoscale")
+        || w.contains("theora")
     {
         "gstreamer1.0-plugins-base"
     } else if w.contains("jpeg")

@@ -359,3 +359,22 @@ fn the_tables_reference_is_current() {
         assert!(generated.contains(&format!("\n## `{t}`\n")), "{t}");
     }
 }
+
+/// Output into a pipe whose reader has gone (`dashflow validate p.yaml | head -0`): a normal
+/// exit, no panic on the broken pipe.
+#[test]
+fn a_closed_standard_output_is_a_normal_exit() {
+    let (reader, writer) = std::io::pipe().unwrap();
+    drop(reader);
+    let tmp = tempfile::tempdir().unwrap();
+    let text = format!(
+        "drives:\n  path: {d}\noutput:\n  path: {d}/out\nstages:\n  - id: frames\n    type: video_decode\n  - id: sink\n    type: parquet_sink\n    table: video_frames\n",
+        d = tmp.path().display()
+    );
+    let pipeline = write_pipeline(tmp.path(), "p.yaml", &text);
+    let out =
+        dashflow().arg("validate").arg(&pipeline).stdout(writer).stderr(std::process::Stdio::piped()).output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{:?}: {stderr}", out.status);
+    assert!(!stderr.contains("panicked"), "{stderr}");
+}
