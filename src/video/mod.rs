@@ -564,8 +564,8 @@ impl Segment {
         };
         // parsebin (demuxer and parser) and a decoder linked to it in the same streaming thread:
         // decodebin puts a multiqueue between the two, and handing every compressed frame from
-        // the demuxer's thread to the decoder's cost 15 to 20 % of the CPU of decoding 720p
-        // H.264 (thread wake-ups; more under a hypervisor).
+        // the demuxer's thread to the decoder's thread cost 11 % of the CPU of a 720p H.264
+        // drive decoded by one worker (thread wake-ups on an idle core; README).
         let decode = make("parsebin")?;
         let convert = make("videoconvert")?;
         let scale = make("videoscale")?;
