@@ -411,6 +411,20 @@ fn watch_decoder_input(decoder: &gst::Element, gate: Arc<Mutex<Gate>>, errors: A
     });
 }
 
+/// The video and image decoders that take `caps`, best first: by rank (decoders of rank
+/// `NONE`, such as those `GST_PLUGIN_FEATURE_RANK` hides, are left out), then by name.
+fn decoders_for(caps: &gst::Caps) -> Vec<gst::ElementFactory> {
+    let mut factories: Vec<gst::ElementFactory> = gst::ElementFactory::factories_with_type(
+        gst::ElementFactoryType::DECODER | gst::ElementFactoryType::MEDIA_VIDEO | gst::ElementFactoryType::MEDIA_IMAGE,
+        gst::Rank::MARGINAL,
+    )
+    .into_iter()
+    .filter(|f| f.can_sink_any_caps(caps))
+    .collect();
+    factories.sort_by(|a, b| b.rank().cmp(&a.rank()).then_with(|| a.name().cmp(&b.name())));
+    factories
+}
+
 /// What the decoder of a segment's pipeline is set up with: its threads, and the probes that
 /// watch its input and errors.
 struct Plug {
@@ -437,17 +451,7 @@ impl Plug {
             let _ = pad.link(into);
             return;
         }
-        let mut factories: Vec<gst::ElementFactory> = gst::ElementFactory::factories_with_type(
-            gst::ElementFactoryType::DECODER
-                | gst::ElementFactoryType::MEDIA_VIDEO
-                | gst::ElementFactoryType::MEDIA_IMAGE,
-            gst::Rank::MARGINAL,
-        )
-        .into_iter()
-        .filter(|f| f.can_sink_any_caps(caps))
-        .collect();
-        factories.sort_by(|a, b| b.rank().cmp(&a.rank()).then_with(|| a.name().cmp(&b.name())));
-        for factory in factories {
+        for factory in decoders_for(caps) {
             let Ok(dec) = factory.create().build() else { continue };
             // Decoder threads: libav decoders call it max-threads, others n-threads.
             if self.threads > 0 {
@@ -1820,6 +1824,24 @@ mod tests {
 
     /// Chunks tile the frames in order; the first `threads - 1` are a share of a chunk each,
     /// so the pipelines that start together finish one after the other.
+    /// The decoder chosen for a parsed stream is the one decodebin would choose: libav's for
+    /// H.264 and H.265, jpegdec for Motion JPEG; audio streams get no video decoder.
+    #[test]
+    fn decoders_are_chosen_by_rank_for_the_caps() {
+        init().unwrap();
+        let first = |caps: &str| decoders_for(&caps.parse().unwrap()).first().map(|f| f.name().to_string());
+        let h264 = "video/x-h264, stream-format=(string)avc, alignment=(string)au";
+        assert_eq!(first(h264).as_deref(), Some("avdec_h264"));
+        let h265 = "video/x-h265, stream-format=(string)hvc1, alignment=(string)au";
+        assert_eq!(first(h265).as_deref(), Some("avdec_h265"));
+        assert_eq!(first("image/jpeg, parsed=(boolean)true").as_deref(), Some("jpegdec"));
+        assert_eq!(first("audio/mpeg, mpegversion=(int)4"), None);
+        // Every candidate takes the caps, best rank first.
+        let all = decoders_for(&h264.parse().unwrap());
+        let names: Vec<_> = all.iter().map(|f| f.name()).collect();
+        assert!(all.windows(2).all(|w| w[0].rank() >= w[1].rank()), "{names:?}");
+    }
+
     #[test]
     fn chunks_are_staggered_then_full() {
         let starts = |p: &Plan| (0..p.chunks).map(|c| p.chunk(c).k0).collect::<Vec<_>>();
