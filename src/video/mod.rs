@@ -570,7 +570,7 @@ impl Segment {
         // decodebin puts a multiqueue between the two, and handing every compressed frame from
         // the demuxer's thread to the decoder's thread cost 11 % of the CPU of a 720p H.264
         // drive decoded by one worker (thread wake-ups on an idle core; README).
-        let decode = make("parsebin")?;
+        let parse = make("parsebin")?;
         let convert = make("videoconvert")?;
         let scale = make("videoscale")?;
         // videoscale letterboxes when asked to keep the display aspect ratio, else stretches.
@@ -588,7 +588,7 @@ impl Segment {
         filter.set_property("caps", &caps);
         let sink = gst_app::AppSink::builder().sync(false).max_buffers(opts.max_buffers.max(1)).drop(false).build();
         pipeline
-            .add_many([&src, &decode, &convert, &scale, &filter, sink.upcast_ref()])
+            .add_many([&src, &parse, &convert, &scale, &filter, sink.upcast_ref()])
             .map_err(|e| fail(Reason::Pipeline, e.to_string()))?;
         // Stretching a large frame: first halve each side that is at least four times the
         // output (bilinear at exactly 2:1 is the 2 x 2 area average), then the multi-tap
@@ -636,7 +636,7 @@ impl Segment {
         if let Some((_, size)) = &halve {
             size.link(&after_halving).map_err(|e| fail(Reason::Pipeline, e.to_string()))?;
         }
-        src.link(&decode).map_err(|e| fail(Reason::Pipeline, e.to_string()))?;
+        src.link(&parse).map_err(|e| fail(Reason::Pipeline, e.to_string()))?;
         // Scale first, in the decoder's YUV, then convert the small frame to RGB: converting a
         // full 1080p frame before scaling costs more than the decode.
         let encoder = match opts.encoding {
@@ -658,10 +658,10 @@ impl Segment {
         let retime = salvage.as_ref().map(|p| 1_000_000_000u64 * p.fps.1.max(1) as u64 / p.fps.0.max(1) as u64);
         let (gate, errors) = (Arc::new(Mutex::new(Gate { retime, ..Gate::default() })), Arc::new(AtomicU64::new(0)));
         let hidden: ErrorSlot = Arc::default();
-        let dec_hidden = hidden.clone();
-        decode.connect("deep-element-added", false, move |args| {
+        let watched = hidden.clone();
+        parse.connect("deep-element-added", false, move |args| {
             let el = args.get(2).and_then(|v| v.get::<gst::Element>().ok())?;
-            watch_element_errors(&el, &dec_hidden);
+            watch_element_errors(&el, &watched);
             None
         });
         let plug = Plug { threads: opts.threads, gate: gate.clone(), errors: errors.clone(), hidden: hidden.clone() };
@@ -719,7 +719,7 @@ impl Segment {
         let others = Arc::new(std::sync::atomic::AtomicU32::new(0));
         let (seen_after, others_after) = (seen.clone(), others.clone());
         let pipeline_weak = pipeline.downgrade();
-        decode.connect_pad_added(move |parsebin, pad| {
+        parse.connect_pad_added(move |parsebin, pad| {
             let (Some(head), Some(pipeline)) = (head_weak.upgrade(), pipeline_weak.upgrade()) else { return };
             let caps = pad.current_caps().unwrap_or_else(|| pad.query_caps(None));
             // Parsed streams: compressed video, images (Motion JPEG), or raw video.
@@ -1822,8 +1822,6 @@ mod tests {
 
     const MS: u64 = 1_000_000;
 
-    /// Chunks tile the frames in order; the first `threads - 1` are a share of a chunk each,
-    /// so the pipelines that start together finish one after the other.
     /// The decoder chosen for a parsed stream is the one decodebin would choose: libav's for
     /// H.264 and H.265, jpegdec for Motion JPEG; audio streams get no video decoder.
     #[test]
@@ -1842,6 +1840,8 @@ mod tests {
         assert!(all.windows(2).all(|w| w[0].rank() >= w[1].rank()), "{names:?}");
     }
 
+    /// Chunks tile the frames in order; the first `threads - 1` are a share of a chunk each,
+    /// so the pipelines that start together finish one after the other.
     #[test]
     fn chunks_are_staggered_then_full() {
         let starts = |p: &Plan| (0..p.chunks).map(|c| p.chunk(c).k0).collect::<Vec<_>>();
