@@ -12,7 +12,19 @@
 # checks them); onnxruntime 1.31.1, whose wheel ships the libonnxruntime.so.1.31.1 that the `infer` stage loads
 # (ort is built with `load-dynamic`: nothing is downloaded at build time) and that the tests
 # compare dashflow's outputs against.
+#
+# With --train, also the training environment `.venv-train` (a virtual environment of the
+# project's own, never the system Python): PyTorch from PyPI (with its CUDA libraries, a few GB;
+# training runs on CPU without a GPU), numpy, pyarrow, PyYAML, onnx and onnxruntime, for
+# scripts/train.py (docs/TRAINING.md). scripts/test.sh always asks for it.
 set -euo pipefail
+train=0
+for arg in "$@"; do
+  case "$arg" in
+    --train) train=1 ;;
+    *) echo "usage: scripts/setup.sh [--train]" >&2; exit 2 ;;
+  esac
+done
 
 need_apt=()
 for pkg in build-essential pkg-config python3 python3-pip libfontconfig1-dev libfreetype-dev fonts-dejavu-core \
@@ -35,3 +47,13 @@ if ! $py -c "import pyarrow, numpy, cantools, onnx, onnxruntime, yaml, jsonschem
   || $py -m pip install --quiet --disable-pip-version-check "${pkgs[@]}"
 fi
 $py -c "import pyarrow, cantools, onnxruntime, os; print('setup ok: pyarrow', pyarrow.__version__, '/ cantools', cantools.__version__, '/ onnxruntime', onnxruntime.__version__, 'at', os.path.join(os.path.dirname(onnxruntime.__file__), 'capi'))"
+
+if [ "$train" = 1 ]; then
+  venv="$(cd "$(dirname "$0")/.." && pwd)/.venv-train"
+  tpkgs=("torch==2.5.1" "numpy>=1.24,<2.3" "pyarrow>=15" "onnx>=1.16" "onnxruntime==1.31.1" "pyyaml>=6")
+  if ! "$venv/bin/python" -c "import torch, numpy, pyarrow, onnx, onnxruntime, yaml; assert torch.__version__.startswith('2.5.1')" 2>/dev/null; then
+    [ -x "$venv/bin/python" ] || $py -m venv "$venv"
+    "$venv/bin/python" -m pip install --quiet --disable-pip-version-check "${tpkgs[@]}"
+  fi
+  "$venv/bin/python" -c "import torch; print('setup ok: training environment', '$venv', '/ torch', torch.__version__, '/ cuda' if torch.cuda.is_available() else '/ cpu only')"
+fi

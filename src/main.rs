@@ -230,15 +230,21 @@ enum Cmd {
         /// Video files encoded at once (default: one per core).
         #[arg(long, default_value_t = 0)]
         threads: usize,
-        /// Every drive cruises straight at one speed (no turns, stops or other events).
+        /// Every drive cruises straight at one speed (no turns, stops or other events); the
+        /// same as `--script cruise`.
         #[arg(long)]
         cruise: bool,
+        /// What the drives do: highway (one cruise speed per drive, with the scripted events),
+        /// cruise, or varied (speed varied within the drive from 0 to 130 km/h, curves, and
+        /// scenery drawn from the seed: data to train models on).
+        #[arg(long, value_enum, default_value_t = dashflow::synth::Script::Highway)]
+        script: dashflow::synth::Script,
     },
     /// Label statistics of a dataset (count, mean, std, min, max and histograms per split and
     /// label) as Markdown; with --plot, PNG figures of the distributions (training against
     /// validation, linear and log scale) and of ground truth against predictions per clip.
     Stats {
-        /// A run's output folder (its `frames` table, else its `truth` table), or a table's folder.
+        /// A run's output folder (its `frames` table, else its `truth` table), a table's folder, or a training output (its `losses.parquet`: the validation-loss figures).
         dataset: PathBuf,
         /// Write the figures and report.md into this folder.
         #[arg(long)]
@@ -275,6 +281,18 @@ enum Cmd {
         /// Print JSON instead of a table.
         #[arg(long)]
         json: bool,
+    },
+    /// Score several benchmark runs together: the metrics tables of benchmark outputs (each
+    /// named by its folder, or NAME=FOLDER), in one report with a table per score in the paper's
+    /// layout (a row per run, a column per model), written as _report.md and _report.json.
+    BenchReport {
+        /// Benchmark output folders (holding a `metrics` table) or metrics tables; NAME=FOLDER
+        /// names the run.
+        #[arg(required = true)]
+        runs: Vec<String>,
+        /// Write _report.md and _report.json into this folder (default: print the Markdown).
+        #[arg(long)]
+        out: Option<PathBuf>,
     },
     /// Print the JSON Schema of pipeline files (for editors: completion and checks of stage
     /// types and keys as one types; see docs/PIPELINES.md).
@@ -570,10 +588,12 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
             file_seconds,
             threads,
             cruise,
+            script,
         } => {
             let video = (!no_video).then_some(dashflow::synth::VideoSpec { width, height, fps, file_seconds });
+            let script = if cruise { dashflow::synth::Script::Cruise } else { script };
             let cfg =
-                dashflow::synth::SynthConfig { drives, minutes, seed, dbc, faults, video, can_format, threads, cruise };
+                dashflow::synth::SynthConfig { drives, minutes, seed, dbc, faults, video, can_format, threads, script };
             let started = std::time::Instant::now();
             let dirs = dashflow::synth::generate(&out, &cfg)?;
             outln!(
@@ -623,6 +643,17 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
         }
         Cmd::PipelineSchema { markdown: false } => {
             outln!("{}", serde_json::to_string_pretty(&dashflow::plan::json_schema()).expect("json"));
+            Ok(ExitCode::SUCCESS)
+        }
+        Cmd::BenchReport { runs, out } => {
+            let report = dashflow::sinks::bench::runs(&runs).map_err(anyhow::Error::msg)?;
+            match out {
+                Some(dir) => {
+                    let md = dashflow::sinks::bench::write_report(&dir, &report).map_err(anyhow::Error::msg)?;
+                    outln!("{} runs scored together: {}", runs.len(), md.display());
+                }
+                None => out!("{}", report.markdown()),
+            }
             Ok(ExitCode::SUCCESS)
         }
         Cmd::Schema { markdown: true, .. } => {

@@ -83,6 +83,51 @@ impl Sum {
     }
 }
 
+/// Count, mean and sum of squared deviations of a label over the frames a score was computed
+/// on, merged with Chan's formula (a naive sum of squares loses the digits of large labels).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Moments {
+    /// Frames.
+    pub n: u64,
+    /// Mean.
+    pub mean: f64,
+    /// Sum of squared deviations from the mean.
+    pub m2: f64,
+}
+
+impl Moments {
+    /// Adds one value.
+    pub fn add(&mut self, x: f64) {
+        self.n += 1;
+        let d = x - self.mean;
+        self.mean += d / self.n as f64;
+        self.m2 += d * (x - self.mean);
+    }
+
+    /// Adds another's values.
+    pub fn merge(&mut self, o: &Moments) {
+        if o.n == 0 {
+            return;
+        }
+        let n = self.n + o.n;
+        let d = o.mean - self.mean;
+        self.m2 += o.m2 + d * d * self.n as f64 * o.n as f64 / n as f64;
+        self.mean += d * o.n as f64 / n as f64;
+        self.n = n;
+    }
+
+    /// The mean squared error of predicting `c` for every frame; `None` without frames.
+    pub fn mse_about(&self, c: f64) -> Option<f64> {
+        (self.n > 0).then(|| (self.m2 + self.n as f64 * (self.mean - c) * (self.mean - c)) / self.n as f64)
+    }
+}
+
+/// The regression metrics' positions in [`METRICS`] (and in [`Scores::truth`]'s order).
+pub const REGRESSIONS: [usize; 4] = [0, 1, 2, 3];
+
+/// The relative-speed classes, in [`Scores::classes`]' order after lead present.
+pub const CLASSES: [&str; 3] = ["closing", "steady", "opening"];
+
 /// All scores of one clip (or split, or model) and its frame count.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct Scores {
@@ -90,6 +135,12 @@ pub struct Scores {
     pub frames: u64,
     /// Per metric, in [`METRICS`] order.
     pub sums: [Sum; 6],
+    /// The labels of the frames each regression was scored on, in [`REGRESSIONS`] order: what
+    /// the mean predictor is scored from.
+    pub truth: [Moments; 4],
+    /// Frames scored with lead present true, then with each class of [`CLASSES`]: what the
+    /// majority class is scored from.
+    pub classes: [u64; 4],
 }
 
 /// A frame's ground truth.
@@ -127,10 +178,11 @@ pub struct Prediction {
 impl Scores {
     /// Scores one frame; `threshold` is the relative-speed class threshold (km/h).
     pub fn add(&mut self, t: &Truth<'_>, p: &Prediction, threshold: f64) {
-        fn sq(s: &mut Sum, l: Option<f64>, p: Option<f64>) {
+        fn sq(s: &mut Sum, m: &mut Moments, l: Option<f64>, p: Option<f64>) {
             if let (Some(l), Some(p)) = (l, p) {
                 s.total += (p - l) * (p - l);
                 s.n += 1;
+                m.add(l);
             }
         }
         fn hit(s: &mut Sum, right: Option<bool>) {
@@ -141,13 +193,21 @@ impl Scores {
         }
         self.frames += 1;
         let lead = t.lead_present == Some(true);
-        sq(&mut self.sums[0], t.speed_kmh, p.speed_kmh);
-        sq(&mut self.sums[1], t.yaw_rate_dps, p.yaw_rate_dps);
-        sq(&mut self.sums[2], t.lead_distance_m.filter(|_| lead), p.lead_distance_m);
-        sq(&mut self.sums[3], t.lead_rel_speed_kmh.filter(|_| lead), p.lead_rel_speed_kmh);
-        hit(&mut self.sums[4], t.lead_present.zip(p.lead_present_logit).map(|(l, z)| l == (z > 0.0)));
+        let [s0, s1, s2, s3, s4, s5] = &mut self.sums;
+        let [m0, m1, m2, m3] = &mut self.truth;
+        sq(s0, m0, t.speed_kmh, p.speed_kmh);
+        sq(s1, m1, t.yaw_rate_dps, p.yaw_rate_dps);
+        sq(s2, m2, t.lead_distance_m.filter(|_| lead), p.lead_distance_m);
+        sq(s3, m3, t.lead_rel_speed_kmh.filter(|_| lead), p.lead_rel_speed_kmh);
+        let present = t.lead_present.zip(p.lead_present_logit);
+        hit(s4, present.map(|(l, z)| l == (z > 0.0)));
+        self.classes[0] += u64::from(present.is_some_and(|(l, _)| l));
         let class = crate::labels::rel_speed_class(p.lead_rel_speed_kmh, threshold);
-        hit(&mut self.sums[5], t.lead_rel_speed_class.zip(class).map(|(l, c)| l == c));
+        let scored = t.lead_rel_speed_class.zip(class);
+        hit(s5, scored.map(|(l, c)| l == c));
+        if let Some(k) = scored.and_then(|(l, _)| CLASSES.iter().position(|c| *c == l)) {
+            self.classes[1 + k] += 1;
+        }
     }
 
     /// Adds another's sums.
@@ -157,6 +217,59 @@ impl Scores {
             a.total += b.total;
             a.n += b.n;
         }
+        for (a, b) in self.truth.iter_mut().zip(&o.truth) {
+            a.merge(b);
+        }
+        for (a, b) in self.classes.iter_mut().zip(&o.classes) {
+            *a += b;
+        }
+    }
+}
+
+/// The reference a model must beat: a constant prediction of the training split's label means,
+/// and its majority class for lead present and for the relative-speed class.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MeanPredictor {
+    /// Per regression, in [`REGRESSIONS`] order, the mean predicted (`None`: never seen).
+    pub means: [Option<f64>; 4],
+    /// Whether lead present is predicted true.
+    pub present: bool,
+    /// The relative-speed class predicted, an index into [`CLASSES`].
+    pub class: usize,
+}
+
+impl MeanPredictor {
+    /// The mean predictor of the training frames `train`.
+    pub fn of(train: &Scores) -> Self {
+        let s = train;
+        let present = 2 * s.classes[0] > s.sums[4].n;
+        let class = (0..3).max_by_key(|&k| (s.classes[1 + k], k == 1)).unwrap_or(1);
+        Self { means: s.truth.map(|m| (m.n > 0).then_some(m.mean)), present, class }
+    }
+
+    /// Its scores on the frames of `on`, in [`METRICS`] order.
+    pub fn scores(&self, on: &Scores) -> [Option<f64>; 6] {
+        let mut out = [None; 6];
+        for (k, m) in on.truth.iter().enumerate() {
+            out[REGRESSIONS[k]] = self.means[k].and_then(|c| m.mse_about(c));
+        }
+        let n = on.sums[4].n;
+        let right = if self.present { on.classes[0] } else { n.saturating_sub(on.classes[0]) };
+        out[4] = (n > 0).then(|| right as f64 / n as f64);
+        let n = on.sums[5].n;
+        out[5] = (n > 0).then(|| on.classes[1 + self.class] as f64 / n as f64);
+        out
+    }
+
+    /// Skill of a model's regression scores against this predictor on the same frames:
+    /// 1 - MSE / MSE of the mean predictor, per regression (`None` where either is unknown or
+    /// the reference is exact).
+    pub fn skill(&self, model: &Scores) -> [Option<f64>; 4] {
+        let reference = self.scores(model);
+        REGRESSIONS.map(|k| {
+            let r = reference[k].filter(|r| *r > 0.0)?;
+            Some(1.0 - model.sums[k].value()? / r)
+        })
     }
 }
 
@@ -192,8 +305,18 @@ pub fn metrics_schema() -> SchemaRef {
         fields.push(Field::new(m.column, DataType::Float64, true));
         fields.push(Field::new(format!("n_{}", m.label), DataType::UInt64, false));
     }
+    for k in REGRESSIONS {
+        fields.push(Field::new(format!("label_mean_{}", METRICS[k].label), DataType::Float64, true));
+        fields.push(Field::new(format!("label_m2_{}", METRICS[k].label), DataType::Float64, true));
+    }
+    for c in TRUTH_COUNTS {
+        fields.push(Field::new(c, DataType::UInt64, false));
+    }
     Arc::new(Schema::new(fields))
 }
+
+/// The count columns of [`Scores::classes`].
+const TRUTH_COUNTS: [&str; 4] = ["n_lead_present_true", "n_class_closing", "n_class_steady", "n_class_opening"];
 
 /// Rows as a batch of [`metrics_schema`].
 pub fn to_batch(rows: &[Row]) -> RecordBatch {
@@ -209,6 +332,14 @@ pub fn to_batch(rows: &[Row]) -> RecordBatch {
     for k in 0..METRICS.len() {
         cols.push(Arc::new(rows.iter().map(|r| r.scores.sums[k].value()).collect::<Float64Array>()));
         cols.push(Arc::new(rows.iter().map(|r| r.scores.sums[k].n).collect::<UInt64Array>()));
+    }
+    for k in 0..REGRESSIONS.len() {
+        let m = |r: &Row| r.scores.truth[k];
+        cols.push(Arc::new(rows.iter().map(|r| (m(r).n > 0).then_some(m(r).mean)).collect::<Float64Array>()));
+        cols.push(Arc::new(rows.iter().map(|r| (m(r).n > 0).then_some(m(r).m2)).collect::<Float64Array>()));
+    }
+    for k in 0..TRUTH_COUNTS.len() {
+        cols.push(Arc::new(rows.iter().map(|r| r.scores.classes[k]).collect::<UInt64Array>()));
     }
     RecordBatch::try_new(metrics_schema(), cols).expect("metrics schema")
 }
@@ -233,12 +364,32 @@ pub fn from_batch(b: &RecordBatch) -> Result<Vec<Row>, String> {
             col(&format!("n_{}", m.label))?.as_primitive_opt::<UInt64Type>().ok_or("counts are not uint64")?.clone();
         values.push((v, n));
     }
+    // The label moments and counts: absent from tables written before the mean predictor.
+    let floats = |name: String| b.column_by_name(&name).and_then(|c| c.as_primitive_opt::<Float64Type>().cloned());
+    let moments: Vec<_> = REGRESSIONS
+        .iter()
+        .map(|&k| (floats(format!("label_mean_{}", METRICS[k].label)), floats(format!("label_m2_{}", METRICS[k].label))))
+        .collect();
+    let counts: Vec<_> =
+        TRUTH_COUNTS.iter().map(|c| b.column_by_name(c).and_then(|c| c.as_primitive_opt::<UInt64Type>().cloned())).collect();
     (0..b.num_rows())
         .map(|i| {
             let mut scores = Scores { frames: frames.value(i), ..Default::default() };
             for (k, (v, n)) in values.iter().enumerate() {
                 let n = n.value(i);
                 scores.sums[k] = Sum { total: if v.is_valid(i) { v.value(i) * n as f64 } else { 0.0 }, n };
+            }
+            for (k, (mean, m2)) in moments.iter().enumerate() {
+                if let (Some(mean), Some(m2)) = (mean, m2)
+                    && mean.is_valid(i)
+                    && m2.is_valid(i)
+                {
+                    let n = scores.sums[REGRESSIONS[k]].n;
+                    scores.truth[k] = Moments { n, mean: mean.value(i), m2: m2.value(i) };
+                }
+            }
+            for (k, c) in counts.iter().enumerate() {
+                scores.classes[k] = c.as_ref().map_or(0, |c| c.value(i));
             }
             let level = match level.value(i) {
                 "clip" => "clip",
@@ -295,6 +446,53 @@ mod tests {
         assert_eq!(s.sums[4], Sum { total: 1.0, n: 2 }, "logit 0.3 is present: right once, wrong once");
         assert_eq!(s.sums[5], Sum { total: 0.0, n: 1 }, "0 km/h is steady, truth closing");
         assert_eq!(s.sums[0].value(), Some(4.0));
+    }
+
+    #[test]
+    fn the_mean_predictor_is_scored_on_the_models_frames() {
+        let t = |v: f64, present: bool, class: Option<&'static str>| Truth {
+            speed_kmh: Some(v),
+            yaw_rate_dps: Some(0.0),
+            lead_present: Some(present),
+            lead_distance_m: present.then_some(20.0),
+            lead_rel_speed_kmh: present.then_some(-5.0),
+            lead_rel_speed_class: class,
+        };
+        let p = Prediction { speed_kmh: Some(12.0), lead_present_logit: Some(1.0), ..Default::default() };
+        let (mut train, mut val) = (Scores::default(), Scores::default());
+        for v in [10.0, 20.0, 30.0] {
+            train.add(&t(v, false, None), &p, 2.0);
+        }
+        train.add(&t(40.0, true, Some("closing")), &p, 2.0);
+        val.add(&t(25.0, false, None), &p, 2.0);
+        val.add(&t(35.0, true, Some("closing")), &p, 2.0);
+        let mean = MeanPredictor::of(&train);
+        assert_eq!(mean.means[0], Some(25.0));
+        assert!(!mean.present, "3 of 4 training frames without a lead car");
+        assert_eq!(CLASSES[mean.class], "closing");
+        let s = mean.scores(&val);
+        assert_eq!(s[0], Some((0.0 + 100.0) / 2.0));
+        assert_eq!((s[4], s[5]), (Some(0.5), Some(1.0)));
+        // The model predicts 12 km/h: MSE (13^2 + 23^2) / 2 = 349 against the mean's 50.
+        assert_eq!(mean.skill(&val)[0], Some(1.0 - 349.0 / 50.0));
+        // Merged in parts, the moments are the whole's.
+        let mut halves = Scores::default();
+        halves.merge(&train);
+        halves.merge(&val);
+        let mut whole = Moments::default();
+        [10.0, 20.0, 30.0, 40.0, 25.0, 35.0].into_iter().for_each(|x| whole.add(x));
+        assert!((halves.truth[0].m2 - whole.m2).abs() < 1e-9 && halves.truth[0].mean == whole.mean);
+    }
+
+    #[test]
+    fn large_labels_keep_their_digits() {
+        let (mut a, mut b) = (Moments::default(), Moments::default());
+        for k in 0..1000 {
+            a.add(1.6e12 + (k % 2) as f64);
+            b.add(1.6e12 + (k % 2) as f64);
+        }
+        a.merge(&b);
+        assert!((a.mse_about(a.mean).unwrap() - 0.25).abs() < 1e-6, "{a:?}");
     }
 
     #[test]

@@ -4,7 +4,10 @@
 //! description ([`crate::sinks::describe`]): per split and label, count, mean, std, min, max
 //! and fixed-bin histograms over the original frames. Figures follow the paper's: one per label,
 //! training against validation, on a linear and a log scale (the share of each split's frames
-//! per bin, so splits of different sizes compare).
+//! per bin, so splits of different sizes compare). Of a training output (`losses.parquet`), the
+//! validation-loss figures of [`losses`].
+
+pub mod losses;
 
 use std::collections::BTreeMap;
 use std::fs::File;
@@ -494,7 +497,8 @@ pub fn label_table(dataset: &Path, table: Option<&str>) -> Result<PathBuf, Strin
     }
 }
 
-/// `dashflow stats`: describes the label table of `dataset`; with `plot`, writes the label
+/// `dashflow stats`: describes the label table of `dataset` (or, of a training output, its
+/// losses: see [`losses`]); with `plot`, writes the label
 /// figures, up to `clips` clip figures against `predictions` (default `dataset/predictions`
 /// where it exists) and `report.md` there.
 pub fn stats(
@@ -504,6 +508,23 @@ pub fn stats(
     predictions: Option<&Path>,
     clips: usize,
 ) -> Result<Stats, String> {
+    if let Some(file) = losses::losses_file(dataset).filter(|_| table.is_none()) {
+        let curves = losses::read(&file)?;
+        let (markdown, description) = losses::summary(&curves);
+        let mut files = Vec::new();
+        if let Some(dir) = plot {
+            files = losses::figures(&curves, dir)?;
+            let mut with_figures = markdown.clone();
+            for f in &files {
+                let name = f.file_name().expect("file").to_string_lossy();
+                with_figures.push_str(&format!("\n![{name}]({name})\n"));
+            }
+            let md = dir.join("report.md");
+            std::fs::write(&md, with_figures).map_err(|e| format!("{}: {e}", md.display()))?;
+            files.push(md);
+        }
+        return Ok(Stats { table: file, description, markdown, files });
+    }
     let table = label_table(dataset, table)?;
     let description = crate::sinks::describe::describe(&table)?;
     if description["splits"].as_object().is_none_or(|m| m.is_empty()) {

@@ -3,6 +3,12 @@
 //! written beside the table, where a dataset reader does not take them for part files:
 //! `_summary.parquet` (the same schema, levels `split` and `model`), `_report.md` (a table per
 //! split laid out as the paper's: a row per score, a column per model) and `_report.json`.
+//!
+//! Every table has a reference column, the mean predictor (the training split's label means and
+//! majority classes, see [`MeanPredictor`]), and a skill row per regression (1 - MSE / MSE of
+//! the mean predictor on the same frames). Where models are named `run/model` (several runs
+//! scored together, `dashflow bench-report`), a table per score follows in the paper's layout:
+//! a row per run, a column per model.
 
 use std::collections::BTreeMap;
 use std::fs::File;
@@ -13,7 +19,7 @@ use parquet::arrow::ArrowWriter;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use serde_json::{Value, json};
 
-use crate::metrics::{METRICS, Row, Scores};
+use crate::metrics::{CLASSES, METRICS, MeanPredictor, REGRESSIONS, Row, Scores};
 
 /// The report's numbers: per model, per split (`None`: every split) the summed scores and the
 /// clips in them.
@@ -32,6 +38,23 @@ impl Report {
                 cell.0 += 1;
                 cell.1.merge(&r.scores);
             }
+        }
+    }
+
+    /// Adds another report's cells, each model named `run/model`.
+    pub fn add_run(&mut self, run: &str, other: Report) {
+        for ((model, split), cell) in other.cells {
+            self.cells.insert((format!("{run}/{model}"), split), cell);
+        }
+    }
+
+    /// The mean predictor of `model`'s training frames (all its frames where no training
+    /// split was scored), and whether it came from a training split.
+    pub fn mean_predictor(&self, model: &str) -> Option<(MeanPredictor, bool)> {
+        let train = self.cells.get(&(model.to_string(), Some("train".to_string())));
+        match train {
+            Some(c) => Some((MeanPredictor::of(&c.1), true)),
+            None => self.cells.get(&(model.to_string(), None)).map(|c| (MeanPredictor::of(&c.1), false)),
         }
     }
 
@@ -67,31 +90,85 @@ impl Report {
         rows
     }
 
-    /// The paper-style tables, one per split and one over all.
+    /// The paper-style tables, one per split and one over all, then per score a table of runs
+    /// by models where several runs are scored together.
     pub fn markdown(&self) -> String {
         let models = self.models();
         let mut md = String::from("# Benchmark: models against CAN ground truth\n\n");
-        md.push_str("Mean squared errors in the labels' units squared; lead distance and relative speed only on frames with a lead car; accuracies from 0 to 1.\n");
+        md.push_str("Mean squared errors in the labels' units squared; lead distance and relative speed only on frames with a lead car; accuracies from 0 to 1. `mean predictor`: the training split's label means and majority classes, scored on the same frames; skill: 1 - MSE / MSE of the mean predictor (1 is perfect, 0 no better than the mean, below 0 worse).\n");
+        let reference = models.first().and_then(|m| self.mean_predictor(m));
+        if let Some((_, false)) = reference {
+            md.push_str("\nNo training split was scored: the mean predictor is the mean of all scored frames.\n");
+        }
+        let fmt = |v: Option<f64>| v.map_or("–".to_string(), |v| format!("{v:.3}"));
         for split in self.splits() {
             let key = |m: &str| (m.to_string(), split.map(String::from));
             let (clips, frames) =
                 models.first().and_then(|m| self.cells.get(&key(m))).map_or((0, 0), |(c, s)| (*c, s.frames));
             let title = split.map_or("All splits".to_string(), |s| format!("Split `{s}`"));
             md.push_str(&format!(
-                "\n## {title} ({clips} clips, {frames} frames)\n\n| Score | {} |\n|---|{}\n",
+                "\n## {title} ({clips} clips, {frames} frames)\n\n| Score | {} | mean predictor |\n|---|{}---:|\n",
                 models.join(" | "),
                 "---:|".repeat(models.len())
             ));
+            let mean_scores = models
+                .first()
+                .and_then(|m| Some(reference?.0.scores(&self.cells.get(&key(m))?.1)))
+                .unwrap_or([None; 6]);
             for (k, m) in METRICS.iter().enumerate() {
-                let cells: Vec<String> = models
-                    .iter()
-                    .map(|model| match self.cells.get(&key(model)).and_then(|c| c.1.sums[k].value()) {
-                        Some(v) => format!("{v:.3}"),
-                        None => "–".into(),
-                    })
-                    .collect();
-                md.push_str(&format!("| {} | {} |\n", m.title, cells.join(" | ")));
+                let cells: Vec<String> =
+                    models.iter().map(|model| fmt(self.cells.get(&key(model)).and_then(|c| c.1.sums[k].value()))).collect();
+                md.push_str(&format!("| {} | {} | {} |\n", m.title, cells.join(" | "), fmt(mean_scores[k])));
             }
+            for (j, &k) in REGRESSIONS.iter().enumerate() {
+                let cells: Vec<String> = models.iter().map(|model| fmt(self.skill(model, split, j))).collect();
+                md.push_str(&format!("| {} skill | {} | 0 |\n", METRICS[k].label, cells.join(" | ")));
+            }
+        }
+        md.push_str(&self.grid_markdown());
+        md
+    }
+
+    /// The skill of `model` on `split` for regression `j` (in [`REGRESSIONS`] order).
+    pub fn skill(&self, model: &str, split: Option<&str>, j: usize) -> Option<f64> {
+        let (mean, _) = self.mean_predictor(model)?;
+        mean.skill(&self.cells.get(&(model.to_string(), split.map(String::from)))?.1)[j]
+    }
+
+    /// Per score, runs by models (the paper's layout), on the validation split where there is
+    /// one; empty unless models are named `run/model`.
+    fn grid_markdown(&self) -> String {
+        let models = self.models();
+        let mut runs: Vec<&str> = models.iter().filter_map(|m| m.split_once('/').map(|p| p.0)).collect();
+        let mut heads: Vec<&str> = models.iter().filter_map(|m| m.split_once('/').map(|p| p.1)).collect();
+        runs.dedup();
+        runs.sort();
+        runs.dedup();
+        heads.sort();
+        heads.dedup();
+        if runs.is_empty() {
+            return String::new();
+        }
+        let split = self.splits().into_iter().flatten().find(|s| *s == "validation");
+        let mut md = format!(
+            "\n# Runs by model ({})\n",
+            split.map_or("all splits".to_string(), |s| format!("split `{s}`"))
+        );
+        let fmt = |v: Option<f64>| v.map_or("–".to_string(), |v| format!("{v:.3}"));
+        let table = |title: &str, value: &dyn Fn(&str) -> Option<f64>| {
+            let mut t = format!("\n## {title}\n\n| Run | {} |\n|---|{}\n", heads.join(" | "), "---:|".repeat(heads.len()));
+            for run in &runs {
+                let cells: Vec<String> = heads.iter().map(|h| fmt(value(&format!("{run}/{h}")))).collect();
+                t.push_str(&format!("| {run} | {} |\n", cells.join(" | ")));
+            }
+            t
+        };
+        let cell = |model: &str| self.cells.get(&(model.to_string(), split.map(String::from)));
+        for (k, m) in METRICS.iter().enumerate() {
+            md.push_str(&table(m.title, &|model| cell(model).and_then(|c| c.1.sums[k].value())));
+        }
+        for (j, &k) in REGRESSIONS.iter().enumerate() {
+            md.push_str(&table(&format!("{} skill", METRICS[k].label), &|model| self.skill(model, split, j)));
         }
         md
     }
@@ -107,6 +184,19 @@ impl Report {
                 for (k, m) in METRICS.iter().enumerate() {
                     v[m.column] = json!(s.sums[k].value());
                     v[format!("n_{}", m.label)] = json!(s.sums[k].n);
+                }
+                for (j, &k) in REGRESSIONS.iter().enumerate() {
+                    v[format!("skill_{}", METRICS[k].label)] = json!(self.skill(model, split, j));
+                }
+                if let Some((mean, from_train)) = self.mean_predictor(model) {
+                    let mut r = json!({"from_training_split": from_train, "lead_present": mean.present, "lead_rel_speed_class": CLASSES[mean.class]});
+                    for (j, &k) in REGRESSIONS.iter().enumerate() {
+                        r[format!("mean_{}", METRICS[k].label)] = json!(mean.means[j]);
+                    }
+                    for (k, score) in mean.scores(s).into_iter().enumerate() {
+                        r[METRICS[k].column] = json!(score);
+                    }
+                    v["mean_predictor"] = r;
                 }
                 by_model.insert(model.to_string(), v);
             }
@@ -124,6 +214,39 @@ pub fn read(table: &Path) -> Result<Report, String> {
         Ok(())
     })?;
     Ok(report)
+}
+
+/// Several benchmark runs in one report: each of `specs` a benchmark output folder (holding a
+/// `metrics` table) or a metrics table, named by its folder (`out/bench_b1/metrics` is
+/// `bench_b1`) or `NAME=FOLDER`; its models become `NAME/model`.
+pub fn runs(specs: &[String]) -> Result<Report, String> {
+    let mut report = Report::default();
+    for spec in specs {
+        let (name, folder) = match spec.split_once('=') {
+            Some((n, f)) => (n.to_string(), Path::new(f).to_path_buf()),
+            None => {
+                let f = Path::new(spec).to_path_buf();
+                let table = if f.join("metrics").is_dir() { f.join("metrics") } else { f.clone() };
+                let named = if table == f { f.parent().unwrap_or(&f) } else { &f };
+                let n = named.file_name().map_or(spec.clone(), |n| n.to_string_lossy().into_owned());
+                (n, f)
+            }
+        };
+        let table = if folder.join("metrics").is_dir() { folder.join("metrics") } else { folder };
+        if !table.is_dir() {
+            return Err(format!("{}: no metrics table (a benchmark run's output folder, or its metrics table)", table.display()));
+        }
+        report.add_run(&name, read(&table)?);
+    }
+    Ok(report)
+}
+
+/// Writes `_report.md` and `_report.json` of `report` into `dir`; returns the Markdown's path.
+pub fn write_report(dir: &Path, report: &Report) -> Result<std::path::PathBuf, String> {
+    std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    put(dir, "_report.md", report.markdown().as_bytes())?;
+    put(dir, "_report.json", (serde_json::to_string_pretty(&report.json()).expect("json") + "\n").as_bytes())?;
+    Ok(dir.join("_report.md"))
 }
 
 /// Calls `f` on every record batch of every part file of the table at `table`; an error names
@@ -199,10 +322,30 @@ mod tests {
         let all = &r.cells[&("gru".to_string(), None)];
         assert_eq!((all.0, all.1.sums[0].value()), (3, Some(50.0 / 40.0)));
         let md = r.markdown();
-        assert!(md.contains("| Score | baseline | gru |"), "{md}");
+        assert!(md.contains("| Score | baseline | gru | mean predictor |"), "{md}");
         assert!(md.contains("## Split `validation` (0 clips"), "baseline has no validation clips: {md}");
         assert_eq!(r.json()["splits"]["all"]["gru"]["mse_speed_kmh"], json!(1.25));
         let rows = r.rows();
         assert_eq!(rows.last().unwrap().level, "model");
+    }
+
+    #[test]
+    fn several_runs_make_the_papers_tables() {
+        let truthful = |model: &str, split: &str, sse: f64| {
+            let mut row = clip(model, split, sse, 2);
+            row.scores.truth[0] = crate::metrics::Moments { n: 2, mean: 50.0, m2: 200.0 };
+            row
+        };
+        let (mut a, mut b) = (Report::default(), Report::default());
+        a.add(&[truthful("gru", "train", 20.0), truthful("gru", "validation", 40.0)]);
+        b.add(&[truthful("gru", "train", 20.0), truthful("gru", "validation", 100.0)]);
+        let mut r = Report::default();
+        r.add_run("b1_lr1e-3", a);
+        r.add_run("b2_lr1e-3", b);
+        // The mean (50 km/h) scores 100 (km/h)^2 on the validation frames: skill 1 - 20 / 100.
+        assert_eq!(r.skill("b1_lr1e-3/gru", Some("validation"), 0), Some(0.8));
+        let md = r.markdown();
+        assert!(md.contains("## speed_kmh skill\n\n| Run | gru |\n|---|---:|\n| b1_lr1e-3 | 0.800 |\n| b2_lr1e-3 | 0.500 |"), "{md}");
+        assert_eq!(r.json()["splits"]["validation"]["b2_lr1e-3/gru"]["mean_predictor"]["mse_speed_kmh"], json!(100.0));
     }
 }

@@ -58,9 +58,25 @@ pub struct SynthConfig {
     pub can_format: CanFormat,
     /// Files encoded at once (0: one per core).
     pub threads: usize,
-    /// Every drive cruises straight at a constant speed: no turns, stops or other events
-    /// (nothing a clock alignment could match).
-    pub cruise: bool,
+    /// What the drives do, see [`Script`].
+    pub script: Script,
+}
+
+/// The kind of drive scripted.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum Script {
+    /// Cruising at one speed per drive (70 to 110 km/h), broken by the scripted events.
+    #[default]
+    Highway,
+    /// Straight on at one speed: no turns, stops or other events (nothing a clock alignment
+    /// could match).
+    Cruise,
+    /// The scripted events over a speed that varies within the drive (accelerations to and
+    /// from cruise speeds drawn from 0 to 130 km/h, slow traffic), gentle curves of either hand
+    /// between the events (not events: under the turn rules' heading change), and scenery
+    /// drawn from the seed (colours, lane markings, roadside posts): data to learn from, where
+    /// a model cannot score by recognising the drive.
+    Varied,
 }
 
 impl Default for SynthConfig {
@@ -74,7 +90,7 @@ impl Default for SynthConfig {
             video: Some(VideoSpec::default()),
             can_format: CanFormat::Alternate,
             threads: 0,
-            cruise: false,
+            script: Script::Highway,
         }
     }
 }
@@ -187,6 +203,10 @@ pub struct Trajectory {
     /// Events in time order.
     pub events: Vec<Event>,
     cruise_kmh: f64,
+    /// Knots `(s, km/h)` of a speed that varies (smoothstep between them); empty: `cruise_kmh`.
+    profile: Vec<(f64, f64)>,
+    /// Gentle curves between the events, `(start s, end s, peak deg/s)`: not events.
+    curves: Vec<(f64, f64, f64)>,
 }
 
 fn smooth(x: f64) -> f64 {
@@ -222,18 +242,63 @@ impl Trajectory {
             }
             t = end + rng.range(2.0, 6.0);
         }
-        Self { seconds, events, cruise_kmh: rng.range(70.0, 110.0) }
+        Self { seconds, events, cruise_kmh: rng.range(70.0, 110.0), profile: Vec::new(), curves: Vec::new() }
     }
 
     /// Straight on at one speed for `seconds`: no events.
     pub fn cruise(seconds: f64, rng: &mut Rng) -> Self {
-        Self { seconds, events: Vec::new(), cruise_kmh: rng.range(70.0, 110.0) }
+        Self { seconds, events: Vec::new(), cruise_kmh: rng.range(70.0, 110.0), profile: Vec::new(), curves: Vec::new() }
+    }
+
+    /// The events of [`Self::new`] over a speed that varies within the drive, with gentle
+    /// curves between the events (see [`Script::Varied`]).
+    pub fn varied(seconds: f64, rng: &mut Rng) -> Self {
+        let mut traj = Self::new(seconds, rng);
+        // Hold a speed for 8 to 35 s, then go to another at 0.8 to 2.5 m/s^2: cruise speeds
+        // from 0 to 130 km/h, one time in five slow traffic under 30 km/h.
+        let (mut t, mut v) = (0.0, rng.range(0.0, 130.0));
+        traj.profile.push((0.0, v));
+        while t < seconds {
+            t += rng.range(8.0, 35.0);
+            traj.profile.push((t, v));
+            let next = if rng.f64() < 0.2 { rng.range(0.0, 30.0) } else { rng.range(0.0, 130.0) };
+            t += ((next - v).abs() / 3.6 / rng.range(0.8, 2.5)).max(2.0);
+            v = next;
+            traj.profile.push((t, v));
+        }
+        // Curves of 1 to 4 deg/s at their peak over 6 to 20 s: at most 20 degrees in 5 s, a
+        // bend of the road, not a turn; never within a second of an event.
+        let mut t = rng.range(2.0, 10.0);
+        while t < seconds - 6.0 {
+            let end = (t + rng.range(6.0, 20.0)).min(seconds);
+            let peak = rng.range(1.0, 4.0) * if rng.f64() < 0.5 { -1.0 } else { 1.0 };
+            if !traj.events.iter().any(|e| e.start_s < end + 1.0 && e.end_s > t - 1.0) {
+                traj.curves.push((t, end, peak));
+            }
+            t = end + rng.range(4.0, 25.0);
+        }
+        traj
+    }
+
+    /// The speed before events, km/h.
+    fn base_kmh(&self, t: f64) -> f64 {
+        let k = self.profile.partition_point(|p| p.0 <= t);
+        match (k.checked_sub(1).and_then(|i| self.profile.get(i)), self.profile.get(k)) {
+            (Some(&(t0, v0)), Some(&(t1, v1))) => v0 + (v1 - v0) * smooth((t - t0) / (t1 - t0)),
+            (Some(&(_, v)), None) | (None, Some(&(_, v))) => v,
+            (None, None) => self.cruise_kmh,
+        }
     }
 
     /// The truth at `t` seconds from the start.
     pub fn at(&self, t: f64) -> Truth {
-        let mut speed = self.cruise_kmh;
+        let mut speed = self.base_kmh(t);
         let mut yaw = 0.0;
+        for &(a, b, peak) in &self.curves {
+            if t >= a && t <= b {
+                yaw = peak * (std::f64::consts::PI * (t - a) / (b - a)).sin();
+            }
+        }
         let mut lead = None;
         for e in &self.events {
             if t < e.start_s || t > e.end_s {
@@ -325,7 +390,15 @@ pub fn generate(out: &Path, cfg: &SynthConfig) -> Result<Vec<PathBuf>, SynthErro
         let dir = out.join(format!("drive_{d:03}"));
         std::fs::create_dir_all(&dir).map_err(io(&dir))?;
         let seconds = cfg.minutes * 60.0;
-        let traj = if cfg.cruise { Trajectory::cruise(seconds, &mut rng) } else { Trajectory::new(seconds, &mut rng) };
+        let traj = match cfg.script {
+            Script::Highway => Trajectory::new(seconds, &mut rng),
+            Script::Cruise => Trajectory::cruise(seconds, &mut rng),
+            Script::Varied => Trajectory::varied(seconds, &mut rng),
+        };
+        let scenery = match cfg.script {
+            Script::Varied => render::Scenery::drawn(&mut rng),
+            _ => render::Scenery::default(),
+        };
         // The CAN clock (ns since the epoch): a fixed day per drive plus a whole number of
         // microseconds, so every logged time is exact in the log's 6 decimals.
         let t0_ns = (1_580_765_471 + d as i64 * 86_400) * 1_000_000_000 + (rng.next_u64() % 1_000_000) as i64 * 1000;
@@ -388,7 +461,7 @@ pub fn generate(out: &Path, cfg: &SynthConfig) -> Result<Vec<PathBuf>, SynthErro
             "camera_offset_ns": camera_offset_ns,
         });
         if let Some(spec) = &cfg.video {
-            let (files, info) = plan_video(&dir, &traj, t0_ns, camera_offset_ns, spec, cfg.faults && d == 0);
+            let (files, info) = plan_video(&dir, &traj, &scenery, t0_ns, camera_offset_ns, spec, cfg.faults && d == 0);
             record["video"] = info;
             if power_cut && let Some(last) = files.last() {
                 truncated.push(last.path.clone());
@@ -494,6 +567,7 @@ impl Odometry {
 fn plan_video(
     dir: &Path,
     traj: &Trajectory,
+    scenery: &render::Scenery,
     t0_ns: i64,
     camera_offset_ns: i64,
     spec: &VideoSpec,
@@ -537,7 +611,7 @@ fn plan_video(
                 }
             })
             .collect();
-        jobs.push(video::FileJob { path: dir.join(&name), start_s: file_start, views });
+        jobs.push(video::FileJob { path: dir.join(&name), start_s: file_start, views, scenery: scenery.clone() });
     }
     let info = serde_json::json!({
         "width": spec.width,
@@ -623,4 +697,45 @@ fn write_parquet(path: &Path, batch: RecordBatch) -> Result<(), SynthError> {
     w.write(&batch)?;
     w.close()?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn varied_drives_cover_every_speed_and_curve_only_between_events() {
+        let mut rng = Rng::new(21);
+        let mut bins = [0u32; 14];
+        for _ in 0..8 {
+            let traj = Trajectory::varied(300.0, &mut rng);
+            for &(a, b, peak) in &traj.curves {
+                assert!((1.0..=4.0).contains(&peak.abs()), "{peak}");
+                assert!(!traj.events.iter().any(|e| e.start_s < b + 1.0 && e.end_s > a - 1.0), "curve over an event");
+            }
+            let mut t = 0.0;
+            while t < traj.seconds {
+                let v = traj.at(t).speed_kmh;
+                assert!((0.0..=131.0).contains(&v), "{v} km/h");
+                bins[((v / 10.0) as usize).min(13)] += 1;
+                t += 0.5;
+            }
+        }
+        // Every 10 km/h band from 0 to 130 km/h holds at least 1 % of the time.
+        let total: u32 = bins.iter().sum();
+        for (k, n) in bins.iter().enumerate().take(13) {
+            assert!(*n * 100 >= total, "{}-{} km/h: {n} of {total} samples", k * 10, k * 10 + 10);
+        }
+    }
+
+    #[test]
+    fn the_highway_script_draws_what_it_drew_before_and_varied_is_deterministic() {
+        let a = Trajectory::new(120.0, &mut Rng::new(5));
+        assert!(a.profile.is_empty() && a.curves.is_empty());
+        let (b, c) = (Trajectory::varied(120.0, &mut Rng::new(5)), Trajectory::varied(120.0, &mut Rng::new(5)));
+        assert_eq!(a.events, b.events, "varied keeps the same events");
+        assert_eq!((b.profile.clone(), b.curves.clone()), (c.profile, c.curves));
+        assert_eq!(render::Scenery::drawn(&mut Rng::new(3)), render::Scenery::drawn(&mut Rng::new(3)));
+        assert_ne!(render::Scenery::drawn(&mut Rng::new(3)), render::Scenery::drawn(&mut Rng::new(4)));
+    }
 }

@@ -11,6 +11,10 @@
 //!   (most significant bit first), like a dashcam's burned-in timestamp, so tests can tell
 //!   which frame a decoder returned.
 //!
+//! A [`Scenery`] sets the colours, the dash and gap of the markings and the roadside posts; the
+//! default is the plain highway every drive of the `highway` script shows, and
+//! [`Scenery::drawn`] a seed-driven variety (the `varied` script).
+//!
 //! Everything is spans of flat colour (memset fills), which is what makes an hour of 720p render
 //! and encode in minutes.
 
@@ -36,7 +40,91 @@ pub struct View {
     pub counter: u32,
 }
 
-#[derive(Clone, Copy)]
+/// What a drive's road looks like.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Scenery {
+    /// Grass, RGB.
+    pub grass: [u8; 3],
+    /// Road surface, RGB.
+    pub road: [u8; 3],
+    /// Mountains, RGB.
+    pub mountain: [u8; 3],
+    /// The lead car's body, RGB.
+    pub car: [u8; 3],
+    /// Length of a dash of the lane markings, m.
+    pub dash_m: f64,
+    /// Dash plus gap, m.
+    pub period_m: f64,
+    /// Roadside posts: `(mean spacing m, seed of their positions)`; `None`: no posts.
+    pub posts: Option<(f64, u64)>,
+    /// Phase of the skyline's ridges, rad.
+    pub ridge_phase: f64,
+}
+
+impl Default for Scenery {
+    fn default() -> Self {
+        Self {
+            grass: [70, 120, 50],
+            road: [90, 90, 95],
+            mountain: [95, 105, 125],
+            car: [150, 25, 30],
+            dash_m: 3.0,
+            period_m: 12.0,
+            posts: None,
+            ridge_phase: 0.0,
+        }
+    }
+}
+
+impl Scenery {
+    /// A scenery drawn from `rng`: colours around the default's, markings of 2 to 6 m in
+    /// periods of 9 to 20 m, posts every 12 to 40 m at irregular places (so that no two
+    /// frames of a drive look alike), another skyline.
+    pub fn drawn(rng: &mut super::Rng) -> Self {
+        let mut jitter = |c: [u8; 3], by: f64| c.map(|x| (x as f64 + rng.range(-by, by)).clamp(0.0, 255.0) as u8);
+        let (grass, road, mountain, car) = (
+            jitter([70, 120, 50], 35.0),
+            jitter([90, 90, 95], 30.0),
+            jitter([95, 105, 125], 30.0),
+            jitter([150, 40, 40], 90.0),
+        );
+        let dash_m = rng.range(2.0, 6.0);
+        Self {
+            grass,
+            road,
+            mountain,
+            car,
+            dash_m,
+            period_m: dash_m + rng.range(6.0, 14.0),
+            posts: Some((rng.range(12.0, 40.0), rng.next_u64())),
+            ridge_phase: rng.range(0.0, std::f64::consts::TAU),
+        }
+    }
+
+    /// Road positions (m from the drive's start) and sides (-1 left, 1 right) of the posts
+    /// between `from` and `to` m.
+    fn posts_between(&self, from: f64, to: f64) -> Vec<(f64, f64)> {
+        let Some((spacing, seed)) = self.posts else { return Vec::new() };
+        let first = (from / spacing).floor() as i64 - 1;
+        let last = (to / spacing).ceil() as i64 + 1;
+        let mut out = Vec::new();
+        for k in first..=last {
+            for side in [-1.0f64, 1.0] {
+                let mut r = super::Rng::new(seed ^ (k as u64).wrapping_mul(0x9E37_79B9) ^ (side > 0.0) as u64);
+                let at = (k as f64 + r.f64()) * spacing;
+                if (from..to).contains(&at) {
+                    out.push((at, side));
+                }
+            }
+        }
+        out
+    }
+}
+
+/// Height of a roadside post, m.
+const POST_M: f64 = 3.0;
+
+#[derive(Debug, Clone, Copy, PartialEq)]
 struct Yuv(u8, u8, u8);
 
 const fn yuv(r: u8, g: u8, b: u8) -> Yuv {
@@ -48,11 +136,8 @@ const fn yuv(r: u8, g: u8, b: u8) -> Yuv {
     Yuv(y as u8, u as u8, v as u8)
 }
 
-const GRASS: Yuv = yuv(70, 120, 50);
-const ROAD: Yuv = yuv(90, 90, 95);
 const LINE: Yuv = yuv(235, 235, 235);
-const MOUNTAIN: Yuv = yuv(95, 105, 125);
-const CAR: Yuv = yuv(150, 25, 30);
+const POST: Yuv = yuv(60, 45, 35);
 const WINDOW: Yuv = yuv(35, 40, 50);
 const LIGHT: Yuv = yuv(255, 40, 30);
 const BLACK: Yuv = yuv(0, 0, 0);
@@ -67,6 +152,15 @@ pub struct Renderer {
     horizon: f64,
     skyline: Vec<usize>,
     spans: Vec<(usize, usize, u8)>,
+    scenery: Scenery,
+    palette: [Yuv; 9],
+    /// This frame's posts on screen: (centre x, half width, top y, bottom y).
+    posts: Vec<(f64, f64, f64, f64)>,
+}
+
+fn palette(s: &Scenery) -> [Yuv; 9] {
+    let c = |x: [u8; 3]| yuv(x[0], x[1], x[2]);
+    [c(s.grass), c(s.road), LINE, c(s.car), WINDOW, LIGHT, BLACK, WHITE, POST]
 }
 
 /// Half-open pixel span `[a, b)` of one colour on a row.
@@ -93,7 +187,17 @@ impl Renderer {
             horizon: height as f64 * 0.42,
             skyline: vec![0; width],
             spans: Vec::new(),
+            scenery: Scenery::default(),
+            palette: palette(&Scenery::default()),
+            posts: Vec::new(),
         }
+    }
+
+    /// The same renderer drawing `scenery`.
+    pub fn with_scenery(mut self, scenery: &Scenery) -> Self {
+        self.palette = palette(scenery);
+        self.scenery = scenery.clone();
+        self
     }
 
     /// Bytes of one I420 frame.
@@ -128,7 +232,7 @@ impl Renderer {
             for edge in [-5.5, 5.5] {
                 span(&mut spans, at(edge - 0.075f64.max(min)), at(edge + 0.075f64.max(min)), w, 2);
             }
-            if (z + v.distance_m).rem_euclid(12.0) < 3.0 {
+            if (z + v.distance_m).rem_euclid(self.scenery.period_m) < self.scenery.dash_m {
                 for lane in [-1.8, 1.8] {
                     span(&mut spans, at(lane - 0.06f64.max(min)), at(lane + 0.06f64.max(min)), w, 2);
                 }
@@ -151,6 +255,12 @@ impl Renderer {
                 }
             }
         }
+        // Roadside posts, over grass and sky alike.
+        for &(xc, half, top, bottom) in &self.posts {
+            if yc >= top && yc < bottom {
+                span(&mut spans, xc - half, xc + half, w, 8);
+            }
+        }
         // The frame number: COUNTER_BITS blocks across the left half of the top rows.
         if y < (self.height / 24).max(2) {
             let bw = w / 2 / COUNTER_BITS as usize;
@@ -165,8 +275,18 @@ impl Renderer {
 
     /// Draws `v` into `frame`, an I420 buffer of [`Self::frame_bytes`].
     pub fn draw(&mut self, v: &View, frame: &mut [u8]) {
-        const PALETTE: [Yuv; 8] = [GRASS, ROAD, LINE, CAR, WINDOW, LIGHT, BLACK, WHITE];
         let (w, h) = (self.width, self.height);
+        let mountain = yuv(self.scenery.mountain[0], self.scenery.mountain[1], self.scenery.mountain[2]);
+        let mut posts = std::mem::take(&mut self.posts);
+        posts.clear();
+        for (at, side) in self.scenery.posts_between(v.distance_m + 3.0, v.distance_m + 150.0) {
+            let z = at - v.distance_m;
+            let (f, cx) = (self.focal, w as f64 / 2.0);
+            let half = (f * 0.15 / z).max(0.5);
+            let xc = cx + self.bend(v, z) + f * side * 8.5 / z;
+            posts.push((xc, half, self.horizon - f * (POST_M - CAMERA_HEIGHT_M) / z, self.horizon + f * CAMERA_HEIGHT_M / z));
+        }
+        self.posts = posts;
         assert_eq!(frame.len(), self.frame_bytes(), "I420 frame size");
         let (luma, chroma) = frame.split_at_mut(w * h);
         let (u_plane, v_plane) = chroma.split_at_mut(w * h / 4);
@@ -174,7 +294,8 @@ impl Renderer {
         let f = self.focal;
         for (x, top) in self.skyline.iter_mut().enumerate() {
             let a = v.heading_rad + ((x as f64 + 0.5 - w as f64 / 2.0) / f).atan();
-            let ridge = 0.5 + 0.3 * (3.0 * a).sin() + 0.2 * (11.0 * a + 2.0).sin();
+            let p = self.scenery.ridge_phase;
+            let ridge = 0.5 + 0.3 * (3.0 * a + p).sin() + 0.2 * (11.0 * a + 2.0 + 2.0 * p).sin();
             *top = (self.horizon - h as f64 * (0.02 + 0.1 * ridge)).max(0.0) as usize;
         }
         let peak = self.skyline.iter().copied().min().unwrap_or(0);
@@ -203,7 +324,7 @@ impl Renderer {
                         continue;
                     }
                     for x in a..b {
-                        let c = if y >= self.skyline[x] { MOUNTAIN } else { sky };
+                        let c = if y >= self.skyline[x] { mountain } else { sky };
                         row[x] = c.0;
                         if x % 2 == 0
                             && let (Some(u), Some(vv)) = (cu.as_deref_mut(), cv.as_deref_mut())
@@ -214,7 +335,7 @@ impl Renderer {
                     }
                     continue;
                 }
-                let c = PALETTE[colour as usize];
+                let c = self.palette[colour as usize];
                 row[a..b].fill(c.0);
                 if let (Some(u), Some(vv)) = (cu.as_deref_mut(), cv.as_deref_mut()) {
                     let (ca, cb) = (a / 2, b.div_ceil(2).min(w / 2));
@@ -290,6 +411,23 @@ mod tests {
         // 0.1 rad at a focal length of 160 px is 16 px near the centre.
         let shifted = (130..190).filter(|&x| a[x].abs_diff(b[x - 16]) <= 1).count();
         assert!(shifted > 55, "{shifted} of 60 columns moved left by 16 px");
+    }
+
+    #[test]
+    fn posts_stand_at_fixed_road_places() {
+        let scenery = Scenery { posts: Some((20.0, 7)), ..Scenery::default() };
+        let mut plain = Renderer::new(320, 180);
+        let mut r = Renderer::new(320, 180).with_scenery(&scenery);
+        let at = |d| View { distance_m: d, ..view() };
+        // Posts change the picture; and the same places are drawn again when the car comes by
+        // again (nothing depends on the frame, only on the distance).
+        assert_ne!(luma(&mut plain, &at(0.0)), luma(&mut r, &at(0.0)));
+        assert_eq!(luma(&mut r, &at(37.0)), luma(&mut r.clone(), &at(37.0)));
+        // One dash period further the markings repeat but the posts do not.
+        assert_ne!(luma(&mut r, &at(0.0)), luma(&mut r, &at(12.0)));
+        assert_eq!(luma(&mut plain, &at(0.0)), luma(&mut plain, &at(12.0)));
+        let posts = scenery.posts_between(0.0, 400.0);
+        assert!((30..=50).contains(&posts.len()), "{} posts in 400 m on two sides at 20 m", posts.len());
     }
 
     #[test]

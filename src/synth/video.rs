@@ -11,7 +11,7 @@ use gstreamer::prelude::*;
 use gstreamer_app as gst_app;
 
 use super::SynthError;
-use super::render::{Renderer, View};
+use super::render::{Renderer, Scenery, View};
 
 /// The dashcam side of a generated drive.
 #[derive(Debug, Clone, PartialEq)]
@@ -40,6 +40,8 @@ pub(crate) struct FileJob {
     pub start_s: i64,
     /// The views of its frames, in order.
     pub views: Vec<View>,
+    /// What the drive's road looks like.
+    pub scenery: Scenery,
 }
 
 /// Presentation time of frame `i` at `fps`, ns.
@@ -81,7 +83,7 @@ pub(crate) fn encode(job: &FileJob, spec: &VideoSpec) -> Result<(), SynthError> 
     gst::Element::link_many([src.upcast_ref(), &enc, &parse, &mux, &sink]).map_err(|e| err(path, e))?;
     let encoded = crate::video::encode::count_encoded(&enc, &parse);
     let pool = gst::BufferPool::new();
-    let mut renderer = Renderer::new(spec.width, spec.height);
+    let mut renderer = Renderer::new(spec.width, spec.height).with_scenery(&job.scenery);
     let size = renderer.frame_bytes();
     let mut config = pool.config();
     config.set_params(Some(&caps), size as u32, 6, 0);

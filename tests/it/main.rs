@@ -14,6 +14,7 @@ mod infer;
 mod reference;
 mod run;
 mod synth;
+mod train;
 mod ux;
 mod video;
 mod walkthrough;

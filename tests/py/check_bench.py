@@ -80,6 +80,46 @@ def check_row(row, s, frames, what):
         close(row[column], total / n if n else None, f"{what} {column}")
 
 
+def check_mean_predictor(report, groups, pcols, tcols, splits):
+    """The report's mean predictor (the training split's label means, majority classes) and each
+    model's skill, recomputed with numpy over the same frames."""
+    for m in MODELS:
+        train = [t for t, s in zip(groups[("model", m)][1], (splits[t] for t in groups[("model", m)][1])) if s == "train"]
+        if not train:
+            continue
+        pi_all, ti_all = (np.array(x) for x in groups[("model", m)])
+        is_train = np.array([splits[t] == "train" for t in ti_all])
+        present = np.array([v is True for v in tcols["lead_present"]])
+        known = np.array([v is not None for v in tcols["lead_present"]])
+        means = {}
+        for label, _ in METRICS[:4]:
+            l, p = tcols[label][ti_all], pcols[label][pi_all]
+            mask = ~np.isnan(l) & ~np.isnan(p) & is_train
+            if label.startswith("lead_"):
+                mask &= present[ti_all]
+            means[label] = float(np.mean(l[mask]))
+        k = known[ti_all] & is_train
+        majority = bool(present[ti_all][k].mean() > 0.5)
+        for split in sorted(set(splits)):
+            j = report["splits"][split][m]
+            mp = j["mean_predictor"]
+            assert mp["from_training_split"] and mp["lead_present"] == majority, (m, split, mp)
+            sel = np.array([splits[t] == split for t in ti_all])
+            for label, column in METRICS[:4]:
+                close(mp[f"mean_{label}"], means[label], f"{m} mean of {label}")
+                l, p = tcols[label][ti_all], pcols[label][pi_all]
+                mask = ~np.isnan(l) & ~np.isnan(p) & sel
+                if label.startswith("lead_"):
+                    mask &= present[ti_all]
+                if not mask.any():
+                    continue
+                ref = float(np.mean((l[mask] - means[label]) ** 2))
+                assert abs(mp[column] - ref) <= 1e-6 * max(1.0, ref), f"{m} {split} mean predictor {column}: {mp[column]} vs {ref}"
+                skill = 1 - float(np.mean((p[mask] - l[mask]) ** 2)) / ref
+                assert abs(j[f"skill_{label}"] - skill) <= 1e-6 * max(1.0, abs(skill)), f"{m} {split} skill {label}: {j[f'skill_{label}']} vs {skill}"
+    print(f"mean predictor and skills of {len(MODELS)} models equal numpy's")
+
+
 def check_scores(out):
     truth = table(os.path.join(out, "truth"))
     preds = table(os.path.join(out, "predictions"))
@@ -130,6 +170,7 @@ def check_scores(out):
     assert len(summary) == len([g for g in groups if g[0] in ("split", "model")]), len(summary)
     md = open(os.path.join(out, "metrics", "_report.md")).read()
     assert "| Score | baseline | gru | lstm | transformer |" in md, md
+    check_mean_predictor(report, groups, pcols, tcols, splits)
     print(f"scores: {len(rows)} clip rows, {n_split} split rows and {len(summary) - n_split} model rows equal numpy's "
           f"over {len(preds)} predictions of {len(truth)} frames in splits {sorted(set(splits))}")
 

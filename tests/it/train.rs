@@ -1,0 +1,125 @@
+//! Training end to end: generated drives (`--script varied`) through the shipped dataset
+//! pipeline at 64 x 64, a tiny configuration of the paper's models trained by `scripts/train.py`
+//! in the project's training environment (`scripts/setup.sh --train`), its exported models
+//! scored by the shipped `pipelines/bench_trained.yaml`: the best head must beat the mean
+//! predictor by a margin on the validation split, and the benchmark must give the training
+//! script's own validation MSEs. Then the loss figures, a resumed run, and the report of
+//! several runs scored together.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use serde_json::Value;
+
+use crate::common::{dashflow, ok, root};
+
+/// The training environment's Python, or `None` (with a note) where the set-up has not made
+/// it; under CI, whose set-up always makes it, a missing one fails.
+fn venv_python() -> Option<PathBuf> {
+    let py = root().join(".venv-train/bin/python");
+    let works = py.is_file() && Command::new(&py).args(["-c", "import torch, onnxruntime"]).status().is_ok_and(|s| s.success());
+    if works {
+        Some(py)
+    } else if std::env::var_os("CI").is_some() {
+        panic!("CI is set but the training environment {} is missing (scripts/setup.sh --train)", py.display());
+    } else {
+        eprintln!("skipping: no training environment at {} (run scripts/setup.sh --train)", py.display());
+        None
+    }
+}
+
+fn json(path: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))).unwrap()
+}
+
+const TINY: &str = r#"{"encoders": ["frame", "pair"], "batch_sizes": [2], "learning_rates": [0.003], "epochs": 6,
+ "channels": [3, 8, 16, 16, 32, 48], "blocks": [1, 1, 1, 2, 1, 1], "hidden": 64, "window": 50, "seed": 3, "threads": 2}"#;
+
+#[test]
+fn a_tiny_model_learns_from_generated_drives_and_the_benchmark_agrees() {
+    let Some(py) = venv_python() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let (drives, dataset, train, bench) =
+        (tmp.path().join("drives"), tmp.path().join("dataset"), tmp.path().join("train"), tmp.path().join("bench"));
+    let video = dashflow::synth::VideoSpec { width: 320, height: 180, fps: 30, file_seconds: 60 };
+    let cfg = dashflow::synth::SynthConfig {
+        drives: 8,
+        minutes: 2.0,
+        seed: 26,
+        video: Some(video),
+        script: dashflow::synth::Script::Varied,
+        ..Default::default()
+    };
+    dashflow::synth::generate(&drives, &cfg).unwrap();
+    let env = |cmd: &mut Command, out: &Path| {
+        cmd.env("DASHFLOW_SYNTH", &drives).env("DASHFLOW_OUT", out).env("DASHFLOW_SIZE", "64");
+    };
+    let mut cmd = dashflow();
+    cmd.arg("run").arg(root().join("pipelines/dataset.yaml"));
+    env(&mut cmd, &dataset);
+    ok(&mut cmd);
+    let config = tmp.path().join("tiny.json");
+    std::fs::write(&config, TINY).unwrap();
+    let started = std::time::Instant::now();
+    let log = ok(Command::new(&py)
+        .arg(root().join("scripts/train.py"))
+        .arg("--config")
+        .arg(&config)
+        .arg("--dataset")
+        .arg(&dataset)
+        .arg("--out")
+        .arg(&train));
+    eprintln!("{log}\ntrained in {:.0} s", started.elapsed().as_secs_f64());
+    assert!(log.contains("epoch 6/6"), "a progress line per epoch: {log}");
+    let runs = train.join("runs");
+    let mut cmd = dashflow();
+    cmd.arg("run")
+        .arg(root().join("pipelines/bench_trained.yaml"))
+        .env("DASHFLOW_FRAME_MODELS", runs.join("frame_b2_lr3e-3/onnx"))
+        .env("DASHFLOW_MODELS", runs.join("pair_b2_lr3e-3/onnx"));
+    env(&mut cmd, &bench);
+    let text = ok(&mut cmd);
+    let report = json(&bench.join("metrics/_report.json"));
+    let val = &report["splits"]["validation"];
+    assert!(val.is_object(), "no validation split scored: {text}");
+    // The best head beats the mean predictor by a margin.
+    let best = |key: &str| {
+        val.as_object().unwrap().values().filter_map(|m| m[key].as_f64()).fold(f64::NEG_INFINITY, f64::max)
+    };
+    let (present, yaw, distance) =
+        (best("accuracy_lead_present"), best("skill_yaw_rate_dps"), best("skill_lead_distance_m"));
+    eprintln!("best on validation: lead present accuracy {present:.3}, yaw rate skill {yaw:.3}, lead distance skill {distance:.3}");
+    assert!(present >= 0.95, "lead present accuracy {present}\n{text}");
+    assert!(yaw >= 0.5 && distance >= 0.5, "yaw rate skill {yaw}, lead distance skill {distance}\n{text}");
+    // The benchmark's validation MSEs are the training script's own, within 1 %.
+    for (run, models) in json(&train.join("validation.json")).as_object().unwrap() {
+        for (model, scores) in models["models"].as_object().unwrap() {
+            for key in ["mse_speed_kmh", "mse_yaw_rate_dps", "mse_lead_distance_m", "mse_lead_rel_speed_kmh"] {
+                let (mine, theirs) = (scores[key].as_f64().unwrap(), val[model][key].as_f64().unwrap());
+                assert!((mine - theirs).abs() <= 0.01 * theirs, "{run} {model} {key}: training {mine}, benchmark {theirs}");
+                let n = format!("n_{}", &key[4..]);
+                assert_eq!(scores[&n], val[model][&n], "{run} {model}: the same frames scored");
+            }
+        }
+    }
+    // The validation-loss figures of the paper, from the loss table.
+    let figures = tmp.path().join("figures");
+    ok(dashflow().arg("stats").arg(&train).arg("--plot").arg(&figures));
+    for attribute in ["speed_kmh", "yaw_rate_dps", "lead_present", "lead_distance_m", "lead_rel_speed_kmh"] {
+        assert!(figures.join(format!("loss_{attribute}.png")).is_file(), "{attribute}");
+    }
+    // Run again with more epochs: it resumes from the last checkpoint instead of starting over.
+    let more = ok(Command::new(&py)
+        .arg(root().join("scripts/train.py"))
+        .arg("--config")
+        .arg(&config)
+        .args(["--dataset"])
+        .arg(&dataset)
+        .arg("--out")
+        .arg(&train)
+        .args(["--epochs", "7", "--encoders", "frame", "--no-export"]));
+    assert!(more.contains("resumed after epoch 6") && more.contains("epoch 7/7") && !more.contains("epoch 1/7"), "{more}");
+    // Two runs scored together: the paper's layout, a row per run.
+    let text = ok(dashflow().arg("bench-report").arg(format!("b2_lr3e-3={}", bench.display())).arg(format!("again={}", bench.display())));
+    assert!(text.contains("## speed_kmh skill\n\n| Run | baseline | gru |"), "{text}");
+}
