@@ -19,6 +19,10 @@ Writes into OUT:
   head_transformer.onnx  the same through a 2-layer transformer encoder (d 512, 8 heads,
                          feed-forward 1024, sinusoidal positions, post-norm as PyTorch's).
   odd_uint8.onnx         (--odd) takes uint8: for the tests of the contract checks.
+  pair_*.onnx            (--pairs) stand-ins with the contract of the two-frame models that
+                         scripts/train.py exports (clips [B, T, 3, H, W] -> attributes
+                         [B, T, 5]; each frame's channel means through a random linear map), so
+                         that pipelines/bench_trained.yaml validates without a trained model.
   tiny_*.onnx            (--fixtures, alone) the unit tests' models, committed
                          in tests/fixtures/models.
   reference/             per model: the seeded input and onnxruntime's outputs as raw
@@ -238,6 +242,19 @@ def tiny_clip_mean():
     )
 
 
+def pair_stand_in(seed):
+    """clips [B, T, 3, H, W] -> attributes [B, T, 5]: each frame's channel means, linearly."""
+    g = Graph(seed)
+    means = g.op("ReduceMean", ["clips"], axes=[3, 4], keepdims=0)
+    y = g.linear(means, 3, len(ATTRIBUTES), gain=1.0, bias=ATTRIBUTE_BIAS)
+    g.nodes.append(helper.make_node("Identity", [y], ["attributes"]))
+    return g.model(
+        [helper.make_tensor_value_info("clips", TensorProto.FLOAT, ["B", "T", 3, "H", "W"])],
+        [helper.make_tensor_value_info("attributes", TensorProto.FLOAT, ["B", "T", len(ATTRIBUTES)])],
+        "pair_stand_in",
+    )
+
+
 MODELS = {
     "encoder": encoder,
     "head_baseline": head_baseline,
@@ -279,6 +296,7 @@ def main():
     ap.add_argument("--out", required=True)
     ap.add_argument("--no-reference", action="store_true", help="models only, no onnxruntime outputs")
     ap.add_argument("--odd", action="store_true", help="also odd_uint8.onnx, for the tests of the contract checks")
+    ap.add_argument("--pairs", action="store_true", help="also pair_*.onnx, stand-ins of the two-frame models")
     ap.add_argument("--fixtures", action="store_true", help="only the unit tests' tiny models (tests/fixtures/models)")
     args = ap.parse_args()
     os.makedirs(args.out, exist_ok=True)
@@ -296,6 +314,9 @@ def main():
         print(f"{path}: {os.path.getsize(path) / 1e6:.1f} MB")
     if args.odd:
         onnx.save(odd_uint8(), os.path.join(args.out, "odd_uint8.onnx"))
+    if args.pairs:
+        for k, head in enumerate(["baseline", "gru", "lstm", "transformer"]):
+            onnx.save(pair_stand_in(20 + k), os.path.join(args.out, f"pair_{head}.onnx"))
 
 
 if __name__ == "__main__":

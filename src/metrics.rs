@@ -368,10 +368,14 @@ pub fn from_batch(b: &RecordBatch) -> Result<Vec<Row>, String> {
     let floats = |name: String| b.column_by_name(&name).and_then(|c| c.as_primitive_opt::<Float64Type>().cloned());
     let moments: Vec<_> = REGRESSIONS
         .iter()
-        .map(|&k| (floats(format!("label_mean_{}", METRICS[k].label)), floats(format!("label_m2_{}", METRICS[k].label))))
+        .map(|&k| {
+            (floats(format!("label_mean_{}", METRICS[k].label)), floats(format!("label_m2_{}", METRICS[k].label)))
+        })
         .collect();
-    let counts: Vec<_> =
-        TRUTH_COUNTS.iter().map(|c| b.column_by_name(c).and_then(|c| c.as_primitive_opt::<UInt64Type>().cloned())).collect();
+    let counts: Vec<_> = TRUTH_COUNTS
+        .iter()
+        .map(|c| b.column_by_name(c).and_then(|c| c.as_primitive_opt::<UInt64Type>().cloned()))
+        .collect();
     (0..b.num_rows())
         .map(|i| {
             let mut scores = Scores { frames: frames.value(i), ..Default::default() };

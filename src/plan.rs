@@ -99,7 +99,7 @@ pub fn json_schema() -> serde_json::Value {
         "properties": {"type": {"enum": names, "description": "The stage kind."}},
         "allOf": cases,
     });
-    json!({
+    let mut schema = json!({
         "$schema": "http://json-schema.org/draft-07/schema#",
         "title": "dashflow pipeline",
         "type": "object",
@@ -113,7 +113,38 @@ pub fn json_schema() -> serde_json::Value {
             "stages": {"type": "array", "items": stage, "description": "The stages, in order: each reads the drives or earlier stages' outputs."},
         },
         "definitions": g.take_definitions(true),
-    })
+    });
+    allow_env_vars(&mut schema);
+    schema
+}
+
+/// What a number or a boolean may also be written as: `${VAR}` or `${VAR:-default}`, expanded
+/// before the file is read.
+const ENV_PATTERN: &str = r"^\$\{[A-Za-z_][A-Za-z0-9_]*(:-[^}]*)?\}$";
+
+/// Every number and boolean of the schema also takes a `${VAR}` string (the file's variables are
+/// expanded in every scalar before it is read).
+fn allow_env_vars(v: &mut serde_json::Value) {
+    use serde_json::{Value, json};
+    match v {
+        Value::Object(map) => {
+            let scalar = |t: &Value| matches!(t.as_str(), Some("integer" | "number" | "boolean"));
+            let wrap = map.get("type").is_some_and(|t| scalar(t) || t.as_array().is_some_and(|a| a.iter().any(scalar)));
+            for x in map.values_mut() {
+                allow_env_vars(x);
+            }
+            if wrap {
+                let description = map.remove("description");
+                let original = Value::Object(std::mem::take(map));
+                map.insert("anyOf".into(), json!([original, {"type": "string", "pattern": ENV_PATTERN}]));
+                if let Some(d) = description {
+                    map.insert("description".into(), d);
+                }
+            }
+        }
+        Value::Array(items) => items.iter_mut().for_each(allow_env_vars),
+        _ => {}
+    }
 }
 
 /// A reference to a stage's output port: `stage` or `stage.port`.

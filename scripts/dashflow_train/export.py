@@ -9,6 +9,7 @@ equal PyTorch's within `TOLERANCE` of the outputs' scale (max |ort - torch| / ma
 """
 
 import os
+import warnings
 
 import numpy as np
 import torch
@@ -33,11 +34,20 @@ def _session(path):
 
 def _write(module, example, path, inp, out, dims):
     tmp = path + ".tmp"
+    # The exporter warns that a GRU or LSTM exported at batch size 1 may not run at another:
+    # its initial state is left out, which ONNX Runtime fills with zeros of any batch size (the
+    # tests run them at several).
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        _export(module, example, tmp, inp, out, dims)
+    os.replace(tmp, path)
+
+
+def _export(module, example, tmp, inp, out, dims):
     torch.onnx.export(
         module, (example,), tmp, input_names=[inp], output_names=[out],
         dynamic_axes={inp: dims, out: {k: v for k, v in dims.items() if k < 2}}, opset_version=OPSET, dynamo=False,
     )
-    os.replace(tmp, path)
 
 
 def _check(module, example, path, inp):

@@ -100,16 +100,17 @@ class Layer(nn.Module):
 
     def __init__(self, d, heads, ff):
         super().__init__()
-        self.heads = heads
+        self.heads, self.d = heads, d
+        self.scale = 1.0 / math.sqrt(d // heads)
         self.qkv, self.proj = nn.Linear(d, 3 * d), nn.Linear(d, d)
         self.ff = nn.Sequential(nn.Linear(d, ff), nn.ReLU(), nn.Linear(ff, d))
         self.norm1, self.norm2 = nn.LayerNorm(d), nn.LayerNorm(d)
 
     def forward(self, x):
-        b, t, d = x.shape
-        q, k, v = self.qkv(x).reshape(b, t, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
-        att = torch.softmax(q @ k.transpose(-1, -2) / math.sqrt(d // self.heads), dim=-1)
-        x = self.norm1(x + self.proj((att @ v).transpose(1, 2).reshape(b, t, d)))
+        b, t = x.shape[0], x.shape[1]
+        q, k, v = self.qkv(x).reshape(b, t, 3, self.heads, self.d // self.heads).permute(2, 0, 3, 1, 4).unbind(0)
+        att = torch.softmax(q @ k.transpose(-1, -2) * self.scale, dim=-1)
+        x = self.norm1(x + self.proj((att @ v).transpose(1, 2).reshape(b, t, self.d)))
         return self.norm2(x + self.ff(x))
 
 

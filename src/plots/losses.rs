@@ -90,7 +90,8 @@ fn figure(curves: &Curves, attribute: &str, path: &Path) -> Result<(), String> {
     let get = |split: &str| curves.get(&(attribute.to_string(), split.to_string()));
     let all = || ["validation", "train"].into_iter().filter_map(get).flat_map(|l| l.values().flatten());
     let x1 = all().map(|p| p.0).max().unwrap_or(1).max(2) as f64;
-    let (lo, hi) = all().map(|p| p.1).filter(|v| *v > 0.0).fold((f64::INFINITY, 0.0f64), |(a, b), v| (a.min(v), b.max(v)));
+    let (lo, hi) =
+        all().map(|p| p.1).filter(|v| *v > 0.0).fold((f64::INFINITY, 0.0f64), |(a, b), v| (a.min(v), b.max(v)));
     let (lo, hi) = if lo.is_finite() { (lo * 0.8, hi * 1.25) } else { (1e-3, 1.0) };
     let root = BitMapBackend::new(path, (crate::plots::FIGURE.0, crate::plots::FIGURE.1 + 120)).into_drawing_area();
     root.fill(&WHITE).map_err(|x| e(&x))?;
@@ -106,7 +107,9 @@ fn figure(curves: &Curves, attribute: &str, path: &Path) -> Result<(), String> {
     for (i, model) in models.iter().enumerate() {
         let c = PALETTE[i % PALETTE.len()];
         let pts = |split: &str| -> Vec<(f64, f64)> {
-            get(split).and_then(|l| l.get(*model)).map_or(Vec::new(), |p| p.iter().map(|&(x, y)| (x as f64, y.max(lo))).collect())
+            get(split)
+                .and_then(|l| l.get(*model))
+                .map_or(Vec::new(), |p| p.iter().map(|&(x, y)| (x as f64, y.max(lo))).collect())
         };
         chart
             .draw_series(LineSeries::new(pts("validation"), c.stroke_width(2)))
@@ -139,12 +142,17 @@ const PALETTE: [RGBColor; 8] = [
 /// Each model's last epoch per attribute, as Markdown, and the same as JSON.
 pub fn summary(curves: &Curves) -> (String, Value) {
     use std::fmt::Write;
-    let mut md = String::from("# Training losses\n\nLast epoch of each run and model: validation loss (training loss).\n");
+    let mut md =
+        String::from("# Training losses\n\nLast epoch of each run and model: validation loss (training loss).\n");
     let mut doc = serde_json::Map::new();
     let mut attributes: Vec<&String> = curves.keys().map(|(a, _)| a).collect();
     attributes.dedup();
     for attribute in attributes {
-        let _ = write!(md, "\n## {attribute}, {}\n\n| Model | Epochs | Validation | Training |\n|---|---:|---:|---:|\n", unit(attribute));
+        let _ = write!(
+            md,
+            "\n## {attribute}, {}\n\n| Model | Epochs | Validation | Training |\n|---|---:|---:|---:|\n",
+            unit(attribute)
+        );
         let get = |split: &str| curves.get(&(attribute.clone(), split.to_string()));
         let mut by_model = serde_json::Map::new();
         for (model, pts) in get("validation").into_iter().flatten() {
@@ -152,7 +160,10 @@ pub fn summary(curves: &Curves) -> (String, Value) {
             let train = get("train").and_then(|l| l.get(model)).and_then(|p| p.last().copied());
             let f = |p: Option<(i32, f64)>| p.map_or("–".to_string(), |p| format!("{:.4}", p.1));
             let _ = writeln!(md, "| {model} | {} | {} | {} |", last.map_or(0, |p| p.0), f(last), f(train));
-            by_model.insert(model.clone(), json!({"epochs": last.map(|p| p.0), "validation": last.map(|p| p.1), "train": train.map(|p| p.1)}));
+            by_model.insert(
+                model.clone(),
+                json!({"epochs": last.map(|p| p.0), "validation": last.map(|p| p.1), "train": train.map(|p| p.1)}),
+            );
         }
         doc.insert(attribute.clone(), Value::Object(by_model));
     }

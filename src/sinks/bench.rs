@@ -116,8 +116,10 @@ impl Report {
                 .and_then(|m| Some(reference?.0.scores(&self.cells.get(&key(m))?.1)))
                 .unwrap_or([None; 6]);
             for (k, m) in METRICS.iter().enumerate() {
-                let cells: Vec<String> =
-                    models.iter().map(|model| fmt(self.cells.get(&key(model)).and_then(|c| c.1.sums[k].value()))).collect();
+                let cells: Vec<String> = models
+                    .iter()
+                    .map(|model| fmt(self.cells.get(&key(model)).and_then(|c| c.1.sums[k].value())))
+                    .collect();
                 md.push_str(&format!("| {} | {} | {} |\n", m.title, cells.join(" | "), fmt(mean_scores[k])));
             }
             for (j, &k) in REGRESSIONS.iter().enumerate() {
@@ -150,13 +152,12 @@ impl Report {
             return String::new();
         }
         let split = self.splits().into_iter().flatten().find(|s| *s == "validation");
-        let mut md = format!(
-            "\n# Runs by model ({})\n",
-            split.map_or("all splits".to_string(), |s| format!("split `{s}`"))
-        );
+        let mut md =
+            format!("\n# Runs by model ({})\n", split.map_or("all splits".to_string(), |s| format!("split `{s}`")));
         let fmt = |v: Option<f64>| v.map_or("–".to_string(), |v| format!("{v:.3}"));
         let table = |title: &str, value: &dyn Fn(&str) -> Option<f64>| {
-            let mut t = format!("\n## {title}\n\n| Run | {} |\n|---|{}\n", heads.join(" | "), "---:|".repeat(heads.len()));
+            let mut t =
+                format!("\n## {title}\n\n| Run | {} |\n|---|{}\n", heads.join(" | "), "---:|".repeat(heads.len()));
             for run in &runs {
                 let cells: Vec<String> = heads.iter().map(|h| fmt(value(&format!("{run}/{h}")))).collect();
                 t.push_str(&format!("| {run} | {} |\n", cells.join(" | ")));
@@ -234,7 +235,10 @@ pub fn runs(specs: &[String]) -> Result<Report, String> {
         };
         let table = if folder.join("metrics").is_dir() { folder.join("metrics") } else { folder };
         if !table.is_dir() {
-            return Err(format!("{}: no metrics table (a benchmark run's output folder, or its metrics table)", table.display()));
+            return Err(format!(
+                "{}: no metrics table (a benchmark run's output folder, or its metrics table)",
+                table.display()
+            ));
         }
         report.add_run(&name, read(&table)?);
     }
@@ -345,7 +349,12 @@ mod tests {
         // The mean (50 km/h) scores 100 (km/h)^2 on the validation frames: skill 1 - 20 / 100.
         assert_eq!(r.skill("b1_lr1e-3/gru", Some("validation"), 0), Some(0.8));
         let md = r.markdown();
-        assert!(md.contains("## speed_kmh skill\n\n| Run | gru |\n|---|---:|\n| b1_lr1e-3 | 0.800 |\n| b2_lr1e-3 | 0.500 |"), "{md}");
+        assert!(
+            md.contains(
+                "## speed_kmh skill\n\n| Run | gru |\n|---|---:|\n| b1_lr1e-3 | 0.800 |\n| b2_lr1e-3 | 0.500 |"
+            ),
+            "{md}"
+        );
         assert_eq!(r.json()["splits"]["validation"]["b2_lr1e-3/gru"]["mean_predictor"]["mse_speed_kmh"], json!(100.0));
     }
 }

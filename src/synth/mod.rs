@@ -247,7 +247,13 @@ impl Trajectory {
 
     /// Straight on at one speed for `seconds`: no events.
     pub fn cruise(seconds: f64, rng: &mut Rng) -> Self {
-        Self { seconds, events: Vec::new(), cruise_kmh: rng.range(70.0, 110.0), profile: Vec::new(), curves: Vec::new() }
+        Self {
+            seconds,
+            events: Vec::new(),
+            cruise_kmh: rng.range(70.0, 110.0),
+            profile: Vec::new(),
+            curves: Vec::new(),
+        }
     }
 
     /// The events of [`Self::new`] over a speed that varies within the drive, with gentle

@@ -284,7 +284,12 @@ impl Renderer {
             let (f, cx) = (self.focal, w as f64 / 2.0);
             let half = (f * 0.15 / z).max(0.5);
             let xc = cx + self.bend(v, z) + f * side * 8.5 / z;
-            posts.push((xc, half, self.horizon - f * (POST_M - CAMERA_HEIGHT_M) / z, self.horizon + f * CAMERA_HEIGHT_M / z));
+            posts.push((
+                xc,
+                half,
+                self.horizon - f * (POST_M - CAMERA_HEIGHT_M) / z,
+                self.horizon + f * CAMERA_HEIGHT_M / z,
+            ));
         }
         self.posts = posts;
         assert_eq!(frame.len(), self.frame_bytes(), "I420 frame size");

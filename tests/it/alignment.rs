@@ -10,8 +10,14 @@ use crate::common::{dashflow, ok, root, write_pipeline};
 fn generate(fleet: &Path, seed: u64, drives: usize, cruise: bool) {
     let tmp = fleet.join(format!(".gen-{seed}"));
     let video = dashflow::synth::VideoSpec { width: 320, height: 192, fps: 10, file_seconds: 30 };
-    let cfg =
-        dashflow::synth::SynthConfig { drives, minutes: 1.5, seed, video: Some(video), script: if cruise { dashflow::synth::Script::Cruise } else { dashflow::synth::Script::Highway }, ..Default::default() };
+    let cfg = dashflow::synth::SynthConfig {
+        drives,
+        minutes: 1.5,
+        seed,
+        video: Some(video),
+        script: if cruise { dashflow::synth::Script::Cruise } else { dashflow::synth::Script::Highway },
+        ..Default::default()
+    };
     for d in dashflow::synth::generate(&tmp, &cfg).unwrap() {
         let name =
             format!("s{seed}{}_{}", if cruise { "_cruise" } else { "" }, d.file_name().unwrap().to_string_lossy());

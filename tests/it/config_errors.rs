@@ -54,7 +54,9 @@ fn shipped_pipelines_validate() {
             let mut cmd = dashflow();
             // synth_drives.yaml reads drives made by `dashflow synth`: make a small one.
             let tmp = tempfile::tempdir().unwrap();
-            if ["synth_drives.yaml", "dataset.yaml", "bench.yaml", "events.yaml"].contains(&name.as_str()) {
+            if ["synth_drives.yaml", "dataset.yaml", "bench.yaml", "bench_trained.yaml", "events.yaml"]
+                .contains(&name.as_str())
+            {
                 let drives = tmp.path().join("drives");
                 let video = dashflow::synth::VideoSpec { width: 160, height: 96, fps: 10, file_seconds: 5 };
                 let cfg =
@@ -63,6 +65,9 @@ fn shipped_pipelines_validate() {
                 cmd.env("DASHFLOW_SYNTH", &drives).env("DASHFLOW_OUT", tmp.path().join("out"));
                 // bench.yaml opens its models (scripts/make_models.py's) when it is validated.
                 cmd.env("DASHFLOW_MODELS", crate::infer::models());
+                // bench_trained.yaml opens trained models: the reference models and the
+                // two-frame stand-ins have their contracts.
+                cmd.env("DASHFLOW_FRAME_MODELS", crate::infer::models());
             }
             let out = cmd.arg("validate").arg(&p).output().unwrap();
             assert!(out.status.success(), "{}: {}", p.display(), String::from_utf8_lossy(&out.stderr));

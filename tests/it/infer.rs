@@ -16,7 +16,12 @@ pub fn models() -> &'static Path {
     MODELS.get_or_init(|| {
         let dir = std::env::temp_dir().join(format!("dashflow-models-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
-        ok(Command::new("python3").arg(root().join("scripts/make_models.py")).arg("--out").arg(&dir).arg("--odd"));
+        ok(Command::new("python3")
+            .arg(root().join("scripts/make_models.py"))
+            .arg("--out")
+            .arg(&dir)
+            .arg("--odd")
+            .arg("--pairs"));
         dir
     })
 }

@@ -17,7 +17,8 @@ use crate::common::{dashflow, ok, root};
 /// it; under CI, whose set-up always makes it, a missing one fails.
 fn venv_python() -> Option<PathBuf> {
     let py = root().join(".venv-train/bin/python");
-    let works = py.is_file() && Command::new(&py).args(["-c", "import torch, onnxruntime"]).status().is_ok_and(|s| s.success());
+    let works =
+        py.is_file() && Command::new(&py).args(["-c", "import torch, onnxruntime"]).status().is_ok_and(|s| s.success());
     if works {
         Some(py)
     } else if std::env::var_os("CI").is_some() {
@@ -83,12 +84,13 @@ fn a_tiny_model_learns_from_generated_drives_and_the_benchmark_agrees() {
     let val = &report["splits"]["validation"];
     assert!(val.is_object(), "no validation split scored: {text}");
     // The best head beats the mean predictor by a margin.
-    let best = |key: &str| {
-        val.as_object().unwrap().values().filter_map(|m| m[key].as_f64()).fold(f64::NEG_INFINITY, f64::max)
-    };
+    let best =
+        |key: &str| val.as_object().unwrap().values().filter_map(|m| m[key].as_f64()).fold(f64::NEG_INFINITY, f64::max);
     let (present, yaw, distance) =
         (best("accuracy_lead_present"), best("skill_yaw_rate_dps"), best("skill_lead_distance_m"));
-    eprintln!("best on validation: lead present accuracy {present:.3}, yaw rate skill {yaw:.3}, lead distance skill {distance:.3}");
+    eprintln!(
+        "best on validation: lead present accuracy {present:.3}, yaw rate skill {yaw:.3}, lead distance skill {distance:.3}"
+    );
     assert!(present >= 0.95, "lead present accuracy {present}\n{text}");
     assert!(yaw >= 0.5 && distance >= 0.5, "yaw rate skill {yaw}, lead distance skill {distance}\n{text}");
     // The benchmark's validation MSEs are the training script's own, within 1 %.
@@ -96,7 +98,10 @@ fn a_tiny_model_learns_from_generated_drives_and_the_benchmark_agrees() {
         for (model, scores) in models["models"].as_object().unwrap() {
             for key in ["mse_speed_kmh", "mse_yaw_rate_dps", "mse_lead_distance_m", "mse_lead_rel_speed_kmh"] {
                 let (mine, theirs) = (scores[key].as_f64().unwrap(), val[model][key].as_f64().unwrap());
-                assert!((mine - theirs).abs() <= 0.01 * theirs, "{run} {model} {key}: training {mine}, benchmark {theirs}");
+                assert!(
+                    (mine - theirs).abs() <= 0.01 * theirs,
+                    "{run} {model} {key}: training {mine}, benchmark {theirs}"
+                );
                 let n = format!("n_{}", &key[4..]);
                 assert_eq!(scores[&n], val[model][&n], "{run} {model}: the same frames scored");
             }
@@ -118,8 +123,14 @@ fn a_tiny_model_learns_from_generated_drives_and_the_benchmark_agrees() {
         .arg("--out")
         .arg(&train)
         .args(["--epochs", "7", "--encoders", "frame", "--no-export"]));
-    assert!(more.contains("resumed after epoch 6") && more.contains("epoch 7/7") && !more.contains("epoch 1/7"), "{more}");
+    assert!(
+        more.contains("resumed after epoch 6") && more.contains("epoch 7/7") && !more.contains("epoch 1/7"),
+        "{more}"
+    );
     // Two runs scored together: the paper's layout, a row per run.
-    let text = ok(dashflow().arg("bench-report").arg(format!("b2_lr3e-3={}", bench.display())).arg(format!("again={}", bench.display())));
+    let text = ok(dashflow()
+        .arg("bench-report")
+        .arg(format!("b2_lr3e-3={}", bench.display()))
+        .arg(format!("again={}", bench.display())));
     assert!(text.contains("## speed_kmh skill\n\n| Run | baseline | gru |"), "{text}");
 }
