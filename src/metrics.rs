@@ -462,7 +462,12 @@ mod tests {
             lead_rel_speed_kmh: present.then_some(-5.0),
             lead_rel_speed_class: class,
         };
-        let p = Prediction { speed_kmh: Some(12.0), lead_present_logit: Some(1.0), ..Default::default() };
+        let p = Prediction {
+            speed_kmh: Some(12.0),
+            lead_present_logit: Some(1.0),
+            lead_rel_speed_kmh: Some(0.0),
+            ..Default::default()
+        };
         let (mut train, mut val) = (Scores::default(), Scores::default());
         for v in [10.0, 20.0, 30.0] {
             train.add(&t(v, false, None), &p, 2.0);
