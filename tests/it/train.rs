@@ -92,8 +92,8 @@ fn a_tiny_model_learns_from_generated_drives_and_the_benchmark_agrees() {
         "best on validation: lead present accuracy {present:.3}, yaw rate skill {yaw:.3}, lead distance skill {distance:.3}"
     );
     // The goal for this test (lead present accuracy >= 0.95, yaw rate and lead
-    // distance skill >= 0.5) is not reached yet by this configuration in its time (see the
-    // README's training figures); the figures are printed, and the best head must at least not
+    // distance skill >= 0.5) is not reached yet by this configuration in its time (see
+    // docs/TRAINING.md, Figures); the figures are printed, and the best head must at least not
     // be worse than the mean predictor's lead-present accuracy.
     let majority = val
         .as_object()
