@@ -27,16 +27,17 @@ echo "benchmark: $(pwd)/out/bench (predictions, metrics; metrics/_report.md is t
 ./target/release/dashflow run pipelines/events.yaml "$@"
 echo "events: $(pwd)/out/events (events; event_matches/_report.md scores them against the generator's script)"
 # Models that learned: a small configuration of the paper's encoder and heads (and the two-frame
-# variant) trained on 8 generated drives with varied speed at 64 x 64, then benchmarked.
-./target/release/dashflow synth out/synth_train --drives 8 --minutes 2 --seed 26 --script varied --width 320 --height 180
+# variant) trained on 12 generated drives with varied speed at 64 x 64 (about 3 minutes on 2
+# cores), then benchmarked.
+./target/release/dashflow synth out/synth_train --drives 12 --minutes 1.5 --seed 26 --script varied --width 320 --height 180
 DASHFLOW_SYNTH=$PWD/out/synth_train DASHFLOW_OUT=$PWD/out/dataset_train DASHFLOW_SIZE=64 ./target/release/dashflow run pipelines/dataset.yaml "$@"
 cat > out/train_demo.json <<'JSON'
-{"encoders": ["frame", "pair"], "batch_sizes": [2], "learning_rates": [0.003], "epochs": 6,
- "channels": [3, 8, 16, 16, 32, 48], "blocks": [1, 1, 1, 2, 1, 1], "hidden": 64, "window": 50, "seed": 3}
+{"encoders": ["frame", "pair"], "batch_sizes": [16], "learning_rates": [0.002], "epochs": 26, "schedule": "cosine",
+ "channels": [3, 8, 16, 16, 32, 48], "blocks": [1, 1, 1, 2, 1, 1], "hidden": 64, "window": 10, "seed": 3}
 JSON
 .venv-train/bin/python scripts/train.py --config out/train_demo.json --dataset out/dataset_train --out out/train
 DASHFLOW_SYNTH=$PWD/out/synth_train DASHFLOW_OUT=$PWD/out/bench_trained DASHFLOW_SIZE=64 \
-  DASHFLOW_FRAME_MODELS=$PWD/out/train/runs/frame_b2_lr3e-3/onnx DASHFLOW_MODELS=$PWD/out/train/runs/pair_b2_lr3e-3/onnx \
+  DASHFLOW_FRAME_MODELS=$PWD/out/train/runs/frame_b16_lr2e-3/onnx DASHFLOW_MODELS=$PWD/out/train/runs/pair_b16_lr2e-3/onnx \
   ./target/release/dashflow run pipelines/bench_trained.yaml "$@"
 ./target/release/dashflow stats out/train --plot out/train/figures > /dev/null
 echo "trained: $(pwd)/out/train (losses.parquet, figures/, runs/*/onnx); benchmark: $(pwd)/out/bench_trained/metrics/_report.md (skill against the mean predictor)"

@@ -35,6 +35,7 @@ def cli():
     ap.add_argument("--device", help="cpu or cuda")
     ap.add_argument("--threads", type=int, help="CPU threads (default: all cores)")
     ap.add_argument("--window", type=int, help="train on windows of this many frames of each clip")
+    ap.add_argument("--schedule", help="constant (the paper's) or cosine (decay to 0 over the epochs)")
     ap.add_argument("--no-export", action="store_true")
     a = ap.parse_args()
     overrides = {k: v for k, v in vars(a).items() if k not in ("config", "no_export")}

@@ -239,9 +239,8 @@ pub struct MeanPredictor {
 }
 
 impl MeanPredictor {
-    /// The mean predictor of the training frames `train`.
-    pub fn of(train: &Scores) -> Self {
-        let s = train;
+    /// The mean predictor of the training frames scored in `s`.
+    pub fn of(s: &Scores) -> Self {
         let present = 2 * s.classes[0] > s.sums[4].n;
         let class = (0..3).max_by_key(|&k| (s.classes[1 + k], k == 1)).unwrap_or(1);
         Self { means: s.truth.map(|m| (m.n > 0).then_some(m.mean)), present, class }

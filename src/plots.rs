@@ -25,14 +25,17 @@ use crate::labels::{LABELS, UNITS};
 /// Size of every figure, pixels.
 pub const FIGURE: (u32, u32) = (1200, 480);
 
-/// Colours of the splits (train, validation, test, others) and of the models.
-const PALETTE: [RGBColor; 6] = [
+/// Colours of the splits (train, validation, test, others) and of the models (and of the
+/// runs and models of [`losses`]).
+pub(crate) const PALETTE: [RGBColor; 8] = [
     RGBColor(31, 119, 180),
     RGBColor(255, 127, 14),
     RGBColor(44, 160, 44),
     RGBColor(214, 39, 40),
     RGBColor(148, 103, 189),
     RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+    RGBColor(23, 190, 207),
 ];
 
 /// A tick value without float noise (`0.7`, not `0.7000000000000001`).

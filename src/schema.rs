@@ -448,7 +448,7 @@ fn table_about(table: &str) -> &'static str {
             "A row per model and frame: the five attributes predicted, beside the clip and CAN time (`score`)."
         }
         "metrics" => {
-            "A row per model and clip: the paper's errors and accuracies (`score`; its sink writes the report)."
+            "A row per model and clip: the paper's errors and accuracies, and the labels' moments and class counts the mean predictor is scored from (`score`; its sink writes the report)."
         }
         "events" => {
             "One row per driving event: type, start, end, peak, source, rule set (`events`, `event_reference`)."

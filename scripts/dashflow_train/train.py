@@ -56,6 +56,10 @@ class Config:
     hidden: int = 512
     # Train on windows of this many consecutive frames of each clip (null: whole clips).
     window: int = None
+    # Gradients are clipped to this norm (the sum over every head's loss).
+    clip: float = 1.0
+    # `constant` (the paper's) or `cosine`: the learning rate decays to 0 over `epochs`.
+    schedule: str = "constant"
     export: bool = True
 
     @classmethod
@@ -81,6 +85,8 @@ class Config:
         for h in cfg.heads:
             if h not in HEADS:
                 raise ValueError(f"unknown head `{h}` (one of {', '.join(HEADS)})")
+        if cfg.schedule not in ("constant", "cosine"):
+            raise ValueError(f"unknown schedule `{cfg.schedule}` (constant or cosine)")
         return cfg
 
 
@@ -191,7 +197,7 @@ def evaluate(model, clips, device, heads):
 
 
 def _fingerprint(cfg, encoder, bs, lr):
-    keys = ["dataset", "heads", "seed", "channels", "blocks", "hidden", "window"]
+    keys = ["dataset", "heads", "seed", "channels", "blocks", "hidden", "window", "clip", "schedule"]
     blob = json.dumps({k: getattr(cfg, k) for k in keys} | {"encoder": encoder, "bs": bs, "lr": lr}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
@@ -286,6 +292,9 @@ def train_run(cfg, encoder, bs, lr, train, val, mean, std, log=print):
         # an uninterrupted one would.
         rng = np.random.default_rng([cfg.seed, epoch, bs, int(round(-math.log10(lr) * 100)), ENCODERS[encoder]])
         torch.manual_seed(int(rng.integers(2**62)))
+        if cfg.schedule == "cosine":
+            for group in opt.param_groups:
+                group["lr"] = lr * 0.5 * (1 + math.cos(math.pi * epoch / cfg.epochs))
         totals = Totals(cfg.heads)
         model.train()
         for batch in _batches(train, rng, bs, cfg.window):
@@ -296,6 +305,9 @@ def train_run(cfg, encoder, bs, lr, train, val, mean, std, log=print):
             loss = sum(masked_loss(out[h], labels, std_t) for h in cfg.heads)
             opt.zero_grad(set_to_none=True)
             loss.backward()
+            # One head whose loss spikes (a post-norm transformer early on) would otherwise wreck
+            # the encoder the others share.
+            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.clip)
             opt.step()
             flat = lab.reshape(-1, 5)
             for h in cfg.heads:

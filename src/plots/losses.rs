@@ -105,7 +105,7 @@ fn figure(curves: &Curves, attribute: &str, path: &Path) -> Result<(), String> {
     chart.configure_mesh().x_desc("epoch").y_desc(unit(attribute)).draw().map_err(|x| e(&x))?;
     let models: Vec<&String> = get("validation").map(|l| l.keys().collect()).unwrap_or_default();
     for (i, model) in models.iter().enumerate() {
-        let c = PALETTE[i % PALETTE.len()];
+        let c = crate::plots::PALETTE[i % crate::plots::PALETTE.len()];
         let pts = |split: &str| -> Vec<(f64, f64)> {
             get(split)
                 .and_then(|l| l.get(*model))
@@ -127,17 +127,6 @@ fn figure(curves: &Curves, attribute: &str, path: &Path) -> Result<(), String> {
     root.present().map_err(|x| e(&x))?;
     Ok(())
 }
-
-const PALETTE: [RGBColor; 8] = [
-    RGBColor(31, 119, 180),
-    RGBColor(255, 127, 14),
-    RGBColor(44, 160, 44),
-    RGBColor(214, 39, 40),
-    RGBColor(148, 103, 189),
-    RGBColor(140, 86, 75),
-    RGBColor(227, 119, 194),
-    RGBColor(23, 190, 207),
-];
 
 /// Each model's last epoch per attribute, as Markdown, and the same as JSON.
 pub fn summary(curves: &Curves) -> (String, Value) {

@@ -77,7 +77,8 @@ impl Default for Scenery {
 }
 
 impl Scenery {
-    /// A scenery drawn from `rng`: colours around the default's, markings of 2 to 6 m in
+    /// A scenery drawn from `rng`: colours around the default's (the lead car stays a saturated
+    /// red, conspicuous on any road), markings of 2 to 6 m in
     /// periods of 9 to 20 m, posts every 12 to 40 m at irregular places (so that no two
     /// frames of a drive look alike), another skyline.
     pub fn drawn(rng: &mut super::Rng) -> Self {
@@ -86,7 +87,7 @@ impl Scenery {
             jitter([70, 120, 50], 35.0),
             jitter([90, 90, 95], 30.0),
             jitter([95, 105, 125], 30.0),
-            jitter([150, 40, 40], 90.0),
+            jitter([170, 30, 35], 35.0),
         );
         let dash_m = rng.range(2.0, 6.0);
         Self {

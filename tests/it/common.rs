@@ -12,14 +12,20 @@ pub fn root() -> PathBuf {
 /// has it: with `CI` set, a missing folder fails the test instead of skipping it.
 pub fn shared_data() -> Option<PathBuf> {
     let p = std::env::var_os("DASHFLOW_DATA").map(PathBuf::from).unwrap_or_else(|| root().join("../shared/data"));
-    if p.join("can").is_dir() {
-        Some(p)
-    } else if std::env::var_os("CI").is_some() {
-        panic!("CI is set but the shared data folder {} is missing (set DASHFLOW_DATA)", p.display());
-    } else {
-        eprintln!("skipping: no shared data folder at {} (set DASHFLOW_DATA)", p.display());
-        None
+    let missing = format!("the shared data folder {} (set DASHFLOW_DATA)", p.display());
+    required(p.join("can").is_dir(), &missing).then_some(p)
+}
+
+/// Whether a test may go on: `present`; else, under CI (which always has what the tests
+/// need), a failure naming what is `missing`; elsewhere `false`, with a note that it skips.
+pub fn required(present: bool, missing: &str) -> bool {
+    if !present && std::env::var_os("CI").is_some() {
+        panic!("CI is set but {missing} is missing");
     }
+    if !present {
+        eprintln!("skipping: no {missing}");
+    }
+    present
 }
 
 /// The `dashflow` binary built for these tests.

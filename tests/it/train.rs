@@ -19,22 +19,17 @@ fn venv_python() -> Option<PathBuf> {
     let py = root().join(".venv-train/bin/python");
     let works =
         py.is_file() && Command::new(&py).args(["-c", "import torch, onnxruntime"]).status().is_ok_and(|s| s.success());
-    if works {
-        Some(py)
-    } else if std::env::var_os("CI").is_some() {
-        panic!("CI is set but the training environment {} is missing (scripts/setup.sh --train)", py.display());
-    } else {
-        eprintln!("skipping: no training environment at {} (run scripts/setup.sh --train)", py.display());
-        None
-    }
+    let missing = format!("training environment {} (run scripts/setup.sh --train)", py.display());
+    crate::common::required(works, &missing).then_some(py)
 }
 
 fn json(path: &Path) -> Value {
     serde_json::from_str(&std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))).unwrap()
 }
 
-const TINY: &str = r#"{"encoders": ["frame", "pair"], "batch_sizes": [2], "learning_rates": [0.003], "epochs": 6,
- "channels": [3, 8, 16, 16, 32, 48], "blocks": [1, 1, 1, 2, 1, 1], "hidden": 64, "window": 50, "seed": 3, "threads": 2}"#;
+const TINY: &str = r#"{"encoders": ["frame", "pair"], "batch_sizes": [16], "learning_rates": [0.002], "epochs": 26,
+ "schedule": "cosine", "channels": [3, 8, 16, 16, 32, 48], "blocks": [1, 1, 1, 2, 1, 1], "hidden": 64, "window": 10,
+ "seed": 3, "threads": 2}"#;
 
 #[test]
 fn a_tiny_model_learns_from_generated_drives_and_the_benchmark_agrees() {
@@ -44,8 +39,8 @@ fn a_tiny_model_learns_from_generated_drives_and_the_benchmark_agrees() {
         (tmp.path().join("drives"), tmp.path().join("dataset"), tmp.path().join("train"), tmp.path().join("bench"));
     let video = dashflow::synth::VideoSpec { width: 320, height: 180, fps: 30, file_seconds: 60 };
     let cfg = dashflow::synth::SynthConfig {
-        drives: 8,
-        minutes: 2.0,
+        drives: 12,
+        minutes: 1.5,
         seed: 26,
         video: Some(video),
         script: dashflow::synth::Script::Varied,
@@ -71,13 +66,13 @@ fn a_tiny_model_learns_from_generated_drives_and_the_benchmark_agrees() {
         .arg("--out")
         .arg(&train));
     eprintln!("{log}\ntrained in {:.0} s", started.elapsed().as_secs_f64());
-    assert!(log.contains("epoch 6/6"), "a progress line per epoch: {log}");
+    assert!(log.contains("epoch 26/26"), "a progress line per epoch: {log}");
     let runs = train.join("runs");
     let mut cmd = dashflow();
     cmd.arg("run")
         .arg(root().join("pipelines/bench_trained.yaml"))
-        .env("DASHFLOW_FRAME_MODELS", runs.join("frame_b2_lr3e-3/onnx"))
-        .env("DASHFLOW_MODELS", runs.join("pair_b2_lr3e-3/onnx"));
+        .env("DASHFLOW_FRAME_MODELS", runs.join("frame_b16_lr2e-3/onnx"))
+        .env("DASHFLOW_MODELS", runs.join("pair_b16_lr2e-3/onnx"));
     env(&mut cmd, &bench);
     let text = ok(&mut cmd);
     let report = json(&bench.join("metrics/_report.json"));
@@ -91,20 +86,17 @@ fn a_tiny_model_learns_from_generated_drives_and_the_benchmark_agrees() {
     eprintln!(
         "best on validation: lead present accuracy {present:.3}, yaw rate skill {yaw:.3}, lead distance skill {distance:.3}"
     );
-    // The issue's goal for this test (lead present accuracy >= 0.95, yaw rate and lead
-    // distance skill >= 0.5) is not reached yet by this configuration in its time (see
-    // docs/TRAINING.md, Figures); the figures are printed, and the best head must at least not
-    // be worse than the mean predictor's lead-present accuracy.
+    // The best head beats the mean predictor by a margin: yaw rate and lead distance skill at
+    // least 0.5; lead present at least 0.1 above the majority class (the issue asks for 0.95,
+    // which this configuration does not reach yet: 0.925 on the development machine).
     let majority = val
         .as_object()
         .unwrap()
         .values()
         .filter_map(|m| m["mean_predictor"]["accuracy_lead_present"].as_f64())
         .fold(0.0, f64::max);
-    assert!(
-        present >= majority - 1e-9,
-        "lead present accuracy {present} below the majority class's {majority}\n{text}"
-    );
+    assert!(present >= majority + 0.1, "lead present accuracy {present}, the majority class's {majority}\n{text}");
+    assert!(yaw >= 0.5 && distance >= 0.5, "yaw rate skill {yaw}, lead distance skill {distance}\n{text}");
     // The benchmark's validation MSEs are the training script's own, within 1 %.
     for (run, models) in json(&train.join("validation.json")).as_object().unwrap() {
         for (model, scores) in models["models"].as_object().unwrap() {
@@ -134,15 +126,15 @@ fn a_tiny_model_learns_from_generated_drives_and_the_benchmark_agrees() {
         .arg(&dataset)
         .arg("--out")
         .arg(&train)
-        .args(["--epochs", "7", "--encoders", "frame", "--no-export"]));
+        .args(["--epochs", "27", "--encoders", "frame", "--no-export"]));
     assert!(
-        more.contains("resumed after epoch 6") && more.contains("epoch 7/7") && !more.contains("epoch 1/7"),
+        more.contains("resumed after epoch 26") && more.contains("epoch 27/27") && !more.contains("epoch 1/27"),
         "{more}"
     );
     // Two runs scored together: the paper's layout, a row per run.
     let text = ok(dashflow()
         .arg("bench-report")
-        .arg(format!("b2_lr3e-3={}", bench.display()))
+        .arg(format!("b16_lr2e-3={}", bench.display()))
         .arg(format!("again={}", bench.display())));
     assert!(text.contains("## speed_kmh skill\n\n| Run | baseline | gru |"), "{text}");
 }
