@@ -53,8 +53,17 @@ pub fn stage_nodes(path: &Path) -> Result<Vec<Node>, String> {
 /// The JSON Schema (draft 07) of a pipeline file, from the configuration types themselves:
 /// the top-level keys, the `drives` and `output` sections, and per stage kind (selected by
 /// `type`) its keys with their types, defaults and allowed values. What `dashflow
-/// pipeline-schema` prints, for editors' YAML language servers.
+/// pipeline-schema` prints, for editors' YAML language servers: [`types_schema`], where every
+/// number and boolean also takes a `${VAR}` string.
 pub fn json_schema() -> serde_json::Value {
+    let mut schema = types_schema();
+    allow_env_vars(&mut schema);
+    schema
+}
+
+/// The schema of the configuration types as they are read, after `${VAR}` expansion (what the
+/// reference in docs/PIPELINES.md describes).
+pub fn types_schema() -> serde_json::Value {
     use serde_json::{Value, json};
     let mut g = schemars::generate::SchemaSettings::draft07().into_generator();
     let mut drives = g.subschema_for::<DrivesSpec>().to_value();
@@ -99,7 +108,7 @@ pub fn json_schema() -> serde_json::Value {
         "properties": {"type": {"enum": names, "description": "The stage kind."}},
         "allOf": cases,
     });
-    let mut schema = json!({
+    json!({
         "$schema": "http://json-schema.org/draft-07/schema#",
         "title": "dashflow pipeline",
         "type": "object",
@@ -113,9 +122,7 @@ pub fn json_schema() -> serde_json::Value {
             "stages": {"type": "array", "items": stage, "description": "The stages, in order: each reads the drives or earlier stages' outputs."},
         },
         "definitions": g.take_definitions(true),
-    });
-    allow_env_vars(&mut schema);
-    schema
+    })
 }
 
 /// What a number or a boolean may also be written as: `${VAR}` or `${VAR:-default}`, expanded
@@ -134,12 +141,15 @@ fn allow_env_vars(v: &mut serde_json::Value) {
                 allow_env_vars(x);
             }
             if wrap {
-                let description = map.remove("description");
-                let original = Value::Object(std::mem::take(map));
-                map.insert("anyOf".into(), json!([original, {"type": "string", "pattern": ENV_PATTERN}]));
-                if let Some(d) = description {
-                    map.insert("description".into(), d);
+                // The type and its bounds become the first choice; what describes the key
+                // (description, default, title) stays beside the choices.
+                let mut typed = serde_json::Map::new();
+                for key in ["type", "format", "minimum", "maximum", "exclusiveMinimum", "exclusiveMaximum", "enum"] {
+                    if let Some(v) = map.remove(key) {
+                        typed.insert(key.into(), v);
+                    }
                 }
+                map.insert("anyOf".into(), json!([typed, {"type": "string", "pattern": ENV_PATTERN}]));
             }
         }
         Value::Array(items) => items.iter_mut().for_each(allow_env_vars),

@@ -100,7 +100,6 @@ impl Report {
         if let Some((_, false)) = reference {
             md.push_str("\nNo training split was scored: the mean predictor is the mean of all scored frames.\n");
         }
-        let fmt = |v: Option<f64>| v.map_or("–".to_string(), |v| format!("{v:.3}"));
         for split in self.splits() {
             let key = |m: &str| (m.to_string(), split.map(String::from));
             let (clips, frames) =
@@ -118,12 +117,12 @@ impl Report {
             for (k, m) in METRICS.iter().enumerate() {
                 let cells: Vec<String> = models
                     .iter()
-                    .map(|model| fmt(self.cells.get(&key(model)).and_then(|c| c.1.sums[k].value())))
+                    .map(|model| cell(self.cells.get(&key(model)).and_then(|c| c.1.sums[k].value())))
                     .collect();
-                md.push_str(&format!("| {} | {} | {} |\n", m.title, cells.join(" | "), fmt(mean_scores[k])));
+                md.push_str(&format!("| {} | {} | {} |\n", m.title, cells.join(" | "), cell(mean_scores[k])));
             }
             for (j, &k) in REGRESSIONS.iter().enumerate() {
-                let cells: Vec<String> = models.iter().map(|model| fmt(self.skill(model, split, j))).collect();
+                let cells: Vec<String> = models.iter().map(|model| cell(self.skill(model, split, j))).collect();
                 md.push_str(&format!("| {} skill | {} | 0 |\n", METRICS[k].label, cells.join(" | ")));
             }
         }
@@ -143,7 +142,6 @@ impl Report {
         let models = self.models();
         let mut runs: Vec<&str> = models.iter().filter_map(|m| m.split_once('/').map(|p| p.0)).collect();
         let mut heads: Vec<&str> = models.iter().filter_map(|m| m.split_once('/').map(|p| p.1)).collect();
-        runs.dedup();
         runs.sort();
         runs.dedup();
         heads.sort();
@@ -154,19 +152,18 @@ impl Report {
         let split = self.splits().into_iter().flatten().find(|s| *s == "validation");
         let mut md =
             format!("\n# Runs by model ({})\n", split.map_or("all splits".to_string(), |s| format!("split `{s}`")));
-        let fmt = |v: Option<f64>| v.map_or("–".to_string(), |v| format!("{v:.3}"));
         let table = |title: &str, value: &dyn Fn(&str) -> Option<f64>| {
             let mut t =
                 format!("\n## {title}\n\n| Run | {} |\n|---|{}\n", heads.join(" | "), "---:|".repeat(heads.len()));
             for run in &runs {
-                let cells: Vec<String> = heads.iter().map(|h| fmt(value(&format!("{run}/{h}")))).collect();
+                let cells: Vec<String> = heads.iter().map(|h| cell(value(&format!("{run}/{h}")))).collect();
                 t.push_str(&format!("| {run} | {} |\n", cells.join(" | ")));
             }
             t
         };
-        let cell = |model: &str| self.cells.get(&(model.to_string(), split.map(String::from)));
+        let scores = |model: &str| self.cells.get(&(model.to_string(), split.map(String::from)));
         for (k, m) in METRICS.iter().enumerate() {
-            md.push_str(&table(m.title, &|model| cell(model).and_then(|c| c.1.sums[k].value())));
+            md.push_str(&table(m.title, &|model| scores(model).and_then(|c| c.1.sums[k].value())));
         }
         for (j, &k) in REGRESSIONS.iter().enumerate() {
             md.push_str(&table(&format!("{} skill", METRICS[k].label), &|model| self.skill(model, split, j)));
@@ -205,6 +202,11 @@ impl Report {
         }
         json!({"models": self.models(), "splits": splits})
     }
+}
+
+/// A score in a table: three decimals, or a dash where there is none.
+fn cell(v: Option<f64>) -> String {
+    v.map_or("–".to_string(), |v| format!("{v:.3}"))
 }
 
 /// Reads the clip rows of the metrics table at `table`.
