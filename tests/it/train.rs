@@ -54,6 +54,13 @@ fn a_tiny_model_learns_from_generated_drives_and_the_benchmark_agrees() {
     cmd.arg("run").arg(root().join("pipelines/dataset.yaml"));
     env(&mut cmd, &dataset);
     ok(&mut cmd);
+    // The PyTorch `Dataset` of docs/DATASET.md, from the training module: a clip's frames and
+    // labels as the dataset holds them.
+    let item = ok(Command::new(&py).env("PYTHONPATH", root().join("scripts")).arg("-c").arg(
+        "import sys; from dashflow_train.data import torch_dataset; d = torch_dataset()(sys.argv[1], 'validation', augmented=False); \
+         v, l, c = d[0]; print(len(d), tuple(v.shape), str(v.dtype), tuple(l.shape), c)",
+    ).arg(&dataset));
+    assert!(item.contains("(200, 3, 64, 64) torch.uint8 (200, 5)"), "{item}");
     let config = tmp.path().join("tiny.json");
     std::fs::write(&config, TINY).unwrap();
     let started = std::time::Instant::now();
