@@ -182,9 +182,9 @@ fn run_sample(file: &Path, d: &DrivePlan, seconds: f64) -> Result<Sample, String
     let _ = std::fs::remove_dir_all(&tmp);
     let summary = summary.map_err(|e| format!("the sample run over {} failed: {e}", d.drive))?;
     let rows = summary
-        .stats
+        .tables
         .iter()
-        .filter_map(|(k, v)| k.strip_prefix("rows/").map(|t| (t.to_string(), *v)))
+        .map(|(t, (rows, _))| (t.clone(), *rows))
         .filter(|(t, _)| t != "quarantine")
         .collect();
     let problems = summary

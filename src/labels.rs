@@ -290,6 +290,21 @@ pub fn rel_speed_class(rel_kmh: Option<f64>, threshold: f64) -> Option<&'static 
     })
 }
 
+/// A label column's values as `f64`, whatever its numeric type: the dataset builder writes
+/// labels as `Float64`, `infer` its outputs as `Float32`, and a table may hold either under a
+/// label's name. `lead_present` is read as 0 / 1, and only when it is boolean. `None` for a
+/// column of another type, which is then not that label (and is not described as one).
+pub fn label_values(label: &str, col: &arrow::array::ArrayRef) -> Option<arrow::array::Float64Array> {
+    use arrow::datatypes::DataType;
+    let t = col.data_type();
+    let ok = if label == "lead_present" { *t == DataType::Boolean } else { t.is_numeric() };
+    if !ok {
+        return None;
+    }
+    let f = arrow::compute::cast(col, &DataType::Float64).ok()?;
+    Some(f.as_primitive::<arrow::datatypes::Float64Type>().clone())
+}
+
 /// The label columns added to a table of instants: the five labels, the lead relative-speed
 /// class, the time to each label's nearest sample, and whether the row has every label.
 pub fn label_fields() -> Vec<arrow::datatypes::Field> {

@@ -2,6 +2,7 @@
 
 pub mod can;
 pub mod clock;
+pub mod commit;
 pub mod config;
 pub mod drive;
 pub mod engine;

@@ -67,6 +67,10 @@ struct IncrementalArgs {
     /// Keep the output of drives whose input files are gone (default: removed).
     #[arg(long)]
     keep_missing: bool,
+    /// When another run is writing the output: wait for it to end (default: exit at once with
+    /// status 3).
+    #[arg(long)]
+    wait: bool,
 }
 
 impl IncrementalArgs {
@@ -445,6 +449,7 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
             }
         },
         Cmd::Run { pipeline, workers, processes, process, hostfile, cores, incremental } => {
+            let wait_for_lock = incremental.wait;
             let p = match dashflow::plan::load(&pipeline) {
                 Ok(p) => p,
                 Err(d) => {
@@ -490,6 +495,7 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
                 progress: Some(progress.clone()),
                 manifest: Some(incremental.options()),
                 stop: stop_on_signals()?,
+                wait_for_lock,
                 ..Default::default()
             };
             let shown = dashflow::progress::spawn(progress.clone(), display);
@@ -498,11 +504,17 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
             if let Some(h) = shown {
                 let _ = h.join();
             }
-            let summary = summary.context("run failed")?;
+            let summary = match summary {
+                Err(e @ engine::EngineError::Busy(dashflow::commit::LockError::Busy { .. })) => {
+                    eprintln!("error: {e}");
+                    return Ok(ExitCode::from(engine::EXIT_BUSY));
+                }
+                s => s.context("run failed")?,
+            };
             if process == 0 {
                 outln!("{summary}");
             }
-            Ok(if summary.incremental.stopped { ExitCode::from(130) } else { ExitCode::SUCCESS })
+            Ok(ExitCode::from(summary.exit_status()))
         }
         Cmd::Watch { pipeline, workers, cores, marker, quiet_s, poll_s, keep_missing } => {
             let p = match dashflow::plan::load(&pipeline) {
@@ -524,6 +536,8 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
                     cores,
                     manifest: Some(dashflow::manifest::Options { keep_missing, ..Default::default() }),
                     stop: stop_on_signals()?,
+                    // A round waits for a run another command started on the output.
+                    wait_for_lock: true,
                     ..Default::default()
                 },
             };

@@ -13,7 +13,7 @@
 
 use std::collections::BTreeMap;
 use std::fs;
-use std::io::{Read, Write};
+use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::time::{SystemTime, UNIX_EPOCH};
 
@@ -52,7 +52,7 @@ pub struct InputFile {
 /// A partition folder committed for the drive, relative to the output.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Partition {
-    /// `frames/drive=X`, `clips/split=train/drive=X`, `lerobot/.staging/drive=X`.
+    /// `frames/drive=X`, `clips/split=train/drive=X`, `_staging/lerobot/drive=X`.
     pub path: String,
     /// Its files with their sizes.
     pub files: Vec<(String, u64)>,
@@ -253,17 +253,11 @@ pub fn load(out: &Path) -> (BTreeMap<String, Entry>, Vec<String>) {
     (entries, warnings)
 }
 
-/// Writes an entry atomically (a temporary file, synced, renamed over the old one).
+/// Writes an entry atomically ([`crate::commit::write_file`]).
 pub fn write(out: &Path, entry: &Entry) -> std::io::Result<()> {
-    let path = entry_path(out, &entry.drive);
-    let dir = out.join(DIR);
-    fs::create_dir_all(&dir)?;
-    let tmp = dir.join(format!(".drive={}.tmp-{}.json", partition_value(&entry.drive), std::process::id()));
-    let mut f = fs::File::create(&tmp)?;
-    f.write_all(&serde_json::to_vec_pretty(entry).expect("json"))?;
-    f.write_all(b"\n")?;
-    f.sync_all()?;
-    fs::rename(&tmp, &path)
+    let mut bytes = serde_json::to_vec_pretty(entry).expect("json");
+    bytes.push(b'\n');
+    crate::commit::write_file(&entry_path(out, &entry.drive), &bytes)
 }
 
 /// Removes a drive's entry.
@@ -317,7 +311,8 @@ pub fn committed(out: &Path, task: &DriveTask, config: &str, issues: usize) -> s
 }
 
 /// The partition folders of `drive` under every table of `out`: `T/drive=X`,
-/// `T/<column>=<v>/drive=X` and `T/.staging/drive=X`, with their files.
+/// `T/<column>=<v>/drive=X` and an export's `_staging/<export>/drive=X`, with their files, in
+/// path order.
 pub fn partitions(out: &Path, drive: &str) -> Vec<Partition> {
     let name = format!("drive={}", partition_value(drive));
     let subdirs = |d: &Path| -> Vec<PathBuf> {
@@ -330,46 +325,52 @@ pub fn partitions(out: &Path, drive: &str) -> Vec<Partition> {
     let mut found = Vec::new();
     for table in subdirs(out) {
         let t = table.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        if t == crate::commit::STAGING {
+            // `_staging/<export>/drive=X`.
+            found.extend(subdirs(&table).into_iter().filter_map(|export| partition(out, &export.join(&name))));
+            continue;
+        }
         if t == DIR || t == crate::stats::DIR || t.starts_with('.') {
             continue;
         }
-        let mut candidates = vec![table.join(&name), table.join(".staging").join(&name)];
+        let mut candidates = vec![table.join(&name)];
         for level in subdirs(&table) {
             let l = level.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
             if l.contains('=') && !l.starts_with("drive=") && !l.starts_with('.') {
                 candidates.push(level.join(&name));
             }
         }
-        for c in candidates.into_iter().filter(|c| c.is_dir()) {
-            let mut files: Vec<(String, u64)> = fs::read_dir(&c)
-                .map(|rd| {
-                    rd.filter_map(|e| e.ok())
-                        .filter_map(|e| Some((e.file_name().to_string_lossy().into_owned(), e.metadata().ok()?.len())))
-                        .collect()
-                })
-                .unwrap_or_default();
-            files.sort();
-            let rel = c.strip_prefix(out).unwrap_or(&c).to_string_lossy().into_owned();
-            found.push(Partition { path: rel, files });
-        }
+        found.extend(candidates.iter().filter_map(|c| partition(out, c)));
     }
+    found.sort_by(|a, b| a.path.cmp(&b.path));
     found
+}
+
+/// The partition at `dir`, if it is a folder, with its files.
+fn partition(out: &Path, dir: &Path) -> Option<Partition> {
+    if !dir.is_dir() {
+        return None;
+    }
+    let mut files: Vec<(String, u64)> = fs::read_dir(dir)
+        .map(|rd| {
+            rd.filter_map(|e| e.ok())
+                .filter_map(|e| Some((e.file_name().to_string_lossy().into_owned(), e.metadata().ok()?.len())))
+                .collect()
+        })
+        .unwrap_or_default();
+    files.sort();
+    let rel = dir.strip_prefix(out).unwrap_or(dir).to_string_lossy().into_owned();
+    Some(Partition { path: rel, files })
 }
 
 /// Removes a drive's partitions from every table (each renamed to a hidden folder first, so a
 /// reader sees all of it or none) and its entry. Returns the partitions removed.
 pub fn remove_drive(out: &Path, drive: &str) -> std::io::Result<Vec<String>> {
-    let mut removed = Vec::new();
-    for (k, p) in partitions(out, drive).into_iter().enumerate() {
-        let dir = out.join(&p.path);
-        let parent = dir.parent().unwrap_or(out);
-        let old = parent.join(format!(".drive={}.old-{}-{k}", partition_value(drive), std::process::id()));
-        fs::rename(&dir, &old)?;
-        fs::remove_dir_all(&old)?;
-        removed.push(p.path);
-    }
+    let parts = partitions(out, drive);
+    let dirs: Vec<PathBuf> = parts.iter().map(|p| out.join(&p.path)).collect();
+    crate::commit::remove_dirs(&dirs)?;
     remove(out, drive)?;
-    Ok(removed)
+    Ok(parts.into_iter().map(|p| p.path).collect())
 }
 
 /// Sorts the drives found into those to run and those to skip, against the manifest of the
@@ -562,7 +563,7 @@ mod tests {
         let tmp = tempfile::tempdir().unwrap();
         let out = tmp.path();
         for p in
-            ["frames/drive=d%201", "clips/split=train/drive=d%201", "lerobot/.staging/drive=d%201", "frames/drive=e"]
+            ["frames/drive=d%201", "clips/split=train/drive=d%201", "_staging/lerobot/drive=d%201", "frames/drive=e"]
         {
             fs::create_dir_all(out.join(p)).unwrap();
             fs::write(out.join(p).join("part-0.parquet"), "x").unwrap();
@@ -570,7 +571,7 @@ mod tests {
         let t = DriveTask { seq: 0, id: "d 1".into(), dir: out.into(), files: Vec::new(), bytes: 0 };
         write(out, &started(&t, None, "c")).unwrap();
         let found: Vec<String> = partitions(out, "d 1").into_iter().map(|p| p.path).collect();
-        assert_eq!(found, vec!["clips/split=train/drive=d%201", "frames/drive=d%201", "lerobot/.staging/drive=d%201"]);
+        assert_eq!(found, vec!["_staging/lerobot/drive=d%201", "clips/split=train/drive=d%201", "frames/drive=d%201"]);
         assert_eq!(remove_drive(out, "d 1").unwrap().len(), 3);
         assert!(partitions(out, "d 1").is_empty());
         assert!(out.join("frames/drive=e").is_dir());

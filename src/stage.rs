@@ -180,6 +180,18 @@ impl Issue {
     }
 }
 
+/// A statistic of the run summary. Tables and stage counters are kinds of their own, so a table
+/// named like a counter (`videos`, `frames`) cannot add into it.
+#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord, Hash, serde::Serialize, serde::Deserialize)]
+pub enum StatKey {
+    /// Rows a table committed.
+    Rows(String),
+    /// Part files a table committed.
+    Files(String),
+    /// A stage's counter (`frames`, `video_files`, `coverage_ms/both/<drive>`, ...).
+    Count(String),
+}
+
 /// What a hook emits: batches on output ports, issues, file faults and statistics.
 #[derive(Debug, Default)]
 pub struct Out {
@@ -192,7 +204,7 @@ pub struct Out {
     /// are flagged by sinks).
     pub faults: Vec<Arc<Issue>>,
     /// Statistics for the run summary: (key, amount).
-    pub stats: Vec<(String, i64)>,
+    pub stats: Vec<(StatKey, i64)>,
 }
 
 impl Out {
@@ -229,9 +241,15 @@ impl Out {
         self.faults.push(fault.clone());
     }
 
-    /// Adds to a statistic of the run summary.
+    /// Adds to a counter of the run summary.
     pub fn stat(&mut self, key: impl Into<String>, amount: i64) {
-        self.stats.push((key.into(), amount));
+        self.stats.push((StatKey::Count(key.into()), amount));
+    }
+
+    /// Adds the rows and part files a table committed to the run summary.
+    pub fn table_stat(&mut self, table: &str, rows: u64, files: usize) {
+        self.stats.push((StatKey::Rows(table.into()), rows as i64));
+        self.stats.push((StatKey::Files(table.into()), files as i64));
     }
 
     /// Whether nothing was emitted.
@@ -565,7 +583,16 @@ pub mod harness {
 
     /// The sum of a statistic.
     pub fn stat(out: &Out, key: &str) -> i64 {
-        out.stats.iter().filter(|(k, _)| k == key).map(|(_, v)| v).sum()
+        out.stats.iter().filter(|(k, _)| matches!(k, StatKey::Count(c) if c == key)).map(|(_, v)| v).sum()
+    }
+
+    /// The rows and part files a table committed, as its statistics say.
+    pub fn table_stat(out: &Out, table: &str) -> (i64, i64) {
+        let sum = |want: &dyn Fn(&StatKey) -> bool| out.stats.iter().filter(|(k, _)| want(k)).map(|(_, v)| v).sum();
+        (
+            sum(&|k| matches!(k, StatKey::Rows(t) if t == table)),
+            sum(&|k| matches!(k, StatKey::Files(t) if t == table)),
+        )
     }
 }
 

@@ -121,6 +121,11 @@ impl Part {
         self.outside = (self.outside.0 + o.outside.0, self.outside.1 + o.outside.1);
     }
 
+    /// The population standard deviation (over `count`, numpy's default); NaN without values.
+    pub fn population_std(&self) -> f64 {
+        if self.count == 0 { f64::NAN } else { (f64::from_bits(self.m2) / self.count as f64).max(0.0).sqrt() }
+    }
+
     /// Mean, sample standard deviation, min and max (NaN where undefined).
     pub fn moments(&self) -> (f64, f64, f64, f64) {
         let n = self.count as f64;
@@ -214,20 +219,14 @@ fn add_file(
                 let aug = b.column_by_name("augmentation").map(|c| c.as_string::<i32>().clone());
                 let original = |i: usize| aug.as_ref().is_none_or(|a| a.is_null(i));
                 for label in LABELS {
-                    let Some(col) = b.column_by_name(label) else { continue };
-                    if label == "lead_present" {
-                        let c = col.as_boolean();
-                        let p = acc.entry(key(group, label)).or_insert_with(|| Part::empty(0));
-                        for i in (0..b.num_rows()).filter(|&i| original(i) && c.is_valid(i)) {
-                            p.add(if c.value(i) { 1.0 } else { 0.0 }, None);
-                        }
+                    let Some(c) = b.column_by_name(label).and_then(|col| crate::labels::label_values(label, col))
+                    else {
                         continue;
-                    }
-                    let c = col.as_primitive::<Float64Type>();
-                    let bins = histogram_bins(label);
-                    let p = acc.entry(key(group, label)).or_insert_with(|| Part::empty(bins.2));
+                    };
+                    let bins = (label != "lead_present").then(|| histogram_bins(label));
+                    let p = acc.entry(key(group, label)).or_insert_with(|| Part::empty(bins.map_or(0, |b| b.2)));
                     for i in (0..b.num_rows()).filter(|&i| original(i) && c.is_valid(i)) {
-                        p.add(c.value(i), Some(bins));
+                        p.add(c.value(i), bins);
                     }
                 }
             }
@@ -378,6 +377,27 @@ mod tests {
         let mut w = parquet::arrow::ArrowWriter::try_new(File::create(path).unwrap(), b.schema(), None).unwrap();
         w.write(&b).unwrap();
         w.close().unwrap();
+    }
+
+    // `infer` writes Float32 outputs; one named like a label (`speed_kmh`) and sent to a
+    // `parquet_sink` panicked in the drive's commit (`as_primitive::<Float64Type>`), on every
+    // run. A Float32 label is described as one; a non-boolean `lead_present` is not that label.
+    #[test]
+    fn float32_columns_named_like_labels_are_described_not_a_panic() {
+        let tmp = tempfile::tempdir().unwrap();
+        let out = tmp.path();
+        let f32s = |v: Vec<Option<f32>>| -> ArrayRef { Arc::new(arrow::array::Float32Array::from(v)) };
+        write_parquet(
+            &out.join("predictions/drive=d/part-00000.parquet"),
+            vec![("speed_kmh", f32s(vec![Some(10.0), Some(30.0), None])), ("lead_present", f32s(vec![Some(0.9); 3]))],
+        );
+        let parts = drive_stats(out, "d", &["predictions/drive=d".into()]).unwrap();
+        let labels: Vec<&str> = parts.iter().map(|(k, _)| k.label.as_str()).collect();
+        assert_eq!(labels, ["speed_kmh"]);
+        assert_eq!(parts[0].1.count, 2);
+        assert_eq!(parts[0].1.moments().0, 20.0);
+        let d = crate::sinks::describe::describe(&out.join("predictions")).unwrap();
+        assert!(d.to_string().contains("speed_kmh"), "{d}");
     }
 
     #[test]

@@ -29,8 +29,8 @@ use timely::dataflow::operators::{Concatenate, Exchange, Inspect, Probe};
 use crate::drive::{self, DriveTask};
 use crate::manifest;
 use crate::plan::Pipeline;
-use crate::stage::{CoreBudget, InputMode, Instance, Issue, StopFlag, WorkerCtx};
-use operators::{DriveDone, Gate, Msg};
+use crate::stage::{CoreBudget, InputMode, Instance, Issue, StatKey, StopFlag, WorkerCtx};
+use operators::{DriveDone, Gate, Msg, Outcome};
 
 /// Drives a worker holds at once, by default. A worker is one thread, so a second drive adds
 /// no parallelism, and a drive held by a busy worker is one an idle worker cannot take; the
@@ -66,6 +66,9 @@ pub struct RunOptions {
     pub ready: Option<DriveFilter>,
     /// Set to stop the run: no more drives are handed out, drives in flight are abandoned.
     pub stop: StopFlag,
+    /// When another run holds the output's lock: wait for it (else the run fails at once with
+    /// [`EngineError::Busy`]).
+    pub wait_for_lock: bool,
 }
 
 /// Which drives a run considers (watch mode: those complete on disk).
@@ -91,6 +94,7 @@ impl Default for RunOptions {
             manifest: Some(manifest::Options::default()),
             ready: None,
             stop: StopFlag::default(),
+            wait_for_lock: false,
         }
     }
 }
@@ -100,8 +104,10 @@ impl Default for RunOptions {
 pub struct Summary {
     /// Drives found.
     pub drives: u64,
-    /// Aggregated statistics by key (`rows/<table>`, `files/<table>`, `bad_lines`, `frames`, ...).
+    /// Aggregated counters of the stages by key (`frames`, `bad_lines`, `video_files`, ...).
     pub stats: BTreeMap<String, i64>,
+    /// Rows and part files committed per table.
+    pub tables: BTreeMap<String, (i64, i64)>,
     /// Every quarantined problem, sorted by drive.
     pub issues: Vec<Issue>,
     /// Wall time of the run.
@@ -127,8 +133,10 @@ pub struct Incremental {
     pub removed: Vec<String>,
     /// Drives whose input files are gone and whose output was kept (`--keep-missing`).
     pub kept_missing: Vec<String>,
-    /// Drives this run committed.
+    /// Drives this run committed (those quarantined whole included).
     pub committed: usize,
+    /// Committed drives of which nothing but quarantine rows reached the output.
+    pub quarantined: Vec<String>,
     /// Drives left to do: abandoned on a stop, failed to commit, or never handed out.
     pub left: Vec<String>,
     /// The run was asked to stop (SIGINT / SIGTERM).
@@ -149,6 +157,7 @@ impl Incremental {
             "removed": self.removed,
             "kept_missing": self.kept_missing,
             "committed": self.committed,
+            "quarantined": self.quarantined,
             "left": self.left,
             "stopped": self.stopped,
         })
@@ -158,9 +167,35 @@ impl Incremental {
 impl Summary {
     /// Rows written over all tables.
     pub fn rows_written(&self) -> i64 {
-        self.stats.iter().filter(|(k, _)| k.starts_with("rows/")).map(|(_, v)| *v).sum()
+        self.tables.values().map(|(rows, _)| *rows).sum()
+    }
+
+    /// The exit status of `dashflow run` for this summary: [`EXIT_OK`] when every drive handed
+    /// out was committed with some of its data, [`EXIT_STOPPED`] after a stop, else
+    /// [`EXIT_DRIVES_FAILED`] (drives left uncommitted, or quarantined whole).
+    pub fn exit_status(&self) -> u8 {
+        let inc = &self.incremental;
+        if inc.stopped {
+            EXIT_STOPPED
+        } else if !inc.left.is_empty() || !inc.quarantined.is_empty() {
+            EXIT_DRIVES_FAILED
+        } else {
+            EXIT_OK
+        }
     }
 }
+
+/// `dashflow run`: every drive handed out was committed.
+pub const EXIT_OK: u8 = 0;
+/// `dashflow run`: some drives were not committed (a rerun does them), or were quarantined
+/// whole; or the run failed.
+pub const EXIT_DRIVES_FAILED: u8 = 1;
+/// `dashflow run`: the pipeline (or the command line) is invalid; nothing ran.
+pub const EXIT_INVALID: u8 = 2;
+/// `dashflow run`: another run holds the output; nothing ran.
+pub const EXIT_BUSY: u8 = 3;
+/// `dashflow run`: stopped by SIGINT or SIGTERM; committed drives stay.
+pub const EXIT_STOPPED: u8 = 130;
 
 impl Summary {
     /// Per-drive coverage seconds (`video`, `can`, `both`), from the `coverage_ms/<k>/<drive>`
@@ -214,10 +249,8 @@ impl Summary {
 
     /// The summary as JSON (written to `OUT/_dashflow_summary.json`).
     pub fn to_json(&self) -> serde_json::Value {
-        let rows: BTreeMap<&str, i64> =
-            self.stats.iter().filter_map(|(k, v)| Some((k.strip_prefix("rows/")?, *v))).collect();
-        let files: BTreeMap<&str, i64> =
-            self.stats.iter().filter_map(|(k, v)| Some((k.strip_prefix("files/")?, *v))).collect();
+        let rows: BTreeMap<&str, i64> = self.tables.iter().map(|(k, v)| (k.as_str(), v.0)).collect();
+        let files: BTreeMap<&str, i64> = self.tables.iter().map(|(k, v)| (k.as_str(), v.1)).collect();
         serde_json::json!({
             "drives": self.drives,
             "incremental": self.incremental.to_json(),
@@ -266,6 +299,12 @@ impl std::fmt::Display for Summary {
             line += &format!(", {} gone (output kept)", inc.kept_missing.len());
         }
         writeln!(f, "{line}")?;
+        if !inc.quarantined.is_empty() {
+            let names: Vec<&str> = inc.quarantined.iter().take(10).map(String::as_str).collect();
+            let n = inc.quarantined.len();
+            let more = if n > 10 { format!(" and {} more", n - 10) } else { String::new() };
+            writeln!(f, "failed:      {n} drives quarantined whole (no rows but quarantine rows): {}{more}", names.join(", "))?;
+        }
         if inc.stopped || !inc.left.is_empty() {
             let names: Vec<&str> = inc.left.iter().take(10).map(String::as_str).collect();
             let more = if inc.left.len() > 10 { format!(" and {} more", inc.left.len() - 10) } else { String::new() };
@@ -278,22 +317,19 @@ impl std::fmt::Display for Summary {
                 names.join(", ")
             )?;
         }
-        for (k, v) in &self.stats {
-            if let Some(t) = k.strip_prefix("rows/") {
-                let files = self.stats.get(&format!("files/{t}")).copied().unwrap_or(0);
-                writeln!(f, "rows:        {t}: {v} ({files} files)")?;
-            }
+        for (t, (rows, files)) in &self.tables {
+            writeln!(f, "rows:        {t}: {rows} ({files} files)")?;
         }
         let stat = |k: &str| self.stats.get(k).copied().unwrap_or(0);
-        if stat("files/can_logs") > 0 {
-            writeln!(f, "CAN frames:  {} from {} logs", stat("frames"), stat("files/can_logs"))?;
+        if stat("can_logs") > 0 {
+            writeln!(f, "CAN frames:  {} from {} logs", stat("frames"), stat("can_logs"))?;
             writeln!(f, "bad lines:   {}", stat("bad_lines"))?;
             if stat("repaired_lines") > 0 {
                 writeln!(f, "repaired:    {} lines (short payloads padded)", stat("repaired_lines"))?;
             }
         }
-        if stat("files/videos") > 0 {
-            writeln!(f, "video:       {} frames out from {} files", stat("video_frames"), stat("files/videos"))?;
+        if stat("video_files") > 0 {
+            writeln!(f, "video:       {} frames out from {} files", stat("video_frames"), stat("video_files"))?;
         }
         let cov = self.coverage();
         if !cov.is_empty() {
@@ -387,6 +423,9 @@ pub enum EngineError {
     /// A worker panicked.
     #[error("a worker failed: {0}")]
     Worker(String),
+    /// Another run is writing the output (or its lock cannot be taken).
+    #[error(transparent)]
+    Busy(#[from] crate::commit::LockError),
 }
 
 /// Runs a pipeline to completion. Every process of a cluster calls this with the same
@@ -398,10 +437,17 @@ pub fn run(pipeline: Arc<Pipeline>, opts: &RunOptions) -> Result<Summary, Engine
     }
     std::fs::create_dir_all(&pipeline.output)
         .map_err(|source| EngineError::Output { path: pipeline.output.clone(), source })?;
+    // Process 0 holds the output for the whole run: a second run on it refuses or waits, and
+    // what a killed run left is known to be no one's once the lock is taken.
+    let _lock = if opts.process == 0 {
+        Some(crate::commit::lock_output(&pipeline.output, opts.wait_for_lock)?)
+    } else {
+        None
+    };
     let (tasks, mut warnings, mut incremental, before) = if opts.process == 0 {
         let (found, warnings) = drive::discover_spec(&pipeline.drives)?;
         // Process 0 hands out every drive, so nothing is written before this.
-        let removed = crate::sinks::parquet::clean_leftovers(&pipeline.output)
+        let removed = crate::commit::clean_leftovers(&pipeline.output)
             .map_err(|source| EngineError::Output { path: pipeline.output.clone(), source })?;
         for r in removed {
             tracing::info!("removed {} left by an interrupted run", r.display());
@@ -421,7 +467,7 @@ pub fn run(pipeline: Arc<Pipeline>, opts: &RunOptions) -> Result<Summary, Engine
     let queue = Arc::new(Mutex::new(VecDeque::from(tasks)));
     let cores = opts.cores.unwrap_or_else(|| CoreBudget::default().cores());
     let cores = Arc::new(CoreBudget::for_workers(cores, opts.workers));
-    let stats: Arc<Mutex<BTreeMap<(String, i64), i64>>> = Arc::default();
+    let stats: Arc<Mutex<BTreeMap<(StatKey, i64), i64>>> = Arc::default();
     let issues: Arc<Mutex<Vec<Issue>>> = Arc::default();
 
     let communication = if opts.processes <= 1 {
@@ -436,7 +482,7 @@ pub fn run(pipeline: Arc<Pipeline>, opts: &RunOptions) -> Result<Summary, Engine
         }
     };
     let config = timely::Config { communication, worker: timely::WorkerConfig::default() };
-    let ended: Arc<Mutex<Vec<(String, bool)>>> = Arc::default();
+    let ended: Arc<Mutex<Vec<(String, Outcome)>>> = Arc::default();
     let shared = Shared {
         pipeline: pipeline.clone(),
         queue: queue.clone(),
@@ -456,9 +502,13 @@ pub fn run(pipeline: Arc<Pipeline>, opts: &RunOptions) -> Result<Summary, Engine
     }
     warnings.splice(0..0, pipeline.warnings.iter().cloned());
     if opts.process == 0 {
+        // Every process's drives: worker 0 gathered their outcomes.
         let ended = ended.lock().expect("ended");
-        incremental.committed = ended.iter().filter(|(_, ok)| *ok).count();
-        incremental.left = ended.iter().filter(|(_, ok)| !ok).map(|(d, _)| d.clone()).collect();
+        let with = |o: Outcome| ended.iter().filter(move |(_, e)| *e == o).map(|(d, _)| d.clone());
+        incremental.committed = ended.iter().filter(|(_, e)| *e != Outcome::Failed).count();
+        incremental.quarantined = with(Outcome::Quarantined).collect();
+        incremental.quarantined.sort();
+        incremental.left = with(Outcome::Failed).collect();
         incremental.left.extend(queue.lock().expect("queue").drain(..).map(|t| t.id));
         incremental.left.sort();
         incremental.stopped = opts.stop.is_set();
@@ -466,7 +516,13 @@ pub fn run(pipeline: Arc<Pipeline>, opts: &RunOptions) -> Result<Summary, Engine
     let mut summary = Summary { drives: n_found, wall: Duration::ZERO, warnings, incremental, ..Default::default() };
     for ((k, total), net) in stats.lock().expect("stats").iter() {
         if *net > 0 {
-            summary.stats.insert(k.clone(), *total);
+            match k {
+                StatKey::Count(k) => {
+                    summary.stats.insert(k.clone(), *total);
+                }
+                StatKey::Rows(t) => summary.tables.entry(t.clone()).or_default().0 = *total,
+                StatKey::Files(t) => summary.tables.entry(t.clone()).or_default().1 = *total,
+            }
         }
     }
     let mut issues = std::mem::take(&mut *issues.lock().expect("issues"));
@@ -592,13 +648,13 @@ struct Shared {
     pipeline: Arc<Pipeline>,
     /// The drives not yet handed out (filled on process 0 only; served by worker 0).
     queue: Arc<Mutex<VecDeque<DriveTask>>>,
-    /// Drives ended on this process's workers, and whether every table committed them.
-    ended: Arc<Mutex<Vec<(String, bool)>>>,
+    /// How drives ended, on every process (filled on worker 0 only).
+    ended: Arc<Mutex<Vec<(String, Outcome)>>>,
     /// Committed drives are recorded in the manifest.
     manifest: bool,
     stop: StopFlag,
     cores: Arc<CoreBudget>,
-    stats: Arc<Mutex<BTreeMap<(String, i64), i64>>>,
+    stats: Arc<Mutex<BTreeMap<(StatKey, i64), i64>>>,
     issues: Arc<Mutex<Vec<Issue>>>,
     /// Drives a worker holds at once.
     in_flight: usize,
@@ -650,30 +706,36 @@ fn run_worker(worker: &mut timely::worker::Worker, shared: &Shared) {
         let drives = scope.input_from(&mut input);
         let in_flight = in_flight.clone();
         let progress = shared.progress.clone();
-        let (held, ended, record) = (held.clone(), shared.ended.clone(), shared.manifest);
+        let (held, record) = (held.clone(), shared.manifest);
         let (out, config) = (shared.pipeline.output.clone(), shared.pipeline.fingerprint.clone());
         let done = move |d: DriveDone| {
             in_flight.set(in_flight.get() - 1);
             if let Some(p) = &progress {
                 p.drive_done(d.seq);
             }
-            let Some(task) = held.borrow_mut().remove(&d.seq) else { return };
-            let mut ok = d.committed;
-            if ok && record {
+            let Some(task) = held.borrow_mut().remove(&d.seq) else { return Outcome::Failed };
+            let mut outcome = if d.committed { Outcome::Committed } else { Outcome::Failed };
+            if d.committed && record {
                 // After every table committed the drive: a kill before this line redoes it.
-                let written = manifest::committed(&out, &task, &config, d.issues).and_then(|e| manifest::write(&out, &e));
-                if let Err(e) = written {
-                    tracing::error!(drive = %task.id, "cannot record the drive in the manifest: {e}; a rerun redoes it");
-                    ok = false;
+                let entry = manifest::committed(&out, &task, &config, d.issues);
+                match entry.and_then(|e| manifest::write(&out, &e).map(|_| e)) {
+                    Ok(e) if d.issues > 0 && e.tables.iter().all(|p| p.path.starts_with("quarantine/")) => {
+                        outcome = Outcome::Quarantined;
+                    }
+                    Ok(_) => {}
+                    Err(e) => {
+                        tracing::error!(drive = %task.id, "cannot record the drive in the manifest: {e}; a rerun redoes it");
+                        outcome = Outcome::Failed;
+                    }
                 }
             }
-            ended.lock().expect("ended").push((task.id, ok));
             // What the drive's stages freed goes back to the kernel, so that memory stays flat
             // over a fleet (see `memory`).
             crate::memory::release_free_memory();
+            outcome
         };
         let all = build_stages(drives, &shared.pipeline, &wctx, done, shared.progress.clone());
-        collect(all, shared.issues.clone(), shared.stats.clone())
+        collect(all, shared.issues.clone(), shared.stats.clone(), shared.ended.clone())
     });
     let (mut input, mut requests) = (Some(input), Some(requests));
     let (mut asked, mut round, mut busy) = (false, 0u64, false);
@@ -810,7 +872,7 @@ fn build_stages<'s>(
     drives: timely::dataflow::StreamVec<'s, u64, DriveTask>,
     pipeline: &Pipeline,
     wctx: &WorkerCtx,
-    done: impl FnMut(DriveDone) + 'static,
+    done: impl FnMut(DriveDone) -> Outcome + 'static,
     progress: Option<Arc<crate::progress::RunProgress>>,
 ) -> timely::dataflow::StreamVec<'s, u64, Msg> {
     let scope = drives.scope();
@@ -844,7 +906,10 @@ fn build_stages<'s>(
         .iter()
         .map(|s| {
             s.clone()
-                .flat_map(|m| matches!(m, Msg::Start(_) | Msg::End(_) | Msg::Issue(..) | Msg::Stat(..)).then_some(m))
+                .flat_map(|m| {
+                    matches!(m, Msg::Start(_) | Msg::End(_) | Msg::Issue(..) | Msg::Stat(..) | Msg::Ended(..))
+                        .then_some(m)
+                })
         })
         .collect();
     let mut side = scope.concatenate(side);
@@ -919,8 +984,16 @@ fn gates(pipeline: &Pipeline) -> (Vec<Option<Gate>>, Vec<Vec<Gate>>) {
 fn collect<'s>(
     all: timely::dataflow::StreamVec<'s, u64, Msg>,
     issues: Arc<Mutex<Vec<Issue>>>,
-    stats: Arc<Mutex<BTreeMap<(String, i64), i64>>>,
+    stats: Arc<Mutex<BTreeMap<(StatKey, i64), i64>>>,
+    ended: Arc<Mutex<Vec<(String, Outcome)>>>,
 ) -> timely::dataflow::operators::probe::Handle<u64> {
+    all.clone()
+        .flat_map(|m| match m {
+            Msg::Ended(drive, outcome) => Some((drive, outcome)),
+            _ => None,
+        })
+        .exchange(|_| 0)
+        .inspect(move |e| ended.lock().expect("ended").push(e.clone()));
     all.clone()
         .flat_map(|m| match m {
             Msg::Issue(_, i) => Some((*i).clone()),

@@ -22,7 +22,7 @@ use timely::scheduling::Activator;
 use crate::drive::DriveTask;
 use crate::schema::quarantine_schema;
 use crate::sinks::parquet::{DriveWriter, Layout};
-use crate::stage::{DriveCtx, InputMode, Issue, Operator, Out, Progress, Reason, Source, StopFlag};
+use crate::stage::{DriveCtx, InputMode, Issue, Operator, Out, Progress, Reason, Source, StatKey, StopFlag};
 
 /// Batches a source emits per activation before yielding to downstream operators.
 pub const BATCHES_PER_ACTIVATION: usize = 4;
@@ -46,7 +46,10 @@ pub enum Msg {
     /// A problem with drive `seq` to quarantine (side output: read by the quarantine sink only).
     Issue(u64, Arc<Issue>),
     /// A statistic for the run summary: (key, amount) (side output).
-    Stat(String, i64),
+    Stat(StatKey, i64),
+    /// A drive ended on the worker that held it, and how (side output of the quarantine sink,
+    /// gathered on worker 0 for the summary of the whole cluster).
+    Ended(String, Outcome),
     /// The drive ends on this stream.
     End(u64),
 }
@@ -57,7 +60,7 @@ impl Msg {
         match self {
             Msg::Batch { port: p, .. } => *p == port,
             Msg::Start(_) | Msg::End(_) | Msg::Fault(..) => true,
-            Msg::Issue(..) | Msg::Stat(..) => false,
+            Msg::Issue(..) | Msg::Stat(..) | Msg::Ended(..) => false,
         }
     }
 }
@@ -209,7 +212,7 @@ pub fn operator<'s>(
                     let seq = match &msg {
                         Msg::Start(c) => c.seq,
                         Msg::Batch { seq, .. } | Msg::Fault(seq, _) | Msg::End(seq) => *seq,
-                        Msg::Issue(..) | Msg::Stat(..) => continue,
+                        Msg::Issue(..) | Msg::Stat(..) | Msg::Ended(..) => continue,
                     };
                     if let Msg::Start(ctx) = &msg
                         && !drives.contains_key(&seq)
@@ -296,7 +299,7 @@ fn deliver(
         Msg::Batch { batch, .. } => op.on_batch(&d.ctx, i, &batch, &mut out),
         Msg::Fault(_, f) => op.on_file_fault(&d.ctx, i, &f, &mut out),
         Msg::End(_) => d.ended[i] = true,
-        Msg::Start(_) | Msg::Issue(..) | Msg::Stat(..) => {}
+        Msg::Start(_) | Msg::Issue(..) | Msg::Stat(..) | Msg::Ended(..) => {}
     }
     output.session(&d.cap).give_iterator(messages(d.ctx.seq, out));
     let all_buffered = buffered.iter().zip(&d.ended).all(|(b, e)| !b || *e);
@@ -328,7 +331,7 @@ pub fn quarantine_sink<'s>(
     stages: usize,
     layout: Layout,
     stop: StopFlag,
-    mut done: impl FnMut(DriveDone) + 'static,
+    mut done: impl FnMut(DriveDone) -> Outcome + 'static,
 ) -> StreamVec<'s, u64, Msg> {
     let mut drives: HashMap<u64, QDrive> = HashMap::new();
     input.unary_frontier(Pipeline, "quarantine", move |_cap, _info| {
@@ -375,8 +378,8 @@ pub fn quarantine_sink<'s>(
                     } else {
                         match res.and_then(|_| w.commit()) {
                             Ok((rows, files)) => {
-                                s.give(Msg::Stat("rows/quarantine".into(), rows as i64));
-                                s.give(Msg::Stat("files/quarantine".into(), files as i64));
+                                s.give(Msg::Stat(StatKey::Rows("quarantine".into()), rows as i64));
+                                s.give(Msg::Stat(StatKey::Files("quarantine".into()), files as i64));
                             }
                             // Reported, not re-quarantined: the summary still lists every issue.
                             Err(e) => {
@@ -386,11 +389,24 @@ pub fn quarantine_sink<'s>(
                         }
                     }
                     tracing::debug!(drive = %d.ctx.id, committed, "drive done");
-                    done(DriveDone { seq, issues: d.issues.len(), committed });
+                    let outcome = done(DriveDone { seq, issues: d.issues.len(), committed });
+                    s.give(Msg::Ended(d.ctx.id.to_string(), outcome));
                 }
             });
         }
     })
+}
+
+/// How a drive's run ended, for the summary and the exit status.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, serde::Serialize, serde::Deserialize)]
+pub enum Outcome {
+    /// Every table committed it, and its manifest entry is written.
+    Committed,
+    /// Committed, but nothing of it reached a table other than the quarantine: every file of
+    /// it failed (or it has none).
+    Quarantined,
+    /// Not committed (a write failed, or the run stopped): a rerun does it.
+    Failed,
 }
 
 /// How a drive ended on the worker that held it.

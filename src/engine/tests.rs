@@ -292,7 +292,7 @@ fn identical_files_for_one_and_two_workers() {
         let sink = Arc::new(ParquetSink::new(spec, &root.join("out"), "joined"));
         let p = join_pipeline(&root, &[500, 400, 300, 200, 100], &log, sink);
         let s = run(Arc::new(p), &RunOptions { workers, ..Default::default() }).unwrap();
-        assert_eq!(s.stats["rows/joined"], 5 * 9, "{s}");
+        assert_eq!(s.tables["joined"].0, 5 * 9, "{s}");
         trees.push(files(&root.join("out")));
     }
     assert!(trees[0].len() > 10);

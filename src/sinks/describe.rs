@@ -11,7 +11,6 @@ use std::fs::File;
 use std::path::{Path, PathBuf};
 
 use arrow::array::{Array, AsArray};
-use arrow::datatypes::Float64Type;
 use parquet::arrow::ProjectionMask;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use serde_json::{Value, json};
@@ -175,15 +174,15 @@ pub fn describe(table: &Path) -> Result<Value, String> {
             }
             s.frames += original.iter().filter(|o| **o).count() as u64;
             for label in LABELS {
-                let Some(col) = b.column_by_name(label) else { continue };
+                let Some(c) = b.column_by_name(label).and_then(|col| crate::labels::label_values(label, col)) else {
+                    continue;
+                };
                 if label == "lead_present" {
-                    let c = col.as_boolean();
                     for i in (0..b.num_rows()).filter(|&i| original[i] && c.is_valid(i)) {
-                        if c.value(i) { s.lead.0 += 1 } else { s.lead.1 += 1 }
+                        if c.value(i) > 0.5 { s.lead.0 += 1 } else { s.lead.1 += 1 }
                     }
                     continue;
                 }
-                let c = col.as_primitive::<Float64Type>();
                 let m = s.numeric.entry(label).or_insert_with(|| Moments::new(label));
                 for i in (0..b.num_rows()).filter(|&i| original[i] && c.is_valid(i)) {
                     m.add(label, c.value(i));

@@ -204,10 +204,9 @@ fn split_rank(split: Option<&str>) -> (u8, String) {
     (rank, s.to_string())
 }
 
-fn staged(root: &Path) -> Result<Vec<Staged>, String> {
-    let dir = root.join(".staging");
+fn staged(dir: &Path) -> Result<Vec<Staged>, String> {
     let mut out = Vec::new();
-    let Ok(drives) = fs::read_dir(&dir) else { return Ok(out) };
+    let Ok(drives) = fs::read_dir(dir) else { return Ok(out) };
     for d in drives.filter_map(|e| e.ok()).map(|e| e.path()) {
         if !d.file_name().is_some_and(|n| n.to_string_lossy().starts_with("drive=")) {
             continue;
@@ -228,52 +227,48 @@ fn staged(root: &Path) -> Result<Vec<Staged>, String> {
     Ok(out)
 }
 
-/// Running min / max / sum / sum of squares of a vector feature.
+/// The statistics of a vector feature, one [`crate::stats::Part`] per axis (Chan's merge, the
+/// dataset statistics' own arithmetic): exact where the values hardly vary, as `can_time_ns`
+/// (about 1.6e18 with a spread of seconds), where a naive sum of squares is all rounding.
 #[derive(Debug, Clone)]
-struct VecStats {
-    min: Vec<f64>,
-    max: Vec<f64>,
-    sum: Vec<f64>,
-    sumsq: Vec<f64>,
-    count: Vec<u64>,
-}
+struct VecStats(Vec<crate::stats::Part>);
 
 impl VecStats {
     fn new(n: usize) -> Self {
-        Self {
-            min: vec![f64::INFINITY; n],
-            max: vec![f64::NEG_INFINITY; n],
-            sum: vec![0.0; n],
-            sumsq: vec![0.0; n],
-            count: vec![0; n],
-        }
+        Self(vec![crate::stats::Part::empty(0); n])
     }
 
     fn add(&mut self, k: usize, x: f64) {
-        if x.is_nan() {
-            return;
+        if !x.is_nan() {
+            self.0[k].add(x, None);
         }
-        self.min[k] = self.min[k].min(x);
-        self.max[k] = self.max[k].max(x);
-        self.sum[k] += x;
-        self.sumsq[k] += x * x;
-        self.count[k] += 1;
     }
 
+    /// LeRobot's `stats.json` entry: per axis min, max, mean, the population std (numpy's
+    /// default, as LeRobot computes it) and the count of values, which differs per axis where
+    /// labels are missing (lead distance only with a lead car).
     fn json(&self) -> Value {
-        let n = self.min.len();
-        let mean: Vec<f64> = (0..n).map(|k| self.sum[k] / self.count[k].max(1) as f64).collect();
-        let std: Vec<f64> =
-            (0..n).map(|k| (self.sumsq[k] / self.count[k].max(1) as f64 - mean[k] * mean[k]).max(0.0).sqrt()).collect();
-        let fin = |v: &[f64]| v.iter().map(|x| if x.is_finite() { json!(x) } else { Value::Null }).collect::<Vec<_>>();
-        json!({"min": fin(&self.min), "max": fin(&self.max), "mean": fin(&mean), "std": fin(&std), "count": [self.count.iter().max().copied().unwrap_or(0)]})
+        let fin = |x: f64| if x.is_finite() { json!(x) } else { Value::Null };
+        let (mut min, mut max, mut mean, mut std, mut count) = (vec![], vec![], vec![], vec![], vec![]);
+        for p in &self.0 {
+            let (m, _, lo, hi) = p.moments();
+            min.push(fin(lo));
+            max.push(fin(hi));
+            mean.push(fin(m));
+            std.push(fin(p.population_std()));
+            count.push(json!(p.count));
+        }
+        json!({"min": min, "max": max, "mean": mean, "std": std, "count": count})
     }
 }
 
-/// Assembles the layout under `root` from every staged drive; returns the episodes.
-pub fn assemble(root: &Path, mp4: &Mp4Spec, robot_type: &str) -> Result<usize, String> {
-    let clips = staged(root)?;
-    let build = root.join(format!(".build-{}", std::process::id()));
+/// Assembles the layout at `root` from every drive staged in `staging`; returns the
+/// episodes. The new tree is built beside the old one and exchanged with it in one step
+/// ([`crate::commit::replace_dir`]): a reader, or a kill, sees the old dataset or the new one,
+/// never a mix.
+pub fn assemble(root: &Path, staging: &Path, mp4: &Mp4Spec, robot_type: &str) -> Result<usize, String> {
+    let clips = staged(staging)?;
+    let build = crate::commit::build_path(root);
     if build.exists() {
         fs::remove_dir_all(&build).map_err(io(&build))?;
     }
@@ -351,18 +346,7 @@ pub fn assemble(root: &Path, mp4: &Mp4Spec, robot_type: &str) -> Result<usize, S
     }
     stats.insert(VIDEO_KEY.into(), image_json(&image));
     write_json(meta.join("stats.json"), &Value::Object(stats))?;
-    // Swap the new layout in: the old one goes first.
-    for part in ["meta", "data", "videos"] {
-        let old = root.join(part);
-        if old.exists() {
-            fs::remove_dir_all(&old).map_err(io(&old))?;
-        }
-        let new = build.join(part);
-        if new.exists() {
-            fs::rename(&new, &old).map_err(io(&new))?;
-        }
-    }
-    fs::remove_dir_all(&build).map_err(io(&build))?;
+    crate::commit::replace_dir(&build, root).map_err(|e| e.to_string())?;
     Ok(clips.len())
 }
 

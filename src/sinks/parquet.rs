@@ -2,8 +2,7 @@
 //! drives are committed atomically: a drive's files are written into a hidden temporary folder
 //! and renamed into place only once the drive is complete, so readers see all of a drive's
 //! files or none, and a rerun replaces a drive's old files in one step (`renameat2` with
-//! `RENAME_EXCHANGE` on Linux). Leftovers of a crashed run are removed at the start of the next
-//! ([`clean_leftovers`]).
+//! `RENAME_EXCHANGE` on Linux), by the rules of [`crate::commit`].
 
 use std::fs::{self, File};
 use std::path::{Path, PathBuf};
@@ -91,11 +90,10 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> SinkError + '_ {
 impl DriveWriter {
     /// Starts the files of `drive`.
     pub fn new(layout: Layout, drive: &str) -> Self {
-        let tmp = layout.root.join(&layout.table).join(format!(
-            ".drive={}.tmp-{}",
-            partition_value(drive),
-            std::process::id()
-        ));
+        let tmp = crate::commit::tmp_path(
+            &layout.root.join(&layout.table),
+            &format!("drive={}", partition_value(drive)),
+        );
         Self {
             layout,
             drive: drive.into(),
@@ -305,16 +303,11 @@ impl DriveWriter {
             if let Some(parent) = dest.parent() {
                 fs::create_dir_all(parent).map_err(io(parent))?;
             }
-            replace_dir(&self.tmp, &dest)?;
-            pause_after_commit(&self.layout);
+            crate::commit::replace_dir(&self.tmp, &dest).map_err(io(&dest))?;
         } else if dest.exists() {
             stale.push(dest);
         }
-        for (k, dir) in stale.iter().enumerate() {
-            let old = self.tmp.with_extension(format!("old-{}-{k}", std::process::id()));
-            fs::rename(dir, &old).map_err(io(dir))?;
-            fs::remove_dir_all(&old).map_err(io(&old))?;
-        }
+        crate::commit::remove_dirs(&stale).map_err(io(&self.tmp))?;
         Ok((self.rows, self.files))
     }
 
@@ -322,19 +315,6 @@ impl DriveWriter {
     pub fn abort(mut self) {
         self.writer = None;
         let _ = fs::remove_dir_all(&self.tmp);
-    }
-}
-
-/// Test hook for crash tests: with `DASHFLOW_TEST_PAUSE_AFTER_COMMIT=<table>`, the process
-/// halts for good right after it commits a drive of that table (before the drive's other
-/// tables and its manifest entry), once `OUT/.paused` is written, so a test can SIGKILL it in
-/// the middle of a drive's commit.
-fn pause_after_commit(layout: &Layout) {
-    if std::env::var_os("DASHFLOW_TEST_PAUSE_AFTER_COMMIT").is_some_and(|t| t == layout.table.as_str()) {
-        let _ = fs::write(layout.root.join(".paused"), &layout.table);
-        loop {
-            std::thread::sleep(std::time::Duration::from_secs(3600));
-        }
     }
 }
 
@@ -384,69 +364,6 @@ fn byte_columns(schema: &arrow::datatypes::Schema) -> Vec<ColumnPath> {
         .filter(|&i| bytes.contains(&descr.get_column_root(i).name()))
         .map(|i| descr.column(i).path().clone())
         .collect()
-}
-
-/// Puts `src` at `dest` in one step: a plain rename where `dest` does not exist yet, else an
-/// exchange of the two folders (a reader sees the old files or the new, never neither), after
-/// which the old files, now at `src`, are removed. On a file system without `renameat2`, the
-/// old folder is moved aside first.
-pub(crate) fn replace_dir(src: &Path, dest: &Path) -> Result<(), SinkError> {
-    use rustix::fs::{CWD, RenameFlags, renameat_with};
-    match renameat_with(CWD, src, CWD, dest, RenameFlags::NOREPLACE) {
-        Ok(()) => return Ok(()),
-        Err(rustix::io::Errno::EXIST) | Err(rustix::io::Errno::NOTEMPTY) => {}
-        Err(rustix::io::Errno::INVAL) | Err(rustix::io::Errno::NOSYS) => return replace_dir_fallback(src, dest),
-        Err(e) => return Err(SinkError::Io { path: dest.to_path_buf(), source: e.into() }),
-    }
-    match renameat_with(CWD, src, CWD, dest, RenameFlags::EXCHANGE) {
-        Ok(()) => fs::remove_dir_all(src).map_err(io(src)),
-        Err(rustix::io::Errno::INVAL) | Err(rustix::io::Errno::NOSYS) => replace_dir_fallback(src, dest),
-        Err(e) => Err(SinkError::Io { path: dest.to_path_buf(), source: e.into() }),
-    }
-}
-
-fn replace_dir_fallback(src: &Path, dest: &Path) -> Result<(), SinkError> {
-    let old = src.with_extension(format!("old-{}", std::process::id()));
-    if dest.exists() {
-        fs::rename(dest, &old).map_err(io(dest))?;
-    }
-    fs::rename(src, dest).map_err(io(src))?;
-    if old.exists() {
-        fs::remove_dir_all(&old).map_err(io(&old))?;
-    }
-    Ok(())
-}
-
-/// Removes what a crashed run left under `root`: temporary folders of drives it was writing
-/// (`.drive=*.tmp-*`, in a table, `.spill`, a table's `.staging` or the manifest) and old
-/// folders it was replacing (`.drive=*.old-*`). Called before any drive of a run is written.
-/// Returns what was removed.
-pub fn clean_leftovers(root: &Path) -> std::io::Result<Vec<PathBuf>> {
-    let mut removed = Vec::new();
-    clean_level(root, 2, &mut removed)?;
-    Ok(removed)
-}
-
-fn clean_level(dir: &Path, depth: usize, removed: &mut Vec<PathBuf>) -> std::io::Result<()> {
-    let Ok(entries) = fs::read_dir(dir) else { return Ok(()) };
-    for entry in entries.filter_map(|e| e.ok()) {
-        let name = entry.file_name().to_string_lossy().into_owned();
-        let path = entry.path();
-        let is_dir = entry.file_type().is_ok_and(|t| t.is_dir());
-        if name.starts_with(".drive=") && (name.contains(".tmp-") || name.contains(".old-")) {
-            if is_dir {
-                fs::remove_dir_all(&path)?
-            } else {
-                fs::remove_file(&path)?
-            }
-            removed.push(path);
-        } else if is_dir && depth > 0 && (depth == 2 || name.starts_with('.') || name.starts_with('_')) {
-            // Tables at the top; below a table only its hidden folders (`.staging`), never
-            // the partitions themselves.
-            clean_level(&path, depth - 1, removed)?;
-        }
-    }
-    Ok(())
 }
 
 #[cfg(test)]
@@ -529,22 +446,6 @@ mod tests {
         w.write(&split_batch("train", 1)).unwrap();
         let err = w.write(&split_batch("test", 1)).unwrap_err().to_string();
         assert_eq!(err, "drive d: rows of one drive have `split` `train` and `test`");
-    }
-
-    // A crash between the renames of a commit left `.drive=X.old-PID` for good.
-    #[test]
-    fn leftovers_of_a_crashed_run_are_cleaned() {
-        let tmp = tempfile::tempdir().unwrap();
-        for d in ["t/.drive=a.tmp-123", "t/.drive=b.old-9", "t/drive=c", "l/.staging/.drive=e.tmp-4", "t/split=x"] {
-            fs::create_dir_all(tmp.path().join(d)).unwrap();
-        }
-        fs::create_dir_all(tmp.path().join("_manifest")).unwrap();
-        fs::write(tmp.path().join("_manifest/.drive=c.tmp-5.json"), "{").unwrap();
-        fs::write(tmp.path().join("_manifest/drive=c.json"), "{}").unwrap();
-        let removed = clean_leftovers(tmp.path()).unwrap();
-        assert_eq!(removed.len(), 4, "{removed:?}");
-        assert!(tmp.path().join("t/drive=c").is_dir());
-        assert!(tmp.path().join("_manifest/drive=c.json").is_file());
     }
 
     #[test]

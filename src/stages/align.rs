@@ -331,19 +331,42 @@ impl Stage for Align {
     }
 }
 
+/// Where a drive's camera offset came from (`applied_from` in the alignment and coverage
+/// tables).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum OffsetSource {
+    /// The pipeline's `camera_offset_s` (also the fallback of `offset: auto`).
+    Pipeline,
+    /// The drive's offset file, by name.
+    File(String),
+    /// Estimated from the frames and the CAN data (`offset: auto`).
+    Estimate,
+}
+
+impl OffsetSource {
+    /// Its name in the tables: `pipeline`, `estimate`, or the offset file's name.
+    pub fn name(&self) -> &str {
+        match self {
+            OffsetSource::Pipeline => "pipeline",
+            OffsetSource::File(f) => f,
+            OffsetSource::Estimate => "estimate",
+        }
+    }
+}
+
 /// A drive's camera offset: from its offset file when that has `camera_offset_ns`, else the
 /// pipeline's. `Err` when the file exists but cannot be used.
-pub fn drive_offset(drive: &DriveCtx, file: &str, default_ns: i64) -> Result<(i64, String), String> {
+pub fn drive_offset(drive: &DriveCtx, file: &str, default_ns: i64) -> Result<(i64, OffsetSource), String> {
     let path = drive.dir.join(file);
     if !drive.dir.is_dir() || !path.is_file() {
-        return Ok((default_ns, "pipeline".into()));
+        return Ok((default_ns, OffsetSource::Pipeline));
     }
     let text = std::fs::read_to_string(&path).map_err(|e| format!("{}: {e}", path.display()))?;
     let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| format!("{}: not JSON: {e}", path.display()))?;
     match v.get("camera_offset_ns") {
-        None => Ok((default_ns, "pipeline".into())),
+        None => Ok((default_ns, OffsetSource::Pipeline)),
         Some(n) => match n.as_i64() {
-            Some(n) => Ok((n, file.to_string())),
+            Some(n) => Ok((n, OffsetSource::File(file.to_string()))),
             None => Err(format!("{}: `camera_offset_ns` is {n}, not an integer of nanoseconds", path.display())),
         },
     }
@@ -387,7 +410,7 @@ impl CoverageAcc {
 
     /// The coverage row of the drive; `video: false` for instants of a grid (`label_grid`),
     /// which are no video.
-    pub fn row(&self, offset: Option<(i64, String)>, drive: &DriveLabels, period_ns: i64, video: bool) -> Coverage {
+    pub fn row(&self, offset: Option<(i64, OffsetSource)>, drive: &DriveLabels, period_ns: i64, video: bool) -> Coverage {
         let video_spans = if video {
             let times = self.frames.iter().filter_map(|f| f.0);
             labels::merge(times.map(|t| (t, t + period_ns)).collect(), period_ns / 2)
@@ -423,7 +446,7 @@ pub fn continues(prev: i64, t: i64, period_ns: i64) -> bool {
 #[derive(Debug, Clone, PartialEq)]
 pub struct Coverage {
     /// The camera offset applied and where it came from (`None`: no usable offset).
-    pub offset: Option<(i64, String)>,
+    pub offset: Option<(i64, OffsetSource)>,
     /// Frames seen.
     pub frames: u64,
     /// Frames with every label.
@@ -451,7 +474,7 @@ impl Coverage {
         let f = |v: f64| Arc::new(Float64Array::from(vec![v])) as ArrayRef;
         let cols: Vec<ArrayRef> = vec![
             Arc::new(Int64Array::from(vec![self.offset.as_ref().map(|o| o.0)])),
-            Arc::new(StringArray::from(vec![self.offset.as_ref().map_or("none", |o| o.1.as_str())])),
+            Arc::new(StringArray::from(vec![self.offset.as_ref().map_or("none", |o| o.1.name())])),
             Arc::new(UInt64Array::from(vec![self.frames])),
             Arc::new(UInt64Array::from(vec![self.labelled])),
             ts(self.video.0),
@@ -501,7 +524,7 @@ struct DriveState {
     kinematics: Vec<RecordBatch>,
     labels: Option<DriveLabels>,
     /// The offset applied, once decided (`Some(None)`: none).
-    offset: Option<Option<(i64, String)>>,
+    offset: Option<Option<(i64, OffsetSource)>>,
     /// With `offset: auto`: the frames' motion and the frames held until the drive's end.
     waiting: Option<Waiting>,
     /// The frames held, being given back at the drive's end.
@@ -509,6 +532,8 @@ struct DriveState {
     coverage: CoverageAcc,
     /// The last frame's CAN time and file, to find overlapping files.
     last: Option<(i64, String)>,
+    /// Its alignment row is out (an offset estimated early emits it when decided).
+    alignment_out: bool,
     overlaps: Vec<(String, String)>,
 }
 
@@ -547,7 +572,7 @@ impl AlignOp {
         if d.offset.is_none() && d.waiting.is_none() {
             match drive_offset(drive, &self.cfg.offset_file, self.cfg.offset_ns) {
                 // Estimated unless the drive's own file gives a number.
-                Ok((_, from)) if self.cfg.auto.is_some() && from == "pipeline" => {
+                Ok((_, from)) if self.cfg.auto.is_some() && from == OffsetSource::Pipeline => {
                     d.waiting = Some(Waiting {
                         motion: Default::default(),
                         spill: None,
@@ -628,7 +653,7 @@ impl AlignOp {
         }
         let w = d.waiting.take().expect("waiting");
         let applied = if e.confident(&auto.search) {
-            Some((e.offset_ns.expect("confident"), "estimate".to_string()))
+            Some((e.offset_ns.expect("confident"), OffsetSource::Estimate))
         } else {
             let what = match e.offset_ns {
                 None => format!(
@@ -651,11 +676,12 @@ impl AlignOp {
                 Reason::OffsetNotFound,
                 format!("camera offset not estimated ({what}); {fallback}"),
             ));
-            (auto.fallback == Fallback::Configured).then(|| (configured, "pipeline".to_string()))
+            (auto.fallback == Fallback::Configured).then_some((configured, OffsetSource::Pipeline))
         };
-        out.stat("offsets_estimated", i64::from(applied.as_ref().is_some_and(|a| a.1 == "estimate")));
+        out.stat("offsets_estimated", i64::from(applied.as_ref().is_some_and(|a| a.1 == OffsetSource::Estimate)));
         out.batch(2, alignment_row(Some(&e), configured, applied.as_ref()));
         d.offset = Some(applied);
+        d.alignment_out = true;
         if let Some(spill) = w.spill {
             match spill.finish() {
                 Ok(r) => d.reading = Some(r),
@@ -712,7 +738,7 @@ fn can_grids(labels: &DriveLabels) -> (crate::clock::Grid, crate::clock::Grid) {
 }
 
 /// One row of the alignment table.
-fn alignment_row(e: Option<&crate::clock::Estimate>, configured: i64, applied: Option<&(i64, String)>) -> RecordBatch {
+fn alignment_row(e: Option<&crate::clock::Estimate>, configured: i64, applied: Option<&(i64, OffsetSource)>) -> RecordBatch {
     let f = |v: f64| Arc::new(Float64Array::from(vec![v])) as ArrayRef;
     let cols: Vec<ArrayRef> = vec![
         Arc::new(Int64Array::from(vec![e.and_then(|e| e.offset_ns)])),
@@ -723,7 +749,7 @@ fn alignment_row(e: Option<&crate::clock::Estimate>, configured: i64, applied: O
         Arc::new(Float64Array::from(vec![None::<f64>])),
         Arc::new(Int64Array::from(vec![configured])),
         Arc::new(Int64Array::from(vec![applied.map(|a| a.0)])),
-        Arc::new(StringArray::from(vec![applied.map_or("none", |a| a.1.as_str())])),
+        Arc::new(StringArray::from(vec![applied.map_or("none", |a| a.1.name())])),
     ];
     RecordBatch::try_new(crate::schema::alignment_schema(), cols).expect("alignment schema")
 }
@@ -801,8 +827,11 @@ impl Operator for AlignOp {
         if waiting {
             self.decide(drive, out, true);
         } else {
-            let d = self.drives.get(&drive.seq).expect("prepared");
-            out.batch(2, alignment_row(None, self.cfg.offset_ns, d.offset.clone().flatten().as_ref()));
+            let d = self.drives.get_mut(&drive.seq).expect("prepared");
+            if !d.alignment_out {
+                out.batch(2, alignment_row(None, self.cfg.offset_ns, d.offset.clone().flatten().as_ref()));
+                d.alignment_out = true;
+            }
         }
         if self.drives.get(&drive.seq).is_some_and(|d| d.reading.is_none()) {
             if self.cfg.estimate_only {
@@ -941,9 +970,9 @@ mod tests {
     fn the_offset_comes_from_the_drive_file() {
         let tmp = tempfile::tempdir().unwrap();
         let drive = DriveCtx::new(0, "d", tmp.path());
-        assert_eq!(drive_offset(&drive, "synth.json", 7).unwrap(), (7, "pipeline".into()));
+        assert_eq!(drive_offset(&drive, "synth.json", 7).unwrap(), (7, OffsetSource::Pipeline));
         std::fs::write(tmp.path().join("synth.json"), r#"{"camera_offset_ns": -1200}"#).unwrap();
-        assert_eq!(drive_offset(&drive, "synth.json", 7).unwrap(), (-1200, "synth.json".into()));
+        assert_eq!(drive_offset(&drive, "synth.json", 7).unwrap(), (-1200, OffsetSource::File("synth.json".into())));
         std::fs::write(tmp.path().join("synth.json"), r#"{"camera_offset_ns": 1.5}"#).unwrap();
         assert!(drive_offset(&drive, "synth.json", 7).unwrap_err().contains("not an integer"));
     }

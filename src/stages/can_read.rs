@@ -151,7 +151,7 @@ fn finish(drive: &DriveCtx, reader: LogReader, error: Option<ReadError>, out: &m
     let rep = reader.report();
     let path = reader.path();
     out.stat("frames", rep.frames as i64);
-    out.stat("files/can_logs", 1);
+    out.stat("can_logs", 1);
     if rep.bad_lines > 0 {
         out.stat("bad_lines", rep.bad_lines as i64);
         out.issue(Issue::new(drive, Reason::MalformedLines, rep.bad_summary()).file(path).bad_lines(rep.bad_lines));
@@ -199,7 +199,7 @@ mod tests {
         let rows: Vec<usize> = out.batches.iter().map(|(_, b)| b.num_rows()).collect();
         assert_eq!(rows, vec![100, 100, 50, 2]);
         assert_eq!(stat(&out, "frames"), 252);
-        assert_eq!(stat(&out, "files/can_logs"), 2);
+        assert_eq!(stat(&out, "can_logs"), 2);
         assert_eq!(out.issues.len(), 1, "{:?}", out.issues);
         assert_eq!(out.issues[0].reason, Reason::MalformedLines);
         assert_eq!(out.issues[0].bad_lines, Some(1));

@@ -281,6 +281,7 @@ impl Operator for ClipOp {
     fn on_batch(&mut self, drive: &DriveCtx, _input: usize, batch: &RecordBatch, out: &mut Out) {
         let can = batch.column_by_name("can_time").expect("checked").as_primitive::<TimestampNanosecondType>().clone();
         let covered: BooleanArray = batch.column_by_name("can_covered").expect("checked").as_boolean().clone();
+        let labelled = batch.column_by_name("labelled").and_then(|c| c.as_boolean_opt().cloned());
         // Stretches of this batch inside one block: [a, i).
         let mut a = 0;
         for i in 0..batch.num_rows() {
@@ -288,6 +289,9 @@ impl Operator for ClipOp {
             let t = can.is_valid(i).then(|| can.value(i));
             let run = self.drives.entry(drive.seq).or_default();
             let joins = good && run.last.zip(t).is_some_and(|(p, t)| continues(p, t, self.period_ns));
+            // A block starts at a frame with every label: CAN can cover a frame before its
+            // first lead message, and a clip that began there would begin with no labels.
+            let starts = good && labelled.as_ref().is_none_or(|l| l.is_valid(i) && l.value(i));
             if !joins {
                 // The block ends before row i: add what this batch gave it, then start anew.
                 if a < i {
@@ -295,9 +299,10 @@ impl Operator for ClipOp {
                 }
                 let run = self.drives.entry(drive.seq).or_default();
                 *run = Run::default();
-                a = if good { i } else { i + 1 };
+                a = if starts { i } else { i + 1 };
             }
-            self.drives.get_mut(&drive.seq).expect("run").last = if good { t } else { None };
+            let in_block = joins || starts;
+            self.drives.get_mut(&drive.seq).expect("run").last = if in_block { t } else { None };
         }
         if a < batch.num_rows() {
             self.extend(drive, batch, a, batch.num_rows(), out);
@@ -318,25 +323,35 @@ mod tests {
 
     const P: i64 = 200_000_000;
 
-    fn input(times: &[i64], labelled: &[bool]) -> RecordBatch {
-        let schema = Arc::new(Schema::new_with_metadata(
-            vec![
-                Field::new("can_time", time_type(), true),
-                Field::new("speed_kmh", DataType::Float64, true),
-                Field::new("can_covered", DataType::Boolean, false),
-            ],
-            HashMap::from([("dashflow.fps".to_string(), "5".to_string())]),
-        ));
-        let cols: Vec<ArrayRef> = vec![
+    fn input(times: &[i64], covered: &[bool]) -> RecordBatch {
+        input_with(times, covered, None)
+    }
+
+    /// Frames at `times`, covered by CAN as `covered` says, with a `labelled` column if given.
+    fn input_with(times: &[i64], covered: &[bool], labelled: Option<&[bool]>) -> RecordBatch {
+        let mut fields = vec![
+            Field::new("can_time", time_type(), true),
+            Field::new("speed_kmh", DataType::Float64, true),
+            Field::new("can_covered", DataType::Boolean, false),
+        ];
+        let mut cols: Vec<ArrayRef> = vec![
             Arc::new(TimestampNanosecondArray::from(times.to_vec()).with_timezone("UTC")),
             Arc::new(arrow::array::Float64Array::from(vec![1.0; times.len()])),
-            Arc::new(BooleanArray::from(labelled.to_vec())),
+            Arc::new(BooleanArray::from(covered.to_vec())),
         ];
-        RecordBatch::try_new(schema, cols).unwrap()
+        if let Some(l) = labelled {
+            fields.push(Field::new("labelled", DataType::Boolean, false));
+            cols.push(Arc::new(BooleanArray::from(l.to_vec())));
+        }
+        let meta = HashMap::from([("dashflow.fps".to_string(), "5".to_string())]);
+        RecordBatch::try_new(Arc::new(Schema::new_with_metadata(fields, meta)), cols).unwrap()
     }
 
     fn stage(frames: usize, stride: usize) -> Clip {
-        let schema = input(&[], &[]).schema();
+        stage_for(input(&[], &[]).schema(), frames, stride)
+    }
+
+    fn stage_for(schema: SchemaRef, frames: usize, stride: usize) -> Clip {
         let mut fields: Vec<Field> = schema.fields().iter().map(|f| f.as_ref().clone()).collect();
         fields.extend(clip_fields());
         Clip {
@@ -375,6 +390,24 @@ mod tests {
         let clips: Vec<&RecordBatch> = out.batches.iter().filter(|b| b.0 == 1).map(|b| &b.1).collect();
         let end = clips[0].column_by_name("end_can_time").unwrap().as_primitive::<TimestampNanosecondType>().value(0);
         assert_eq!(end, 10 * P);
+    }
+
+    // On 3 generated drives (seed 5) a clip began one frame before the first CAN label: its
+    // first frame had no labels, and became a null `observation.lead_present` in the LeRobot
+    // export, which crashes a PyTorch DataLoader over it.
+    #[test]
+    fn a_block_starts_at_a_frame_with_every_label() {
+        // Covered from frame 0, labelled from frame 2.
+        let times: Vec<i64> = (0..12).map(|i| i * P).collect();
+        let labelled: Vec<bool> = (0..12).map(|i| i >= 2).collect();
+        let b = input_with(&times, &[true; 12], Some(&labelled));
+        let mut h = Harness::new(&stage_for(b.schema(), 5, 5));
+        let d = DriveCtx::new(0, "d", "/x");
+        h.start(&d);
+        let out = h.batch(&d, 0, &b);
+        assert_eq!(clip_ids(&out), vec![("d_400".to_string(), 5), ("d_1400".to_string(), 5)]);
+        let first = &out.batches.iter().find(|b| b.0 == 0).unwrap().1;
+        assert!(first.column_by_name("labelled").unwrap().as_boolean().value(0));
     }
 
     #[test]

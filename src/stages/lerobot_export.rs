@@ -13,12 +13,12 @@
 //!
 //! While the run goes, each worker encodes its drives' clips (H.264 MP4, yuv420p, the index at
 //! the front) and their label rows into a staging folder, committed per drive like a table
-//! (`path/.staging/drive=D/`). After the run, the layout is assembled from every staged
+//! (`OUT/_staging/<path>/drive=D/`, outside the dataset's tree). After the run, the layout is assembled from every staged
 //! drive (see [`crate::sinks::lerobot`]): episodes numbered in split order, then clip id, so
 //! the export is the same for any number of workers.
 
 use std::collections::HashMap;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::Arc;
 
 use arrow::array::{Array, AsArray, RecordBatch};
@@ -118,14 +118,17 @@ fn parse(node: &Node, ctx: &mut Ctx<'_>, inputs: &[&Port]) -> Option<Arc<dyn Sta
         return None;
     }
     let root = ctx.output.join(&spec.path);
+    let staging = crate::commit::staging_dir(&ctx.output, &root);
     let mp4 = Mp4Spec { width, height, fps, gop: spec.gop, bitrate: spec.bitrate_kbps.saturating_mul(1000) };
-    Some(Arc::new(LerobotExport { root, mp4, robot_type: spec.robot_type, ports: [] }))
+    Some(Arc::new(LerobotExport { root, staging, mp4, robot_type: spec.robot_type, ports: [] }))
 }
 
 /// The validated stage.
 #[derive(Debug)]
 pub struct LerobotExport {
     root: PathBuf,
+    /// Where drives are staged (`OUT/_staging/<path>/drive=D`), outside the dataset's tree.
+    staging: PathBuf,
     mp4: Mp4Spec,
     robot_type: String,
     ports: [Port; 0],
@@ -138,7 +141,7 @@ impl Stage for LerobotExport {
 
     fn instantiate(&self, worker: &WorkerCtx) -> Instance {
         Instance::Operator(Box::new(ExportOp {
-            root: self.root.clone(),
+            staging: self.staging.clone(),
             mp4: self.mp4,
             drives: HashMap::new(),
             stop: worker.stop.clone(),
@@ -146,7 +149,7 @@ impl Stage for LerobotExport {
     }
 
     fn finish_run(&self) -> Result<Option<String>, String> {
-        let n = crate::sinks::lerobot::assemble(&self.root, &self.mp4, &self.robot_type)?;
+        let n = crate::sinks::lerobot::assemble(&self.root, &self.staging, &self.mp4, &self.robot_type)?;
         Ok(Some(format!("LeRobot v3.0 dataset of {n} episodes in {}", self.root.display())))
     }
 }
@@ -165,10 +168,12 @@ struct Staging {
     clip: Option<OpenClip>,
     failed: bool,
     clips: usize,
+    /// Clips left out, and why (reported at the drive's end).
+    left_out: Vec<String>,
 }
 
 struct ExportOp {
-    root: PathBuf,
+    staging: PathBuf,
     mp4: Mp4Spec,
     drives: HashMap<u64, Staging>,
     stop: crate::stage::StopFlag,
@@ -176,12 +181,8 @@ struct ExportOp {
 
 impl ExportOp {
     fn staging(&mut self, drive: &DriveCtx) -> &mut Staging {
-        let tmp = self.root.join(".staging").join(format!(
-            ".drive={}.tmp-{}",
-            partition_value(&drive.id),
-            std::process::id()
-        ));
-        self.drives.entry(drive.seq).or_insert_with(|| Staging { tmp, clip: None, failed: false, clips: 0 })
+        let tmp = crate::commit::tmp_path(&self.staging, &format!("drive={}", partition_value(&drive.id)));
+        self.drives.entry(drive.seq).or_insert_with(|| Staging { tmp, clip: None, failed: false, clips: 0, left_out: Vec::new() })
     }
 
     fn rows(&mut self, drive: &DriveCtx, batch: &RecordBatch) -> Result<(), String> {
@@ -206,8 +207,7 @@ impl ExportOp {
             let id = ids.value(i);
             if s.clip.as_ref().is_none_or(|c| c.meta.clip_id != id) {
                 if let Some(done) = s.clip.take() {
-                    close(&s.tmp, done)?;
-                    s.clips += 1;
+                    close(s, done)?;
                 }
                 std::fs::create_dir_all(&s.tmp).map_err(|e| format!("{}: {e}", s.tmp.display()))?;
                 let file = s.tmp.join(format!("{}.mp4", partition_value(id)));
@@ -242,12 +242,28 @@ impl ExportOp {
     }
 }
 
-/// Finishes a clip's video and writes its rows and metadata beside it.
-fn close(dir: &Path, mut c: OpenClip) -> Result<(), String> {
+/// Finishes a clip's video and writes its rows and metadata beside it; a clip with a frame
+/// whose `lead_present` is unknown is left out (its video removed) and noted: LeRobot's readers
+/// take `observation.lead_present` as a tensor, and one null crashes a PyTorch `DataLoader`
+/// over the whole dataset.
+fn close(s: &mut Staging, mut c: OpenClip) -> Result<(), String> {
     c.writer.finish()?;
+    let unknown = c.rows.iter().filter(|r| r.lead_present.is_none()).count();
+    if unknown > 0 {
+        let video = s.tmp.join(format!("{}.mp4", partition_value(&c.meta.clip_id)));
+        std::fs::remove_file(&video).map_err(|e| format!("{}: {e}", video.display()))?;
+        s.left_out.push(format!(
+            "clip {} not exported: {unknown} of its {} frames have no `lead_present` (LeRobot readers take it as a tensor)",
+            c.meta.clip_id,
+            c.rows.len()
+        ));
+        return Ok(());
+    }
     c.meta.length = c.rows.len() as u64;
     c.meta.image = c.stats;
-    crate::sinks::lerobot::write_staged(dir, &c.meta, &c.rows)
+    crate::sinks::lerobot::write_staged(&s.tmp, &c.meta, &c.rows)?;
+    s.clips += 1;
+    Ok(())
 }
 
 impl Operator for ExportOp {
@@ -262,14 +278,13 @@ impl Operator for ExportOp {
 
     fn on_drive_end(&mut self, drive: &DriveCtx, out: &mut Out) {
         let Some(mut s) = self.drives.remove(&drive.seq) else { return };
-        let dest = self.root.join(".staging").join(format!("drive={}", partition_value(&drive.id)));
+        let dest = self.staging.join(format!("drive={}", partition_value(&drive.id)));
         let result = (|| {
             if s.failed || self.stop.is_set() {
                 return Err(String::new());
             }
             if let Some(c) = s.clip.take() {
-                close(&s.tmp, c)?;
-                s.clips += 1;
+                close(&mut s, c)?;
             }
             if s.clips == 0 {
                 if dest.exists() {
@@ -277,8 +292,11 @@ impl Operator for ExportOp {
                 }
                 return Ok(());
             }
-            crate::sinks::parquet::replace_dir(&s.tmp, &dest).map_err(|e| e.to_string())
+            crate::commit::replace_dir(&s.tmp, &dest).map_err(|e| e.to_string())
         })();
+        for why in std::mem::take(&mut s.left_out) {
+            out.issue(Issue::new(drive, Reason::StageFailed, why));
+        }
         match result {
             Ok(()) => out.stat("lerobot_episodes", s.clips as i64),
             Err(e) => {

@@ -242,8 +242,7 @@ impl Operator for SinkOp {
         match d.writer.commit() {
             Ok((rows, files)) => {
                 tracing::debug!(drive = %drive.id, table = %self.layout.table, rows, files, "committed");
-                out.stat(format!("rows/{}", self.layout.table), rows as i64);
-                out.stat(format!("files/{}", self.layout.table), files as i64);
+                out.table_stat(&self.layout.table, rows, files);
             }
             Err(e) => out.issue(Issue::new(drive, Reason::CommitFailed, e.to_string())),
         }
@@ -253,7 +252,7 @@ impl Operator for SinkOp {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::stage::harness::{Harness, stat};
+    use crate::stage::harness::Harness;
     use arrow::array::{ArrayRef, StringArray, UInt64Array};
 
     fn rows(files: &[&str]) -> RecordBatch {
@@ -313,8 +312,7 @@ mod tests {
         h.batch(&d, 0, &rows(&["b.mp4"]));
         assert!(!tmp.path().join("t/drive=d").exists(), "committed before the drive ended");
         let out = h.end(&d);
-        assert_eq!(stat(&out, "rows/t"), 5);
-        assert_eq!(stat(&out, "files/t"), 2);
+        assert_eq!(crate::stage::harness::table_stat(&out, "t"), (5, 2));
         let got = read(&tmp.path().join("t/drive=d"));
         let flagged: Vec<bool> = got.iter().map(|(_, f)| f.as_deref() == Some("truncated")).collect();
         assert_eq!(flagged, vec![false, false, true, true, true]);

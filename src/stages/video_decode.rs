@@ -383,7 +383,7 @@ impl VideoSource {
 
     fn finish(&mut self, drive: &DriveCtx, mut f: VideoFile, out: &mut Out) {
         out.stat("video_frames", f.frames as i64);
-        out.stat("files/videos", 1);
+        out.stat("video_files", 1);
         // Timestamp jumps inside the file: no frames were filled in across them.
         for (before, after) in f.reader.take_jumps() {
             let msg = if after < before {
@@ -559,7 +559,7 @@ mod source_tests {
         assert_eq!(&rows[..3], &[4, 4, 2], "{rows:?}");
         let cut = stat(&out, "video_frames") - 10;
         assert!(cut > 0 && cut < 10, "{cut}");
-        assert_eq!(stat(&out, "files/videos"), 2);
+        assert_eq!(stat(&out, "video_files"), 2);
         assert_eq!(out.faults.len(), 1, "{:?}", out.issues);
         assert!(out.faults[0].file.as_deref().unwrap().ends_with("15-00-02.mkv"));
         assert_eq!(out.batches[0].1.schema(), stage().outputs()[0].schema);

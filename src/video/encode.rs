@@ -191,7 +191,74 @@ impl Mp4Writer {
     pub fn finish(self) -> Result<u64, String> {
         let result = finish_after_encoder(&self.pipeline, &self.parse, &self.encoded, self.frames);
         let _ = self.pipeline.set_state(gst::State::Null);
-        result.map(|()| self.frames).map_err(|e| err(&self.path, e))
+        result.map_err(|e| err(&self.path, e))?;
+        clear_header_times(&self.path).map_err(|e| err(&self.path, e))?;
+        Ok(self.frames)
+    }
+}
+
+/// mp4mux stamps the movie, track and media headers with the wall clock. The same frames must
+/// give the same bytes (a rerun's export equals the first run's, and a drive's output depends
+/// on the drive alone), so those creation and modification times are set to 0, "not set", as
+/// ffmpeg writes them without a `creation_time`.
+fn clear_header_times(path: &Path) -> std::io::Result<()> {
+    use std::io::{Read, Seek, SeekFrom, Write};
+    let mut f = std::fs::OpenOptions::new().read(true).write(true).open(path)?;
+    let len = f.metadata()?.len();
+    let mut pos = 0u64;
+    while pos + 8 <= len {
+        let mut h = [0u8; 8];
+        f.seek(SeekFrom::Start(pos))?;
+        f.read_exact(&mut h)?;
+        let size = match u32::from_be_bytes([h[0], h[1], h[2], h[3]]) as u64 {
+            0 => len - pos,
+            1 => {
+                let mut l = [0u8; 8];
+                f.read_exact(&mut l)?;
+                u64::from_be_bytes(l)
+            }
+            n => n,
+        };
+        if size < 8 {
+            break;
+        }
+        if &h[4..8] == b"moov" {
+            let mut moov = vec![0u8; size as usize];
+            f.seek(SeekFrom::Start(pos))?;
+            f.read_exact(&mut moov)?;
+            clear_times_in(&mut moov[8..]);
+            f.seek(SeekFrom::Start(pos))?;
+            f.write_all(&moov)?;
+            return f.sync_all();
+        }
+        pos += size;
+    }
+    Ok(())
+}
+
+/// Clears the times of the `mvhd`, `tkhd` and `mdhd` boxes among `boxes`, in `trak` and `mdia`.
+fn clear_times_in(boxes: &mut [u8]) {
+    let mut at = 0usize;
+    while at + 8 <= boxes.len() {
+        let size = u32::from_be_bytes([boxes[at], boxes[at + 1], boxes[at + 2], boxes[at + 3]]) as usize;
+        if size < 8 || at + size > boxes.len() {
+            return;
+        }
+        let kind: [u8; 4] = boxes[at + 4..at + 8].try_into().expect("4 bytes");
+        let body = &mut boxes[at + 8..at + size];
+        match &kind {
+            b"mvhd" | b"tkhd" | b"mdhd" if !body.is_empty() => {
+                // Version and flags, then creation and modification time: 32 bits each in
+                // version 0, 64 in version 1.
+                let end = if body[0] == 1 { 20 } else { 12 };
+                if body.len() >= end {
+                    body[4..end].fill(0);
+                }
+            }
+            b"trak" | b"mdia" => clear_times_in(body),
+            _ => {}
+        }
+        at += size;
     }
 }
 
@@ -216,6 +283,15 @@ mod tests {
         }
         assert_eq!(w.finish().unwrap(), 12);
         let data = std::fs::read(&path).unwrap();
+        // The same frames, the same bytes: no wall-clock time in the headers.
+        std::thread::sleep(std::time::Duration::from_millis(1100));
+        let again = tmp.path().join("b.mp4");
+        let mut w = Mp4Writer::create(&again, spec).unwrap();
+        for i in 0..12u8 {
+            w.push(&vec![i * 20; 64 * 48 * 3]).unwrap();
+        }
+        w.finish().unwrap();
+        assert!(data == std::fs::read(&again).unwrap(), "two encodings of the same frames differ");
         let (moov, mdat) = (find(&data, b"moov"), find(&data, b"mdat"));
         assert!(moov.unwrap() < mdat.unwrap(), "moov after mdat");
         // Decoded back: 12 frames.

@@ -102,6 +102,7 @@ fn offsets_are_found_from_the_data_and_doubtful_ones_are_flagged() {
         let meta: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(fleet.join(&drive).join("synth.json")).unwrap()).unwrap();
         let truth = meta["camera_offset_ns"].as_i64().unwrap();
+        let mut rows = 0;
         for f in std::fs::read_dir(&d).unwrap().map(|e| e.unwrap().path()) {
             use arrow::array::{Array, AsArray};
             let r =
@@ -111,6 +112,7 @@ fn offsets_are_found_from_the_data_and_doubtful_ones_are_flagged() {
                     .unwrap();
             for b in r {
                 let b = b.unwrap();
+                rows += b.num_rows();
                 let from = b.column_by_name("applied_from").unwrap().as_string::<i32>().value(0).to_string();
                 let a = b.column_by_name("applied_offset_ns").unwrap().as_primitive::<arrow::datatypes::Int64Type>();
                 if from == "estimate" {
@@ -122,6 +124,8 @@ fn offsets_are_found_from_the_data_and_doubtful_ones_are_flagged() {
                 }
             }
         }
+        // An offset decided early gave a second row at the drive's end, with no estimate.
+        assert_eq!(rows, 1, "{drive}: alignment rows");
     }
     assert!(applied >= 19, "{applied} offsets applied");
 }

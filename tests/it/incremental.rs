@@ -32,6 +32,25 @@ fn fleet() -> &'static Path {
     })
 }
 
+/// Three generated 45-second drives at 320 x 192, for the tests that run a fleet many times.
+fn small_fleet() -> &'static Path {
+    static FLEET: OnceLock<PathBuf> = OnceLock::new();
+    FLEET.get_or_init(|| {
+        let dir = std::env::temp_dir().join(format!("dashflow-incremental-small-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let video = dashflow::synth::VideoSpec { width: 320, height: 192, fps: 10, file_seconds: 15 };
+        let cfg = dashflow::synth::SynthConfig {
+            drives: 3,
+            minutes: 0.75,
+            seed: 27,
+            video: Some(video),
+            ..Default::default()
+        };
+        dashflow::synth::generate(&dir, &cfg).unwrap();
+        dir
+    })
+}
+
 fn copy_dir(from: &Path, to: &Path) {
     std::fs::create_dir_all(to).unwrap();
     for e in std::fs::read_dir(from).unwrap() {
@@ -230,36 +249,117 @@ fn assert_same(out: &Path, reference: &[(PathBuf, Vec<u8>)], when: &str) {
     }
 }
 
+/// The dataset pipeline of [`pipeline`] with the LeRobot export of its frames.
+fn pipeline_with_lerobot(dir: &Path, drives: &Path, out: &Path) -> PathBuf {
+    let p = pipeline(dir, drives, out, 5);
+    let text = std::fs::read_to_string(&p).unwrap()
+        + "  - id: lerobot\n    type: lerobot_export\n    input: augment.frames\n    path: lerobot\n";
+    write_pipeline(dir, "dataset-lerobot.yaml", &text)
+}
+
+/// Names of the commit protocol's temporary files and folders left anywhere under `dir`.
+fn temporaries(dir: &Path) -> Vec<String> {
+    let mut found = Vec::new();
+    for e in walkdir(dir) {
+        let name = e.file_name().unwrap().to_string_lossy().into_owned();
+        if name.starts_with('.') && [".tmp-", ".old-", ".build-"].iter().any(|t| name.contains(t)) {
+            found.push(e.strip_prefix(dir).unwrap().display().to_string());
+        }
+    }
+    found
+}
+
+fn walkdir(dir: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir(dir).unwrap().filter_map(|e| e.ok()) {
+        let p = e.path();
+        out.push(p.clone());
+        if p.is_dir() {
+            out.extend(walkdir(&p));
+        }
+    }
+    out
+}
+
+/// A drive committed by some table whose manifest entry is not yet `committed`: the middle
+/// of a drive's commit.
+fn mid_commit(out: &Path) -> bool {
+    let Ok(splits) = std::fs::read_dir(out.join("clips")) else { return false };
+    splits.filter_map(|e| e.ok()).filter(|e| e.file_name().to_string_lossy().starts_with("split=")).any(|s| {
+        std::fs::read_dir(s.path()).is_ok_and(|rd| {
+            rd.filter_map(|e| e.ok()).any(|d| {
+                let name = d.file_name().to_string_lossy().into_owned();
+                name.starts_with("drive=")
+                    && std::fs::read_to_string(out.join("_manifest").join(format!("{name}.json")))
+                        .is_ok_and(|t| t.contains("\"state\": \"started\""))
+            })
+        })
+    })
+}
+
+// Kill -9 at 10 points of a dataset run with the LeRobot export on, each followed by a rerun:
+// three chosen by what is on disk (while decoding, in the middle of a drive's commit, while
+// the LeRobot tree is assembled) and seven at random times over the length of a clean run.
 #[test]
 fn a_run_killed_at_any_point_and_rerun_writes_what_an_uninterrupted_run_does() {
     let tmp = tempfile::tempdir().unwrap();
     let reference_out = tmp.path().join("reference");
-    let p = pipeline(tmp.path(), fleet(), &reference_out, 5);
+    let p = pipeline_with_lerobot(tmp.path(), small_fleet(), &reference_out);
+    let start = Instant::now();
     run(&p, &[]);
+    let clean_s = start.elapsed().as_secs_f64();
     let reference = tree(&reference_out);
-    type Point = (&'static str, &'static [(&'static str, &'static str)], fn(&Path) -> bool);
-    let points: [Point; 4] = [
-        ("while decoding the first drives", &[], |out| writing(out)),
-        ("between drives", &[], |out| committed_entries(out) >= 1),
-        ("in the middle of a drive's commit", &[("DASHFLOW_TEST_PAUSE_AFTER_COMMIT", "clips")], |out| {
-            out.join(".paused").exists()
-        }),
-        ("late in the run", &[], |out| committed_entries(out) >= 3),
+    assert!(reference.iter().any(|(p, _)| p.starts_with("lerobot/meta")), "no LeRobot tree");
+    assert_eq!(temporaries(&reference_out), Vec::<String>::new());
+    type Cond = Box<dyn Fn(&Path) -> bool>;
+    let mut points: Vec<(String, Cond)> = vec![
+        ("while decoding the first drives".into(), Box::new(writing)),
+        ("in the middle of a drive's commit".into(), Box::new(mid_commit)),
+        (
+            "while the LeRobot tree is assembled".into(),
+            Box::new(|out: &Path| {
+                std::fs::read_dir(out).is_ok_and(|rd| {
+                    rd.filter_map(|e| e.ok()).any(|e| e.file_name().to_string_lossy().starts_with(".lerobot.build-"))
+                })
+            }),
+        ),
     ];
-    for (i, (when, env, cond)) in points.into_iter().enumerate() {
+    // A fixed draw (xorshift), so a failure can be rerun.
+    let mut x = 0x2545_f491_4f6c_dd1du64;
+    for _ in 0..7 {
+        x ^= x << 13;
+        x ^= x >> 7;
+        x ^= x << 17;
+        let at = Duration::from_secs_f64((x % 1000) as f64 / 1000.0 * clean_s);
+        let t0 = std::cell::Cell::new(None::<Instant>);
+        points.push((
+            format!("{:.2} s into the run", at.as_secs_f64()),
+            Box::new(move |_: &Path| t0.get().get_or_insert_with(Instant::now).elapsed() >= at),
+        ));
+    }
+    for (i, (when, cond)) in points.into_iter().enumerate() {
         let dir = tmp.path().join(format!("k{i}"));
         std::fs::create_dir_all(&dir).unwrap();
         let out = dir.join("out");
-        let p = pipeline(&dir, fleet(), &out, 5);
-        let mut child = spawn(&p, env);
-        wait_for(&mut child, when, || cond(&out));
-        kill(&mut child);
-        let _ = std::fs::remove_file(out.join(".paused"));
-        let resumed = run(&p, &[]);
-        if i == 1 || i == 3 {
-            assert!(resumed["incremental"]["skipped"].as_u64().unwrap() >= 1, "killed {when}: {resumed:#}");
+        let p = pipeline_with_lerobot(&dir, small_fleet(), &out);
+        let mut child = spawn(&p, &[]);
+        let start = Instant::now();
+        loop {
+            if cond(&out) {
+                break;
+            }
+            if child.try_wait().unwrap().is_some() {
+                // The point came after the run's end (a random time past it): the run
+                // completed, which is one more point.
+                break;
+            }
+            assert!(start.elapsed() < Duration::from_secs(120), "timed out waiting for {when}");
+            std::thread::sleep(Duration::from_millis(2));
         }
-        assert_same(&out, &reference, when);
+        kill(&mut child);
+        run(&p, &[]);
+        assert_same(&out, &reference, &when);
+        assert_eq!(temporaries(&out), Vec::<String>::new(), "killed {when}: temporary files left");
     }
 }
 

@@ -271,3 +271,49 @@ fn files_with_one_stem_are_one_drive_in_the_files_layout() {
     assert_eq!(s["rows"]["kinematics"].as_i64().unwrap(), two, "{s}");
     assert!(out.join("kinematics/drive=trip").is_dir());
 }
+
+/// The exit status of `dashflow run`, as the README documents it: 0 when every drive was
+/// committed (quarantine rows of single files included), 1 when some drive was not committed
+/// or was quarantined whole, 2 for an invalid pipeline. It was 0 in every case but the last.
+#[test]
+fn run_exit_statuses_say_whether_every_drive_was_committed() {
+    let tmp = tempfile::tempdir().unwrap();
+    let status = |p: &Path, out: &Path| {
+        let o = dashflow().args(["--quiet", "run"]).arg(p).env("DASHFLOW_OUT", out).output().unwrap();
+        (o.status.code(), String::from_utf8_lossy(&o.stdout).into_owned() + &String::from_utf8_lossy(&o.stderr))
+    };
+    // All committed: drive_c's bad lines and non-CAN file are quarantined, its good lines kept.
+    let (code, text) = status(&demo_pipeline(tmp.path()), &tmp.path().join("all"));
+    assert_eq!(code, Some(0), "{text}");
+    // A drive whose only file is no CAN log: nothing but quarantine rows.
+    let drives = tmp.path().join("drives");
+    for (d, text) in [("good", None), ("junk", Some("this is not a CAN log\n\u{0}\u{1}\n"))] {
+        std::fs::create_dir_all(drives.join(d)).unwrap();
+        let good = std::fs::read_to_string(root().join("pipelines/demo/drives/drive_a/can.csv")).unwrap();
+        std::fs::write(drives.join(d).join("can.csv"), text.map_or(good, String::from)).unwrap();
+    }
+    let dir = tmp.path().join("q");
+    std::fs::create_dir_all(&dir).unwrap();
+    let p = demo_pipeline_over(&dir, &drives);
+    let out = tmp.path().join("quarantined");
+    let (code, text) = status(&p, &out);
+    assert_eq!(code, Some(1), "{text}");
+    assert!(text.contains("1 drives quarantined whole") && text.contains("junk"), "{text}");
+    assert_eq!(summary(&out)["incremental"]["quarantined"], serde_json::json!(["junk"]));
+    // A drive a table cannot commit (a file stands where its partition goes): the others
+    // are committed, it is left for a rerun.
+    std::fs::remove_dir_all(drives.join("junk")).unwrap();
+    std::fs::create_dir_all(drives.join("other")).unwrap();
+    std::fs::copy(drives.join("good/can.csv"), drives.join("other/can.csv")).unwrap();
+    let out = tmp.path().join("failed");
+    std::fs::create_dir_all(out.join("kinematics")).unwrap();
+    std::fs::write(out.join("kinematics/drive=other"), "in the way").unwrap();
+    let (code, text) = status(&p, &out);
+    assert_eq!(code, Some(1), "{text}");
+    let s = summary(&out);
+    assert_eq!(s["incremental"]["left"], serde_json::json!(["other"]), "{s:#}");
+    assert_eq!(s["incremental"]["committed"], 1, "{s:#}");
+    // Invalid pipeline.
+    let bad = write_pipeline(tmp.path(), "bad.yaml", "name: x\nstages: [\n");
+    assert_eq!(status(&bad, &tmp.path().join("none")).0, Some(2));
+}
