@@ -374,16 +374,18 @@ pub fn remove_drive(out: &Path, drive: &str) -> std::io::Result<Vec<String>> {
 }
 
 /// Sorts the drives found into those to run and those to skip, against the manifest of the
-/// output `out`.
+/// output `out`; `config` gives a drive's fingerprint (`Pipeline::drive_fingerprint`).
 pub fn decide(
     out: &Path,
     tasks: Vec<DriveTask>,
     mut entries: BTreeMap<String, Entry>,
-    config: &str,
+    config: &dyn Fn(&str) -> String,
     opts: Options,
 ) -> Decision {
     let mut d = Decision::default();
     for task in tasks {
+        let config = config(&task.id);
+        let config = config.as_str();
         let Some(entry) = entries.remove(&task.id) else {
             if opts.only_failed {
                 d.pending.push(task.id);
@@ -513,7 +515,7 @@ mod tests {
         let decide_now = |opts| {
             let (entries, w) = load(&out);
             assert!(w.is_empty(), "{w:?}");
-            let d = decide(&out, vec![a.clone(), b.clone()], entries, "cfg", opts);
+            let d = decide(&out, vec![a.clone(), b.clone()], entries, &|_| "cfg".into(), opts);
             let run: Vec<(String, Why)> = d.run.iter().map(|(t, w)| (t.id.clone(), *w)).collect();
             (run, d)
         };
@@ -542,7 +544,7 @@ mod tests {
         assert_eq!(decide_now(Options::default()).0, vec![("a".into(), Why::InputsChanged)]);
         write(&out, &committed(&out, &a, "cfg", 0).unwrap()).unwrap();
         // Another configuration redoes both; --only-failed only the one with issues.
-        let d = decide(&out, vec![a.clone(), b.clone()], load(&out).0, "other", Options::default());
+        let d = decide(&out, vec![a.clone(), b.clone()], load(&out).0, &|_| "other".into(), Options::default());
         assert_eq!(d.run.iter().map(|(_, w)| *w).collect::<Vec<_>>(), vec![Why::ConfigChanged; 2]);
         let (run, _) = decide_now(Options { only_failed: true, ..Default::default() });
         assert_eq!(run, vec![("b".into(), Why::Failed)]);
@@ -552,9 +554,9 @@ mod tests {
         fs::remove_dir_all(root.join("b")).unwrap();
         // Output changed by hand.
         fs::create_dir_all(out.join("t/drive=a")).unwrap();
-        let d = decide(&out, vec![a.clone()], load(&out).0, "cfg", Options::default());
+        let d = decide(&out, vec![a.clone()], load(&out).0, &|_| "cfg".into(), Options::default());
         assert_eq!(d.run.iter().map(|(_, w)| *w).collect::<Vec<_>>(), vec![Why::OutputChanged]);
-        let d = decide(&out, vec![], load(&out).0, "cfg", Options::default());
+        let d = decide(&out, vec![], load(&out).0, &|_| "cfg".into(), Options::default());
         assert_eq!(d.gone.iter().map(|e| e.drive.as_str()).collect::<Vec<_>>(), vec!["b"]);
     }
 

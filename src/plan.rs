@@ -201,6 +201,31 @@ pub struct Pipeline {
     pub fingerprint: String,
 }
 
+impl Pipeline {
+    /// The fingerprint of what the pipeline does to `drive`: [`Pipeline::fingerprint`], and
+    /// what its stages decided about the drive from the fleet ([`Stage::drive_state`], such as
+    /// a split balanced over the fleet's hours). A committed drive made under another is redone.
+    pub fn drive_fingerprint(&self, drive: &str) -> String {
+        let states: Vec<(String, String)> =
+            self.stages.iter().filter_map(|d| Some((d.id.clone(), d.stage.drive_state(drive)?))).collect();
+        if states.is_empty() {
+            return self.fingerprint.clone();
+        }
+        let mut h = blake3::Hasher::new();
+        h.update(self.fingerprint.as_bytes());
+        for (id, state) in states {
+            h.update(format!("\n{id}:{state}").as_bytes());
+        }
+        h.finalize().to_hex().to_string()
+    }
+
+    /// Whether a stage decided something from the drives found at validation
+    /// ([`Stage::depends_on_fleet`]): a long-lived run validates again before each round.
+    pub fn depends_on_fleet(&self) -> bool {
+        self.stages.iter().any(|d| d.stage.depends_on_fleet())
+    }
+}
+
 const TOP_KEYS: &[&str] = &["name", "description", "drives", "output", "stages"];
 
 /// Loads and validates a pipeline file, expanding `${VAR}` from the process environment.

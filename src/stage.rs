@@ -485,6 +485,20 @@ pub trait Stage: Send + Sync + fmt::Debug {
     fn finish_run(&self) -> Result<Option<String>, String> {
         Ok(None)
     }
+    /// What this stage decided about `drive` from more than the drive and the configuration
+    /// (a split balanced over the hours of the fleet found at validation): part of the drive's
+    /// fingerprint, so that a drive whose assignment moved is redone by an incremental run.
+    /// `None` (the default) for a stage that decides nothing so.
+    fn drive_state(&self, _drive: &str) -> Option<String> {
+        None
+    }
+
+    /// Whether [`Stage::drive_state`] depends on the drives found at validation: a long-lived
+    /// run (`watch`) then validates the pipeline again before each round.
+    fn depends_on_fleet(&self) -> bool {
+        false
+    }
+
     /// A variant of the stage for a command (`dashflow align` asks `align` for
     /// `estimate_offsets`); `None` when it has none.
     fn variant(&self, _name: &str) -> Option<Arc<dyn Stage>> {

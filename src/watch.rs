@@ -57,7 +57,7 @@ pub fn work_waiting(pipeline: &Pipeline, opts: &WatchOptions) -> Result<usize, e
     let ready: Vec<DriveTask> = found.into_iter().filter(|t| opts.readiness.ready(t, now)).collect();
     let (entries, _) = manifest::load(&pipeline.output);
     let mopts = opts.run.manifest.unwrap_or_default();
-    let d = manifest::decide(&pipeline.output, ready, entries, &pipeline.fingerprint, mopts);
+    let d = manifest::decide(&pipeline.output, ready, entries, &|id| pipeline.drive_fingerprint(id), mopts);
     let gone = if mopts.keep_missing { 0 } else { d.gone.len() };
     Ok(d.run.len() + gone)
 }
@@ -74,7 +74,16 @@ pub fn watch(
     let filter = DriveFilter(Arc::new(move |t: &DriveTask| readiness.ready(t, SystemTime::now())));
     let run_opts = RunOptions { ready: Some(filter), ..opts.run.clone() };
     tracing::info!(drives = %pipeline.drives.path.display(), "watching for drives");
+    let mut pipeline = pipeline;
     while !opts.run.stop.is_set() {
+        if pipeline.depends_on_fleet() {
+            // A stage decided from the drives found at validation (a split balanced over the
+            // hours): validated again, so drives that arrived since are part of the decision.
+            match crate::plan::load(&pipeline.file) {
+                Ok(p) => pipeline = Arc::new(p),
+                Err(d) => tracing::warn!("{}: validated again, it fails; the last valid one is kept:\n{d}", pipeline.file.display()),
+            }
+        }
         if work_waiting(&pipeline, opts)? > 0 {
             let summary = engine::run(pipeline.clone(), &run_opts)?;
             runs += 1;

@@ -582,7 +582,7 @@ fn select_drives(
         .filter(|(id, _)| found.iter().any(|t| &t.id == *id))
         .map(|(k, v)| (k.clone(), v.clone()))
         .collect();
-    let d = manifest::decide(out, found, entries, &pipeline.fingerprint, mopts);
+    let d = manifest::decide(out, found, entries, &|id| pipeline.drive_fingerprint(id), mopts);
     warnings.extend(d.warnings);
     for e in d.gone {
         if mopts.keep_missing {
@@ -598,7 +598,7 @@ fn select_drives(
     }
     let mut tasks = Vec::with_capacity(d.run.len());
     for (t, why) in d.run {
-        manifest::write(out, &manifest::started(&t, old.get(&t.id), &pipeline.fingerprint))
+        manifest::write(out, &manifest::started(&t, old.get(&t.id), &pipeline.drive_fingerprint(&t.id)))
             .map_err(werr(out.join(manifest::DIR)))?;
         tracing::debug!(drive = %t.id, why = why.as_str(), "to run");
         *inc.run.entry(why.as_str()).or_default() += 1;
@@ -707,7 +707,7 @@ fn run_worker(worker: &mut timely::worker::Worker, shared: &Shared) {
         let in_flight = in_flight.clone();
         let progress = shared.progress.clone();
         let (held, record) = (held.clone(), shared.manifest);
-        let (out, config) = (shared.pipeline.output.clone(), shared.pipeline.fingerprint.clone());
+        let (out, pipeline) = (shared.pipeline.output.clone(), shared.pipeline.clone());
         let done = move |d: DriveDone| {
             in_flight.set(in_flight.get() - 1);
             if let Some(p) = &progress {
@@ -717,7 +717,7 @@ fn run_worker(worker: &mut timely::worker::Worker, shared: &Shared) {
             let mut outcome = if d.committed { Outcome::Committed } else { Outcome::Failed };
             if d.committed && record {
                 // After every table committed the drive: a kill before this line redoes it.
-                let entry = manifest::committed(&out, &task, &config, d.issues);
+                let entry = manifest::committed(&out, &task, &pipeline.drive_fingerprint(&task.id), d.issues);
                 match entry.and_then(|e| manifest::write(&out, &e).map(|_| e)) {
                     Ok(e) if d.issues > 0 && e.tables.iter().all(|p| p.path.starts_with("quarantine/")) => {
                         outcome = Outcome::Quarantined;

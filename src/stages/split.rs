@@ -128,6 +128,7 @@ fn parse(node: &Node, ctx: &mut Ctx<'_>, inputs: &[&Port]) -> Option<Arc<dyn Sta
         ports: [Port::new("output", &input.table, schema)],
         fractions: spec.fractions.into_iter().collect(),
         salt: spec.salt,
+        balanced: spec.by == By::Duration,
         overrides: spec.drives.into_iter().chain(assigned).collect(),
     }))
 }
@@ -215,6 +216,8 @@ pub struct Split {
     fractions: Vec<(String, f64)>,
     salt: String,
     overrides: HashMap<String, String>,
+    /// `by: duration`: the assignment is balanced over the fleet found at validation.
+    balanced: bool,
 }
 
 impl Split {
@@ -244,6 +247,14 @@ impl Stage for Split {
     fn instantiate(&self, _worker: &WorkerCtx) -> Instance {
         Instance::Operator(Box::new(SplitOp { schema: self.ports[0].schema.clone(), stage: self.clone() }))
     }
+
+    fn drive_state(&self, drive: &str) -> Option<String> {
+        self.balanced.then(|| format!("split={}", self.of(drive)))
+    }
+
+    fn depends_on_fleet(&self) -> bool {
+        self.balanced
+    }
 }
 
 struct SplitOp {
@@ -263,7 +274,17 @@ impl Operator for SplitOp {
     }
 
     fn on_drive_start(&mut self, drive: &DriveCtx, out: &mut Out) {
-        out.stat(format!("drives/{}", self.stage.of(&drive.id)), 1);
+        let split = self.stage.of(&drive.id);
+        if self.stage.balanced && !self.stage.overrides.contains_key(&*drive.id) {
+            out.issue(Issue::new(
+                drive,
+                Reason::StageFailed,
+                format!(
+                    "`by: duration`: the drive was not found when the pipeline was validated, so its hours are not balanced; it is in `{split}` by the hash of its id (validate again to balance it)"
+                ),
+            ));
+        }
+        out.stat(format!("drives/{split}"), 1);
     }
 }
 
@@ -277,6 +298,7 @@ mod tests {
             fractions: fr.iter().map(|(k, v)| (k.to_string(), *v)).collect(),
             salt: String::new(),
             overrides: overrides.iter().map(|(a, b)| (a.to_string(), b.to_string())).collect(),
+            balanced: false,
         }
     }
 

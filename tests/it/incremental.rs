@@ -441,3 +441,65 @@ fn watch_commits_each_drive_copied_in_once_and_ends_as_a_batch_run() {
     run(&pipeline(&tmp.path().join("b"), &drives, &batch_out, 5), &[]);
     assert_same(&out, &tree(&batch_out), "never (watch)");
 }
+
+/// Generates a CAN-only drive of `minutes` into `fleet` as `name`.
+fn can_drive(fleet: &Path, name: &str, minutes: f64, seed: u64) {
+    let tmp = fleet.join(format!(".gen-{name}"));
+    let cfg = dashflow::synth::SynthConfig { drives: 1, minutes, seed, video: None, ..Default::default() };
+    let made = dashflow::synth::generate(&tmp, &cfg).unwrap();
+    std::fs::rename(&made[0], fleet.join(name)).unwrap();
+    if tmp.join("dashflow_synth.dbc").exists() && !fleet.join("dashflow_synth.dbc").exists() {
+        std::fs::rename(tmp.join("dashflow_synth.dbc"), fleet.join("dashflow_synth.dbc")).unwrap();
+    }
+    std::fs::remove_dir_all(&tmp).unwrap();
+}
+
+/// The split of each drive in a `split=S/drive=D` table.
+fn splits_of(table: &Path) -> std::collections::BTreeMap<String, String> {
+    let mut out = std::collections::BTreeMap::new();
+    for s in std::fs::read_dir(table).unwrap().filter_map(|e| e.ok()) {
+        let split = s.file_name().to_string_lossy().trim_start_matches("split=").to_string();
+        for d in std::fs::read_dir(s.path()).unwrap().filter_map(|e| e.ok()) {
+            out.insert(d.file_name().to_string_lossy().trim_start_matches("drive=").to_string(), split.clone());
+        }
+    }
+    out
+}
+
+// `by: duration` balances the fleet's hours at validation, and adding drives can move others;
+// the assignment was not in the fingerprint, so an incremental rerun kept old drives in their
+// old split (and the output differed from a fresh run's).
+#[test]
+fn a_drive_whose_balanced_split_moved_is_redone() {
+    let tmp = tempfile::tempdir().unwrap();
+    let fleet = tmp.path().join("fleet");
+    std::fs::create_dir_all(&fleet).unwrap();
+    for (k, (name, minutes)) in [("a", 0.5), ("b", 1.0), ("c", 1.5), ("d", 0.5)].into_iter().enumerate() {
+        can_drive(&fleet, name, minutes, 40 + k as u64);
+    }
+    let pipeline = |out: &Path| {
+        let text = format!(
+            "name: balanced\ndrives:\n  path: {f}\n  can: [\"can.csv\", \"can.log\"]\noutput:\n  path: {o}\nstages:\n  - id: read\n    type: can_read\n  - id: decode\n    type: can_decode\n    dbc: {f}/dashflow_synth.dbc\n    kinematics:\n      buses: [0]\n      speed_kmh: {{ message: SPEED, signal: SPEED }}\n      yaw_rate_dps: {{ message: KINEMATICS, signal: YAW_RATE }}\n      lead_distance_m: {{ message: DSU_CRUISE, signal: LEAD_DISTANCE }}\n      lead_rel_speed_kmh: {{ message: DSU_CRUISE, signal: REL_SPEED, unit: m/s }}\n      lead_present: {{ message: DSU_CRUISE, signal: LEAD_DISTANCE, no_lead_at_least: 252 }}\n  - id: split\n    type: split\n    input: decode.kinematics\n    by: duration\n    fractions: {{ train: 0.5, validation: 0.5 }}\n  - id: sink\n    type: parquet_sink\n    input: split\n    table: kinematics\n    partition_by: split\n",
+            f = fleet.display(),
+            o = out.display()
+        );
+        write_pipeline(tmp.path(), &format!("{}.yaml", out.file_name().unwrap().to_string_lossy()), &text)
+    };
+    let out = tmp.path().join("incremental");
+    run(&pipeline(&out), &[]);
+    let before = splits_of(&out.join("kinematics"));
+    can_drive(&fleet, "e", 3.0, 50);
+    let s = run(&pipeline(&out), &[]);
+    let after = splits_of(&out.join("kinematics"));
+    let moved: Vec<&String> = before.iter().filter(|(d, sp)| after.get(*d) != Some(sp)).map(|(d, _)| d).collect();
+    assert!(!moved.is_empty(), "no drive moved: the test shows nothing ({before:?} -> {after:?})");
+    assert_eq!(s["incremental"]["run"]["configuration changed"], moved.len(), "{s:#}");
+    let fresh = tmp.path().join("fresh");
+    run(&pipeline(&fresh), &[]);
+    assert_eq!(after, splits_of(&fresh.join("kinematics")));
+    let (a, b) = (tree(&out), tree(&fresh));
+    assert_eq!(a.len(), b.len());
+    for ((pa, ba), (_, bb)) in a.iter().zip(&b) {
+        assert!(ba == bb, "{} differs from a fresh run's", pa.display());
+    }
+}
