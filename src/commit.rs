@@ -248,6 +248,78 @@ pub fn staging_dir(out: &Path, root: &Path) -> PathBuf {
     out.join(STAGING).join(crate::drive::partition_value(&rel))
 }
 
+/// What a reader saw of an input file, read to its end: what the manifest records for it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ReadRecord {
+    /// Bytes read.
+    pub bytes: u64,
+    /// BLAKE3 of those bytes (hex).
+    pub blake3: String,
+    /// The file's modification time when it was opened, in ns since the Unix epoch.
+    pub mtime_ns: i64,
+}
+
+fn reads() -> &'static std::sync::Mutex<std::collections::HashMap<PathBuf, ReadRecord>> {
+    static READS: std::sync::OnceLock<std::sync::Mutex<std::collections::HashMap<PathBuf, ReadRecord>>> =
+        std::sync::OnceLock::new();
+    READS.get_or_init(Default::default)
+}
+
+/// The record of `path` read to its end by this process since the last [`forget_reads`] of
+/// its drive, taken out.
+pub fn take_read(path: &Path) -> Option<ReadRecord> {
+    reads().lock().expect("reads").remove(path)
+}
+
+/// Forgets what was read of a drive's files (a drive about to be read): `files` when the
+/// drive lists them (the `files` layout, where `dir` is shared), else those under `dir`.
+pub fn forget_reads(dir: &Path, files: &[PathBuf]) {
+    let mut reads = reads().lock().expect("reads");
+    if files.is_empty() { reads.retain(|p, _| !p.starts_with(dir)) } else { reads.retain(|p, _| !files.contains(p)) }
+}
+
+/// A file being read, hashed as its bytes pass: when it is read to its end, its size and hash
+/// as read are recorded for the manifest ([`take_read`]), so that a file that grows or
+/// changes while the run reads it is recorded as it was read, and redone by the next run. A
+/// reader that stops before the end records nothing (the manifest then hashes the file).
+pub struct HashingReader {
+    file: File,
+    path: PathBuf,
+    hasher: blake3::Hasher,
+    bytes: u64,
+    mtime_ns: i64,
+    done: bool,
+}
+
+impl HashingReader {
+    /// Opens `path`.
+    pub fn open(path: &Path) -> std::io::Result<Self> {
+        let file = File::open(path)?;
+        let mtime_ns = file
+            .metadata()?
+            .modified()
+            .ok()
+            .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
+            .map_or(0, |d| d.as_nanos() as i64);
+        Ok(Self { file, path: path.into(), hasher: blake3::Hasher::new(), bytes: 0, mtime_ns, done: false })
+    }
+}
+
+impl Read for HashingReader {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        let n = self.file.read(buf)?;
+        if n == 0 && !self.done && !buf.is_empty() {
+            self.done = true;
+            let record =
+                ReadRecord { bytes: self.bytes, blake3: self.hasher.finalize().to_hex().to_string(), mtime_ns: self.mtime_ns };
+            reads().lock().expect("reads").insert(self.path.clone(), record);
+        }
+        self.hasher.update(&buf[..n]);
+        self.bytes += n as u64;
+        Ok(n)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -332,6 +404,26 @@ mod tests {
         }
         let left: Vec<_> = fs::read_dir(tmp.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
         assert_eq!(left, vec![std::ffi::OsString::from("ds")]);
+    }
+
+    #[test]
+    fn a_file_read_to_its_end_is_recorded_as_read_not_as_it_is_later() {
+        let tmp = tempfile::tempdir().unwrap();
+        let path = tmp.path().join("log.csv");
+        fs::write(&path, "first\n").unwrap();
+        let mut r = HashingReader::open(&path).unwrap();
+        let mut text = String::new();
+        r.read_to_string(&mut text).unwrap();
+        fs::write(&path, "first\nappended\n").unwrap();
+        let got = take_read(&path).expect("read to its end");
+        assert_eq!(got.bytes, 6);
+        assert_eq!(got.blake3, blake3::hash(b"first\n").to_hex().to_string());
+        assert_eq!(take_read(&path), None);
+        // Stopped before the end: nothing recorded.
+        let mut r = HashingReader::open(&path).unwrap();
+        r.read_exact(&mut [0u8; 3]).unwrap();
+        drop(r);
+        assert_eq!(take_read(&path), None);
     }
 
     #[test]

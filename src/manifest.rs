@@ -290,8 +290,34 @@ pub fn started(task: &DriveTask, old: Option<&Entry>, config: &str) -> Entry {
     }
 }
 
-/// The entry of a drive every table has committed: its inputs hashed now, its partitions as
-/// they are on disk, and its part of the dataset statistics read from them.
+/// A drive's inputs as this run read them ([`crate::commit::HashingReader`]): a file read to
+/// its end is recorded with the size and hash of the bytes read. A file no reader hashed is
+/// hashed now if its size and modification time are those the drive's `started` entry saw;
+/// one that changed since is recorded as it was then, with no hash, so the next run redoes
+/// the drive.
+pub fn inputs_as_read(out: &Path, task: &DriveTask) -> std::io::Result<Vec<InputFile>> {
+    let started: Option<Entry> =
+        fs::read(entry_path(out, &task.id)).ok().and_then(|b| serde_json::from_slice::<Entry>(&b).ok());
+    let at_start = |p: &Path| started.as_ref().and_then(|e| e.inputs.iter().find(|f| f.path == p).cloned());
+    input_files(task)?
+        .into_iter()
+        .map(|(path, m)| {
+            if let Some(r) = crate::commit::take_read(&path) {
+                return Ok(InputFile { path, bytes: r.bytes, mtime_ns: r.mtime_ns, blake3: r.blake3 });
+            }
+            match at_start(&path) {
+                Some(then) if then.bytes != m.len() || then.mtime_ns != mtime_ns(&m) => {
+                    tracing::warn!(drive = %task.id, file = %path.display(), "changed while the drive ran: the next run redoes it");
+                    Ok(InputFile { blake3: String::new(), ..then })
+                }
+                _ => Ok(InputFile { bytes: m.len(), mtime_ns: mtime_ns(&m), blake3: hash_file(&path)?, path }),
+            }
+        })
+        .collect()
+}
+
+/// The entry of a drive every table has committed: its inputs as read ([`inputs_as_read`]),
+/// its partitions as they are on disk, and its part of the dataset statistics read from them.
 pub fn committed(out: &Path, task: &DriveTask, config: &str, issues: usize) -> std::io::Result<Entry> {
     let tables = partitions(out, &task.id);
     let paths: Vec<String> = tables.iter().map(|p| p.path.clone()).collect();
@@ -301,7 +327,7 @@ pub fn committed(out: &Path, task: &DriveTask, config: &str, issues: usize) -> s
         dir: task.dir.clone(),
         state: State::Committed,
         config: config.into(),
-        inputs: hash_inputs(task)?,
+        inputs: inputs_as_read(out, task)?,
         tables,
         issues,
         stats,

@@ -2,7 +2,6 @@
 //! logs, classic and CAN-FD. Both stream the file in bounded batches of frames; malformed lines
 //! are skipped, counted and the first few reported by line number.
 
-use std::fs::File;
 use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -200,7 +199,9 @@ enum Parsed {
 impl LogReader {
     /// Opens `path`, detecting or checking its format from the first line.
     pub fn open(path: &Path, format: LogFormat, batch_rows: usize) -> Result<Self, ReadError> {
-        let file = File::open(path).map_err(|source| ReadError::Io { path: path.into(), source })?;
+        // Hashed as it is read: the manifest records the bytes this run decoded.
+        let file =
+            crate::commit::HashingReader::open(path).map_err(|source| ReadError::Io { path: path.into(), source })?;
         Self::from_reader(path, Box::new(file), format, batch_rows)
     }
 

@@ -763,6 +763,7 @@ fn run_worker(worker: &mut timely::worker::Worker, shared: &Shared) {
                     p.taken(t.seq, t.bytes);
                 }
                 in_flight.set(in_flight.get() + 1);
+                crate::commit::forget_reads(&t.dir, &t.files);
                 held.borrow_mut().insert(t.seq, t.clone());
                 inp.advance_to(t.seq);
                 inp.send(t);

@@ -5,6 +5,7 @@
 //! decoding, in the middle of a drive's commit, between drives) and rerun ends with the files
 //! of an uninterrupted run; SIGTERM stops cleanly; `watch` commits drives copied in one by one.
 
+use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::OnceLock;
@@ -502,4 +503,82 @@ fn a_drive_whose_balanced_split_moved_is_redone() {
     for ((pa, ba), (_, bb)) in a.iter().zip(&b) {
         assert!(ba == bb, "{} differs from a fresh run's", pa.display());
     }
+}
+
+/// Whether process `pid` has `file` open.
+fn has_open(pid: u32, file: &Path) -> bool {
+    std::fs::read_dir(format!("/proc/{pid}/fd"))
+        .is_ok_and(|rd| rd.filter_map(|e| e.ok()).any(|e| std::fs::read_link(e.path()).is_ok_and(|l| l == file)))
+}
+
+// Inputs were hashed when the drive committed, not when they were read: a CAN log appended to
+// after the run had read it was recorded in its final state, and every later run skipped the
+// drive, whose output stayed without the appended frames.
+#[test]
+fn a_file_appended_to_while_the_run_reads_it_is_redone_and_recorded_as_read() {
+    let tmp = tempfile::tempdir().unwrap();
+    let drives = tmp.path().join("drives");
+    copy_dir(fleet(), &drives);
+    let out = tmp.path().join("out");
+    let p = pipeline(tmp.path(), &drives, &out, 5);
+    let log = can_log(&drives.join("drive_000")).canonicalize().unwrap();
+    let original = std::fs::read(&log).unwrap();
+    let mut child = dashflow()
+        .args(["--quiet", "run"])
+        .arg(&p)
+        .args(["--workers", "1"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let pid = child.id();
+    // The log is opened, read and closed; the drive's video is still being decoded.
+    wait_for(&mut child, "the CAN log to be opened", || has_open(pid, &log));
+    wait_for(&mut child, "the CAN log to be read", || !has_open(pid, &log));
+    let entry = || std::fs::read_to_string(out.join("_manifest/drive=drive_000.json")).unwrap();
+    let appended = {
+        let last = String::from_utf8_lossy(&original).lines().last().unwrap().to_string();
+        format!("{last}\n")
+    };
+    std::fs::OpenOptions::new().append(true).open(&log).unwrap().write_all(appended.as_bytes()).unwrap();
+    assert!(entry().contains("\"state\": \"started\""), "the drive committed before the append: {}", entry());
+    assert!(child.wait().unwrap().success());
+    let e: serde_json::Value = serde_json::from_str(&entry()).unwrap();
+    let rec = e["inputs"].as_array().unwrap().iter().find(|f| Path::new(f["path"].as_str().unwrap()).canonicalize().unwrap() == log).unwrap();
+    assert_eq!(rec["bytes"], original.len(), "{rec}");
+    assert_eq!(rec["blake3"], blake3::hash(&original).to_hex().to_string(), "the hash of the bytes read");
+    let again = run(&p, &[]);
+    assert_eq!(ran(&again), serde_json::json!({"inputs changed": 1}), "{again:#}");
+}
+
+// Nothing stopped two runs on one output: the second's start-up cleanup deleted the first's
+// temporary folders, and their manifest entries interleaved. Now one runs; one started beside
+// it refuses (exit 3, naming the holder), one started with --wait queues behind it; the output
+// equals a single run's.
+#[test]
+fn two_runs_on_one_output_one_runs_one_refuses_and_one_waits() {
+    let tmp = tempfile::tempdir().unwrap();
+    let reference_out = tmp.path().join("reference");
+    run(&pipeline(tmp.path(), small_fleet(), &reference_out, 5), &[]);
+    let dir = tmp.path().join("shared");
+    std::fs::create_dir_all(&dir).unwrap();
+    let out = dir.join("out");
+    let p = pipeline(&dir, small_fleet(), &out, 5);
+    let mut first = spawn(&p, &[]);
+    let lock = out.join(".dashflow.lock");
+    wait_for(&mut first, "the first run to lock the output", || {
+        std::fs::read_to_string(&lock).is_ok_and(|t| t.starts_with("pid "))
+    });
+    let refused = dashflow().args(["--quiet", "run"]).arg(&p).output().unwrap();
+    let text = String::from_utf8_lossy(&refused.stderr);
+    assert_eq!(refused.status.code(), Some(3), "{text}");
+    assert!(text.contains(&format!("pid {}", first.id())), "{text}");
+    let mut waiting = dashflow().args(["--quiet", "run"]).arg(&p).arg("--wait").stdout(Stdio::null()).spawn().unwrap();
+    let o = first.wait_with_output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(waiting.wait().unwrap().success());
+    // The queued run found every drive committed.
+    let s = summary(&out);
+    assert_eq!(s["incremental"]["skipped"], 3, "{s:#}");
+    assert_same(&out, &tree(&reference_out), "never");
 }

@@ -104,6 +104,10 @@ fn output_does_not_depend_on_workers_or_processes() {
         let o = c.wait_with_output().unwrap();
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     }
+    // The summary counts every process's drives, not process 0's only.
+    let s = summary(&out);
+    assert_eq!(s["incremental"]["committed"], 3, "{s:#}");
+    assert_eq!(s["incremental"]["left"], serde_json::json!([]), "{s:#}");
     let procs = tree(&out);
     assert!(one.len() >= 7, "{:?}", one.iter().map(|f| &f.0).collect::<Vec<_>>());
     // Byte-identical files, not just equal tables.
