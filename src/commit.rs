@@ -222,7 +222,11 @@ fn clean_level(dir: &Path, depth: usize, top: bool, removed: &mut Vec<PathBuf>) 
         let path = entry.path();
         let is_dir = entry.file_type().is_ok_and(|t| t.is_dir());
         if is_temporary(&name) {
-            if is_dir { fs::remove_dir_all(&path)? } else { fs::remove_file(&path)? }
+            if is_dir {
+                fs::remove_dir_all(&path)?
+            } else {
+                fs::remove_file(&path)?
+            }
             removed.push(path);
         } else if is_dir && depth > 1 && (top || name.starts_with('.') || name.starts_with('_') || dir_is_staging(dir))
         {
@@ -310,8 +314,11 @@ impl Read for HashingReader {
         let n = self.file.read(buf)?;
         if n == 0 && !self.done && !buf.is_empty() {
             self.done = true;
-            let record =
-                ReadRecord { bytes: self.bytes, blake3: self.hasher.finalize().to_hex().to_string(), mtime_ns: self.mtime_ns };
+            let record = ReadRecord {
+                bytes: self.bytes,
+                blake3: self.hasher.finalize().to_hex().to_string(),
+                mtime_ns: self.mtime_ns,
+            };
             reads().lock().expect("reads").insert(self.path.clone(), record);
         }
         self.hasher.update(&buf[..n]);
@@ -380,7 +387,8 @@ mod tests {
                 "t/.drive=b.old-9-0",
             ]
         );
-        for kept in ["t/drive=c", "t/split=x/drive=c", "_staging/lerobot/drive=f", "lerobot/meta", "_manifest/drive=c.json"]
+        for kept in
+            ["t/drive=c", "t/split=x/drive=c", "_staging/lerobot/drive=f", "lerobot/meta", "_manifest/drive=c.json"]
         {
             assert!(tmp.path().join(kept).exists(), "{kept}");
         }
@@ -397,8 +405,10 @@ mod tests {
                 fs::write(build.join("meta").join(f), k.to_string()).unwrap();
             }
             replace_dir(&build, &dest).unwrap();
-            let mut names: Vec<String> =
-                fs::read_dir(dest.join("meta")).unwrap().map(|e| e.unwrap().file_name().into_string().unwrap()).collect();
+            let mut names: Vec<String> = fs::read_dir(dest.join("meta"))
+                .unwrap()
+                .map(|e| e.unwrap().file_name().into_string().unwrap())
+                .collect();
             names.sort();
             assert_eq!(names, files);
         }

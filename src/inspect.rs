@@ -231,10 +231,10 @@ pub fn drive(dir: &Path, files: Vec<PathBuf>, opts: &Options) -> DriveReport {
         camera_offset_ns: metadata_value(dir, opts, "camera_offset_ns").and_then(|v| v.as_i64()),
         ..Default::default()
     };
-    for f in files {
-        match kind(&f) {
-            Some(Kind::Video) => r.videos.push(video(&f, opts)),
-            Some(Kind::Can) => r.can_logs.push(can_log(&f, opts)),
+    for f in &files {
+        match kind(f) {
+            Some(Kind::Video) => r.videos.push(video(f, &files, opts)),
+            Some(Kind::Can) => r.can_logs.push(can_log(f, opts)),
             None => {}
         }
     }
@@ -278,8 +278,9 @@ pub fn drive(dir: &Path, files: Vec<PathBuf>, opts: &Options) -> DriveReport {
     r
 }
 
-/// Inspects one video file.
-pub fn video(path: &Path, opts: &Options) -> VideoReport {
+/// Inspects one video file of a drive whose files are `drive_files` (a cut file is salvaged with
+/// the configuration of one of them, as a run does).
+pub fn video(path: &Path, drive_files: &[PathBuf], opts: &Options) -> VideoReport {
     let mut r = VideoReport { path: path.to_path_buf(), ..Default::default() };
     match std::fs::metadata(path) {
         Ok(m) if m.len() == 0 => {
@@ -305,7 +306,7 @@ pub fn video(path: &Path, opts: &Options) -> VideoReport {
     };
     if crate::video::iso_bmff_has_moov(path) == Some(false) {
         // GStreamer cannot open it; a run salvages what its `mdat` holds.
-        match crate::video::salvage::plan(path) {
+        match crate::video::salvage::plan(path, drive_files) {
             Ok(s) => {
                 r.duration_s = Some(s.seconds());
                 (r.width, r.height) = (Some(s.width as u32), Some(s.height as u32));

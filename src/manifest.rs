@@ -296,8 +296,10 @@ pub fn started(task: &DriveTask, old: Option<&Entry>, config: &str) -> Entry {
 /// one that changed since is recorded as it was then, with no hash, so the next run redoes
 /// the drive.
 pub fn inputs_as_read(out: &Path, task: &DriveTask) -> std::io::Result<Vec<InputFile>> {
-    let started: Option<Entry> =
-        fs::read(entry_path(out, &task.id)).ok().and_then(|b| serde_json::from_slice::<Entry>(&b).ok());
+    let started: Option<Entry> = fs::read(entry_path(out, &task.id))
+        .ok()
+        .and_then(|b| serde_json::from_slice::<Entry>(&b).ok())
+        .filter(|e| e.state == State::Started);
     let at_start = |p: &Path| started.as_ref().and_then(|e| e.inputs.iter().find(|f| f.path == p).cloned());
     input_files(task)?
         .into_iter()

@@ -603,10 +603,7 @@ pub mod harness {
     /// The rows and part files a table committed, as its statistics say.
     pub fn table_stat(out: &Out, table: &str) -> (i64, i64) {
         let sum = |want: &dyn Fn(&StatKey) -> bool| out.stats.iter().filter(|(k, _)| want(k)).map(|(_, v)| v).sum();
-        (
-            sum(&|k| matches!(k, StatKey::Rows(t) if t == table)),
-            sum(&|k| matches!(k, StatKey::Files(t) if t == table)),
-        )
+        (sum(&|k| matches!(k, StatKey::Rows(t) if t == table)), sum(&|k| matches!(k, StatKey::Files(t) if t == table)))
     }
 }
 

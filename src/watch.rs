@@ -81,7 +81,10 @@ pub fn watch(
             // hours): validated again, so drives that arrived since are part of the decision.
             match crate::plan::load(&pipeline.file) {
                 Ok(p) => pipeline = Arc::new(p),
-                Err(d) => tracing::warn!("{}: validated again, it fails; the last valid one is kept:\n{d}", pipeline.file.display()),
+                Err(d) => tracing::warn!(
+                    "{}: validated again, it fails; the last valid one is kept:\n{d}",
+                    pipeline.file.display()
+                ),
             }
         }
         if work_waiting(&pipeline, opts)? > 0 {

@@ -256,6 +256,8 @@ impl Summary {
             "incremental": self.incremental.to_json(),
             "rows": rows,
             "files": files,
+            "can_logs": self.stats.get("can_logs").copied().unwrap_or(0),
+            "video_files": self.stats.get("video_files").copied().unwrap_or(0),
             "frames": self.stats.get("frames").copied().unwrap_or(0),
             "video_frames": self.stats.get("video_frames").copied().unwrap_or(0),
             "bad_lines": self.stats.get("bad_lines").copied().unwrap_or(0),
@@ -303,7 +305,11 @@ impl std::fmt::Display for Summary {
             let names: Vec<&str> = inc.quarantined.iter().take(10).map(String::as_str).collect();
             let n = inc.quarantined.len();
             let more = if n > 10 { format!(" and {} more", n - 10) } else { String::new() };
-            writeln!(f, "failed:      {n} drives quarantined whole (no rows but quarantine rows): {}{more}", names.join(", "))?;
+            writeln!(
+                f,
+                "failed:      {n} drives quarantined whole (no rows but quarantine rows): {}{more}",
+                names.join(", ")
+            )?;
         }
         if inc.stopped || !inc.left.is_empty() {
             let names: Vec<&str> = inc.left.iter().take(10).map(String::as_str).collect();
@@ -439,11 +445,8 @@ pub fn run(pipeline: Arc<Pipeline>, opts: &RunOptions) -> Result<Summary, Engine
         .map_err(|source| EngineError::Output { path: pipeline.output.clone(), source })?;
     // Process 0 holds the output for the whole run: a second run on it refuses or waits, and
     // what a killed run left is known to be no one's once the lock is taken.
-    let _lock = if opts.process == 0 {
-        Some(crate::commit::lock_output(&pipeline.output, opts.wait_for_lock)?)
-    } else {
-        None
-    };
+    let _lock =
+        if opts.process == 0 { Some(crate::commit::lock_output(&pipeline.output, opts.wait_for_lock)?) } else { None };
     let (tasks, mut warnings, mut incremental, before) = if opts.process == 0 {
         let (found, warnings) = drive::discover_spec(&pipeline.drives)?;
         // Process 0 hands out every drive, so nothing is written before this.
@@ -906,11 +909,9 @@ fn build_stages<'s>(
     let side: Vec<_> = outputs
         .iter()
         .map(|s| {
-            s.clone()
-                .flat_map(|m| {
-                    matches!(m, Msg::Start(_) | Msg::End(_) | Msg::Issue(..) | Msg::Stat(..) | Msg::Ended(..))
-                        .then_some(m)
-                })
+            s.clone().flat_map(|m| {
+                matches!(m, Msg::Start(_) | Msg::End(_) | Msg::Issue(..) | Msg::Stat(..) | Msg::Ended(..)).then_some(m)
+            })
         })
         .collect();
     let mut side = scope.concatenate(side);

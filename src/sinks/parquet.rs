@@ -90,10 +90,8 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> SinkError + '_ {
 impl DriveWriter {
     /// Starts the files of `drive`.
     pub fn new(layout: Layout, drive: &str) -> Self {
-        let tmp = crate::commit::tmp_path(
-            &layout.root.join(&layout.table),
-            &format!("drive={}", partition_value(drive)),
-        );
+        let tmp =
+            crate::commit::tmp_path(&layout.root.join(&layout.table), &format!("drive={}", partition_value(drive)));
         Self {
             layout,
             drive: drive.into(),

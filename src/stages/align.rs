@@ -410,7 +410,13 @@ impl CoverageAcc {
 
     /// The coverage row of the drive; `video: false` for instants of a grid (`label_grid`),
     /// which are no video.
-    pub fn row(&self, offset: Option<(i64, OffsetSource)>, drive: &DriveLabels, period_ns: i64, video: bool) -> Coverage {
+    pub fn row(
+        &self,
+        offset: Option<(i64, OffsetSource)>,
+        drive: &DriveLabels,
+        period_ns: i64,
+        video: bool,
+    ) -> Coverage {
         let video_spans = if video {
             let times = self.frames.iter().filter_map(|f| f.0);
             labels::merge(times.map(|t| (t, t + period_ns)).collect(), period_ns / 2)
@@ -738,7 +744,11 @@ fn can_grids(labels: &DriveLabels) -> (crate::clock::Grid, crate::clock::Grid) {
 }
 
 /// One row of the alignment table.
-fn alignment_row(e: Option<&crate::clock::Estimate>, configured: i64, applied: Option<&(i64, OffsetSource)>) -> RecordBatch {
+fn alignment_row(
+    e: Option<&crate::clock::Estimate>,
+    configured: i64,
+    applied: Option<&(i64, OffsetSource)>,
+) -> RecordBatch {
     let f = |v: f64| Arc::new(Float64Array::from(vec![v])) as ArrayRef;
     let cols: Vec<ArrayRef> = vec![
         Arc::new(Int64Array::from(vec![e.and_then(|e| e.offset_ns)])),

@@ -182,7 +182,13 @@ struct ExportOp {
 impl ExportOp {
     fn staging(&mut self, drive: &DriveCtx) -> &mut Staging {
         let tmp = crate::commit::tmp_path(&self.staging, &format!("drive={}", partition_value(&drive.id)));
-        self.drives.entry(drive.seq).or_insert_with(|| Staging { tmp, clip: None, failed: false, clips: 0, left_out: Vec::new() })
+        self.drives.entry(drive.seq).or_insert_with(|| Staging {
+            tmp,
+            clip: None,
+            failed: false,
+            clips: 0,
+            left_out: Vec::new(),
+        })
     }
 
     fn rows(&mut self, drive: &DriveCtx, batch: &RecordBatch) -> Result<(), String> {

@@ -334,6 +334,7 @@ impl Source for VideoSource {
         self.current = None;
         let mut files = super::source_files(drive, &self.globs, Reason::NoVideoFiles, "video", out);
         start_order(&mut files, &self.metadata_file);
+        self.opts.drive_files = files.clone();
         self.files = files.into();
     }
 
@@ -508,6 +509,7 @@ impl VideoDecodeSpec {
             encoding: self.encoding,
             video_stream: self.video_stream,
             rotation: self.rotation,
+            drive_files: Vec::new(),
         }
     }
 }

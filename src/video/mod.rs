@@ -46,6 +46,9 @@ pub struct VideoOptions {
     pub video_stream: u32,
     /// Whether a rotation tag of the file (a phone recording upright) is applied.
     pub rotation: Rotation,
+    /// The other files of the file's drive: a file cut before its index is salvaged with the
+    /// codec configuration of one of them, never of another drive's ([`salvage::plan`]).
+    pub drive_files: Vec<PathBuf>,
 }
 
 /// What to do with a file's rotation tag (the MP4 track matrix a phone writes).
@@ -99,6 +102,7 @@ impl Default for VideoOptions {
             encoding: Encoding::Tensor,
             video_stream: 0,
             rotation: Rotation::Auto,
+            drive_files: Vec::new(),
         }
     }
 }
@@ -539,7 +543,7 @@ impl Segment {
         }
         let complete = layout.as_ref().is_some_and(|l| l.complete && l.moov.is_some());
         let salvage = match layout.map(|l| l.moov.is_some()) {
-            Some(false) => match salvage::plan(path) {
+            Some(false) => match salvage::plan(path, &opts.drive_files) {
                 Ok(s) => Some(s),
                 Err(why) => {
                     return Err(fail(

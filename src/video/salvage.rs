@@ -278,21 +278,28 @@ fn siblings(path: &Path) -> Vec<PathBuf> {
     out
 }
 
-/// The access units of the `mdat` of a cut file, NAL lengths of `len_size` bytes; also the
-/// first SPS and PPS met in-band (H.264).
-#[allow(clippy::type_complexity)]
-fn units(
-    path: &Path,
-    codec: Codec,
-    len_size: usize,
-) -> Option<(Vec<(u64, u64, bool)>, Option<Vec<u8>>, Option<Vec<u8>>)> {
+/// What the `mdat` of a cut file holds.
+#[derive(Debug, Default)]
+struct Scan {
+    /// Access units: (start, end, key frame).
+    units: Vec<(u64, u64, bool)>,
+    /// The first SPS and PPS met in-band (H.264).
+    sps: Option<Vec<u8>>,
+    pps: Option<Vec<u8>>,
+    /// The PPS id of the first slice (H.264): what a configuration from elsewhere must have.
+    slice_pps: Option<u32>,
+}
+
+/// The access units of the `mdat` of a cut file, NAL lengths of `len_size` bytes, and what
+/// its stream says of its parameter sets.
+fn units(path: &Path, codec: Codec, len_size: usize) -> Option<Scan> {
     let mut f = File::open(path).ok()?;
     let len = f.metadata().ok()?.len();
     let mdat = boxes(&mut f, 0, len).into_iter().find(|b| &b.0 == b"mdat")?;
     let mut r = std::io::BufReader::with_capacity(1 << 20, f);
     r.seek(SeekFrom::Start(mdat.1)).ok()?;
     let (mut at, end) = (mdat.1, mdat.2);
-    let (mut out, mut sps, mut pps) = (Vec::new(), None, None);
+    let (mut out, mut sps, mut pps, mut slice_pps) = (Vec::new(), None, None, None);
     // The access unit being gathered: start, whether it has a slice yet, whether a key frame.
     let mut au: Option<(u64, bool, bool)> = None;
     let mut nal = Vec::new();
@@ -346,6 +353,10 @@ fn units(
             a.1 |= vcl;
             a.2 |= codec.is_key(kind);
         }
+        if codec == Codec::H264 && first_slice && slice_pps.is_none() {
+            // first_mb_in_slice, slice_type, pic_parameter_set_id.
+            slice_pps = ExpGolomb::new(&nal[1..]).and_then(|mut g| (g.ue()?, g.ue()?, g.ue()?).2.into());
+        }
         if codec == Codec::H264 && kind == 7 && sps.is_none() && n as usize == look {
             sps = Some(nal.clone());
         }
@@ -359,7 +370,91 @@ fn units(
     {
         out.push((s, at, key));
     }
-    Some((out, sps, pps))
+    Some(Scan { units: out, sps, pps, slice_pps })
+}
+
+/// Exp-Golomb codes of an H.264 NAL unit's payload (emulation prevention bytes removed).
+struct ExpGolomb {
+    bits: Vec<u8>,
+    at: usize,
+}
+
+impl ExpGolomb {
+    fn new(payload: &[u8]) -> Option<Self> {
+        let mut bits = Vec::with_capacity(payload.len());
+        let mut zeros = 0;
+        for &b in payload {
+            if zeros >= 2 && b == 3 {
+                zeros = 0;
+                continue;
+            }
+            zeros = if b == 0 { zeros + 1 } else { 0 };
+            bits.push(b);
+        }
+        Some(Self { bits, at: 0 })
+    }
+
+    fn bit(&mut self) -> Option<u32> {
+        let b = self.bits.get(self.at / 8)? >> (7 - self.at % 8) & 1;
+        self.at += 1;
+        Some(b as u32)
+    }
+
+    /// An unsigned Exp-Golomb code.
+    fn ue(&mut self) -> Option<u32> {
+        let mut zeros = 0;
+        while self.bit()? == 0 {
+            zeros += 1;
+            if zeros > 31 {
+                return None;
+            }
+        }
+        let mut v = 1u64;
+        for _ in 0..zeros {
+            v = v << 1 | self.bit()? as u64;
+        }
+        u32::try_from(v - 1).ok()
+    }
+}
+
+/// The parameter set ids of an `avcC` record: its SPS ids and, per PPS id, the SPS it names.
+fn avcc_ids(avcc: &[u8]) -> Option<(Vec<u32>, Vec<(u32, u32)>)> {
+    let mut at = 5;
+    let sets = |n: usize, at: &mut usize| -> Option<Vec<Vec<u8>>> {
+        let mut v = Vec::new();
+        for _ in 0..n {
+            let len = u16::from_be_bytes([*avcc.get(*at)?, *avcc.get(*at + 1)?]) as usize;
+            v.push(avcc.get(*at + 2..*at + 2 + len)?.to_vec());
+            *at += 2 + len;
+        }
+        Some(v)
+    };
+    let n_sps = (*avcc.get(at)? & 0x1F) as usize;
+    at += 1;
+    let sps = sets(n_sps, &mut at)?;
+    let n_pps = *avcc.get(at)? as usize;
+    at += 1;
+    let pps = sets(n_pps, &mut at)?;
+    // SPS: header, profile, constraints, level, then its id; PPS: header, its id, the SPS id.
+    let sps_ids = sps.iter().filter_map(|s| ExpGolomb::new(s.get(4..)?)?.ue()).collect();
+    let pps_ids = pps
+        .iter()
+        .filter_map(|p| {
+            let mut g = ExpGolomb::new(p.get(1..)?)?;
+            Some((g.ue()?, g.ue()?))
+        })
+        .collect();
+    Some((sps_ids, pps_ids))
+}
+
+/// Whether an H.264 configuration from another file can decode a stream whose first slice
+/// names PPS `slice_pps`: the record has that PPS, and the SPS it names.
+fn fits(config: &Config, slice_pps: Option<u32>) -> bool {
+    if config.codec != Codec::H264 {
+        return true;
+    }
+    let (Some(want), Some((sps, pps))) = (slice_pps, avcc_ids(&config.codec_data)) else { return false };
+    pps.iter().any(|(p, s)| *p == want && sps.contains(s))
 }
 
 /// An `avcC` record from in-band parameter sets (4-byte NAL lengths).
@@ -376,16 +471,37 @@ fn avcc(sps: &[u8], pps: &[u8]) -> Option<Vec<u8>> {
     Some(v)
 }
 
-/// How to decode the cut file at `path`, or why it cannot be.
-pub fn plan(path: &Path) -> Result<Salvage, String> {
-    let found = siblings(path).into_iter().find_map(|p| config_of(&p).map(|c| (c, p)));
-    let Some((config, from)) = found else {
-        return Err("no other file of the camera in the folder gives its codec configuration and frame rate".into());
+/// How to decode the cut file at `path`, or why it cannot be. Its codec configuration and
+/// frame rate come from another file of the same drive (`drive_files`, nearest by name first):
+/// never from another drive's files, so that a drive's output depends on the drive alone; and
+/// an H.264 configuration only if it holds the parameter sets the cut stream's slices name.
+pub fn plan(path: &Path, drive_files: &[PathBuf]) -> Result<Salvage, String> {
+    let mut rejected = Vec::new();
+    let mut found = None;
+    for p in siblings(path).into_iter().filter(|p| drive_files.contains(p)) {
+        let Some(config) = config_of(&p) else { continue };
+        let len_size = (config.codec_data[config.codec.length_size_at()] & 0x3) as usize + 1;
+        let Some(scan) = units(path, config.codec, len_size) else { continue };
+        if fits(&config, scan.slice_pps) || (scan.sps.is_some() && scan.pps.is_some() && len_size == 4) {
+            found = Some((config, p, scan, len_size));
+            break;
+        }
+        rejected.push(p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default());
+    }
+    let Some((config, from, scan, len_size)) = found else {
+        let why = if rejected.is_empty() {
+            "no other file of the drive from the same camera gives its codec configuration and frame rate".to_string()
+        } else {
+            format!(
+                "the codec configuration of {} does not name the parameter sets its stream uses",
+                rejected.join(", ")
+            )
+        };
+        return Err(why);
     };
     let codec = config.codec;
-    let len_size = (config.codec_data[codec.length_size_at()] & 0x3) as usize + 1;
     let name = if codec == Codec::H264 { "H.264" } else { "H.265" };
-    let (units, sps, pps) = units(path, codec, len_size).ok_or(format!("no `mdat` box with {name} data"))?;
+    let Scan { units, sps, pps, .. } = scan;
     if units.is_empty() {
         return Err(format!("no complete {name} access unit in its `mdat`"));
     }
@@ -412,6 +528,47 @@ pub fn plan(path: &Path) -> Result<Salvage, String> {
 mod tests {
     use super::*;
 
+    // Salvage took the SPS/PPS of another drive's file, of another encoder, and decoded
+    // garbage that depended on which drives were in the run. A configuration is used only if
+    // it holds the PPS the stream's slices name (and the SPS that PPS names), and only from a
+    // file of the same drive.
+    #[test]
+    fn a_borrowed_configuration_must_name_the_streams_parameter_sets() {
+        // SPS id 0 (ue "1"), PPS id 0 naming SPS 0 ("1", "1"); another with PPS id 1 ("010").
+        let sps = [0x67, 0x42, 0xC0, 0x1E, 0b1000_0000];
+        let record = |pps: &[u8]| {
+            let mut v = vec![1, 0x42, 0xC0, 0x1E, 0xFF, 0xE1];
+            v.extend((sps.len() as u16).to_be_bytes());
+            v.extend(sps);
+            v.push(1);
+            v.extend((pps.len() as u16).to_be_bytes());
+            v.extend(pps);
+            v
+        };
+        let config = |pps: &[u8]| Config {
+            codec: Codec::H264,
+            stream_format: "avc",
+            codec_data: record(pps),
+            width: 64,
+            height: 48,
+            fps: (5, 1),
+        };
+        let pps0 = config(&[0x68, 0b1100_0000]);
+        let pps1 = config(&[0x68, 0b0101_0000]);
+        assert_eq!(avcc_ids(&pps0.codec_data), Some((vec![0], vec![(0, 0)])));
+        assert_eq!(avcc_ids(&pps1.codec_data), Some((vec![0], vec![(1, 0)])));
+        assert!(fits(&pps0, Some(0)));
+        assert!(!fits(&pps1, Some(0)), "the stream names PPS 0; the record has PPS 1 only");
+        assert!(!fits(&pps0, None), "no slice header read: nothing to check against");
+        // Only the drive's own files are asked.
+        let tmp = tempfile::tempdir().unwrap();
+        let (cut, other) = (tmp.path().join("a.mp4"), tmp.path().join("b.mp4"));
+        std::fs::write(&cut, b"\0\0\0\x08mdat").unwrap();
+        std::fs::write(&other, b"not read").unwrap();
+        let err = plan(&cut, &[cut.clone()]).err().unwrap();
+        assert!(err.contains("no other file of the drive"), "{err}");
+    }
+
     #[test]
     fn access_units_group_nal_units_and_stop_at_the_cut() {
         let tmp = tempfile::tempdir().unwrap();
@@ -437,7 +594,8 @@ mod tests {
         file.extend(b"mdat");
         file.extend(&mdat);
         std::fs::write(&p, &file).unwrap();
-        let (units, sps, pps) = units(&p, Codec::H264, 4).unwrap();
+        let Scan { units, sps, pps, slice_pps } = units(&p, Codec::H264, 4).unwrap();
+        assert!(slice_pps.is_some(), "the first slice's PPS id");
         assert_eq!(units.len(), 3, "{units:?}");
         assert!(units[0].2 && !units[1].2);
         assert_eq!(units[1].1 - units[1].0, 34);

@@ -544,7 +544,12 @@ fn a_file_appended_to_while_the_run_reads_it_is_redone_and_recorded_as_read() {
     assert!(entry().contains("\"state\": \"started\""), "the drive committed before the append: {}", entry());
     assert!(child.wait().unwrap().success());
     let e: serde_json::Value = serde_json::from_str(&entry()).unwrap();
-    let rec = e["inputs"].as_array().unwrap().iter().find(|f| Path::new(f["path"].as_str().unwrap()).canonicalize().unwrap() == log).unwrap();
+    let rec = e["inputs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|f| Path::new(f["path"].as_str().unwrap()).canonicalize().unwrap() == log)
+        .unwrap();
     assert_eq!(rec["bytes"], original.len(), "{rec}");
     assert_eq!(rec["blake3"], blake3::hash(&original).to_hex().to_string(), "the hash of the bytes read");
     let again = run(&p, &[]);

@@ -144,7 +144,9 @@ fn rerun_removes_a_partition_that_no_longer_has_rows() {
         assert!(out.join(t).join("drive=drive_x").is_dir(), "{t}");
     }
     std::fs::write(d.join("can.csv"), "this is no longer a CAN log\n".repeat(10)).unwrap();
-    ok(dashflow().arg("run").arg(&p).env("DASHFLOW_OUT", &out));
+    // Nothing of the drive but quarantine rows: exit status 1.
+    let status = dashflow().arg("--quiet").arg("run").arg(&p).env("DASHFLOW_OUT", &out).status().unwrap();
+    assert_eq!(status.code(), Some(1));
     for t in ["kinematics", "can_signals"] {
         assert!(!out.join(t).join("drive=drive_x").exists(), "{t}: the old partition is still there");
     }
@@ -262,7 +264,7 @@ fn files_with_one_stem_are_one_drive_in_the_files_layout() {
     let one = ok(dashflow().arg("run").arg(&p).env("DASHFLOW_OUT", &out));
     assert!(one.contains("drives:      1"), "{one}");
     let s = summary(&out);
-    assert_eq!(s["files"]["can_logs"], 2, "{s}");
+    assert_eq!(s["can_logs"], 2, "{s}");
     // Both logs' rows are in the one partition: as many as the two logs give as two drives.
     let sep = tmp.path().join("sep");
     for (d, f) in [("drive_a", "can.csv"), ("drive_b", "can.log")] {
