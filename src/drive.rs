@@ -148,6 +148,14 @@ pub fn discover(root: &Path, include: &[String], metadata: &str) -> std::io::Res
         .collect();
     dirs.sort();
     let mut warnings = Vec::new();
+    // A dashflow output inside the drives folder (its lock file says so) is no drive.
+    dirs.retain(|d| {
+        let output = d.join(crate::commit::LOCK_FILE).exists();
+        if output {
+            warnings.push(format!("{}: a dashflow output, not a drive: left out", d.display()));
+        }
+        !output
+    });
     let mut tasks = Vec::new();
     for dir in dirs {
         let name = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();

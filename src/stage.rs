@@ -154,6 +154,29 @@ pub struct Issue {
     pub bad_lines: Option<u64>,
 }
 
+impl Reason {
+    /// Whether the issue rejects a file or the drive whole (nothing of it was decoded), as
+    /// opposed to damage within a file whose good part is kept.
+    pub fn rejects(self) -> bool {
+        matches!(
+            self,
+            Reason::IoError
+                | Reason::NotACanLog
+                | Reason::NoCanLogFiles
+                | Reason::NoVideoFiles
+                | Reason::EmptyFile
+                | Reason::NotAVideo
+                | Reason::Truncated
+                | Reason::MissingPlugin
+                | Reason::DecodeError
+                | Reason::Stalled
+                | Reason::NoVideo
+                | Reason::GstreamerInit
+                | Reason::Pipeline
+        )
+    }
+}
+
 impl Issue {
     /// An issue about `drive`.
     pub fn new(drive: &DriveCtx, reason: Reason, message: impl Into<String>) -> Self {

@@ -722,7 +722,7 @@ fn run_worker(worker: &mut timely::worker::Worker, shared: &Shared) {
                 // After every table committed the drive: a kill before this line redoes it.
                 let entry = manifest::committed(&out, &task, &pipeline.drive_fingerprint(&task.id), d.issues);
                 match entry.and_then(|e| manifest::write(&out, &e).map(|_| e)) {
-                    Ok(e) if d.issues > 0 && e.tables.iter().all(|p| p.path.starts_with("quarantine/")) => {
+                    Ok(e) if d.rejected && e.tables.iter().all(|p| p.path.starts_with("quarantine/")) => {
                         outcome = Outcome::Quarantined;
                     }
                     Ok(_) => {}

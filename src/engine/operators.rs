@@ -389,7 +389,8 @@ pub fn quarantine_sink<'s>(
                         }
                     }
                     tracing::debug!(drive = %d.ctx.id, committed, "drive done");
-                    let outcome = done(DriveDone { seq, issues: d.issues.len(), committed });
+                    let rejected = d.issues.iter().any(|i| i.reason.rejects());
+                    let outcome = done(DriveDone { seq, issues: d.issues.len(), rejected, committed });
                     s.give(Msg::Ended(d.ctx.id.to_string(), outcome));
                 }
             });
@@ -402,8 +403,8 @@ pub fn quarantine_sink<'s>(
 pub enum Outcome {
     /// Every table committed it, and its manifest entry is written.
     Committed,
-    /// Committed, but nothing of it reached a table other than the quarantine: every file of
-    /// it failed (or it has none).
+    /// Committed, but nothing of it reached a table other than the quarantine, and a file of it
+    /// (or the drive) was rejected: its files failed, or it has none.
     Quarantined,
     /// Not committed (a write failed, or the run stopped): a rerun does it.
     Failed,
@@ -416,6 +417,8 @@ pub struct DriveDone {
     pub seq: u64,
     /// Quarantine rows it got.
     pub issues: usize,
+    /// One of them rejected a file or the drive whole ([`Reason::rejects`]).
+    pub rejected: bool,
     /// Every table committed it (not abandoned on a stop, no write failed).
     pub committed: bool,
 }

@@ -118,7 +118,7 @@ fn parse(node: &Node, ctx: &mut Ctx<'_>, inputs: &[&Port]) -> Option<Arc<dyn Sta
         return None;
     }
     let root = ctx.output.join(&spec.path);
-    let staging = crate::commit::staging_dir(&ctx.output, &root);
+    let staging = crate::commit::staging_dir(ctx.output, &root);
     let mp4 = Mp4Spec { width, height, fps, gop: spec.gop, bitrate: spec.bitrate_kbps.saturating_mul(1000) };
     Some(Arc::new(LerobotExport { root, staging, mp4, robot_type: spec.robot_type, ports: [] }))
 }

@@ -417,8 +417,11 @@ impl ExpGolomb {
     }
 }
 
+/// An `avcC` record's SPS ids, and its PPS ids with the SPS id each names.
+type AvccIds = (Vec<u32>, Vec<(u32, u32)>);
+
 /// The parameter set ids of an `avcC` record: its SPS ids and, per PPS id, the SPS it names.
-fn avcc_ids(avcc: &[u8]) -> Option<(Vec<u32>, Vec<(u32, u32)>)> {
+fn avcc_ids(avcc: &[u8]) -> Option<AvccIds> {
     let mut at = 5;
     let sets = |n: usize, at: &mut usize| -> Option<Vec<Vec<u8>>> {
         let mut v = Vec::new();
@@ -472,13 +475,15 @@ fn avcc(sps: &[u8], pps: &[u8]) -> Option<Vec<u8>> {
 }
 
 /// How to decode the cut file at `path`, or why it cannot be. Its codec configuration and
-/// frame rate come from another file of the same drive (`drive_files`, nearest by name first):
-/// never from another drive's files, so that a drive's output depends on the drive alone; and
+/// frame rate come from another file of the same drive (`drive_files`, nearest by name first;
+/// empty for a file opened on its own: the other files of its folder): never from another
+/// drive's files, so that a drive's output depends on the drive alone; and
 /// an H.264 configuration only if it holds the parameter sets the cut stream's slices name.
 pub fn plan(path: &Path, drive_files: &[PathBuf]) -> Result<Salvage, String> {
     let mut rejected = Vec::new();
     let mut found = None;
-    for p in siblings(path).into_iter().filter(|p| drive_files.contains(p)) {
+    // Empty: a file opened on its own (not as part of a drive), whose folder is its context.
+    for p in siblings(path).into_iter().filter(|p| drive_files.is_empty() || drive_files.contains(p)) {
         let Some(config) = config_of(&p) else { continue };
         let len_size = (config.codec_data[config.codec.length_size_at()] & 0x3) as usize + 1;
         let Some(scan) = units(path, config.codec, len_size) else { continue };
@@ -565,7 +570,7 @@ mod tests {
         let (cut, other) = (tmp.path().join("a.mp4"), tmp.path().join("b.mp4"));
         std::fs::write(&cut, b"\0\0\0\x08mdat").unwrap();
         std::fs::write(&other, b"not read").unwrap();
-        let err = plan(&cut, &[cut.clone()]).err().unwrap();
+        let err = plan(&cut, std::slice::from_ref(&cut)).err().unwrap();
         assert!(err.contains("no other file of the drive"), "{err}");
     }
 

@@ -41,6 +41,15 @@ pub fn ok(cmd: &mut Command) -> String {
     text
 }
 
+/// Runs `dashflow run ...` that must complete with some drives failed or quarantined whole
+/// (exit status 1), panicking with its output otherwise; returns the output.
+pub fn drives_failed(cmd: &mut Command) -> String {
+    let out = cmd.output().expect("spawn");
+    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert_eq!(out.status.code(), Some(1), "{cmd:?}: expected exit status 1 (drives failed):\n{text}");
+    text
+}
+
 /// Every file under `dir` (relative path, bytes), sorted, skipping the run summary and the
 /// manifest (whose entries carry the time they were written).
 pub fn tree(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {

@@ -225,7 +225,8 @@ fn every_copy_of_a_rejected_file_gets_the_same_reason() {
             tmp.path().join("out").display()
         ),
     );
-    crate::common::ok(crate::common::dashflow().args(["run", "--workers", "6"]).arg(&p));
+    // Every drive here is one rejected file: quarantined whole, exit status 1.
+    crate::common::drives_failed(crate::common::dashflow().args(["run", "--workers", "6"]).arg(&p));
     let text = crate::common::ok(Command::new("python3").arg("-c").arg(format!(
         "import pyarrow.parquet as pq, collections\nt = pq.read_table('{}')\nprint(sorted(collections.Counter((r['file'][-9:], r['reason']) for r in t.to_pylist()).items()))",
         tmp.path().join("out/quarantine").display()

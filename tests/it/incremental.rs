@@ -532,9 +532,17 @@ fn a_file_appended_to_while_the_run_reads_it_is_redone_and_recorded_as_read() {
         .spawn()
         .unwrap();
     let pid = child.id();
-    // The log is opened, read and closed; the drive's video is still being decoded.
-    wait_for(&mut child, "the CAN log to be opened", || has_open(pid, &log));
-    wait_for(&mut child, "the CAN log to be read", || !has_open(pid, &log));
+    // The drive's labelled frames are being written: its CAN log was read to its end (align
+    // labels frames only with all of the drive's kinematics), and the drive is not committed.
+    wait_for(&mut child, "the drive's frames to be written", || {
+        std::fs::read_dir(out.join("frames")).is_ok_and(|rd| {
+            rd.filter_map(|e| e.ok()).any(|e| {
+                let n = e.file_name().to_string_lossy().into_owned();
+                n.starts_with(".drive=drive_000.tmp-")
+            })
+        })
+    });
+    assert!(!has_open(pid, &log), "the CAN log is still open");
     let entry = || std::fs::read_to_string(out.join("_manifest/drive=drive_000.json")).unwrap();
     let appended = {
         let last = String::from_utf8_lossy(&original).lines().last().unwrap().to_string();

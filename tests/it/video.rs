@@ -243,7 +243,8 @@ fn missing_decoder_names_the_debian_package() {
     std::fs::create_dir_all(drives.join("d")).unwrap();
     make_video(&drives.join("d"), "a.mp4", "x265enc ! h265parse ! mp4mux !", 1, 25);
     let p = video_pipeline(tmp.path(), &drives, "folders");
-    crate::common::ok(
+    // The drive's one file cannot be decoded: quarantined whole, exit status 1.
+    crate::common::drives_failed(
         crate::common::dashflow().arg("run").arg(&p).env("GST_PLUGIN_FEATURE_RANK", "avdec_h265:NONE,libde265dec:NONE"),
     );
     let summary = crate::common::summary(&tmp.path().join("out"));
