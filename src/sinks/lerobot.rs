@@ -548,3 +548,32 @@ impl EpisodeColumns {
         RecordBatch::try_from_iter(cols).map_err(|e| e.to_string())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    // `meta/stats.json` took the std as sqrt(sum of squares / n - mean^2): for `can_time_ns`
+    // (about 1.6e18, spread over seconds) that is all rounding. And it had one `count` for the
+    // whole state vector, though lead distance is known only with a lead car.
+    #[test]
+    fn stats_are_exact_for_large_values_and_count_each_axis() {
+        let mut t = VecStats::new(1);
+        let n = 1000u64;
+        for k in 0..n {
+            t.add(0, 1.6e18 + k as f64 * 1e8);
+        }
+        let j = t.json();
+        let want = 1e8 * (((n * n - 1) as f64) / 12.0).sqrt();
+        let got = j["std"][0].as_f64().unwrap();
+        assert!((got - want).abs() / want < 1e-6, "std {got} against {want}");
+        let mut state = VecStats::new(4);
+        for i in 0..10 {
+            state.add(0, i as f64);
+            state.add(1, 1.0);
+            state.add(2, if i < 3 { 20.0 } else { f64::NAN });
+        }
+        assert_eq!(state.json()["count"], json!([10, 10, 3, 0]));
+        assert_eq!(state.json()["std"][1], json!(0.0));
+    }
+}

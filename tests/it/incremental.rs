@@ -311,6 +311,13 @@ fn a_run_killed_at_any_point_and_rerun_writes_what_an_uninterrupted_run_does() {
     let clean_s = start.elapsed().as_secs_f64();
     let reference = tree(&reference_out);
     assert!(reference.iter().any(|(p, _)| p.starts_with("lerobot/meta")), "no LeRobot tree");
+    // The export's staging is outside its tree: the dataset root holds the layout only.
+    let mut root: Vec<String> = std::fs::read_dir(reference_out.join("lerobot"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    root.sort();
+    assert_eq!(root, ["data", "meta", "videos"]);
     assert_eq!(temporaries(&reference_out), Vec::<String>::new());
     type Cond = Box<dyn Fn(&Path) -> bool>;
     let mut points: Vec<(String, Cond)> = vec![

@@ -323,3 +323,42 @@ fn run_exit_statuses_say_whether_every_drive_was_committed() {
     let bad = write_pipeline(tmp.path(), "bad.yaml", "name: x\nstages: [\n");
     assert_eq!(status(&bad, &tmp.path().join("none")).0, Some(2));
 }
+
+// Statistic keys were strings: a table named `videos` made `files/videos`, the key of
+// `video_decode`'s file count, so a CAN-only run reported video files it never read.
+#[test]
+fn a_table_named_like_a_counter_does_not_add_into_it() {
+    let tmp = tempfile::tempdir().unwrap();
+    let text = std::fs::read_to_string(demo_pipeline(tmp.path())).unwrap().replace("table: kinematics", "table: videos");
+    let p = write_pipeline(tmp.path(), "videos.yaml", &text);
+    let out = tmp.path().join("out");
+    let shown = ok(dashflow().arg("run").arg(&p).env("DASHFLOW_OUT", &out));
+    assert!(!shown.contains("\nvideo: "), "{shown}");
+    let s = summary(&out);
+    assert_eq!(s["video_files"], 0, "{s:#}");
+    assert_eq!(s["rows"]["videos"], 11700, "{s:#}");
+    assert_eq!(s["files"]["videos"], 3, "{s:#}");
+}
+
+// Production code carried a test hook: an environment variable that made the process sleep
+// forever after a commit. Tests reach the same points from outside (what is on disk, /proc).
+#[test]
+fn production_code_has_no_test_hooks() {
+    fn walk(dir: &Path, found: &mut Vec<String>) {
+        for e in std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().path()) {
+            if e.is_dir() {
+                walk(&e, found);
+            } else if e.extension().is_some_and(|x| x == "rs") {
+                let text = std::fs::read_to_string(&e).unwrap();
+                for (i, line) in text.lines().enumerate() {
+                    if line.contains("DASHFLOW_TEST") {
+                        found.push(format!("{}:{}: {}", e.display(), i + 1, line.trim()));
+                    }
+                }
+            }
+        }
+    }
+    let mut found = Vec::new();
+    walk(&root().join("src"), &mut found);
+    assert!(found.is_empty(), "{found:#?}");
+}

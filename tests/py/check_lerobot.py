@@ -87,6 +87,10 @@ def main():
     if meta["index_columns"] != ["task"] or tasks["task_index"].to_pylist() != [0]:
         fail(f"tasks.parquet: {tasks.to_pylist()} {meta['index_columns']}")
     h, w, _ = info["features"]["observation.images.front"]["shape"]
+    # LeRobot's readers take every data column as a tensor: one null crashes a DataLoader.
+    for name in data.column_names:
+        if data[name].null_count:
+            fail(f"data: {data[name].null_count} nulls in `{name}`")
     for e in ep:
         a, b = e["dataset_from_index"], e["dataset_to_index"]
         rows = data.slice(a, b - a)
