@@ -319,11 +319,16 @@ pub fn inputs_as_read(out: &Path, task: &DriveTask) -> std::io::Result<Vec<Input
 }
 
 /// The entry of a drive every table has committed: its inputs as read ([`inputs_as_read`]),
-/// its partitions as they are on disk, and its part of the dataset statistics read from them.
-pub fn committed(out: &Path, task: &DriveTask, config: &str, issues: usize) -> std::io::Result<Entry> {
+/// its partitions as they are on disk, and its part of the dataset statistics, gathered by
+/// the tables as its rows passed (`stats::Kind::add`).
+pub fn committed(
+    out: &Path,
+    task: &DriveTask,
+    config: &str,
+    issues: usize,
+    stats: Vec<(crate::stats::Key, crate::stats::Part)>,
+) -> std::io::Result<Entry> {
     let tables = partitions(out, &task.id);
-    let paths: Vec<String> = tables.iter().map(|p| p.path.clone()).collect();
-    let stats = crate::stats::drive_stats(out, &task.id, &paths).map_err(std::io::Error::other)?;
     Ok(Entry {
         drive: task.id.clone(),
         dir: task.dir.clone(),
@@ -552,8 +557,8 @@ mod tests {
             write(&out, &started(t, None, "cfg")).unwrap();
         }
         assert_eq!(decide_now(Options::default()).0[0].1, Why::Unfinished);
-        write(&out, &committed(&out, &a, "cfg", 0).unwrap()).unwrap();
-        write(&out, &committed(&out, &b, "cfg", 2).unwrap()).unwrap();
+        write(&out, &committed(&out, &a, "cfg", 0, Vec::new()).unwrap()).unwrap();
+        write(&out, &committed(&out, &b, "cfg", 2, Vec::new()).unwrap()).unwrap();
         let (run, d) = decide_now(Options::default());
         assert!(run.is_empty());
         assert_eq!(d.skipped, vec!["a".to_string(), "b".into()]);
@@ -566,11 +571,11 @@ mod tests {
         // Same size, other content.
         fs::write(root.join("a/log.csv"), "1,2,4\n").unwrap();
         assert_eq!(decide_now(Options::default()).0, vec![("a".into(), Why::InputsChanged)]);
-        write(&out, &committed(&out, &a, "cfg", 0).unwrap()).unwrap();
+        write(&out, &committed(&out, &a, "cfg", 0, Vec::new()).unwrap()).unwrap();
         // A new file is a change too.
         fs::write(root.join("a/notes.txt"), "x").unwrap();
         assert_eq!(decide_now(Options::default()).0, vec![("a".into(), Why::InputsChanged)]);
-        write(&out, &committed(&out, &a, "cfg", 0).unwrap()).unwrap();
+        write(&out, &committed(&out, &a, "cfg", 0, Vec::new()).unwrap()).unwrap();
         // Another configuration redoes both; --only-failed only the one with issues.
         let d = decide(&out, vec![a.clone(), b.clone()], load(&out).0, &|_| "other".into(), Options::default());
         assert_eq!(d.run.iter().map(|(_, w)| *w).collect::<Vec<_>>(), vec![Why::ConfigChanged; 2]);

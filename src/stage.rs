@@ -228,6 +228,8 @@ pub struct Out {
     pub faults: Vec<Arc<Issue>>,
     /// Statistics for the run summary: (key, amount).
     pub stats: Vec<(StatKey, i64)>,
+    /// The drive's part of the dataset statistics, of a table it committed.
+    pub parts: Vec<(crate::stats::Key, crate::stats::Part)>,
 }
 
 impl Out {
@@ -269,6 +271,12 @@ impl Out {
         self.stats.push((StatKey::Count(key.into()), amount));
     }
 
+    /// The drive's part of the dataset statistics, of a table that committed it (gathered as
+    /// its rows passed, for its manifest entry).
+    pub fn drive_stats(&mut self, parts: impl IntoIterator<Item = (crate::stats::Key, crate::stats::Part)>) {
+        self.parts.extend(parts);
+    }
+
     /// Adds the rows and part files a table committed to the run summary.
     pub fn table_stat(&mut self, table: &str, rows: u64, files: usize) {
         self.stats.push((StatKey::Rows(table.into()), rows as i64));
@@ -277,7 +285,11 @@ impl Out {
 
     /// Whether nothing was emitted.
     pub fn is_empty(&self) -> bool {
-        self.batches.is_empty() && self.issues.is_empty() && self.faults.is_empty() && self.stats.is_empty()
+        self.batches.is_empty()
+            && self.issues.is_empty()
+            && self.faults.is_empty()
+            && self.stats.is_empty()
+            && self.parts.is_empty()
     }
 }
 

@@ -1,7 +1,8 @@
-//! Dataset statistics, as parts that add up: one drive's contribution ([`drive_stats`], read
-//! from its committed partitions and kept in its manifest entry), merged over the drives of the
-//! output by the engine's differential dataflow (`engine::stats`), which retracts a redone or
-//! removed drive's old part and adds its new one. Keys are (table, group, label):
+//! Dataset statistics, as parts that add up: one drive's contribution (gathered by each table
+//! as the drive's rows pass on their way to its files, [`Kind::add`], and kept in its manifest
+//! entry; [`drive_stats`] applies the same arithmetic to committed partitions), merged over the
+//! drives of the output by the engine's differential dataflow (`engine::stats`), which retracts
+//! a redone or removed drive's old part and adds its new one. Keys are (table, group, label):
 //! - label statistics of every table with label columns, per split (`group` = the split, or
 //!   `all`), over original frames (augmented copies are not described, as in `_dataset.json`):
 //!   count, sum, mean and squared deviations (for the std), min, max and the fixed-bin histogram; `lead_present` counts
@@ -177,31 +178,73 @@ fn add_file(
     let builder = ParquetRecordBatchReaderBuilder::try_new(File::open(path).map_err(|e| e.to_string())?)
         .map_err(|e| e.to_string())?;
     let schema = builder.schema().clone();
-    let has = |c: &str| schema.index_of(c).is_ok();
-    let coverage = ["video_s", "can_s", "both_s"];
-    let kind = if coverage.iter().all(|c| has(c)) {
-        "coverage"
-    } else if has("event") && has("duration_s") {
-        "events"
-    } else if LABELS.iter().any(|l| has(l)) {
-        "labels"
-    } else {
-        return Ok(());
-    };
-    let wanted: Vec<&str> = match kind {
-        "coverage" => coverage.to_vec(),
-        "events" => vec!["event"],
-        _ => LABELS.iter().copied().chain(["augmentation"]).filter(|c| has(c)).collect(),
-    };
-    let idx: Vec<usize> = wanted.iter().filter_map(|c| schema.index_of(c).ok()).collect();
+    let Some(kind) = Kind::of(&schema) else { return Ok(()) };
+    let idx: Vec<usize> = kind.columns(&schema).iter().filter_map(|c| schema.index_of(c).ok()).collect();
     let mask = ProjectionMask::roots(builder.parquet_schema(), idx);
-    let key = |group: &str, label: &str| Key { table: table.into(), group: group.into(), label: label.into() };
     for b in builder.with_projection(mask).build().map_err(|e| e.to_string())? {
         let b = b.map_err(|e| e.to_string())?;
-        match kind {
-            "coverage" => {
-                for c in coverage {
-                    let col = b.column_by_name(c).expect("projected").as_primitive::<Float64Type>();
+        kind.add(&b, table, group, drive, acc);
+    }
+    Ok(())
+}
+
+/// What statistics a table gives, by its columns.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Kind {
+    /// A `coverage` table: video, CAN and both seconds per drive.
+    Coverage,
+    /// An `events` table: counts per event type.
+    Events,
+    /// A table with label columns: label statistics per split, of original frames.
+    Labels,
+}
+
+const COVERAGE: [&str; 3] = ["video_s", "can_s", "both_s"];
+
+impl Kind {
+    /// The statistics a table of `schema` gives, if any.
+    pub fn of(schema: &Schema) -> Option<Kind> {
+        let has = |c: &str| schema.index_of(c).is_ok();
+        if COVERAGE.iter().all(|c| has(c)) {
+            Some(Kind::Coverage)
+        } else if has("event") && has("duration_s") {
+            Some(Kind::Events)
+        } else if LABELS.iter().any(|l| has(l)) {
+            Some(Kind::Labels)
+        } else {
+            None
+        }
+    }
+
+    /// The columns they are computed from.
+    fn columns(self, schema: &Schema) -> Vec<&'static str> {
+        match self {
+            Kind::Coverage => COVERAGE.to_vec(),
+            Kind::Events => vec!["event"],
+            Kind::Labels => {
+                LABELS.iter().copied().chain(["augmentation"]).filter(|c| schema.index_of(c).is_ok()).collect()
+            }
+        }
+    }
+
+    /// Adds the statistics of a batch of `drive`'s rows of `table` (`group`: its split, or
+    /// `all`) into `acc`: the same whether the batch is read back from a committed file or
+    /// seen on its way to the sink.
+    pub fn add(
+        self,
+        b: &RecordBatch,
+        table: &str,
+        group: &str,
+        drive: &str,
+        acc: &mut std::collections::BTreeMap<Key, Part>,
+    ) {
+        let key = |group: &str, label: &str| Key { table: table.into(), group: group.into(), label: label.into() };
+        match self {
+            Kind::Coverage => {
+                for c in COVERAGE {
+                    let Some(col) = b.column_by_name(c).and_then(|c| c.as_primitive_opt::<Float64Type>()) else {
+                        continue;
+                    };
                     for i in (0..b.num_rows()).filter(|&i| col.is_valid(i)) {
                         for g in [drive, "all"] {
                             acc.entry(key(g, c)).or_insert_with(|| Part::empty(0)).add(col.value(i), None);
@@ -209,14 +252,14 @@ fn add_file(
                     }
                 }
             }
-            "events" => {
-                let col = b.column_by_name("event").expect("projected").as_string::<i32>();
+            Kind::Events => {
+                let Some(col) = b.column_by_name("event").and_then(|c| c.as_string_opt::<i32>()) else { return };
                 for i in (0..b.num_rows()).filter(|&i| col.is_valid(i)) {
                     acc.entry(key("all", col.value(i))).or_insert_with(|| Part::empty(0)).add(1.0, None);
                 }
             }
-            _ => {
-                let aug = b.column_by_name("augmentation").map(|c| c.as_string::<i32>().clone());
+            Kind::Labels => {
+                let aug = b.column_by_name("augmentation").and_then(|c| c.as_string_opt::<i32>()).cloned();
                 let original = |i: usize| aug.as_ref().is_none_or(|a| a.is_null(i));
                 for label in LABELS {
                     let Some(c) = b.column_by_name(label).and_then(|col| crate::labels::label_values(label, col))
@@ -232,7 +275,6 @@ fn add_file(
             }
         }
     }
-    Ok(())
 }
 
 /// The statistics table's schema.

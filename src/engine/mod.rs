@@ -720,7 +720,8 @@ fn run_worker(worker: &mut timely::worker::Worker, shared: &Shared) {
             let mut outcome = if d.committed { Outcome::Committed } else { Outcome::Failed };
             if d.committed && record {
                 // After every table committed the drive: a kill before this line redoes it.
-                let entry = manifest::committed(&out, &task, &pipeline.drive_fingerprint(&task.id), d.issues);
+                let config = pipeline.drive_fingerprint(&task.id);
+                let entry = manifest::committed(&out, &task, &config, d.issues, d.stats);
                 match entry.and_then(|e| manifest::write(&out, &e).map(|_| e)) {
                     Ok(e) if d.rejected && e.tables.iter().all(|p| p.path.starts_with("quarantine/")) => {
                         outcome = Outcome::Quarantined;
@@ -910,7 +911,11 @@ fn build_stages<'s>(
         .iter()
         .map(|s| {
             s.clone().flat_map(|m| {
-                matches!(m, Msg::Start(_) | Msg::End(_) | Msg::Issue(..) | Msg::Stat(..) | Msg::Ended(..)).then_some(m)
+                matches!(
+                    m,
+                    Msg::Start(_) | Msg::End(_) | Msg::Issue(..) | Msg::Stat(..) | Msg::Parts(..) | Msg::Ended(..)
+                )
+                .then_some(m)
             })
         })
         .collect();

@@ -47,6 +47,9 @@ pub enum Msg {
     Issue(u64, Arc<Issue>),
     /// A statistic for the run summary: (key, amount) (side output).
     Stat(StatKey, i64),
+    /// Drive `seq`'s part of the dataset statistics, of a table that committed it (side
+    /// output: read by the quarantine sink, which hands it to the manifest).
+    Parts(u64, Arc<Vec<(crate::stats::Key, crate::stats::Part)>>),
     /// A drive ended on the worker that held it, and how (side output of the quarantine sink,
     /// gathered on worker 0 for the summary of the whole cluster).
     Ended(String, Outcome),
@@ -60,7 +63,7 @@ impl Msg {
         match self {
             Msg::Batch { port: p, .. } => *p == port,
             Msg::Start(_) | Msg::End(_) | Msg::Fault(..) => true,
-            Msg::Issue(..) | Msg::Stat(..) | Msg::Ended(..) => false,
+            Msg::Issue(..) | Msg::Stat(..) | Msg::Parts(..) | Msg::Ended(..) => false,
         }
     }
 }
@@ -70,6 +73,8 @@ impl Msg {
 fn messages(seq: u64, out: Out) -> impl Iterator<Item = Msg> {
     let issues = out.issues.into_iter().map(move |i| Msg::Issue(seq, Arc::new(i)));
     let stats = out.stats.into_iter().map(|(k, n)| Msg::Stat(k, n));
+    let parts = (!out.parts.is_empty()).then(|| Msg::Parts(seq, Arc::new(out.parts)));
+    let stats = stats.chain(parts);
     let faults = out.faults.into_iter().map(move |f| Msg::Fault(seq, f));
     let batches = out.batches.into_iter().map(move |(port, batch)| Msg::Batch { seq, port, batch });
     issues.chain(stats).chain(batches).chain(faults)
@@ -212,7 +217,7 @@ pub fn operator<'s>(
                     let seq = match &msg {
                         Msg::Start(c) => c.seq,
                         Msg::Batch { seq, .. } | Msg::Fault(seq, _) | Msg::End(seq) => *seq,
-                        Msg::Issue(..) | Msg::Stat(..) | Msg::Ended(..) => continue,
+                        Msg::Issue(..) | Msg::Stat(..) | Msg::Parts(..) | Msg::Ended(..) => continue,
                     };
                     if let Msg::Start(ctx) = &msg
                         && !drives.contains_key(&seq)
@@ -299,7 +304,7 @@ fn deliver(
         Msg::Batch { batch, .. } => op.on_batch(&d.ctx, i, &batch, &mut out),
         Msg::Fault(_, f) => op.on_file_fault(&d.ctx, i, &f, &mut out),
         Msg::End(_) => d.ended[i] = true,
-        Msg::Start(_) | Msg::Issue(..) | Msg::Stat(..) | Msg::Ended(..) => {}
+        Msg::Start(_) | Msg::Issue(..) | Msg::Stat(..) | Msg::Parts(..) | Msg::Ended(..) => {}
     }
     output.session(&d.cap).give_iterator(messages(d.ctx.seq, out));
     let all_buffered = buffered.iter().zip(&d.ended).all(|(b, e)| !b || *e);
@@ -319,6 +324,7 @@ struct QDrive {
     ctx: Arc<DriveCtx>,
     ends: usize,
     issues: Vec<Arc<Issue>>,
+    parts: Vec<(crate::stats::Key, crate::stats::Part)>,
 }
 
 /// Writes the run's issues into the `quarantine` table, one partition per drive, committed
@@ -345,6 +351,7 @@ pub fn quarantine_sink<'s>(
                                 ctx: ctx.clone(),
                                 ends: 0,
                                 issues: Vec::new(),
+                                parts: Vec::new(),
                             });
                             continue;
                         }
@@ -354,6 +361,11 @@ pub fn quarantine_sink<'s>(
                                 .expect("a drive's start comes before its issues")
                                 .issues
                                 .push(i.clone());
+                            continue;
+                        }
+                        Msg::Parts(seq, p) => {
+                            let d = drives.get_mut(seq).expect("a drive's start comes before its statistics");
+                            d.parts.extend(p.iter().cloned());
                             continue;
                         }
                         Msg::End(seq) => *seq,
@@ -390,7 +402,12 @@ pub fn quarantine_sink<'s>(
                     }
                     tracing::debug!(drive = %d.ctx.id, committed, "drive done");
                     let rejected = d.issues.iter().any(|i| i.reason.rejects());
-                    let outcome = done(DriveDone { seq, issues: d.issues.len(), rejected, committed });
+                    let mut stats = std::collections::BTreeMap::new();
+                    for (k, p) in d.parts {
+                        stats.entry(k).or_insert_with(|| crate::stats::Part::empty(0)).merge(&p);
+                    }
+                    let stats = stats.into_iter().collect();
+                    let outcome = done(DriveDone { seq, issues: d.issues.len(), rejected, committed, stats });
                     s.give(Msg::Ended(d.ctx.id.to_string(), outcome));
                 }
             });
@@ -411,7 +428,7 @@ pub enum Outcome {
 }
 
 /// How a drive ended on the worker that held it.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq)]
 pub struct DriveDone {
     /// The drive's dataflow timestamp.
     pub seq: u64,
@@ -419,6 +436,8 @@ pub struct DriveDone {
     pub issues: usize,
     /// One of them rejected a file or the drive whole ([`Reason::rejects`]).
     pub rejected: bool,
+    /// Its part of the dataset statistics, from every table that committed it.
+    pub stats: Vec<(crate::stats::Key, crate::stats::Part)>,
     /// Every table committed it (not abandoned on a stop, no write failed).
     pub committed: bool,
 }

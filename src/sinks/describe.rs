@@ -19,67 +19,36 @@ use crate::labels::{LABELS, UNITS};
 
 use crate::labels::histogram_bins as bins;
 
-/// Running statistics of one numeric label.
+/// Running statistics of one numeric label: the dataset statistics' own [`crate::stats::Part`]
+/// (count, mean and squared deviations by Chan's formula, min, max, the fixed-bin histogram),
+/// so the description and `_stats` agree to the bit.
 #[derive(Debug, Clone)]
-struct Moments {
-    count: u64,
-    sum: f64,
-    sumsq: f64,
-    min: f64,
-    max: f64,
-    hist: Vec<u64>,
-    below: u64,
-    above: u64,
-}
+struct Moments(crate::stats::Part);
 
 impl Moments {
     fn new(label: &str) -> Self {
-        Self {
-            count: 0,
-            sum: 0.0,
-            sumsq: 0.0,
-            min: f64::INFINITY,
-            max: f64::NEG_INFINITY,
-            hist: vec![0; bins(label).2],
-            below: 0,
-            above: 0,
-        }
+        Self(crate::stats::Part::empty(bins(label).2))
     }
 
     fn add(&mut self, label: &str, x: f64) {
-        self.count += 1;
-        self.sum += x;
-        self.sumsq += x * x;
-        self.min = self.min.min(x);
-        self.max = self.max.max(x);
-        let (lo, w, n) = bins(label);
-        let k = ((x - lo) / w).floor();
-        if k < 0.0 {
-            self.below += 1;
-        } else if k >= n as f64 {
-            self.above += 1;
-        } else {
-            self.hist[k as usize] += 1;
-        }
+        self.0.add(x, Some(bins(label)));
     }
 
     fn json(&self, label: &str) -> Value {
         let (lo, w, n) = bins(label);
-        let mean = if self.count > 0 { self.sum / self.count as f64 } else { f64::NAN };
-        let var =
-            if self.count > 1 { ((self.sumsq - self.sum * mean) / (self.count - 1) as f64).max(0.0) } else { f64::NAN };
+        let (mean, std, min, max) = self.0.moments();
         let num = |v: f64| if v.is_finite() { json!(v) } else { Value::Null };
         json!({
-            "count": self.count,
+            "count": self.0.count,
             "mean": num(mean),
-            "std": num(var.sqrt()),
-            "min": num(self.min),
-            "max": num(self.max),
+            "std": num(std),
+            "min": num(min),
+            "max": num(max),
             "histogram": {
                 "edges": (0..=n).map(|i| lo + w * i as f64).collect::<Vec<_>>(),
-                "counts": self.hist,
-                "below": self.below,
-                "above": self.above,
+                "counts": self.0.hist,
+                "below": self.0.outside.0,
+                "above": self.0.outside.1,
             },
         })
     }

@@ -182,6 +182,8 @@ struct Open {
     failed: bool,
     /// Source files that ended in a fault, by path and by file name, with the reason.
     faults: HashMap<String, String>,
+    /// The drive's part of the dataset statistics, gathered as its rows pass.
+    parts: std::collections::BTreeMap<crate::stats::Key, crate::stats::Part>,
 }
 
 struct SinkOp {
@@ -196,6 +198,7 @@ impl SinkOp {
             writer: DriveWriter::new(self.layout.clone(), &drive.id),
             failed: false,
             faults: HashMap::new(),
+            parts: Default::default(),
         })
     }
 }
@@ -206,6 +209,8 @@ impl Operator for SinkOp {
     }
 
     fn on_batch(&mut self, drive: &DriveCtx, _input: usize, batch: &RecordBatch, out: &mut Out) {
+        let by_split = self.layout.partition_by.as_deref() == Some("split");
+        let table = self.layout.table.clone();
         let d = self.open(drive);
         if d.failed || batch.num_rows() == 0 {
             return;
@@ -213,6 +218,17 @@ impl Operator for SinkOp {
         if let Err(e) = d.writer.write(batch) {
             d.failed = true;
             out.issue(Issue::new(drive, Reason::WriteFailed, e.to_string()));
+            return;
+        }
+        if let Some(kind) = crate::stats::Kind::of(&batch.schema()) {
+            // Per split where the table is partitioned by it, as the statistics of the
+            // committed partitions are (`split=S/drive=D`).
+            let split = by_split
+                .then(|| batch.column_by_name("split"))
+                .flatten()
+                .and_then(|c| arrow::array::AsArray::as_string_opt::<i32>(c.as_ref()).map(|s| s.value(0).to_string()));
+            let group = split.as_deref().unwrap_or("all");
+            kind.add(batch, &table, group, &drive.id, &mut d.parts);
         }
     }
 
@@ -243,6 +259,7 @@ impl Operator for SinkOp {
             Ok((rows, files)) => {
                 tracing::debug!(drive = %drive.id, table = %self.layout.table, rows, files, "committed");
                 out.table_stat(&self.layout.table, rows, files);
+                out.drive_stats(std::mem::take(&mut d.parts));
             }
             Err(e) => out.issue(Issue::new(drive, Reason::CommitFailed, e.to_string())),
         }
@@ -278,6 +295,20 @@ mod tests {
         ParquetSink::new(spec, root, "t")
     }
 
+    impl ParquetSink {
+        fn spec(&self) -> SinkSpec {
+            SinkSpec {
+                table: self.layout.table.clone(),
+                max_rows_per_file: self.layout.max_rows_per_file,
+                row_group_rows: self.layout.row_group_rows,
+                row_group_bytes: self.layout.row_group_bytes,
+                zstd_level: self.layout.zstd_level,
+                partition_by: self.layout.partition_by.clone(),
+                describe: self.describe,
+            }
+        }
+    }
+
     fn read(dir: &Path) -> Vec<(String, Option<String>)> {
         use arrow::array::{Array, AsArray};
         let mut parts: Vec<_> = std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().path()).collect();
@@ -298,6 +329,37 @@ mod tests {
             }
         }
         out
+    }
+
+    // A drive's statistics were read back from its committed Parquet files; they are now
+    // gathered as its rows pass, and equal what the files give.
+    #[test]
+    fn the_statistics_gathered_on_the_way_equal_those_of_the_committed_files() {
+        use arrow::array::{BooleanArray, Float64Array};
+        let tmp = tempfile::tempdir().unwrap();
+        let spec = SinkSpec { partition_by: Some("split".into()), ..sink(tmp.path()).spec() };
+        let mut h = Harness::new(&ParquetSink::new(spec, tmp.path(), "t"));
+        let d = DriveCtx::new(0, "d", tmp.path());
+        h.start(&d);
+        for k in 0..3 {
+            let n = 4;
+            let cols: Vec<(&str, ArrayRef)> = vec![
+                (
+                    "speed_kmh",
+                    Arc::new(Float64Array::from_iter(
+                        (0..n).map(|i| (i % 3 != 0).then_some(k as f64 + i as f64 * 0.7)),
+                    )),
+                ),
+                ("lead_present", Arc::new(BooleanArray::from_iter((0..n).map(|i| Some(i % 2 == 0))))),
+                ("augmentation", Arc::new(StringArray::from(vec![None, None, Some("flip"), None]))),
+                ("split", Arc::new(StringArray::from(vec!["train"; n]))),
+            ];
+            h.batch(&d, 0, &RecordBatch::try_from_iter(cols).unwrap());
+        }
+        let out = h.end(&d);
+        assert!(!out.parts.is_empty());
+        let read = crate::stats::drive_stats(tmp.path(), "d", &["t/split=train/drive=d".into()]).unwrap();
+        assert_eq!(out.parts, read);
     }
 
     #[test]

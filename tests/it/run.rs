@@ -329,7 +329,8 @@ fn run_exit_statuses_say_whether_every_drive_was_committed() {
 #[test]
 fn a_table_named_like_a_counter_does_not_add_into_it() {
     let tmp = tempfile::tempdir().unwrap();
-    let text = std::fs::read_to_string(demo_pipeline(tmp.path())).unwrap().replace("table: kinematics", "table: videos");
+    let text =
+        std::fs::read_to_string(demo_pipeline(tmp.path())).unwrap().replace("table: kinematics", "table: videos");
     let p = write_pipeline(tmp.path(), "videos.yaml", &text);
     let out = tmp.path().join("out");
     let shown = ok(dashflow().arg("run").arg(&p).env("DASHFLOW_OUT", &out));
