@@ -110,7 +110,10 @@ pub fn estimate(p: &Pipeline, opts: &RunOptions) -> Result<Option<Report>, Engin
             stack.extend(p.stages[i].inputs.iter().map(|r| r.stage));
         }
     }
-    let out = p.output.join(format!(".align-{}", std::process::id()));
+    // Its scratch output is a temporary name inside the pipeline's output, which it holds
+    // meanwhile: a run on the output waits or refuses, and removes it if this is killed.
+    let _lock = crate::commit::lock_output(&p.output, opts.wait_for_lock)?;
+    let out = crate::commit::tmp_path(&p.output, "align");
     let mut index = vec![usize::MAX; n];
     let mut stages: Vec<StageDecl> = Vec::new();
     for i in (0..n).filter(|&i| keep[i]) {
