@@ -319,6 +319,24 @@ mod tests {
         assert_eq!(s.of("e"), "train");
     }
 
+    // `watch` validated once, and a drive that arrived later was drawn by hash without a word.
+    // Now watch validates again each round, and a drive a balanced split does not know is
+    // reported.
+    #[test]
+    fn a_drive_unknown_to_a_balanced_split_is_reported() {
+        let mut s = split(&[("train", 0.5), ("validation", 0.5)], &[("known", "validation")]);
+        s.balanced = true;
+        assert_eq!(s.drive_state("known").as_deref(), Some("split=validation"));
+        assert!(s.depends_on_fleet());
+        let mut op = SplitOp { schema: s.ports[0].schema.clone(), stage: s };
+        let mut out = Out::new("split");
+        op.on_drive_start(&DriveCtx::new(0, "known", "/x"), &mut out);
+        assert!(out.issues.is_empty());
+        op.on_drive_start(&DriveCtx::new(1, "late", "/x"), &mut out);
+        assert_eq!(out.issues.len(), 1);
+        assert!(out.issues[0].message.contains("not found when the pipeline was validated"), "{:?}", out.issues);
+    }
+
     #[test]
     fn by_duration_balances_hours_not_drives() {
         let tmp = tempfile::tempdir().unwrap();
