@@ -499,12 +499,13 @@ fn a_drive_whose_balanced_split_moved_is_redone() {
     can_drive(&fleet, "e", 3.0, 50);
     let s = run(&pipeline(&out), &[]);
     let after = splits_of(&out.join("kinematics"));
-    let moved: Vec<&String> = before.iter().filter(|(d, sp)| after.get(*d) != Some(sp)).map(|(d, _)| d).collect();
-    assert!(!moved.is_empty(), "no drive moved: the test shows nothing ({before:?} -> {after:?})");
-    assert_eq!(s["incremental"]["run"]["configuration changed"], moved.len(), "{s:#}");
     let fresh = tmp.path().join("fresh");
     run(&pipeline(&fresh), &[]);
-    assert_eq!(after, splits_of(&fresh.join("kinematics")));
+    let want = splits_of(&fresh.join("kinematics"));
+    assert_eq!(after, want, "the incremental rerun's splits are not a fresh run's");
+    let moved: Vec<&String> = before.iter().filter(|(d, sp)| want.get(*d) != Some(sp)).map(|(d, _)| d).collect();
+    assert!(!moved.is_empty(), "no drive moved: the test shows nothing ({before:?} -> {want:?})");
+    assert_eq!(s["incremental"]["run"]["configuration changed"], moved.len(), "{s:#}");
     let (a, b) = (tree(&out), tree(&fresh));
     assert_eq!(a.len(), b.len());
     for ((pa, ba), (_, bb)) in a.iter().zip(&b) {
