@@ -261,6 +261,9 @@ pub struct ReadRecord {
     pub blake3: String,
     /// The file's modification time when it was opened, in ns since the Unix epoch.
     pub mtime_ns: i64,
+    /// Of those bytes, the ones no reader asked for, read from the file at the end (boxes a
+    /// demuxer skips).
+    pub unread: u64,
 }
 
 fn reads() -> &'static std::sync::Mutex<std::collections::HashMap<PathBuf, ReadRecord>> {
@@ -269,17 +272,217 @@ fn reads() -> &'static std::sync::Mutex<std::collections::HashMap<PathBuf, ReadR
     READS.get_or_init(Default::default)
 }
 
-/// The record of `path` read to its end by this process since the last [`forget_reads`] of
-/// its drive, taken out.
-pub fn take_read(path: &Path) -> Option<ReadRecord> {
-    reads().lock().expect("reads").remove(path)
+type Ranges = std::collections::HashMap<PathBuf, std::sync::Arc<std::sync::Mutex<RangeHasher>>>;
+
+fn ranges() -> &'static std::sync::Mutex<Ranges> {
+    static RANGES: std::sync::OnceLock<std::sync::Mutex<Ranges>> = std::sync::OnceLock::new();
+    RANGES.get_or_init(Default::default)
 }
 
-/// Forgets what was read of a drive's files (a drive about to be read): `files` when the
-/// drive lists them (the `files` layout, where `dir` is shared), else those under `dir`.
+/// The record of `path` as this process read it since the last [`forget_reads`] of its
+/// drive, taken out: read to its end by a [`HashingReader`], or in ranges through a
+/// [`RangeHasher`] (whose bytes no reader asked for are read now, from the file).
+pub fn take_read(path: &Path) -> Option<ReadRecord> {
+    if let Some(r) = reads().lock().expect("reads").remove(path) {
+        return Some(r);
+    }
+    let hasher = ranges().lock().expect("ranges").remove(path)?;
+    let hasher = std::mem::replace(&mut *hasher.lock().expect("range hasher"), RangeHasher::new(0, 0));
+    match hasher.finish(path) {
+        Ok(r) => Some(r),
+        Err(e) => {
+            tracing::warn!(file = %path.display(), "cannot finish the hash of the bytes read: {e}");
+            None
+        }
+    }
+}
+
+/// The drives whose reads are recorded: (folder, files), as [`begin_reads`] names them.
+fn recorded() -> &'static std::sync::Mutex<Vec<(PathBuf, Vec<PathBuf>)>> {
+    static RECORDED: std::sync::OnceLock<std::sync::Mutex<Vec<(PathBuf, Vec<PathBuf>)>>> = std::sync::OnceLock::new();
+    RECORDED.get_or_init(Default::default)
+}
+
+/// Whether `path` is a file of the drive (`files` when the drive lists them, as in the
+/// `files` layout where `dir` is shared; else those under `dir`).
+fn of_drive(path: &Path, dir: &Path, files: &[PathBuf]) -> bool {
+    if files.is_empty() { path.starts_with(dir) } else { files.iter().any(|f| f == path) }
+}
+
+/// Forgets what was read of a drive's files (a drive about to be read).
 pub fn forget_reads(dir: &Path, files: &[PathBuf]) {
-    let mut reads = reads().lock().expect("reads");
-    if files.is_empty() { reads.retain(|p, _| !p.starts_with(dir)) } else { reads.retain(|p, _| !files.contains(p)) }
+    reads().lock().expect("reads").retain(|p, _| !of_drive(p, dir, files));
+    ranges().lock().expect("ranges").retain(|p, _| !of_drive(p, dir, files));
+}
+
+/// Starts recording the reads of a drive's files (the drive is handed to this process, and
+/// its manifest entry will say how its files were read): what was read before is forgotten.
+pub fn begin_reads(dir: &Path, files: &[PathBuf]) {
+    forget_reads(dir, files);
+    recorded().lock().expect("recorded").push((dir.to_path_buf(), files.to_vec()));
+}
+
+/// Stops recording the reads of a drive's files (its entry is written, or it failed).
+pub fn end_reads(dir: &Path, files: &[PathBuf]) {
+    forget_reads(dir, files);
+    recorded().lock().expect("recorded").retain(|(d, f)| !(d == dir && f == files));
+}
+
+/// The [`RangeHasher`] of `path` for this process (one for every reader of the file: a file
+/// decoded in parallel chunks is read by several), made when first asked for; `None` for a
+/// file of no drive whose reads are recorded ([`begin_reads`]).
+pub fn range_hasher(path: &Path) -> Option<std::sync::Arc<std::sync::Mutex<RangeHasher>>> {
+    if !recorded().lock().expect("recorded").iter().any(|(d, f)| of_drive(path, d, f)) {
+        return None;
+    }
+    let mut ranges = ranges().lock().expect("ranges");
+    if let Some(h) = ranges.get(path) {
+        return Some(h.clone());
+    }
+    let m = fs::metadata(path).ok()?;
+    let h = std::sync::Arc::new(std::sync::Mutex::new(RangeHasher::new(m.len(), mtime_of(&m))));
+    ranges.insert(path.to_path_buf(), h.clone());
+    Some(h)
+}
+
+fn mtime_of(m: &fs::Metadata) -> i64 {
+    m.modified().ok().and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok()).map_or(0, |d| d.as_nanos() as i64)
+}
+
+/// Bytes per block of a [`RangeHasher`]: a power of two of BLAKE3 chunks.
+const BLOCK: u64 = 1 << 20;
+
+/// The BLAKE3 of a file whose bytes are read in ranges, in any order and more than once
+/// (GStreamer's MP4 demuxer reads the index at the end of a file before its data): the hash of
+/// the file read whole, from 1 MiB blocks each hashed once its bytes have all been seen, as
+/// subtrees of BLAKE3's tree, merged at the end. What no reader asked for (a box a demuxer
+/// skips) is read from the file at the end; bytes past the size the file had when first
+/// opened are not part of it (a file that grew is recorded at its size then, and redone).
+#[derive(Debug)]
+pub struct RangeHasher {
+    size: u64,
+    mtime_ns: i64,
+    /// Blocks being filled: their bytes and the spans of them seen (sorted, disjoint).
+    open: std::collections::BTreeMap<u64, (Vec<u8>, Vec<(usize, usize)>)>,
+    /// Chaining values of the blocks complete (the whole file's hash when it is one block).
+    done: std::collections::BTreeMap<u64, [u8; 32]>,
+}
+
+impl RangeHasher {
+    /// A file of `size` bytes, modified at `mtime_ns`.
+    pub fn new(size: u64, mtime_ns: i64) -> Self {
+        Self { size, mtime_ns, open: Default::default(), done: Default::default() }
+    }
+
+    fn block_len(&self, k: u64) -> usize {
+        (self.size - k * BLOCK).min(BLOCK) as usize
+    }
+
+    /// Adds the bytes `data` read at `offset`.
+    pub fn add(&mut self, offset: u64, data: &[u8]) {
+        let end = (offset + data.len() as u64).min(self.size);
+        let mut at = offset;
+        while at < end {
+            let k = at / BLOCK;
+            let (from, to) = ((at - k * BLOCK) as usize, (end.min((k + 1) * BLOCK) - k * BLOCK) as usize);
+            let bytes = &data[(at - offset) as usize..(at - offset) as usize + (to - from)];
+            at = k * BLOCK + to as u64;
+            if self.done.contains_key(&k) {
+                continue;
+            }
+            let len = self.block_len(k);
+            let (buf, seen) = self.open.entry(k).or_insert_with(|| (vec![0; len], Vec::new()));
+            buf[from..to].copy_from_slice(bytes);
+            add_span(seen, (from, to));
+            if seen.as_slice() == [(0, len)] {
+                let (buf, _) = self.open.remove(&k).expect("open");
+                let cv = self.chaining_value(k, &buf);
+                self.done.insert(k, cv);
+            }
+        }
+    }
+
+    fn chaining_value(&self, k: u64, bytes: &[u8]) -> [u8; 32] {
+        use blake3::hazmat::HasherExt;
+        if self.size <= BLOCK {
+            return *blake3::hash(bytes).as_bytes();
+        }
+        let mut h = blake3::Hasher::new();
+        h.set_input_offset(k * BLOCK);
+        h.update(bytes);
+        h.finalize_non_root()
+    }
+
+    /// The record: the bytes no reader asked for read from `path`, every block hashed, the
+    /// blocks merged into the root.
+    pub fn finish(mut self, path: &Path) -> std::io::Result<ReadRecord> {
+        use std::os::unix::fs::FileExt;
+        let blocks = self.size.div_ceil(BLOCK);
+        let mut unread = 0;
+        if (self.done.len() as u64) < blocks {
+            let f = File::open(path)?;
+            for k in 0..blocks {
+                if self.done.contains_key(&k) {
+                    continue;
+                }
+                let len = self.block_len(k);
+                let (mut buf, seen) = self.open.remove(&k).unwrap_or_else(|| (vec![0; len], Vec::new()));
+                let mut from = 0;
+                for (a, b) in seen.iter().copied().chain([(len, len)]) {
+                    if from < a {
+                        f.read_exact_at(&mut buf[from..a], k * BLOCK + from as u64)?;
+                        unread += (a - from) as u64;
+                    }
+                    from = b;
+                }
+                let cv = self.chaining_value(k, &buf);
+                self.done.insert(k, cv);
+            }
+        }
+        let hash = if self.size == 0 {
+            blake3::hash(b"")
+        } else if self.size <= BLOCK {
+            blake3::Hash::from_bytes(self.done[&0])
+        } else {
+            let left = blake3::hazmat::left_subtree_len(self.size);
+            blake3::hazmat::merge_subtrees_root(
+                &self.subtree(0, left),
+                &self.subtree(left, self.size),
+                blake3::hazmat::Mode::Hash,
+            )
+        };
+        Ok(ReadRecord { bytes: self.size, blake3: hash.to_hex().to_string(), mtime_ns: self.mtime_ns, unread })
+    }
+
+    /// The chaining value of the subtree of bytes `[a, b)`, as BLAKE3 splits its tree: a left
+    /// subtree of the largest power of two of chunks below the whole, which for more than a
+    /// block is a whole number of blocks.
+    fn subtree(&self, a: u64, b: u64) -> [u8; 32] {
+        if b - a <= BLOCK {
+            return self.done[&(a / BLOCK)];
+        }
+        let left = blake3::hazmat::left_subtree_len(b - a);
+        blake3::hazmat::merge_subtrees_non_root(
+            &self.subtree(a, a + left),
+            &self.subtree(a + left, b),
+            blake3::hazmat::Mode::Hash,
+        )
+    }
+}
+
+/// Adds the span `s` to the sorted, disjoint spans `seen`, merging what touches it.
+fn add_span(seen: &mut Vec<(usize, usize)>, s: (usize, usize)) {
+    let (mut a, mut b) = s;
+    seen.retain(|&(x, y)| {
+        if y < a || x > b {
+            return true;
+        }
+        a = a.min(x);
+        b = b.max(y);
+        false
+    });
+    let at = seen.partition_point(|&(x, _)| x < a);
+    seen.insert(at, (a, b));
 }
 
 /// A file being read, hashed as its bytes pass: when it is read to its end, its size and hash
@@ -318,6 +521,7 @@ impl Read for HashingReader {
                 bytes: self.bytes,
                 blake3: self.hasher.finalize().to_hex().to_string(),
                 mtime_ns: self.mtime_ns,
+                unread: 0,
             };
             reads().lock().expect("reads").insert(self.path.clone(), record);
         }
@@ -434,6 +638,49 @@ mod tests {
         r.read_exact(&mut [0u8; 3]).unwrap();
         drop(r);
         assert_eq!(take_read(&path), None);
+    }
+
+    #[test]
+    fn a_file_read_in_ranges_in_any_order_hashes_as_the_file_read_whole() {
+        let tmp = tempfile::tempdir().unwrap();
+        let mut x = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = move || {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            x
+        };
+        let sizes = [0u64, 1, 1024, 1025, BLOCK - 1, BLOCK, BLOCK + 1, 3 * BLOCK + 12_345, 5 * BLOCK];
+        for size in sizes {
+            let data: Vec<u8> = (0..size).map(|i| (i.wrapping_mul(2_654_435_761) >> 13) as u8).collect();
+            let path = tmp.path().join(format!("f{size}"));
+            fs::write(&path, &data).unwrap();
+            // The end first (an index), then the data in uneven reads, some twice, a gap left.
+            let mut h = RangeHasher::new(size, 7);
+            let tail = size.saturating_sub(5000);
+            h.add(tail, &data[tail as usize..]);
+            let mut at = 0u64;
+            while at < tail {
+                let n = (next() % 300_000 + 1).min(tail - at);
+                if next() % 10 != 0 {
+                    h.add(at, &data[at as usize..(at + n) as usize]);
+                }
+                if next() % 4 == 0 {
+                    let back = at.saturating_sub(next() % 50_000);
+                    h.add(back, &data[back as usize..(at + n) as usize]);
+                }
+                at += n;
+            }
+            let r = h.finish(&path).unwrap();
+            assert_eq!((r.bytes, r.mtime_ns), (size, 7));
+            assert_eq!(r.blake3, blake3::hash(&data).to_hex().to_string(), "size {size}");
+        }
+        // Bytes past the size at open are not the file's: a grown file is recorded as it was.
+        let path = tmp.path().join("grown");
+        fs::write(&path, vec![1u8; 3000]).unwrap();
+        let mut h = RangeHasher::new(2000, 0);
+        h.add(0, &[1u8; 3000]);
+        assert_eq!(h.finish(&path).unwrap().blake3, blake3::hash(&[1u8; 2000]).to_hex().to_string());
     }
 
     #[test]

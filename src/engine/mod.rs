@@ -733,6 +733,9 @@ fn run_worker(worker: &mut timely::worker::Worker, shared: &Shared) {
                     }
                 }
             }
+            if record {
+                crate::commit::end_reads(&task.dir, &task.files);
+            }
             // What the drive's stages freed goes back to the kernel, so that memory stays flat
             // over a fleet (see `memory`).
             crate::memory::release_free_memory();
@@ -767,7 +770,9 @@ fn run_worker(worker: &mut timely::worker::Worker, shared: &Shared) {
                     p.taken(t.seq, t.bytes);
                 }
                 in_flight.set(in_flight.get() + 1);
-                crate::commit::forget_reads(&t.dir, &t.files);
+                if shared.manifest {
+                    crate::commit::begin_reads(&t.dir, &t.files);
+                }
                 held.borrow_mut().insert(t.seq, t.clone());
                 inp.advance_to(t.seq);
                 inp.send(t);

@@ -390,6 +390,24 @@ fn gate_drops(g: &mut Gate, pts: u64, duration: Option<u64>, errors: u64, (fps_n
     false
 }
 
+/// Hashes the bytes `filesrc` gives as they pass, pulled in any order or pushed
+/// ([`crate::commit::RangeHasher`]): the manifest records the file as it was read, with no
+/// second pass over it.
+fn hash_as_read(src: &gst::Element, path: &Path) {
+    let (Some(pad), Some(hasher)) = (src.static_pad("src"), crate::commit::range_hasher(path)) else { return };
+    let kinds = gst::PadProbeType::BUFFER | gst::PadProbeType::PUSH | gst::PadProbeType::PULL;
+    pad.add_probe(kinds, move |_, info| {
+        if let Some(buf) = info.buffer() {
+            let offset = buf.offset();
+            let offset = if offset == u64::MAX { info.offset } else { offset };
+            if let Ok(map) = buf.map_readable() {
+                hasher.lock().expect("range hasher").add(offset, map.as_slice());
+            }
+        }
+        gst::PadProbeReturn::Ok
+    });
+}
+
 /// A probe on a video decoder's input: points this thread's [`DECODER_ERRORS`] at the
 /// pipeline's counter (the decoder decodes on the thread that gives it a buffer), and records
 /// the pts of key frames.
@@ -567,6 +585,7 @@ impl Segment {
             None => {
                 let src = make("filesrc")?;
                 src.set_property("location", path.to_string_lossy().as_ref());
+                hash_as_read(&src, path);
                 src
             }
         };

@@ -568,6 +568,19 @@ fn a_file_appended_to_while_the_run_reads_it_is_redone_and_recorded_as_read() {
         .unwrap();
     assert_eq!(rec["bytes"], original.len(), "{rec}");
     assert_eq!(rec["blake3"], blake3::hash(&original).to_hex().to_string(), "the hash of the bytes read");
+    // The videos, hashed as GStreamer pulled their bytes (the index, then the data), are
+    // recorded with the hash of the whole file.
+    let mut videos = 0;
+    for f in e["inputs"].as_array().unwrap() {
+        let path = Path::new(f["path"].as_str().unwrap());
+        if path.extension().is_some_and(|x| x == "mp4") {
+            let bytes = std::fs::read(path).unwrap();
+            assert_eq!(f["bytes"], bytes.len(), "{f}");
+            assert_eq!(f["blake3"], blake3::hash(&bytes).to_hex().to_string(), "{f}");
+            videos += 1;
+        }
+    }
+    assert!(videos >= 2, "{e:#}");
     let again = run(&p, &[]);
     assert_eq!(ran(&again), serde_json::json!({"inputs changed": 1}), "{again:#}");
 }

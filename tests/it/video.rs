@@ -652,3 +652,27 @@ fn a_rotation_tag_is_honoured_unless_ignored() {
     let ffpx = |x: usize, y: usize| ff.stdout[(y * 192 + x) * 3];
     assert!(ffpx(186, 5) > 200 && ffpx(5, 5) < 200, "ffmpeg shows it turned clockwise");
 }
+
+/// The bytes GStreamer reads of a video (an MP4 with its index at the end is read index
+/// first, then data) are hashed as they pass: the record equals the whole file's BLAKE3, with
+/// no second pass over it.
+#[test]
+fn a_decoded_file_is_hashed_as_its_bytes_are_read() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("drive");
+    std::fs::create_dir_all(&dir).unwrap();
+    // mp4mux without faststart writes the index last.
+    let v = make_video(&dir, "a.mp4", "openh264enc ! h264parse ! mp4mux !", 3, 25);
+    dashflow::commit::begin_reads(&dir, &[]);
+    let (frames, err) = decode_all(&v);
+    assert!(err.is_none() && !frames.is_empty(), "{err:?}");
+    let r = dashflow::commit::take_read(&v).expect("hashed while it was read");
+    let bytes = std::fs::read(&v).unwrap();
+    assert_eq!(r.bytes, bytes.len() as u64);
+    assert_eq!(r.blake3, blake3::hash(&bytes).to_hex().to_string());
+    assert!(r.unread * 20 < r.bytes, "{} of {} bytes were not read by GStreamer", r.unread, r.bytes);
+    dashflow::commit::end_reads(&dir, &[]);
+    // A file of no drive whose reads are recorded is not hashed.
+    let _ = decode_all(&v);
+    assert_eq!(dashflow::commit::take_read(&v), None);
+}
