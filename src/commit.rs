@@ -297,9 +297,12 @@ pub fn take_read(path: &Path) -> Option<ReadRecord> {
     }
 }
 
-/// The drives whose reads are recorded: (folder, files), as [`begin_reads`] names them.
-fn recorded() -> &'static std::sync::Mutex<Vec<(PathBuf, Vec<PathBuf>)>> {
-    static RECORDED: std::sync::OnceLock<std::sync::Mutex<Vec<(PathBuf, Vec<PathBuf>)>>> = std::sync::OnceLock::new();
+/// A drive's folder and files, as [`begin_reads`] names them.
+type DriveFiles = (PathBuf, Vec<PathBuf>);
+
+/// The drives whose reads are recorded.
+fn recorded() -> &'static std::sync::Mutex<Vec<DriveFiles>> {
+    static RECORDED: std::sync::OnceLock<std::sync::Mutex<Vec<DriveFiles>>> = std::sync::OnceLock::new();
     RECORDED.get_or_init(Default::default)
 }
 
@@ -349,6 +352,9 @@ fn mtime_of(m: &fs::Metadata) -> i64 {
     m.modified().ok().and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok()).map_or(0, |d| d.as_nanos() as i64)
 }
 
+/// A block being filled: its bytes, and the spans of them seen (sorted, disjoint).
+type OpenBlock = (Vec<u8>, Vec<(usize, usize)>);
+
 /// Bytes per block of a [`RangeHasher`]: a power of two of BLAKE3 chunks.
 const BLOCK: u64 = 1 << 20;
 
@@ -363,7 +369,7 @@ pub struct RangeHasher {
     size: u64,
     mtime_ns: i64,
     /// Blocks being filled: their bytes and the spans of them seen (sorted, disjoint).
-    open: std::collections::BTreeMap<u64, (Vec<u8>, Vec<(usize, usize)>)>,
+    open: std::collections::BTreeMap<u64, OpenBlock>,
     /// Chaining values of the blocks complete (the whole file's hash when it is one block).
     done: std::collections::BTreeMap<u64, [u8; 32]>,
 }
