@@ -292,7 +292,7 @@ pub fn started(task: &DriveTask, old: Option<&Entry>, config: &str) -> Entry {
 
 /// A drive's inputs as this run read them ([`crate::commit::HashingReader`] for CAN logs,
 /// [`crate::commit::RangeHasher`] for videos): a file read is recorded with the size and hash
-/// of the bytes read. A file no reader hashed (metadata, notes, a salvaged video) is
+/// of the bytes read. A file no reader hashed (metadata, notes) is
 /// hashed now if its size and modification time are those the drive's `started` entry saw;
 /// one that changed since is recorded as it was then, with no hash, so the next run redoes
 /// the drive.

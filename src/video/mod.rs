@@ -1148,6 +1148,8 @@ fn salvage_source(path: &Path, plan: &salvage::Salvage) -> gst::Element {
         .build();
     let app = gst_app::AppSrc::builder().caps(&caps).format(gst::Format::Time).block(true).max_bytes(8 << 20).build();
     let (path, units, fps) = (path.to_path_buf(), plan.units.clone(), plan.fps);
+    // The access units are hashed as they are read, like what `filesrc` gives.
+    let hasher = crate::commit::range_hasher(&path);
     let feeder = app.clone();
     std::thread::spawn(move || {
         use std::io::{Read, Seek, SeekFrom};
@@ -1160,6 +1162,9 @@ fn salvage_source(path: &Path, plan: &salvage::Salvage) -> gst::Element {
             let mut bytes = vec![0u8; (b - a) as usize];
             if f.seek(SeekFrom::Start(a)).is_err() || f.read_exact(&mut bytes).is_err() {
                 break;
+            }
+            if let Some(h) = &hasher {
+                h.lock().expect("range hasher").add(a, &bytes);
             }
             let mut buf = gst::Buffer::from_mut_slice(bytes);
             {

@@ -671,6 +671,16 @@ fn a_decoded_file_is_hashed_as_its_bytes_are_read() {
     assert_eq!(r.bytes, bytes.len() as u64);
     assert_eq!(r.blake3, blake3::hash(&bytes).to_hex().to_string());
     assert!(r.unread * 20 < r.bytes, "{} of {} bytes were not read by GStreamer", r.unread, r.bytes);
+    // A copy cut before its index is salvaged from its `mdat`: its access units are hashed as
+    // the salvage reads them.
+    let cut = dir.join("b.mp4");
+    std::fs::write(&cut, &bytes[..bytes.len() * 2 / 3]).unwrap();
+    let (frames, err) = decode_all(&cut);
+    assert_eq!(err.as_ref().map(|e| e.code.as_str()), Some("truncated_salvaged"), "{err:?}");
+    assert!(!frames.is_empty());
+    let r = dashflow::commit::take_read(&cut).expect("hashed while it was salvaged");
+    assert_eq!(r.blake3, blake3::hash(&bytes[..bytes.len() * 2 / 3]).to_hex().to_string());
+    assert!(r.unread * 10 < r.bytes, "{} of {} bytes were not read by the salvage", r.unread, r.bytes);
     dashflow::commit::end_reads(&dir, &[]);
     // A file of no drive whose reads are recorded is not hashed.
     let _ = decode_all(&v);
