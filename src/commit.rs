@@ -279,7 +279,7 @@ fn ranges() -> &'static std::sync::Mutex<Ranges> {
     RANGES.get_or_init(Default::default)
 }
 
-/// The record of `path` as this process read it since the last [`forget_reads`] of its
+/// The record of `path` as this process read it since the last [`begin_reads`] of its
 /// drive, taken out: read to its end by a [`HashingReader`], or in ranges through a
 /// [`RangeHasher`] (whose bytes no reader asked for are read now, from the file).
 pub fn take_read(path: &Path) -> Option<ReadRecord> {
@@ -312,8 +312,8 @@ fn of_drive(path: &Path, dir: &Path, files: &[PathBuf]) -> bool {
     if files.is_empty() { path.starts_with(dir) } else { files.iter().any(|f| f == path) }
 }
 
-/// Forgets what was read of a drive's files (a drive about to be read).
-pub fn forget_reads(dir: &Path, files: &[PathBuf]) {
+/// Forgets what was read of a drive's files.
+fn forget_reads(dir: &Path, files: &[PathBuf]) {
     reads().lock().expect("reads").retain(|p, _| !of_drive(p, dir, files));
     ranges().lock().expect("ranges").retain(|p, _| !of_drive(p, dir, files));
 }
@@ -343,12 +343,13 @@ pub fn range_hasher(path: &Path) -> Option<std::sync::Arc<std::sync::Mutex<Range
         return Some(h.clone());
     }
     let m = fs::metadata(path).ok()?;
-    let h = std::sync::Arc::new(std::sync::Mutex::new(RangeHasher::new(m.len(), mtime_of(&m))));
+    let h = std::sync::Arc::new(std::sync::Mutex::new(RangeHasher::new(m.len(), mtime_ns(&m))));
     ranges.insert(path.to_path_buf(), h.clone());
     Some(h)
 }
 
-fn mtime_of(m: &fs::Metadata) -> i64 {
+/// A file's modification time, in ns since the Unix epoch (0 where the system has none).
+pub fn mtime_ns(m: &fs::Metadata) -> i64 {
     m.modified().ok().and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok()).map_or(0, |d| d.as_nanos() as i64)
 }
 
@@ -508,12 +509,7 @@ impl HashingReader {
     /// Opens `path`.
     pub fn open(path: &Path) -> std::io::Result<Self> {
         let file = File::open(path)?;
-        let mtime_ns = file
-            .metadata()?
-            .modified()
-            .ok()
-            .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
-            .map_or(0, |d| d.as_nanos() as i64);
+        let mtime_ns = mtime_ns(&file.metadata()?);
         Ok(Self { file, path: path.into(), hasher: blake3::Hasher::new(), bytes: 0, mtime_ns, done: false })
     }
 }

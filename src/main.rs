@@ -454,12 +454,12 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
                 Ok(p) => p,
                 Err(d) => {
                     eprintln!("{d}");
-                    return Ok(ExitCode::from(2));
+                    return Ok(ExitCode::from(engine::EXIT_INVALID));
                 }
             };
             if processes == 0 || process >= processes {
                 eprintln!("error: --process {process} must be below --processes {processes}");
-                return Ok(ExitCode::from(2));
+                return Ok(ExitCode::from(engine::EXIT_INVALID));
             }
             let hosts = match (&hostfile, processes) {
                 (_, 1) => Vec::new(),
@@ -478,7 +478,7 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
                             f.display(),
                             hosts.len()
                         );
-                        return Ok(ExitCode::from(2));
+                        return Ok(ExitCode::from(engine::EXIT_INVALID));
                     }
                     hosts
                 }

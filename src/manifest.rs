@@ -152,9 +152,7 @@ fn now_ms() -> u64 {
     SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_millis() as u64).unwrap_or(0)
 }
 
-fn mtime_ns(m: &fs::Metadata) -> i64 {
-    m.modified().ok().and_then(|t| t.duration_since(UNIX_EPOCH).ok()).map(|d| d.as_nanos() as i64).unwrap_or(0)
-}
+use crate::commit::mtime_ns;
 
 /// BLAKE3 of a file's content, hex.
 pub fn hash_file(path: &Path) -> std::io::Result<String> {
@@ -188,17 +186,6 @@ pub fn input_files(task: &DriveTask) -> std::io::Result<Vec<(PathBuf, fs::Metada
         paths.into_iter().filter_map(|p| fs::metadata(&p).ok().filter(|m| m.is_file()).map(|m| (p, m))).collect();
     out.sort_by(|a, b| a.0.cmp(&b.0));
     Ok(out)
-}
-
-/// The drive's inputs as they are now, hashed.
-pub fn hash_inputs(task: &DriveTask) -> std::io::Result<Vec<InputFile>> {
-    input_files(task)?
-        .into_iter()
-        .map(|(path, m)| {
-            let blake3 = hash_file(&path)?;
-            Ok(InputFile { bytes: m.len(), mtime_ns: mtime_ns(&m), blake3, path })
-        })
-        .collect()
 }
 
 /// Compares a drive's files with its entry: `Some(inputs)` (modification times refreshed)

@@ -13,43 +13,28 @@ use std::time::{Duration, Instant};
 
 use crate::common::{dashflow, ok, root, summary, tree, write_pipeline};
 
-/// Five generated 1-minute drives at 320 x 192, made once per test process; tests copy it
-/// when they change it.
-fn fleet() -> &'static Path {
-    static FLEET: OnceLock<PathBuf> = OnceLock::new();
-    FLEET.get_or_init(|| {
-        let dir = std::env::temp_dir().join(format!("dashflow-incremental-fleet-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        let video = dashflow::synth::VideoSpec { width: 320, height: 192, fps: 10, file_seconds: 20 };
-        let cfg = dashflow::synth::SynthConfig {
-            drives: 5,
-            minutes: 1.0,
-            seed: 23,
-            video: Some(video),
-            ..Default::default()
-        };
-        dashflow::synth::generate(&dir, &cfg).unwrap();
-        dir
-    })
+/// Generates `drives` drives of `minutes` at 320 x 192 (files of `file_seconds`) into a folder
+/// of the temporary directory named after `name` and this test process.
+fn generate_fleet(name: &str, drives: usize, minutes: f64, seed: u64, file_seconds: u32) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("dashflow-incremental-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let video = dashflow::synth::VideoSpec { width: 320, height: 192, fps: 10, file_seconds };
+    let cfg = dashflow::synth::SynthConfig { drives, minutes, seed, video: Some(video), ..Default::default() };
+    dashflow::synth::generate(&dir, &cfg).unwrap();
+    dir
 }
 
-/// Three generated 45-second drives at 320 x 192, for the tests that run a fleet many times.
+/// Five generated 1-minute drives, made once per test process; tests copy it when they
+/// change it.
+fn fleet() -> &'static Path {
+    static FLEET: OnceLock<PathBuf> = OnceLock::new();
+    FLEET.get_or_init(|| generate_fleet("fleet", 5, 1.0, 23, 20))
+}
+
+/// Three generated 45-second drives, for the tests that run a fleet many times.
 fn small_fleet() -> &'static Path {
     static FLEET: OnceLock<PathBuf> = OnceLock::new();
-    FLEET.get_or_init(|| {
-        let dir = std::env::temp_dir().join(format!("dashflow-incremental-small-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        let video = dashflow::synth::VideoSpec { width: 320, height: 192, fps: 10, file_seconds: 15 };
-        let cfg = dashflow::synth::SynthConfig {
-            drives: 3,
-            minutes: 0.75,
-            seed: 27,
-            video: Some(video),
-            ..Default::default()
-        };
-        dashflow::synth::generate(&dir, &cfg).unwrap();
-        dir
-    })
+    FLEET.get_or_init(|| generate_fleet("small", 3, 0.75, 27, 15))
 }
 
 fn copy_dir(from: &Path, to: &Path) {
