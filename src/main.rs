@@ -327,6 +327,12 @@ enum Cmd {
         /// Output size (square).
         #[arg(long, default_value_t = 256)]
         size: u32,
+        /// Decode every picture (`skip_unshown: false`), as a baseline.
+        #[arg(long)]
+        all_pictures: bool,
+        /// Write the output frames' raw RGB bytes, one after the other, to this file.
+        #[arg(long)]
+        dump: Option<PathBuf>,
     },
     /// Measure reading + decoding of one CAN log on one core (frames/s), for scripts/compare_cantools.py.
     BenchDecode {
@@ -689,26 +695,39 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
                 Ok(ExitCode::from(2))
             }
         },
-        Cmd::BenchVideo { video, threads, fps, size } => {
+        Cmd::BenchVideo { video, threads, fps, size, all_pictures, dump } => {
             let opts = dashflow::video::VideoOptions {
                 fps_num: fps,
                 threads,
                 width: size,
                 height: size,
+                skip_unshown: !all_pictures,
                 ..Default::default()
             };
+            let mut dump = dump.map(|p| std::fs::File::create(&p).map(std::io::BufWriter::new)).transpose()?;
             let t = Instant::now();
             let mut r = dashflow::video::VideoReader::open(&video, &opts)?;
             let mut frames = 0u64;
             while let Some(f) = r.next_frame() {
                 std::hint::black_box(&f.pixels);
+                if let Some(d) = dump.as_mut() {
+                    d.write_all(&f.pixels)?;
+                }
                 frames += 1;
             }
             if let Some(e) = r.take_error() {
                 anyhow::bail!(e);
             }
             let s = t.elapsed().as_secs_f64();
-            outln!("frames={frames} decoded={} seconds={s:.4} frames_per_s={:.1}", r.decoded, frames as f64 / s);
+            let k = r.skipped();
+            outln!(
+                "frames={frames} decoded={} left_out={} decode_only={} misjudged={} seconds={s:.4} frames_per_s={:.1}",
+                r.decoded,
+                k.left_out,
+                k.decode_only,
+                k.misjudged,
+                frames as f64 / s
+            );
             Ok(ExitCode::SUCCESS)
         }
         Cmd::BenchInfer { model, frames, size, batch, threads, repeat, input, output } => {

@@ -69,6 +69,15 @@ pub struct VideoDecodeSpec {
     /// upright comes out upright, as players show it); `ignore`: as stored.
     #[serde(default)]
     pub rotation: crate::video::Rotation,
+    /// `true` (default): pictures that no output time falls on are not decoded when no other
+    /// picture references them (most B-frames), and not copied out of the decoder when one
+    /// does. The frames out are byte for byte those of `false`, which decodes every picture.
+    #[serde(default = "default_true")]
+    pub skip_unshown: bool,
+}
+
+fn default_true() -> bool {
+    true
 }
 
 /// `threads:` of `video_decode`.
@@ -510,6 +519,7 @@ impl VideoDecodeSpec {
             video_stream: self.video_stream,
             rotation: self.rotation,
             drive_files: Vec::new(),
+            skip_unshown: self.skip_unshown,
         }
     }
 }

@@ -6,7 +6,6 @@
 //! frames never shift the output clock. The last output time is at or before the last frame.
 
 use std::cell::RefCell;
-use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, OnceLock};
@@ -19,7 +18,11 @@ use gstreamer_app as gst_app;
 use crate::stage::Reason;
 
 pub mod encode;
+mod gate;
 pub mod salvage;
+mod skip;
+
+use gate::{Gate, gate_drops, rebase};
 
 /// How to decode.
 #[derive(Debug, Clone, PartialEq)]
@@ -49,6 +52,10 @@ pub struct VideoOptions {
     /// The other files of the file's drive: a file cut before its index is salvaged with the
     /// codec configuration of one of them, never of another drive's ([`salvage::plan`]).
     pub drive_files: Vec<PathBuf>,
+    /// Pictures no output time falls on are not decoded when no other picture references them
+    /// (H.264 `nal_ref_idc` 0, H.265 sub-layer non-reference pictures), and not pushed out of
+    /// the decoder when one does (`DECODE_ONLY`). The frames out are the same either way.
+    pub skip_unshown: bool,
 }
 
 /// What to do with a file's rotation tag (the MP4 track matrix a phone writes).
@@ -103,7 +110,28 @@ impl Default for VideoOptions {
             video_stream: 0,
             rotation: Rotation::Auto,
             drive_files: Vec::new(),
+            skip_unshown: true,
         }
+    }
+}
+
+/// Pictures no output time fell on, kept from the decoder ([`VideoOptions::skip_unshown`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Skipped {
+    /// Left out before decoding: no other picture references them.
+    pub left_out: u64,
+    /// Decoded and not pushed out of the decoder (`DECODE_ONLY`): reference pictures.
+    pub decode_only: u64,
+    /// Kept from the decoder though the output needed them: 0, unless the rule that decides
+    /// is wrong (the output then differs from decoding every picture).
+    pub misjudged: u64,
+}
+
+impl Skipped {
+    fn add(&mut self, o: Skipped) {
+        self.left_out += o.left_out;
+        self.decode_only += o.decode_only;
+        self.misjudged += o.misjudged;
     }
 }
 
@@ -251,54 +279,6 @@ fn watch_element_errors(element: &gst::Element, slot: &ErrorSlot) {
     m.insert(element.name().to_string(), Watched { slot: Arc::downgrade(slot), code });
 }
 
-/// State shared with the pad probes of a segment's pipeline.
-#[derive(Debug, Default)]
-struct Gate {
-    /// The output grid's origin (the first frame's pts) and the next output index.
-    first: Option<u64>,
-    next: u64,
-    /// The previous decoded frame's pts.
-    prev: Option<u64>,
-    /// The frames' stated durations are shorter than the time to the next frame (a variable
-    /// frame rate stream with a bogus nominal rate): no frame is dropped by its duration.
-    untrusted_durations: bool,
-    /// Decoder errors seen, and whether the frames are damaged (since an error, until a key
-    /// frame decodes without one).
-    seen_errors: u64,
-    damaged: bool,
-    /// The pts of damaged frames passed on, in order.
-    damaged_pts: VecDeque<u64>,
-    /// The pts of the key frames going into the decoder.
-    keys: VecDeque<u64>,
-    /// A salvaged file's frame period (ns): its frames are fed in decode order, and decoders
-    /// put them out in presentation order, so the n-th frame out is given time `n * period`.
-    retime: Option<u64>,
-    /// Decoded frames seen by the probe.
-    seen: u64,
-    /// Added to the frames' pts since a backward jump of the timestamps (ns).
-    offset: i64,
-    /// Backward jumps: (the last frame's pts before, the pts it jumped to), ns.
-    back_jumps: Vec<(u64, u64)>,
-}
-
-/// A backward jump of the timestamps (a camera clock reset inside a file, a PTS wrap the
-/// demuxer did not unwrap): a frame more than a second before the previous one. The frames
-/// from there on continue one frame after the previous one (an offset kept for the rest of
-/// the segment), so none is dropped as too early and `pts_ns` stays monotonic; the jump is
-/// recorded. Returns the frame's pts to use.
-fn rebase(g: &mut Gate, raw: u64, duration: Option<u64>) -> u64 {
-    let pts = (raw as i64).saturating_add(g.offset).max(0) as u64;
-    match g.prev {
-        Some(prev) if pts + 1_000_000_000 < prev => {
-            let next = prev + duration.filter(|&d| d > 0).unwrap_or(1_000_000_000 / 30);
-            g.offset += next as i64 - pts as i64;
-            g.back_jumps.push((prev, pts));
-            next
-        }
-        _ => pts,
-    }
-}
-
 /// One decoding pipeline over a file, or over one chunk of it.
 struct Segment {
     path: PathBuf,
@@ -346,50 +326,6 @@ struct Segment {
     pub jumps: Vec<(i64, i64)>,
 }
 
-/// The pre-scaler probe's decision for a decoded frame at `pts` lasting `duration` (ns): true
-/// drops it, because no output time falls within it. A frame is kept when an output time lies
-/// within `[pts, pts + duration)`, which on a constant frame rate is exactly "the latest frame
-/// at or before"; a frame without a duration is always kept, and so is every frame once the
-/// durations proved shorter than the time between frames (a variable frame rate stream whose
-/// nominal rate, such as 1000/1, is far above its real one). It also tracks the damage:
-/// `errors` is the decoder's error count, and a frame decoded after a new error, and every one
-/// after it until a key frame decodes cleanly, is recorded in `damaged_pts`.
-fn gate_drops(g: &mut Gate, pts: u64, duration: Option<u64>, errors: u64, (fps_num, fps_den): (u64, u64)) -> bool {
-    while g.keys.front().is_some_and(|&k| k < pts) {
-        g.keys.pop_front();
-    }
-    let key = g.keys.front() == Some(&pts);
-    if errors > g.seen_errors {
-        g.seen_errors = errors;
-        g.damaged = true;
-    } else if key {
-        g.damaged = false;
-    }
-    if let (Some(prev), Some(d)) = (g.prev, duration) {
-        let delta = pts.saturating_sub(prev);
-        // Not across a jump of the timestamps (a second or more), which is handled on its own.
-        if delta > d + d / 2 && delta < 1_000_000_000 {
-            g.untrusted_durations = true;
-        }
-    }
-    g.prev = Some(pts);
-    let first = *g.first.get_or_insert(pts);
-    if let Some(d) = duration.filter(|_| !g.untrusted_durations) {
-        let end = (pts.saturating_sub(first) + d) as u128;
-        let out_time = |k: u64| k as u128 * 1_000_000_000 * fps_den as u128 / fps_num as u128;
-        if out_time(g.next) >= end && pts != first {
-            return true;
-        }
-        while out_time(g.next) < end {
-            g.next += 1;
-        }
-    }
-    if g.damaged {
-        g.damaged_pts.push_back(pts);
-    }
-    false
-}
-
 /// Hashes the bytes `filesrc` gives as they pass, pulled in any order or pushed
 /// ([`crate::commit::RangeHasher`]): the manifest records the file as it was read, with no
 /// second pass over it.
@@ -409,25 +345,55 @@ fn hash_as_read(src: &gst::Element, path: &Path) {
 }
 
 /// A probe on a video decoder's input: points this thread's [`DECODER_ERRORS`] at the
-/// pipeline's counter (the decoder decodes on the thread that gives it a buffer), and records
-/// the pts of key frames.
-fn watch_decoder_input(decoder: &gst::Element, gate: Arc<Mutex<Gate>>, errors: Arc<AtomicU64>) {
+/// pipeline's counter (the decoder decodes on the thread that gives it a buffer), records the
+/// pts of key frames, and, with `skip` (the output rate), keeps from the decoder the pictures
+/// no output time falls on ([`gate::unshown`]): those no other picture references are dropped
+/// here, the others marked `DECODE_ONLY` (decoded, not pushed).
+fn watch_decoder_input(decoder: &gst::Element, gate: Arc<Mutex<Gate>>, errors: Arc<AtomicU64>, skip: Option<(u64, u64)>) {
     let Some(pad) = decoder.static_pad("sink") else { return };
-    pad.add_probe(gst::PadProbeType::BUFFER, move |_, info| {
+    // The stream's layout, read again when its caps change.
+    let layout: Mutex<Option<(gst::Caps, Option<skip::Bitstream>)>> = Mutex::new(None);
+    pad.add_probe(gst::PadProbeType::BUFFER, move |pad, info| {
         DECODER_ERRORS.with(|d| {
             let mut d = d.borrow_mut();
             if !d.as_ref().is_some_and(|c| Arc::ptr_eq(c, &errors)) {
                 *d = Some(errors.clone());
             }
         });
-        if let Some(buf) = info.buffer()
-            && !buf.flags().contains(gst::BufferFlags::DELTA_UNIT)
-            && let Some(pts) = buf.pts()
-        {
-            let mut g = gate.lock().expect("gate");
+        let Some(buf) = info.buffer() else { return gst::PadProbeReturn::Ok };
+        let Some(pts) = buf.pts().map(|p| p.nseconds()) else { return gst::PadProbeReturn::Ok };
+        let mut g = gate.lock().expect("gate");
+        if !buf.flags().contains(gst::BufferFlags::DELTA_UNIT) {
             if g.keys.len() < 4096 {
-                g.keys.push_back(pts.nseconds());
+                g.keys.push_back(pts);
             }
+            return gst::PadProbeReturn::Ok;
+        }
+        let Some(fps) = skip else { return gst::PadProbeReturn::Ok };
+        let duration = buf.duration().map(|d| d.nseconds());
+        if !gate::unshown(&mut g, pts, duration, fps) {
+            return gst::PadProbeReturn::Ok;
+        }
+        let disposable = {
+            let mut layout = layout.lock().expect("layout");
+            let caps = pad.current_caps();
+            if layout.as_ref().map(|(c, _)| Some(c)) != Some(caps.as_ref()) {
+                *layout = caps.map(|c| (c.clone(), skip::Bitstream::from_caps(&c)));
+            }
+            let stream = layout.as_mut().and_then(|(_, b)| b.as_mut());
+            stream.is_some_and(|b| buf.map_readable().is_ok_and(|m| b.disposable(m.as_slice())))
+        };
+        gate::skip(&mut g, pts, duration.unwrap_or(0), disposable);
+        drop(g);
+        if disposable {
+            // Consumed here (dropping it unrefs it): the decoder never sees it.
+            info.data = None;
+            return gst::PadProbeReturn::Handled;
+        }
+        if std::env::var_os("DASHFLOW_NO_DECODE_ONLY").is_none()
+            && let Some(buf) = info.buffer_mut()
+        {
+            buf.make_mut().set_flags(gst::BufferFlags::DECODE_ONLY);
         }
         gst::PadProbeReturn::Ok
     });
@@ -451,6 +417,8 @@ fn decoders_for(caps: &gst::Caps) -> Vec<gst::ElementFactory> {
 /// watch its input and errors.
 struct Plug {
     threads: u32,
+    /// The output rate, when pictures no output needs are kept from the decoder.
+    skip: Option<(u64, u64)>,
     gate: Arc<Mutex<Gate>>,
     errors: Arc<AtomicU64>,
     hidden: ErrorSlot,
@@ -491,7 +459,7 @@ impl Plug {
                 && dec.static_pad("sink").is_some_and(|sink| pad.link(&sink).is_ok());
             if linked {
                 watch_element_errors(&dec, &self.hidden);
-                watch_decoder_input(&dec, self.gate.clone(), self.errors.clone());
+                watch_decoder_input(&dec, self.gate.clone(), self.errors.clone(), self.skip);
                 return;
             }
             let _ = dec.set_state(gst::State::Null);
@@ -687,7 +655,8 @@ impl Segment {
             watch_element_errors(&el, &watched);
             None
         });
-        let plug = Plug { threads: opts.threads, gate: gate.clone(), errors: errors.clone(), hidden: hidden.clone() };
+        let skip = opts.skip_unshown.then_some((opts.fps_num.max(1), opts.fps_den.max(1)));
+        let plug = Plug { threads: opts.threads, skip, gate: gate.clone(), errors: errors.clone(), hidden: hidden.clone() };
         // Only the first video stream is linked; audio (which may come first) and further video
         // streams stay unlinked, which demuxers accept while one stream flows.
         // Frames no output time falls on are dropped before scaling and conversion: a frame
@@ -920,6 +889,14 @@ impl Segment {
         }
         self.play();
         true
+    }
+
+    /// The pictures kept from the decoder since the last call.
+    fn take_skipped(&mut self) -> Skipped {
+        let mut g = self.gate.lock().expect("gate");
+        let s = Skipped { left_out: g.left_out, decode_only: g.decode_only, misjudged: g.misjudged };
+        (g.left_out, g.decode_only, g.misjudged) = (0, 0, 0);
+        s
     }
 
     fn out_time(&self, k: u64) -> i64 {
@@ -1214,6 +1191,8 @@ pub struct VideoReader {
     created_ns: Option<i64>,
     /// Decoded frames seen.
     pub decoded: u64,
+    /// Pictures kept from the decoder, from the finished segments.
+    skipped: Skipped,
     /// Forward jumps of the timestamps, from the finished segments.
     jumps: Vec<(i64, i64)>,
     /// Damaged rows, from the finished segments.
@@ -1371,6 +1350,7 @@ impl VideoReader {
             error: None,
             created_ns: None,
             decoded: 0,
+            skipped: Skipped::default(),
             jumps: Vec::new(),
             damage: Damage::default(),
         };
@@ -1443,6 +1423,7 @@ impl VideoReader {
             }
             self.created_ns = self.created_ns.or(segment.created_ns);
             self.decoded += segment.decoded;
+            self.skipped.add(segment.take_skipped());
             self.jumps.append(&mut segment.jumps);
             self.damage.add(std::mem::take(&mut segment.damage));
             let error = segment.error.take();
@@ -1502,6 +1483,12 @@ impl VideoReader {
     /// How many chunks the file is decoded in, when it is decoded by parallel pipelines.
     pub fn parallel_chunks(&self) -> Option<u64> {
         self.plan.map(|p| p.chunks)
+    }
+
+    /// The pictures no output needed that were kept from the decoder, over the finished parts
+    /// of the file (all of it after the last frame).
+    pub fn skipped(&self) -> Skipped {
+        self.skipped
     }
 
     /// Decoded frames seen so far.
@@ -1885,62 +1872,5 @@ mod tests {
         assert_eq!(starts(&p), vec![0, 25, 75, 150]);
         // Less than half a chunk left is not a chunk of its own.
         assert_eq!(starts(&Plan::cut(299, 150, 2, 0, 0)), vec![0, 75]);
-    }
-
-    /// Frames of 30 fps at 5 fps out: one in six kept, by their stated durations.
-    #[test]
-    fn the_gate_keeps_the_frame_each_output_time_falls_on() {
-        let mut g = Gate::default();
-        let kept: Vec<u64> =
-            (0..30u64).filter(|&i| !gate_drops(&mut g, i * 100 * MS / 3, Some(100 * MS / 3), 0, (5, 1))).collect();
-        assert_eq!(kept, vec![0, 6, 12, 18, 24]);
-        assert!(!g.untrusted_durations);
-    }
-
-    /// Durations of 1 ms on frames 33 ms apart (a bogus nominal rate of 1000/1): after the
-    /// second frame shows it, every frame is kept, so the latest one is there at each output
-    /// time. A jump of the timestamps (a second or more) does not count.
-    #[test]
-    fn durations_shorter_than_the_time_between_frames_keep_every_frame() {
-        let mut g = Gate::default();
-        let dropped = (0..30u64).filter(|&i| gate_drops(&mut g, i * 33 * MS, Some(MS), 0, (5, 1))).count();
-        assert_eq!(dropped, 0);
-        assert!(g.untrusted_durations);
-        let mut g = Gate::default();
-        for (i, pts) in [0, 200 * MS, 3_600_000 * MS].into_iter().enumerate() {
-            gate_drops(&mut g, pts, Some(200 * MS), 0, (5, 1));
-            assert!(!g.untrusted_durations, "frame {i}");
-        }
-    }
-
-    /// A clock reset inside a file (the timestamps go back an hour): the frames after it go on
-    /// one frame after the last one, in order, and the jump is recorded.
-    #[test]
-    fn a_backward_jump_continues_after_the_last_frame() {
-        let mut g = Gate::default();
-        let hour = 3_600_000 * MS;
-        let raw: Vec<u64> = (0..10u64).map(|i| i * 40 * MS + hour).chain((0..10u64).map(|i| i * 40 * MS)).collect();
-        let mut out = Vec::new();
-        for &r in &raw {
-            let p = rebase(&mut g, r, Some(40 * MS));
-            gate_drops(&mut g, p, Some(40 * MS), 0, (25, 1));
-            out.push(p);
-        }
-        let want: Vec<u64> = (0..20u64).map(|i| i * 40 * MS + hour).collect();
-        assert_eq!(out, want);
-        assert_eq!(g.back_jumps, vec![(hour + 9 * 40 * MS, 0)]);
-    }
-
-    /// A frame decoded after a new decoder error is damaged, and so is every one after it
-    /// until a key frame decodes without a new error.
-    #[test]
-    fn damage_lasts_from_an_error_to_the_next_clean_key_frame() {
-        let mut g = Gate { keys: VecDeque::from([0, 10 * 40 * MS]), ..Gate::default() };
-        let errors = |i: u64| if i >= 3 { 5 } else { 0 };
-        for i in 0..15u64 {
-            gate_drops(&mut g, i * 40 * MS, None, errors(i), (25, 1));
-        }
-        let damaged: Vec<u64> = g.damaged_pts.iter().map(|p| p / (40 * MS)).collect();
-        assert_eq!(damaged, vec![3, 4, 5, 6, 7, 8, 9]);
     }
 }

@@ -686,3 +686,86 @@ fn a_decoded_file_is_hashed_as_its_bytes_are_read() {
     let _ = decode_all(&v);
     assert_eq!(dashflow::commit::take_read(&v), None);
 }
+
+/// Encodes `seconds` of a moving test pattern with ffmpeg (libx264 or libx265, `args` for B-frames
+/// or P pictures only) at `rate` frames per second into `name` (MP4 or MPEG-TS by its extension).
+fn ffmpeg_video(dir: &Path, name: &str, codec: &str, args: &str, rate: &str, seconds: u32) -> PathBuf {
+    let out = dir.join(name);
+    let st = Command::new("ffmpeg")
+        .args(["-v", "error", "-y", "-f", "lavfi", "-i"])
+        .arg(format!("testsrc2=size=320x240:rate={rate}"))
+        .args(["-t", &seconds.to_string(), "-pix_fmt", "yuv420p", "-c:v", codec])
+        .args(args.split_whitespace())
+        .arg(&out)
+        .status()
+        .expect("ffmpeg");
+    assert!(st.success(), "ffmpeg {name}");
+    out
+}
+
+fn decode_opts(path: &Path, opts: &VideoOptions) -> (Vec<dashflow::video::Frame>, dashflow::video::Skipped) {
+    let mut r = VideoReader::open(path, opts).unwrap();
+    let mut frames = Vec::new();
+    while let Some(f) = r.next_frame() {
+        frames.push(f);
+    }
+    assert_eq!(r.take_error(), None, "{}", path.display());
+    (frames, r.skipped())
+}
+
+/// Pictures no output time falls on are kept from the decoder (B-frames left out, reference
+/// pictures not pushed): every output frame equals, byte for byte, the frame of decoding every
+/// picture, over H.264 and H.265 with B-frames (MP4 with its edit list for the reordering delay,
+/// and MPEG-TS) and with P pictures only, at 30, 25 and 29.97 fps, and in parallel chunks.
+#[test]
+fn skipping_unshown_pictures_changes_no_frame() {
+    let tmp = tempfile::tempdir().unwrap();
+    let b264 = "-bf 3 -g 48 -preset veryfast";
+    let p264 = "-bf 0 -g 48 -preset veryfast";
+    let b265 = "-x265-params log-level=error:bframes=3:keyint=48 -preset veryfast";
+    let p265 = "-x265-params log-level=error:bframes=0:keyint=48 -preset veryfast";
+    let cases = [
+        ("h264_b_30.mp4", "libx264", b264, "30", 6, true),
+        ("h264_b_30.ts", "libx264", b264, "30", 6, true),
+        ("h264_b_25.mp4", "libx264", b264, "25", 6, true),
+        ("h264_b_2997.mp4", "libx264", b264, "30000/1001", 6, true),
+        ("h264_b_2997.ts", "libx264", b264, "30000/1001", 6, true),
+        ("h264_p_30.mp4", "libx264", p264, "30", 6, false),
+        ("h264_p_25.ts", "libx264", p264, "25", 6, false),
+        ("h265_b_30.mp4", "libx265", b265, "30", 6, true),
+        ("h265_b_2997.ts", "libx265", b265, "30000/1001", 6, true),
+        ("h265_p_25.mp4", "libx265", p265, "25", 6, false),
+        // Long enough for parallel chunks on two threads.
+        ("h264_b_chunks.mp4", "libx264", b264, "30", 24, true),
+    ];
+    for (name, codec, args, rate, seconds, bframes) in cases {
+        let path = ffmpeg_video(tmp.path(), name, codec, args, rate, seconds);
+        let threads = if name.contains("chunks") { 2 } else { 1 };
+        let opts = VideoOptions { threads, ..Default::default() };
+        let (all, none) = decode_opts(&path, &VideoOptions { skip_unshown: false, ..opts.clone() });
+        assert_eq!(none, Default::default(), "{name}: nothing is skipped when asked not to");
+        let (some, skipped) = decode_opts(&path, &opts);
+        assert_eq!(some.len(), all.len(), "{name}");
+        assert_eq!(all.len() as u32, seconds * 5, "{name}");
+        for (a, b) in all.iter().zip(&some) {
+            assert_eq!(
+                (a.index, a.pts_ns, a.source_pts_ns, a.fault),
+                (b.index, b.pts_ns, b.source_pts_ns, b.fault),
+                "{name}"
+            );
+            assert!(a.pixels == b.pixels, "{name}: pixels of frame {}", a.index);
+        }
+        assert_eq!(skipped.misjudged, 0, "{name}");
+        eprintln!("{name}: {skipped:?}");
+        // At 5 of 25 or 30 frames a second, most pictures fall on no output time; with B-frames
+        // about half of all pictures reference none.
+        let pictures = (seconds as f64 * rate.split('/').map(|x| x.parse::<f64>().unwrap()).reduce(|a, b| a / b).unwrap()) as u64;
+        let kept = skipped.left_out + skipped.decode_only;
+        assert!(kept * 10 >= pictures * 6, "{name}: {skipped:?} of {pictures} pictures");
+        if bframes {
+            assert!(skipped.left_out * 10 >= pictures * 3, "{name}: {skipped:?} of {pictures} pictures");
+        } else {
+            assert_eq!(skipped.left_out, 0, "{name}: P pictures are all references");
+        }
+    }
+}
