@@ -17,6 +17,7 @@
 //! An augmented clip's id is its origin's with `_flip` or `_reverse`; `augmentation` and
 //! `origin_clip` say what it is, in the frames and in the clips table.
 
+use std::collections::HashMap;
 use std::sync::Arc;
 
 use arrow::array::{Array, ArrayRef, AsArray, FixedSizeBinaryArray, RecordBatch, StringArray, UInt32Array};
@@ -139,7 +140,7 @@ impl Stage for Augment {
     }
 
     fn instantiate(&self, _worker: &WorkerCtx) -> Instance {
-        Instance::Operator(Box::new(self.clone()))
+        Instance::Operator(Box::new(AugmentOp { stage: self.clone(), held: HashMap::new() }))
     }
 }
 
@@ -204,14 +205,21 @@ impl Augment {
         })
     }
 
-    fn reversed(batch: &RecordBatch, frames: bool) -> Result<RecordBatch, arrow::error::ArrowError> {
+    /// The reversal of `batch`: a clips row as it is (relabelled), or a part of a clip of
+    /// `clip_frames` frames with its rows in reverse order, each frame numbered from the end.
+    fn reversed(
+        batch: &RecordBatch,
+        frames: bool,
+        clip_frames: usize,
+    ) -> Result<RecordBatch, arrow::error::ArrowError> {
         let n = batch.num_rows();
         let order = UInt32Array::from_iter_values((0..n as u32).rev());
-        // A frames batch is one whole clip: reverse its rows. A clips row stays as it is.
         let b = if frames { arrow::compute::take_record_batch(batch, &order)? } else { batch.clone() };
         Self::copy(&b, "reverse", |name, c| {
             if name == "clip_frame" {
-                return Some(Arc::new(UInt32Array::from_iter_values(0..n as u32)));
+                let f = c.as_primitive::<arrow::datatypes::UInt32Type>();
+                let last = clip_frames.saturating_sub(1) as u32;
+                return Some(Arc::new(f.unary::<_, arrow::datatypes::UInt32Type>(|i| last.saturating_sub(i))));
             }
             let label = name.strip_suffix("_nearest_ns").unwrap_or(name);
             (frames && REVERSE_NULLS.contains(&label)).then(|| arrow::array::new_null_array(c.data_type(), n))
@@ -219,28 +227,90 @@ impl Augment {
     }
 }
 
-impl Operator for Augment {
+/// A worker's augment: the frames of each drive's current clip, held (shared, not copied) until
+/// the clip ends, so that its reversal can start at its last frame. A clip comes in as several
+/// bounded batches ([`super::clip::PART_ROWS`]); its copies go out as bounded batches too,
+/// after the clip's last frame: the flipped parts, then the reversed ones (each clip's rows
+/// together, as the LeRobot export reads them).
+struct AugmentOp {
+    stage: Augment,
+    /// Per drive: the parts of the clip whose frames came last.
+    held: HashMap<u64, Vec<RecordBatch>>,
+}
+
+impl AugmentOp {
+    /// The held clip of `drive` is complete: its flipped and reversed parts go out.
+    fn release(&mut self, drive: &DriveCtx, out: &mut Out) {
+        let Some(parts) = self.held.remove(&drive.seq) else { return };
+        let clip_frames = parts.iter().map(|p| p.num_rows()).sum();
+        let mut emit = |r: Result<RecordBatch, arrow::error::ArrowError>, kind: &str| match r {
+            Ok(b) => out.batch(0, b),
+            Err(e) => out.issue(Issue::new(drive, Reason::StageFailed, format!("{kind} failed: {e}"))),
+        };
+        if self.stage.flip {
+            for p in &parts {
+                emit(self.stage.flipped(p), "flip");
+            }
+        }
+        if self.stage.reverse {
+            for p in parts.iter().rev() {
+                emit(Augment::reversed(p, true, clip_frames), "reverse");
+            }
+        }
+    }
+
+    /// Frames of one clip (rows with one `clip_id`), passed on; a new clip releases the copies
+    /// of the one before first.
+    fn frames(&mut self, drive: &DriveCtx, batch: RecordBatch, out: &mut Out) {
+        let id =
+            |b: &RecordBatch| b.column_by_name("clip_id").expect("checked").as_string::<i32>().value(0).to_string();
+        let held = self.held.get(&drive.seq).and_then(|h| h.first()).map(id);
+        if held.is_some_and(|h| h != id(&batch)) {
+            self.release(drive, out);
+        }
+        out.batch(0, batch.clone());
+        if self.stage.wanted(&batch) {
+            self.held.entry(drive.seq).or_default().push(batch);
+        }
+    }
+}
+
+impl Operator for AugmentOp {
     fn on_batch(&mut self, drive: &DriveCtx, input: usize, batch: &RecordBatch, out: &mut Out) {
-        out.batch(input, batch.clone());
-        if batch.num_rows() == 0 || !self.wanted(batch) {
+        if input == 0 && batch.num_rows() > 0 {
+            // Each run of rows with one clip id (a batch of the clip stage holds one clip's).
+            let ids = batch.column_by_name("clip_id").expect("checked").as_string::<i32>().clone();
+            let mut a = 0;
+            for i in 1..=batch.num_rows() {
+                if i == batch.num_rows() || ids.value(i) != ids.value(a) {
+                    let run = if a == 0 && i == batch.num_rows() { batch.clone() } else { batch.slice(a, i - a) };
+                    self.frames(drive, run, out);
+                    a = i;
+                }
+            }
             return;
         }
-        let frames = input == 0;
+        out.batch(input, batch.clone());
+        if batch.num_rows() == 0 || !self.stage.wanted(batch) {
+            return;
+        }
         let mut emit = |r: Result<RecordBatch, arrow::error::ArrowError>, kind: &str| match r {
             Ok(b) => {
-                if !frames {
-                    out.stat(format!("clips/{kind}"), b.num_rows() as i64);
-                }
+                out.stat(format!("clips/{kind}"), b.num_rows() as i64);
                 out.batch(input, b)
             }
             Err(e) => out.issue(Issue::new(drive, Reason::StageFailed, format!("{kind} failed: {e}"))),
         };
-        if self.flip {
-            emit(if frames { self.flipped(batch) } else { Self::copy(batch, "flip", |_, _| None) }, "flip");
+        if self.stage.flip {
+            emit(Augment::copy(batch, "flip", |_, _| None), "flip");
         }
-        if self.reverse {
-            emit(Self::reversed(batch, frames), "reverse");
+        if self.stage.reverse {
+            emit(Augment::reversed(batch, false, 0), "reverse");
         }
+    }
+
+    fn on_drive_end(&mut self, drive: &DriveCtx, out: &mut Out) {
+        self.release(drive, out);
     }
 }
 
@@ -310,7 +380,7 @@ mod tests {
     #[test]
     fn reverse_keeps_exactly_lead_present_and_distance() {
         let b = clip_batch();
-        let r = Augment::reversed(&b, true).unwrap();
+        let r = Augment::reversed(&b, true, 3).unwrap();
         let px = r.column(0).as_fixed_size_binary();
         assert_eq!(px.value(0), b.column(0).as_fixed_size_binary().value(2));
         assert_eq!(r.column_by_name("speed_kmh").unwrap().null_count(), 3);
@@ -321,5 +391,48 @@ mod tests {
         assert_eq!(lp.iter().collect::<Vec<_>>(), vec![Some(false), Some(true), Some(true)]);
         let f = r.column_by_name("clip_frame").unwrap().as_primitive::<arrow::datatypes::UInt32Type>();
         assert_eq!(f.values().to_vec(), vec![0, 1, 2]);
+    }
+
+    /// A clip that comes in as several batches goes out the same, then its flipped parts, then
+    /// its reversed parts (each clip's rows together), before the next clip; the reversal is
+    /// the whole clip's, numbered from its last frame; the last clip's copies at the drive's end.
+    #[test]
+    fn a_clip_in_parts_is_copied_in_parts_after_its_last_frame() {
+        let b = clip_batch();
+        let next = Augment::copy(&b, "x", |_, _| None).unwrap();
+        // Clip "c" in two parts (2 + 1 frames), then one part of clip "c_x".
+        let next = RecordBatch::try_new(
+            next.schema(),
+            next.columns()
+                .iter()
+                .enumerate()
+                .map(|(i, c)| if i >= 7 { arrow::array::new_null_array(c.data_type(), 3) } else { c.clone() })
+                .collect(),
+        )
+        .unwrap();
+        let batches = [(0, b.slice(0, 2)), (0, b.slice(2, 1)), (0, next)];
+        let out = crate::stage::harness::Harness::new(&stage()).drive(&DriveCtx::new(0, "d", "."), &batches);
+        let ids: Vec<(String, usize)> = out
+            .batches
+            .iter()
+            .map(|(_, b)| (b.column_by_name("clip_id").unwrap().as_string::<i32>().value(0).to_string(), b.num_rows()))
+            .collect();
+        let want = [
+            ("c", 2),
+            ("c", 1),
+            ("c_flip", 2),
+            ("c_flip", 1),
+            ("c_reverse", 1),
+            ("c_reverse", 2),
+            ("c_x", 3),
+            ("c_x_flip", 3),
+            ("c_x_reverse", 3),
+        ];
+        assert_eq!(ids, want.map(|(i, n)| (i.to_string(), n)));
+        let whole = Augment::reversed(&b, true, 3).unwrap();
+        let parts = arrow::compute::concat_batches(&whole.schema(), [&out.batches[4].1, &out.batches[5].1]).unwrap();
+        assert_eq!(parts, whole, "the reversed parts are the reversal of the whole clip");
+        let flipped = arrow::compute::concat_batches(&b.schema(), [&out.batches[2].1, &out.batches[3].1]).unwrap();
+        assert_eq!(flipped, stage().flipped(&b).unwrap());
     }
 }

@@ -181,34 +181,48 @@ impl ClipOp {
         }
     }
 
+    /// Emits a clip (its frames as `parts`, slices of the input) as bounded batches of at most
+    /// [`PART_ROWS`] frames that share the input's pixels, and its clips row.
     fn emit(&self, drive: &DriveCtx, parts: &[RecordBatch], out: &mut Out) -> Result<(), arrow::error::ArrowError> {
-        let input_schema = parts[0].schema();
-        let frames = arrow::compute::concat_batches(&input_schema, parts)?;
-        let n = frames.num_rows();
-        let can = frames.column_by_name("can_time").expect("checked").as_primitive::<TimestampNanosecondType>();
-        let start = can.value(0);
+        let n: usize = parts.iter().map(|p| p.num_rows()).sum();
+        let (first, last) = (&parts[0], parts.last().expect("a clip has frames"));
+        let can_of = |b: &RecordBatch, i: usize| {
+            b.column_by_name("can_time").expect("checked").as_primitive::<TimestampNanosecondType>().value(i)
+        };
+        let start = can_of(first, 0);
         let id = format!("{}_{}", drive.id, start.div_euclid(1_000_000));
-        let mut cols: Vec<ArrayRef> = frames.columns().to_vec();
-        cols.push(Arc::new(StringArray::from(vec![id.as_str(); n])));
-        cols.push(Arc::new(UInt32Array::from_iter_values(0..n as u32)));
-        cols.push(arrow::array::new_null_array(&DataType::Utf8, n));
-        cols.push(arrow::array::new_null_array(&DataType::Utf8, n));
-        out.batch(0, RecordBatch::try_new(self.schema.clone(), cols)?);
-        let time = frames.column_by_name("time").and_then(|c| c.as_primitive_opt::<TimestampNanosecondType>().cloned());
-        let cam = |i: usize| time.as_ref().filter(|t| t.is_valid(i)).map(|t| t.value(i) + self.period_ns);
-        let lead = frames.column_by_name("lead_present").and_then(|c| c.as_boolean_opt().cloned());
-        let lead_frames = lead.map_or(0, |l| l.iter().filter(|v| *v == Some(true)).count()) as u32;
-        let labelled = frames.column_by_name("labelled").and_then(|c| c.as_boolean_opt().map(|b| b.true_count()));
-        let labelled = labelled.unwrap_or(n) as u32;
-        let split = frames.column_by_name("split").map(|c| c.as_string::<i32>().value(0).to_string());
+        let mut k = 0;
+        for part in parts {
+            let mut at = 0;
+            while at < part.num_rows() {
+                let rows = PART_ROWS.min(part.num_rows() - at);
+                let mut cols: Vec<ArrayRef> = part.slice(at, rows).columns().to_vec();
+                cols.push(Arc::new(StringArray::from(vec![id.as_str(); rows])));
+                cols.push(Arc::new(UInt32Array::from_iter_values(k as u32..(k + rows) as u32)));
+                cols.push(arrow::array::new_null_array(&DataType::Utf8, rows));
+                cols.push(arrow::array::new_null_array(&DataType::Utf8, rows));
+                out.batch(0, RecordBatch::try_new(self.schema.clone(), cols)?);
+                (at, k) = (at + rows, k + rows);
+            }
+        }
+        let cam = |b: &RecordBatch, i: usize| {
+            let t = b.column_by_name("time")?.as_primitive_opt::<TimestampNanosecondType>()?.clone();
+            t.is_valid(i).then(|| t.value(i) + self.period_ns)
+        };
+        let count = |name: &str| -> Option<usize> {
+            parts.iter().map(|p| p.column_by_name(name).and_then(|c| c.as_boolean_opt().map(|b| b.true_count()))).sum()
+        };
+        let lead_frames = count("lead_present").unwrap_or(0) as u32;
+        let labelled = count("labelled").unwrap_or(n) as u32;
+        let split = first.column_by_name("split").map(|c| c.as_string::<i32>().value(0).to_string());
         out.batch(
             1,
             clip_row(
                 &self.clips_schema,
                 &id,
                 split.as_deref(),
-                (start, can.value(n - 1) + self.period_ns),
-                (cam(0).map(|t| t - self.period_ns), cam(n - 1)),
+                (start, can_of(last, last.num_rows() - 1) + self.period_ns),
+                (cam(first, 0).map(|t| t - self.period_ns), cam(last, last.num_rows() - 1)),
                 (n as u32, labelled, lead_frames),
             )?,
         );
@@ -216,6 +230,11 @@ impl ClipOp {
         Ok(())
     }
 }
+
+/// A clip leaves the stage as batches of at most this many frames (5 s at 5 fps; 4.9 MiB at
+/// 256 x 256), not as one batch of all its frames (39 MiB for 40 s): the allocator reuses the
+/// memory of bounded batches, where each batch that large is mapped afresh and faulted in.
+pub const PART_ROWS: usize = 25;
 
 /// One row of the clips table (not augmented); `counts` are the frames, those with every
 /// label, and those with a lead car.
@@ -365,12 +384,17 @@ mod tests {
         }
     }
 
+    /// Each clip's id and frames, in order (a clip may come in several batches).
     fn clip_ids(out: &Out) -> Vec<(String, usize)> {
-        out.batches
-            .iter()
-            .filter(|b| b.0 == 0)
-            .map(|(_, b)| (b.column_by_name("clip_id").unwrap().as_string::<i32>().value(0).to_string(), b.num_rows()))
-            .collect()
+        let mut ids: Vec<(String, usize)> = Vec::new();
+        for (_, b) in out.batches.iter().filter(|b| b.0 == 0) {
+            let id = b.column_by_name("clip_id").unwrap().as_string::<i32>().value(0).to_string();
+            match ids.last_mut() {
+                Some((last, n)) if *last == id => *n += b.num_rows(),
+                _ => ids.push((id, b.num_rows())),
+            }
+        }
+        ids
     }
 
     #[test]
@@ -421,5 +445,29 @@ mod tests {
         assert_eq!(ids(10, 5), vec!["d_0", "d_1000", "d_2000"]);
         assert_eq!(ids(5, 7), vec!["d_0", "d_1400", "d_2800"]);
         assert_eq!(ids(5, 8), vec!["d_0", "d_1600"]);
+    }
+
+    /// A long clip leaves the stage in batches of at most [`PART_ROWS`] frames, numbered on
+    /// across them, with one clips row.
+    #[test]
+    fn a_long_clip_goes_out_in_bounded_batches() {
+        let times: Vec<i64> = (0..60).map(|i| i * P).collect();
+        let b = input(&times, &[true; 60]);
+        let out = Harness::new(&stage(60, 60)).drive(&DriveCtx::new(0, "d", "."), &[(0, b)]);
+        let frames: Vec<&RecordBatch> = out.batches.iter().filter(|b| b.0 == 0).map(|b| &b.1).collect();
+        assert_eq!(frames.iter().map(|b| b.num_rows()).collect::<Vec<_>>(), vec![25, 25, 10]);
+        let numbers: Vec<u32> = frames
+            .iter()
+            .flat_map(|b| {
+                b.column_by_name("clip_frame").unwrap().as_primitive::<arrow::datatypes::UInt32Type>().values().to_vec()
+            })
+            .collect();
+        assert_eq!(numbers, (0..60).collect::<Vec<_>>());
+        let clips: Vec<&RecordBatch> = out.batches.iter().filter(|b| b.0 == 1).map(|b| &b.1).collect();
+        assert_eq!(clips.len(), 1);
+        assert_eq!(
+            clips[0].column_by_name("frame_count").unwrap().as_primitive::<arrow::datatypes::UInt32Type>().value(0),
+            60
+        );
     }
 }

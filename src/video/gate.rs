@@ -72,7 +72,6 @@ pub(super) fn rebase(g: &mut Gate, raw: u64, duration: Option<u64>) -> u64 {
     }
 }
 
-
 /// The pre-scaler probe's decision for a decoded frame at `pts` lasting `duration` (ns): true
 /// drops it, because no output time falls within it. A frame is kept when an output time lies
 /// within `[pts, pts + duration)`, which on a constant frame rate is exactly "the latest frame
@@ -216,7 +215,7 @@ pub(super) fn unshown(g: &mut Gate, pts: u64, duration: Option<u64>, fps: (u64, 
 }
 
 /// Records a picture [`unshown`] found no output needs, which the decoder will not push.
-pub(super) fn skip(g: &mut Gate, pts: u64, duration: u64, left_out: bool) {
+pub(super) fn skip_picture(g: &mut Gate, pts: u64, duration: u64, left_out: bool) {
     let at = g.skipped.partition_point(|&(p, _)| p < pts);
     g.skipped.insert(at, (pts, duration));
     if left_out {
@@ -287,5 +286,75 @@ mod tests {
         }
         let damaged: Vec<u64> = g.damaged_pts.iter().map(|p| p / (40 * MS)).collect();
         assert_eq!(damaged, vec![3, 4, 5, 6, 7, 8, 9]);
+    }
+
+    /// A decoder fed `order` (indices of pictures `period` ns apart, in decode order, those of
+    /// `disposable` referencing none) that puts a picture out once `delay` later ones went in,
+    /// in presentation order, through the gate; with `skip`, the pictures [`unshown`] picks are
+    /// kept from it. The frame shown at each output time (the latest passed to the scaler at or
+    /// before it), and the gate.
+    fn through(order: &[u64], period: u64, fps: (u64, u64), delay: usize, skip: bool) -> (Vec<u64>, Gate) {
+        let mut g = Gate::default();
+        let (mut held, mut passed) = (Vec::new(), Vec::new());
+        let mut out = |g: &mut Gate, i: u64, passed: &mut Vec<u64>| {
+            if !gate_drops(g, i * period, Some(period), 0, fps) {
+                passed.push(i);
+            }
+        };
+        for (n, &i) in order.iter().enumerate() {
+            if skip && n > 0 && unshown(&mut g, i * period, Some(period), fps) {
+                skip_picture(&mut g, i * period, period, i % 2 == 1);
+            } else {
+                held.push(i);
+            }
+            held.sort_unstable();
+            while held.len() > delay {
+                let i = held.remove(0);
+                out(&mut g, i, &mut passed);
+            }
+        }
+        for i in std::mem::take(&mut held) {
+            out(&mut g, i, &mut passed);
+        }
+        let last = passed.last().copied().unwrap_or(0) * period;
+        let shown = (0..).map(|k| out_time(k, fps) as u64).take_while(|&t| t <= last);
+        (shown.map(|t| *passed.iter().rfind(|&&i| i * period <= t).unwrap()).collect(), g)
+    }
+
+    /// B-frames with a pyramid (decode order I0 P4 B2 b1 b3 ...), 30 fps to 5 fps: the frames
+    /// the gate passes on are the same whether unshown pictures reach it or not, and most of
+    /// them do not.
+    #[test]
+    fn pictures_kept_from_the_decoder_change_nothing_the_gate_passes() {
+        let mut order = vec![0];
+        for g in 0..30u64 {
+            let b = 4 * g;
+            order.extend([b + 4, b + 2, b + 1, b + 3]);
+        }
+        // A decoder puts pictures out in presentation order: at least 2 behind here.
+        for delay in [2, 3, 6] {
+            let (all, _) = through(&order, 100 * MS / 3, (5, 1), delay, false);
+            let (some, g) = through(&order, 100 * MS / 3, (5, 1), delay, true);
+            assert_eq!(all, some, "delay {delay}");
+            assert_eq!(all, (0..20).map(|k| 6 * k).collect::<Vec<_>>());
+            assert_eq!(g.misjudged, 0);
+            assert!(g.left_out + g.decode_only >= 90, "{} + {}", g.left_out, g.decode_only);
+        }
+    }
+
+    /// A gap in the timestamps (frames missing) makes the stream irregular: pictures are kept
+    /// from the decoder only where the gate would drop them for certain, and the frames shown
+    /// stay the same.
+    #[test]
+    fn after_a_gap_only_pictures_the_gate_drops_for_certain_are_kept_from_it() {
+        // 25 fps, P pictures only, frames 10 and 11 missing.
+        let order: Vec<u64> = (0..60u64).filter(|i| !(10..12).contains(i)).collect();
+        let (all, _) = through(&order, 40 * MS, (5, 1), 1, false);
+        let (some, g) = through(&order, 40 * MS, (5, 1), 1, true);
+        assert_eq!(all, some);
+        // Once the gap made the gate distrust the durations, nothing more is kept from it.
+        assert!(g.irregular && g.untrusted_durations);
+        assert_eq!(g.misjudged, 0);
+        assert!(g.decode_only + g.left_out >= 6, "{} + {}", g.decode_only, g.left_out);
     }
 }

@@ -349,7 +349,12 @@ fn hash_as_read(src: &gst::Element, path: &Path) {
 /// pts of key frames, and, with `skip` (the output rate), keeps from the decoder the pictures
 /// no output time falls on ([`gate::unshown`]): those no other picture references are dropped
 /// here, the others marked `DECODE_ONLY` (decoded, not pushed).
-fn watch_decoder_input(decoder: &gst::Element, gate: Arc<Mutex<Gate>>, errors: Arc<AtomicU64>, skip: Option<(u64, u64)>) {
+fn watch_decoder_input(
+    decoder: &gst::Element,
+    gate: Arc<Mutex<Gate>>,
+    errors: Arc<AtomicU64>,
+    skip: Option<(u64, u64)>,
+) {
     let Some(pad) = decoder.static_pad("sink") else { return };
     // The stream's layout, read again when its caps change.
     let layout: Mutex<Option<(gst::Caps, Option<skip::Bitstream>)>> = Mutex::new(None);
@@ -383,7 +388,7 @@ fn watch_decoder_input(decoder: &gst::Element, gate: Arc<Mutex<Gate>>, errors: A
             let stream = layout.as_mut().and_then(|(_, b)| b.as_mut());
             stream.is_some_and(|b| buf.map_readable().is_ok_and(|m| b.disposable(m.as_slice())))
         };
-        gate::skip(&mut g, pts, duration.unwrap_or(0), disposable);
+        gate::skip_picture(&mut g, pts, duration.unwrap_or(0), disposable);
         drop(g);
         if disposable {
             // Consumed here (dropping it unrefs it): the decoder never sees it.
@@ -656,7 +661,8 @@ impl Segment {
             None
         });
         let skip = opts.skip_unshown.then_some((opts.fps_num.max(1), opts.fps_den.max(1)));
-        let plug = Plug { threads: opts.threads, skip, gate: gate.clone(), errors: errors.clone(), hidden: hidden.clone() };
+        let plug =
+            Plug { threads: opts.threads, skip, gate: gate.clone(), errors: errors.clone(), hidden: hidden.clone() };
         // Only the first video stream is linked; audio (which may come first) and further video
         // streams stay unlinked, which demuxers accept while one stream flows.
         // Frames no output time falls on are dropped before scaling and conversion: a frame

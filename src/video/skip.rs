@@ -137,7 +137,8 @@ fn nal_units(au: &[u8], length_size: Option<usize>, malformed: &mut bool, mut ea
         None => {
             // Each NAL unit starts after 00 00 01 (a 4-byte start code adds a leading zero, which
             // ends the unit before it as trailing zero bytes do).
-            let starts: Vec<usize> = au.windows(3).enumerate().filter(|(_, w)| *w == [0, 0, 1]).map(|(i, _)| i + 3).collect();
+            let starts: Vec<usize> =
+                au.windows(3).enumerate().filter(|(_, w)| *w == [0, 0, 1]).map(|(i, _)| i + 3).collect();
             if starts.is_empty() {
                 *malformed = true;
             }
@@ -218,7 +219,8 @@ mod tests {
             .field("codec_data", avcc)
             .build();
         assert_eq!(Bitstream::from_caps(&caps), Some(h264(Some(4))));
-        let nal = gst::Caps::builder("video/x-h264").field("stream-format", "byte-stream").field("alignment", "nal").build();
+        let nal =
+            gst::Caps::builder("video/x-h264").field("stream-format", "byte-stream").field("alignment", "nal").build();
         assert_eq!(Bitstream::from_caps(&nal), None, "one NAL unit a buffer is not a picture");
         let mut hvcc = vec![0u8; 23];
         hvcc[21] = (1 << 3) | 3;

@@ -759,7 +759,8 @@ fn skipping_unshown_pictures_changes_no_frame() {
         eprintln!("{name}: {skipped:?}");
         // At 5 of 25 or 30 frames a second, most pictures fall on no output time; with B-frames
         // about half of all pictures reference none.
-        let pictures = (seconds as f64 * rate.split('/').map(|x| x.parse::<f64>().unwrap()).reduce(|a, b| a / b).unwrap()) as u64;
+        let pictures =
+            (seconds as f64 * rate.split('/').map(|x| x.parse::<f64>().unwrap()).reduce(|a, b| a / b).unwrap()) as u64;
         let kept = skipped.left_out + skipped.decode_only;
         assert!(kept * 10 >= pictures * 6, "{name}: {skipped:?} of {pictures} pictures");
         if bframes {
