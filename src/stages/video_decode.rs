@@ -378,7 +378,12 @@ impl VideoSource {
         let opts = VideoOptions { threads: self.threads.for_file(&self.cores), ..self.opts.clone() };
         tracing::debug!(drive = %drive.id, file = %path.display(), threads = opts.threads, "decoding video");
         match VideoReader::open(path, &opts) {
-            Ok(reader) => {
+            Ok(mut reader) => {
+                // A core that frees up while the file decodes on one is taken.
+                if self.threads == Threads::Auto && opts.threads <= 1 {
+                    let cores = self.cores.clone();
+                    reader.share_cores(move || cores.share());
+                }
                 self.current = Some(VideoFile {
                     reader,
                     file: path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),

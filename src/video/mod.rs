@@ -1203,6 +1203,14 @@ pub struct VideoReader {
     jumps: Vec<(i64, i64)>,
     /// Damaged rows, from the finished segments.
     damage: Damage,
+    /// The cores the worker may use now ([`Self::share_cores`]), and whether the file's last
+    /// stretch was split off to a pipeline of its own already (or cannot be).
+    share: Option<Box<dyn Fn() -> usize + Send>>,
+    split: bool,
+    /// The output frame the split-off stretch starts at.
+    split_at: Option<u64>,
+    /// Output frames handed out.
+    handed: u64,
 }
 
 /// How a file is cut into chunks. Every pipeline computes it from its own preroll of the file,
@@ -1359,6 +1367,10 @@ impl VideoReader {
             skipped: Skipped::default(),
             jumps: Vec::new(),
             damage: Damage::default(),
+            share: None,
+            split: false,
+            split_at: None,
+            handed: 0,
         };
         let plan = if parallel { Plan::new(&first, opts) } else { None };
         if let Some(plan) = plan {
@@ -1385,6 +1397,67 @@ impl VideoReader {
             }
         }
         Ok(reader)
+    }
+
+    /// Lets a file decoded by one single-threaded pipeline take a core that frees up while it
+    /// is decoded (another worker ran out of drives): `share` says how many cores the worker
+    /// may use now. When it says two or more, the last stretch of the file (half of what is
+    /// left, at most [`MAX_CHUNK_S`]) is split off to a pipeline of its own that seeks there
+    /// and decodes it ahead, as a chunk; the frames are the same.
+    pub fn share_cores(&mut self, share: impl Fn() -> usize + Send + 'static) {
+        self.share = Some(Box::new(share));
+    }
+
+    /// The output frame from which a pipeline of its own decoded the rest of the file, when a
+    /// core that freed up was taken ([`Self::share_cores`]).
+    pub fn split_at(&self) -> Option<u64> {
+        self.split_at
+    }
+
+    /// See [`Self::share_cores`]: splits the rest of the file when a core is free.
+    fn split_off_the_rest(&mut self) {
+        let Some(share) = &self.share else { return };
+        if self.split || self.plan.is_some() || self.segments.len() != 1 || self.opts.threads > 1 || share() < 2 {
+            return;
+        }
+        // Once: a file whose header states no duration, or whose timestamps jump, stays whole.
+        self.split = true;
+        let Some(duration) = mp4_duration_ns(&self.path) else { return };
+        if salvage::longest_frame_interval_s(&self.path).is_some_and(|s| s >= 1.0) {
+            return;
+        }
+        let Some(Slot::Ready(Ok(seg))) = self.segments.front_mut() else { return };
+        let (Some(first_pts), Some(offset)) = (seg.first_pts, seg.shift) else { return };
+        if seg.end_index.is_some() || seg.salvaged.is_some() {
+            return;
+        }
+        let period = 1e9 * self.opts.fps_den.max(1) as f64 / self.opts.fps_num.max(1) as f64;
+        let total = (duration as f64 / period).round() as u64;
+        let per_s = 1e9 / period;
+        let left = total.saturating_sub(seg.next_index);
+        if (left as f64) < 2.0 * MIN_CHUNK_S as f64 * per_s {
+            return;
+        }
+        let tail = (left / 2).min((MAX_CHUNK_S as f64 * per_s) as u64);
+        let k0 = total - tail;
+        seg.end_index = Some(k0);
+        self.split_at = Some(k0);
+        tracing::debug!(file = %self.path.display(), from = k0, "a core is free: the rest of the file split off");
+        let chunk = Chunk { first_pts, k0, k1: None };
+        let (path, opts) = (self.path.clone(), VideoOptions { threads: 1, ..self.opts.clone() });
+        self.segments.push_back(Slot::Opening(std::thread::spawn(move || {
+            let mut seg = Segment::open(&path, &opts)?;
+            // It decodes its whole stretch ahead while the pipeline before it finishes.
+            seg.sink.set_max_buffers(tail as u32 + 2);
+            if seg.restart(chunk, offset) {
+                return Ok(seg);
+            }
+            Err(VideoError {
+                path: path.clone(),
+                code: Reason::DecodeError,
+                message: format!("could not seek to output frame {k0}"),
+            })
+        })));
     }
 
     /// Opens the next chunk of the plan (it decodes ahead into its queue), in `reuse` if given;
@@ -1425,6 +1498,10 @@ impl VideoReader {
                 }
             };
             if let Some(f) = segment.next_frame() {
+                self.handed += 1;
+                if self.handed.is_multiple_of(25) {
+                    self.split_off_the_rest();
+                }
                 return Some(f);
             }
             self.created_ns = self.created_ns.or(segment.created_ns);

@@ -770,3 +770,45 @@ fn skipping_unshown_pictures_changes_no_frame() {
         }
     }
 }
+
+/// A file decoded by one pipeline takes a core that frees up: the rest of the file is split
+/// off to a second pipeline, and the frames equal those of one pipeline decoding it all, with
+/// B-frames (x264) and without (openh264).
+#[test]
+fn a_core_that_frees_up_takes_the_rest_of_the_file_with_the_same_frames() {
+    let tmp = tempfile::tempdir().unwrap();
+    let files = [
+        ffmpeg_video(tmp.path(), "b.mp4", "libx264", "-bf 3 -g 48 -preset veryfast", "30", 47),
+        make_video(tmp.path(), "p.mp4", "openh264enc gop-size=40 ! h264parse ! mp4mux !", 47, 25),
+    ];
+    for path in files {
+        let name = path.file_name().unwrap().to_string_lossy().to_string();
+        let (one, _) = decode_opts(&path, &VideoOptions { threads: 1, ..Default::default() });
+        let mut r = VideoReader::open(&path, &VideoOptions { threads: 1, ..Default::default() }).unwrap();
+        // Busy at first; a core frees up after 10 s of output.
+        let shared = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(1));
+        let s = shared.clone();
+        r.share_cores(move || s.load(std::sync::atomic::Ordering::Relaxed));
+        let mut frames = Vec::new();
+        while let Some(f) = r.next_frame() {
+            if frames.len() == 50 {
+                shared.store(2, std::sync::atomic::Ordering::Relaxed);
+            }
+            frames.push(f);
+        }
+        assert_eq!(r.take_error(), None, "{name}");
+        let at = r.split_at().expect("split when a core freed up");
+        // 235 frames; checked every 25 frames handed out: at 75, 160 were left, the last 80
+        // split off.
+        assert!((150..=160).contains(&at), "{name}: split at {at}");
+        assert_eq!(frames.len(), one.len(), "{name}");
+        for (a, b) in one.iter().zip(&frames) {
+            assert_eq!(
+                (a.index, a.pts_ns, a.source_pts_ns, a.fault),
+                (b.index, b.pts_ns, b.source_pts_ns, b.fault),
+                "{name}"
+            );
+            assert!(a.pixels == b.pixels, "{name}: pixels of frame {}", a.index);
+        }
+    }
+}
