@@ -658,6 +658,14 @@ impl AlignOp {
             return false;
         }
         let w = d.waiting.take().expect("waiting");
+        tracing::debug!(
+            drive = %drive.id,
+            pairs = w.motion.pairs.len(),
+            held_rows = w.spill.as_ref().map_or(0, |s| s.rows()),
+            at_end = last,
+            confidence = e.confidence,
+            "camera offset decided"
+        );
         let applied = if e.confident(&auto.search) {
             Some((e.offset_ns.expect("confident"), OffsetSource::Estimate))
         } else {

@@ -397,6 +397,17 @@ impl VideoSource {
     }
 
     fn finish(&mut self, drive: &DriveCtx, mut f: VideoFile, out: &mut Out) {
+        let k = f.reader.skipped();
+        tracing::debug!(
+            drive = %drive.id,
+            file = %f.file,
+            frames = f.frames,
+            left_out = k.left_out,
+            decode_only = k.decode_only,
+            misjudged = k.misjudged,
+            split_at = ?f.reader.split_at(),
+            "video file done"
+        );
         out.stat("video_frames", f.frames as i64);
         out.stat("video_files", 1);
         // Timestamp jumps inside the file: no frames were filled in across them.

@@ -395,9 +395,9 @@ fn watch_decoder_input(
             info.data = None;
             return gst::PadProbeReturn::Handled;
         }
-        if std::env::var_os("DASHFLOW_NO_DECODE_ONLY").is_none()
-            && let Some(buf) = info.buffer_mut()
-        {
+        // GStreamer 1.22's decoder base class ignores the flag on its input (it pushes the
+        // picture, and the gate drops it as its own); later versions need not push it.
+        if let Some(buf) = info.buffer_mut() {
             buf.make_mut().set_flags(gst::BufferFlags::DECODE_ONLY);
         }
         gst::PadProbeReturn::Ok
