@@ -296,7 +296,7 @@ mod tests {
     fn through(order: &[u64], period: u64, fps: (u64, u64), delay: usize, skip: bool) -> (Vec<u64>, Gate) {
         let mut g = Gate::default();
         let (mut held, mut passed) = (Vec::new(), Vec::new());
-        let mut out = |g: &mut Gate, i: u64, passed: &mut Vec<u64>| {
+        let out = |g: &mut Gate, i: u64, passed: &mut Vec<u64>| {
             if !gate_drops(g, i * period, Some(period), 0, fps) {
                 passed.push(i);
             }

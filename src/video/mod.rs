@@ -1918,8 +1918,6 @@ pub fn package_for(what: &str) -> &'static str {
 mod tests {
     use super::*;
 
-    const MS: u64 = 1_000_000;
-
     /// The decoder chosen for a parsed stream is the one decodebin would choose: libav's for
     /// H.264 and H.265, jpegdec for Motion JPEG; audio streams get no video decoder.
     #[test]
