@@ -1402,7 +1402,7 @@ impl VideoReader {
     /// Lets a file decoded by one single-threaded pipeline take a core that frees up while it
     /// is decoded (another worker ran out of drives): `share` says how many cores the worker
     /// may use now. When it says two or more, the last stretch of the file (half of what is
-    /// left, at most [`MAX_CHUNK_S`]) is split off to a pipeline of its own that seeks there
+    /// left, at most 30 s) is split off to a pipeline of its own that seeks there
     /// and decodes it ahead, as a chunk; the frames are the same.
     pub fn share_cores(&mut self, share: impl Fn() -> usize + Send + 'static) {
         self.share = Some(Box::new(share));
