@@ -212,6 +212,7 @@ mod tests {
 
     #[test]
     fn the_layout_comes_from_the_caps() {
+        crate::video::init().unwrap();
         let avcc = gst::Buffer::from_slice([1u8, 0x64, 0, 0x1f, 0xff, 0xe1]);
         let caps = gst::Caps::builder("video/x-h264")
             .field("stream-format", "avc")
