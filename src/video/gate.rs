@@ -9,6 +9,8 @@
 
 use std::collections::VecDeque;
 
+use super::Skipped;
+
 /// State shared with the pad probes of a segment's pipeline.
 #[derive(Debug, Default)]
 pub(super) struct Gate {
@@ -47,11 +49,9 @@ pub(super) struct Gate {
     pub(super) inputs: VecDeque<(u64, u64)>,
     /// Some frame so far did not last exactly until the next one (its stated duration).
     pub(super) irregular: bool,
-    /// Pictures left out before decoding, and reference pictures decoded and not pushed.
-    pub(super) left_out: u64,
-    pub(super) decode_only: u64,
-    /// Pictures not pushed that the gate would have kept: 0, unless [`unshown`] is wrong.
-    pub(super) misjudged: u64,
+    /// Pictures left out before decoding, reference pictures decoded and not pushed, and
+    /// pictures not pushed that the output needed (0, unless [`unshown`] is wrong).
+    pub(super) counts: Skipped,
 }
 
 /// A backward jump of the timestamps (a camera clock reset inside a file, a PTS wrap the
@@ -98,7 +98,7 @@ pub(super) fn gate_drops(g: &mut Gate, pts: u64, duration: Option<u64>, errors: 
         // The picture after it in presentation order, which the output shows from its time on.
         let next = g.skipped.front().map_or(pts, |&(n, _)| n.min(pts));
         if !step(g, s, Some(d), errors, fps) && shows(g, s, next, fps) {
-            g.misjudged += 1;
+            g.counts.misjudged += 1;
         }
     }
     let drops = step(g, pts, duration, errors, fps);
@@ -219,9 +219,9 @@ pub(super) fn skip_picture(g: &mut Gate, pts: u64, duration: u64, left_out: bool
     let at = g.skipped.partition_point(|&(p, _)| p < pts);
     g.skipped.insert(at, (pts, duration));
     if left_out {
-        g.left_out += 1;
+        g.counts.left_out += 1;
     } else {
-        g.decode_only += 1;
+        g.counts.decode_only += 1;
     }
 }
 
@@ -337,8 +337,9 @@ mod tests {
             let (some, g) = through(&order, 100 * MS / 3, (5, 1), delay, true);
             assert_eq!(all, some, "delay {delay}");
             assert_eq!(all, (0..20).map(|k| 6 * k).collect::<Vec<_>>());
-            assert_eq!(g.misjudged, 0);
-            assert!(g.left_out + g.decode_only >= 90, "{} + {}", g.left_out, g.decode_only);
+            let c = g.counts;
+            assert_eq!(c.misjudged, 0);
+            assert!(c.left_out + c.decode_only >= 90, "{c:?}");
         }
     }
 
@@ -354,7 +355,8 @@ mod tests {
         assert_eq!(all, some);
         // Once the gap made the gate distrust the durations, nothing more is kept from it.
         assert!(g.irregular && g.untrusted_durations);
-        assert_eq!(g.misjudged, 0);
-        assert!(g.decode_only + g.left_out >= 6, "{} + {}", g.decode_only, g.left_out);
+        let c = g.counts;
+        assert_eq!(c.misjudged, 0);
+        assert!(c.decode_only + c.left_out >= 6, "{c:?}");
     }
 }

@@ -899,10 +899,7 @@ impl Segment {
 
     /// The pictures kept from the decoder since the last call.
     fn take_skipped(&mut self) -> Skipped {
-        let mut g = self.gate.lock().expect("gate");
-        let s = Skipped { left_out: g.left_out, decode_only: g.decode_only, misjudged: g.misjudged };
-        (g.left_out, g.decode_only, g.misjudged) = (0, 0, 0);
-        s
+        std::mem::take(&mut self.gate.lock().expect("gate").counts)
     }
 
     fn out_time(&self, k: u64) -> i64 {
