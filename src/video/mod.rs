@@ -897,6 +897,20 @@ impl Segment {
         true
     }
 
+    /// Starts the segment decoding `chunk` ([`Self::restart`]) with room for `queue` output
+    /// frames ahead of the reader.
+    fn start_chunk(mut self, chunk: Chunk, stream_offset: i64, queue: u32) -> Result<Segment, VideoError> {
+        self.sink.set_max_buffers(queue);
+        if self.restart(chunk, stream_offset) {
+            return Ok(self);
+        }
+        Err(VideoError {
+            path: self.path.clone(),
+            code: Reason::DecodeError,
+            message: format!("could not seek to output frame {}", chunk.k0),
+        })
+    }
+
     /// The pictures kept from the decoder since the last call.
     fn take_skipped(&mut self) -> Skipped {
         std::mem::take(&mut self.gate.lock().expect("gate").counts)
@@ -1287,17 +1301,10 @@ impl Plan {
     /// it does not wait while decoding is the slower side. When reading is the slower side,
     /// the pipelines ahead wait on their full queues (and the stagger comes back): this, and
     /// not the chunk length, bounds the frames a file holds in memory.
-    fn start(&self, mut seg: Segment, c: u64) -> Result<Segment, VideoError> {
+    fn start(&self, seg: Segment, c: u64) -> Result<Segment, VideoError> {
         let ahead = self.per_chunk * (self.threads - 1) / self.threads + 2;
-        seg.sink.set_max_buffers(seg.opts.max_buffers.max(ahead as u32));
-        if seg.restart(self.chunk(c), self.offset) {
-            return Ok(seg);
-        }
-        Err(VideoError {
-            path: seg.path.clone(),
-            code: Reason::DecodeError,
-            message: format!("could not seek to output frame {}", self.first_frame(c)),
-        })
+        let queue = seg.opts.max_buffers.max(ahead as u32);
+        seg.start_chunk(self.chunk(c), self.offset, queue)
     }
 }
 
@@ -1442,18 +1449,9 @@ impl VideoReader {
         tracing::debug!(file = %self.path.display(), from = k0, "a core is free: the rest of the file split off");
         let chunk = Chunk { first_pts, k0, k1: None };
         let (path, opts) = (self.path.clone(), VideoOptions { threads: 1, ..self.opts.clone() });
+        // It decodes its whole stretch ahead while the pipeline before it finishes.
         self.segments.push_back(Slot::Opening(std::thread::spawn(move || {
-            let mut seg = Segment::open(&path, &opts)?;
-            // It decodes its whole stretch ahead while the pipeline before it finishes.
-            seg.sink.set_max_buffers(tail as u32 + 2);
-            if seg.restart(chunk, offset) {
-                return Ok(seg);
-            }
-            Err(VideoError {
-                path: path.clone(),
-                code: Reason::DecodeError,
-                message: format!("could not seek to output frame {k0}"),
-            })
+            Segment::open(&path, &opts)?.start_chunk(chunk, offset, tail as u32 + 2)
         })));
     }
 
