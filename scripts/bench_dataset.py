@@ -40,10 +40,14 @@ MINUTES = [8, 1, 3, 5, 2, 7, 1, 4, 6, 3]
 
 def x264_dataset_fleet(minutes):
     """The synth fleet's drives (CAN logs, synth.json) with x264 video under the same names."""
+    return with_video(minutes, bf.x264_minute(), "x264can")
+
+
+def with_video(minutes, minute, name):
+    """The synth fleet's drives of `minutes` with every video file replaced by `minute` (a
+    hard link), made once under `name`."""
     synth = bf.synth_fleet(minutes)
-    bf.x264_fleet(minutes)
-    minute = os.path.join(bf.CACHE, "highway_720p30_x264_8M_60s.mp4")
-    out = os.path.join(bf.CACHE, "x264can-" + "-".join(map(str, minutes)))
+    out = os.path.join(bf.CACHE, f"{name}-" + "-".join(map(str, minutes)))
     if os.path.isdir(out):
         return out
     tmp = out + ".tmp"

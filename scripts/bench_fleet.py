@@ -60,19 +60,29 @@ def synth_fleet(minutes):
     return out
 
 
-def x264_fleet(minutes):
-    out = os.path.join(CACHE, "x264-" + "-".join(map(str, minutes)))
-    if os.path.isdir(out):
-        return out
+def x264_minute(bframes=True):
+    """The shared highway clip as one minute of 720p30 x264 at 8 Mbit/s, with B-frames (-bf 3)
+    or P pictures only (-bf 0), made once."""
+    name = "highway_720p30_x264_8M_60s.mp4" if bframes else "highway_720p30_x264_8M_60s_bf0.mp4"
+    minute = os.path.join(CACHE, name)
+    if os.path.exists(minute):
+        return minute
     src = os.path.join(SHARED, "video", "highway_960x540_25fps_audio-first.mp4")
     if not os.path.exists(src):
         sys.exit(f"no shared highway clip at {src} (set DASHFLOW_DATA)")
     os.makedirs(CACHE, exist_ok=True)
-    minute = os.path.join(CACHE, "highway_720p30_x264_8M_60s.mp4")
-    if not os.path.exists(minute):
-        sh(["ffmpeg", "-v", "error", "-y", "-stream_loop", "-1", "-i", src, "-t", "60", "-an",
-            "-vf", "scale=1280:720,fps=30", "-c:v", "libx264", "-preset", "veryfast", "-b:v", "8M",
-            "-maxrate", "8M", "-bufsize", "16M", "-bf", "3", "-g", "60", minute])
+    sh(["ffmpeg", "-v", "error", "-y", "-stream_loop", "-1", "-i", src, "-t", "60", "-an",
+        "-vf", "scale=1280:720,fps=30", "-c:v", "libx264", "-preset", "veryfast", "-b:v", "8M",
+        "-maxrate", "8M", "-bufsize", "16M", "-bf", "3" if bframes else "0", "-g", "60", minute + ".tmp.mp4"])
+    os.rename(minute + ".tmp.mp4", minute)
+    return minute
+
+
+def x264_fleet(minutes):
+    out = os.path.join(CACHE, "x264-" + "-".join(map(str, minutes)))
+    if os.path.isdir(out):
+        return out
+    minute = x264_minute()
     tmp = out + ".tmp"
     shutil.rmtree(tmp, ignore_errors=True)
     for i, m in enumerate(minutes):

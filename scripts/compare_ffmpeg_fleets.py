@@ -24,7 +24,7 @@ and the ratios the goals are stated in: ffmpeg wall / video wall (goal >= 1.3 on
 >= 1.0 on x264-p and synth), dataset / video (<= 1.10 on synth), auto / dataset (<= 1.05),
 lerobot / dataset (<= 1.30).
 """
-import argparse, concurrent.futures, json, os, shutil, subprocess, sys, time
+import argparse, concurrent.futures, os, sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import bench_fleet as bf  # noqa: E402
@@ -33,39 +33,11 @@ import bench_dataset as bd  # noqa: E402
 CACHE = bf.CACHE
 
 
-def minute_file(bframes):
-    """The shared highway clip as one minute of 720p30 x264 at 8 Mbit/s."""
-    name = "highway_720p30_x264_8M_60s.mp4" if bframes else "highway_720p30_x264_8M_60s_bf0.mp4"
-    out = os.path.join(CACHE, name)
-    if not os.path.exists(out):
-        src = os.path.join(bf.SHARED, "video", "highway_960x540_25fps_audio-first.mp4")
-        if not os.path.exists(src):
-            sys.exit(f"no shared highway clip at {src} (set DASHFLOW_DATA)")
-        os.makedirs(CACHE, exist_ok=True)
-        bf.sh(["ffmpeg", "-v", "error", "-y", "-stream_loop", "-1", "-i", src, "-t", "60", "-an",
-               "-vf", "scale=1280:720,fps=30", "-c:v", "libx264", "-preset", "veryfast", "-b:v", "8M",
-               "-maxrate", "8M", "-bufsize", "16M", "-bf", "3" if bframes else "0", "-g", "60", out + ".tmp.mp4"])
-        os.rename(out + ".tmp.mp4", out)
-    return out
-
-
 def fleet(kind, minutes):
     """A fleet directory of `kind` over the generated drives of `minutes`."""
-    synth = bf.synth_fleet(minutes)
     if kind == "synth":
-        return synth
-    minute = minute_file(kind == "x264-b")
-    out = os.path.join(CACHE, f"{kind}-can-" + "-".join(map(str, minutes)))
-    if os.path.isdir(out):
-        return out
-    tmp = out + ".tmp"
-    shutil.rmtree(tmp, ignore_errors=True)
-    for d in sorted(os.listdir(synth)):
-        os.makedirs(os.path.join(tmp, d))
-        for f in os.listdir(os.path.join(synth, d)):
-            os.link(minute if f.endswith(".mp4") else os.path.join(synth, d, f), os.path.join(tmp, d, f))
-    os.rename(tmp, out)
-    return out
+        return bf.synth_fleet(minutes)
+    return bd.with_video(minutes, bf.x264_minute(kind == "x264-b"), f"{kind}-can")
 
 
 def run_ffmpeg(path, procs):
