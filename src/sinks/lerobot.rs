@@ -74,8 +74,8 @@ pub struct ImageStats {
 
 impl ImageStats {
     /// Adds one RGB frame: a histogram per channel (one increment a byte), folded into the
-    /// sums, minimum and maximum (exactly what summing pixel by pixel gives, at a third of the
-    /// CPU: 3 % of a LeRobot export's run before).
+    /// sums, minimum and maximum (exactly what summing pixel by pixel gives, at under half the
+    /// CPU: 3.2 % of a LeRobot export's run before, 1.5 % after).
     pub fn add(&mut self, rgb: &[u8]) {
         if self.count == 0 {
             self.min = [255; 3];

@@ -45,18 +45,14 @@ pub const KIND: StageKind = StageKind {
 #[serde(deny_unknown_fields)]
 struct AugmentSpec {
     /// Add each clip mirrored left to right, yaw rate negated.
-    #[serde(default = "yes")]
+    #[serde(default = "super::yes")]
     flip: bool,
     /// Add each clip in reverse frame order, only `lead_present` and `lead_distance_m` kept.
-    #[serde(default = "yes")]
+    #[serde(default = "super::yes")]
     reverse: bool,
     /// Augment only the clips of these splits (default: every clip).
     #[serde(default)]
     splits: Option<Vec<String>>,
-}
-
-fn yes() -> bool {
-    true
 }
 
 /// Label columns nulled by a reversal (it keeps `lead_present` and `lead_distance_m`).

@@ -110,6 +110,11 @@ pub fn source_files(
     files
 }
 
+/// `#[serde(default = "super::yes")]`: a switch that is on unless the pipeline turns it off.
+fn yes() -> bool {
+    true
+}
+
 /// The position of a stage key's value (or of the stage) for a problem.
 pub fn pos_of(node: &Node, key: &str) -> crate::config::yaml::Pos {
     node.get(key).map_or(node.pos, |(_, v)| v.pos)

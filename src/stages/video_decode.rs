@@ -70,14 +70,11 @@ pub struct VideoDecodeSpec {
     #[serde(default)]
     pub rotation: crate::video::Rotation,
     /// `true` (default): pictures that no output time falls on are not decoded when no other
-    /// picture references them (most B-frames), and not copied out of the decoder when one
-    /// does. The frames out are byte for byte those of `false`, which decodes every picture.
-    #[serde(default = "default_true")]
+    /// picture references them (most B-frames), and marked decode-only when one does (which
+    /// GStreamer 1.22 ignores). The frames out are byte for byte those of `false`, which
+    /// decodes every picture.
+    #[serde(default = "super::yes")]
     pub skip_unshown: bool,
-}
-
-fn default_true() -> bool {
-    true
 }
 
 /// `threads:` of `video_decode`.

@@ -2,8 +2,8 @@
 //!
 //! The probes of a segment's pipeline share a [`Gate`]. Before the decoder, [`unshown`] tells
 //! which pictures no output time falls on (those no other picture references are left out;
-//! the others are decoded and not pushed); after it, [`gate_drops`] drops the decoded frames no
-//! output time falls on before they are scaled, and tracks damage. The gate passes over the
+//! the others are decoded and marked `DECODE_ONLY`); after it, [`gate_drops`] drops the
+//! decoded frames no output time falls on before they are scaled, and tracks damage. The gate passes over the
 //! pictures the decoder did not push as over frames it drops, so what reaches the scaler is
 //! exactly what it is when every picture is decoded and pushed.
 
@@ -49,7 +49,7 @@ pub(super) struct Gate {
     pub(super) inputs: VecDeque<(u64, u64)>,
     /// Some frame so far did not last exactly until the next one (its stated duration).
     pub(super) irregular: bool,
-    /// Pictures left out before decoding, reference pictures decoded and not pushed, and
+    /// Pictures left out before decoding, reference pictures marked `DECODE_ONLY`, and
     /// pictures not pushed that the output needed (0, unless [`unshown`] is wrong).
     pub(super) counts: Skipped,
 }

@@ -53,8 +53,9 @@ pub struct VideoOptions {
     /// codec configuration of one of them, never of another drive's ([`salvage::plan`]).
     pub drive_files: Vec<PathBuf>,
     /// Pictures no output time falls on are not decoded when no other picture references them
-    /// (H.264 `nal_ref_idc` 0, H.265 sub-layer non-reference pictures), and not pushed out of
-    /// the decoder when one does (`DECODE_ONLY`). The frames out are the same either way.
+    /// (H.264 `nal_ref_idc` 0, H.265 sub-layer non-reference pictures), and marked
+    /// `DECODE_ONLY` when one does (GStreamer 1.22 ignores the flag: it still pushes them, and
+    /// the gate drops them). The frames out are the same either way.
     pub skip_unshown: bool,
 }
 
@@ -120,7 +121,7 @@ impl Default for VideoOptions {
 pub struct Skipped {
     /// Left out before decoding: no other picture references them.
     pub left_out: u64,
-    /// Decoded and not pushed out of the decoder (`DECODE_ONLY`): reference pictures.
+    /// Reference pictures marked `DECODE_ONLY` (decoded; GStreamer 1.22 still pushes them).
     pub decode_only: u64,
     /// Kept from the decoder though the output needed them: 0, unless the rule that decides
     /// is wrong (the output then differs from decoding every picture).
@@ -348,7 +349,7 @@ fn hash_as_read(src: &gst::Element, path: &Path) {
 /// pipeline's counter (the decoder decodes on the thread that gives it a buffer), records the
 /// pts of key frames, and, with `skip` (the output rate), keeps from the decoder the pictures
 /// no output time falls on ([`gate::unshown`]): those no other picture references are dropped
-/// here, the others marked `DECODE_ONLY` (decoded, not pushed).
+/// here, the others marked `DECODE_ONLY` (decoded; not pushed where GStreamer honours it).
 fn watch_decoder_input(
     decoder: &gst::Element,
     gate: Arc<Mutex<Gate>>,
