@@ -3,9 +3,9 @@
 //! The probes of a segment's pipeline share a [`Gate`]. Before the decoder, [`unshown`] tells
 //! which pictures no output time falls on (those no other picture references are left out;
 //! the others are decoded and marked `DECODE_ONLY`); after it, [`gate_drops`] drops the
-//! decoded frames no output time falls on before they are scaled, and tracks damage. The gate passes over the
-//! pictures the decoder did not push as over frames it drops, so what reaches the scaler is
-//! exactly what it is when every picture is decoded and pushed.
+//! decoded frames no output time falls on before they are scaled, and tracks damage. The gate
+//! passes over the pictures the decoder did not push as over frames it drops, so what reaches
+//! the scaler is exactly what it is when every picture is decoded and pushed.
 
 use std::collections::VecDeque;
 
