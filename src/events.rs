@@ -257,6 +257,22 @@ pub struct Rule {
     pub peak_by: PeakBy,
     /// Events overlapping an event of these rules (by event type) are dropped.
     pub unless: Vec<String>,
+    /// A condition over the event's instants ([`crate::expr::compile_over_events`]): events
+    /// where it does not hold (or is null) are dropped.
+    pub keep_if: Option<Expr>,
+    /// A number over the event's instants: how well the event explains the signals, which
+    /// decides between overlapping events of an exclusive group.
+    pub score: Option<Expr>,
+}
+
+/// Event types that cannot hold at once: where events of two of them overlap, the one with the
+/// higher score stays and the others are dropped (and counted on it).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Exclusive {
+    /// The group's name.
+    pub name: String,
+    /// Its event types.
+    pub events: Vec<String>,
 }
 
 /// A found event.
@@ -274,6 +290,10 @@ pub struct Found {
     pub open_start: bool,
     /// Still under way where the data end (closed there).
     pub open_end: bool,
+    /// The rule's score of it.
+    pub score: Option<f64>,
+    /// The events of its exclusive groups it overlapped and won over: their rule and score.
+    pub suppressed: Vec<(usize, Option<f64>)>,
 }
 
 /// Derived signals and rules, evaluated on a grid.
@@ -283,6 +303,8 @@ pub struct RuleSet {
     pub derive: Vec<(String, Expr)>,
     /// The rules.
     pub rules: Vec<Rule>,
+    /// Groups of event types that exclude each other.
+    pub exclusive: Vec<Exclusive>,
     /// Grid period, s.
     pub period_s: f64,
 }
@@ -296,7 +318,8 @@ struct Span {
 }
 
 impl RuleSet {
-    /// The events of every rule over a drive's segments (in time order), before `unless`.
+    /// The events of every rule over a drive's segments: each rule's events, then the
+    /// exclusive groups decided, then `unless`.
     pub fn detect(&self, segments: &[Segment]) -> Result<Vec<Found>, String> {
         let mut found = Vec::new();
         for seg in segments {
@@ -305,7 +328,48 @@ impl RuleSet {
                 found.extend(self.rule_on(r, rule, &batch, &seg.times)?);
             }
         }
-        Ok(self.apply_unless(found))
+        Ok(self.apply_unless(self.apply_exclusive(found)))
+    }
+
+    /// Whether events of rules `a` and `b` exclude each other.
+    fn excludes(&self, a: usize, b: usize) -> bool {
+        let (x, y) = (&self.rules[a].event, &self.rules[b].event);
+        a != b && self.exclusive.iter().any(|g| g.events.contains(x) && g.events.contains(y))
+    }
+
+    /// Decides the exclusive groups: the events of their rules in order of score (the higher
+    /// first; an event without a score after those with one; then the longer, the earlier, the
+    /// rule declared first), each kept unless it overlaps a kept event it excludes, which then
+    /// counts it as suppressed.
+    fn apply_exclusive(&self, mut found: Vec<Found>) -> Vec<Found> {
+        let grouped: Vec<usize> =
+            (0..found.len()).filter(|&i| (0..self.rules.len()).any(|r| self.excludes(found[i].rule, r))).collect();
+        let mut order = grouped;
+        order.sort_by(|&i, &j| {
+            let (a, b) = (&found[i], &found[j]);
+            let score = |f: &Found| f.score.filter(|s| !s.is_nan());
+            match (score(a), score(b)) {
+                (Some(x), Some(y)) => y.total_cmp(&x),
+                (x, y) => y.is_some().cmp(&x.is_some()),
+            }
+            .then((b.end - b.start).cmp(&(a.end - a.start)))
+            .then(a.start.cmp(&b.start))
+            .then(a.rule.cmp(&b.rule))
+        });
+        let mut kept: Vec<usize> = Vec::new();
+        let mut dropped = vec![false; found.len()];
+        for i in order {
+            let (f, overlaps) = (&found[i], |g: &Found| g.start < found[i].end && found[i].start < g.end);
+            match kept.iter().copied().find(|&k| self.excludes(found[k].rule, f.rule) && overlaps(&found[k])) {
+                Some(k) => {
+                    let lost = (f.rule, f.score);
+                    found[k].suppressed.push(lost);
+                    dropped[i] = true;
+                }
+                None => kept.push(i),
+            }
+        }
+        found.into_iter().zip(dropped).filter_map(|(f, d)| (!d).then_some(f)).collect()
     }
 
     /// The segment with the derived signals appended.
@@ -352,17 +416,38 @@ impl RuleSet {
             None => None,
         };
         let n = times.len();
+        let last = |s: &Span| s.end.min(n - 1).max(s.start);
+        spans.retain(|s| (times[last(s)] - times[s.start]) as f64 / 1e9 + 1e-9 >= rule.min_duration_s);
+        let over = |e: &Expr, spans: &[Span]| {
+            let at: Vec<(usize, usize)> = spans.iter().map(|s| (s.start, last(s))).collect();
+            e.eval_over_spans(batch, self.period_s, &at).map_err(|m| format!("rule `{}`: {m}", rule.event))
+        };
+        if let Some(e) = &rule.keep_if {
+            let keep = over(e, &spans)?;
+            let keep = keep.as_boolean();
+            let mut i = 0;
+            spans.retain(|_| {
+                i += 1;
+                keep.is_valid(i - 1) && keep.value(i - 1)
+            });
+        }
+        let score = match &rule.score {
+            Some(e) => Some(over(e, &spans)?.as_primitive::<Float64Type>().clone()),
+            None => None,
+        };
         Ok(spans
-            .into_iter()
-            .map(|s| Found {
+            .iter()
+            .enumerate()
+            .map(|(k, s)| Found {
                 rule: r,
                 start: times[s.start],
-                end: times[s.end.min(n - 1)],
-                peak: peak.as_ref().and_then(|p| peak_of(p, s.start, s.end.min(n - 1).max(s.start), rule.peak_by)),
+                end: times[last(s)],
+                peak: peak.as_ref().and_then(|p| peak_of(p, s.start, last(s), rule.peak_by)),
                 open_start: s.start == 0,
                 open_end: s.end >= n,
+                score: score.as_ref().and_then(|a| a.is_valid(k).then(|| a.value(k))),
+                suppressed: Vec::new(),
             })
-            .filter(|f| (f.end - f.start) as f64 / 1e9 + 1e-9 >= rule.min_duration_s)
             .collect())
     }
 
@@ -515,7 +600,10 @@ mod tests {
                 peak: Some(c("speed_kmh")),
                 peak_by: PeakBy::Min,
                 unless: vec![],
+                keep_if: None,
+                score: None,
             }],
+            exclusive: vec![],
             period_s: 0.1,
         }
     }

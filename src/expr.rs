@@ -121,6 +121,46 @@ enum Node {
     Greatest(Box<Node>, Box<Node>),
     /// A window function over the grid: what, its argument, the window in seconds.
     Window(Win, Box<Node>, f64),
+    /// An aggregate of its argument over each event's instants (conditions over events).
+    Over(Agg, Box<Node>),
+}
+
+/// The aggregates over an event's instants.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Agg {
+    Min,
+    Max,
+    Mean,
+    Integral,
+}
+
+impl Agg {
+    fn named(name: &str) -> Option<Agg> {
+        Some(match name {
+            "event_min" => Agg::Min,
+            "event_max" => Agg::Max,
+            "event_mean" => Agg::Mean,
+            "event_integral" => Agg::Integral,
+            _ => return None,
+        })
+    }
+
+    /// The aggregate of `v` over instants `a..=b` (nulls skipped; null where all are).
+    fn of(self, v: &Float64Array, (a, b): (usize, usize), period: f64) -> Option<f64> {
+        let mut it = (a..=b.min(v.len().saturating_sub(1))).filter(|&i| v.is_valid(i)).map(|i| v.value(i));
+        match self {
+            Agg::Min => it.reduce(f64::min),
+            Agg::Max => it.reduce(f64::max),
+            Agg::Mean | Agg::Integral => {
+                let (mut sum, mut n) = (0.0, 0usize);
+                for x in it.by_ref() {
+                    sum += x;
+                    n += 1;
+                }
+                (n > 0).then(|| if self == Agg::Mean { sum / n as f64 } else { sum * period })
+            }
+        }
+    }
 }
 
 /// The window functions.
@@ -167,13 +207,30 @@ impl fmt::Display for Expr {
 /// Parses and checks `text`; `column` says what type a name has, or `None` for an unknown one,
 /// and `known` lists the names for the message.
 pub fn compile(text: &str, column: &dyn Fn(&str) -> Option<Ty>, known: &[&str]) -> Result<Expr, ExprError> {
+    compile_as(text, column, known, false)
+}
+
+/// Parses and checks a condition or number over events (`keep_if`, `score`): every signal is
+/// read through an aggregate over the event's instants, `event_min`, `event_max`, `event_mean`
+/// or `event_integral` (whose argument may use the window functions).
+pub fn compile_over_events(text: &str, column: &dyn Fn(&str) -> Option<Ty>, known: &[&str]) -> Result<Expr, ExprError> {
+    compile_as(text, column, known, true)
+}
+
+fn compile_as(
+    text: &str,
+    column: &dyn Fn(&str) -> Option<Ty>,
+    known: &[&str],
+    events: bool,
+) -> Result<Expr, ExprError> {
     let parsed = Parser::new(&GenericDialect {}).try_with_sql(text).and_then(|mut p| {
         let e = p.parse_expr()?;
         p.expect_token(&sqlparser::tokenizer::Token::EOF)?;
         Ok(e)
     });
     let parsed = parsed.map_err(|e| parse_error(&e.to_string(), text))?;
-    let (node, ty) = Checker { column, known }.node(&parsed)?;
+    let checker = Checker { column, known, events, inside: std::cell::Cell::new(false) };
+    let (node, ty) = checker.node(&parsed)?;
     Ok(Expr { node, ty, text: text.to_string() })
 }
 
@@ -199,6 +256,10 @@ fn parse_error(message: &str, text: &str) -> ExprError {
 struct Checker<'a> {
     column: &'a dyn Fn(&str) -> Option<Ty>,
     known: &'a [&'a str],
+    /// An expression over events: signals only inside an aggregate.
+    events: bool,
+    /// Inside an aggregate now.
+    inside: std::cell::Cell<bool>,
 }
 
 fn at(e: &ast::Expr, message: String) -> ExprError {
@@ -256,6 +317,10 @@ impl Checker<'_> {
 
     fn ident(&self, e: &ast::Expr, name: &str) -> Result<(Node, Ty), ExprError> {
         match (self.column)(name) {
+            Some(_) if self.events && !self.inside.get() => Err(at(
+                e,
+                format!("`{name}` changes over the event: read it through {AGGREGATES} (`event_max({name})`)"),
+            )),
             Some(t) => Ok((Node::Column(name.to_string(), t), t)),
             None => {
                 let hint = match crate::config::de::suggest(name, self.known.iter().copied()) {
@@ -341,6 +406,20 @@ impl Checker<'_> {
         if let Some(win) = Win::named(&name) {
             return self.window(e, win, &name, &args);
         }
+        if let Some(agg) = Agg::named(&name) {
+            if !self.events {
+                return Err(at(e, format!("`{name}` is over an event's instants: it is for `keep_if` and `score`")));
+            }
+            if self.inside.get() {
+                return Err(at(e, format!("`{name}` inside another of {AGGREGATES}")));
+            }
+            arity(1)?;
+            self.inside.set(true);
+            let x = self.node(args[0]);
+            self.inside.set(false);
+            // The aggregates of a condition are those of 0 / 1 (`event_mean(x > 2)`: the share).
+            return Ok((Node::Over(agg, Box::new(x?.0)), Ty::Number));
+        }
         Ok(match name.as_str() {
             "abs" => {
                 arity(1)?;
@@ -393,8 +472,11 @@ impl Checker<'_> {
 }
 
 /// The functions, for messages.
-const FUNCTIONS: &str =
-    "abs, least, greatest, derivative, rolling_mean, rolling_min, rolling_max, integral, lag and lead";
+const FUNCTIONS: &str = "abs, least, greatest, derivative, rolling_mean, rolling_min, rolling_max, integral, lag and \
+     lead (and over events event_min, event_max, event_mean and event_integral)";
+
+/// The aggregates over events, for messages.
+const AGGREGATES: &str = "`event_min`, `event_max`, `event_mean` or `event_integral`";
 
 /// A value while evaluating: an array of the batch's length, or a scalar.
 enum Val {
@@ -436,7 +518,12 @@ impl Expr {
                         out.push(c.clone())
                     }
                 }
-                Node::Neg(x) | Node::Not(x) | Node::IsNull(x, _) | Node::Abs(x) | Node::Window(_, x, _) => walk(x, out),
+                Node::Neg(x)
+                | Node::Not(x)
+                | Node::IsNull(x, _)
+                | Node::Abs(x)
+                | Node::Window(_, x, _)
+                | Node::Over(_, x) => walk(x, out),
                 Node::Arith(_, a, b)
                 | Node::Cmp(_, a, b)
                 | Node::And(a, b)
@@ -466,9 +553,21 @@ impl Expr {
         self.eval_at(batch, Some(period_s))
     }
 
+    /// Evaluates an expression over events (from [`compile_over_events`]) on a grid: one value
+    /// per span of instants (`a..=b`) of `batch`.
+    pub fn eval_over_spans(
+        &self,
+        batch: &RecordBatch,
+        period_s: f64,
+        spans: &[(usize, usize)],
+    ) -> Result<ArrayRef, String> {
+        let cx = Cx { batch, grid: Some(period_s), len: spans.len(), spans: Some(spans) };
+        cx.eval(&self.node).map(|v| v.array(spans.len())).map_err(|e| format!("`{}`: {e}", self.text))
+    }
+
     fn eval_at(&self, batch: &RecordBatch, grid: Option<f64>) -> Result<ArrayRef, String> {
         let n = batch.num_rows();
-        let cx = Cx { batch, grid };
+        let cx = Cx { batch, grid, len: n, spans: None };
         cx.eval(&self.node).map(|v| v.array(n)).map_err(|e| format!("`{}`: {e}", self.text))
     }
 
@@ -477,7 +576,7 @@ impl Expr {
         fn walk(n: &Node) -> bool {
             match n {
                 Node::Window(..) => true,
-                Node::Neg(x) | Node::Not(x) | Node::IsNull(x, _) | Node::Abs(x) => walk(x),
+                Node::Neg(x) | Node::Not(x) | Node::IsNull(x, _) | Node::Abs(x) | Node::Over(_, x) => walk(x),
                 Node::Arith(_, a, b)
                 | Node::Cmp(_, a, b)
                 | Node::And(a, b)
@@ -498,17 +597,20 @@ impl Expr {
     }
 }
 
-/// What an expression is evaluated over: a batch, and the grid period where it is a grid.
+/// What an expression is evaluated over: a batch, and the grid period where it is a grid; over
+/// events, the events' spans of instants (`len` values, one per span), else `len` rows.
 struct Cx<'a> {
     batch: &'a RecordBatch,
     grid: Option<f64>,
+    len: usize,
+    spans: Option<&'a [(usize, usize)]>,
 }
 
 impl Cx<'_> {
     fn eval(&self, n: &Node) -> Result<Val, arrow::error::ArrowError> {
         use arrow::error::ArrowError as E;
         let batch = self.batch;
-        let len = batch.num_rows();
+        let len = self.len;
         let both = |a: &Node, b: &Node| -> Result<(Val, Val), E> { Ok((self.eval(a)?, self.eval(b)?)) };
         Ok(match n {
             Node::Column(c, ty) => {
@@ -585,6 +687,15 @@ impl Cx<'_> {
                 let period =
                     self.grid.ok_or_else(|| E::ComputeError("window functions need a regular time grid".into()))?;
                 Val::Array(window(*win, &self.eval(x)?.array(len), *seconds, period))
+            }
+            Node::Over(agg, x) => {
+                let spans = self.spans.ok_or_else(|| E::ComputeError("event aggregates need events".into()))?;
+                let rows = batch.num_rows();
+                let inner = Cx { batch, grid: self.grid, len: rows, spans: None };
+                let v = arrow::compute::cast(&inner.eval(x)?.array(rows), &DataType::Float64)?;
+                let v = v.as_primitive::<arrow::datatypes::Float64Type>();
+                let period = self.grid.unwrap_or(1.0);
+                Val::Array(Arc::new(spans.iter().map(|&s| agg.of(v, s, period)).collect::<Float64Array>()))
             }
         })
     }
@@ -820,5 +931,33 @@ mod tests {
         assert_eq!(err.column, 18, "{err}");
         let err = compile("integral(x) > 1", &known, &["x"]).unwrap_err();
         assert!(err.message.contains("takes 2 arguments"), "{err}");
+    }
+
+    #[test]
+    fn conditions_over_events_aggregate_each_events_instants() {
+        let known = |n: &str| (n == "x").then_some(Ty::Number);
+        let over = |text: &str| compile_over_events(text, &known, &["x"]);
+        let x: Vec<Option<f64>> = vec![Some(1.0), Some(-2.0), None, Some(4.0), Some(3.0), Some(-1.0)];
+        let spans = [(0, 1), (1, 4), (2, 2), (3, 5)];
+        let num = |text: &str| -> Vec<Option<f64>> {
+            let a = over(text).unwrap().eval_over_spans(&grid(&x), 0.5, &spans).unwrap();
+            a.as_primitive::<arrow::datatypes::Float64Type>().iter().collect()
+        };
+        assert_eq!(num("event_min(x)"), [Some(-2.0), Some(-2.0), None, Some(-1.0)]);
+        assert_eq!(num("event_max(abs(x))"), [Some(2.0), Some(4.0), None, Some(4.0)]);
+        assert_eq!(num("event_integral(x)"), [Some(-0.5), Some(2.5), None, Some(3.0)]);
+        assert_eq!(num("event_mean(x > 0) * 3"), [Some(1.5), Some(2.0), None, Some(2.0)]);
+        // Window functions inside run over the whole grid, before the aggregate.
+        assert_eq!(num("event_max(lag(x, 0.5))"), [Some(1.0), Some(4.0), Some(-2.0), Some(4.0)]);
+        let a = over("event_max(x) > 3 AND event_min(x) > -1.5").unwrap();
+        let b = a.eval_over_spans(&grid(&x), 0.5, &spans).unwrap();
+        assert_eq!(b.as_boolean().iter().collect::<Vec<_>>(), [Some(false), Some(false), None, Some(true)]);
+        // A signal outside an aggregate, an aggregate in an aggregate or outside events: refused.
+        let e = over("x > 2").unwrap_err();
+        assert!(e.message.contains("`x` changes over the event: read it through `event_min`"), "{e}");
+        let e = over("event_max(event_min(x)) > 2").unwrap_err();
+        assert!(e.message.contains("`event_min` inside another"), "{e}");
+        let e = compile("event_max(x) > 2", &known, &["x"]).unwrap_err();
+        assert!(e.message.contains("for `keep_if` and `score`"), "{e}");
     }
 }

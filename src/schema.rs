@@ -273,6 +273,11 @@ pub fn events_schema() -> SchemaRef {
             Field::new("open_start", DataType::Boolean, false),
             Field::new("open_end", DataType::Boolean, false),
             Field::new("clips", DataType::List(Arc::new(Field::new("item", DataType::Utf8, true))), true),
+            Field::new("score", DataType::Float64, true),
+            Field::new("suppressed", DataType::UInt32, false),
+            Field::new("suppressed_events", DataType::List(Arc::new(Field::new("item", DataType::Utf8, true))), true),
+            Field::new("runner_up_score", DataType::Float64, true),
+            Field::new("negative", DataType::Boolean, false),
         ]))
     })
     .clone()
@@ -293,9 +298,11 @@ pub fn event_spans_schema() -> SchemaRef {
 }
 
 /// Schema of the event matches table: found events against reference events, a row per match,
-/// per event found and not in the reference (`spurious`), per reference event not found
-/// (`missed`), and per reference event whose start or end the found events' source did not
-/// observe (`unobserved`: not scored).
+/// per event found and not in the reference (`spurious`; `negative` names the manoeuvre it
+/// falls on where the reference has one there), per reference event not found (`missed`), per
+/// reference event whose start or end the found events' source did not observe (`unobserved`:
+/// not scored), and per negative manoeuvre of the reference (`negative`, with the first found
+/// event on it if any).
 pub fn event_matches_schema() -> SchemaRef {
     static S: OnceLock<SchemaRef> = OnceLock::new();
     S.get_or_init(|| {
@@ -312,6 +319,7 @@ pub fn event_matches_schema() -> SchemaRef {
             Field::new("end_error_s", DataType::Float64, true),
             Field::new("iou", DataType::Float64, true),
             Field::new("within_tolerance", DataType::Boolean, true),
+            Field::new("negative", DataType::Utf8, true),
         ]))
     })
     .clone()

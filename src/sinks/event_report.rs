@@ -30,6 +30,12 @@ pub struct Cell {
     pub start_err: (f64, f64),
     /// As `start_err`, of the ends.
     pub end_err: (f64, f64),
+    /// Of a negative manoeuvre (a reference's manoeuvre that is no event): how many.
+    pub negatives: u64,
+    /// How many of them had an event found on them.
+    pub negatives_hit: u64,
+    /// The events found on them, by type.
+    pub on_negatives: BTreeMap<String, u64>,
 }
 
 impl Cell {
@@ -67,9 +73,20 @@ impl Report {
         };
         let (se, ee) = (f("start_error_s"), f("end_error_s"));
         let on_time = b.column_by_name("within_tolerance").map(|c| c.as_boolean().clone());
+        let negative = s("negative");
+        let found = b.column_by_name("found_start");
         for i in 0..b.num_rows() {
-            let key = (source.value(i).to_string(), reference.value(i).to_string(), event.value(i).to_string());
-            let c = self.cells.entry(key).or_default();
+            let key = |e: &str| (source.value(i).to_string(), reference.value(i).to_string(), e.to_string());
+            if let Some(n) = negative.as_ref().filter(|n| n.is_valid(i) && outcome.value(i) == "spurious") {
+                *self
+                    .cells
+                    .entry(key(n.value(i)))
+                    .or_default()
+                    .on_negatives
+                    .entry(event.value(i).into())
+                    .or_default() += 1;
+            }
+            let c = self.cells.entry(key(event.value(i))).or_default();
             match outcome.value(i) {
                 "hit" => {
                     c.hits += 1;
@@ -85,6 +102,10 @@ impl Report {
                 }
                 "spurious" => c.found += 1,
                 "unobserved" => c.unobserved += 1,
+                "negative" => {
+                    c.negatives += 1;
+                    c.negatives_hit += found.is_some_and(|a| a.is_valid(i)) as u64;
+                }
                 _ => c.reference += 1,
             }
         }
@@ -95,7 +116,7 @@ impl Report {
         let mut md = String::from("# Events against the reference\n\n");
         md.push_str("Per event type: reference and found events, precision (found events that match one of the reference), recall (reference events found), matches with start and end both within the tolerance, the mean / largest start and end errors of the matches in seconds, and the reference events whose start or end the source could not observe (a data gap; not scored).\n");
         let mut last = None;
-        for ((source, reference, event), c) in &self.cells {
+        for ((source, reference, event), c) in self.events() {
             if last != Some((source, reference)) {
                 md.push_str(&format!(
                     "\n## `{source}` against `{reference}`\n\n| Event | Reference | Found | Precision | Recall | On time | Start error (mean / max) | End error (mean / max) | Unobserved |\n|---|---|---|---|---|---|---|---|---|\n"
@@ -120,14 +141,49 @@ impl Report {
                 c.unobserved
             ));
         }
+        md.push_str(&self.negatives_markdown());
+        md
+    }
+
+    /// The cells of event types (not of negative manoeuvres).
+    fn events(&self) -> impl Iterator<Item = (&(String, String, String), &Cell)> {
+        self.cells.iter().filter(|(_, c)| c.negatives == 0)
+    }
+
+    /// The negatives' table: per source and manoeuvre, how many, how many with an event on
+    /// them, and those events by type.
+    fn negatives_markdown(&self) -> String {
+        let mut md = String::new();
+        let mut last = None;
+        for ((source, reference, kind), c) in self.cells.iter().filter(|(_, c)| c.negatives > 0) {
+            if last != Some((source, reference)) {
+                md.push_str(&format!(
+                    "\n## Negatives: `{source}` on the manoeuvres of `{reference}` that are no event\n\n| Manoeuvre | Scripted | With an event | Events on them |\n|---|---|---|---|\n"
+                ));
+                last = Some((source, reference));
+            }
+            let on: Vec<String> = c.on_negatives.iter().map(|(e, n)| format!("{e} {n}")).collect();
+            let on = if on.is_empty() { "–".to_string() } else { on.join(", ") };
+            md.push_str(&format!("| {kind} | {} | {} | {on} |\n", c.negatives, c.negatives_hit));
+        }
         md
     }
 
     /// The same numbers as JSON.
     pub fn json(&self) -> serde_json::Value {
-        let rows: Vec<serde_json::Value> = self
+        let negatives: Vec<serde_json::Value> = self
             .cells
             .iter()
+            .filter(|(_, c)| c.negatives > 0)
+            .map(|((source, reference, kind), c)| {
+                json!({
+                    "source": source, "reference": reference, "manoeuvre": kind,
+                    "scripted": c.negatives, "with_an_event": c.negatives_hit, "events_on_them": c.on_negatives,
+                })
+            })
+            .collect();
+        let rows: Vec<serde_json::Value> = self
+            .events()
             .map(|((source, reference, event), c)| {
                 json!({
                     "source": source, "reference": reference, "event": event,
@@ -138,13 +194,12 @@ impl Report {
                 })
             })
             .collect();
-        json!({ "events": rows })
+        json!({ "events": rows, "negatives": negatives })
     }
 
     /// The summary as a batch.
     pub fn batch(&self) -> RecordBatch {
-        let keys: Vec<&(String, String, String)> = self.cells.keys().collect();
-        let cells: Vec<&Cell> = self.cells.values().collect();
+        let (keys, cells): (Vec<&(String, String, String)>, Vec<&Cell>) = self.events().unzip();
         let s = |f: &dyn Fn(&(String, String, String)) -> &str| -> ArrayRef {
             Arc::new(StringArray::from_iter_values(keys.iter().map(|k| f(k))))
         };
@@ -226,7 +281,13 @@ mod tests {
 
     #[test]
     fn precision_recall_and_errors_per_type() {
-        let ev = |e: &str, s: &str, a: i64, b: i64| Ev { event: e.into(), source: s.into(), start: a, end: b };
+        let ev = |e: &str, s: &str, a: i64, b: i64| Ev {
+            event: e.into(),
+            source: s.into(),
+            start: a,
+            end: b,
+            negative: false,
+        };
         let s = 1_000_000_000;
         let truth = [ev("stop", "script", 10 * s, 20 * s), ev("stop", "script", 30 * s, 40 * s)];
         let found = [ev("stop", "gt", 10 * s + s / 5, 21 * s), ev("turn", "gt", 50 * s, 55 * s)];

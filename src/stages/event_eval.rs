@@ -34,7 +34,8 @@ use std::path::PathBuf;
 use std::sync::Arc;
 
 use arrow::array::{
-    Array, ArrayRef, AsArray, BooleanArray, Float64Array, ListArray, RecordBatch, StringArray, TimestampNanosecondArray,
+    Array, ArrayRef, AsArray, BooleanArray, Float64Array, ListArray, RecordBatch, StringArray,
+    TimestampNanosecondArray, UInt32Array,
 };
 use arrow::datatypes::{DataType, TimestampNanosecondType};
 use serde::Deserialize;
@@ -134,7 +135,7 @@ pub fn read_reference(path: &std::path::Path, source: &str) -> Result<RecordBatc
     let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
         .and_then(|b| b.build())
         .map_err(|e| e.to_string())?;
-    let (mut event, mut start, mut end) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut event, mut start, mut end, mut negative) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for b in reader {
         let b = b.map_err(|e| e.to_string())?;
         let col = |n: &str, t: &DataType| {
@@ -143,10 +144,16 @@ pub fn read_reference(path: &std::path::Path, source: &str) -> Result<RecordBatc
         };
         let ts = DataType::Timestamp(arrow::datatypes::TimeUnit::Nanosecond, Some("UTC".into()));
         let (e, s, x) = (col("event", &DataType::Utf8)?, col("start", &ts)?, col("end", &ts)?);
+        // Optional: manoeuvres that are no event of the rules (an S-bend, creeping in a queue).
+        let neg = match b.column_by_name("negative") {
+            Some(_) => Some(col("negative", &DataType::Boolean)?),
+            None => None,
+        };
         for i in 0..b.num_rows() {
             if e.is_null(i) || s.is_null(i) || x.is_null(i) {
                 return Err(format!("row {i} has a null event, start or end"));
             }
+            negative.push(neg.as_ref().is_some_and(|n| n.is_valid(i) && n.as_boolean().value(i)));
             event.push(e.as_string::<i32>().value(i).to_string());
             start.push(s.as_primitive::<TimestampNanosecondType>().value(i));
             end.push(x.as_primitive::<TimestampNanosecondType>().value(i));
@@ -169,6 +176,11 @@ pub fn read_reference(path: &std::path::Path, source: &str) -> Result<RecordBatc
         Arc::new(BooleanArray::from(vec![false; n])),
         Arc::new(BooleanArray::from(vec![false; n])),
         Arc::new(ListArray::new_null(Arc::new(arrow::datatypes::Field::new("item", DataType::Utf8, true)), n)),
+        Arc::new(Float64Array::from(vec![None; n])),
+        Arc::new(UInt32Array::from(vec![0; n])),
+        Arc::new(ListArray::new_null(Arc::new(arrow::datatypes::Field::new("item", DataType::Utf8, true)), n)),
+        Arc::new(Float64Array::from(vec![None; n])),
+        Arc::new(BooleanArray::from(negative)),
     ];
     RecordBatch::try_new(events_schema(), cols).map_err(|e| e.to_string())
 }
@@ -225,6 +237,8 @@ pub struct Ev {
     pub start: i64,
     /// End, ns.
     pub end: i64,
+    /// A manoeuvre that is no event of the rules (a reference's negative).
+    pub negative: bool,
 }
 
 /// The events of an events-table batch.
@@ -232,12 +246,14 @@ pub fn events_of(b: &RecordBatch) -> Vec<Ev> {
     let s = |i: usize| b.column(i).as_string::<i32>().clone();
     let t = |i: usize| b.column(i).as_primitive::<TimestampNanosecondType>().clone();
     let (event, start, end, source) = (s(0), t(1), t(2), s(6));
+    let negative = b.column_by_name("negative").map(|c| c.as_boolean().clone());
     (0..b.num_rows())
         .map(|i| Ev {
             event: event.value(i).into(),
             source: source.value(i).into(),
             start: start.value(i),
             end: end.value(i),
+            negative: negative.as_ref().is_some_and(|n| n.is_valid(i) && n.value(i)),
         })
         .collect()
 }
@@ -257,12 +273,16 @@ pub struct Match {
     pub truth: Option<(i64, i64)>,
     /// Whether the source observed the reference event's start and end.
     pub observed: bool,
+    /// A row of a negative (`truth`; `found` the first event of the source on it, if any), or
+    /// of a spurious event that falls on one: the negative manoeuvre.
+    pub negative: Option<String>,
 }
 
 impl Match {
-    /// `hit`, `spurious`, `missed` or `unobserved`.
+    /// `hit`, `spurious`, `missed`, `unobserved` or `negative` (a row per negative manoeuvre).
     pub fn outcome(&self) -> &'static str {
         match (self.found, self.truth) {
+            _ if self.negative.is_some() && self.truth.is_some() => "negative",
             _ if !self.observed => "unobserved",
             (Some(_), Some(_)) => "hit",
             (Some(_), None) => "spurious",
@@ -282,6 +302,55 @@ fn iou(a: (i64, i64), b: (i64, i64)) -> f64 {
 /// where it could see events: a reference event whose start or end it did not see, and a found
 /// event without a match that overlaps such a reference event (of any type), are `unobserved`.
 pub fn match_events(found: &[Ev], truth: &[Ev], observed: &BTreeMap<String, Vec<(i64, i64)>>) -> Vec<Match> {
+    let reference = truth.first().map_or("reference", |t| t.source.as_str());
+    let (negatives, truth): (Vec<Ev>, Vec<Ev>) = truth.iter().cloned().partition(|t| t.negative);
+    let mut out = match_positives(found, &truth, reference, observed);
+    on_negatives(&mut out, found, &negatives, reference);
+    out.sort_by_key(|m| (m.source.clone(), m.truth.or(m.found), m.event.clone()));
+    out
+}
+
+/// The negatives' rows: per source of the found events, a row per negative manoeuvre (with the
+/// first found event on it), and the spurious events that fall on one marked with it.
+fn on_negatives(out: &mut Vec<Match>, found: &[Ev], negatives: &[Ev], reference: &str) {
+    let on = |a: (i64, i64), n: &Ev| a.0 < n.end && n.start < a.1;
+    for m in out.iter_mut().filter(|m| m.truth.is_none() && m.observed) {
+        let f = m.found.expect("a spurious row has its found event");
+        m.negative = negatives.iter().find(|n| on(f, n)).map(|n| n.event.clone());
+    }
+    // The spurious events on each (an event of the reference overlapping one, such as the stop
+    // a creep is part of, is no false alarm).
+    let spurious: Vec<(String, (i64, i64))> =
+        out.iter().filter(|m| m.negative.is_some()).map(|m| (m.source.clone(), m.found.expect("found"))).collect();
+    let mut sources: Vec<&str> = found.iter().map(|e| e.source.as_str()).collect();
+    sources.sort();
+    sources.dedup();
+    for source in sources {
+        for n in negatives {
+            let first = spurious.iter().filter(|(s, f)| s == source && on(*f, n)).map(|(_, f)| *f).min();
+            out.push(Match {
+                event: n.event.clone(),
+                source: source.into(),
+                reference: reference.into(),
+                found: first,
+                truth: Some((n.start, n.end)),
+                observed: true,
+                negative: Some(n.event.clone()),
+            });
+        }
+    }
+}
+
+/// The share of a reference event its source must have observed for the event to be scored.
+pub const SEEN_SHARE: f64 = 0.75;
+
+/// The matches of the reference events that are events (not negatives).
+fn match_positives(
+    found: &[Ev],
+    truth: &[Ev],
+    reference: &str,
+    observed: &BTreeMap<String, Vec<(i64, i64)>>,
+) -> Vec<Match> {
     // (source, type) -> (found spans, reference spans).
     type Spans = Vec<(i64, i64)>;
     let mut groups: BTreeMap<(&str, &str), (Spans, Spans)> = BTreeMap::new();
@@ -292,10 +361,13 @@ pub fn match_events(found: &[Ev], truth: &[Ev], observed: &BTreeMap<String, Vec<
         s.dedup();
         s
     };
-    // Whether `source` saw both the start and the end of a reference event.
+    // Whether `source` saw the start and the end of a reference event, and at least
+    // [`SEEN_SHARE`] of it (a dropout over a hard brake's braking hides the brake).
     let seen = |source: &str, (a, b): (i64, i64)| {
-        let at = |t: i64| observed.get(source).is_some_and(|v| v.iter().any(|s| s.0 <= t && t <= s.1));
-        at(a) && at(b)
+        let spans = observed.get(source).map_or(&[][..], |v| v.as_slice());
+        let at = |t: i64| spans.iter().any(|s| s.0 <= t && t <= s.1);
+        let covered: i64 = spans.iter().map(|s| (s.1.min(b) - s.0.max(a)).max(0)).sum();
+        at(a) && at(b) && covered as f64 >= SEEN_SHARE * (b - a) as f64
     };
     for f in found {
         groups.entry((&f.source, &f.event)).or_default().0.push((f.start, f.end));
@@ -305,7 +377,6 @@ pub fn match_events(found: &[Ev], truth: &[Ev], observed: &BTreeMap<String, Vec<
             groups.entry((s, &t.event)).or_default().1.push((t.start, t.end));
         }
     }
-    let reference = truth.first().map_or("reference", |t| t.source.as_str());
     let mut out = Vec::new();
     for ((source, event), (f, t)) in groups {
         let mut pairs: Vec<(f64, usize, usize)> = Vec::new();
@@ -325,6 +396,7 @@ pub fn match_events(found: &[Ev], truth: &[Ev], observed: &BTreeMap<String, Vec<
             found,
             truth,
             observed: truth.is_none_or(|t| seen(source, t)),
+            negative: None,
         };
         for (_, i, j) in pairs {
             if !fu[i] && !tu[j] {
@@ -341,7 +413,6 @@ pub fn match_events(found: &[Ev], truth: &[Ev], observed: &BTreeMap<String, Vec<
         );
         out.extend(t.iter().zip(&tu).filter(|(_, u)| !**u).map(|(b, _)| row(None, Some(*b))));
     }
-    out.sort_by_key(|m| (m.source.clone(), m.truth.or(m.found), m.event.clone()));
     out
 }
 
@@ -370,6 +441,7 @@ pub fn matches_batch(rows: &[Match], tolerance_ns: i64) -> RecordBatch {
         err(&|x| x.1),
         Arc::new(rows.iter().map(|m| Some(iou(m.found?, m.truth?))).collect::<Float64Array>()),
         Arc::new(rows.iter().map(on_time).collect::<BooleanArray>()),
+        Arc::new(rows.iter().map(|m| m.negative.as_deref()).collect::<StringArray>()),
     ];
     RecordBatch::try_new(event_matches_schema(), cols).expect("matches schema")
 }
@@ -417,7 +489,7 @@ mod tests {
     use super::*;
 
     fn ev(event: &str, source: &str, start: i64, end: i64) -> Ev {
-        Ev { event: event.into(), source: source.into(), start, end }
+        Ev { event: event.into(), source: source.into(), start, end, negative: false }
     }
 
     #[test]

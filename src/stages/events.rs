@@ -49,7 +49,7 @@ use std::sync::Arc;
 
 use arrow::array::{
     Array, ArrayRef, AsArray, BooleanArray, Float64Array, ListBuilder, RecordBatch, StringArray, StringBuilder,
-    TimestampNanosecondArray,
+    TimestampNanosecondArray, UInt32Array,
 };
 use arrow::datatypes::{DataType, Float64Type, Int64Type, SchemaRef, TimeUnit, TimestampNanosecondType};
 use serde::{Deserialize, Serialize};
@@ -57,7 +57,7 @@ use serde::{Deserialize, Serialize};
 use super::StageKind;
 use crate::config::yaml::{Node, Pos};
 use crate::config::{Ctx, Problems, stage_config};
-use crate::events::{Found, PeakBy, Resampler, Rule, RuleSet, Samples, Signal, digest};
+use crate::events::{Exclusive, Found, PeakBy, Resampler, Rule, RuleSet, Samples, Signal, digest};
 use crate::expr::{self, Ty};
 pub use crate::schema::{event_spans_schema, events_schema};
 use crate::stage::{DriveCtx, InputSlot, Instance, Issue, Operator, Out, Port, Reason, Stage, WorkerCtx};
@@ -99,6 +99,9 @@ struct EventsSpec {
     /// The rules, one event type each.
     #[serde(default)]
     rules: Vec<RuleSpec>,
+    /// Groups of event types that cannot hold at once, by name: where their events overlap, the one with the highest `score` stays.
+    #[serde(default)]
+    exclusive: BTreeMap<String, Vec<String>>,
 }
 
 fn default_segment_gap_s() -> f64 {
@@ -111,6 +114,7 @@ struct RuleSetSpec {
     rate_hz: f64,
     derive: Vec<(String, String)>,
     rules: Vec<RuleSpec>,
+    exclusive: BTreeMap<String, Vec<String>>,
 }
 
 #[derive(Debug, Clone, Deserialize, Serialize, schemars::JsonSchema)]
@@ -147,6 +151,12 @@ struct RuleSpec {
     /// The event is dropped where it overlaps one of these events.
     #[serde(default)]
     unless: Vec<String>,
+    /// A condition over the whole event (signals through `event_min`, `event_max`, `event_mean`, `event_integral`): events where it does not hold are dropped.
+    #[serde(default)]
+    keep_if: Option<String>,
+    /// A number over the whole event (as `keep_if`): how well it explains the signals; the highest wins within an exclusive group.
+    #[serde(default)]
+    score: Option<String>,
 }
 
 /// The stage of another file that `rules_from` names, with that file; `Some(None)` where the
@@ -154,8 +164,8 @@ struct RuleSpec {
 fn rule_set_node(node: &Node, spec: &EventsSpec, ctx: &mut Ctx<'_>) -> Option<Option<(Node, std::path::PathBuf)>> {
     let Some(from) = &spec.rules_from else { return Some(None) };
     let pos = super::pos_of(node, "rules_from");
-    if spec.rate_hz.is_some() || !spec.derive.is_empty() || !spec.rules.is_empty() {
-        ctx.problems.at(pos, "give either `rules_from` or `rate_hz`, `derive` and `rules`, not both");
+    if spec.rate_hz.is_some() || !spec.derive.is_empty() || !spec.rules.is_empty() || !spec.exclusive.is_empty() {
+        ctx.problems.at(pos, "give either `rules_from` or `rate_hz`, `derive`, `rules` and `exclusive`, not both");
         return None;
     }
     let (file, id) = match from.split_once('#') {
@@ -211,6 +221,11 @@ impl Names {
     fn compile(&self, text: &str) -> Result<expr::Expr, expr::ExprError> {
         let known: Vec<&str> = self.types.iter().map(|(n, _)| n.as_str()).collect();
         expr::compile(text, &|n| self.ty(n), &known)
+    }
+
+    fn compile_over_events(&self, text: &str) -> Result<expr::Expr, expr::ExprError> {
+        let known: Vec<&str> = self.types.iter().map(|(n, _)| n.as_str()).collect();
+        expr::compile_over_events(text, &|n| self.ty(n), &known)
     }
 }
 
@@ -283,34 +298,58 @@ fn compile_rules(
             }
         }
     }
-    let set = RuleSet { derive, rules, period_s: 1.0 / rate_hz };
+    let exclusive = exclusive_groups(rs, spec, &events, problems);
+    ok &= exclusive.is_some();
+    let set = RuleSet { derive, rules, exclusive: exclusive.unwrap_or_default(), period_s: 1.0 / rate_hz };
     let order = order.into_iter().map(|(_, n)| (n.clone(), spec.derive[&n].clone())).collect();
-    ok.then(|| (set, RuleSetSpec { rate_hz, derive: order, rules: spec.rules.clone() }))
+    let exclusive = spec.exclusive.clone();
+    ok.then(|| (set, RuleSetSpec { rate_hz, derive: order, rules: spec.rules.clone(), exclusive }))
+}
+
+/// The exclusive groups: each of two or more event types that rules find; `None` on a problem
+/// (recorded).
+fn exclusive_groups(rs: &Node, spec: &EventsSpec, events: &[&str], problems: &mut Problems) -> Option<Vec<Exclusive>> {
+    let node = rs.get("exclusive").map(|(_, v)| v);
+    let mut ok = true;
+    for (name, members) in &spec.exclusive {
+        let pos = node.and_then(|n| n.get(name)).map_or_else(|| super::pos_of(rs, "exclusive"), |(_, v)| v.pos);
+        if members.len() < 2 {
+            problems.at(pos, format!("exclusive group `{name}` needs two or more event types"));
+            ok = false;
+        }
+        for m in members {
+            if !events.contains(&m.as_str()) {
+                problems.at(pos, crate::config::unknown(m, &format!("event in exclusive group `{name}`"), events));
+                ok = false;
+            }
+        }
+    }
+    let groups = spec.exclusive.iter().map(|(name, events)| Exclusive { name: name.clone(), events: events.clone() });
+    ok.then(|| groups.collect())
 }
 
 fn compile_rule(r: &RuleSpec, node: &Node, names: &Names, problems: &mut Problems) -> Option<Rule> {
     let mut ok = true;
+    // An expression of `key`: over instants, or over the whole event (`keep_if`, `score`).
     let mut one = |key: &str, text: &str, want: Ty| -> Option<expr::Expr> {
         let pos = super::pos_of(node, key);
-        match names.compile(text) {
-            Ok(e) if e.ty() == want => Some(e),
-            Ok(e) => {
-                problems
-                    .at(pos, format!("rule `{}`, `{key}`: `{text}` is {}, where {want} is needed", r.event, e.ty()));
-                ok = false;
-                None
-            }
-            Err(e) => {
-                problems.at(pos, format!("rule `{}`, `{key}`: {e}", r.event));
-                ok = false;
-                None
-            }
-        }
+        let compiled =
+            if matches!(key, "keep_if" | "score") { names.compile_over_events(text) } else { names.compile(text) };
+        let what = match compiled {
+            Ok(e) if e.ty() == want => return Some(e),
+            Ok(e) => format!("`{text}` is {}, where {want} is needed", e.ty()),
+            Err(e) => e.to_string(),
+        };
+        problems.at(pos, format!("rule `{}`, `{key}`: {what}", r.event));
+        ok = false;
+        None
     };
     let enter = one("enter", &r.enter, Ty::Bool);
     let exit = r.exit.as_ref().map(|t| one("exit", t, Ty::Bool));
     let start_while = r.start_while.as_ref().map(|t| one("start_while", t, Ty::Bool));
     let ends_with = r.ends_with.as_ref().map(|t| one("ends_with", t, Ty::Bool));
+    let keep_if = r.keep_if.as_ref().map(|t| one("keep_if", t, Ty::Bool));
+    let score = r.score.as_ref().map(|t| one("score", t, Ty::Number));
     let peak = match &r.peak {
         Some(t) => one("peak", t, Ty::Number),
         // The first number the enter condition reads.
@@ -342,6 +381,8 @@ fn compile_rule(r: &RuleSpec, node: &Node, names: &Names, problems: &mut Problem
         peak,
         peak_by: r.peak_by,
         unless: r.unless.clone(),
+        keep_if: keep_if.flatten(),
+        score: score.flatten(),
     })
 }
 
@@ -377,9 +418,17 @@ fn parse(node: &Node, ctx: &mut Ctx<'_>, inputs: &[&Port]) -> Option<Arc<dyn Sta
     let derived: Vec<&str> = set.derive.iter().map(|(n, _)| n.as_str()).collect();
     let mut used: Vec<String> = Vec::new();
     let exprs = set.derive.iter().map(|(_, e)| e).chain(set.rules.iter().flat_map(|r| {
-        [Some(&r.enter), r.exit.as_ref(), r.start_while.as_ref(), r.ends_with.as_ref(), r.peak.as_ref()]
-            .into_iter()
-            .flatten()
+        [
+            Some(&r.enter),
+            r.exit.as_ref(),
+            r.start_while.as_ref(),
+            r.ends_with.as_ref(),
+            r.peak.as_ref(),
+            r.keep_if.as_ref(),
+            r.score.as_ref(),
+        ]
+        .into_iter()
+        .flatten()
     }));
     for e in exprs {
         for c in e.columns() {
@@ -554,6 +603,13 @@ impl EventsOp {
         let ts = |f: &dyn Fn(&Found) -> i64| -> ArrayRef {
             Arc::new(TimestampNanosecondArray::from_iter_values(found.iter().map(f)).with_timezone("UTC"))
         };
+        let mut suppressed = ListBuilder::new(StringBuilder::new());
+        for f in found {
+            for (rule, _) in &f.suppressed {
+                suppressed.values().append_value(&rules[*rule].event);
+            }
+            suppressed.append(true);
+        }
         let mut list = ListBuilder::new(StringBuilder::new());
         for f in found {
             if self.layout.clip {
@@ -577,6 +633,16 @@ impl EventsOp {
             Arc::new(BooleanArray::from(found.iter().map(|f| f.open_start).collect::<Vec<_>>())),
             Arc::new(BooleanArray::from(found.iter().map(|f| f.open_end).collect::<Vec<_>>())),
             Arc::new(list.finish()),
+            Arc::new(found.iter().map(|f| f.score).collect::<Float64Array>()),
+            Arc::new(UInt32Array::from_iter_values(found.iter().map(|f| f.suppressed.len() as u32))),
+            Arc::new(suppressed.finish()),
+            Arc::new(
+                found
+                    .iter()
+                    .map(|f| f.suppressed.iter().filter_map(|s| s.1).reduce(f64::max))
+                    .collect::<Float64Array>(),
+            ),
+            Arc::new(BooleanArray::from(vec![false; n])),
         ];
         match RecordBatch::try_new(events_schema(), cols) {
             Ok(b) => out.batch(0, b),

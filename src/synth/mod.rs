@@ -77,6 +77,13 @@ pub enum Script {
     /// drawn from the seed (colours, lane markings, roadside posts): data to learn from, where
     /// a model cannot score by recognising the drive.
     Varied,
+    /// Town driving at 25 to 55 km/h: junction turns at 10 to 25 km/h, lane changes at 40 to
+    /// 55 km/h, stops at lights with creeping in the queue, and the manoeuvres that are no
+    /// event of the default rules (negatives in `events.parquet`): S-bends at 3 to 40 km/h,
+    /// the slow bends of a parking manoeuvre, creeping at 1 to 1.8 km/h.
+    Urban,
+    /// Highway drives and urban drives in turn (the first highway).
+    Mixed,
 }
 
 impl Default for SynthConfig {
@@ -170,16 +177,25 @@ impl Rng {
     }
 }
 
-/// A scripted event of a drive.
+/// A scripted event of a drive, or a manoeuvre that is none (a negative).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Event {
-    /// `stop`, `hard_brake`, `left_turn`, `right_turn`, `lane_change_left`, `lane_change_right`,
-    /// `lead_appears`, `lead_closes_in`, `overtake`, `lead_disappears`.
+    /// `stop`, `start`, `hard_brake`, `left_turn`, `right_turn`, `lane_change_left`,
+    /// `lane_change_right`, `lead_appears`, `lead_closes_in`, `overtake`, `lead_disappears`; of
+    /// a negative `s_bend`, `parking` or `creep`.
     pub kind: &'static str,
     /// Start, seconds from the drive start.
     pub start_s: f64,
     /// End, seconds from the drive start.
     pub end_s: f64,
+    /// A manoeuvre during which no event of the default rules holds.
+    pub negative: bool,
+}
+
+impl Event {
+    fn new(kind: &'static str, start_s: f64, end_s: f64) -> Self {
+        Self { kind, start_s, end_s, negative: false }
+    }
 }
 
 /// The true kinematics at one instant.
@@ -205,8 +221,11 @@ pub struct Trajectory {
     cruise_kmh: f64,
     /// Knots `(s, km/h)` of a speed that varies (smoothstep between them); empty: `cruise_kmh`.
     profile: Vec<(f64, f64)>,
-    /// Gentle curves between the events, `(start s, end s, peak deg/s)`: not events.
+    /// Gentle curves between the events, `(start s, end s, peak deg/s)`: not events. (Of an
+    /// urban drive, every yaw lobe.)
     curves: Vec<(f64, f64, f64)>,
+    /// The speed and yaw rate come from `profile` and `curves` alone, not from the events.
+    urban: bool,
 }
 
 fn smooth(x: f64) -> f64 {
@@ -233,27 +252,52 @@ impl Trajectory {
             let end = (t + len).min(seconds - 1.0);
             if kind == "lead" {
                 let q = (end - t) / 4.0;
-                events.push(Event { kind: "lead_appears", start_s: t, end_s: t + q });
-                events.push(Event { kind: "lead_closes_in", start_s: t + q, end_s: t + 2.0 * q });
-                events.push(Event { kind: "overtake", start_s: t + 2.0 * q, end_s: t + 3.0 * q });
-                events.push(Event { kind: "lead_disappears", start_s: t + 3.0 * q, end_s: end });
+                events.push(Event::new("lead_appears", t, t + q));
+                events.push(Event::new("lead_closes_in", t + q, t + 2.0 * q));
+                events.push(Event::new("overtake", t + 2.0 * q, t + 3.0 * q));
+                events.push(Event::new("lead_disappears", t + 3.0 * q, end));
             } else {
-                events.push(Event { kind, start_s: t, end_s: end });
+                events.push(Event::new(kind, t, end));
+                if kind == "stop" {
+                    // Pulling away: the last 35 % of the stop (see `at`).
+                    events.push(Event::new("start", t + 0.65 * (end - t), end));
+                }
             }
             t = end + rng.range(2.0, 6.0);
         }
-        Self { seconds, events, cruise_kmh: rng.range(70.0, 110.0), profile: Vec::new(), curves: Vec::new() }
+        let cruise_kmh = rng.range(70.0, 110.0);
+        Self { seconds, events, cruise_kmh, profile: Vec::new(), curves: Vec::new(), urban: false }
+    }
+
+    /// A town drive of `seconds` (see [`Script::Urban`]).
+    pub fn urban(seconds: f64, rng: &mut Rng) -> Self {
+        let mut town = Town::new(rng.range(25.0, 50.0));
+        town.hold(rng.range(3.0, 8.0));
+        // Every manoeuvre ends within 40 s.
+        while town.t < seconds - 40.0 {
+            match rng.next_u64() % 6 {
+                0 => town.junction_turn(rng),
+                1 => town.lane_change(rng),
+                2 => town.stop(rng, false),
+                3 => town.stop(rng, true),
+                4 => town.bends(rng, "s_bend", (3.0, 40.0), 2..4, (18.0, 28.0), (2.5, 4.5)),
+                _ => town.bends(rng, "parking", (3.0, 15.0), 2..5, (5.0, 15.0), (1.5, 3.0)),
+            }
+            town.hold(rng.range(2.0, 6.0));
+            if rng.f64() < 0.5 {
+                town.go(rng.range(25.0, 55.0), rng.range(0.8, 1.6));
+                town.hold(rng.range(1.0, 3.0));
+            }
+        }
+        town.hold(seconds - town.t + 1.0);
+        town.events.sort_by(|a, b| a.start_s.total_cmp(&b.start_s));
+        Self { seconds, events: town.events, cruise_kmh: 0.0, profile: town.profile, curves: town.curves, urban: true }
     }
 
     /// Straight on at one speed for `seconds`: no events.
     pub fn cruise(seconds: f64, rng: &mut Rng) -> Self {
-        Self {
-            seconds,
-            events: Vec::new(),
-            cruise_kmh: rng.range(70.0, 110.0),
-            profile: Vec::new(),
-            curves: Vec::new(),
-        }
+        let cruise_kmh = rng.range(70.0, 110.0);
+        Self { seconds, events: Vec::new(), cruise_kmh, profile: Vec::new(), curves: Vec::new(), urban: false }
     }
 
     /// The events of [`Self::new`] over a speed that varies within the drive, with gentle
@@ -306,7 +350,7 @@ impl Trajectory {
             }
         }
         let mut lead = None;
-        for e in &self.events {
+        for e in self.events.iter().filter(|_| !self.urban) {
             if t < e.start_s || t > e.end_s {
                 continue;
             }
@@ -332,6 +376,119 @@ impl Trajectory {
             lead_distance_m: lead.map(|l| l.0),
             lead_rel_speed_kmh: lead.map(|l| l.1),
         }
+    }
+}
+
+/// An urban script as it is written: the time so far, the speed there, and the knots, yaw
+/// lobes and events of the manoeuvres.
+struct Town {
+    t: f64,
+    v: f64,
+    profile: Vec<(f64, f64)>,
+    curves: Vec<(f64, f64, f64)>,
+    events: Vec<Event>,
+}
+
+impl Town {
+    fn new(v: f64) -> Self {
+        Self { t: 0.0, v, profile: vec![(0.0, v)], curves: Vec::new(), events: Vec::new() }
+    }
+
+    /// Holds the speed for `s` seconds.
+    fn hold(&mut self, s: f64) {
+        self.t += s;
+        self.profile.push((self.t, self.v));
+    }
+
+    /// Goes to `v` km/h at `accel` m/s^2 on average (at least 1.5 s): smoothstep, which peaks
+    /// at 1.5 times that (under 1.6 on average, no braking but a stop's is a hard brake's
+    /// 2.7 m/s^2).
+    fn go(&mut self, v: f64, accel: f64) {
+        self.t += ((v - self.v).abs() / 3.6 / accel).max(1.5);
+        self.v = v;
+        self.profile.push((self.t, v));
+    }
+
+    /// A yaw lobe (half a sine) from now, of `s` seconds, turning by `deg` (negative: left).
+    fn lobe(&mut self, s: f64, deg: f64) {
+        self.curves.push((self.t, self.t + s, deg * std::f64::consts::PI / (2.0 * s)));
+        self.hold(s);
+    }
+
+    fn event(&mut self, kind: &'static str, start_s: f64, negative: bool) {
+        self.events.push(Event { kind, start_s, end_s: self.t, negative });
+    }
+
+    /// Slows to 10 to 25 km/h and turns by 60 to 95 degrees over 5 to 9 s.
+    fn junction_turn(&mut self, rng: &mut Rng) {
+        self.go(rng.range(10.0, 25.0), rng.range(0.8, 1.6));
+        self.hold(0.5);
+        let left = rng.f64() < 0.5;
+        let (start, s, deg) = (self.t, rng.range(5.0, 9.0), rng.range(60.0, 95.0));
+        self.lobe(s, if left { -deg } else { deg });
+        self.event(if left { "left_turn" } else { "right_turn" }, start, false);
+        self.hold(0.5);
+        self.go(rng.range(30.0, 50.0), rng.range(0.8, 1.6));
+    }
+
+    /// At 40 to 55 km/h, 3.5 m to one side over 4 to 5.5 s: two opposite lobes whose sizes
+    /// that displacement and the speed give.
+    fn lane_change(&mut self, rng: &mut Rng) {
+        self.go(rng.range(40.0, 55.0), rng.range(0.8, 1.6));
+        self.hold(1.0);
+        let left = rng.f64() < 0.5;
+        let s = rng.range(4.0, 5.5);
+        // A yaw rate A sin(2 pi t / s) moves the car sideways by v A s^2 / (2 pi).
+        let amp = (2.0 * std::f64::consts::PI * 3.5 / (self.v / 3.6 * s * s)).to_degrees();
+        let deg = amp * s / std::f64::consts::PI;
+        let start = self.t;
+        let sign = if left { -1.0 } else { 1.0 };
+        self.lobe(s / 2.0, sign * deg);
+        self.lobe(s / 2.0, -sign * deg);
+        self.event(if left { "lane_change_left" } else { "lane_change_right" }, start, false);
+    }
+
+    /// Brakes to rest at 1.5 to 3 m/s^2, waits, in a queue creeping up to 1 to 1.8 km/h one to
+    /// three times (negatives: no start), and pulls away at 1.5 to 2.5 m/s^2.
+    fn stop(&mut self, rng: &mut Rng, queue: bool) {
+        let start = self.t;
+        self.go(0.0, rng.range(1.5, 3.0));
+        self.hold(rng.range(2.5, 6.0));
+        for _ in 0..if queue { 1 + rng.next_u64() % 3 } else { 0 } {
+            let creep = self.t;
+            self.go(rng.range(1.0, 1.8), 1.0);
+            self.go(0.0, 1.0);
+            self.event("creep", creep, true);
+            self.hold(rng.range(1.5, 3.0));
+        }
+        let away = self.t;
+        self.go(rng.range(30.0, 50.0), rng.range(1.5, 2.5));
+        self.event("stop", start, false);
+        self.event("start", away, false);
+    }
+
+    /// At a speed in `kmh`, `lobes` alternating bends of `deg` degrees over `secs` seconds
+    /// each: a negative named `kind`.
+    fn bends(
+        &mut self,
+        rng: &mut Rng,
+        kind: &'static str,
+        kmh: (f64, f64),
+        lobes: std::ops::Range<u64>,
+        deg: (f64, f64),
+        secs: (f64, f64),
+    ) {
+        self.go(rng.range(kmh.0, kmh.1), rng.range(0.8, 1.6));
+        self.hold(0.5);
+        let start = self.t;
+        let mut sign = if rng.f64() < 0.5 { -1.0 } else { 1.0 };
+        for _ in 0..lobes.start + rng.next_u64() % (lobes.end - lobes.start) {
+            let (s, d) = (rng.range(secs.0, secs.1), rng.range(deg.0, deg.1));
+            self.lobe(s, sign * d);
+            sign = -sign;
+        }
+        self.event(kind, start, true);
+        self.hold(0.5);
     }
 }
 
@@ -398,8 +555,10 @@ pub fn generate(out: &Path, cfg: &SynthConfig) -> Result<Vec<PathBuf>, SynthErro
         let seconds = cfg.minutes * 60.0;
         let traj = match cfg.script {
             Script::Highway => Trajectory::new(seconds, &mut rng),
+            Script::Mixed if d % 2 == 0 => Trajectory::new(seconds, &mut rng),
             Script::Cruise => Trajectory::cruise(seconds, &mut rng),
             Script::Varied => Trajectory::varied(seconds, &mut rng),
+            Script::Urban | Script::Mixed => Trajectory::urban(seconds, &mut rng),
         };
         let scenery = match cfg.script {
             Script::Varied => render::Scenery::drawn(&mut rng),
@@ -687,12 +846,14 @@ fn write_truth(dir: &Path, traj: &Trajectory, t0_ns: i64) -> Result<(), SynthErr
         Field::new("event", DataType::Utf8, false),
         Field::new("start", time_type(), false),
         Field::new("end", time_type(), false),
+        Field::new("negative", DataType::Boolean, false),
     ]));
     let ns = |s: f64| t0_ns + (s * 1e9).round() as i64;
     let cols: Vec<ArrayRef> = vec![
         Arc::new(StringArray::from_iter_values(ev.iter().map(|e| e.kind))),
         Arc::new(TimestampNanosecondArray::from_iter_values(ev.iter().map(|e| ns(e.start_s))).with_timezone("UTC")),
         Arc::new(TimestampNanosecondArray::from_iter_values(ev.iter().map(|e| ns(e.end_s))).with_timezone("UTC")),
+        Arc::new(BooleanArray::from(ev.iter().map(|e| e.negative).collect::<Vec<_>>())),
     ];
     write_parquet(&dir.join("events.parquet"), RecordBatch::try_new(schema, cols).expect("events schema"))
 }

@@ -54,8 +54,15 @@ fn shipped_pipelines_validate() {
             let mut cmd = dashflow();
             // synth_drives.yaml reads drives made by `dashflow synth`: make a small one.
             let tmp = tempfile::tempdir().unwrap();
-            if ["synth_drives.yaml", "dataset.yaml", "bench.yaml", "bench_trained.yaml", "events.yaml"]
-                .contains(&name.as_str())
+            if [
+                "synth_drives.yaml",
+                "dataset.yaml",
+                "bench.yaml",
+                "bench_trained.yaml",
+                "events.yaml",
+                "events_v1.yaml",
+            ]
+            .contains(&name.as_str())
             {
                 let drives = tmp.path().join("drives");
                 let video = dashflow::synth::VideoSpec { width: 160, height: 96, fps: 10, file_seconds: 5 };
