@@ -686,4 +686,103 @@ mod tests {
         assert_eq!(digest("abc"), digest("abc"));
         assert_ne!(digest("abc"), digest("abd"));
     }
+
+    /// A rule set over one signal `yaw` (deg/s) with `rules` as (event, enter, keep_if, score)
+    /// and one exclusive group of all of them.
+    fn yaw_rules(rules: &[(&str, &str, Option<&str>, &str)]) -> RuleSet {
+        let cols = |n: &str| (n == "yaw").then_some(Ty::Number);
+        let c = |t: &str| crate::expr::compile(t, &cols, &["yaw"]).unwrap();
+        let over = |t: &str| crate::expr::compile_over_events(t, &cols, &["yaw"]).unwrap();
+        RuleSet {
+            derive: vec![],
+            rules: rules
+                .iter()
+                .map(|(event, enter, keep, score)| Rule {
+                    event: event.to_string(),
+                    enter: c(enter),
+                    exit: None,
+                    start_while: None,
+                    ends_with: None,
+                    enter_for_s: 0.0,
+                    min_duration_s: 0.0,
+                    merge_gap_s: 0.0,
+                    peak: Some(c("yaw")),
+                    peak_by: PeakBy::Abs,
+                    unless: vec![],
+                    keep_if: keep.map(over),
+                    score: Some(over(score)),
+                })
+                .collect(),
+            exclusive: vec![Exclusive { name: "heading".into(), events: rules.iter().map(|r| r.0.into()).collect() }],
+            period_s: 0.1,
+        }
+    }
+
+    fn yaw_segment(yaw: &[f64]) -> Vec<Segment> {
+        let mut s = Samples::new(1);
+        for (i, y) in yaw.iter().enumerate() {
+            s.t.push(i as i64 * 100_000_000);
+            s.values[0].push(Some(*y));
+        }
+        let signals = [Signal { name: "yaw".into(), ty: Ty::Number, only_while: None }];
+        let r = Resampler { period_ns: 100_000_000, gap_periods: 5.0, max_gap_ns: None, segment_gap_ns: 1_000_000_000 };
+        r.segments(&s, &signals)
+    }
+
+    #[test]
+    fn overlapping_events_of_an_exclusive_group_leave_the_best_scored_one() {
+        // Left 2 s at -10 deg/s (20 degrees), right 1 s at +10 (10 degrees), then left 1 s again.
+        let yaw: Vec<f64> = (0..60)
+            .map(|i| match i {
+                10..30 | 40..50 => -10.0,
+                30..40 => 10.0,
+                _ => 0.0,
+            })
+            .collect();
+        // `left` holds while the yaw is under 0; `wiggle` over the whole pulse.
+        let set = yaw_rules(&[
+            ("left", "yaw < 0", None, "abs(event_integral(yaw))"),
+            ("wiggle", "abs(yaw) > 5", None, "event_integral(abs(yaw)) / 2"),
+            ("right", "yaw > 0", None, "abs(event_integral(yaw))"),
+        ]);
+        let found = set.detect(&yaw_segment(&yaw)).unwrap();
+        let names = |f: &[Found]| f.iter().map(|f| (set.rules[f.rule].event.as_str(), f.start / 100_000_000)).collect::<Vec<_>>();
+        // The wiggle (score 20) overlaps all three: the first left (19: its end instant, the
+        // first where it no longer holds, is the right's first), the right (9) and the second
+        // left (10).
+        assert_eq!(names(&found), [("wiggle", 10)], "{found:?}");
+        let w = &found[0];
+        assert_eq!(w.score, Some(20.0));
+        let lost: Vec<(&str, Option<f64>)> = w.suppressed.iter().map(|(r, s)| (set.rules[*r].event.as_str(), *s)).collect();
+        assert_eq!(lost.len(), 3, "{lost:?}");
+        assert!(lost.contains(&("left", Some(19.0))) && lost.contains(&("right", Some(9.0))), "{lost:?}");
+        // Without the wiggle, left and right do not overlap: all three stay, nothing suppressed.
+        let set = yaw_rules(&[
+            ("left", "yaw < 0", None, "abs(event_integral(yaw))"),
+            ("right", "yaw > 0", None, "abs(event_integral(yaw))"),
+        ]);
+        let mut found = set.detect(&yaw_segment(&yaw)).unwrap();
+        found.sort_by_key(|f| f.start);
+        let names: Vec<(&str, i64)> = found.iter().map(|f| (set.rules[f.rule].event.as_str(), f.start / 100_000_000)).collect();
+        assert_eq!(names, [("left", 10), ("right", 30), ("left", 40)]);
+        assert!(found.iter().all(|f| f.suppressed.is_empty()));
+    }
+
+    #[test]
+    fn keep_if_judges_each_event_as_a_whole() {
+        // Two left lobes: 20 degrees, then 5.
+        let yaw: Vec<f64> = (0..60)
+            .map(|i| match i {
+                10..30 => -10.0,
+                40..45 => -10.0,
+                _ => 0.0,
+            })
+            .collect();
+        let set = yaw_rules(&[("turn", "yaw < 0", Some("event_integral(yaw) <= -15"), "abs(event_integral(yaw))")]);
+        let found = set.detect(&yaw_segment(&yaw)).unwrap();
+        assert_eq!(found.len(), 1, "{found:?}");
+        assert_eq!((found[0].start, found[0].end), (1_000_000_000, 3_000_000_000));
+        // The event's instants run to its end instant (the first where `exit` holds): 21 of them.
+        assert_eq!(found[0].score, Some(20.0));
+    }
 }

@@ -523,6 +523,43 @@ mod tests {
     }
 
     #[test]
+    fn negatives_count_the_false_alarms_on_them_and_a_mostly_unseen_event_is_not_scored() {
+        let s = 1_000_000_000;
+        let neg = |e: &str, a: i64, b: i64| Ev { negative: true, ..ev(e, "script", a * s, b * s) };
+        let truth = [
+            ev("stop", "script", 10 * s, 30 * s),
+            neg("creep", 15, 18),
+            neg("s_bend", 40, 50),
+            neg("parking", 60, 70),
+            // Seen at its start and end, but a gap over 20 % of it.
+            ev("hard_brake", "script", 80 * s, 90 * s),
+        ];
+        // The stop overlaps the creep (no false alarm: it is in the reference); a start on
+        // the creep and a lane change on the S-bend are.
+        let found = [
+            ev("stop", "gt", 10 * s, 30 * s),
+            ev("start", "gt", 16 * s, 17 * s),
+            ev("lane_change_left", "gt", 42 * s, 45 * s),
+        ];
+        let observed = BTreeMap::from([("gt".to_string(), vec![(0, 83 * s), (86 * s, 100 * s)])]);
+        let rows = match_events(&found, &truth, &observed);
+        let by = |o: &str| rows.iter().filter(|m| m.outcome() == o).map(|m| (m.event.as_str(), m.negative.as_deref())).collect::<Vec<_>>();
+        assert_eq!(by("hit"), [("stop", None)]);
+        assert_eq!(by("spurious"), [("start", Some("creep")), ("lane_change_left", Some("s_bend"))]);
+        assert_eq!(by("negative"), [("creep", Some("creep")), ("s_bend", Some("s_bend")), ("parking", Some("parking"))]);
+        let hit = |k: &str| rows.iter().find(|m| m.outcome() == "negative" && m.event == k).unwrap().found;
+        assert_eq!((hit("creep"), hit("s_bend"), hit("parking")), (Some((16 * s, 17 * s)), Some((42 * s, 45 * s)), None));
+        assert_eq!(by("unobserved"), [("hard_brake", None)], "70 % seen");
+        let mut report = crate::sinks::event_report::Report::default();
+        report.add(&matches_batch(&rows, s / 2));
+        let md = report.markdown();
+        assert!(md.contains("| creep | 1 | 1 | start 1 |"), "{md}");
+        assert!(md.contains("| parking | 1 | 0 | – |"), "{md}");
+        assert!(md.contains("| lane_change_left (not in the reference) | 0 | 1 |"), "{md}");
+        assert!(!md.contains("| s_bend (not"), "negatives are not event types: {md}");
+    }
+
+    #[test]
     fn a_reference_file_becomes_an_events_table() {
         let tmp = tempfile::tempdir().unwrap();
         let schema = Arc::new(arrow::datatypes::Schema::new(vec![

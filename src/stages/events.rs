@@ -801,6 +801,8 @@ mod tests {
         assert_eq!(b.column(4).as_primitive::<Float64Type>().value(0), 0.0);
         assert_eq!(b.column(6).as_string::<i32>().value(0), "ground_truth");
         assert!(b.column(10).is_null(0), "no clips in the input");
+        let suppressed = b.column_by_name("suppressed").unwrap().as_primitive::<arrow::datatypes::UInt32Type>();
+        assert_eq!(suppressed.values().to_vec(), [0, 0], "no exclusive groups");
     }
 
     #[test]
@@ -822,8 +824,21 @@ mod tests {
         let p = stage(&bad, schema.clone()).1.join("\n");
         assert!(p.contains("did you mean `stop`"), "{p}");
         let bad = RULES.replace("enter: lead_present AND", "enter: sqrt(lead_distance_m) > 1 AND");
-        let p = stage(&bad, schema).1.join("\n");
+        let p = stage(&bad, schema.clone()).1.join("\n");
         assert!(p.contains("rule `lead_car`, `enter`: unknown function `sqrt`"), "{p}");
+        // Over the whole event, every signal goes through an aggregate.
+        let bad = RULES.replace("    peak_by: min\n", "    peak_by: min\n    keep_if: speed_kmh < 1\n");
+        let p = stage(&bad, schema.clone()).1.join("\n");
+        assert!(p.contains("rule `stop`, `keep_if`: `speed_kmh` changes over the event: read it through"), "{p}");
+        let bad = RULES.replace("    peak_by: min\n", "    peak_by: min\n    score: event_max(speed_kmh) > 1\n");
+        let p = stage(&bad, schema.clone()).1.join("\n");
+        assert!(p.contains("rule `stop`, `score`: `event_max(speed_kmh) > 1` is a boolean, where a number"), "{p}");
+        let bad = RULES.replace("id: ev\n", "id: ev\nexclusive:\n  at_once: [stop, lead_cars]\n  alone: [stop]\n");
+        let p = stage(&bad, schema.clone()).1.join("\n");
+        assert!(p.contains("exclusive group `alone` needs two or more event types"), "{p}");
+        assert!(p.contains("in exclusive group `at_once`") && p.contains("did you mean `lead_car`"), "{p}");
+        let good = RULES.replace("id: ev\n", "id: ev\nexclusive:\n  at_once: [stop, lead_car]\n");
+        assert!(stage(&good, schema).1.is_empty());
     }
 
     #[test]

@@ -905,4 +905,45 @@ mod tests {
         assert_eq!(render::Scenery::drawn(&mut Rng::new(3)), render::Scenery::drawn(&mut Rng::new(3)));
         assert_ne!(render::Scenery::drawn(&mut Rng::new(3)), render::Scenery::drawn(&mut Rng::new(4)));
     }
+
+    #[test]
+    fn urban_drives_script_town_manoeuvres_and_the_negatives_between_them() {
+        let a = Trajectory::urban(600.0, &mut Rng::new(9));
+        let b = Trajectory::urban(600.0, &mut Rng::new(9));
+        assert_eq!(a.events, b.events, "deterministic");
+        let kinds: std::collections::BTreeSet<&str> = a.events.iter().map(|e| e.kind).collect();
+        for k in ["left_turn", "right_turn", "lane_change_left", "lane_change_right", "stop", "start", "creep", "s_bend", "parking"] {
+            assert!(kinds.contains(k), "no {k} in {kinds:?}");
+        }
+        assert!(a.events.windows(2).all(|w| w[0].start_s <= w[1].start_s), "in time order");
+        for e in &a.events {
+            assert_eq!(e.negative, ["creep", "s_bend", "parking"].contains(&e.kind), "{e:?}");
+            let v = |t: f64| a.at(t).speed_kmh;
+            let mid = (e.start_s + e.end_s) / 2.0;
+            // Heading change and sideways movement over the manoeuvre, at 10 ms steps.
+            let (mut heading, mut side, mut t) = (0.0f64, 0.0f64, e.start_s);
+            while t < e.end_s {
+                let x = a.at(t);
+                heading += x.yaw_rate_dps * 0.01;
+                side += x.speed_kmh / 3.6 * heading.to_radians().sin() * 0.01;
+                t += 0.01;
+            }
+            match e.kind {
+                "left_turn" | "right_turn" => {
+                    assert!((60.0..=95.5).contains(&heading.abs()) && (10.0..=25.5).contains(&v(mid)), "{e:?} {heading}")
+                }
+                "lane_change_left" | "lane_change_right" => {
+                    assert!(heading.abs() < 0.5 && (side.abs() - 3.5).abs() < 0.2, "{e:?}: {heading} deg, {side} m");
+                    assert!((40.0..=55.5).contains(&v(mid)), "{e:?}");
+                }
+                "creep" => assert!(v(mid) <= 1.8 && v(mid) >= 0.9, "{e:?} {}", v(mid)),
+                // Pulling away from rest at the end of its stop.
+                "start" => {
+                    assert!(v(e.start_s) < 0.01 && a.events.iter().any(|s| s.kind == "stop" && s.end_s == e.end_s), "{e:?}")
+                }
+                _ => {}
+            }
+        }
+        assert!(a.events.iter().all(|e| a.at(e.start_s).speed_kmh >= 0.0));
+    }
 }
