@@ -746,14 +746,17 @@ mod tests {
             ("right", "yaw > 0", None, "abs(event_integral(yaw))"),
         ]);
         let found = set.detect(&yaw_segment(&yaw)).unwrap();
-        let names = |f: &[Found]| f.iter().map(|f| (set.rules[f.rule].event.as_str(), f.start / 100_000_000)).collect::<Vec<_>>();
+        let names = |f: &[Found]| {
+            f.iter().map(|f| (set.rules[f.rule].event.as_str(), f.start / 100_000_000)).collect::<Vec<_>>()
+        };
         // The wiggle (score 20) overlaps all three: the first left (19: its end instant, the
         // first where it no longer holds, is the right's first), the right (9) and the second
         // left (10).
         assert_eq!(names(&found), [("wiggle", 10)], "{found:?}");
         let w = &found[0];
         assert_eq!(w.score, Some(20.0));
-        let lost: Vec<(&str, Option<f64>)> = w.suppressed.iter().map(|(r, s)| (set.rules[*r].event.as_str(), *s)).collect();
+        let lost: Vec<(&str, Option<f64>)> =
+            w.suppressed.iter().map(|(r, s)| (set.rules[*r].event.as_str(), *s)).collect();
         assert_eq!(lost.len(), 3, "{lost:?}");
         assert!(lost.contains(&("left", Some(19.0))) && lost.contains(&("right", Some(9.0))), "{lost:?}");
         // Without the wiggle, left and right do not overlap: all three stay, nothing suppressed.
@@ -763,7 +766,8 @@ mod tests {
         ]);
         let mut found = set.detect(&yaw_segment(&yaw)).unwrap();
         found.sort_by_key(|f| f.start);
-        let names: Vec<(&str, i64)> = found.iter().map(|f| (set.rules[f.rule].event.as_str(), f.start / 100_000_000)).collect();
+        let names: Vec<(&str, i64)> =
+            found.iter().map(|f| (set.rules[f.rule].event.as_str(), f.start / 100_000_000)).collect();
         assert_eq!(names, [("left", 10), ("right", 30), ("left", 40)]);
         assert!(found.iter().all(|f| f.suppressed.is_empty()));
     }

@@ -543,12 +543,23 @@ mod tests {
         ];
         let observed = BTreeMap::from([("gt".to_string(), vec![(0, 83 * s), (86 * s, 100 * s)])]);
         let rows = match_events(&found, &truth, &observed);
-        let by = |o: &str| rows.iter().filter(|m| m.outcome() == o).map(|m| (m.event.as_str(), m.negative.as_deref())).collect::<Vec<_>>();
+        let by = |o: &str| {
+            rows.iter()
+                .filter(|m| m.outcome() == o)
+                .map(|m| (m.event.as_str(), m.negative.as_deref()))
+                .collect::<Vec<_>>()
+        };
         assert_eq!(by("hit"), [("stop", None)]);
         assert_eq!(by("spurious"), [("start", Some("creep")), ("lane_change_left", Some("s_bend"))]);
-        assert_eq!(by("negative"), [("creep", Some("creep")), ("s_bend", Some("s_bend")), ("parking", Some("parking"))]);
+        assert_eq!(
+            by("negative"),
+            [("creep", Some("creep")), ("s_bend", Some("s_bend")), ("parking", Some("parking"))]
+        );
         let hit = |k: &str| rows.iter().find(|m| m.outcome() == "negative" && m.event == k).unwrap().found;
-        assert_eq!((hit("creep"), hit("s_bend"), hit("parking")), (Some((16 * s, 17 * s)), Some((42 * s, 45 * s)), None));
+        assert_eq!(
+            (hit("creep"), hit("s_bend"), hit("parking")),
+            (Some((16 * s, 17 * s)), Some((42 * s, 45 * s)), None)
+        );
         assert_eq!(by("unobserved"), [("hard_brake", None)], "70 % seen");
         let mut report = crate::sinks::event_report::Report::default();
         report.add(&matches_batch(&rows, s / 2));

@@ -912,7 +912,17 @@ mod tests {
         let b = Trajectory::urban(600.0, &mut Rng::new(9));
         assert_eq!(a.events, b.events, "deterministic");
         let kinds: std::collections::BTreeSet<&str> = a.events.iter().map(|e| e.kind).collect();
-        for k in ["left_turn", "right_turn", "lane_change_left", "lane_change_right", "stop", "start", "creep", "s_bend", "parking"] {
+        for k in [
+            "left_turn",
+            "right_turn",
+            "lane_change_left",
+            "lane_change_right",
+            "stop",
+            "start",
+            "creep",
+            "s_bend",
+            "parking",
+        ] {
             assert!(kinds.contains(k), "no {k} in {kinds:?}");
         }
         assert!(a.events.windows(2).all(|w| w[0].start_s <= w[1].start_s), "in time order");
@@ -930,7 +940,10 @@ mod tests {
             }
             match e.kind {
                 "left_turn" | "right_turn" => {
-                    assert!((60.0..=95.5).contains(&heading.abs()) && (10.0..=25.5).contains(&v(mid)), "{e:?} {heading}")
+                    assert!(
+                        (60.0..=95.5).contains(&heading.abs()) && (10.0..=25.5).contains(&v(mid)),
+                        "{e:?} {heading}"
+                    )
                 }
                 "lane_change_left" | "lane_change_right" => {
                     assert!(heading.abs() < 0.5 && (side.abs() - 3.5).abs() < 0.2, "{e:?}: {heading} deg, {side} m");
@@ -939,7 +952,10 @@ mod tests {
                 "creep" => assert!(v(mid) <= 1.8 && v(mid) >= 0.9, "{e:?} {}", v(mid)),
                 // Pulling away from rest at the end of its stop.
                 "start" => {
-                    assert!(v(e.start_s) < 0.01 && a.events.iter().any(|s| s.kind == "stop" && s.end_s == e.end_s), "{e:?}")
+                    assert!(
+                        v(e.start_s) < 0.01 && a.events.iter().any(|s| s.kind == "stop" && s.end_s == e.end_s),
+                        "{e:?}"
+                    )
                 }
                 _ => {}
             }

@@ -1,7 +1,9 @@
 //! Event rules end to end: the shipped default rule set (`pipelines/events.yaml`) over a
 //! generated fleet with faults, checked against the generator's script by an independent
-//! reader (`tests/py/check_events.py`); the real RAV4 logs' stop, start and lack of turns
-//! (`tests/py/check_rav4_events.py`); bad rules refused at validate time.
+//! reader (`tests/py/check_events.py`); over a fleet of highway and urban drives, where the
+//! first rule set (`pipelines/events_v1.yaml`) finds events on the manoeuvres that are none and
+//! contradictory events at once, and the default one does not; the real RAV4 logs' stop, start
+//! and lack of turns (`tests/py/check_rav4_events.py`); bad rules refused at validate time.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -65,6 +67,67 @@ fn every_scripted_event_of_a_faulty_fleet_is_found_on_time_and_nothing_else() {
     for table in ["events", "event_matches", "event_spans"] {
         assert!(tree(&out.join(table)) == tree(&one.join(table)), "{table} differs between 1 and 2 workers");
     }
+}
+
+#[test]
+fn on_highway_and_urban_drives_the_default_rules_find_every_event_and_none_on_the_negatives() {
+    let tmp = tempfile::tempdir().unwrap();
+    let drives = tmp.path().join("drives");
+    let cfg = dashflow::synth::SynthConfig {
+        drives: 12,
+        minutes: 4.0,
+        seed: 29,
+        faults: true,
+        video: None,
+        script: dashflow::synth::Script::Mixed,
+        ..Default::default()
+    };
+    dashflow::synth::generate(&drives, &cfg).unwrap();
+    let run = |rules: &str| {
+        let out = tmp.path().join(rules);
+        ok(dashflow()
+            .env("DASHFLOW_SYNTH", &drives)
+            .env("DASHFLOW_OUT", &out)
+            .arg("run")
+            .arg(root().join(format!("pipelines/{rules}.yaml"))));
+        out
+    };
+    let new = run("events");
+    // Every scripted event on time, nothing on the 42 negatives, no exclusive overlap.
+    let text = python("check_events.py", &[&new, &drives, Path::new("--negatives"), Path::new("40")]);
+    assert!(text.contains("problems: 0 (spurious 0, on negatives 0 of 42, exclusive overlaps 0)"), "{text}");
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(new.join("event_matches/_report.json")).unwrap()).unwrap();
+    for row in report["events"].as_array().unwrap() {
+        assert_eq!((row["precision"].as_f64(), row["recall"].as_f64()), (Some(1.0), Some(1.0)), "{row}");
+    }
+    for row in report["negatives"].as_array().unwrap() {
+        assert_eq!(row["with_an_event"], 0, "{row}");
+    }
+    // The first rule set: starts on the creeping, lane changes on the bends, both sides at once.
+    let old = run("events_v1");
+    let text = python("check_events.py", &[&old, &drives, Path::new("--allow-problems")]);
+    let count = |what: &str| -> u64 {
+        let at = text.find(what).unwrap_or_else(|| panic!("{what}: {text}")) + what.len();
+        text[at..].split(|c: char| !c.is_ascii_digit()).next().unwrap().parse().unwrap()
+    };
+    assert!(count("on negatives ") >= 20 && count("exclusive overlaps ") >= 5, "{text}");
+    eprintln!("{text}");
+    // The lead car's rules did not change: the same events, timed the same.
+    let rows = |out: &Path| -> Vec<serde_json::Value> {
+        let r: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("event_matches/_report.json")).unwrap()).unwrap();
+        r["events"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|e| e["event"].as_str().unwrap().contains("lead") || e["event"] == "overtake")
+            .cloned()
+            .collect()
+    };
+    let lead = rows(&new);
+    assert_eq!(lead.len(), 4, "{lead:?}");
+    assert_eq!(lead, rows(&old));
 }
 
 #[test]

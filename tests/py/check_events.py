@@ -24,12 +24,17 @@ import pyarrow as pa
 import pyarrow.dataset as ds
 import pyarrow.parquet as pq
 
-TYPES = ["stop", "hard_brake", "left_turn", "right_turn", "lane_change_left", "lane_change_right", "overtake"]
+TYPES = ["stop", "start", "hard_brake", "left_turn", "right_turn", "lane_change_left", "lane_change_right", "overtake"]
 TOL_NS = 500_000_000
 # A signal is null where its samples are further apart than 5 mean periods: the yaw rate's
 # (13.3 Hz) is the shortest, 0.375 s. Any silence of the logger longer than that near an
 # event's start or end hides it.
 SILENCE_S = 0.37
+# Events that cannot hold at once (the default rule set's `exclusive` groups).
+GROUPS = [{"left_turn", "right_turn", "lane_change_left", "lane_change_right"}]
+# A scripted event is scored where the log shows at least this share of it (as dashflow's
+# evaluation: a dropout over a hard brake's braking hides the brake).
+SEEN_SHARE = 0.75
 
 
 def ints(table):
@@ -61,14 +66,64 @@ def visible(times: np.ndarray, t: float) -> bool:
     return bool(len(window) >= 2 and np.diff(window).max() <= SILENCE_S)
 
 
+def can_times_by_id(drive: Path) -> dict:
+    """Times (s) of the bus-0 frames of a generated drive's CAN log, per message id."""
+    out = {}
+    for name in ["can.csv", "can.log"]:
+        p = drive / name
+        if not p.exists():
+            continue
+        csv = name == "can.csv"
+        # Whole frames only: the malformed lines of a faulty log are no frames.
+        frame = r"^(\d+\.\d+),(\d+),(\d+),([0-9a-f]+),\d+$" if csv else r"^\((\d+\.\d+)\) can(\d+) ([0-9A-F]+)#([0-9A-F]+)$"
+        for line in p.read_text().splitlines():
+            m = re.match(frame, line.strip())
+            if m and m.group(2) == "0":
+                mid = int(m.group(3)) if csv else int(m.group(3), 16)
+                out.setdefault(mid, []).append(float(m.group(1)))
+        break
+    return {k: np.array(sorted(v)) for k, v in out.items()}
+
+
+def seen_share(by_id: dict, a: float, b: float) -> float:
+    """The share of [a, b] (s) where every message of the rules' signals (SPEED, KINEMATICS,
+    DSU_CRUISE) came within 5 of its mean periods, as dashflow's grid has them (less where the
+    grid may see less)."""
+    hidden = []
+    for mid in (180, 36, 869):
+        t = by_id.get(mid, np.array([]))
+        if len(t) < 2:
+            return 0.0
+        gaps = np.diff(t)
+        limit = 5 * gaps.mean()
+        for i in np.nonzero(gaps > limit)[0]:
+            # Widened by the grid's 100 ms on either side: instants next to a gap may be null.
+            lo, hi = max(t[i] - 0.1, a), min(t[i + 1] + 0.1, b)
+            if hi > lo:
+                hidden.append((lo, hi))
+    hidden.sort()
+    total, end = 0.0, a
+    for lo, hi in hidden:
+        lo = max(lo, end)
+        if hi > lo:
+            total += hi - lo
+            end = hi
+    return 1.0 - total / max(b - a, 1e-9)
+
+
 def main() -> None:
-    out, drives = Path(sys.argv[1]), Path(sys.argv[2])
+    args = [a for a in sys.argv[1:] if not a.startswith("--")]
+    out, drives = Path(args[0]), Path(args[1])
+    allow = "--allow-problems" in sys.argv
+    want_negatives = int(sys.argv[sys.argv.index("--negatives") + 1]) if "--negatives" in sys.argv else 0
     found = ints(ds.dataset(out / "events", partitioning="hive").to_table()).to_pylist()
     matches = ints(ds.dataset(out / "event_matches", partitioning="hive").to_table()).to_pylist()
     stats = {t: dict(script=0, hidden=0, hit=0, late=0, spurious=0, worst=0.0) for t in TYPES}
     problems = []
+    negatives, on_negatives, overlaps = 0, 0, 0
     for d in sorted(p for p in drives.iterdir() if (p / "events.parquet").exists()):
         times = can_times(d) + 0.0
+        by_id = can_times_by_id(d)
         script = [r for r in ints(pq.read_table(d / "events.parquet")).to_pylist() if r["event"] in TYPES]
         mine = [r for r in found if r["drive"] == d.name and r["event"] in TYPES]
         unobserved = {
@@ -83,7 +138,8 @@ def main() -> None:
             if (s["event"], s["start"]) in unobserved:
                 st["hidden"] += 1
                 hidden_spans.append((s["start"], s["end"]))
-                if visible(times, s["start"] / 1e9) and visible(times, s["end"] / 1e9):
+                shown = visible(times, s["start"] / 1e9) and visible(times, s["end"] / 1e9)
+                if shown and seen_share(by_id, s["start"] / 1e9, s["end"] / 1e9) >= SEEN_SHARE:
                     problems.append(f"{d.name}: {s['event']} at {s['start']}: the log shows it but dashflow did not score it")
                 continue
             cands = [
@@ -114,10 +170,33 @@ def main() -> None:
                 continue
             stats[f["event"]]["spurious"] += 1
             problems.append(f"{d.name}: spurious {f['event']} {f['start']}..{f['end']}")
+        # No found event on a manoeuvre that is none (all found events, matched or not: a
+        # scripted event never overlaps a negative but the stop a creep is part of).
+        reference = ints(pq.read_table(d / "events.parquet")).to_pylist()
+        for n in (r for r in reference if r.get("negative")):
+            negatives += 1
+            for f in found:
+                if f["drive"] == d.name and f["start"] < n["end"] and n["start"] < f["end"]:
+                    if f["event"] == "stop" and n["event"] == "creep":
+                        continue
+                    on_negatives += 1
+                    problems.append(f"{d.name}: {f['event']} on the {n['event']} at {n['start']}..{n['end']}")
+        drive_found = [f for f in found if f["drive"] == d.name]
+        for i, f in enumerate(drive_found):
+            for g in drive_found[i + 1 :]:
+                if f["event"] != g["event"] and any({f["event"], g["event"]} <= grp for grp in GROUPS) and f["start"] < g["end"] and g["start"] < f["end"]:
+                    overlaps += 1
+                    problems.append(f"{d.name}: {f['event']} and {g['event']} at once ({f['start']}..{f['end']}, {g['start']}..{g['end']})")
     print(f"{'event':<18} {'scripted':>8} {'hidden':>6} {'found':>5} {'>0.5s':>5} {'spurious':>8} {'worst s':>7}")
     for t, st in stats.items():
         print(f"{t:<18} {st['script']:>8} {st['hidden']:>6} {st['hit']:>5} {st['late']:>5} {st['spurious']:>8} {st['worst']:>7.2f}")
     print((out / "event_matches" / "_report.md").read_text())
+    spurious = sum(s["spurious"] for s in stats.values())
+    print(f"problems: {len(problems)} (spurious {spurious}, on negatives {on_negatives} of {negatives}, exclusive overlaps {overlaps})")
+    if allow:
+        print("\n".join(problems))
+        return
+    assert negatives >= want_negatives, f"{negatives} negatives, wanted {want_negatives}"
     total = sum(s["script"] for s in stats.values())
     hidden = sum(s["hidden"] for s in stats.values())
     assert total >= 100, f"only {total} scripted events"
