@@ -258,7 +258,7 @@ pub struct Rule {
     /// Events overlapping an event of these rules (by event type) are dropped.
     pub unless: Vec<String>,
     /// A condition over the event's instants ([`crate::expr::compile_over_events`]): events
-    /// where it does not hold (or is null) are dropped.
+    /// where it is false are dropped (where a gap leaves it unknown, kept).
     pub keep_if: Option<Expr>,
     /// A number over the event's instants: how well the event explains the signals, which
     /// decides between overlapping events of an exclusive group.
@@ -423,12 +423,14 @@ impl RuleSet {
             e.eval_over_spans(batch, self.period_s, &at).map_err(|m| format!("rule `{}`: {m}", rule.event))
         };
         if let Some(e) = &rule.keep_if {
+            // Dropped where it is false; where a gap in the data leaves it unknown (null), kept,
+            // as a null neither starts nor ends an event.
             let keep = over(e, &spans)?;
             let keep = keep.as_boolean();
             let mut i = 0;
             spans.retain(|_| {
                 i += 1;
-                keep.is_valid(i - 1) && keep.value(i - 1)
+                keep.is_null(i - 1) || keep.value(i - 1)
             });
         }
         let score = match &rule.score {
@@ -468,8 +470,9 @@ impl RuleSet {
 
 /// The rule state machine over a segment's instants: `enter` held for `need` instants starts an
 /// event (at the first of them, moved back while `back` holds, never into the previous event);
-/// the first instant where `exit` holds ends it. Nulls neither start nor end one, and the move
-/// back goes on across nulls to where `back` held before them.
+/// the first instant where `exit` holds ends it. Nulls neither start nor end one, nor break a
+/// run of `enter` (they count in its length), and the move back goes on across nulls to where
+/// `back` held before them.
 fn machine(enter: &[Option<bool>], exit: &[Option<bool>], back: &[Option<bool>], need: usize) -> Vec<Span> {
     let mut out = Vec::new();
     let (mut run, mut active, mut floor) = (None::<usize>, None::<usize>, 0usize);
@@ -489,6 +492,8 @@ fn machine(enter: &[Option<bool>], exit: &[Option<bool>], back: &[Option<bool>],
                     active = Some(start);
                 }
             }
+            // A null neither starts nor breaks a run (a logger dropout while at rest).
+            None if enter[i].is_none() => {}
             None => run = None,
             Some(start) if exit[i] == Some(true) => {
                 out.push(Span { start, end: i });
@@ -565,6 +570,10 @@ mod tests {
         // Still open at the end; nulls neither start nor end an event.
         let enter = b(&[-1, 1, -1, 0]);
         assert_eq!(spans(&machine(&enter, &b(&[-1, -1, -1, -1]), &[Some(false); 4], 1)), [(1, 4)]);
+        // Nor break a run: enter held over three instants with a null between.
+        let enter = b(&[0, 1, -1, 1, 0]);
+        assert_eq!(spans(&machine(&enter, &b(&[0, 0, 0, 0, 1]), &[Some(false); 5], 3)), [(1, 4)]);
+        assert_eq!(spans(&machine(&b(&[0, 1, 0, 1, 0]), &b(&[0, 0, 0, 0, 1]), &[Some(false); 5], 2)), []);
         // The move back crosses unknown instants to where `back` held, and no further.
         let (enter, never) = (b(&[0, 0, 0, 0, 1, 0]), b(&[0; 6]));
         assert_eq!(spans(&machine(&enter, &never, &b(&[0, 1, -1, -1, 0, 0]), 1)), [(1, 6)]);

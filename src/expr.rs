@@ -13,7 +13,8 @@
 //! On a regular time grid (what the `events` stage evaluates on, [`Expr::eval_on_grid`]) there
 //! are window functions too, with windows in seconds:
 //!
-//! - `derivative(x)`: per second, from the instants on either side (one side at the ends);
+//! - `derivative(x)`: per second, from the instants on either side (one side at the ends and
+//!   beside a null);
 //!   `derivative(x, w)`: the slope across `w` seconds centred on the instant;
 //! - `rolling_mean(x, w)`, `rolling_min(x, w)`, `rolling_max(x, w)`: over the trailing `w`
 //!   seconds (nulls skipped; null where the window holds none);
@@ -145,9 +146,15 @@ impl Agg {
         })
     }
 
-    /// The aggregate of `v` over instants `a..=b` (nulls skipped; null where all are).
+    /// The aggregate of `v` over instants `a..=b`: the minimum, maximum and mean of the known
+    /// values (null where none is); the integral only where every instant is known (over an
+    /// unknown stretch it is unknown).
     fn of(self, v: &Float64Array, (a, b): (usize, usize), period: f64) -> Option<f64> {
-        let mut it = (a..=b.min(v.len().saturating_sub(1))).filter(|&i| v.is_valid(i)).map(|i| v.value(i));
+        let range = a..=b.min(v.len().saturating_sub(1));
+        if self == Agg::Integral && range.clone().any(|i| v.is_null(i)) {
+            return None;
+        }
+        let mut it = range.filter(|&i| v.is_valid(i)).map(|i| v.value(i));
         match self {
             Agg::Min => it.reduce(f64::min),
             Agg::Max => it.reduce(f64::max),
@@ -724,6 +731,12 @@ fn window(win: Win, a: &ArrayRef, seconds: f64, period: f64) -> ArrayRef {
             (0..n)
                 .map(|i| {
                     let (lo, hi) = (i.saturating_sub(h), (i + h).min(n.saturating_sub(1)));
+                    // One-sided where a side is unknown (beside a gap), as at the ends.
+                    let (lo, hi) = match (v[lo], v[hi]) {
+                        (None, Some(_)) if v[i].is_some() => (i, hi),
+                        (Some(_), None) if v[i].is_some() => (lo, i),
+                        _ => (lo, hi),
+                    };
                     match (v[lo], v[hi]) {
                         (Some(p), Some(q)) if hi > lo => Some((q - p) / ((hi - lo) as f64 * period)),
                         _ => None,
@@ -902,6 +915,12 @@ mod tests {
         let holes = [Some(5.0), None, Some(1.0), None];
         assert_eq!(on_grid("rolling_min(x, 1)", &holes, 0.5), [Some(5.0), Some(5.0), Some(1.0), Some(1.0)]);
         assert_eq!(on_grid("derivative(x)", &holes, 1.0), [None, Some(-2.0), None, None]);
+        // Beside a null, one-sided.
+        let gap = [Some(0.0), Some(1.0), Some(3.0), None, Some(4.0), Some(6.0)];
+        assert_eq!(
+            on_grid("derivative(x)", &gap, 1.0),
+            [Some(1.0), Some(1.5), Some(2.0), Some(0.5), Some(2.0), Some(2.0)]
+        );
     }
 
     #[test]
@@ -945,7 +964,8 @@ mod tests {
         };
         assert_eq!(num("event_min(x)"), [Some(-2.0), Some(-2.0), None, Some(-1.0)]);
         assert_eq!(num("event_max(abs(x))"), [Some(2.0), Some(4.0), None, Some(4.0)]);
-        assert_eq!(num("event_integral(x)"), [Some(-0.5), Some(2.5), None, Some(3.0)]);
+        // Over an unknown instant the integral is unknown.
+        assert_eq!(num("event_integral(x)"), [Some(-0.5), None, None, Some(3.0)]);
         assert_eq!(num("event_mean(x > 0) * 3"), [Some(1.5), Some(2.0), None, Some(2.0)]);
         // Window functions inside run over the whole grid, before the aggregate.
         assert_eq!(num("event_max(lag(x, 0.5))"), [Some(1.0), Some(4.0), Some(-2.0), Some(4.0)]);

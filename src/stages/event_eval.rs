@@ -344,6 +344,11 @@ fn on_negatives(out: &mut Vec<Match>, found: &[Ev], negatives: &[Ev], reference:
 /// The share of a reference event its source must have observed for the event to be scored.
 pub const SEEN_SHARE: f64 = 0.75;
 
+/// How long the source must have observed on either side of a reference event's start and end
+/// (ns) for the event to be scored: where the data stop right after an end, no rule can tell
+/// the end there from one later.
+pub const EDGE_NS: i64 = 300_000_000;
+
 /// The matches of the reference events that are events (not negatives).
 fn match_positives(
     found: &[Ev],
@@ -361,11 +366,12 @@ fn match_positives(
         s.dedup();
         s
     };
-    // Whether `source` saw the start and the end of a reference event, and at least
-    // [`SEEN_SHARE`] of it (a dropout over a hard brake's braking hides the brake).
+    // Whether `source` saw the start and the end of a reference event (with [`EDGE_NS`] of data
+    // around each), and at least [`SEEN_SHARE`] of it (a dropout over a hard brake's braking
+    // hides the brake).
     let seen = |source: &str, (a, b): (i64, i64)| {
         let spans = observed.get(source).map_or(&[][..], |v| v.as_slice());
-        let at = |t: i64| spans.iter().any(|s| s.0 <= t && t <= s.1);
+        let at = |t: i64| spans.iter().any(|s| s.0 <= t - EDGE_NS && t + EDGE_NS <= s.1);
         let covered: i64 = spans.iter().map(|s| (s.1.min(b) - s.0.max(a)).max(0)).sum();
         at(a) && at(b) && covered as f64 >= SEEN_SHARE * (b - a) as f64
     };
@@ -494,13 +500,18 @@ mod tests {
 
     #[test]
     fn events_match_one_to_one_by_overlap() {
-        let truth = [ev("stop", "script", 10, 20), ev("stop", "script", 30, 40), ev("left_turn", "script", 50, 60)];
-        let found = [
-            ev("stop", "m", 11, 21),
-            ev("stop", "m", 12, 18), // a second, worse match of the first stop: spurious
-            ev("right_turn", "m", 50, 60),
+        let s = 1_000_000_000;
+        let truth = [
+            ev("stop", "script", 10 * s, 20 * s),
+            ev("stop", "script", 30 * s, 40 * s),
+            ev("left_turn", "script", 50 * s, 60 * s),
         ];
-        let observed = BTreeMap::from([("m".to_string(), vec![(0, 45)])]);
+        let found = [
+            ev("stop", "m", 11 * s, 21 * s),
+            ev("stop", "m", 12 * s, 18 * s), // a second, worse match of the first stop: spurious
+            ev("right_turn", "m", 50 * s, 60 * s),
+        ];
+        let observed = BTreeMap::from([("m".to_string(), vec![(0, 45 * s)])]);
         let rows = match_events(&found, &truth, &observed);
         let outcomes: Vec<(&str, &str)> = rows.iter().map(|m| (m.event.as_str(), m.outcome())).collect();
         // The left turn at 50..60 was not observed (the source's data end at 45), so neither it
@@ -515,9 +526,9 @@ mod tests {
                 ("right_turn", "unobserved")
             ]
         );
-        let b = matches_batch(&rows, 1);
+        let b = matches_batch(&rows, s);
         let start_err = b.column_by_name("start_error_s").unwrap().as_primitive::<arrow::datatypes::Float64Type>();
-        assert_eq!(start_err.value(0), 1e-9);
+        assert_eq!(start_err.value(0), 1.0);
         assert!(b.column_by_name("within_tolerance").unwrap().as_boolean().value(0));
         assert!(b.column_by_name("iou").unwrap().is_null(1));
     }

@@ -319,7 +319,7 @@ fn exclusive_groups(rs: &Node, spec: &EventsSpec, events: &[&str], problems: &mu
         }
         for m in members {
             if !events.contains(&m.as_str()) {
-                problems.at(pos, crate::config::unknown(m, &format!("event in exclusive group `{name}`"), events));
+                problems.at(pos, format!("exclusive group `{name}`: {}", crate::config::unknown(m, "event", events)));
                 ok = false;
             }
         }
@@ -836,7 +836,7 @@ mod tests {
         let bad = RULES.replace("id: ev\n", "id: ev\nexclusive:\n  at_once: [stop, lead_cars]\n  alone: [stop]\n");
         let p = stage(&bad, schema.clone()).1.join("\n");
         assert!(p.contains("exclusive group `alone` needs two or more event types"), "{p}");
-        assert!(p.contains("in exclusive group `at_once`") && p.contains("did you mean `lead_car`"), "{p}");
+        assert!(p.contains("exclusive group `at_once`: unknown event `lead_cars`, did you mean `lead_car`"), "{p}");
         let good = RULES.replace("id: ev\n", "id: ev\nexclusive:\n  at_once: [stop, lead_car]\n");
         assert!(stage(&good, schema).1.is_empty());
     }

@@ -33,7 +33,9 @@ SILENCE_S = 0.37
 # Events that cannot hold at once (the default rule set's `exclusive` groups).
 GROUPS = [{"left_turn", "right_turn", "lane_change_left", "lane_change_right"}]
 # A scripted event is scored where the log shows at least this share of it (as dashflow's
-# evaluation: a dropout over a hard brake's braking hides the brake).
+# evaluation: a dropout over a hard brake's braking hides the brake). Shares measured here and on
+# dashflow's grid differ by a grid period at each edge of a gap: one left unscored must have had
+# under SEEN_SHARE + 0.1 here.
 SEEN_SHARE = 0.75
 
 
@@ -83,6 +85,20 @@ def can_times_by_id(drive: Path) -> dict:
                 out.setdefault(mid, []).append(float(m.group(1)))
         break
     return {k: np.array(sorted(v)) for k, v in out.items()}
+
+
+def visible_by_id(by_id: dict, t: float, w: float) -> bool:
+    """Whether every message of the rules' signals came without a gap of more than 5 of its
+    mean periods from w s before t to w s after."""
+    for mid in (180, 36, 869):
+        times = by_id.get(mid, np.array([]))
+        if len(times) < 2 or t - w < times[0] or t + w > times[-1]:
+            return False
+        lo, hi = np.searchsorted(times, t - w), np.searchsorted(times, t + w)
+        window = times[max(lo - 1, 0) : min(hi + 1, len(times))]
+        if np.diff(window).max() > 5 * np.diff(times).mean():
+            return False
+    return True
 
 
 def seen_share(by_id: dict, a: float, b: float) -> float:
@@ -138,8 +154,10 @@ def main() -> None:
             if (s["event"], s["start"]) in unobserved:
                 st["hidden"] += 1
                 hidden_spans.append((s["start"], s["end"]))
-                shown = visible(times, s["start"] / 1e9) and visible(times, s["end"] / 1e9)
-                if shown and seen_share(by_id, s["start"] / 1e9, s["end"] / 1e9) >= SEEN_SHARE:
+                # Shown for certain: every signal's messages without a gap within 0.45 s of the
+                # start and the end (dashflow wants 0.3 s on its grid).
+                shown = all(visible_by_id(by_id, s[k] / 1e9, 0.45) for k in ("start", "end"))
+                if shown and seen_share(by_id, s["start"] / 1e9, s["end"] / 1e9) >= SEEN_SHARE + 0.1:
                     problems.append(f"{d.name}: {s['event']} at {s['start']}: the log shows it but dashflow did not score it")
                 continue
             cands = [
