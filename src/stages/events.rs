@@ -16,6 +16,8 @@
 //!   segment_gap_s: 2.0           # no row at all for longer than this cuts the grid
 //!   derive:                      # derived signals, in order, by name
 //!     accel_mps2: derivative(speed_kmh) / 3.6
+//!   exclusive:                   # event types that cannot hold at once: the best score stays
+//!     heading: [left_turn, right_turn]
 //!   rules:
 //!     - event: hard_brake
 //!       enter: -accel_mps2 > 2.7 AND speed_kmh > 25
@@ -28,6 +30,8 @@
 //!       peak: -accel_mps2        # the rule's main signal; default its enter's first number
 //!       peak_by: max             # max | min | abs
 //!       unless: [stop]           # dropped where it overlaps one of these events
+//!       keep_if: event_min(speed_kmh) > 25   # over the whole event; dropped where false
+//!       score: -event_min(accel_mps2)        # how well it explains the signals (groups)
 //! ```
 //!
 //! Instead of `rate_hz`, `derive` and `rules`, `rules_from: events.yaml` takes them from the
