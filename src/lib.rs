@@ -1,31 +1,18 @@
 #![doc = include_str!("../README.md")]
 
+// The map of these modules is docs/ARCHITECTURE.md ("Where things are"); a test fails when a
+// module here is missing from it.
 pub mod can;
-pub mod clock;
-pub mod commit;
+pub mod cli;
 pub mod config;
-pub mod drive;
+pub mod domain;
 pub mod engine;
-pub mod events;
-pub mod expr;
-pub mod forecast;
 pub mod infer;
-pub mod inspect;
-pub mod labels;
-pub mod manifest;
-pub mod memory;
-pub mod metrics;
-pub mod offsets;
 pub mod plan;
 pub mod plots;
-pub mod progress;
-pub mod reference;
-pub mod schema;
+pub mod run;
 pub mod sinks;
-pub mod spill;
 pub mod stage;
 pub mod stages;
-pub mod stats;
 pub mod synth;
 pub mod video;
-pub mod watch;

@@ -74,8 +74,8 @@ struct IncrementalArgs {
 }
 
 impl IncrementalArgs {
-    fn options(self) -> dashflow::manifest::Options {
-        dashflow::manifest::Options {
+    fn options(self) -> dashflow::run::manifest::Options {
+        dashflow::run::manifest::Options {
             force: self.force,
             only_failed: self.only_failed,
             keep_missing: self.keep_missing,
@@ -390,7 +390,7 @@ fn main() -> ExitCode {
 
 /// Logs to stderr through `tracing`, at the level `DASHFLOW_LOG` names (error, warn, info,
 /// debug, trace), else as `--quiet` / `--verbose` say (default warn). Progress lines (target
-/// `dashflow::progress`) pass unless `--quiet`.
+/// `dashflow::run::progress`) pass unless `--quiet`.
 fn init_logging(quiet: bool, verbose: u8, format: LogStyle) {
     use tracing::Level;
     use tracing_subscriber::layer::SubscriberExt;
@@ -404,7 +404,7 @@ fn init_logging(quiet: bool, verbose: u8, format: LogStyle) {
         });
     let mut targets = tracing_subscriber::filter::Targets::new().with_default(level);
     if !quiet && level < Level::INFO {
-        targets = targets.with_target(dashflow::progress::TARGET, Level::INFO);
+        targets = targets.with_target(dashflow::run::progress::TARGET, Level::INFO);
     }
     let fmt = tracing_subscriber::fmt()
         .with_max_level(Level::TRACE)
@@ -417,8 +417,8 @@ fn init_logging(quiet: bool, verbose: u8, format: LogStyle) {
 }
 
 /// The progress display of a run: none with `--quiet`, bars on a terminal, lines otherwise.
-fn progress_display(cli_quiet: bool, every: f64, format: LogStyle) -> dashflow::progress::Display {
-    use dashflow::progress::Display;
+fn progress_display(cli_quiet: bool, every: f64, format: LogStyle) -> dashflow::run::progress::Display {
+    use dashflow::run::progress::Display;
     use std::io::IsTerminal;
     if cli_quiet {
         Display::Quiet
@@ -491,7 +491,7 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
                 (None, n) => (0..n).map(|i| format!("127.0.0.1:{}", 2101 + i)).collect(),
             };
             let workers = workers.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-            let progress = dashflow::progress::RunProgress::new();
+            let progress = dashflow::run::progress::RunProgress::new();
             let opts = RunOptions {
                 workers,
                 processes,
@@ -504,14 +504,14 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
                 wait_for_lock,
                 ..Default::default()
             };
-            let shown = dashflow::progress::spawn(progress.clone(), display);
+            let shown = dashflow::run::progress::spawn(progress.clone(), display);
             let summary = engine::run(Arc::new(p), &opts);
             progress.finish();
             if let Some(h) = shown {
                 let _ = h.join();
             }
             let summary = match summary {
-                Err(e @ engine::EngineError::Busy(dashflow::commit::LockError::Busy { .. })) => {
+                Err(e @ engine::EngineError::Busy(dashflow::run::commit::LockError::Busy { .. })) => {
                     eprintln!("error: {e}");
                     return Ok(ExitCode::from(engine::EXIT_BUSY));
                 }
@@ -531,8 +531,8 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
                 }
             };
             let workers = workers.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-            let opts = dashflow::watch::WatchOptions {
-                readiness: dashflow::watch::Readiness {
+            let opts = dashflow::cli::watch::WatchOptions {
+                readiness: dashflow::cli::watch::Readiness {
                     marker,
                     quiet: std::time::Duration::from_secs_f64(quiet_s.max(0.0)),
                 },
@@ -540,7 +540,7 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
                 run: RunOptions {
                     workers,
                     cores,
-                    manifest: Some(dashflow::manifest::Options { keep_missing, ..Default::default() }),
+                    manifest: Some(dashflow::run::manifest::Options { keep_missing, ..Default::default() }),
                     stop: stop_on_signals()?,
                     // A round waits for a run another command started on the output.
                     wait_for_lock: true,
@@ -548,7 +548,7 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
                 },
             };
             eprintln!("watching {} (Ctrl-C stops)", p.drives.path.display());
-            let runs = dashflow::watch::watch(Arc::new(p), &opts, |s| {
+            let runs = dashflow::cli::watch::watch(Arc::new(p), &opts, |s| {
                 // A closed standard output does not stop the watch: its summaries are in the output folder.
                 let _ = writeln!(std::io::stdout().lock(), "{s}\n");
             })?;
@@ -561,7 +561,7 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
                 return Ok(ExitCode::from(2));
             }
             let workers = workers.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-            let f = dashflow::forecast::forecast(&pipeline, workers, !no_sample).map_err(anyhow::Error::msg)?;
+            let f = dashflow::cli::forecast::forecast(&pipeline, workers, !no_sample).map_err(anyhow::Error::msg)?;
             if json {
                 outln!("{}", serde_json::to_string_pretty(&f).expect("json"));
             } else {
@@ -578,7 +578,7 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
                 }
             };
             let workers = workers.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-            match dashflow::offsets::estimate(&p, &RunOptions { workers, cores, ..Default::default() })? {
+            match dashflow::cli::align::estimate(&p, &RunOptions { workers, cores, ..Default::default() })? {
                 None => {
                     eprintln!("error: {} has no `align` stage with `offset: auto`", pipeline.display());
                     Ok(ExitCode::from(2))
@@ -648,8 +648,8 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
                 Some(d) => Some(Arc::new(Database::load(&d).with_context(|| format!("loading {}", d.display()))?)),
                 None => None,
             };
-            let opts = dashflow::inspect::Options { dbc, gap_s, ..Default::default() };
-            let report = dashflow::inspect::inspect(&path, &opts).map_err(anyhow::Error::msg)?;
+            let opts = dashflow::cli::inspect::Options { dbc, gap_s, ..Default::default() };
+            let report = dashflow::cli::inspect::inspect(&path, &opts).map_err(anyhow::Error::msg)?;
             if json {
                 outln!("{}", serde_json::to_string_pretty(&report).expect("json"));
             } else {
@@ -658,7 +658,7 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Cmd::PipelineSchema { markdown: true } => {
-            out!("{}", dashflow::reference::markdown());
+            out!("{}", dashflow::cli::pipeline_schema::markdown());
             Ok(ExitCode::SUCCESS)
         }
         Cmd::PipelineSchema { markdown: false } => {
@@ -677,20 +677,20 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Cmd::Schema { markdown: true, .. } => {
-            out!("{}", dashflow::schema::tables_markdown());
+            out!("{}", dashflow::domain::schema::tables_markdown());
             Ok(ExitCode::SUCCESS)
         }
-        Cmd::Schema { table, .. } => match table.as_deref().and_then(dashflow::schema::table_schema) {
+        Cmd::Schema { table, .. } => match table.as_deref().and_then(dashflow::domain::schema::table_schema) {
             Some(s) => {
                 let table = table.expect("given");
-                std::io::stdout().write_all(dashflow::schema::contract_json(&table, &s).as_bytes())?;
+                std::io::stdout().write_all(dashflow::domain::schema::contract_json(&table, &s).as_bytes())?;
                 Ok(ExitCode::SUCCESS)
             }
             None => {
                 eprintln!(
                     "error: unknown table `{}`; tables: {}",
                     table.unwrap_or_default(),
-                    dashflow::schema::TABLES.join(", ")
+                    dashflow::domain::schema::TABLES.join(", ")
                 );
                 Ok(ExitCode::from(2))
             }

@@ -339,7 +339,7 @@ pub fn load_str_with(
     }
     let name =
         top.name.unwrap_or_else(|| file.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default());
-    let fingerprint = crate::manifest::fingerprint(top.stages.expect("checked"), &drives, &dir);
+    let fingerprint = crate::run::manifest::fingerprint(top.stages.expect("checked"), &drives, &dir);
     warnings.sort();
     warnings.dedup();
     Ok(Pipeline {

@@ -229,7 +229,7 @@ pub struct Out {
     /// Statistics for the run summary: (key, amount).
     pub stats: Vec<(StatKey, i64)>,
     /// The drive's part of the dataset statistics, of a table it committed.
-    pub parts: Vec<(crate::stats::Key, crate::stats::Part)>,
+    pub parts: Vec<(crate::domain::stats::Key, crate::domain::stats::Part)>,
 }
 
 impl Out {
@@ -273,7 +273,10 @@ impl Out {
 
     /// The drive's part of the dataset statistics, of a table that committed it (gathered as
     /// its rows passed, for its manifest entry).
-    pub fn drive_stats(&mut self, parts: impl IntoIterator<Item = (crate::stats::Key, crate::stats::Part)>) {
+    pub fn drive_stats(
+        &mut self,
+        parts: impl IntoIterator<Item = (crate::domain::stats::Key, crate::domain::stats::Part)>,
+    ) {
         self.parts.extend(parts);
     }
 

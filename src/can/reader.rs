@@ -200,8 +200,8 @@ impl LogReader {
     /// Opens `path`, detecting or checking its format from the first line.
     pub fn open(path: &Path, format: LogFormat, batch_rows: usize) -> Result<Self, ReadError> {
         // Hashed as it is read: the manifest records the bytes this run decoded.
-        let file =
-            crate::commit::HashingReader::open(path).map_err(|source| ReadError::Io { path: path.into(), source })?;
+        let file = crate::run::commit::HashingReader::open(path)
+            .map_err(|source| ReadError::Io { path: path.into(), source })?;
         Self::from_reader(path, Box::new(file), format, batch_rows)
     }
 

@@ -26,9 +26,9 @@ use timely::dataflow::operators::vec::Input;
 use timely::dataflow::operators::vec::Map;
 use timely::dataflow::operators::{Concatenate, Exchange, Inspect, Probe};
 
-use crate::drive::{self, DriveTask};
-use crate::manifest;
 use crate::plan::Pipeline;
+use crate::run::drive::{self, DriveTask};
+use crate::run::manifest;
 use crate::stage::{CoreBudget, InputMode, Instance, Issue, StatKey, StopFlag, WorkerCtx};
 use operators::{DriveDone, Gate, Msg, Outcome};
 
@@ -56,7 +56,7 @@ pub struct RunOptions {
     pub drives_in_flight: usize,
     /// Live counters the run updates (drives taken and committed, rows read, issues), for a
     /// progress display; none by default.
-    pub progress: Option<Arc<crate::progress::RunProgress>>,
+    pub progress: Option<Arc<crate::run::progress::RunProgress>>,
     /// How the manifest of committed drives is used (`OUT/_manifest/`): by default a drive
     /// committed with the same inputs and configuration is skipped; `None` runs every drive
     /// and records nothing.
@@ -431,7 +431,7 @@ pub enum EngineError {
     Worker(String),
     /// Another run is writing the output (or its lock cannot be taken).
     #[error(transparent)]
-    Busy(#[from] crate::commit::LockError),
+    Busy(#[from] crate::run::commit::LockError),
 }
 
 /// Runs a pipeline to completion. Every process of a cluster calls this with the same
@@ -445,12 +445,15 @@ pub fn run(pipeline: Arc<Pipeline>, opts: &RunOptions) -> Result<Summary, Engine
         .map_err(|source| EngineError::Output { path: pipeline.output.clone(), source })?;
     // Process 0 holds the output for the whole run: a second run on it refuses or waits, and
     // what a killed run left is known to be no one's once the lock is taken.
-    let _lock =
-        if opts.process == 0 { Some(crate::commit::lock_output(&pipeline.output, opts.wait_for_lock)?) } else { None };
+    let _lock = if opts.process == 0 {
+        Some(crate::run::commit::lock_output(&pipeline.output, opts.wait_for_lock)?)
+    } else {
+        None
+    };
     let (tasks, mut warnings, mut incremental, before) = if opts.process == 0 {
         let (found, warnings) = drive::discover_spec(&pipeline.drives)?;
         // Process 0 hands out every drive, so nothing is written before this.
-        let removed = crate::commit::clean_leftovers(&pipeline.output)
+        let removed = crate::run::commit::clean_leftovers(&pipeline.output)
             .map_err(|source| EngineError::Output { path: pipeline.output.clone(), source })?;
         for r in removed {
             tracing::info!("removed {} left by an interrupted run", r.display());
@@ -637,8 +640,8 @@ fn update_stats(out: &std::path::Path, before: stats::DriveParts) -> Result<Stri
     let after = committed_stats(&entries);
     let drives = after.len();
     let (rows, changed) = stats::maintain(before, after);
-    let path = crate::stats::write(out, &rows)?;
-    crate::stats::annotate_descriptions(out, &rows)?;
+    let path = crate::domain::stats::write(out, &rows)?;
+    crate::domain::stats::annotate_descriptions(out, &rows)?;
     Ok(format!(
         "statistics:  {} keys over {drives} drives in {} ({changed} changed by this run)",
         rows.len(),
@@ -663,7 +666,7 @@ struct Shared {
     in_flight: usize,
     /// Worker threads in this process.
     workers: usize,
-    progress: Option<Arc<crate::progress::RunProgress>>,
+    progress: Option<Arc<crate::run::progress::RunProgress>>,
 }
 
 /// Drives handed to this worker and not yet fed into its dataflow, and the last answer.
@@ -734,11 +737,11 @@ fn run_worker(worker: &mut timely::worker::Worker, shared: &Shared) {
                 }
             }
             if record {
-                crate::commit::end_reads(&task.dir, &task.files);
+                crate::run::commit::end_reads(&task.dir, &task.files);
             }
             // What the drive's stages freed goes back to the kernel, so that memory stays flat
             // over a fleet (see `memory`).
-            crate::memory::release_free_memory();
+            crate::run::memory::release_free_memory();
             outcome
         };
         let all = build_stages(drives, &shared.pipeline, &wctx, done, shared.progress.clone());
@@ -771,7 +774,7 @@ fn run_worker(worker: &mut timely::worker::Worker, shared: &Shared) {
                 }
                 in_flight.set(in_flight.get() + 1);
                 if shared.manifest {
-                    crate::commit::begin_reads(&t.dir, &t.files);
+                    crate::run::commit::begin_reads(&t.dir, &t.files);
                 }
                 held.borrow_mut().insert(t.seq, t.clone());
                 inp.advance_to(t.seq);
@@ -807,7 +810,7 @@ fn run_worker(worker: &mut timely::worker::Worker, shared: &Shared) {
         if input.is_none() && probe.done() {
             break;
         }
-        crate::memory::release_now_and_then();
+        crate::run::memory::release_now_and_then();
         worker.step_or_park(Some(Duration::from_millis(20)));
     }
     if busy {
@@ -883,7 +886,7 @@ fn build_stages<'s>(
     pipeline: &Pipeline,
     wctx: &WorkerCtx,
     done: impl FnMut(DriveDone) -> Outcome + 'static,
-    progress: Option<Arc<crate::progress::RunProgress>>,
+    progress: Option<Arc<crate::run::progress::RunProgress>>,
 ) -> timely::dataflow::StreamVec<'s, u64, Msg> {
     let scope = drives.scope();
     let (stage_gates, source_gates) = gates(pipeline);
@@ -949,13 +952,13 @@ fn build_stages<'s>(
 /// Counts a source's rows into the run's progress, by the table kind of each output port.
 fn count_rows<'s>(
     out: timely::dataflow::StreamVec<'s, u64, Msg>,
-    progress: Arc<crate::progress::RunProgress>,
+    progress: Arc<crate::run::progress::RunProgress>,
     ports: &[crate::stage::Port],
 ) -> timely::dataflow::StreamVec<'s, u64, Msg> {
-    let kinds: Vec<_> = ports.iter().map(|p| crate::progress::Rows::of_table(&p.table)).collect();
+    let kinds: Vec<_> = ports.iter().map(|p| crate::run::progress::Rows::of_table(&p.table)).collect();
     out.inspect(move |m| {
         if let Msg::Batch { seq, port, batch } = m {
-            progress.rows(kinds.get(*port).copied().unwrap_or(crate::progress::Rows::Other), *seq, batch);
+            progress.rows(kinds.get(*port).copied().unwrap_or(crate::run::progress::Rows::Other), *seq, batch);
         }
     })
 }

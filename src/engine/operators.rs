@@ -19,8 +19,8 @@ use timely::dataflow::operators::generic::Operator as _;
 use timely::dataflow::operators::vec::Map;
 use timely::scheduling::Activator;
 
-use crate::drive::DriveTask;
-use crate::schema::quarantine_schema;
+use crate::domain::schema::quarantine_schema;
+use crate::run::drive::DriveTask;
 use crate::sinks::parquet::{DriveWriter, Layout};
 use crate::stage::{DriveCtx, InputMode, Issue, Operator, Out, Progress, Reason, Source, StatKey, StopFlag};
 
@@ -49,7 +49,7 @@ pub enum Msg {
     Stat(StatKey, i64),
     /// Drive `seq`'s part of the dataset statistics, of a table that committed it (side
     /// output: read by the quarantine sink, which hands it to the manifest).
-    Parts(u64, Arc<Vec<(crate::stats::Key, crate::stats::Part)>>),
+    Parts(u64, Arc<Vec<(crate::domain::stats::Key, crate::domain::stats::Part)>>),
     /// A drive ended on the worker that held it, and how (side output of the quarantine sink,
     /// gathered on worker 0 for the summary of the whole cluster).
     Ended(String, Outcome),
@@ -324,7 +324,7 @@ struct QDrive {
     ctx: Arc<DriveCtx>,
     ends: usize,
     issues: Vec<Arc<Issue>>,
-    parts: Vec<(crate::stats::Key, crate::stats::Part)>,
+    parts: Vec<(crate::domain::stats::Key, crate::domain::stats::Part)>,
 }
 
 /// Writes the run's issues into the `quarantine` table, one partition per drive, committed
@@ -404,7 +404,7 @@ pub fn quarantine_sink<'s>(
                     let rejected = d.issues.iter().any(|i| i.reason.rejects());
                     let mut stats = std::collections::BTreeMap::new();
                     for (k, p) in d.parts {
-                        stats.entry(k).or_insert_with(|| crate::stats::Part::empty(0)).merge(&p);
+                        stats.entry(k).or_insert_with(|| crate::domain::stats::Part::empty(0)).merge(&p);
                     }
                     let stats = stats.into_iter().collect();
                     let outcome = done(DriveDone { seq, issues: d.issues.len(), rejected, committed, stats });
@@ -437,7 +437,7 @@ pub struct DriveDone {
     /// One of them rejected a file or the drive whole ([`Reason::rejects`]).
     pub rejected: bool,
     /// Its part of the dataset statistics, from every table that committed it.
-    pub stats: Vec<(crate::stats::Key, crate::stats::Part)>,
+    pub stats: Vec<(crate::domain::stats::Key, crate::domain::stats::Part)>,
     /// Every table committed it (not abandoned on a stop, no write failed).
     pub committed: bool,
 }

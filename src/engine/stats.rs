@@ -14,7 +14,7 @@ use differential_dataflow::input::Input;
 use timely::dataflow::operators::Inspect;
 use timely::dataflow::operators::Probe;
 
-use crate::stats::{Key, Part};
+use crate::domain::stats::{Key, Part};
 
 /// Each drive's statistic parts.
 pub type DriveParts = BTreeMap<String, Vec<(Key, Part)>>;

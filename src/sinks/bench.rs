@@ -19,7 +19,7 @@ use parquet::arrow::ArrowWriter;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use serde_json::{Value, json};
 
-use crate::metrics::{CLASSES, METRICS, MeanPredictor, REGRESSIONS, Row, Scores};
+use crate::domain::metrics::{CLASSES, METRICS, MeanPredictor, REGRESSIONS, Row, Scores};
 
 /// The report's numbers: per model, per split (`None`: every split) the summed scores and the
 /// clips in them.
@@ -213,7 +213,7 @@ fn cell(v: Option<f64>) -> String {
 pub fn read(table: &Path) -> Result<Report, String> {
     let mut report = Report::default();
     each_batch(table, &mut |batch| {
-        report.add(&crate::metrics::from_batch(batch)?);
+        report.add(&crate::domain::metrics::from_batch(batch)?);
         Ok(())
     })?;
     Ok(report)
@@ -288,7 +288,7 @@ pub fn write(table: &Path) -> Result<String, String> {
     let md = report.markdown();
     put("_report.md", md.as_bytes())?;
     put("_report.json", (serde_json::to_string_pretty(&report.json()).expect("json") + "\n").as_bytes())?;
-    let batch = crate::metrics::to_batch(&report.rows());
+    let batch = crate::domain::metrics::to_batch(&report.rows());
     let mut buf = Vec::new();
     let mut w = ArrowWriter::try_new(&mut buf, batch.schema(), None).map_err(|e| e.to_string())?;
     w.write(&batch).and_then(|_| w.close().map(|_| ())).map_err(|e| e.to_string())?;
@@ -299,7 +299,7 @@ pub fn write(table: &Path) -> Result<String, String> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::metrics::Sum;
+    use crate::domain::metrics::Sum;
 
     fn clip(model: &str, split: &str, sse: f64, n: u64) -> Row {
         let mut scores = Scores { frames: n, ..Default::default() };
@@ -339,7 +339,7 @@ mod tests {
     fn several_runs_make_the_papers_tables() {
         let truthful = |model: &str, split: &str, sse: f64| {
             let mut row = clip(model, split, sse, 2);
-            row.scores.truth[0] = crate::metrics::Moments { n: 2, mean: 50.0, m2: 200.0 };
+            row.scores.truth[0] = crate::domain::metrics::Moments { n: 2, mean: 50.0, m2: 200.0 };
             row
         };
         let (mut a, mut b) = (Report::default(), Report::default());

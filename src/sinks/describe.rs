@@ -15,19 +15,19 @@ use parquet::arrow::ProjectionMask;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use serde_json::{Value, json};
 
-use crate::labels::{LABELS, UNITS};
+use crate::domain::labels::{LABELS, UNITS};
 
-use crate::labels::histogram_bins as bins;
+use crate::domain::labels::histogram_bins as bins;
 
-/// Running statistics of one numeric label: the dataset statistics' own [`crate::stats::Part`]
+/// Running statistics of one numeric label: the dataset statistics' own [`crate::domain::stats::Part`]
 /// (count, mean and squared deviations by Chan's formula, min, max, the fixed-bin histogram),
 /// so the description and `_stats` agree to the bit.
 #[derive(Debug, Clone)]
-struct Moments(crate::stats::Part);
+struct Moments(crate::domain::stats::Part);
 
 impl Moments {
     fn new(label: &str) -> Self {
-        Self(crate::stats::Part::empty(bins(label).2))
+        Self(crate::domain::stats::Part::empty(bins(label).2))
     }
 
     fn add(&mut self, label: &str, x: f64) {
@@ -143,7 +143,8 @@ pub fn describe(table: &Path) -> Result<Value, String> {
             }
             s.frames += original.iter().filter(|o| **o).count() as u64;
             for label in LABELS {
-                let Some(c) = b.column_by_name(label).and_then(|col| crate::labels::label_values(label, col)) else {
+                let Some(c) = b.column_by_name(label).and_then(|col| crate::domain::labels::label_values(label, col))
+                else {
                     continue;
                 };
                 if label == "lead_present" {

@@ -170,7 +170,7 @@ fn read_parquet(path: &Path) -> Result<Vec<RecordBatch>, String> {
 /// Writes a clip's rows (`<id>.parquet`) and metadata (`<id>.json`) into `dir`, beside its
 /// video.
 pub fn write_staged(dir: &Path, meta: &ClipMeta, rows: &[StagedRow]) -> Result<(), String> {
-    let stem = crate::drive::partition_value(&meta.clip_id);
+    let stem = crate::run::drive::partition_value(&meta.clip_id);
     let values: Vec<f32> = rows.iter().flat_map(|r| r.state).collect();
     let state = FixedSizeListArray::try_new(
         Arc::new(Field::new("item", DataType::Float32, true)),
@@ -232,15 +232,15 @@ fn staged(dir: &Path) -> Result<Vec<Staged>, String> {
     Ok(out)
 }
 
-/// The statistics of a vector feature, one [`crate::stats::Part`] per axis (Chan's merge, the
+/// The statistics of a vector feature, one [`crate::domain::stats::Part`] per axis (Chan's merge, the
 /// dataset statistics' own arithmetic): exact where the values hardly vary, as `can_time_ns`
 /// (about 1.6e18 with a spread of seconds), where a naive sum of squares is all rounding.
 #[derive(Debug, Clone)]
-struct VecStats(Vec<crate::stats::Part>);
+struct VecStats(Vec<crate::domain::stats::Part>);
 
 impl VecStats {
     fn new(n: usize) -> Self {
-        Self(vec![crate::stats::Part::empty(0); n])
+        Self(vec![crate::domain::stats::Part::empty(0); n])
     }
 
     fn add(&mut self, k: usize, x: f64) {
@@ -269,11 +269,11 @@ impl VecStats {
 
 /// Assembles the layout at `root` from every drive staged in `staging`; returns the
 /// episodes. The new tree is built beside the old one and exchanged with it in one step
-/// ([`crate::commit::replace_dir`]): a reader, or a kill, sees the old dataset or the new one,
+/// ([`crate::run::commit::replace_dir`]): a reader, or a kill, sees the old dataset or the new one,
 /// never a mix.
 pub fn assemble(root: &Path, staging: &Path, mp4: &Mp4Spec, robot_type: &str) -> Result<usize, String> {
     let clips = staged(staging)?;
-    let build = crate::commit::build_path(root);
+    let build = crate::run::commit::build_path(root);
     if build.exists() {
         fs::remove_dir_all(&build).map_err(io(&build))?;
     }
@@ -351,7 +351,7 @@ pub fn assemble(root: &Path, staging: &Path, mp4: &Mp4Spec, robot_type: &str) ->
     }
     stats.insert(VIDEO_KEY.into(), image_json(&image));
     write_json(meta.join("stats.json"), &Value::Object(stats))?;
-    crate::commit::replace_dir(&build, root).map_err(|e| e.to_string())?;
+    crate::run::commit::replace_dir(&build, root).map_err(|e| e.to_string())?;
     Ok(clips.len())
 }
 

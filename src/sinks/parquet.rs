@@ -2,7 +2,7 @@
 //! drives are committed atomically: a drive's files are written into a hidden temporary folder
 //! and renamed into place only once the drive is complete, so readers see all of a drive's
 //! files or none, and a rerun replaces a drive's old files in one step (`renameat2` with
-//! `RENAME_EXCHANGE` on Linux), by the rules of [`crate::commit`].
+//! `RENAME_EXCHANGE` on Linux), by the rules of [`crate::run::commit`].
 
 use std::fs::{self, File};
 use std::path::{Path, PathBuf};
@@ -14,7 +14,7 @@ use parquet::file::metadata::KeyValue;
 use parquet::file::properties::{EnabledStatistics, WriterProperties};
 use parquet::schema::types::ColumnPath;
 
-use crate::drive::partition_value;
+use crate::run::drive::partition_value;
 
 /// Errors while writing a dataset.
 #[derive(Debug, thiserror::Error)]
@@ -90,8 +90,10 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> SinkError + '_ {
 impl DriveWriter {
     /// Starts the files of `drive`.
     pub fn new(layout: Layout, drive: &str) -> Self {
-        let tmp =
-            crate::commit::tmp_path(&layout.root.join(&layout.table), &format!("drive={}", partition_value(drive)));
+        let tmp = crate::run::commit::tmp_path(
+            &layout.root.join(&layout.table),
+            &format!("drive={}", partition_value(drive)),
+        );
         Self {
             layout,
             drive: drive.into(),
@@ -301,11 +303,11 @@ impl DriveWriter {
             if let Some(parent) = dest.parent() {
                 fs::create_dir_all(parent).map_err(io(parent))?;
             }
-            crate::commit::replace_dir(&self.tmp, &dest).map_err(io(&dest))?;
+            crate::run::commit::replace_dir(&self.tmp, &dest).map_err(io(&dest))?;
         } else if dest.exists() {
             stale.push(dest);
         }
-        crate::commit::remove_dirs(&stale).map_err(io(&self.tmp))?;
+        crate::run::commit::remove_dirs(&stale).map_err(io(&self.tmp))?;
         Ok((self.rows, self.files))
     }
 
@@ -448,7 +450,7 @@ mod tests {
 
     #[test]
     fn byte_columns_get_no_dictionary() {
-        let schema = crate::schema::frames_schema(8, 8);
+        let schema = crate::domain::schema::frames_schema(8, 8);
         let paths: Vec<String> = byte_columns(&schema).iter().map(|p| p.string()).collect();
         assert_eq!(paths, vec!["pixels".to_string()]);
     }

@@ -1,5 +1,5 @@
 //! `align`: puts each frame on the CAN clock and gives it the five labels at that instant (see
-//! [`crate::labels`]), and reports per drive where video and CAN both exist (`coverage`).
+//! [`crate::domain::labels`]), and reports per drive where video and CAN both exist (`coverage`).
 //!
 //! ```yaml
 //! - id: align
@@ -19,8 +19,8 @@
 //!
 //! With `offset: auto`, each drive's offset is found by matching the rotation seen in its
 //! frames with the CAN yaw rate (or, on a drive that never turns, its standstill-to-moving
-//! transitions; see [`crate::clock`]). The frames of a drive are held on disk
-//! ([`crate::spill`]) until its end, when the offset is known, and then go out a few batches
+//! transitions; see [`crate::domain::clock`]). The frames of a drive are held on disk
+//! ([`crate::run::spill`]) until its end, when the offset is known, and then go out a few batches
 //! at a time. A drive's offset file still wins where it gives `camera_offset_ns`. A drive whose
 //! estimate is not confident gets an `offset_not_found` quarantine row and the fallback, never a
 //! guess. A third output, `alignment`, has a row per drive: the estimate, its confidence, the
@@ -28,7 +28,7 @@
 //!
 //! The kinematics of a drive are buffered (they are small) and every frame streams through:
 //! `can_time = time - camera_offset`. Outputs: `frames` (the input's columns and the label
-//! columns of [`crate::labels::label_fields`]) and `coverage` (one row per drive).
+//! columns of [`crate::domain::labels::label_fields`]) and `coverage` (one row per drive).
 
 use std::collections::HashMap;
 
@@ -46,8 +46,8 @@ use serde::Deserialize;
 use super::StageKind;
 use crate::config::yaml::Node;
 use crate::config::{Ctx, stage_config};
-use crate::labels::{self, DriveLabels, FrameLabels};
-pub use crate::schema::coverage_schema;
+use crate::domain::labels::{self, DriveLabels, FrameLabels};
+pub use crate::domain::schema::coverage_schema;
 use crate::stage::{
     DriveCtx, InputMode, InputSlot, Instance, Issue, Operator, Out, Port, Progress, Reason, Stage, WorkerCtx,
 };
@@ -184,7 +184,7 @@ fn default_search_s() -> f64 {
     10.0
 }
 fn default_min_confidence() -> f64 {
-    crate::clock::Search::default().min_confidence
+    crate::domain::clock::Search::default().min_confidence
 }
 
 /// The frame rate a frames schema declares (`dashflow.fps`), or the stage's `fps:`.
@@ -250,14 +250,14 @@ fn parse(node: &Node, ctx: &mut Ctx<'_>, inputs: &[&Port]) -> Option<Arc<dyn Sta
     if !ok {
         return None;
     }
-    let labelled = crate::schema::labelled_frames_schema(&frames.schema);
+    let labelled = crate::domain::schema::labelled_frames_schema(&frames.schema);
     let mut meta = labelled.metadata().clone();
     meta.insert("dashflow.fps".to_string(), fps.to_string());
     let schema = Arc::new(labelled.with_metadata(meta));
     let offset_file = spec.offset_file.clone().unwrap_or_else(|| ctx.drives.metadata.clone());
     let offset_ns = (spec.camera_offset_s * 1e9).round() as i64;
     let auto = auto.then(|| Auto {
-        search: crate::clock::Search {
+        search: crate::domain::clock::Search {
             range_ns: (spec.search_s * 1e9) as i64,
             center_ns: offset_ns,
             min_confidence: spec.min_confidence,
@@ -271,7 +271,7 @@ fn parse(node: &Node, ctx: &mut Ctx<'_>, inputs: &[&Port]) -> Option<Arc<dyn Sta
         ports: [
             Port::new("frames", "labelled_frames", schema),
             Port::new("coverage", "coverage", coverage_schema()),
-            Port::new("alignment", "alignment", crate::schema::alignment_schema()),
+            Port::new("alignment", "alignment", crate::domain::schema::alignment_schema()),
         ],
         offset_ns,
         offset_file,
@@ -285,7 +285,7 @@ fn parse(node: &Node, ctx: &mut Ctx<'_>, inputs: &[&Port]) -> Option<Arc<dyn Sta
 /// `offset: auto` settings.
 #[derive(Debug, Clone)]
 pub struct Auto {
-    search: crate::clock::Search,
+    search: crate::domain::clock::Search,
     fallback: Fallback,
     /// Where drives' frames wait for their offset (the pipeline's output).
     spill_root: std::path::PathBuf,
@@ -534,7 +534,7 @@ struct DriveState {
     /// With `offset: auto`: the frames' motion and the frames held until the drive's end.
     waiting: Option<Waiting>,
     /// The frames held, being given back at the drive's end.
-    reading: Option<crate::spill::SpillReader>,
+    reading: Option<crate::run::spill::SpillReader>,
     coverage: CoverageAcc,
     /// The last frame's CAN time and file, to find overlapping files.
     last: Option<(i64, String)>,
@@ -545,11 +545,11 @@ struct DriveState {
 
 /// A drive waiting for its estimated offset.
 struct Waiting {
-    motion: crate::clock::Motion,
-    spill: Option<crate::spill::Spill>,
+    motion: crate::domain::clock::Motion,
+    spill: Option<crate::run::spill::Spill>,
     failed: bool,
     /// The drive's CAN yaw rate and speed for the search, made at the first try.
-    grids: Option<(crate::clock::Grid, crate::clock::Grid)>,
+    grids: Option<(crate::domain::clock::Grid, crate::domain::clock::Grid)>,
     /// Pairs at the last early try.
     tried_at: usize,
 }
@@ -559,7 +559,7 @@ const EARLY_EVERY: usize = 150;
 
 /// An early estimate (before the drive's end) is taken only when this sure: the frames held
 /// so far then go out, and the rest of the drive streams through without being held.
-fn sure_early(e: &crate::clock::Estimate, s: &crate::clock::Search) -> bool {
+fn sure_early(e: &crate::domain::clock::Estimate, s: &crate::domain::clock::Search) -> bool {
     e.confident(s) && e.confidence >= 2.0 * s.min_confidence && e.peak >= 0.9
 }
 
@@ -617,7 +617,7 @@ impl AlignOp {
         }
         let result = match &mut w.spill {
             Some(s) => s.write(batch),
-            None => crate::spill::Spill::create(&auto.spill_root, &drive.id, &batch.schema()).and_then(|mut s| {
+            None => crate::run::spill::Spill::create(&auto.spill_root, &drive.id, &batch.schema()).and_then(|mut s| {
                 let r = s.write(batch);
                 w.spill = Some(s);
                 r
@@ -653,7 +653,7 @@ impl AlignOp {
         }
         w.tried_at = w.motion.pairs.len();
         let (yaw, speed) = w.grids.get_or_insert_with(|| can_grids(labels));
-        let e = crate::clock::estimate(&w.motion.pairs, yaw, speed, &auto.search);
+        let e = crate::domain::clock::estimate(&w.motion.pairs, yaw, speed, &auto.search);
         if !last && !sure_early(&e, &auto.search) {
             return false;
         }
@@ -745,15 +745,15 @@ impl AlignOp {
 }
 
 /// The CAN yaw rate and speed of a drive on a 10 ms grid, for the offset search.
-fn can_grids(labels: &DriveLabels) -> (crate::clock::Grid, crate::clock::Grid) {
+fn can_grids(labels: &DriveLabels) -> (crate::domain::clock::Grid, crate::domain::clock::Grid) {
     let (a, z) = (labels.rows.t.first().copied().unwrap_or(0), labels.rows.t.last().copied().unwrap_or(0));
-    let grid = |k: usize| crate::clock::Grid::sample(a, z, 10_000_000, |t| labels.series[k].linear(t).value);
+    let grid = |k: usize| crate::domain::clock::Grid::sample(a, z, 10_000_000, |t| labels.series[k].linear(t).value);
     (grid(1), grid(0))
 }
 
 /// One row of the alignment table.
 fn alignment_row(
-    e: Option<&crate::clock::Estimate>,
+    e: Option<&crate::domain::clock::Estimate>,
     configured: i64,
     applied: Option<&(i64, OffsetSource)>,
 ) -> RecordBatch {
@@ -769,7 +769,7 @@ fn alignment_row(
         Arc::new(Int64Array::from(vec![applied.map(|a| a.0)])),
         Arc::new(StringArray::from(vec![applied.map_or("none", |a| a.1.name())])),
     ];
-    RecordBatch::try_new(crate::schema::alignment_schema(), cols).expect("alignment schema")
+    RecordBatch::try_new(crate::domain::schema::alignment_schema(), cols).expect("alignment schema")
 }
 
 /// Labels a batch of frames with the drive's decided offset (noting coverage and overlaps).
@@ -914,7 +914,7 @@ mod tests {
     }
 
     pub(super) fn frames_port() -> Port {
-        let s = crate::schema::frames_schema(2, 2);
+        let s = crate::domain::schema::frames_schema(2, 2);
         let meta = HashMap::from([("dashflow.fps".to_string(), "5".to_string())]);
         Port::new("frames", "video_frames", Arc::new(Schema::new_with_metadata(s.fields().clone(), meta)))
     }

@@ -96,7 +96,7 @@ impl Stage for CanRead {
 
     fn instantiate(&self, _worker: &WorkerCtx) -> Instance {
         Instance::Source(Box::new(CanSource {
-            globs: crate::drive::globset(&self.globs).expect("validated globs"),
+            globs: crate::run::drive::globset(&self.globs).expect("validated globs"),
             format: self.spec.format,
             batch_rows: self.spec.batch_rows,
             pad: self.spec.short_payloads == ShortPayloads::PadLeadingZeros,

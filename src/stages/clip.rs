@@ -32,7 +32,7 @@ use super::StageKind;
 use super::align::{continues, frame_rate};
 use crate::config::yaml::Node;
 use crate::config::{Ctx, stage_config};
-pub use crate::schema::{clip_fields, clips_schema};
+pub use crate::domain::schema::{clip_fields, clips_schema};
 use crate::stage::{DriveCtx, InputSlot, Instance, Issue, Operator, Out, Port, Reason, Stage, WorkerCtx};
 
 /// The registry entry.
@@ -92,7 +92,7 @@ fn parse(node: &Node, ctx: &mut Ctx<'_>, inputs: &[&Port]) -> Option<Arc<dyn Sta
     if !ok {
         return None;
     }
-    let schema = Arc::new(crate::schema::clipped_schema(&input.schema));
+    let schema = Arc::new(crate::domain::schema::clipped_schema(&input.schema));
     let with_split = input.schema.field_with_name("split").is_ok();
     // The table kinds whose contracts are in `schemas/`.
     let kind = match input.table.as_str() {

@@ -43,7 +43,7 @@ use serde::Deserialize;
 use super::StageKind;
 use crate::config::yaml::Node;
 use crate::config::{Ctx, stage_config};
-pub use crate::schema::{event_matches_schema, events_schema};
+pub use crate::domain::schema::{event_matches_schema, events_schema};
 use crate::stage::{
     DriveCtx, InputMode, InputSlot, Instance, Issue, Operator, Out, Port, Progress, Reason, Source, Stage, WorkerCtx,
 };

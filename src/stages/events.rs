@@ -1,6 +1,6 @@
 //! `events`: driving events found by rules over a kinematics-like table (the CAN kinematics,
 //! the dataset's per-frame labels, or a model's predictions), one `events` row per event. How
-//! rules are evaluated is in [`crate::events`]; this file reads them from the pipeline and feeds
+//! rules are evaluated is in [`crate::domain::events`]; this file reads them from the pipeline and feeds
 //! them a drive's rows.
 //!
 //! ```yaml
@@ -61,9 +61,9 @@ use serde::{Deserialize, Serialize};
 use super::StageKind;
 use crate::config::yaml::{Node, Pos};
 use crate::config::{Ctx, Problems, stage_config};
-use crate::events::{Exclusive, Found, PeakBy, Resampler, Rule, RuleSet, Samples, Signal, digest};
-use crate::expr::{self, Ty};
-pub use crate::schema::{event_spans_schema, events_schema};
+use crate::domain::events::{Exclusive, Found, PeakBy, Resampler, Rule, RuleSet, Samples, Signal, digest};
+use crate::domain::expr::{self, Ty};
+pub use crate::domain::schema::{event_spans_schema, events_schema};
 use crate::stage::{DriveCtx, InputSlot, Instance, Issue, Operator, Out, Port, Reason, Stage, WorkerCtx};
 
 /// The registry entry.

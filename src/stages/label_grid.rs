@@ -26,8 +26,8 @@ use super::align::{
 };
 use crate::config::yaml::Node;
 use crate::config::{Ctx, stage_config};
-use crate::labels;
-pub use crate::schema::grid_schema;
+use crate::domain::labels;
+pub use crate::domain::schema::grid_schema;
 use crate::stage::{DriveCtx, InputMode, InputSlot, Instance, Operator, Out, Port, Stage, WorkerCtx};
 
 /// The registry entry.

@@ -28,7 +28,7 @@ use serde::Deserialize;
 use super::StageKind;
 use crate::config::yaml::Node;
 use crate::config::{Ctx, stage_config};
-use crate::drive::partition_value;
+use crate::run::drive::partition_value;
 use crate::sinks::lerobot::{ClipMeta, ImageStats, StagedRow};
 use crate::stage::{DriveCtx, InputSlot, Instance, Issue, Operator, Out, Port, Reason, Stage, WorkerCtx};
 use crate::video::encode::{Mp4Spec, Mp4Writer};
@@ -118,7 +118,7 @@ fn parse(node: &Node, ctx: &mut Ctx<'_>, inputs: &[&Port]) -> Option<Arc<dyn Sta
         return None;
     }
     let root = ctx.output.join(&spec.path);
-    let staging = crate::commit::staging_dir(ctx.output, &root);
+    let staging = crate::run::commit::staging_dir(ctx.output, &root);
     let mp4 = Mp4Spec { width, height, fps, gop: spec.gop, bitrate: spec.bitrate_kbps.saturating_mul(1000) };
     Some(Arc::new(LerobotExport { root, staging, mp4, robot_type: spec.robot_type, ports: [] }))
 }
@@ -181,7 +181,7 @@ struct ExportOp {
 
 impl ExportOp {
     fn staging(&mut self, drive: &DriveCtx) -> &mut Staging {
-        let tmp = crate::commit::tmp_path(&self.staging, &format!("drive={}", partition_value(&drive.id)));
+        let tmp = crate::run::commit::tmp_path(&self.staging, &format!("drive={}", partition_value(&drive.id)));
         self.drives.entry(drive.seq).or_insert_with(|| Staging {
             tmp,
             clip: None,
@@ -298,7 +298,7 @@ impl Operator for ExportOp {
                 }
                 return Ok(());
             }
-            crate::commit::replace_dir(&s.tmp, &dest).map_err(|e| e.to_string())
+            crate::run::commit::replace_dir(&s.tmp, &dest).map_err(|e| e.to_string())
         })();
         for why in std::mem::take(&mut s.left_out) {
             out.issue(Issue::new(drive, Reason::StageFailed, why));

@@ -95,13 +95,13 @@ pub fn source_files(
     out: &mut crate::stage::Out,
 ) -> Vec<std::path::PathBuf> {
     use crate::stage::{Issue, Reason};
-    let files = crate::drive::drive_files(drive, globs).unwrap_or_else(|e| {
+    let files = crate::run::drive::drive_files(drive, globs).unwrap_or_else(|e| {
         out.issue(Issue::new(drive, Reason::IoError, e.to_string()).file(&drive.dir));
         Vec::new()
     });
-    let (files, bad): (Vec<_>, Vec<_>) = files.into_iter().partition(|p| crate::drive::not_a_file(p).is_none());
+    let (files, bad): (Vec<_>, Vec<_>) = files.into_iter().partition(|p| crate::run::drive::not_a_file(p).is_none());
     for p in &bad {
-        let why = crate::drive::not_a_file(p).unwrap_or_default();
+        let why = crate::run::drive::not_a_file(p).unwrap_or_default();
         out.issue(Issue::new(drive, Reason::IoError, format!("named like a {what} but {why}")).file(p));
     }
     if files.is_empty() && bad.is_empty() {

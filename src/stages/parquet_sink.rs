@@ -183,7 +183,7 @@ struct Open {
     /// Source files that ended in a fault, by path and by file name, with the reason.
     faults: HashMap<String, String>,
     /// The drive's part of the dataset statistics, gathered as its rows pass.
-    parts: std::collections::BTreeMap<crate::stats::Key, crate::stats::Part>,
+    parts: std::collections::BTreeMap<crate::domain::stats::Key, crate::domain::stats::Part>,
 }
 
 struct SinkOp {
@@ -220,7 +220,7 @@ impl Operator for SinkOp {
             out.issue(Issue::new(drive, Reason::WriteFailed, e.to_string()));
             return;
         }
-        if let Some(kind) = crate::stats::Kind::of(&batch.schema()) {
+        if let Some(kind) = crate::domain::stats::Kind::of(&batch.schema()) {
             // Per split where the table is partitioned by it, as the statistics of the
             // committed partitions are (`split=S/drive=D`).
             let split = by_split
@@ -358,7 +358,7 @@ mod tests {
         }
         let out = h.end(&d);
         assert!(!out.parts.is_empty());
-        let read = crate::stats::drive_stats(tmp.path(), "d", &["t/split=train/drive=d".into()]).unwrap();
+        let read = crate::domain::stats::drive_stats(tmp.path(), "d", &["t/split=train/drive=d".into()]).unwrap();
         assert_eq!(out.parts, read);
     }
 

@@ -1,5 +1,5 @@
 //! `score`: models' predictions against the CAN ground truth of the same frames, the way the
-//! paper's tables score them (see [`crate::metrics`]): a `predictions` table (a row per model
+//! paper's tables score them (see [`crate::domain::metrics`]): a `predictions` table (a row per model
 //! and frame) and a `metrics` table (a row per model and clip, written at the drive's end; a
 //! `parquet_sink` of it adds the per-split and per-model report after the run).
 //!
@@ -25,7 +25,7 @@ use serde::Deserialize;
 use super::StageKind;
 use crate::config::yaml::Node;
 use crate::config::{Ctx, stage_config};
-use crate::metrics::{PREDICTED, Prediction, Row, Scores, Truth};
+use crate::domain::metrics::{PREDICTED, Prediction, Row, Scores, Truth};
 use crate::stage::{DriveCtx, InputSlot, Instance, Issue, Operator, Out, Port, Reason, Stage, WorkerCtx};
 
 /// The registry entry.
@@ -93,8 +93,8 @@ fn parse(node: &Node, ctx: &mut Ctx<'_>, inputs: &[&Port]) -> Option<Arc<dyn Sta
         models: spec.models,
         threshold: spec.rel_speed_class_kmh,
         ports: [
-            Port::new("predictions", "predictions", crate::schema::predictions_schema(split)),
-            Port::new("metrics", "metrics", crate::metrics::metrics_schema()),
+            Port::new("predictions", "predictions", crate::domain::schema::predictions_schema(split)),
+            Port::new("metrics", "metrics", crate::domain::metrics::metrics_schema()),
         ],
     }))
 }
@@ -201,7 +201,8 @@ impl ScoreOp {
             entry.1.add(&truth.at(i), &pred, threshold);
         }
         let present_pred: BooleanArray = (0..n).map(|i| at(&p[2], i).map(|z| z > 0.0)).collect();
-        let class_pred: StringArray = (0..n).map(|i| crate::labels::rel_speed_class(at(&p[4], i), threshold)).collect();
+        let class_pred: StringArray =
+            (0..n).map(|i| crate::domain::labels::rel_speed_class(at(&p[4], i), threshold)).collect();
         let mut cols: Vec<ArrayRef> = Vec::new();
         if let Some(s) = &truth.split {
             cols.push(Arc::new(s.clone()));
@@ -266,7 +267,7 @@ impl Operator for ScoreOp {
             })
             .collect();
         out.stat("scored_clips", rows.len() as i64);
-        out.batch(1, crate::metrics::to_batch(&rows));
+        out.batch(1, crate::domain::metrics::to_batch(&rows));
     }
 }
 
@@ -282,8 +283,8 @@ mod tests {
             models: vec!["m".into()],
             threshold: 2.0,
             ports: [
-                Port::new("predictions", "predictions", crate::schema::predictions_schema(false)),
-                Port::new("metrics", "metrics", crate::metrics::metrics_schema()),
+                Port::new("predictions", "predictions", crate::domain::schema::predictions_schema(false)),
+                Port::new("metrics", "metrics", crate::domain::metrics::metrics_schema()),
             ],
         }
     }
@@ -329,7 +330,7 @@ mod tests {
         assert_eq!(preds.num_rows(), 3);
         assert!(!preds.column_by_name("lead_present").unwrap().as_boolean().value(1));
         let metrics = &out.batches.iter().find(|(p, _)| *p == 1).unwrap().1;
-        let rows = crate::metrics::from_batch(metrics).unwrap();
+        let rows = crate::domain::metrics::from_batch(metrics).unwrap();
         assert_eq!(rows.len(), 2);
         let a = &rows[0].scores;
         assert_eq!((rows[0].clip_id.as_deref(), a.frames), (Some("a"), 2));

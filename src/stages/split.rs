@@ -135,15 +135,15 @@ fn parse(node: &Node, ctx: &mut Ctx<'_>, inputs: &[&Port]) -> Option<Arc<dyn Sta
 
 /// `by: duration`: every drive of the fleet measured and assigned now.
 fn by_duration(spec: &SplitSpec, node: &Node, ctx: &mut Ctx<'_>) -> Option<HashMap<String, String>> {
-    let (drives, _) = match crate::drive::discover_spec(ctx.drives) {
+    let (drives, _) = match crate::run::drive::discover_spec(ctx.drives) {
         Ok(d) => d,
         Err(e) => {
             ctx.problems.at(super::pos_of(node, "by"), format!("`by: duration` needs the drives' lengths: {e}"));
             return None;
         }
     };
-    let video = crate::drive::globset(&ctx.drives.video).ok()?;
-    let can = crate::drive::globset(&ctx.drives.can).ok()?;
+    let video = crate::run::drive::globset(&ctx.drives.video).ok()?;
+    let can = crate::run::drive::globset(&ctx.drives.can).ok()?;
     let mut lengths: Vec<(f64, String, f64)> = drives
         .iter()
         .map(|t| {
@@ -180,7 +180,7 @@ fn by_duration(spec: &SplitSpec, node: &Node, ctx: &mut Ctx<'_>) -> Option<HashM
 
 /// A drive's length, seconds: its videos' MP4 durations, else its CAN logs' time span.
 pub fn drive_seconds(drive: &DriveCtx, video: &globset::GlobSet, can: &globset::GlobSet) -> f64 {
-    let files = |g| crate::drive::drive_files(drive, g).unwrap_or_default();
+    let files = |g| crate::run::drive::drive_files(drive, g).unwrap_or_default();
     let v: i64 = files(video).iter().filter_map(|p| crate::video::mp4_duration_ns(p)).sum();
     if v > 0 {
         return v as f64 / 1e9;

@@ -17,7 +17,7 @@ use serde::Deserialize;
 use super::StageKind;
 use crate::config::yaml::Node;
 use crate::config::{Ctx, stage_config};
-use crate::schema::{encoded_frames_schema, frames_schema};
+use crate::domain::schema::{encoded_frames_schema, frames_schema};
 use crate::stage::{CoreBudget, DriveCtx, Instance, Issue, Out, Port, Progress, Reason, Source, Stage, WorkerCtx};
 use crate::video::{Encoding, Resize, VideoError, VideoOptions, VideoReader};
 
@@ -215,7 +215,7 @@ impl Stage for VideoDecode {
     fn instantiate(&self, worker: &WorkerCtx) -> Instance {
         let opts = self.spec.options();
         Instance::Source(Box::new(VideoSource {
-            globs: crate::drive::globset(&self.globs).expect("validated globs"),
+            globs: crate::run::drive::globset(&self.globs).expect("validated globs"),
             schema: self.ports[0].schema.clone(),
             metadata_file: self.metadata_file.clone(),
             batch_frames: self.spec.batch_frames,
@@ -362,7 +362,7 @@ impl Source for VideoSource {
                     let done = self.current.take().expect("open file");
                     self.finish(drive, done, out);
                     // The file's pipeline is gone: what its threads freed goes back.
-                    crate::memory::release_free_memory();
+                    crate::run::memory::release_free_memory();
                 }
             }
         }

@@ -328,10 +328,10 @@ struct Segment {
 }
 
 /// Hashes the bytes `filesrc` gives as they pass, pulled in any order or pushed
-/// ([`crate::commit::RangeHasher`]): the manifest records the file as it was read, with no
+/// ([`crate::run::commit::RangeHasher`]): the manifest records the file as it was read, with no
 /// second pass over it.
 fn hash_as_read(src: &gst::Element, path: &Path) {
-    let (Some(pad), Some(hasher)) = (src.static_pad("src"), crate::commit::range_hasher(path)) else { return };
+    let (Some(pad), Some(hasher)) = (src.static_pad("src"), crate::run::commit::range_hasher(path)) else { return };
     let kinds = gst::PadProbeType::BUFFER | gst::PadProbeType::PUSH | gst::PadProbeType::PULL;
     pad.add_probe(kinds, move |_, info| {
         if let Some(buf) = info.buffer() {
@@ -1144,7 +1144,7 @@ fn salvage_source(path: &Path, plan: &salvage::Salvage) -> gst::Element {
     let app = gst_app::AppSrc::builder().caps(&caps).format(gst::Format::Time).block(true).max_bytes(8 << 20).build();
     let (path, units, fps) = (path.to_path_buf(), plan.units.clone(), plan.fps);
     // The access units are hashed as they are read, like what `filesrc` gives.
-    let hasher = crate::commit::range_hasher(&path);
+    let hasher = crate::run::commit::range_hasher(&path);
     let feeder = app.clone();
     std::thread::spawn(move || {
         use std::io::{Read, Seek, SeekFrom};

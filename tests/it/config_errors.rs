@@ -96,8 +96,8 @@ fn shipped_pipelines_validate() {
 
 #[test]
 fn schema_contracts_match_the_code() {
-    for t in dashflow::schema::TABLES {
-        let want = dashflow::schema::contract_json(t, &dashflow::schema::table_schema(t).unwrap());
+    for t in dashflow::domain::schema::TABLES {
+        let want = dashflow::domain::schema::contract_json(t, &dashflow::domain::schema::table_schema(t).unwrap());
         let file = std::fs::read_to_string(root().join(format!("schemas/{t}.json"))).unwrap();
         assert_eq!(file, want, "schemas/{t}.json is out of date (dashflow schema {t})");
     }

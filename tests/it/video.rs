@@ -663,10 +663,10 @@ fn a_decoded_file_is_hashed_as_its_bytes_are_read() {
     std::fs::create_dir_all(&dir).unwrap();
     // mp4mux without faststart writes the index last.
     let v = make_video(&dir, "a.mp4", "openh264enc ! h264parse ! mp4mux !", 3, 25);
-    dashflow::commit::begin_reads(&dir, &[]);
+    dashflow::run::commit::begin_reads(&dir, &[]);
     let (frames, err) = decode_all(&v);
     assert!(err.is_none() && !frames.is_empty(), "{err:?}");
-    let r = dashflow::commit::take_read(&v).expect("hashed while it was read");
+    let r = dashflow::run::commit::take_read(&v).expect("hashed while it was read");
     let bytes = std::fs::read(&v).unwrap();
     assert_eq!(r.bytes, bytes.len() as u64);
     assert_eq!(r.blake3, blake3::hash(&bytes).to_hex().to_string());
@@ -678,13 +678,13 @@ fn a_decoded_file_is_hashed_as_its_bytes_are_read() {
     let (frames, err) = decode_all(&cut);
     assert_eq!(err.as_ref().map(|e| e.code.as_str()), Some("truncated_salvaged"), "{err:?}");
     assert!(!frames.is_empty());
-    let r = dashflow::commit::take_read(&cut).expect("hashed while it was salvaged");
+    let r = dashflow::run::commit::take_read(&cut).expect("hashed while it was salvaged");
     assert_eq!(r.blake3, blake3::hash(&bytes[..bytes.len() * 2 / 3]).to_hex().to_string());
     assert!(r.unread * 10 < r.bytes, "{} of {} bytes were not read by the salvage", r.unread, r.bytes);
-    dashflow::commit::end_reads(&dir, &[]);
+    dashflow::run::commit::end_reads(&dir, &[]);
     // A file of no drive whose reads are recorded is not hashed.
     let _ = decode_all(&v);
-    assert_eq!(dashflow::commit::take_read(&v), None);
+    assert_eq!(dashflow::run::commit::take_read(&v), None);
 }
 
 /// Encodes `seconds` of a moving test pattern with ffmpeg (libx264 or libx265, `args` for B-frames

@@ -202,7 +202,7 @@ impl Scores {
         let present = t.lead_present.zip(p.lead_present_logit);
         hit(s4, present.map(|(l, z)| l == (z > 0.0)));
         self.classes[0] += u64::from(present.is_some_and(|(l, _)| l));
-        let class = crate::labels::rel_speed_class(p.lead_rel_speed_kmh, threshold);
+        let class = crate::domain::labels::rel_speed_class(p.lead_rel_speed_kmh, threshold);
         let scored = t.lead_rel_speed_class.zip(class);
         hit(s5, scored.map(|(l, c)| l == c));
         if let Some(k) = scored.and_then(|(l, _)| CLASSES.iter().position(|c| *c == l)) {

@@ -21,7 +21,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::yaml::{Node, NodeKind};
 use crate::config::{DriveLayout, DrivesSpec};
-use crate::drive::{DriveTask, partition_value};
+use crate::run::drive::{DriveTask, partition_value};
 
 /// The manifest's folder under the output (`_` keeps dataset readers out of it).
 pub const DIR: &str = "_manifest";
@@ -77,7 +77,7 @@ pub struct Entry {
     pub issues: usize,
     /// Its contribution to the dataset statistics (`stats::drive_stats`).
     #[serde(default)]
-    pub stats: Vec<(crate::stats::Key, crate::stats::Part)>,
+    pub stats: Vec<(crate::domain::stats::Key, crate::domain::stats::Part)>,
     /// When the entry was written, in ms since the Unix epoch.
     pub written_unix_ms: u64,
     /// The dashflow version that wrote it.
@@ -152,7 +152,7 @@ fn now_ms() -> u64 {
     SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_millis() as u64).unwrap_or(0)
 }
 
-use crate::commit::mtime_ns;
+use crate::run::commit::mtime_ns;
 
 /// BLAKE3 of a file's content, hex.
 pub fn hash_file(path: &Path) -> std::io::Result<String> {
@@ -240,11 +240,11 @@ pub fn load(out: &Path) -> (BTreeMap<String, Entry>, Vec<String>) {
     (entries, warnings)
 }
 
-/// Writes an entry atomically ([`crate::commit::write_file`]).
+/// Writes an entry atomically ([`crate::run::commit::write_file`]).
 pub fn write(out: &Path, entry: &Entry) -> std::io::Result<()> {
     let mut bytes = serde_json::to_vec_pretty(entry).expect("json");
     bytes.push(b'\n');
-    crate::commit::write_file(&entry_path(out, &entry.drive), &bytes)
+    crate::run::commit::write_file(&entry_path(out, &entry.drive), &bytes)
 }
 
 /// Removes a drive's entry.
@@ -277,8 +277,8 @@ pub fn started(task: &DriveTask, old: Option<&Entry>, config: &str) -> Entry {
     }
 }
 
-/// A drive's inputs as this run read them ([`crate::commit::HashingReader`] for CAN logs,
-/// [`crate::commit::RangeHasher`] for videos): a file read is recorded with the size and hash
+/// A drive's inputs as this run read them ([`crate::run::commit::HashingReader`] for CAN logs,
+/// [`crate::run::commit::RangeHasher`] for videos): a file read is recorded with the size and hash
 /// of the bytes read. A file no reader hashed (metadata, notes) is
 /// hashed now if its size and modification time are those the drive's `started` entry saw;
 /// one that changed since is recorded as it was then, with no hash, so the next run redoes
@@ -292,7 +292,7 @@ pub fn inputs_as_read(out: &Path, task: &DriveTask) -> std::io::Result<Vec<Input
     input_files(task)?
         .into_iter()
         .map(|(path, m)| {
-            if let Some(r) = crate::commit::take_read(&path) {
+            if let Some(r) = crate::run::commit::take_read(&path) {
                 return Ok(InputFile { path, bytes: r.bytes, mtime_ns: r.mtime_ns, blake3: r.blake3 });
             }
             match at_start(&path) {
@@ -314,7 +314,7 @@ pub fn committed(
     task: &DriveTask,
     config: &str,
     issues: usize,
-    stats: Vec<(crate::stats::Key, crate::stats::Part)>,
+    stats: Vec<(crate::domain::stats::Key, crate::domain::stats::Part)>,
 ) -> std::io::Result<Entry> {
     let tables = partitions(out, &task.id);
     Ok(Entry {
@@ -346,12 +346,12 @@ pub fn partitions(out: &Path, drive: &str) -> Vec<Partition> {
     let mut found = Vec::new();
     for table in subdirs(out) {
         let t = table.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-        if t == crate::commit::STAGING {
+        if t == crate::run::commit::STAGING {
             // `_staging/<export>/drive=X`.
             found.extend(subdirs(&table).into_iter().filter_map(|export| partition(out, &export.join(&name))));
             continue;
         }
-        if t == DIR || t == crate::stats::DIR || t.starts_with('.') {
+        if t == DIR || t == crate::domain::stats::DIR || t.starts_with('.') {
             continue;
         }
         let mut candidates = vec![table.join(&name)];
@@ -389,7 +389,7 @@ fn partition(out: &Path, dir: &Path) -> Option<Partition> {
 pub fn remove_drive(out: &Path, drive: &str) -> std::io::Result<Vec<String>> {
     let parts = partitions(out, drive);
     let dirs: Vec<PathBuf> = parts.iter().map(|p| out.join(&p.path)).collect();
-    crate::commit::remove_dirs(&dirs)?;
+    crate::run::commit::remove_dirs(&dirs)?;
     remove(out, drive)?;
     Ok(parts.into_iter().map(|p| p.path).collect())
 }

@@ -150,7 +150,7 @@ pub fn discover(root: &Path, include: &[String], metadata: &str) -> std::io::Res
     let mut warnings = Vec::new();
     // A dashflow output inside the drives folder (its lock file says so) is no drive.
     dirs.retain(|d| {
-        let output = d.join(crate::commit::LOCK_FILE).exists();
+        let output = d.join(crate::run::commit::LOCK_FILE).exists();
         if output {
             warnings.push(format!("{}: a dashflow output, not a drive: left out", d.display()));
         }

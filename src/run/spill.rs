@@ -29,7 +29,7 @@ impl Spill {
     pub fn create(root: &Path, id: &str, schema: &SchemaRef) -> Result<Self, String> {
         let dir = root.join(".spill").join(format!(
             ".drive={}.tmp-{}",
-            crate::drive::partition_value(id),
+            crate::run::drive::partition_value(id),
             std::process::id()
         ));
         if dir.exists() {

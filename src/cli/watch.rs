@@ -9,10 +9,10 @@
 use std::sync::Arc;
 use std::time::{Duration, SystemTime};
 
-use crate::drive::DriveTask;
 use crate::engine::{self, DriveFilter, RunOptions, Summary};
-use crate::manifest;
 use crate::plan::Pipeline;
+use crate::run::drive::DriveTask;
+use crate::run::manifest;
 
 /// When a drive counts as complete.
 #[derive(Debug, Clone)]
@@ -52,7 +52,7 @@ pub struct WatchOptions {
 
 /// Drives that a run would do now: complete, and new, changed, or gone against the manifest.
 pub fn work_waiting(pipeline: &Pipeline, opts: &WatchOptions) -> Result<usize, engine::EngineError> {
-    let (found, _) = crate::drive::discover_spec(&pipeline.drives)?;
+    let (found, _) = crate::run::drive::discover_spec(&pipeline.drives)?;
     let now = SystemTime::now();
     let ready: Vec<DriveTask> = found.into_iter().filter(|t| opts.readiness.ready(t, now)).collect();
     let (entries, _) = manifest::load(&pipeline.output);

@@ -24,7 +24,7 @@ use parquet::arrow::ProjectionMask;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use serde::{Deserialize, Serialize};
 
-use crate::labels::{LABELS, histogram_bins};
+use crate::domain::labels::{LABELS, histogram_bins};
 
 /// What a statistic is of.
 #[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
@@ -262,7 +262,8 @@ impl Kind {
                 let aug = b.column_by_name("augmentation").and_then(|c| c.as_string_opt::<i32>()).cloned();
                 let original = |i: usize| aug.as_ref().is_none_or(|a| a.is_null(i));
                 for label in LABELS {
-                    let Some(c) = b.column_by_name(label).and_then(|col| crate::labels::label_values(label, col))
+                    let Some(c) =
+                        b.column_by_name(label).and_then(|col| crate::domain::labels::label_values(label, col))
                     else {
                         continue;
                     };

@@ -112,8 +112,8 @@ pub fn estimate(p: &Pipeline, opts: &RunOptions) -> Result<Option<Report>, Engin
     }
     // Its scratch output is a temporary name inside the pipeline's output, which it holds
     // meanwhile: a run on the output waits or refuses, and removes it if this is killed.
-    let _lock = crate::commit::lock_output(&p.output, opts.wait_for_lock)?;
-    let out = crate::commit::tmp_path(&p.output, "align");
+    let _lock = crate::run::commit::lock_output(&p.output, opts.wait_for_lock)?;
+    let out = crate::run::commit::tmp_path(&p.output, "align");
     let mut index = vec![usize::MAX; n];
     let mut stages: Vec<StageDecl> = Vec::new();
     for i in (0..n).filter(|&i| keep[i]) {
@@ -208,7 +208,7 @@ fn read_rows(table: &Path) -> Vec<Row> {
     rows
 }
 
-/// Reverses [`crate::drive::partition_value`].
+/// Reverses [`crate::run::drive::partition_value`].
 fn percent_decode(s: &str) -> String {
     let b = s.as_bytes();
     let mut out = Vec::with_capacity(b.len());
@@ -232,6 +232,6 @@ fn percent_decode(s: &str) -> String {
 mod tests {
     #[test]
     fn partition_names_decode() {
-        assert_eq!(super::percent_decode(&crate::drive::partition_value("a b/c%")), "a b/c%");
+        assert_eq!(super::percent_decode(&crate::run::drive::partition_value("a b/c%")), "a b/c%");
     }
 }

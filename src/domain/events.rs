@@ -5,11 +5,11 @@
 //!    predictions), the signals the rules read, in any order.
 //! 2. [`Resampler::segments`]: the signals on a regular grid of the CAN clock (default 10 Hz),
 //!    numeric ones linear between their samples and booleans held, as the dataset builder takes
-//!    labels ([`crate::labels::Series`]), never across a gap: a signal whose samples are further
+//!    labels ([`crate::domain::labels::Series`]), never across a gap: a signal whose samples are further
 //!    apart than its threshold is null there, and where no row of any signal comes for longer
 //!    than the segment gap the grid is cut into separate segments.
 //! 3. [`RuleSet::detect`]: on each segment, the derived signals (expressions with window
-//!    functions, [`crate::expr`]) and then each rule's state machine: an event starts where the
+//!    functions, [`crate::domain::expr`]) and then each rule's state machine: an event starts where the
 //!    `enter` condition has held for `enter_for_s` (its start moved back over the instants just
 //!    before where `start_while` holds), and ends at the first instant where `exit` holds
 //!    (default: where `enter` no longer does). Events of a rule closer than its merge gap are
@@ -26,8 +26,8 @@ use std::sync::Arc;
 use arrow::array::{Array, ArrayRef, AsArray, BooleanArray, Float64Array, RecordBatch, TimestampNanosecondArray};
 use arrow::datatypes::{DataType, Field, Float64Type, Schema, SchemaRef};
 
-use crate::expr::{Expr, Ty};
-use crate::labels::Series;
+use crate::domain::expr::{Expr, Ty};
+use crate::domain::labels::Series;
 
 /// A signal the rules read from the input: its column and type; `only_while` names the signal
 /// (by index) that must be true for it to exist (a lead car's distance only while a lead car is
@@ -257,7 +257,7 @@ pub struct Rule {
     pub peak_by: PeakBy,
     /// Events overlapping an event of these rules (by event type) are dropped.
     pub unless: Vec<String>,
-    /// A condition over the event's instants ([`crate::expr::compile_over_events`]): events
+    /// A condition over the event's instants ([`crate::domain::expr::compile_over_events`]): events
     /// where it is false are dropped (where a gap leaves it unknown, kept).
     pub keep_if: Option<Expr>,
     /// A number over the event's instants: how well the event explains the signals, which
@@ -594,7 +594,7 @@ mod tests {
             _ => None,
         };
         let known = ["speed_kmh", "accel"];
-        let c = |t: &str| crate::expr::compile(t, &cols, &known).unwrap();
+        let c = |t: &str| crate::domain::expr::compile(t, &cols, &known).unwrap();
         RuleSet {
             derive: vec![("accel".into(), c("derivative(speed_kmh) / 3.6"))],
             rules: vec![Rule {
@@ -700,8 +700,8 @@ mod tests {
     /// and one exclusive group of all of them.
     fn yaw_rules(rules: &[(&str, &str, Option<&str>, &str)]) -> RuleSet {
         let cols = |n: &str| (n == "yaw").then_some(Ty::Number);
-        let c = |t: &str| crate::expr::compile(t, &cols, &["yaw"]).unwrap();
-        let over = |t: &str| crate::expr::compile_over_events(t, &cols, &["yaw"]).unwrap();
+        let c = |t: &str| crate::domain::expr::compile(t, &cols, &["yaw"]).unwrap();
+        let over = |t: &str| crate::domain::expr::compile_over_events(t, &cols, &["yaw"]).unwrap();
         RuleSet {
             derive: vec![],
             rules: rules

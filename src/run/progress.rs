@@ -14,7 +14,7 @@ use arrow::datatypes::TimestampNanosecondType;
 use arrow::record_batch::RecordBatch;
 
 /// The `tracing` target of the progress lines.
-pub const TARGET: &str = "dashflow::progress";
+pub const TARGET: &str = "dashflow::run::progress";
 
 /// What the rows of a source's output are, for the counters.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -213,7 +213,7 @@ pub fn clock(d: Duration) -> String {
 pub enum Display {
     /// Live bars on standard error (a terminal).
     Bars,
-    /// A `tracing` event (target `dashflow::progress`, level info) every `interval`.
+    /// A `tracing` event (target `dashflow::run::progress`, level info) every `interval`.
     Log {
         /// Time between two lines.
         interval: Duration,

@@ -249,7 +249,7 @@ pub const STAGING: &str = "_staging";
 /// level named after the root's path (a partition value, so any path gives one name).
 pub fn staging_dir(out: &Path, root: &Path) -> PathBuf {
     let rel = root.strip_prefix(out).unwrap_or(root).to_string_lossy().into_owned();
-    out.join(STAGING).join(crate::drive::partition_value(&rel))
+    out.join(STAGING).join(crate::run::drive::partition_value(&rel))
 }
 
 /// What a reader saw of an input file, read to its end: what the manifest records for it.

@@ -43,7 +43,7 @@ pub fn table_schema(table: &str) -> Option<SchemaRef> {
         "coverage" => coverage_schema(),
         "alignment" => alignment_schema(),
         "predictions" => predictions_schema(false),
-        "metrics" => crate::metrics::metrics_schema(),
+        "metrics" => crate::domain::metrics::metrics_schema(),
         "events" => events_schema(),
         "event_matches" => event_matches_schema(),
         "event_spans" => event_spans_schema(),
@@ -126,7 +126,7 @@ pub fn default_frames_schema() -> SchemaRef {
 pub fn labelled_frames_schema(frames: &Schema) -> Schema {
     let mut fields: Vec<Field> = frames.fields().iter().map(|f| f.as_ref().clone()).collect();
     fields.push(Field::new("can_time", time_type(), true));
-    fields.extend(crate::labels::label_fields());
+    fields.extend(crate::domain::labels::label_fields());
     Schema::new_with_metadata(fields, frames.metadata().clone())
 }
 
@@ -201,7 +201,7 @@ pub fn clips_schema(with_split: bool) -> SchemaRef {
 /// Schema of the grid: `can_time` and the label columns, the rate in the metadata.
 pub fn grid_schema(fps: f64) -> SchemaRef {
     let mut fields = vec![Field::new("can_time", time_type(), false)];
-    fields.extend(crate::labels::label_fields());
+    fields.extend(crate::domain::labels::label_fields());
     let meta = HashMap::from([("dashflow.fps".to_string(), fps.to_string())]);
     Arc::new(Schema::new_with_metadata(fields, meta))
 }

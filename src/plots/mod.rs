@@ -20,7 +20,7 @@ use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use plotters::prelude::*;
 use serde_json::Value;
 
-use crate::labels::{LABELS, UNITS};
+use crate::domain::labels::{LABELS, UNITS};
 
 /// Size of every figure, pixels.
 pub const FIGURE: (u32, u32) = (1200, 480);

@@ -1,5 +1,5 @@
 //! `dashflow plan PIPELINE.yaml`: a dry run before any work starts. The pipeline is validated,
-//! its drives listed and inspected ([`crate::inspect`]: seconds of video, of CAN, of both), the
+//! its drives listed and inspected ([`crate::cli::inspect`]: seconds of video, of CAN, of both), the
 //! frames and clips it will make counted from those seconds and the stages' settings, and one
 //! drive (the smallest) run for real into a temporary folder: its wall time and output size,
 //! scaled by seconds of drive, give the estimates for the fleet, and the problems met on it are
@@ -11,8 +11,8 @@ use std::time::Instant;
 
 use serde::Serialize;
 
+use crate::cli::inspect;
 use crate::engine::{self, RunOptions};
-use crate::inspect;
 
 /// One drive as the plan sees it.
 #[derive(Debug, Clone, Serialize)]
@@ -104,14 +104,17 @@ pub fn forecast(file: &Path, workers: usize, sample: bool) -> Result<Forecast, S
         let stride = stage_number(&nodes, "clip", "stride_s").flatten().unwrap_or(len);
         (len, stride)
     });
-    let (tasks, warnings) = crate::drive::discover_spec(&p.drives).map_err(|e| e.to_string())?;
+    let (tasks, warnings) = crate::run::drive::discover_spec(&p.drives).map_err(|e| e.to_string())?;
     let globs: Vec<String> = p.drives.video.iter().chain(&p.drives.can).cloned().collect();
-    let set = crate::drive::globset(&globs).map_err(|e| e.to_string())?;
+    let set = crate::run::drive::globset(&globs).map_err(|e| e.to_string())?;
     let opts = inspect::Options { metadata_file: p.drives.metadata.clone(), ..Default::default() };
     let mut drives = Vec::new();
     for t in &tasks {
-        let files =
-            if t.files.is_empty() { crate::drive::files(&t.dir, &set).unwrap_or_default() } else { t.files.clone() };
+        let files = if t.files.is_empty() {
+            crate::run::drive::files(&t.dir, &set).unwrap_or_default()
+        } else {
+            t.files.clone()
+        };
         let r = inspect::drive(&t.dir, files, &opts);
         let mut faults: Vec<String> =
             r.videos.iter().flat_map(|v| v.faults.iter().map(move |f| format!("{}: {f}", v.path.display()))).collect();
@@ -284,7 +287,7 @@ impl std::fmt::Display for Forecast {
                 f,
                 "estimate: {} of output, {} on {} workers (the sample's time and size per second of drive)",
                 bytes(b),
-                crate::progress::clock(std::time::Duration::from_secs_f64(w)),
+                crate::run::progress::clock(std::time::Duration::from_secs_f64(w)),
                 self.workers
             )?;
         }
