@@ -1,6 +1,6 @@
 //! Generated drives: rendering one 720p dashcam frame, and generating 10 s of a drive (720p at
 //! 30 fps rendered and encoded as H.264 MP4, plus its CAN log and truth). For the hour-long
-//! figure, see `scripts/bench_synth.py`.
+//! figure, see `scripts/bench/bench_synth.py`.
 #![allow(missing_docs)] // criterion_group! generates undocumented items
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};

@@ -7,10 +7,10 @@
 # from each model's predictions scored against those from the labels (`model_events`,
 # `truth_events`, `event_matches` with its _report.md).
 #
-# The models are the reference models of scripts/make_models.py (the paper's architectures
+# The models are the reference models of scripts/models/make_models.py (the paper's architectures
 # with seeded RANDOM weights: their scores mean nothing; docs/INFERENCE.md shows how to export a
 # trained PyTorch model to the same contract):
-#   scripts/make_models.py --out out/models
+#   scripts/models/make_models.py --out out/models
 #   dashflow run pipelines/bench.yaml    # reads out/synth and out/models, writes out/bench
 name: bench
 drives:

@@ -1,8 +1,8 @@
-# The paper's benchmark on models trained by scripts/train.py (docs/TRAINING.md): the same
+# The paper's benchmark on models trained by scripts/models/train.py (docs/TRAINING.md): the same
 # stages as bench.yaml, at the resolution the models were trained at, over the paper's per-frame
 # encoder with its four heads, and the two-frame variant (each head with its own copy of the
 # two-frame encoder, one ONNX model from a clip's frames to its attributes):
-#   .venv-train/bin/python scripts/train.py --dataset out/dataset --out out/train ...
+#   .venv-train/bin/python scripts/models/train.py --dataset out/dataset --out out/train ...
 #   DASHFLOW_MODELS=$PWD/out/train/runs/pair_b1_lr1e-3/onnx DASHFLOW_FRAME_MODELS=$PWD/out/train/runs/frame_b1_lr1e-3/onnx \
 #     DASHFLOW_SIZE=128 dashflow run pipelines/bench_trained.yaml      # writes out/bench_trained
 # The split and clip stages must be the dataset pipeline's, so that the validation split scored

@@ -28,7 +28,7 @@ stages:
   - id: frames
     type: video_decode
     fps: 5
-    width: ${DASHFLOW_SIZE:-256}      # DASHFLOW_SIZE=128: what scripts/train.py trains on a CPU
+    width: ${DASHFLOW_SIZE:-256}      # DASHFLOW_SIZE=128: what scripts/models/train.py trains on a CPU
     height: ${DASHFLOW_SIZE:-256}
   # Each frame on the CAN clock (time minus the camera's offset, here from each drive's
   # synth.json; a real fleet writes `camera_offset_ns` into drive.json, sets camera_offset_s,

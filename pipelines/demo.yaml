@@ -1,5 +1,5 @@
 # The demo job: three generated drives (pipelines/demo/drives, made by
-# scripts/make_demo_drives.py through the project's own DBC) decoded into the long signals
+# scripts/demo/make_demo_drives.py through the project's own DBC) decoded into the long signals
 # table and the kinematics table. drive_c has malformed lines and a file that is not a CAN log:
 # both are reported in the quarantine table while everything else is written.
 name: demo

@@ -1,4 +1,4 @@
-# THE FIRST DEFAULT RULE SET, kept to compare against (scripts/compare_event_rules.py): no
+# THE FIRST DEFAULT RULE SET, kept to compare against (scripts/compare/compare_event_rules.py): no
 # exclusive groups, lane changes at any speed, `start` on any speeding up near rest. The rules in
 # use are those of events.yaml; see docs/EVENTS.md for what changed and why.
 #

@@ -1,6 +1,6 @@
 # Generated drives with known ground truth (`dashflow synth`, see the README): each drive's CAN
 # log decoded into the kinematics table and its dashcam files into 256 x 256 frames at 5 fps.
-# scripts/demo.sh generates two drives with faults into out/synth first; set DASHFLOW_SYNTH to
+# scripts/demo/demo.sh generates two drives with faults into out/synth first; set DASHFLOW_SYNTH to
 # read other generated drives, DASHFLOW_OUT to write elsewhere. The DBC is the one `synth`
 # wrote beside the drives.
 name: synth_drives

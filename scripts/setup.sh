@@ -16,7 +16,7 @@
 # With --train, also the training environment `.venv-train` (a virtual environment of the
 # project's own, never the system Python): PyTorch from PyPI (with its CUDA libraries, a few GB;
 # training runs on CPU without a GPU), numpy, pyarrow, PyYAML, onnx and onnxruntime, for
-# scripts/train.py (docs/TRAINING.md). scripts/test.sh always asks for it.
+# scripts/models/train.py (docs/TRAINING.md). scripts/test.sh always asks for it.
 set -euo pipefail
 train=0
 for arg in "$@"; do

@@ -143,12 +143,12 @@ enum Cmd {
     PipelineSchema(PipelineSchemaArgs),
     /// Print the contract of a table schema (what schemas/<table>.json holds).
     Schema(SchemaArgs),
-    /// Measure decoding one video to 256 x 256 RGB at 5 fps (output frames/s), for scripts/compare_ffmpeg.py.
+    /// Measure decoding one video to 256 x 256 RGB at 5 fps (output frames/s), for scripts/compare/compare_ffmpeg.py.
     BenchVideo(BenchVideoArgs),
-    /// Measure reading + decoding of one CAN log on one core (frames/s), for scripts/compare_cantools.py.
+    /// Measure reading + decoding of one CAN log on one core (frames/s), for scripts/compare/compare_cantools.py.
     BenchDecode(BenchDecodeArgs),
     /// Measure an image model (the encoder) over raw RGB frames: normalising (ImageNet mean and
-    /// std, NCHW) and running in batches (frames/s), for scripts/compare_onnxruntime.py.
+    /// std, NCHW) and running in batches (frames/s), for scripts/compare/compare_onnxruntime.py.
     BenchInfer(BenchInferArgs),
 }
 

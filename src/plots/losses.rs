@@ -1,4 +1,4 @@
-//! `dashflow stats` of a training output (what `scripts/train.py` writes: `losses.parquet`, a
+//! `dashflow stats` of a training output (what `scripts/models/train.py` writes: `losses.parquet`, a
 //! row per run, model, epoch, split and attribute): the paper's validation-loss figures, one per
 //! attribute with a line per run and model over the epochs (training loss dashed), and a
 //! Markdown table of each model's last epoch.

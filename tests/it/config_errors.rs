@@ -70,7 +70,7 @@ fn shipped_pipelines_validate() {
                     dashflow::synth::SynthConfig { drives: 1, minutes: 0.2, video: Some(video), ..Default::default() };
                 dashflow::synth::generate(&drives, &cfg).unwrap();
                 cmd.env("DASHFLOW_SYNTH", &drives).env("DASHFLOW_OUT", tmp.path().join("out"));
-                // bench.yaml opens its models (scripts/make_models.py's) when it is validated.
+                // bench.yaml opens its models (scripts/models/make_models.py's) when it is validated.
                 cmd.env("DASHFLOW_MODELS", crate::infer::models());
                 // bench_trained.yaml opens trained models: the reference models and the
                 // two-frame stand-ins have their contracts.

@@ -1,4 +1,4 @@
-//! Inference and benchmark runs: the reference models (scripts/make_models.py, the paper's
+//! Inference and benchmark runs: the reference models (scripts/models/make_models.py, the paper's
 //! architectures with seeded weights) give through `ort` what Python onnxruntime gives; the
 //! shipped benchmark pipeline's predictions and scores are checked by pyarrow, numpy and
 //! Python onnxruntime (`tests/py/check_bench.py`); models that do not fit their contract are
@@ -17,7 +17,7 @@ pub fn models() -> &'static Path {
         let dir = std::env::temp_dir().join(format!("dashflow-models-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         ok(Command::new("python3")
-            .arg(root().join("scripts/make_models.py"))
+            .arg(root().join("scripts/models/make_models.py"))
             .arg("--out")
             .arg(&dir)
             .arg("--odd")

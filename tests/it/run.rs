@@ -199,7 +199,7 @@ fn no_lead_sentinel_gives_nulls_and_lead_values_are_converted() {
             } else if present.value(i) {
                 with_lead += 1;
                 assert!((0.0..=60.0).contains(&dist.value(i)), "{}", dist.value(i));
-                // scripts/make_demo_drives.py closes in at 1.6 m/s; REL_SPEED's step is 0.01785 m/s.
+                // scripts/demo/make_demo_drives.py closes in at 1.6 m/s; REL_SPEED's step is 0.01785 m/s.
                 assert!((rel.value(i) + 1.6 * 3.6).abs() <= 0.01785 * 3.6, "{}", rel.value(i));
             } else {
                 without += 1;

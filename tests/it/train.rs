@@ -1,5 +1,5 @@
 //! Training end to end: generated drives (`--script varied`) through the shipped dataset
-//! pipeline at 64 x 64, a tiny configuration of the paper's models trained by `scripts/train.py`
+//! pipeline at 64 x 64, a tiny configuration of the paper's models trained by `scripts/models/train.py`
 //! in the project's training environment (`scripts/setup.sh --train`), its exported models
 //! scored by the shipped `pipelines/bench_trained.yaml`: the best head must beat the mean
 //! predictor by a margin on the validation split, and the benchmark must give the training
@@ -56,7 +56,7 @@ fn a_tiny_model_learns_from_generated_drives_and_the_benchmark_agrees() {
     ok(&mut cmd);
     // The PyTorch `Dataset` of docs/DATASET.md, from the training module: a clip's frames and
     // labels as the dataset holds them.
-    let item = ok(Command::new(&py).env("PYTHONPATH", root().join("scripts")).arg("-c").arg(
+    let item = ok(Command::new(&py).env("PYTHONPATH", root().join("scripts/models")).arg("-c").arg(
         "import sys; from dashflow_train.data import torch_dataset; d = torch_dataset()(sys.argv[1], 'validation', augmented=False); \
          v, l, c = d[0]; print(len(d), tuple(v.shape), str(v.dtype), tuple(l.shape), c)",
     ).arg(&dataset));
@@ -65,7 +65,7 @@ fn a_tiny_model_learns_from_generated_drives_and_the_benchmark_agrees() {
     std::fs::write(&config, TINY).unwrap();
     let started = std::time::Instant::now();
     let log = ok(Command::new(&py)
-        .arg(root().join("scripts/train.py"))
+        .arg(root().join("scripts/models/train.py"))
         .arg("--config")
         .arg(&config)
         .arg("--dataset")
@@ -126,7 +126,7 @@ fn a_tiny_model_learns_from_generated_drives_and_the_benchmark_agrees() {
     }
     // Run again with more epochs: it resumes from the last checkpoint instead of starting over.
     let more = ok(Command::new(&py)
-        .arg(root().join("scripts/train.py"))
+        .arg(root().join("scripts/models/train.py"))
         .arg("--config")
         .arg(&config)
         .args(["--dataset"])
