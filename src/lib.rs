@@ -16,3 +16,8 @@ pub mod stage;
 pub mod stages;
 pub mod synth;
 pub mod video;
+
+/// docs/RUNNING.md's examples, doctested like the README.
+#[cfg(doctest)]
+#[doc = include_str!("../docs/RUNNING.md")]
+pub struct RunningDoc;
