@@ -497,6 +497,343 @@ fn stop_pipeline(pipeline: &gst::Pipeline, wait: Duration) {
     }
 }
 
+/// A video error about `path`.
+fn fail(path: &Path, code: Reason, message: String) -> VideoError {
+    VideoError { path: path.into(), code, message }
+}
+
+/// A GStreamer element, or the Debian package that has it.
+fn make(path: &Path, name: &str) -> Result<gst::Element, VideoError> {
+    gst::ElementFactory::make(name).build().map_err(|_| {
+        fail(path, Reason::MissingPlugin, format!("GStreamer element `{name}` is missing ({})", package_for(name)))
+    })
+}
+
+/// A pipeline error about `path`.
+fn pipeline_error<E: std::fmt::Display>(path: &Path) -> impl Fn(E) -> VideoError + '_ {
+    move |e| fail(path, Reason::Pipeline, e.to_string())
+}
+
+/// The file's own checks before GStreamer sees it: that it can be read and is not empty, and,
+/// for an MP4/MOV, whether its boxes are all there (`complete`) and, where its `moov` index is
+/// missing, the salvage plan of what its `mdat` holds.
+fn check_file(path: &Path, opts: &VideoOptions) -> Result<(bool, Option<salvage::Salvage>), VideoError> {
+    init().map_err(|e| fail(path, Reason::GstreamerInit, e))?;
+    let meta = std::fs::metadata(path).map_err(|e| fail(path, Reason::IoError, e.to_string()))?;
+    if meta.is_file() && meta.len() == 0 {
+        return Err(fail(path, Reason::EmptyFile, "the file is empty".into()));
+    }
+    // An MP4/MOV cut by a power loss has no `moov` index (muxers write it last); qtdemux
+    // does not always say so, so look for it here, and salvage what its `mdat` holds.
+    let layout = iso_layout(path);
+    if let Some((size, present)) = layout.as_ref().and_then(|l| l.moov_cut) {
+        return Err(fail(
+            path,
+            Reason::Truncated,
+            format!(
+                "the file was cut inside its `moov` index: {present} of its {size} bytes are in the file (cut while being written or copied)"
+            ),
+        ));
+    }
+    let complete = layout.as_ref().is_some_and(|l| l.complete && l.moov.is_some());
+    let salvage = match layout.map(|l| l.moov.is_some()) {
+        Some(false) => match salvage::plan(path, &opts.drive_files) {
+            Ok(s) => Some(s),
+            Err(why) => {
+                return Err(fail(
+                    path,
+                    Reason::Truncated,
+                    format!(
+                        "MP4/MOV file without its `moov` index (cut off before the recording was closed); nothing salvaged: {why}"
+                    ),
+                ));
+            }
+        },
+        _ => None,
+    };
+    Ok((complete, salvage))
+}
+
+/// The elements of a segment's pipeline that later steps use.
+struct Chain {
+    /// parsebin: demuxer and parser.
+    parse: gst::Element,
+    /// The first element after the decoder (where the frame gate sits).
+    head: gst::Element,
+    /// Where the decoder links: the first element after it, and the halving pre-scaler's
+    /// capsfilter, whose size is set once the decoder's is known.
+    halve_size: Option<gst::Element>,
+    /// The sink.
+    sink: gst_app::AppSink,
+}
+
+/// The chain from `src` to the sink: src ! parsebin, and [halving ->] [flip ->] [crop ->] scale
+/// ! convert ! capsfilter [! encoder] ! appsink, added to `pipeline` and linked (the decoder
+/// goes between parsebin and the head when the stream appears).
+fn build_chain(
+    path: &Path,
+    opts: &VideoOptions,
+    pipeline: &gst::Pipeline,
+    src: &gst::Element,
+) -> Result<Chain, VideoError> {
+    // parsebin (demuxer and parser) and a decoder linked to it in the same streaming thread:
+    // decodebin puts a multiqueue between the two, and handing every compressed frame from
+    // the demuxer's thread to the decoder's thread cost 11 % of the CPU of a 720p H.264
+    // drive decoded by one worker (thread wake-ups on an idle core; README).
+    let parse = make(path, "parsebin")?;
+    let convert = make(path, "videoconvert")?;
+    let scale = make(path, "videoscale")?;
+    // videoscale letterboxes when asked to keep the display aspect ratio, else stretches.
+    scale.set_property("add-borders", opts.resize == Resize::Letterbox);
+    // Multi-tap bilinear: area-aware when shrinking (41.8 dB against ffmpeg's bilinear on the
+    // shared highway clip, where plain bilinear gives 37.4 dB).
+    scale.set_property_from_str("method", "bilinear2");
+    let caps = gst::Caps::builder("video/x-raw")
+        .field("format", "RGB")
+        .field("width", opts.width as i32)
+        .field("height", opts.height as i32)
+        .field("pixel-aspect-ratio", gst::Fraction::new(1, 1))
+        .build();
+    let filter = make(path, "capsfilter")?;
+    filter.set_property("caps", &caps);
+    let sink = gst_app::AppSink::builder().sync(false).max_buffers(opts.max_buffers.max(1)).drop(false).build();
+    pipeline.add_many([src, &parse, &convert, &scale, &filter, sink.upcast_ref()]).map_err(pipeline_error(path))?;
+    // Stretching a large frame: first halve each side that is at least four times the
+    // output (bilinear at exactly 2:1 is the 2 x 2 area average), then the multi-tap
+    // scaler, which costs in proportion to its input: a quarter less CPU at 1080p to
+    // 256 x 256 for the same area-averaged result. The halved size is set once the
+    // decoder's size is known (pad-added).
+    let halve = if opts.resize == Resize::Stretch {
+        let pre = make(path, "videoscale")?;
+        pre.set_property_from_str("method", "bilinear");
+        pre.set_property("add-borders", false);
+        let size = make(path, "capsfilter")?;
+        pipeline.add_many([&pre, &size]).map_err(pipeline_error(path))?;
+        gst::Element::link_many([&pre, &size]).map_err(pipeline_error(path))?;
+        Some((pre, size))
+    } else {
+        None
+    };
+    // A rotation tag turns the frames (before cropping or scaling to the output: a phone
+    // recording upright comes out upright). After the halving pre-scaler, which works on
+    // the stored frame's size.
+    let flip = if opts.rotation == Rotation::Auto {
+        let f = make(path, "videoflip")?;
+        f.set_property_from_str("video-direction", "auto");
+        pipeline.add(&f).map_err(pipeline_error(path))?;
+        Some(f)
+    } else {
+        None
+    };
+    // Centre crop: cut to the output aspect ratio before scaling.
+    let crop = if opts.resize == Resize::CenterCrop {
+        let c = make(path, "aspectratiocrop")?;
+        c.set_property("aspect-ratio", gst::Fraction::new(opts.width as i32, opts.height as i32));
+        pipeline.add(&c).map_err(pipeline_error(path))?;
+        c.link(&scale).map_err(pipeline_error(path))?;
+        Some(c)
+    } else {
+        None
+    };
+    // The chain into the scaler: [halving ->] [flip ->] [crop ->] scale.
+    let into_scale = crop.clone().unwrap_or_else(|| scale.clone());
+    if let Some(f) = &flip {
+        f.link(&into_scale).map_err(pipeline_error(path))?;
+    }
+    let after_halving = flip.clone().unwrap_or_else(|| into_scale.clone());
+    if let Some((_, size)) = &halve {
+        size.link(&after_halving).map_err(pipeline_error(path))?;
+    }
+    src.link(&parse).map_err(pipeline_error(path))?;
+    // Scale first, in the decoder's YUV, then convert the small frame to RGB: converting a
+    // full 1080p frame before scaling costs more than the decode.
+    let encoder = match opts.encoding {
+        Encoding::Tensor => None,
+        Encoding::Jpeg => {
+            let e = make(path, "jpegenc")?;
+            e.set_property("quality", 90i32);
+            Some(e)
+        }
+        Encoding::Png => Some(make(path, "pngenc")?),
+    };
+    if let Some(e) = &encoder {
+        pipeline.add(e).map_err(pipeline_error(path))?;
+        gst::Element::link_many([&scale, &convert, &filter, e, sink.upcast_ref()])
+    } else {
+        gst::Element::link_many([&scale, &convert, &filter, sink.upcast_ref()])
+    }
+    .map_err(pipeline_error(path))?;
+    let head = halve.as_ref().map(|h| h.0.clone()).unwrap_or_else(|| after_halving.clone());
+    Ok(Chain { parse, head, halve_size: halve.map(|h| h.1), sink })
+}
+
+/// The frame gate as a probe on the sink pad of `head`, the first element after the decoder.
+/// Frames no output time falls on are dropped before scaling and conversion: a frame is kept
+/// when an output time lies within [pts, pts + duration), which on a constant frame rate is
+/// exactly "the latest frame at or before". A frame without a duration is always kept. (On a
+/// variable frame rate with gaps longer than a frame's stated duration, a gap's output times
+/// show the frame before; see docs/ARCHITECTURE.md.) A salvaged file's frames are retimed by
+/// their count first.
+fn add_gate_probe(head: &gst::Element, gate: &Arc<Mutex<Gate>>, errors: &Arc<AtomicU64>, opts: &VideoOptions) {
+    let (fps_num, fps_den) = (opts.fps_num.max(1), opts.fps_den.max(1));
+    let (probe_gate, probe_errors) = (gate.clone(), errors.clone());
+    head.static_pad("sink").expect("the first element has a sink pad").add_probe(
+        gst::PadProbeType::BUFFER,
+        move |_, info| {
+            let mut g = probe_gate.lock().expect("gate");
+            if let Some(period) = g.retime
+                && let Some(buf) = info.buffer_mut()
+            {
+                // A shallow copy at most: the frame's memory is shared.
+                buf.make_mut().set_pts(gst::ClockTime::from_nseconds(g.seen * period));
+            }
+            g.seen += 1;
+            let Some(buf) = info.buffer() else { return gst::PadProbeReturn::Ok };
+            let Some(raw) = buf.pts().map(|p| p.nseconds()) else { return gst::PadProbeReturn::Ok };
+            let pts = rebase(&mut g, raw, buf.duration().map(|d| d.nseconds()));
+            if pts != raw
+                && let Some(buf) = info.buffer_mut()
+            {
+                buf.make_mut().set_pts(gst::ClockTime::from_nseconds(pts));
+            }
+            let Some(buf) = info.buffer() else { return gst::PadProbeReturn::Ok };
+            if gate_drops(
+                &mut g,
+                pts,
+                buf.duration().map(|d| d.nseconds()),
+                probe_errors.load(Ordering::Relaxed),
+                (fps_num, fps_den),
+            ) {
+                // Consume the buffer here (dropping it unrefs it) and tell GStreamer so.
+                info.data = None;
+                return gst::PadProbeReturn::Handled;
+            }
+            gst::PadProbeReturn::Ok
+        },
+    );
+}
+
+/// What parsebin exposed: video streams and other streams (counted as they appear).
+#[derive(Default, Clone)]
+struct Streams {
+    videos: Arc<std::sync::atomic::AtomicU32>,
+    others: Arc<std::sync::atomic::AtomicU32>,
+}
+
+/// Links the decoder (through `plug`) when parsebin exposes the wanted video stream, and sets
+/// the halving pre-scaler's size from the stream's. Only that stream is linked; audio (which may
+/// come first) and further video streams stay unlinked, which demuxers accept while one stream
+/// flows. parsebin exposes a file's streams together, in the demuxer's order: the n-th video pad
+/// is the n-th video stream.
+fn link_on_pad_added(pipeline: &gst::Pipeline, chain: &Chain, opts: &VideoOptions, plug: Plug) -> Streams {
+    let head_weak = chain.head.downgrade();
+    let size_weak = chain.halve_size.as_ref().map(|h| h.downgrade());
+    let (out_w, out_h) = (opts.width as i32, opts.height as i32);
+    let wanted = opts.video_stream;
+    let streams = Streams::default();
+    let (seen, others) = (streams.videos.clone(), streams.others.clone());
+    let pipeline_weak = pipeline.downgrade();
+    chain.parse.connect_pad_added(move |parsebin, pad| {
+        let (Some(head), Some(pipeline)) = (head_weak.upgrade(), pipeline_weak.upgrade()) else { return };
+        let caps = pad.current_caps().unwrap_or_else(|| pad.query_caps(None));
+        // Parsed streams: compressed video, images (Motion JPEG), or raw video.
+        let is_video =
+            caps.structure(0).is_some_and(|s| s.name().starts_with("video/") || s.name().starts_with("image/"));
+        if !is_video {
+            others.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+            return;
+        }
+        if seen.fetch_add(1, std::sync::atomic::Ordering::SeqCst) != wanted {
+            return;
+        }
+        if let Some(size) = size_weak.as_ref().and_then(|w| w.upgrade()) {
+            let dims =
+                caps.structure(0).and_then(|st| Some((st.get::<i32>("width").ok()?, st.get::<i32>("height").ok()?)));
+            // Otherwise the same size: the halving scaler passes frames through untouched.
+            let half = |x: i32, out: i32| if x >= 4 * out { x / 2 } else { x };
+            let caps = match dims {
+                Some((w, h)) => {
+                    gst::Caps::builder("video/x-raw").field("width", half(w, out_w)).field("height", half(h, out_h))
+                }
+                None => gst::Caps::builder("video/x-raw"),
+            };
+            size.set_property("caps", caps.build());
+        }
+        let sinkpad = head.static_pad("sink").expect("the first element has a sink pad");
+        if !sinkpad.is_linked() {
+            plug.link(&pipeline, parsebin, pad, &caps, &sinkpad);
+        }
+    });
+    streams
+}
+
+/// Waits for preroll (the first frame at the sink, or a failure) so that files that cannot be
+/// played fail here, with the bus's reason; returns the container's creation time where the bus
+/// said it. The bus is watched while waiting, so a file GStreamer rejects fails as soon as it
+/// says why, however long the pipeline's state change would take to give up.
+fn preroll(
+    path: &Path,
+    opts: &VideoOptions,
+    pipeline: &gst::Pipeline,
+    complete: bool,
+    streams: &Streams,
+    errors: &Arc<AtomicU64>,
+    hidden: &ErrorSlot,
+) -> Result<Option<i64>, VideoError> {
+    let mut created_ns = None;
+    let preroll = match pipeline.set_state(gst::State::Paused) {
+        Ok(gst::StateChangeSuccess::Async) => {
+            wait_preroll(pipeline, opts.stall_timeout, &mut created_ns, errors, hidden)
+        }
+        Ok(_) => Preroll::Done,
+        Err(_) => Preroll::Failed(bus_error_wait(pipeline, Duration::from_secs(1))),
+    };
+    if !matches!(preroll, Preroll::Done) {
+        let timed_out = matches!(preroll, Preroll::TimedOut);
+        let why = match preroll {
+            // A demuxer that gives up on a file whose boxes are all there: its index is
+            // damaged, the file is not cut off.
+            Preroll::Failed(Some((Reason::Truncated, msg))) if complete => (
+                Reason::DecodeError,
+                format!("{msg} (the file is complete, to its last box: its `moov` index is damaged)"),
+            ),
+            Preroll::Failed(Some(why)) => why,
+            Preroll::TimedOut => (
+                Reason::Stalled,
+                format!("no frame within {:?}: the file was abandoned (do its reads block?)", opts.stall_timeout),
+            ),
+            _ => (Reason::DecodeError, "the pipeline could not start decoding".into()),
+        };
+        // A pipeline that did not preroll in time may be blocked in a read: left to stop.
+        stop_pipeline(pipeline, if timed_out { Duration::ZERO } else { STOP_WAIT });
+        // Whatever the pipeline said, a file whose streams are all something else has no
+        // video to decode; one with fewer video streams than asked for lacks that one.
+        let (videos, others) = (
+            streams.videos.load(std::sync::atomic::Ordering::SeqCst),
+            streams.others.load(std::sync::atomic::Ordering::SeqCst),
+        );
+        if videos == 0 && others > 0 {
+            return Err(fail(
+                path,
+                Reason::NoVideo,
+                format!("the file has no video stream (only {others} other stream(s), such as audio)"),
+            ));
+        }
+        if videos > 0 && videos <= opts.video_stream {
+            return Err(fail(
+                path,
+                Reason::NoVideo,
+                format!(
+                    "the file has {videos} video stream(s); `video_stream: {}` asks for another",
+                    opts.video_stream
+                ),
+            ));
+        }
+        return Err(fail(path, why.0, why.1));
+    }
+    Ok(created_ns)
+}
+
 /// How long a pipeline that is not stuck may take to stop.
 const STOP_WAIT: Duration = Duration::from_secs(2);
 
@@ -514,301 +851,44 @@ struct Chunk {
 
 impl Segment {
     /// Builds the pipeline for `path` and waits for preroll, in PAUSED; [`Self::play`] starts it
-    /// (or [`Self::restart`] on a chunk).
+    /// (or [`Self::restart`] on a chunk). The steps: the file's own checks ([`check_file`]),
+    /// the source, the chain from parsebin to the sink ([`build_chain`]), the frame gate on the
+    /// chain's first element ([`add_gate_probe`]), the decoder linked when parsebin exposes the
+    /// stream ([`link_on_pad_added`]), and the preroll ([`preroll`]).
     fn open(path: &Path, opts: &VideoOptions) -> Result<Self, VideoError> {
-        let fail = |code, message: String| VideoError { path: path.into(), code, message };
-        init().map_err(|e| fail(Reason::GstreamerInit, e))?;
-        let meta = std::fs::metadata(path).map_err(|e| fail(Reason::IoError, e.to_string()))?;
-        if meta.is_file() && meta.len() == 0 {
-            return Err(fail(Reason::EmptyFile, "the file is empty".into()));
-        }
-        // An MP4/MOV cut by a power loss has no `moov` index (muxers write it last); qtdemux
-        // does not always say so, so look for it here, and salvage what its `mdat` holds.
-        let layout = iso_layout(path);
-        if let Some((size, present)) = layout.as_ref().and_then(|l| l.moov_cut) {
-            return Err(fail(
-                Reason::Truncated,
-                format!(
-                    "the file was cut inside its `moov` index: {present} of its {size} bytes are in the file (cut while being written or copied)"
-                ),
-            ));
-        }
-        let complete = layout.as_ref().is_some_and(|l| l.complete && l.moov.is_some());
-        let salvage = match layout.map(|l| l.moov.is_some()) {
-            Some(false) => match salvage::plan(path, &opts.drive_files) {
-                Ok(s) => Some(s),
-                Err(why) => {
-                    return Err(fail(
-                        Reason::Truncated,
-                        format!(
-                            "MP4/MOV file without its `moov` index (cut off before the recording was closed); nothing salvaged: {why}"
-                        ),
-                    ));
-                }
-            },
-            _ => None,
-        };
+        let (complete, salvage) = check_file(path, opts)?;
         let pipeline = gst::Pipeline::new();
-        let make = |name: &str| {
-            gst::ElementFactory::make(name).build().map_err(|_| {
-                fail(Reason::MissingPlugin, format!("GStreamer element `{name}` is missing ({})", package_for(name)))
-            })
-        };
         let src = match &salvage {
             Some(plan) => salvage_source(path, plan),
             None => {
-                let src = make("filesrc")?;
+                let src = make(path, "filesrc")?;
                 src.set_property("location", path.to_string_lossy().as_ref());
                 hash_as_read(&src, path);
                 src
             }
         };
-        // parsebin (demuxer and parser) and a decoder linked to it in the same streaming thread:
-        // decodebin puts a multiqueue between the two, and handing every compressed frame from
-        // the demuxer's thread to the decoder's thread cost 11 % of the CPU of a 720p H.264
-        // drive decoded by one worker (thread wake-ups on an idle core; README).
-        let parse = make("parsebin")?;
-        let convert = make("videoconvert")?;
-        let scale = make("videoscale")?;
-        // videoscale letterboxes when asked to keep the display aspect ratio, else stretches.
-        scale.set_property("add-borders", opts.resize == Resize::Letterbox);
-        // Multi-tap bilinear: area-aware when shrinking (41.8 dB against ffmpeg's bilinear on the
-        // shared highway clip, where plain bilinear gives 37.4 dB).
-        scale.set_property_from_str("method", "bilinear2");
-        let caps = gst::Caps::builder("video/x-raw")
-            .field("format", "RGB")
-            .field("width", opts.width as i32)
-            .field("height", opts.height as i32)
-            .field("pixel-aspect-ratio", gst::Fraction::new(1, 1))
-            .build();
-        let filter = make("capsfilter")?;
-        filter.set_property("caps", &caps);
-        let sink = gst_app::AppSink::builder().sync(false).max_buffers(opts.max_buffers.max(1)).drop(false).build();
-        pipeline
-            .add_many([&src, &parse, &convert, &scale, &filter, sink.upcast_ref()])
-            .map_err(|e| fail(Reason::Pipeline, e.to_string()))?;
-        // Stretching a large frame: first halve each side that is at least four times the
-        // output (bilinear at exactly 2:1 is the 2 x 2 area average), then the multi-tap
-        // scaler, which costs in proportion to its input: a quarter less CPU at 1080p to
-        // 256 x 256 for the same area-averaged result. The halved size is set once the
-        // decoder's size is known (pad-added).
-        let halve = if opts.resize == Resize::Stretch {
-            let pre = make("videoscale")?;
-            pre.set_property_from_str("method", "bilinear");
-            pre.set_property("add-borders", false);
-            let size = make("capsfilter")?;
-            pipeline.add_many([&pre, &size]).map_err(|e| fail(Reason::Pipeline, e.to_string()))?;
-            gst::Element::link_many([&pre, &size]).map_err(|e| fail(Reason::Pipeline, e.to_string()))?;
-            Some((pre, size))
-        } else {
-            None
-        };
-        // A rotation tag turns the frames (before cropping or scaling to the output: a phone
-        // recording upright comes out upright). After the halving pre-scaler, which works on
-        // the stored frame's size.
-        let flip = if opts.rotation == Rotation::Auto {
-            let f = make("videoflip")?;
-            f.set_property_from_str("video-direction", "auto");
-            pipeline.add(&f).map_err(|e| fail(Reason::Pipeline, e.to_string()))?;
-            Some(f)
-        } else {
-            None
-        };
-        // Centre crop: cut to the output aspect ratio before scaling.
-        let crop = if opts.resize == Resize::CenterCrop {
-            let c = make("aspectratiocrop")?;
-            c.set_property("aspect-ratio", gst::Fraction::new(opts.width as i32, opts.height as i32));
-            pipeline.add(&c).map_err(|e| fail(Reason::Pipeline, e.to_string()))?;
-            c.link(&scale).map_err(|e| fail(Reason::Pipeline, e.to_string()))?;
-            Some(c)
-        } else {
-            None
-        };
-        // The chain into the scaler: [halving ->] [flip ->] [crop ->] scale.
-        let into_scale = crop.clone().unwrap_or_else(|| scale.clone());
-        if let Some(f) = &flip {
-            f.link(&into_scale).map_err(|e| fail(Reason::Pipeline, e.to_string()))?;
-        }
-        let after_halving = flip.clone().unwrap_or_else(|| into_scale.clone());
-        if let Some((_, size)) = &halve {
-            size.link(&after_halving).map_err(|e| fail(Reason::Pipeline, e.to_string()))?;
-        }
-        src.link(&parse).map_err(|e| fail(Reason::Pipeline, e.to_string()))?;
-        // Scale first, in the decoder's YUV, then convert the small frame to RGB: converting a
-        // full 1080p frame before scaling costs more than the decode.
-        let encoder = match opts.encoding {
-            Encoding::Tensor => None,
-            Encoding::Jpeg => {
-                let e = make("jpegenc")?;
-                e.set_property("quality", 90i32);
-                Some(e)
-            }
-            Encoding::Png => Some(make("pngenc")?),
-        };
-        if let Some(e) = &encoder {
-            pipeline.add(e).map_err(|e| fail(Reason::Pipeline, e.to_string()))?;
-            gst::Element::link_many([&scale, &convert, &filter, e, sink.upcast_ref()])
-        } else {
-            gst::Element::link_many([&scale, &convert, &filter, sink.upcast_ref()])
-        }
-        .map_err(|e| fail(Reason::Pipeline, e.to_string()))?;
+        let chain = build_chain(path, opts, &pipeline, &src)?;
         let retime = salvage.as_ref().map(|p| 1_000_000_000u64 * p.fps.1.max(1) as u64 / p.fps.0.max(1) as u64);
         let (gate, errors) = (Arc::new(Mutex::new(Gate { retime, ..Gate::default() })), Arc::new(AtomicU64::new(0)));
         let hidden: ErrorSlot = Arc::default();
         let watched = hidden.clone();
-        parse.connect("deep-element-added", false, move |args| {
+        chain.parse.connect("deep-element-added", false, move |args| {
             let el = args.get(2).and_then(|v| v.get::<gst::Element>().ok())?;
             watch_element_errors(&el, &watched);
             None
         });
+        add_gate_probe(&chain.head, &gate, &errors, opts);
         let skip = opts.skip_unshown.then_some((opts.fps_num.max(1), opts.fps_den.max(1)));
         let plug =
             Plug { threads: opts.threads, skip, gate: gate.clone(), errors: errors.clone(), hidden: hidden.clone() };
-        // Only the first video stream is linked; audio (which may come first) and further video
-        // streams stay unlinked, which demuxers accept while one stream flows.
-        // Frames no output time falls on are dropped before scaling and conversion: a frame
-        // is kept when an output time lies within [pts, pts + duration), which on a constant
-        // frame rate is exactly "the latest frame at or before". A frame without a duration is
-        // always kept. (On a variable frame rate with gaps longer than a frame's stated
-        // duration, a gap's output times show the frame before; see docs/ARCHITECTURE.md.)
-        let (fps_num, fps_den) = (opts.fps_num.max(1), opts.fps_den.max(1));
-        let (probe_gate, probe_errors) = (gate.clone(), errors.clone());
-        let head = halve.as_ref().map(|h| h.0.clone()).unwrap_or_else(|| after_halving.clone());
-        head.static_pad("sink").expect("the first element has a sink pad").add_probe(
-            gst::PadProbeType::BUFFER,
-            move |_, info| {
-                let mut g = probe_gate.lock().expect("gate");
-                if let Some(period) = g.retime
-                    && let Some(buf) = info.buffer_mut()
-                {
-                    // A shallow copy at most: the frame's memory is shared.
-                    buf.make_mut().set_pts(gst::ClockTime::from_nseconds(g.seen * period));
-                }
-                g.seen += 1;
-                let Some(buf) = info.buffer() else { return gst::PadProbeReturn::Ok };
-                let Some(raw) = buf.pts().map(|p| p.nseconds()) else { return gst::PadProbeReturn::Ok };
-                let pts = rebase(&mut g, raw, buf.duration().map(|d| d.nseconds()));
-                if pts != raw
-                    && let Some(buf) = info.buffer_mut()
-                {
-                    buf.make_mut().set_pts(gst::ClockTime::from_nseconds(pts));
-                }
-                let Some(buf) = info.buffer() else { return gst::PadProbeReturn::Ok };
-                if gate_drops(
-                    &mut g,
-                    pts,
-                    buf.duration().map(|d| d.nseconds()),
-                    probe_errors.load(Ordering::Relaxed),
-                    (fps_num, fps_den),
-                ) {
-                    // Consume the buffer here (dropping it unrefs it) and tell GStreamer so.
-                    info.data = None;
-                    return gst::PadProbeReturn::Handled;
-                }
-                gst::PadProbeReturn::Ok
-            },
-        );
-        let head_weak = head.downgrade();
-        let size_weak = halve.as_ref().map(|h| h.1.downgrade());
-        let (out_w, out_h) = (opts.width as i32, opts.height as i32);
-        // parsebin exposes a file's streams together, in the demuxer's order: the n-th video
-        // pad is the n-th video stream.
-        let (wanted, seen) = (opts.video_stream, Arc::new(std::sync::atomic::AtomicU32::new(0)));
-        // Streams the file has that are not video (an audio-only file has only those).
-        let others = Arc::new(std::sync::atomic::AtomicU32::new(0));
-        let (seen_after, others_after) = (seen.clone(), others.clone());
-        let pipeline_weak = pipeline.downgrade();
-        parse.connect_pad_added(move |parsebin, pad| {
-            let (Some(head), Some(pipeline)) = (head_weak.upgrade(), pipeline_weak.upgrade()) else { return };
-            let caps = pad.current_caps().unwrap_or_else(|| pad.query_caps(None));
-            // Parsed streams: compressed video, images (Motion JPEG), or raw video.
-            let is_video =
-                caps.structure(0).is_some_and(|s| s.name().starts_with("video/") || s.name().starts_with("image/"));
-            if !is_video {
-                others.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
-                return;
-            }
-            if seen.fetch_add(1, std::sync::atomic::Ordering::SeqCst) != wanted {
-                return;
-            }
-            if let Some(size) = size_weak.as_ref().and_then(|w| w.upgrade()) {
-                let dims = caps
-                    .structure(0)
-                    .and_then(|st| Some((st.get::<i32>("width").ok()?, st.get::<i32>("height").ok()?)));
-                // Otherwise the same size: the halving scaler passes frames through untouched.
-                let half = |x: i32, out: i32| if x >= 4 * out { x / 2 } else { x };
-                let caps = match dims {
-                    Some((w, h)) => {
-                        gst::Caps::builder("video/x-raw").field("width", half(w, out_w)).field("height", half(h, out_h))
-                    }
-                    None => gst::Caps::builder("video/x-raw"),
-                };
-                size.set_property("caps", caps.build());
-            }
-            let sinkpad = head.static_pad("sink").expect("the first element has a sink pad");
-            if !sinkpad.is_linked() {
-                plug.link(&pipeline, parsebin, pad, &caps, &sinkpad);
-            }
-        });
-        // Wait for preroll (the first frame at the sink, or a failure) so that files that
-        // cannot be played fail here, with the bus's reason.
-        // The bus is watched while waiting, so a file GStreamer rejects fails as soon as it says
-        // why, however long the pipeline's state change would take to give up.
-        let mut created_ns = None;
-        let preroll = match pipeline.set_state(gst::State::Paused) {
-            Ok(gst::StateChangeSuccess::Async) => {
-                wait_preroll(&pipeline, opts.stall_timeout, &mut created_ns, &errors, &hidden)
-            }
-            Ok(_) => Preroll::Done,
-            Err(_) => Preroll::Failed(bus_error_wait(&pipeline, Duration::from_secs(1))),
-        };
-        if !matches!(preroll, Preroll::Done) {
-            let timed_out = matches!(preroll, Preroll::TimedOut);
-            let why = match preroll {
-                // A demuxer that gives up on a file whose boxes are all there: its index is
-                // damaged, the file is not cut off.
-                Preroll::Failed(Some((Reason::Truncated, msg))) if complete => (
-                    Reason::DecodeError,
-                    format!("{msg} (the file is complete, to its last box: its `moov` index is damaged)"),
-                ),
-                Preroll::Failed(Some(why)) => why,
-                Preroll::TimedOut => (
-                    Reason::Stalled,
-                    format!("no frame within {:?}: the file was abandoned (do its reads block?)", opts.stall_timeout),
-                ),
-                _ => (Reason::DecodeError, "the pipeline could not start decoding".into()),
-            };
-            // A pipeline that did not preroll in time may be blocked in a read: left to stop.
-            stop_pipeline(&pipeline, if timed_out { Duration::ZERO } else { STOP_WAIT });
-            // Whatever the pipeline said, a file whose streams are all something else has no
-            // video to decode; one with fewer video streams than asked for lacks that one.
-            let (videos, others) = (
-                seen_after.load(std::sync::atomic::Ordering::SeqCst),
-                others_after.load(std::sync::atomic::Ordering::SeqCst),
-            );
-            if videos == 0 && others > 0 {
-                return Err(fail(
-                    Reason::NoVideo,
-                    format!("the file has no video stream (only {others} other stream(s), such as audio)"),
-                ));
-            }
-            if videos > 0 && videos <= opts.video_stream {
-                return Err(fail(
-                    Reason::NoVideo,
-                    format!(
-                        "the file has {videos} video stream(s); `video_stream: {}` asks for another",
-                        opts.video_stream
-                    ),
-                ));
-            }
-            return Err(fail(why.0, why.1));
-        }
+        let streams = link_on_pad_added(&pipeline, &chain, opts, plug);
+        let created_ns = preroll(path, opts, &pipeline, complete, &streams, &errors, &hidden)?;
         let duration_ns = pipeline.query_duration::<gst::ClockTime>().map(|d| d.nseconds() as i64);
         Ok(Self {
             path: path.into(),
             opts: opts.clone(),
             pipeline,
-            sink,
+            sink: chain.sink,
             first_pts: None,
             last: None,
             next_index: 0,
