@@ -925,18 +925,15 @@ fn schema(args: SchemaArgs) -> anyhow::Result<ExitCode> {
         out!("{}", schema::tables_markdown());
         return Ok(ExitCode::SUCCESS);
     }
-    match args.table.as_deref().and_then(schema::table_schema) {
-        Some(s) => {
-            let table = args.table.expect("given");
-            std::io::stdout().write_all(schema::contract_json(&table, &s).as_bytes())?;
+    let kind = args.table.as_deref().and_then(schema::TableKind::named);
+    match kind.and_then(|k| Some((k, k.contract()?))) {
+        Some((kind, s)) => {
+            std::io::stdout().write_all(schema::contract_json(kind, &s).as_bytes())?;
             Ok(ExitCode::SUCCESS)
         }
         None => {
-            eprintln!(
-                "error: unknown table `{}`; tables: {}",
-                args.table.unwrap_or_default(),
-                schema::TABLES.join(", ")
-            );
+            let tables: Vec<&str> = schema::TableKind::contracted().map(|k| k.name()).collect();
+            eprintln!("error: unknown table `{}`; tables: {}", args.table.unwrap_or_default(), tables.join(", "));
             Ok(ExitCode::from(2))
         }
     }

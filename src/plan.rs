@@ -633,7 +633,7 @@ fn resolve_input(
             }
         },
     };
-    let Some(produced) = ports.get(port_idx).map(|p| p.table.as_str()) else {
+    let Some(produced) = ports.get(port_idx).map(|p| p.table) else {
         problems.at(pos, format!("stage `{sid}` writes a table and has no output to read"));
         return None;
     };
@@ -645,7 +645,13 @@ fn resolve_input(
         } else {
             format!("a `{}` stage", kind.name)
         };
-        problems.at(pos, format!("{what} reads {}, but `{text}` produces {produced}", accepts.join(" or ")));
+        problems.at(
+            pos,
+            format!(
+                "{what} reads {}, but `{text}` produces {produced}",
+                accepts.iter().map(|k| k.name()).collect::<Vec<_>>().join(" or ")
+            ),
+        );
         return None;
     }
     Some(InputRef { stage: idx, port: port_idx, mode: slot.mode })

@@ -18,6 +18,7 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
+use crate::domain::schema::TableKind;
 use arrow::datatypes::SchemaRef;
 use arrow::record_batch::RecordBatch;
 use serde::{Deserialize, Serialize};
@@ -359,7 +360,7 @@ pub struct InputSlot {
     /// Name under `inputs:`.
     pub name: &'static str,
     /// Table kinds it reads, or `None` for any.
-    pub tables: Option<&'static [&'static str]>,
+    pub tables: Option<&'static [TableKind]>,
     /// Streamed or buffered.
     pub mode: InputMode,
 }
@@ -374,16 +375,16 @@ impl InputSlot {
 pub struct Port {
     /// Port name.
     pub name: String,
-    /// Table kind (names its contract in `schemas/` where it has one).
-    pub table: String,
+    /// Table kind (its contract in `schemas/` where it has one).
+    pub table: TableKind,
     /// The schema of its batches.
     pub schema: SchemaRef,
 }
 
 impl Port {
     /// A port.
-    pub fn new(name: &str, table: &str, schema: SchemaRef) -> Self {
-        Self { name: name.into(), table: table.into(), schema }
+    pub fn new(name: &str, table: TableKind, schema: SchemaRef) -> Self {
+        Self { name: name.into(), table, schema }
     }
 }
 

@@ -143,7 +143,7 @@ pub fn estimate(p: &Pipeline, opts: &RunOptions) -> Result<Option<Report>, Engin
             id: format!("{id}_alignment"),
             pos: p.stages[*i].pos,
             inputs: vec![InputRef { stage: index[*i], port, mode: InputMode::Streamed }],
-            stage: Arc::new(ParquetSink::new(spec, &out, "alignment")),
+            stage: Arc::new(ParquetSink::new(spec, &out, crate::domain::schema::TableKind::Alignment)),
         });
         tables.push(table);
     }

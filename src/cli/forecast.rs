@@ -12,6 +12,7 @@ use std::time::Instant;
 use serde::Serialize;
 
 use crate::cli::inspect;
+use crate::domain::schema::TableKind;
 use crate::engine::{self, RunOptions};
 
 /// One drive as the plan sees it.
@@ -184,8 +185,12 @@ fn run_sample(file: &Path, d: &DrivePlan, seconds: f64) -> Result<Sample, String
     let bytes = du(&tmp);
     let _ = std::fs::remove_dir_all(&tmp);
     let summary = summary.map_err(|e| format!("the sample run over {} failed: {e}", d.drive))?;
-    let rows =
-        summary.tables.iter().map(|(t, (rows, _))| (t.clone(), *rows)).filter(|(t, _)| t != "quarantine").collect();
+    let rows = summary
+        .tables
+        .iter()
+        .map(|(t, (rows, _))| (t.clone(), *rows))
+        .filter(|(t, _)| t != TableKind::Quarantine.name())
+        .collect();
     let problems = summary
         .issues
         .iter()

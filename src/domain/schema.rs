@@ -25,30 +25,152 @@ pub fn quarantine_schema() -> SchemaRef {
     .clone()
 }
 
-/// Table kinds with a contract file, and their schemas.
-pub fn table_schema(table: &str) -> Option<SchemaRef> {
-    Some(match table {
-        "can_frames" => crate::can::frames_schema(),
-        "can_signals" => signals_schema(),
-        "can_signals_labelled" => crate::can::labelled_signals_schema(),
-        "kinematics" => kinematics_schema(),
-        "quarantine" => quarantine_schema(),
-        "video_frames" => default_frames_schema(),
-        "video_frames_encoded" => encoded_frames_schema(256, 256, Encoding::Jpeg),
-        "labelled_frames" => Arc::new(labelled_frames_schema(&default_frames_schema())),
-        "labels" => grid_schema(5.0),
-        "clip_frames" => Arc::new(clipped_schema(&labelled_frames_schema(&default_frames_schema()))),
-        "label_clips" => Arc::new(clipped_schema(&grid_schema(5.0))),
-        "clips" => clips_schema(false),
-        "coverage" => coverage_schema(),
-        "alignment" => alignment_schema(),
-        "predictions" => predictions_schema(false),
-        "metrics" => crate::domain::metrics::metrics_schema(),
-        "events" => events_schema(),
-        "event_matches" => event_matches_schema(),
-        "event_spans" => event_spans_schema(),
-        _ => return None,
-    })
+macro_rules! table_kinds {
+    ($($(#[doc = $doc:literal])* $variant:ident = $name:literal,)*) => {
+        /// Every kind of table a stage's port carries. It owns the kind's name (the file name of
+        /// its contract in `schemas/`), its contract schema, and what the run does with it beside
+        /// writing it ([`TableKind::after_run`]); nothing outside this type matches on the names.
+        #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+        pub enum TableKind {
+            $($(#[doc = $doc])* $variant,)*
+        }
+
+        impl TableKind {
+            /// Every kind, in the order of docs/TABLES.md.
+            pub const ALL: &[TableKind] = &[$(TableKind::$variant,)*];
+
+            /// Its name.
+            pub fn name(self) -> &'static str {
+                match self {
+                    $(TableKind::$variant => $name,)*
+                }
+            }
+        }
+    };
+}
+
+table_kinds! {
+    /// Raw CAN frames (`can_read`).
+    CanFrames = "can_frames",
+    /// Decoded signals, one row per signal value (`can_decode`).
+    CanSignals = "can_signals",
+    /// Decoded signals with their message and signal names.
+    CanSignalsLabelled = "can_signals_labelled",
+    /// The paper's kinematics, sparse on the CAN clock.
+    Kinematics = "kinematics",
+    /// Bad input, one row per bad file or part of a drive.
+    Quarantine = "quarantine",
+    /// Decoded video frames as RGB tensors.
+    VideoFrames = "video_frames",
+    /// Decoded video frames as JPEG or PNG images.
+    VideoFramesEncoded = "video_frames_encoded",
+    /// Frames on the CAN clock with their labels (`align`).
+    LabelledFrames = "labelled_frames",
+    /// Labels on a regular grid without frames (`label_grid`).
+    Labels = "labels",
+    /// Labelled frames cut into clips.
+    ClipFrames = "clip_frames",
+    /// Grid labels cut into clips.
+    LabelClips = "label_clips",
+    /// A row per clip.
+    Clips = "clips",
+    /// Seconds of video, CAN and both per drive.
+    Coverage = "coverage",
+    /// Camera offsets estimated from the data.
+    Alignment = "alignment",
+    /// Models' predictions per frame.
+    Predictions = "predictions",
+    /// The paper's scores per model and clip.
+    Metrics = "metrics",
+    /// Driving events.
+    Events = "events",
+    /// Found events against reference events.
+    EventMatches = "event_matches",
+    /// Where an events stage could see events.
+    EventSpans = "event_spans",
+    /// Frames of another kind cut into clips (no contract).
+    Clipped = "clipped",
+    /// A table whose columns a `select` stage chose or renamed (no contract).
+    Selected = "selected",
+}
+
+/// What a run does with a table of a kind once every drive is committed, beside writing it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum AfterRun {
+    /// Nothing.
+    Nothing,
+    /// The benchmark report beside it (`sinks::bench`).
+    BenchReport,
+    /// The event evaluation report beside it (`sinks::event_report`).
+    EventReport,
+}
+
+impl TableKind {
+    /// The kind of a name.
+    pub fn named(name: &str) -> Option<TableKind> {
+        Self::ALL.iter().copied().find(|k| k.name() == name)
+    }
+
+    /// The kinds with a contract file in `schemas/`.
+    pub fn contracted() -> impl Iterator<Item = TableKind> {
+        Self::ALL.iter().copied().filter(|k| k.contract().is_some())
+    }
+
+    /// The schema its contract holds (`None`: a kind without a contract).
+    pub fn contract(self) -> Option<SchemaRef> {
+        use TableKind as K;
+        Some(match self {
+            K::CanFrames => crate::can::frames_schema(),
+            K::CanSignals => signals_schema(),
+            K::CanSignalsLabelled => crate::can::labelled_signals_schema(),
+            K::Kinematics => kinematics_schema(),
+            K::Quarantine => quarantine_schema(),
+            K::VideoFrames => default_frames_schema(),
+            K::VideoFramesEncoded => encoded_frames_schema(256, 256, Encoding::Jpeg),
+            K::LabelledFrames => Arc::new(labelled_frames_schema(&default_frames_schema())),
+            K::Labels => grid_schema(5.0),
+            K::ClipFrames => Arc::new(clipped_schema(&labelled_frames_schema(&default_frames_schema()))),
+            K::LabelClips => Arc::new(clipped_schema(&grid_schema(5.0))),
+            K::Clips => clips_schema(false),
+            K::Coverage => coverage_schema(),
+            K::Alignment => alignment_schema(),
+            K::Predictions => predictions_schema(false),
+            K::Metrics => crate::domain::metrics::metrics_schema(),
+            K::Events => events_schema(),
+            K::EventMatches => event_matches_schema(),
+            K::EventSpans => event_spans_schema(),
+            K::Clipped | K::Selected => return None,
+        })
+    }
+
+    /// The kind of its rows cut into clips (`clip`).
+    pub fn clipped(self) -> TableKind {
+        match self {
+            TableKind::LabelledFrames => TableKind::ClipFrames,
+            TableKind::Labels => TableKind::LabelClips,
+            _ => TableKind::Clipped,
+        }
+    }
+
+    /// Decoded video frames (counted in the progress line as frames).
+    pub fn is_video_frames(self) -> bool {
+        matches!(self, TableKind::VideoFrames | TableKind::VideoFramesEncoded)
+    }
+
+    /// What the run does with it after the last drive.
+    pub fn after_run(self) -> AfterRun {
+        match self {
+            TableKind::Metrics => AfterRun::BenchReport,
+            TableKind::EventMatches => AfterRun::EventReport,
+            _ => AfterRun::Nothing,
+        }
+    }
+}
+
+impl std::fmt::Display for TableKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
 }
 
 /// Schema of the frames table of encoded images: `image` (binary) instead of `pixels`, with the
@@ -325,29 +447,6 @@ pub fn event_matches_schema() -> SchemaRef {
     .clone()
 }
 
-/// All table kinds with a contract.
-pub const TABLES: &[&str] = &[
-    "can_frames",
-    "can_signals",
-    "can_signals_labelled",
-    "kinematics",
-    "quarantine",
-    "video_frames",
-    "video_frames_encoded",
-    "labelled_frames",
-    "labels",
-    "clip_frames",
-    "label_clips",
-    "clips",
-    "coverage",
-    "alignment",
-    "predictions",
-    "metrics",
-    "events",
-    "event_matches",
-    "event_spans",
-];
-
 /// The pyarrow name of an Arrow type (`timestamp[ns, tz=UTC]`, `dictionary<values=string, ...>`).
 pub fn type_name(t: &DataType) -> String {
     match t {
@@ -404,68 +503,77 @@ pub fn field_type_name(f: &Field) -> String {
 }
 
 /// The contract JSON of a schema (what `schemas/<table>.json` holds).
-pub fn contract_json(table: &str, schema: &Schema) -> String {
+pub fn contract_json(kind: TableKind, schema: &Schema) -> String {
+    let table = kind.name();
     let fields: Vec<serde_json::Value> = schema
         .fields()
         .iter()
         .map(|f| serde_json::json!({"name": f.name(), "type": field_type_name(f), "nullable": f.is_nullable()}))
         .collect();
     // The shipped dataset pipeline writes clips with the split above the drive.
-    let hive: &[&str] = match table {
-        "clip_frames" | "label_clips" | "clips" => &["split", "drive"],
-        _ => &["drive"],
-    };
+    let hive: &[&str] = if kind.split_above_drive() { &["split", "drive"] } else { &["drive"] };
     let v = serde_json::json!({"table": table, "partitioning": {"hive": hive}, "fields": fields});
     serde_json::to_string_pretty(&v).expect("json") + "\n"
 }
 
-/// What each table of [`TABLES`] holds, one sentence.
-fn table_about(table: &str) -> &'static str {
-    match table {
-        "can_frames" => "One row per CAN frame read from the logs (`can_read`).",
-        "can_signals" => "One row per decoded signal value (`can_decode`'s long signals table).",
-        "can_signals_labelled" => {
-            "The signals table with `label`: the DBC value table's name of each value (`choices: true`)."
+impl TableKind {
+    /// What a table of the kind holds, one sentence.
+    pub fn about(self) -> &'static str {
+        use TableKind as K;
+        match self {
+            K::CanFrames => "One row per CAN frame read from the logs (`can_read`).",
+            K::CanSignals => "One row per decoded signal value (`can_decode`'s long signals table).",
+            K::CanSignalsLabelled => {
+                "The signals table with `label`: the DBC value table's name of each value (`choices: true`)."
+            }
+            K::Kinematics => {
+                "The paper's kinematics: a row per CAN frame that carries one of the five labels, the others null (`can_decode` with `kinematics:`)."
+            }
+            K::Quarantine => {
+                "Every problem met, a row each: the file, the stage, the reason's stable name and a message (written by every run)."
+            }
+            K::VideoFrames => {
+                "Decoded frames: source file, times, the frame index and the RGB pixels as one fixed-size binary value per frame (`video_decode`)."
+            }
+            K::VideoFramesEncoded => "Decoded frames as JPEG or PNG images (`encoding: jpeg|png`).",
+            K::LabelledFrames => "Frames on the CAN clock with the five labels and their quality columns (`align`).",
+            K::Labels => "The five labels on a regular grid of the CAN clock, from CAN alone (`label_grid`).",
+            K::ClipFrames => {
+                "The frames of each clip, in clip order, with their labels, split and augmentation (`clip`, `augment`: the dataset's `frames`)."
+            }
+            K::LabelClips => "Label-only clips from CAN alone (`label_grid` then `clip`).",
+            K::Clips => {
+                "One row per clip: its span on both clocks, frames, label coverage, augmentation (`clip`, `augment`)."
+            }
+            K::Coverage => {
+                "One row per drive: the camera offset applied, seconds of video, CAN and both, blocks (`align`, `label_grid`)."
+            }
+            K::Alignment => {
+                "One row per drive: the camera offset estimated from the data, its confidence and what was applied (`align` with `offset: auto`)."
+            }
+            K::Predictions => {
+                "A row per model and frame: the five attributes predicted, beside the clip and CAN time (`score`)."
+            }
+            K::Metrics => {
+                "A row per model and clip: the paper's errors and accuracies, and the labels' moments and class counts the mean predictor is scored from (`score`; its sink writes the report)."
+            }
+            K::Events => {
+                "One row per driving event: type, start, end, peak, source, rule set (`events`, `event_reference`)."
+            }
+            K::EventMatches => {
+                "Found events against reference events: hit, spurious, missed or unobserved, with errors (`event_eval`)."
+            }
+            K::EventSpans => {
+                "Per source, the spans where every signal the rules read was known (`events`' `observed`)."
+            }
+            K::Clipped => "Frames of another kind cut into clips.",
+            K::Selected => "The columns a `select` stage chose or renamed.",
         }
-        "kinematics" => {
-            "The paper's kinematics: a row per CAN frame that carries one of the five labels, the others null (`can_decode` with `kinematics:`)."
-        }
-        "quarantine" => {
-            "Every problem met, a row each: the file, the stage, the reason's stable name and a message (written by every run)."
-        }
-        "video_frames" => {
-            "Decoded frames: source file, times, the frame index and the RGB pixels as one fixed-size binary value per frame (`video_decode`)."
-        }
-        "video_frames_encoded" => "Decoded frames as JPEG or PNG images (`encoding: jpeg|png`).",
-        "labelled_frames" => "Frames on the CAN clock with the five labels and their quality columns (`align`).",
-        "labels" => "The five labels on a regular grid of the CAN clock, from CAN alone (`label_grid`).",
-        "clip_frames" => {
-            "The frames of each clip, in clip order, with their labels, split and augmentation (`clip`, `augment`: the dataset's `frames`)."
-        }
-        "label_clips" => "Label-only clips from CAN alone (`label_grid` then `clip`).",
-        "clips" => {
-            "One row per clip: its span on both clocks, frames, label coverage, augmentation (`clip`, `augment`)."
-        }
-        "coverage" => {
-            "One row per drive: the camera offset applied, seconds of video, CAN and both, blocks (`align`, `label_grid`)."
-        }
-        "alignment" => {
-            "One row per drive: the camera offset estimated from the data, its confidence and what was applied (`align` with `offset: auto`)."
-        }
-        "predictions" => {
-            "A row per model and frame: the five attributes predicted, beside the clip and CAN time (`score`)."
-        }
-        "metrics" => {
-            "A row per model and clip: the paper's errors and accuracies, and the labels' moments and class counts the mean predictor is scored from (`score`; its sink writes the report)."
-        }
-        "events" => {
-            "One row per driving event: type, start, end, peak, source, rule set (`events`, `event_reference`)."
-        }
-        "event_matches" => {
-            "Found events against reference events: hit, spurious, missed or unobserved, with errors (`event_eval`)."
-        }
-        "event_spans" => "Per source, the spans where every signal the rules read was known (`events`' `observed`).",
-        _ => "",
+    }
+
+    /// The shipped dataset pipeline writes its clips with the split above the drive.
+    pub fn split_above_drive(self) -> bool {
+        matches!(self, TableKind::ClipFrames | TableKind::LabelClips | TableKind::Clips)
     }
 }
 
@@ -475,12 +583,12 @@ pub fn tables_markdown() -> String {
     let mut out = String::from(
         "<!-- Generated by `dashflow schema --markdown` from the schemas the stages write; a test checks it is current. -->\n",
     );
-    for t in TABLES {
-        let s = table_schema(t).expect("a table of TABLES has a schema");
-        let hive = if matches!(*t, "clip_frames" | "label_clips" | "clips") { "split=S/drive=D" } else { "drive=D" };
+    for kind in TableKind::contracted() {
+        let s = kind.contract().expect("a contracted kind");
+        let hive = if kind.split_above_drive() { "split=S/drive=D" } else { "drive=D" };
         out.push_str(&format!(
-            "\n## `{t}`\n\n{}\n\nPartitioned `{hive}/`; contract: `schemas/{t}.json`.\n\n| column | type | nullable |\n|---|---|---|\n",
-            table_about(t)
+            "\n## `{kind}`\n\n{}\n\nPartitioned `{hive}/`; contract: `schemas/{kind}.json`.\n\n| column | type | nullable |\n|---|---|---|\n",
+            kind.about()
         ));
         for f in s.fields() {
             out.push_str(&format!(
@@ -492,4 +600,26 @@ pub fn tables_markdown() -> String {
         }
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_table_kind_has_its_own_name_and_the_contracted_ones_a_schema() {
+        let mut names: Vec<&str> = TableKind::ALL.iter().map(|k| k.name()).collect();
+        for k in TableKind::ALL {
+            assert_eq!(TableKind::named(k.name()), Some(*k));
+        }
+        names.sort();
+        names.dedup();
+        assert_eq!(names.len(), TableKind::ALL.len(), "two kinds share a name");
+        assert_eq!(TableKind::contracted().count(), TableKind::ALL.len() - 2, "all but clipped and selected");
+        assert_eq!(TableKind::named("no_such_table"), None);
+        assert_eq!(TableKind::LabelledFrames.clipped(), TableKind::ClipFrames);
+        assert_eq!(TableKind::VideoFrames.clipped(), TableKind::Clipped);
+        assert_eq!(TableKind::Metrics.after_run(), AfterRun::BenchReport);
+        assert_eq!(TableKind::EventMatches.after_run(), AfterRun::EventReport);
+    }
 }

@@ -942,7 +942,7 @@ fn build_stages<'s>(
         row_group_rows: 1 << 16,
         row_group_bytes: 16 << 20,
         zstd_level: 3,
-        kind: "quarantine".into(),
+        kind: crate::domain::schema::TableKind::Quarantine,
         partition_by: None,
     };
     let quarantine = operators::quarantine_sink(side.clone(), pipeline.stages.len(), layout, wctx.stop.clone(), done);
@@ -955,7 +955,7 @@ fn count_rows<'s>(
     progress: Arc<crate::run::progress::RunProgress>,
     ports: &[crate::stage::Port],
 ) -> timely::dataflow::StreamVec<'s, u64, Msg> {
-    let kinds: Vec<_> = ports.iter().map(|p| crate::run::progress::Rows::of_table(&p.table)).collect();
+    let kinds: Vec<_> = ports.iter().map(|p| crate::run::progress::Rows::of_table(p.table)).collect();
     out.inspect(move |m| {
         if let Msg::Batch { seq, port, batch } = m {
             progress.rows(kinds.get(*port).copied().unwrap_or(crate::run::progress::Rows::Other), *seq, batch);

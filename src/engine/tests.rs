@@ -2,6 +2,7 @@
 //! a streamed input, end-of-drive output, hand-out to free workers, and identical files for 1
 //! and 2 workers.
 
+use crate::domain::schema::TableKind;
 use std::path::Path;
 use std::sync::{Arc, Mutex};
 
@@ -48,7 +49,7 @@ struct TestSource {
 impl TestSource {
     fn new(side: &'static str, batches: u64, log: &Log) -> Self {
         let pace = std::time::Duration::ZERO;
-        Self { side, batches, log: log.clone(), ports: [Port::new("out", side, schema())], pace }
+        Self { side, batches, log: log.clone(), ports: [Port::new("out", TableKind::Selected, schema())], pace }
     }
 }
 
@@ -205,7 +206,7 @@ fn paced_join_pipeline(
         decl(
             "join",
             vec![input(0, InputMode::Buffered), input(1, InputMode::Streamed)],
-            Arc::new(Join { log: log.clone(), ports: [Port::new("out", "joined", schema())] }),
+            Arc::new(Join { log: log.clone(), ports: [Port::new("out", TableKind::Selected, schema())] }),
         ),
         decl("sink", vec![input(2, InputMode::Streamed)], sink),
     ];
@@ -289,7 +290,7 @@ fn identical_files_for_one_and_two_workers() {
             partition_by: None,
             describe: false,
         };
-        let sink = Arc::new(ParquetSink::new(spec, &root.join("out"), "joined"));
+        let sink = Arc::new(ParquetSink::new(spec, &root.join("out"), TableKind::Selected));
         let p = join_pipeline(&root, &[500, 400, 300, 200, 100], &log, sink);
         let s = run(Arc::new(p), &RunOptions { workers, ..Default::default() }).unwrap();
         assert_eq!(s.tables["joined"].0, 5 * 9, "{s}");
@@ -373,7 +374,7 @@ fn held_rows_are_drained_a_few_at_a_time_before_the_drive_ends() {
         decl(
             "hold",
             vec![input(0, InputMode::Streamed)],
-            Arc::new(Holder { log: log.clone(), ports: [Port::new("out", "held", schema())] }),
+            Arc::new(Holder { log: log.clone(), ports: [Port::new("out", TableKind::Selected, schema())] }),
         ),
         decl("sink", vec![input(1, InputMode::Streamed)], Arc::new(Recorder { log: log.clone() })),
     ];

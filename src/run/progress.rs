@@ -9,6 +9,7 @@ use std::sync::atomic::{AtomicBool, AtomicI64, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+use crate::domain::schema::TableKind;
 use arrow::array::{Array, AsArray};
 use arrow::datatypes::TimestampNanosecondType;
 use arrow::record_batch::RecordBatch;
@@ -28,11 +29,11 @@ pub enum Rows {
 }
 
 impl Rows {
-    /// The kind of a port's table (`video_frames*`, `can_frames`).
-    pub fn of_table(table: &str) -> Self {
-        if table.starts_with("video_frames") {
+    /// The kind of a port's table.
+    pub fn of_table(table: TableKind) -> Self {
+        if table.is_video_frames() {
             Self::VideoFrames
-        } else if table == "can_frames" {
+        } else if table == TableKind::CanFrames {
             Self::CanFrames
         } else {
             Self::Other
@@ -347,10 +348,10 @@ mod tests {
 
     #[test]
     fn the_table_kinds_counted() {
-        assert_eq!(Rows::of_table("video_frames"), Rows::VideoFrames);
-        assert_eq!(Rows::of_table("video_frames_encoded"), Rows::VideoFrames);
-        assert_eq!(Rows::of_table("can_frames"), Rows::CanFrames);
-        assert_eq!(Rows::of_table("events"), Rows::Other);
+        assert_eq!(Rows::of_table(TableKind::VideoFrames), Rows::VideoFrames);
+        assert_eq!(Rows::of_table(TableKind::VideoFramesEncoded), Rows::VideoFrames);
+        assert_eq!(Rows::of_table(TableKind::CanFrames), Rows::CanFrames);
+        assert_eq!(Rows::of_table(TableKind::Events), Rows::Other);
     }
 
     #[test]

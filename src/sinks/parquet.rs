@@ -14,6 +14,7 @@ use parquet::file::metadata::KeyValue;
 use parquet::file::properties::{EnabledStatistics, WriterProperties};
 use parquet::schema::types::ColumnPath;
 
+use crate::domain::schema::TableKind;
 use crate::run::drive::partition_value;
 
 /// Errors while writing a dataset.
@@ -63,7 +64,7 @@ pub struct Layout {
     /// zstd level.
     pub zstd_level: i32,
     /// The table kind of the rows (names its contract in `schemas/`), stored in each file.
-    pub kind: String,
+    pub kind: TableKind,
     /// A column whose (per-drive) value is a partition level above the drive
     /// (`split=train/drive=X`); it is not stored in the files, as Hive does.
     pub partition_by: Option<String>,
@@ -183,7 +184,7 @@ impl DriveWriter {
             .set_max_row_group_bytes(Some(self.layout.row_group_bytes.max(1)))
             .set_key_value_metadata(Some(vec![
                 KeyValue::new("dashflow.table".into(), self.layout.table.clone()),
-                KeyValue::new("dashflow.kind".into(), self.layout.kind.clone()),
+                KeyValue::new("dashflow.kind".into(), self.layout.kind.name().to_string()),
                 KeyValue::new("dashflow.drive".into(), self.drive.clone()),
             ]));
         // Pixels and image bytes repeat nothing a dictionary could use: dictionary encoding
@@ -380,7 +381,7 @@ mod tests {
             row_group_rows: 10,
             row_group_bytes: 1 << 20,
             zstd_level: 3,
-            kind: "t".into(),
+            kind: TableKind::Selected,
             partition_by: None,
         }
     }

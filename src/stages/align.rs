@@ -30,6 +30,7 @@
 //! `can_time = time - camera_offset`. Outputs: `frames` (the input's columns and the label
 //! columns of [`crate::domain::labels::label_fields`]) and `coverage` (one row per drive).
 
+use crate::domain::schema::TableKind;
 use std::collections::HashMap;
 
 #[cfg(test)]
@@ -57,7 +58,7 @@ pub const KIND: StageKind = StageKind {
     name: "align",
     inputs: &[
         InputSlot { name: "frames", tables: None, mode: InputMode::Streamed },
-        InputSlot { name: "kinematics", tables: Some(&["kinematics"]), mode: InputMode::Buffered },
+        InputSlot { name: "kinematics", tables: Some(&[TableKind::Kinematics]), mode: InputMode::Buffered },
     ],
     parse,
     keys: super::keys_of::<AlignSpec>,
@@ -269,9 +270,9 @@ fn parse(node: &Node, ctx: &mut Ctx<'_>, inputs: &[&Port]) -> Option<Arc<dyn Sta
     });
     Some(Arc::new(Align {
         ports: [
-            Port::new("frames", "labelled_frames", schema),
-            Port::new("coverage", "coverage", coverage_schema()),
-            Port::new("alignment", "alignment", crate::domain::schema::alignment_schema()),
+            Port::new("frames", TableKind::LabelledFrames, schema),
+            Port::new("coverage", TableKind::Coverage, coverage_schema()),
+            Port::new("alignment", TableKind::Alignment, crate::domain::schema::alignment_schema()),
         ],
         offset_ns,
         offset_file,
@@ -916,7 +917,7 @@ mod tests {
     pub(super) fn frames_port() -> Port {
         let s = crate::domain::schema::frames_schema(2, 2);
         let meta = HashMap::from([("dashflow.fps".to_string(), "5".to_string())]);
-        Port::new("frames", "video_frames", Arc::new(Schema::new_with_metadata(s.fields().clone(), meta)))
+        Port::new("frames", TableKind::VideoFrames, Arc::new(Schema::new_with_metadata(s.fields().clone(), meta)))
     }
 
     pub(super) fn frames(times: &[i64], file: &str) -> RecordBatch {
@@ -936,7 +937,7 @@ mod tests {
 
     fn build(yaml: &str) -> Arc<dyn Stage> {
         let node = crate::config::yaml::parse(yaml).unwrap().unwrap();
-        let kp = Port::new("kinematics", "kinematics", crate::can::kinematics::kinematics_schema());
+        let kp = Port::new("kinematics", TableKind::Kinematics, crate::can::kinematics::kinematics_schema());
         let (stage, problems) = crate::config::with_test_ctx(serde_json::json!({"path": "."}), Path::new("."), |ctx| {
             parse(&node, ctx, &[&frames_port(), &kp])
         });
@@ -1011,7 +1012,7 @@ mod auto_tests {
             crate::config::yaml::parse("id: a\ntype: align\noffset: auto\nfallback: configured\ncamera_offset_s: 1\n")
                 .unwrap()
                 .unwrap();
-        let kp = Port::new("kinematics", "kinematics", crate::can::kinematics::kinematics_schema());
+        let kp = Port::new("kinematics", TableKind::Kinematics, crate::can::kinematics::kinematics_schema());
         let (stage, _) = crate::config::with_test_ctx(serde_json::json!({"path": "."}), tmp.path(), |ctx| {
             parse(&node, ctx, &[&tests::frames_port(), &kp])
         });

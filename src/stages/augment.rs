@@ -28,6 +28,7 @@ use serde::Deserialize;
 use super::StageKind;
 use crate::config::yaml::Node;
 use crate::config::{Ctx, stage_config};
+use crate::domain::schema::TableKind;
 use crate::stage::{DriveCtx, InputMode, InputSlot, Instance, Issue, Operator, Out, Port, Reason, Stage, WorkerCtx};
 
 /// The registry entry.
@@ -35,7 +36,7 @@ pub const KIND: StageKind = StageKind {
     name: "augment",
     inputs: &[
         InputSlot { name: "frames", tables: None, mode: InputMode::Streamed },
-        InputSlot { name: "clips", tables: Some(&["clips"]), mode: InputMode::Streamed },
+        InputSlot { name: "clips", tables: Some(&[TableKind::Clips]), mode: InputMode::Streamed },
     ],
     parse,
     keys: super::keys_of::<AugmentSpec>,
@@ -101,8 +102,8 @@ fn parse(node: &Node, ctx: &mut Ctx<'_>, inputs: &[&Port]) -> Option<Arc<dyn Sta
     }
     Some(Arc::new(Augment {
         ports: [
-            Port::new("frames", &frames.table, frames.schema.clone()),
-            Port::new("clips", &clips.table, clips.schema.clone()),
+            Port::new("frames", frames.table, frames.schema.clone()),
+            Port::new("clips", clips.table, clips.schema.clone()),
         ],
         flip: spec.flip,
         reverse: spec.reverse,
@@ -349,7 +350,7 @@ mod tests {
     fn stage() -> Augment {
         let s = clip_batch().schema();
         Augment {
-            ports: [Port::new("frames", "f", s.clone()), Port::new("clips", "clips", s)],
+            ports: [Port::new("frames", TableKind::Selected, s.clone()), Port::new("clips", TableKind::Clips, s)],
             flip: true,
             reverse: true,
             splits: None,

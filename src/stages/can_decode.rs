@@ -16,12 +16,13 @@ use crate::can::{SignalTable, frame_view};
 use crate::config::de::{list, suggest};
 use crate::config::yaml::Node;
 use crate::config::{Ctx, stage_config};
+use crate::domain::schema::TableKind;
 use crate::stage::{DriveCtx, InputMode, InputSlot, Instance, Operator, Out, Port, Stage, WorkerCtx};
 
 /// The registry entry.
 pub const KIND: StageKind = StageKind {
     name: "can_decode",
-    inputs: &[InputSlot { name: "input", tables: Some(&["can_frames"]), mode: InputMode::Streamed }],
+    inputs: &[InputSlot { name: "input", tables: Some(&[TableKind::CanFrames]), mode: InputMode::Streamed }],
     parse,
     keys: super::keys_of::<RawSpec>,
 };
@@ -237,12 +238,12 @@ impl CanDecode {
     /// The stage for `spec`: the `signals` port, and `kinematics` when mapped.
     pub fn new(spec: CanDecodeSpec) -> Self {
         let mut ports = vec![if spec.choices {
-            Port::new("signals", "can_signals_labelled", crate::can::labelled_signals_schema())
+            Port::new("signals", TableKind::CanSignalsLabelled, crate::can::labelled_signals_schema())
         } else {
-            Port::new("signals", "can_signals", crate::can::signals_schema())
+            Port::new("signals", TableKind::CanSignals, crate::can::signals_schema())
         }];
         if spec.kinematics.is_some() {
-            ports.push(Port::new("kinematics", "kinematics", kinematics::kinematics_schema()));
+            ports.push(Port::new("kinematics", TableKind::Kinematics, kinematics::kinematics_schema()));
         }
         Self { spec, ports }
     }

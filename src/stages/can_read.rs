@@ -10,6 +10,7 @@ use super::StageKind;
 use crate::can::reader::{LogFormat, LogReader, ReadError};
 use crate::config::yaml::Node;
 use crate::config::{Ctx, stage_config};
+use crate::domain::schema::TableKind;
 use crate::stage::{DriveCtx, Instance, Issue, Out, Port, Progress, Reason, Source, Stage, WorkerCtx};
 
 /// The registry entry.
@@ -85,7 +86,7 @@ pub struct CanRead {
 impl CanRead {
     /// The stage for `spec`, reading the files of a drive matching `globs`.
     pub fn new(spec: CanReadSpec, globs: Vec<String>) -> Self {
-        Self { spec, globs, ports: [Port::new("frames", "can_frames", crate::can::frames_schema())] }
+        Self { spec, globs, ports: [Port::new("frames", TableKind::CanFrames, crate::can::frames_schema())] }
     }
 }
 

@@ -32,6 +32,7 @@ use super::StageKind;
 use super::align::{continues, frame_rate};
 use crate::config::yaml::Node;
 use crate::config::{Ctx, stage_config};
+use crate::domain::schema::TableKind;
 pub use crate::domain::schema::{clip_fields, clips_schema};
 use crate::stage::{DriveCtx, InputSlot, Instance, Issue, Operator, Out, Port, Reason, Stage, WorkerCtx};
 
@@ -94,14 +95,11 @@ fn parse(node: &Node, ctx: &mut Ctx<'_>, inputs: &[&Port]) -> Option<Arc<dyn Sta
     }
     let schema = Arc::new(crate::domain::schema::clipped_schema(&input.schema));
     let with_split = input.schema.field_with_name("split").is_ok();
-    // The table kinds whose contracts are in `schemas/`.
-    let kind = match input.table.as_str() {
-        "labelled_frames" => "clip_frames".to_string(),
-        "labels" => "label_clips".to_string(),
-        other => format!("clip_{other}"),
-    };
     Some(Arc::new(Clip {
-        ports: [Port::new("frames", &kind, schema), Port::new("clips", "clips", clips_schema(with_split))],
+        ports: [
+            Port::new("frames", input.table.clipped(), schema),
+            Port::new("clips", TableKind::Clips, clips_schema(with_split)),
+        ],
         frames: frames as usize,
         stride: stride as usize,
         period_ns: (1e9 / fps).round() as i64,
@@ -375,8 +373,8 @@ mod tests {
         fields.extend(clip_fields());
         Clip {
             ports: [
-                Port::new("frames", "clip_frames", Arc::new(Schema::new(fields))),
-                Port::new("clips", "clips", clips_schema(false)),
+                Port::new("frames", TableKind::ClipFrames, Arc::new(Schema::new(fields))),
+                Port::new("clips", TableKind::Clips, clips_schema(false)),
             ],
             frames,
             stride,

@@ -43,6 +43,7 @@ use serde::Deserialize;
 use super::StageKind;
 use crate::config::yaml::Node;
 use crate::config::{Ctx, stage_config};
+use crate::domain::schema::TableKind;
 pub use crate::domain::schema::{event_matches_schema, events_schema};
 use crate::stage::{
     DriveCtx, InputMode, InputSlot, Instance, Issue, Operator, Out, Port, Progress, Reason, Source, Stage, WorkerCtx,
@@ -56,9 +57,9 @@ pub const REFERENCE: StageKind =
 pub const EVAL: StageKind = StageKind {
     name: "event_eval",
     inputs: &[
-        InputSlot { name: "found", tables: Some(&["events"]), mode: InputMode::Streamed },
-        InputSlot { name: "reference", tables: Some(&["events"]), mode: InputMode::Buffered },
-        InputSlot { name: "observed", tables: Some(&["event_spans"]), mode: InputMode::Buffered },
+        InputSlot { name: "found", tables: Some(&[TableKind::Events]), mode: InputMode::Streamed },
+        InputSlot { name: "reference", tables: Some(&[TableKind::Events]), mode: InputMode::Buffered },
+        InputSlot { name: "observed", tables: Some(&[TableKind::EventSpans]), mode: InputMode::Buffered },
     ],
     parse: parse_eval,
     keys: super::keys_of::<EvalSpec>,
@@ -89,7 +90,7 @@ fn parse_reference(node: &Node, ctx: &mut Ctx<'_>, _inputs: &[&Port]) -> Option<
         ctx.problems.at(super::pos_of(node, "file"), "`file` is a file name inside each drive's folder");
         return None;
     }
-    Some(Arc::new(Reference { spec, ports: [Port::new("events", "events", events_schema())] }))
+    Some(Arc::new(Reference { spec, ports: [Port::new("events", TableKind::Events, events_schema())] }))
 }
 
 /// The validated reference reader.
@@ -205,7 +206,7 @@ fn parse_eval(node: &Node, ctx: &mut Ctx<'_>, _inputs: &[&Port]) -> Option<Arc<d
     }
     Some(Arc::new(Eval {
         tolerance_ns: (spec.tolerance_s * 1e9).round() as i64,
-        ports: [Port::new("matches", "event_matches", event_matches_schema())],
+        ports: [Port::new("matches", TableKind::EventMatches, event_matches_schema())],
     }))
 }
 

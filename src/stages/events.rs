@@ -63,6 +63,7 @@ use crate::config::yaml::{Node, Pos};
 use crate::config::{Ctx, Problems, stage_config};
 use crate::domain::events::{Exclusive, Found, PeakBy, Resampler, Rule, RuleSet, Samples, Signal, digest};
 use crate::domain::expr::{self, Ty};
+use crate::domain::schema::TableKind;
 pub use crate::domain::schema::{event_spans_schema, events_schema};
 use crate::stage::{DriveCtx, InputSlot, Instance, Issue, Operator, Out, Port, Reason, Stage, WorkerCtx};
 
@@ -452,8 +453,8 @@ fn parse(node: &Node, ctx: &mut Ctx<'_>, inputs: &[&Port]) -> Option<Arc<dyn Sta
     let id = node.get("id").and_then(|(_, v)| v.as_str()).unwrap_or("events").to_string();
     Some(Arc::new(Events {
         ports: [
-            Port::new("events", "events", events_schema()),
-            Port::new("observed", "event_spans", event_spans_schema()),
+            Port::new("events", TableKind::Events, events_schema()),
+            Port::new("observed", TableKind::EventSpans, event_spans_schema()),
         ],
         resampler: Resampler {
             period_ns: (1e9 / set_spec.rate_hz).round() as i64,
@@ -750,7 +751,7 @@ mod tests {
 
     fn stage(yaml: &str, input: SchemaRef) -> (Option<Arc<dyn Stage>>, Vec<String>) {
         let node = crate::config::yaml::parse(yaml).unwrap().unwrap();
-        let port = Port::new("kinematics", "kinematics", input);
+        let port = Port::new("kinematics", TableKind::Kinematics, input);
         let dir = std::env::temp_dir();
         crate::config::with_test_ctx(serde_json::json!({"path": "."}), &dir, |ctx| parse(&node, ctx, &[&port]))
     }

@@ -63,7 +63,7 @@ fn parse(node: &Node, ctx: &mut Ctx<'_>, inputs: &[&Port]) -> Option<Arc<dyn Sta
         return None;
     }
     let stat = format!("filtered/{}", node.get("id").and_then(|(_, v)| v.as_str()).unwrap_or("filter"));
-    Some(Arc::new(Filter { spec, stat, ports: [Port::new("frames", &input.table, input.schema.clone())] }))
+    Some(Arc::new(Filter { spec, stat, ports: [Port::new("frames", input.table, input.schema.clone())] }))
 }
 
 /// The validated stage.
@@ -108,6 +108,7 @@ impl Operator for Filter {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::domain::schema::TableKind;
     use crate::stage::harness::{Harness, stat};
     use arrow::array::{StringArray, UInt32Array};
     use arrow::datatypes::{Field, Schema};
@@ -121,7 +122,7 @@ mod tests {
         let f = Filter {
             spec: FilterSpec { column: "split".into(), values: vec!["validation".into()] },
             stat: "filtered/f".into(),
-            ports: [Port::new("frames", "t", schema.clone())],
+            ports: [Port::new("frames", TableKind::Selected, schema.clone())],
         };
         let b = RecordBatch::try_new(
             schema,

@@ -260,7 +260,7 @@ fn parse(node: &Node, ctx: &mut Ctx<'_>, inputs: &[&Port]) -> Option<Arc<dyn Sta
         outputs,
         keep,
         group_by,
-        ports: [Port::new("frames", &input.table, schema)],
+        ports: [Port::new("frames", input.table, schema)],
     }))
 }
 
@@ -722,6 +722,7 @@ impl InferOp {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::domain::schema::TableKind;
     use crate::stage::harness::{Harness, stat};
     use arrow::array::{FixedSizeBinaryArray, StringArray};
     use std::path::Path;
@@ -744,7 +745,7 @@ mod tests {
 
     fn build(yaml: &str, input: Schema) -> Result<Arc<dyn Stage>, Vec<String>> {
         let node = crate::config::yaml::parse(yaml).unwrap().unwrap();
-        let port = Port::new("frames", "clip_frames", Arc::new(input));
+        let port = Port::new("frames", TableKind::ClipFrames, Arc::new(input));
         let (stage, problems) = crate::config::with_test_ctx(serde_json::json!({"path": "."}), Path::new("."), |ctx| {
             parse(&node, ctx, &[&port])
         });

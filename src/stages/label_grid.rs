@@ -27,13 +27,14 @@ use super::align::{
 use crate::config::yaml::Node;
 use crate::config::{Ctx, stage_config};
 use crate::domain::labels;
+use crate::domain::schema::TableKind;
 pub use crate::domain::schema::grid_schema;
 use crate::stage::{DriveCtx, InputMode, InputSlot, Instance, Operator, Out, Port, Stage, WorkerCtx};
 
 /// The registry entry.
 pub const KIND: StageKind = StageKind {
     name: "label_grid",
-    inputs: &[InputSlot { name: "input", tables: Some(&["kinematics"]), mode: InputMode::Streamed }],
+    inputs: &[InputSlot { name: "input", tables: Some(&[TableKind::Kinematics]), mode: InputMode::Streamed }],
     parse,
     keys: super::keys_of::<GridSpec>,
 };
@@ -83,8 +84,8 @@ fn parse(node: &Node, ctx: &mut Ctx<'_>, _inputs: &[&Port]) -> Option<Arc<dyn St
     }
     Some(Arc::new(LabelGrid {
         ports: [
-            Port::new("frames", "labels", grid_schema(spec.fps)),
-            Port::new("coverage", "coverage", coverage_schema()),
+            Port::new("frames", TableKind::Labels, grid_schema(spec.fps)),
+            Port::new("coverage", TableKind::Coverage, coverage_schema()),
         ],
         period_ns: (1e9 / spec.fps).round() as i64,
         labels: label_spec,
@@ -175,8 +176,8 @@ mod tests {
         let k = RecordBatch::try_new(crate::can::kinematics::kinematics_schema(), cols).unwrap();
         let stage = LabelGrid {
             ports: [
-                Port::new("frames", "labels", grid_schema(5.0)),
-                Port::new("coverage", "coverage", coverage_schema()),
+                Port::new("frames", TableKind::Labels, grid_schema(5.0)),
+                Port::new("coverage", TableKind::Coverage, coverage_schema()),
             ],
             period_ns: 200_000_000,
             labels: LabelSpec { gap_periods: 5.0, max_gap_s: None, rel_speed_class_kmh: 2.0, can_gap_s: 1.0 },

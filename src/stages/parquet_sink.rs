@@ -12,6 +12,7 @@ use serde::Deserialize;
 use super::StageKind;
 use crate::config::yaml::Node;
 use crate::config::{Ctx, stage_config};
+use crate::domain::schema::{AfterRun, TableKind};
 use crate::sinks::parquet::{DriveWriter, Layout};
 use crate::stage::{DriveCtx, InputSlot, Instance, Issue, Operator, Out, Port, Reason, Stage, WorkerCtx};
 
@@ -78,7 +79,7 @@ fn parse(node: &Node, ctx: &mut Ctx<'_>, inputs: &[&Port]) -> Option<Arc<dyn Sta
         );
         ok = false;
     }
-    if spec.table == "quarantine" {
+    if spec.table == TableKind::Quarantine.name() {
         ctx.problems.at(pos("table"), "table `quarantine` is reserved for the run's bad-input report");
         ok = false;
     }
@@ -109,7 +110,7 @@ fn parse(node: &Node, ctx: &mut Ctx<'_>, inputs: &[&Port]) -> Option<Arc<dyn Sta
             }
         }
     }
-    ok.then(|| Arc::new(ParquetSink::new(spec, ctx.output, &input.table)) as Arc<dyn Stage>)
+    ok.then(|| Arc::new(ParquetSink::new(spec, ctx.output, input.table)) as Arc<dyn Stage>)
 }
 
 /// The validated stage.
@@ -121,7 +122,7 @@ pub struct ParquetSink {
 
 impl ParquetSink {
     /// A sink writing `spec.table` under `root`, of rows of table kind `kind`.
-    pub fn new(spec: SinkSpec, root: &Path, kind: &str) -> Self {
+    pub fn new(spec: SinkSpec, root: &Path, kind: TableKind) -> Self {
         Self {
             describe: spec.describe,
             layout: Layout {
@@ -131,7 +132,7 @@ impl ParquetSink {
                 row_group_rows: spec.row_group_rows,
                 row_group_bytes: spec.row_group_bytes,
                 zstd_level: spec.zstd_level,
-                kind: kind.to_string(),
+                kind,
                 partition_by: spec.partition_by,
             },
         }
@@ -152,13 +153,16 @@ impl Stage for ParquetSink {
         if !table.is_dir() {
             return Ok(None);
         }
-        if self.layout.kind == "metrics" {
-            let md = crate::sinks::bench::write(&table)?;
-            return Ok(Some(format!("benchmark report in {}/_report.md:\n{md}", table.display())));
-        }
-        if self.layout.kind == "event_matches" {
-            let md = crate::sinks::event_report::write(&table)?;
-            return Ok(Some(format!("event report in {}/_report.md:\n{md}", table.display())));
+        match self.layout.kind.after_run() {
+            AfterRun::BenchReport => {
+                let md = crate::sinks::bench::write(&table)?;
+                return Ok(Some(format!("benchmark report in {}/_report.md:\n{md}", table.display())));
+            }
+            AfterRun::EventReport => {
+                let md = crate::sinks::event_report::write(&table)?;
+                return Ok(Some(format!("event report in {}/_report.md:\n{md}", table.display())));
+            }
+            AfterRun::Nothing => {}
         }
         if !self.describe {
             return Ok(None);
@@ -292,7 +296,7 @@ mod tests {
             partition_by: None,
             describe: false,
         };
-        ParquetSink::new(spec, root, "t")
+        ParquetSink::new(spec, root, TableKind::Selected)
     }
 
     impl ParquetSink {
@@ -338,7 +342,7 @@ mod tests {
         use arrow::array::{BooleanArray, Float64Array};
         let tmp = tempfile::tempdir().unwrap();
         let spec = SinkSpec { partition_by: Some("split".into()), ..sink(tmp.path()).spec() };
-        let mut h = Harness::new(&ParquetSink::new(spec, tmp.path(), "t"));
+        let mut h = Harness::new(&ParquetSink::new(spec, tmp.path(), TableKind::Selected));
         let d = DriveCtx::new(0, "d", tmp.path());
         h.start(&d);
         for k in 0..3 {

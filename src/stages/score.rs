@@ -26,6 +26,7 @@ use super::StageKind;
 use crate::config::yaml::Node;
 use crate::config::{Ctx, stage_config};
 use crate::domain::metrics::{PREDICTED, Prediction, Row, Scores, Truth};
+use crate::domain::schema::TableKind;
 use crate::stage::{DriveCtx, InputSlot, Instance, Issue, Operator, Out, Port, Reason, Stage, WorkerCtx};
 
 /// The registry entry.
@@ -93,8 +94,8 @@ fn parse(node: &Node, ctx: &mut Ctx<'_>, inputs: &[&Port]) -> Option<Arc<dyn Sta
         models: spec.models,
         threshold: spec.rel_speed_class_kmh,
         ports: [
-            Port::new("predictions", "predictions", crate::domain::schema::predictions_schema(split)),
-            Port::new("metrics", "metrics", crate::domain::metrics::metrics_schema()),
+            Port::new("predictions", TableKind::Predictions, crate::domain::schema::predictions_schema(split)),
+            Port::new("metrics", TableKind::Metrics, crate::domain::metrics::metrics_schema()),
         ],
     }))
 }
@@ -283,8 +284,8 @@ mod tests {
             models: vec!["m".into()],
             threshold: 2.0,
             ports: [
-                Port::new("predictions", "predictions", crate::domain::schema::predictions_schema(false)),
-                Port::new("metrics", "metrics", crate::domain::metrics::metrics_schema()),
+                Port::new("predictions", TableKind::Predictions, crate::domain::schema::predictions_schema(false)),
+                Port::new("metrics", TableKind::Metrics, crate::domain::metrics::metrics_schema()),
             ],
         }
     }

@@ -19,6 +19,7 @@ use super::StageKind;
 use crate::config::de::{list, suggest};
 use crate::config::yaml::Node;
 use crate::config::{Ctx, stage_config};
+use crate::domain::schema::TableKind;
 use crate::stage::{DriveCtx, InputSlot, Instance, Issue, Operator, Out, Port, Reason, Stage, WorkerCtx};
 
 /// The registry entry.
@@ -85,7 +86,7 @@ fn parse(node: &Node, ctx: &mut Ctx<'_>, inputs: &[&Port]) -> Option<Arc<dyn Sta
     let out = Arc::new(Schema::new_with_metadata(fields, schema.metadata().clone()));
     // Every column kept under its own name: the table is still what the input produced.
     let same = spec.rename.is_empty() && indices.len() == names.len();
-    let table = if same { input.table.clone() } else { "selected".to_string() };
+    let table = if same { input.table } else { TableKind::Selected };
     Some(Arc::new(Select { indices, ports: [Port { name: "output".into(), table, schema: out }] }))
 }
 
@@ -135,7 +136,7 @@ mod tests {
             Field::new("b", arrow::datatypes::DataType::Utf8, true),
             Field::new("c", arrow::datatypes::DataType::Int64, false),
         ]));
-        Port::new("frames", "t", schema)
+        Port::new("frames", TableKind::LabelledFrames, schema)
     }
 
     fn build(yaml: &str) -> Result<Arc<dyn Stage>, Vec<String>> {
@@ -153,7 +154,7 @@ mod tests {
         let stage = build("id: s\ntype: select\ncolumns: [c, a]\nrename: {a: first}\n").unwrap();
         let names: Vec<&str> = stage.outputs()[0].schema.fields().iter().map(|f| f.name().as_str()).collect();
         assert_eq!(names, vec!["c", "first"]);
-        assert_eq!(stage.outputs()[0].table, "selected");
+        assert_eq!(stage.outputs()[0].table, TableKind::Selected);
         let batch = RecordBatch::try_new(
             port().schema,
             vec![
@@ -192,6 +193,6 @@ mod tests {
     #[test]
     fn all_columns_unrenamed_keep_the_table_kind() {
         let stage = build("id: s\ntype: select\n").unwrap();
-        assert_eq!(stage.outputs()[0].table, "t");
+        assert_eq!(stage.outputs()[0].table, TableKind::LabelledFrames);
     }
 }

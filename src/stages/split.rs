@@ -125,7 +125,7 @@ fn parse(node: &Node, ctx: &mut Ctx<'_>, inputs: &[&Port]) -> Option<Arc<dyn Sta
     fields.push(Field::new("split", DataType::Utf8, false));
     let schema = Arc::new(Schema::new_with_metadata(fields, input.schema.metadata().clone()));
     Some(Arc::new(Split {
-        ports: [Port::new("output", &input.table, schema)],
+        ports: [Port::new("output", input.table, schema)],
         fractions: spec.fractions.into_iter().collect(),
         salt: spec.salt,
         balanced: spec.by == By::Duration,
@@ -291,10 +291,11 @@ impl Operator for SplitOp {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::domain::schema::TableKind;
 
     fn split(fr: &[(&str, f64)], overrides: &[(&str, &str)]) -> Split {
         Split {
-            ports: [Port::new("output", "t", Arc::new(Schema::empty()))],
+            ports: [Port::new("output", TableKind::Selected, Arc::new(Schema::empty()))],
             fractions: fr.iter().map(|(k, v)| (k.to_string(), *v)).collect(),
             salt: String::new(),
             overrides: overrides.iter().map(|(a, b)| (a.to_string(), b.to_string())).collect(),

@@ -17,6 +17,7 @@ use serde::Deserialize;
 use super::StageKind;
 use crate::config::yaml::Node;
 use crate::config::{Ctx, stage_config};
+use crate::domain::schema::TableKind;
 use crate::domain::schema::{encoded_frames_schema, frames_schema};
 use crate::stage::{CoreBudget, DriveCtx, Instance, Issue, Out, Port, Progress, Reason, Source, Stage, WorkerCtx};
 use crate::video::{Encoding, Resize, VideoError, VideoOptions, VideoReader};
@@ -197,8 +198,8 @@ impl VideoDecode {
     /// The stage for `spec`, reading files matching `globs`, start times from `metadata_file`.
     pub fn new(spec: VideoDecodeSpec, globs: Vec<String>, metadata_file: String) -> Self {
         let (table, schema) = match spec.encoding {
-            Encoding::Tensor => ("video_frames", frames_schema(spec.height, spec.width)),
-            e => ("video_frames_encoded", encoded_frames_schema(spec.height, spec.width, e)),
+            Encoding::Tensor => (TableKind::VideoFrames, frames_schema(spec.height, spec.width)),
+            e => (TableKind::VideoFramesEncoded, encoded_frames_schema(spec.height, spec.width, e)),
         };
         // The frame rate travels with the schema, for the stages that cut time into frames.
         let meta = std::collections::HashMap::from([("dashflow.fps".to_string(), spec.fps.to_string())]);

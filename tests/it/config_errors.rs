@@ -96,8 +96,9 @@ fn shipped_pipelines_validate() {
 
 #[test]
 fn schema_contracts_match_the_code() {
-    for t in dashflow::domain::schema::TABLES {
-        let want = dashflow::domain::schema::contract_json(t, &dashflow::domain::schema::table_schema(t).unwrap());
+    for kind in dashflow::domain::schema::TableKind::contracted() {
+        let t = kind.name();
+        let want = dashflow::domain::schema::contract_json(kind, &kind.contract().unwrap());
         let file = std::fs::read_to_string(root().join(format!("schemas/{t}.json"))).unwrap();
         assert_eq!(file, want, "schemas/{t}.json is out of date (dashflow schema {t})");
     }
