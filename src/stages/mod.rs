@@ -14,6 +14,7 @@ pub mod infer;
 pub mod label_grid;
 pub mod lerobot_export;
 pub mod parquet_sink;
+pub mod sample;
 pub mod score;
 pub mod select;
 pub mod split;
@@ -59,6 +60,7 @@ pub fn registry() -> &'static [StageKind] {
         can_decode::KIND,      // frames -> signals, kinematics
         select::KIND,          // keep and rename columns
         filter::KIND,          // keep the rows with one of some values
+        sample::KIND,          // keep every n-th row of each drive
         align::KIND,           // frames + kinematics -> labelled frames on the CAN clock, coverage
         label_grid::KIND,      // kinematics -> labels on a regular grid, coverage
         split::KIND,           // any table -> the same with each drive's `split`
