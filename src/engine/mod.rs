@@ -285,7 +285,19 @@ impl Summary {
 
 impl std::fmt::Display for Summary {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        self.write_drives(f)?;
+        self.write_rows(f)?;
+        self.write_dataset(f)?;
+        self.write_problems(f)?;
         let secs = self.wall.as_secs_f64();
+        let rate = if secs > 0.0 { self.rows_written() as f64 / secs } else { 0.0 };
+        write!(f, "wall time:   {secs:.3} s ({rate:.0} rows/s written)")
+    }
+}
+
+impl Summary {
+    /// The drives: found, run, skipped, gone; quarantined whole; stopped or left.
+    fn write_drives(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         let inc = &self.incremental;
         let mut line = format!("drives:      {} found", self.drives);
         let why: Vec<String> = inc.run.iter().map(|(w, n)| format!("{n} {w}")).collect();
@@ -323,10 +335,15 @@ impl std::fmt::Display for Summary {
                 names.join(", ")
             )?;
         }
+        Ok(())
+    }
+
+    /// Rows per table, CAN frames, video frames, coverage.
+    fn write_rows(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         for (t, (rows, files)) in &self.tables {
             writeln!(f, "rows:        {t}: {rows} ({files} files)")?;
         }
-        let stat = |k: &str| self.stats.get(k).copied().unwrap_or(0);
+        let stat = |k: &str| self.stat(k);
         if stat("can_logs") > 0 {
             writeln!(f, "CAN frames:  {} from {} logs", stat("frames"), stat("can_logs"))?;
             writeln!(f, "bad lines:   {}", stat("bad_lines"))?;
@@ -362,6 +379,12 @@ impl std::fmt::Display for Summary {
                 writeln!(f, "  ... {} more drives in the coverage table", cov.len() - 20)?;
             }
         }
+        Ok(())
+    }
+
+    /// Splits, clips, rows filtered, events, inference.
+    fn write_dataset(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let stat = |k: &str| self.stat(k);
         let splits: Vec<String> =
             self.stats.iter().filter_map(|(k, v)| Some(format!("{} {v}", k.strip_prefix("drives/")?))).collect();
         if !splits.is_empty() {
@@ -389,6 +412,11 @@ impl std::fmt::Display for Summary {
                 "inference:   {model}: {frames} frames, {secs:.2} s in the model ({rate:.0} frames/s of model time)"
             )?;
         }
+        Ok(())
+    }
+
+    /// What was quarantined, notes and warnings.
+    fn write_problems(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         writeln!(f, "quarantined: {}", self.issues.len())?;
         for i in self.issues.iter().take(20) {
             let file = i.file.as_deref().map(|p| format!(" {p}")).unwrap_or_default();
@@ -403,8 +431,12 @@ impl std::fmt::Display for Summary {
         for w in &self.warnings {
             writeln!(f, "warning: {w}")?;
         }
-        let rate = if secs > 0.0 { self.rows_written() as f64 / secs } else { 0.0 };
-        write!(f, "wall time:   {secs:.3} s ({rate:.0} rows/s written)")
+        Ok(())
+    }
+
+    /// A statistic's sum over the run (0 where nothing counted it).
+    fn stat(&self, key: &str) -> i64 {
+        self.stats.get(key).copied().unwrap_or(0)
     }
 }
 

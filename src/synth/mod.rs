@@ -546,97 +546,13 @@ pub fn generate(out: &Path, cfg: &SynthConfig) -> Result<Vec<PathBuf>, SynthErro
         )));
     }
     let mut rng = Rng::new(cfg.seed);
-    let mut dirs = Vec::new();
-    let mut jobs = Vec::new();
-    let mut truncated = Vec::new();
+    let layouts = Layouts { speed, kin, dsu };
+    let (mut dirs, mut jobs, mut truncated) = (Vec::new(), Vec::new(), Vec::new());
     for d in 0..cfg.drives {
-        let dir = out.join(format!("drive_{d:03}"));
-        std::fs::create_dir_all(&dir).map_err(io(&dir))?;
-        let seconds = cfg.minutes * 60.0;
-        let traj = match cfg.script {
-            Script::Highway => Trajectory::new(seconds, &mut rng),
-            Script::Mixed if d % 2 == 0 => Trajectory::new(seconds, &mut rng),
-            Script::Cruise => Trajectory::cruise(seconds, &mut rng),
-            Script::Varied => Trajectory::varied(seconds, &mut rng),
-            Script::Urban | Script::Mixed => Trajectory::urban(seconds, &mut rng),
-        };
-        let scenery = match cfg.script {
-            Script::Varied => render::Scenery::drawn(&mut rng),
-            _ => render::Scenery::default(),
-        };
-        // The CAN clock (ns since the epoch): a fixed day per drive plus a whole number of
-        // microseconds, so every logged time is exact in the log's 6 decimals.
-        let t0_ns = (1_580_765_471 + d as i64 * 86_400) * 1_000_000_000 + (rng.next_u64() % 1_000_000) as i64 * 1000;
-        // Frames: (read index, bus, id, payload). Each message at its rate with jitter; reads
-        // of the USB interface (every 2 ms) group frames under one timestamp.
-        let mut frames: Vec<(i64, u8, u32, Vec<u8>)> = Vec::new();
-        let gaps: Vec<(f64, f64)> = (0..(seconds / 60.0).ceil() as usize)
-            .map(|_| {
-                let s = rng.range(5.0, seconds.max(6.0) - 1.0);
-                (s, s + rng.range(0.3, 1.5))
-            })
-            .collect();
-        for (mi, (m, sig)) in [&speed, &kin, &dsu].iter().enumerate() {
-            let period = 1.0 / RATES_HZ[mi];
-            let mut t = rng.range(0.0, period);
-            while t < seconds {
-                let ri = (t / READ_S).ceil() as i64;
-                let read = ri as f64 * READ_S;
-                if !gaps.iter().any(|&(a, b)| read >= a && read < b) {
-                    let truth = traj.at(read);
-                    let mut p = vec![0u8; m.size];
-                    match mi {
-                        0 => encode::put(&m.signals[sig[0]], truth.speed_kmh, &mut p),
-                        1 => encode::put(&m.signals[sig[0]], truth.yaw_rate_dps, &mut p),
-                        _ => {
-                            encode::put(&m.signals[sig[0]], truth.lead_distance_m.unwrap_or(252.0), &mut p);
-                            encode::put(&m.signals[sig[1]], truth.lead_rel_speed_kmh.unwrap_or(0.0) / 3.6, &mut p);
-                        }
-                    }
-                    frames.push((ri, 0, m.id, p));
-                }
-                t += period * rng.range(0.9, 1.1);
-            }
-        }
-        // Background traffic the DBC does not know, on bus 1.
-        let mut t = 0.0;
-        while t < seconds {
-            frames.push(((t / READ_S).ceil() as i64, 1, 0x2C1, (0..8).map(|_| rng.next_u64() as u8).collect()));
-            t += 0.05;
-        }
-        frames.sort_by(|a, b| a.0.cmp(&b.0).then(a.2.cmp(&b.2)));
-        let power_cut = cfg.faults && d + 1 == cfg.drives;
-        let formats: &[bool] = match cfg.can_format {
-            CanFormat::Alternate => &[d % 2 == 0],
-            CanFormat::Csv => &[true],
-            CanFormat::Candump => &[false],
-            CanFormat::Both => &[true, false],
-        };
-        for &csv in formats {
-            write_can(&dir, csv, &frames, t0_ns, cfg.faults, power_cut)?;
-        }
-        write_truth(&dir, &traj, t0_ns)?;
-        // The camera's clock runs off the CAN clock by up to 2.5 s; recording starts on a whole
-        // second of it, so the file names carry exact start times.
-        let camera_offset_ns = (rng.next_u64() % 5_001) as i64 * 1_000_000 - 2_500_000_000;
-        let mut record = serde_json::json!({
-            "drive": dir.file_name().map(|n| n.to_string_lossy().into_owned()),
-            "can_start_ns": t0_ns,
-            "seconds": seconds,
-            "camera_offset_ns": camera_offset_ns,
-        });
-        if let Some(spec) = &cfg.video {
-            let (files, info) = plan_video(&dir, &traj, &scenery, t0_ns, camera_offset_ns, spec, cfg.faults && d == 0);
-            record["video"] = info;
-            if power_cut && let Some(last) = files.last() {
-                truncated.push(last.path.clone());
-            }
-            jobs.extend(files);
-        }
-        let path = dir.join("synth.json");
-        let text = serde_json::to_string_pretty(&record).expect("json") + "\n";
-        std::fs::write(&path, text).map_err(io(&path))?;
-        dirs.push(dir);
+        let drive = write_drive(out, cfg, d, &layouts, &mut rng)?;
+        jobs.extend(drive.video);
+        truncated.extend(drive.truncated);
+        dirs.push(drive.dir);
     }
     if let Some(spec) = &cfg.video {
         encode_all(&jobs, spec, cfg.threads)?;
@@ -649,15 +565,133 @@ pub fn generate(out: &Path, cfg: &SynthConfig) -> Result<Vec<PathBuf>, SynthErro
     Ok(dirs)
 }
 
+/// The DBC layouts of the three messages the generator writes, with their signals' indices.
+struct Layouts<'a> {
+    speed: (&'a MessageLayout, Vec<usize>),
+    kin: (&'a MessageLayout, Vec<usize>),
+    dsu: (&'a MessageLayout, Vec<usize>),
+}
+
+/// What [`write_drive`] wrote, and the video files still to encode.
+struct DriveOut {
+    dir: PathBuf,
+    video: Vec<video::FileJob>,
+    /// The file a power cut leaves without its index (cut after encoding).
+    truncated: Option<PathBuf>,
+}
+
+/// Drive `d`: its script, CAN logs, truth, events and `synth.json`, and the plan of its video
+/// files (encoded later, all drives' at once).
+fn write_drive(
+    out: &Path,
+    cfg: &SynthConfig,
+    d: usize,
+    layouts: &Layouts<'_>,
+    rng: &mut Rng,
+) -> Result<DriveOut, SynthError> {
+    let mut truncated = None;
+    let mut jobs = Vec::new();
+    let dir = out.join(format!("drive_{d:03}"));
+    std::fs::create_dir_all(&dir).map_err(io(&dir))?;
+    let seconds = cfg.minutes * 60.0;
+    let traj = match cfg.script {
+        Script::Highway => Trajectory::new(seconds, rng),
+        Script::Mixed if d.is_multiple_of(2) => Trajectory::new(seconds, rng),
+        Script::Cruise => Trajectory::cruise(seconds, rng),
+        Script::Varied => Trajectory::varied(seconds, rng),
+        Script::Urban | Script::Mixed => Trajectory::urban(seconds, rng),
+    };
+    let scenery = match cfg.script {
+        Script::Varied => render::Scenery::drawn(rng),
+        _ => render::Scenery::default(),
+    };
+    // The CAN clock (ns since the epoch): a fixed day per drive plus a whole number of
+    // microseconds, so every logged time is exact in the log's 6 decimals.
+    let t0_ns = (1_580_765_471 + d as i64 * 86_400) * 1_000_000_000 + (rng.next_u64() % 1_000_000) as i64 * 1000;
+    let frames = can_frames(&traj, layouts, seconds, rng);
+    let power_cut = cfg.faults && d + 1 == cfg.drives;
+    let formats: &[bool] = match cfg.can_format {
+        CanFormat::Alternate => &[d.is_multiple_of(2)],
+        CanFormat::Csv => &[true],
+        CanFormat::Candump => &[false],
+        CanFormat::Both => &[true, false],
+    };
+    for &csv in formats {
+        write_can(&dir, csv, &frames, t0_ns, cfg.faults, power_cut)?;
+    }
+    write_truth(&dir, &traj, t0_ns)?;
+    // The camera's clock runs off the CAN clock by up to 2.5 s; recording starts on a whole
+    // second of it, so the file names carry exact start times.
+    let camera_offset_ns = (rng.next_u64() % 5_001) as i64 * 1_000_000 - 2_500_000_000;
+    let mut record = serde_json::json!({
+        "drive": dir.file_name().map(|n| n.to_string_lossy().into_owned()),
+        "can_start_ns": t0_ns,
+        "seconds": seconds,
+        "camera_offset_ns": camera_offset_ns,
+    });
+    if let Some(spec) = &cfg.video {
+        let (files, info) = plan_video(&dir, &traj, &scenery, t0_ns, camera_offset_ns, spec, cfg.faults && d == 0);
+        record["video"] = info;
+        if power_cut && let Some(last) = files.last() {
+            truncated = Some(last.path.clone());
+        }
+        jobs.extend(files);
+    }
+    let path = dir.join("synth.json");
+    let text = serde_json::to_string_pretty(&record).expect("json") + "\n";
+    std::fs::write(&path, text).map_err(io(&path))?;
+    Ok(DriveOut { dir, video: jobs, truncated })
+}
+
+/// A CAN frame as the generator logs it: read index (2 ms steps), bus, id, payload.
+type Frame = (i64, u8, u32, Vec<u8>);
+
+/// The drive's CAN frames in log order: each message at its rate with jitter, reads of the USB
+/// interface (every 2 ms) grouping frames under one timestamp, one logger dropout of 0.3 to
+/// 1.5 s per minute, and background traffic the DBC does not know on bus 1.
+fn can_frames(traj: &Trajectory, layouts: &Layouts<'_>, seconds: f64, rng: &mut Rng) -> Vec<Frame> {
+    let Layouts { speed, kin, dsu } = layouts;
+    let mut frames: Vec<Frame> = Vec::new();
+    let gaps: Vec<(f64, f64)> = (0..(seconds / 60.0).ceil() as usize)
+        .map(|_| {
+            let s = rng.range(5.0, seconds.max(6.0) - 1.0);
+            (s, s + rng.range(0.3, 1.5))
+        })
+        .collect();
+    for (mi, (m, sig)) in [&speed, &kin, &dsu].iter().enumerate() {
+        let period = 1.0 / RATES_HZ[mi];
+        let mut t = rng.range(0.0, period);
+        while t < seconds {
+            let ri = (t / READ_S).ceil() as i64;
+            let read = ri as f64 * READ_S;
+            if !gaps.iter().any(|&(a, b)| read >= a && read < b) {
+                let truth = traj.at(read);
+                let mut p = vec![0u8; m.size];
+                match mi {
+                    0 => encode::put(&m.signals[sig[0]], truth.speed_kmh, &mut p),
+                    1 => encode::put(&m.signals[sig[0]], truth.yaw_rate_dps, &mut p),
+                    _ => {
+                        encode::put(&m.signals[sig[0]], truth.lead_distance_m.unwrap_or(252.0), &mut p);
+                        encode::put(&m.signals[sig[1]], truth.lead_rel_speed_kmh.unwrap_or(0.0) / 3.6, &mut p);
+                    }
+                }
+                frames.push((ri, 0, m.id, p));
+            }
+            t += period * rng.range(0.9, 1.1);
+        }
+    }
+    // Background traffic the DBC does not know, on bus 1.
+    let mut t = 0.0;
+    while t < seconds {
+        frames.push(((t / READ_S).ceil() as i64, 1, 0x2C1, (0..8).map(|_| rng.next_u64() as u8).collect()));
+        t += 0.05;
+    }
+    frames.sort_by(|a, b| a.0.cmp(&b.0).then(a.2.cmp(&b.2)));
+    frames
+}
+
 /// Writes one CAN log, as libpanda CSV or candump.
-fn write_can(
-    dir: &Path,
-    csv: bool,
-    frames: &[(i64, u8, u32, Vec<u8>)],
-    t0_ns: i64,
-    faults: bool,
-    cut: bool,
-) -> Result<(), SynthError> {
+fn write_can(dir: &Path, csv: bool, frames: &[Frame], t0_ns: i64, faults: bool, cut: bool) -> Result<(), SynthError> {
     let mut text = String::with_capacity(frames.len() * 48);
     if csv {
         text.push_str("Time,Bus,MessageID,Message,MessageLength\r\n");
