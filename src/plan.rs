@@ -270,6 +270,8 @@ pub fn load_str(text: &str, file: &Path, env: &dyn Fn(&str) -> Option<String>) -
 }
 
 /// [`load_str`] with `overrides` applied.
+// long: validation in the file's order (sections, then each stage: kind, id, inputs, keys),
+// collecting every problem into one list rather than stopping at the first.
 pub fn load_str_with(
     text: &str,
     file: &Path,

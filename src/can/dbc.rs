@@ -181,6 +181,8 @@ impl Database {
     }
 
     /// Parses DBC text; `path` is used in messages only.
+    // long: one pass over the DBC's statements, a match arm per statement kind over the same
+    // parser state and warnings; split per kind, each piece would take all of that state.
     pub fn parse(text: &str, path: &Path) -> Result<Self, DbcLoadError> {
         let (clean, mut warnings) = tolerate(text);
         let dbc = can_dbc::Dbc::try_from(clean.as_str()).map_err(|e| {

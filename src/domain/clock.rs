@@ -263,6 +263,8 @@ fn ncc(a: &[f64], b: &[f64]) -> Option<f64> {
 
 /// Searches the offset that best matches the video `pairs` with CAN `yaw` (deg/s) and `speed`
 /// (km/h).
+// long: the search's steps (motion worth matching, the coarse scan, the refinement, the runner-up
+// peak, the confidence) share the scan's curve; each step is commented where it starts.
 pub fn estimate(pairs: &[PairSignal], yaw: &Grid, speed: &Grid, s: &Search) -> Estimate {
     // Motion on CAN worth matching.
     let mut motion = 0usize;

@@ -614,6 +614,8 @@ struct Cx<'a> {
 }
 
 impl Cx<'_> {
+    // long: one match arm per node kind of the expression tree, each a few lines of arrow
+    // kernels; the tree's evaluator reads best as the one match.
     fn eval(&self, n: &Node) -> Result<Val, arrow::error::ArrowError> {
         use arrow::error::ArrowError as E;
         let batch = self.batch;

@@ -468,6 +468,9 @@ pub enum EngineError {
 
 /// Runs a pipeline to completion. Every process of a cluster calls this with the same
 /// pipeline; process 0 discovers the drives, hands them out and returns the summary.
+// long: the run's phases in order (the output lock, drives and manifest, the timely cluster,
+// the summary, the work after the last drive); each is short, and they share the lock guard and
+// the state the workers fill.
 pub fn run(pipeline: Arc<Pipeline>, opts: &RunOptions) -> Result<Summary, EngineError> {
     let start = Instant::now();
     for w in &pipeline.warnings {
@@ -724,6 +727,8 @@ enum Reply {
     Done,
 }
 
+// long: the worker's whole dataflow is built inside one `worker.dataflow` scope, whose streams
+// cannot leave it, and the loop after it drives that dataflow's input and probe handles.
 fn run_worker(worker: &mut timely::worker::Worker, shared: &Shared) {
     let index = worker.index();
     let wctx = WorkerCtx {

@@ -192,6 +192,8 @@ struct OpDrive {
 /// it reads). With buffered inputs, batches of streamed inputs of a drive are held until every
 /// buffered input has ended the drive; `gate` is opened then, so the sources that feed only
 /// streamed inputs start reading it.
+// long: one timely operator: its closure holds the per-drive buffers, gates and instance
+// that every input arm and the frontier handling share.
 pub fn operator<'s>(
     inputs: Vec<StreamVec<'s, u64, Msg>>,
     modes: Vec<InputMode>,
@@ -332,6 +334,8 @@ struct QDrive {
 /// drive: a drive without issues commits an empty partition, which removes the rows of an
 /// earlier run. `done` is told each drive that is complete on this worker. Once the run is
 /// asked to stop, a drive's rows are abandoned instead.
+// long: one timely operator whose closure holds each drive's issue rows and the commit of its
+// quarantine partition; the arms for batches, drive ends and a stop share that state.
 pub fn quarantine_sink<'s>(
     input: StreamVec<'s, u64, Msg>,
     stages: usize,

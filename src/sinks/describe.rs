@@ -95,6 +95,8 @@ pub(crate) fn parts(table: &Path) -> std::io::Result<Vec<(String, String, PathBu
 }
 
 /// Describes the table at `table` (a folder of the output).
+// long: one pass over the table's partitions accumulating per split, then the JSON built from
+// the accumulators in the order `_dataset.json` lists them.
 pub fn describe(table: &Path) -> Result<Value, String> {
     let err = |p: &Path, e: &dyn std::fmt::Display| format!("{}: {e}", p.display());
     let mut splits: BTreeMap<String, SplitStats> = BTreeMap::new();

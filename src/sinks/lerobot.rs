@@ -271,6 +271,8 @@ impl VecStats {
 /// episodes. The new tree is built beside the old one and exchanged with it in one step
 /// ([`crate::run::commit::replace_dir`]): a reader, or a kill, sees the old dataset or the new one,
 /// never a mix.
+// long: the LeRobot layout's files written in the order the format lists them, into one
+// build folder that is exchanged at the end; the steps share the episode index being built.
 pub fn assemble(root: &Path, staging: &Path, mp4: &Mp4Spec, robot_type: &str) -> Result<usize, String> {
     let clips = staged(staging)?;
     let build = crate::run::commit::build_path(root);

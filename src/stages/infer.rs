@@ -182,6 +182,8 @@ pub struct Infer {
     ports: [Port; 1],
 }
 
+// long: the stage's keys checked in their order against the model it opens (feed, outputs,
+// runtime, provider), each check recording its problem at its key.
 fn parse(node: &Node, ctx: &mut Ctx<'_>, inputs: &[&Port]) -> Option<Arc<dyn Stage>> {
     let spec: InferSpec = stage_config(node, ctx.problems)?;
     let input = inputs.first()?;

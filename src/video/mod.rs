@@ -570,6 +570,8 @@ struct Chain {
 /// The chain from `src` to the sink: src ! parsebin, and [halving ->] [flip ->] [crop ->] scale
 /// ! convert ! capsfilter [! encoder] ! appsink, added to `pipeline` and linked (the decoder
 /// goes between parsebin and the head when the stream appears).
+// long: the elements from parsebin to the sink, each optional one (halving, flip, crop,
+// encoder) created, added and linked where it sits in the chain.
 fn build_chain(
     path: &Path,
     opts: &VideoOptions,
