@@ -6,7 +6,8 @@
 //! - [`manifest`]: the manifest of an incremental run (what each drive was made from);
 //! - [`progress`]: the progress line and the run's summary numbers;
 //! - [`memory`]: giving freed memory back to the system (the crate's only unsafe code);
-//! - [`spill`]: a drive's rows held on disk until its end.
+//! - [`spill`]: a drive's rows held on disk until its end;
+//! - [`worker`]: what a stage instance knows of its worker: the cores, the stop flag.
 
 pub mod commit;
 pub mod drive;
@@ -14,3 +15,4 @@ pub mod manifest;
 pub mod memory;
 pub mod progress;
 pub mod spill;
+pub mod worker;
