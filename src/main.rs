@@ -509,6 +509,27 @@ fn real_main(cli: Cli) -> anyhow::Result<ExitCode> {
     }
 }
 
+/// The pipeline at `path`, validated; or `None` with every problem printed (the caller exits
+/// with [`engine::EXIT_INVALID`]).
+fn load_or_report(path: &Path) -> Option<dashflow::plan::Pipeline> {
+    dashflow::plan::load(path).map_err(|d| eprintln!("{d}")).ok()
+}
+
+/// `--workers`, or one per core.
+fn workers_or_cores(workers: Option<usize>) -> usize {
+    workers.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+}
+
+/// A command's result on standard output: pretty JSON with `--json`, else its text.
+fn print_json_or_text(json: bool, value: &impl serde::Serialize, text: &dyn std::fmt::Display) -> anyhow::Result<()> {
+    if json {
+        outln!("{}", serde_json::to_string_pretty(value).expect("json"));
+    } else {
+        out!("{text}");
+    }
+    Ok(())
+}
+
 /// `dashflow validate`.
 fn validate(args: ValidateArgs) -> anyhow::Result<ExitCode> {
     let ValidateArgs { pipeline } = args;
@@ -536,13 +557,7 @@ fn validate(args: ValidateArgs) -> anyhow::Result<ExitCode> {
 fn run(args: RunArgs, display: dashflow::run::progress::Display) -> anyhow::Result<ExitCode> {
     let RunArgs { pipeline, workers, processes, process, hostfile, cores, incremental } = args;
     let wait_for_lock = incremental.wait;
-    let p = match dashflow::plan::load(&pipeline) {
-        Ok(p) => p,
-        Err(d) => {
-            eprintln!("{d}");
-            return Ok(ExitCode::from(engine::EXIT_INVALID));
-        }
-    };
+    let Some(p) = load_or_report(&pipeline) else { return Ok(ExitCode::from(engine::EXIT_INVALID)) };
     if processes == 0 || process >= processes {
         eprintln!("error: --process {process} must be below --processes {processes}");
         return Ok(ExitCode::from(engine::EXIT_INVALID));
@@ -565,7 +580,7 @@ fn run(args: RunArgs, display: dashflow::run::progress::Display) -> anyhow::Resu
         }
         (None, n) => (0..n).map(|i| format!("127.0.0.1:{}", 2101 + i)).collect(),
     };
-    let workers = workers.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let workers = workers_or_cores(workers);
     let progress = dashflow::run::progress::RunProgress::new();
     let opts = RunOptions {
         workers,
@@ -601,14 +616,8 @@ fn run(args: RunArgs, display: dashflow::run::progress::Display) -> anyhow::Resu
 /// `dashflow watch`.
 fn watch(args: WatchArgs) -> anyhow::Result<ExitCode> {
     let WatchArgs { pipeline, workers, cores, marker, quiet_s, poll_s, keep_missing } = args;
-    let p = match dashflow::plan::load(&pipeline) {
-        Ok(p) => p,
-        Err(d) => {
-            eprintln!("{d}");
-            return Ok(ExitCode::from(2));
-        }
-    };
-    let workers = workers.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let Some(p) = load_or_report(&pipeline) else { return Ok(ExitCode::from(engine::EXIT_INVALID)) };
+    let workers = workers_or_cores(workers);
     let opts = dashflow::cli::watch::WatchOptions {
         readiness: dashflow::cli::watch::Readiness {
             marker,
@@ -637,42 +646,27 @@ fn watch(args: WatchArgs) -> anyhow::Result<ExitCode> {
 /// `dashflow plan`.
 fn plan(args: PlanArgs) -> anyhow::Result<ExitCode> {
     let PlanArgs { pipeline, workers, no_sample, json } = args;
-    if let Err(d) = dashflow::plan::load(&pipeline) {
-        eprintln!("{d}");
-        return Ok(ExitCode::from(2));
+    if load_or_report(&pipeline).is_none() {
+        return Ok(ExitCode::from(engine::EXIT_INVALID));
     }
-    let workers = workers.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let workers = workers_or_cores(workers);
     let f = dashflow::cli::forecast::forecast(&pipeline, workers, !no_sample).map_err(anyhow::Error::msg)?;
-    if json {
-        outln!("{}", serde_json::to_string_pretty(&f).expect("json"));
-    } else {
-        out!("{f}");
-    }
+    print_json_or_text(json, &f, &f)?;
     Ok(ExitCode::SUCCESS)
 }
 
 /// `dashflow align`.
 fn align(args: AlignArgs) -> anyhow::Result<ExitCode> {
     let AlignArgs { pipeline, workers, cores, json } = args;
-    let p = match dashflow::plan::load(&pipeline) {
-        Ok(p) => p,
-        Err(d) => {
-            eprintln!("{d}");
-            return Ok(ExitCode::from(2));
-        }
-    };
-    let workers = workers.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let Some(p) = load_or_report(&pipeline) else { return Ok(ExitCode::from(engine::EXIT_INVALID)) };
+    let workers = workers_or_cores(workers);
     match dashflow::cli::align::estimate(&p, &RunOptions { workers, cores, ..Default::default() })? {
         None => {
             eprintln!("error: {} has no `align` stage with `offset: auto`", pipeline.display());
             Ok(ExitCode::from(2))
         }
         Some(report) => {
-            if json {
-                outln!("{}", serde_json::to_string_pretty(&report.to_json()).expect("json"));
-            } else {
-                out!("{report}");
-            }
+            print_json_or_text(json, &report.to_json(), &report)?;
             Ok(ExitCode::SUCCESS)
         }
     }
@@ -717,11 +711,7 @@ fn stats(args: StatsArgs) -> anyhow::Result<ExitCode> {
     let StatsArgs { dataset, plot, table, predictions, clips, json } = args;
     let s = dashflow::plots::stats(&dataset, table.as_deref(), plot.as_deref(), predictions.as_deref(), clips)
         .map_err(anyhow::Error::msg)?;
-    if json {
-        outln!("{}", serde_json::to_string_pretty(&s.description).expect("json"));
-    } else {
-        out!("{}", s.markdown);
-    }
+    print_json_or_text(json, &s.description, &s.markdown)?;
     for f in &s.files {
         eprintln!("wrote {}", f.display());
     }
@@ -742,11 +732,7 @@ fn inspect(args: InspectArgs) -> anyhow::Result<ExitCode> {
     };
     let opts = dashflow::cli::inspect::Options { dbc, gap_s, ..Default::default() };
     let report = dashflow::cli::inspect::inspect(&path, &opts).map_err(anyhow::Error::msg)?;
-    if json {
-        outln!("{}", serde_json::to_string_pretty(&report).expect("json"));
-    } else {
-        out!("{report}");
-    }
+    print_json_or_text(json, &report, &report)?;
     Ok(ExitCode::SUCCESS)
 }
 
