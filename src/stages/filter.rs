@@ -21,7 +21,7 @@ use serde::Deserialize;
 use super::StageKind;
 use crate::config::yaml::Node;
 use crate::config::{Ctx, stage_config};
-use crate::stage::{DriveCtx, InputSlot, Instance, Issue, Operator, Out, Port, Reason, Stage, WorkerCtx};
+use crate::stage::{DriveCtx, InputSlot, Instance, Operator, Out, Port, Stage, WorkerCtx};
 
 /// The registry entry.
 pub const KIND: StageKind =
@@ -62,7 +62,7 @@ fn parse(node: &Node, ctx: &mut Ctx<'_>, inputs: &[&Port]) -> Option<Arc<dyn Sta
         ctx.problems.at(super::pos_of(node, "values"), "`values` lists nothing to keep");
         return None;
     }
-    let stat = format!("filtered/{}", node.get("id").and_then(|(_, v)| v.as_str()).unwrap_or("filter"));
+    let stat = super::filtered_stat(node, "filter");
     Some(Arc::new(Filter { spec, stat, ports: [Port::new("frames", input.table, input.schema.clone())] }))
 }
 
@@ -93,15 +93,7 @@ impl Operator for Filter {
         let keep: BooleanArray = (0..col.len())
             .map(|i| Some(col.is_valid(i) && self.spec.values.iter().any(|v| v == col.value(i))))
             .collect();
-        let kept = keep.true_count();
-        if kept < batch.num_rows() {
-            out.stat(self.stat.clone(), (batch.num_rows() - kept) as i64);
-        }
-        match arrow::compute::filter_record_batch(batch, &keep) {
-            Ok(b) if b.num_rows() > 0 => out.batch(0, b),
-            Ok(_) => {}
-            Err(e) => out.issue(Issue::new(drive, Reason::StageFailed, format!("{} rows lost: {e}", batch.num_rows()))),
-        }
+        super::pass_kept(drive, batch, &keep, &self.stat, out);
     }
 }
 

@@ -122,6 +122,36 @@ pub fn pos_of(node: &Node, key: &str) -> crate::config::yaml::Pos {
     node.get(key).map_or(node.pos, |(_, v)| v.pos)
 }
 
+/// The statistic a stage counts the rows it leaves out under (the summary's `filtered:` line):
+/// `filtered/<stage id>`.
+fn filtered_stat(node: &Node, default_id: &str) -> String {
+    format!("filtered/{}", node.get("id").and_then(|(_, v)| v.as_str()).unwrap_or(default_id))
+}
+
+/// Passes on the rows of `batch` where `keep` holds (on output 0) and counts the others under
+/// `stat`, so that nothing a stage leaves out is silent.
+fn pass_kept(
+    drive: &crate::stage::DriveCtx,
+    batch: &arrow::array::RecordBatch,
+    keep: &arrow::array::BooleanArray,
+    stat: &str,
+    out: &mut crate::stage::Out,
+) {
+    let kept = keep.true_count();
+    if kept < batch.num_rows() {
+        out.stat(stat, (batch.num_rows() - kept) as i64);
+    }
+    match arrow::compute::filter_record_batch(batch, keep) {
+        Ok(b) if b.num_rows() > 0 => out.batch(0, b),
+        Ok(_) => {}
+        Err(e) => out.issue(crate::stage::Issue::new(
+            drive,
+            crate::stage::Reason::StageFailed,
+            format!("{} rows lost: {e}", batch.num_rows()),
+        )),
+    }
+}
+
 /// Whether a number from a pipeline file is finite and above zero (NaN is not).
 pub fn positive(x: f64) -> bool {
     x > 0.0 && x.is_finite()

@@ -22,7 +22,7 @@ use serde::Deserialize;
 use super::StageKind;
 use crate::config::yaml::Node;
 use crate::config::{Ctx, stage_config};
-use crate::stage::{DriveCtx, InputSlot, Instance, Issue, Operator, Out, Port, Reason, Stage, WorkerCtx};
+use crate::stage::{DriveCtx, InputSlot, Instance, Operator, Out, Port, Stage, WorkerCtx};
 
 /// The registry entry.
 pub const KIND: StageKind =
@@ -50,7 +50,7 @@ fn parse(node: &Node, ctx: &mut Ctx<'_>, inputs: &[&Port]) -> Option<Arc<dyn Sta
         ctx.problems.at(at, format!("`offset` {} must be below `every` {}", spec.offset, spec.every));
         return None;
     }
-    let stat = format!("filtered/{}", node.get("id").and_then(|(_, v)| v.as_str()).unwrap_or("sample"));
+    let stat = super::filtered_stat(node, "sample");
     Some(Arc::new(Sample { spec, stat, ports: [Port::new("frames", input.table, input.schema.clone())] }))
 }
 
@@ -85,15 +85,7 @@ impl Operator for SampleOp {
         let (every, offset) = (self.stage.spec.every, self.stage.spec.offset);
         let keep: BooleanArray = (*seen..*seen + n).map(|i| Some(i % every == offset)).collect();
         *seen += n;
-        let kept = keep.true_count() as u64;
-        if kept < n {
-            out.stat(self.stage.stat.clone(), (n - kept) as i64);
-        }
-        match arrow::compute::filter_record_batch(batch, &keep) {
-            Ok(b) if b.num_rows() > 0 => out.batch(0, b),
-            Ok(_) => {}
-            Err(e) => out.issue(Issue::new(drive, Reason::StageFailed, format!("{n} rows lost: {e}"))),
-        }
+        super::pass_kept(drive, batch, &keep, &self.stage.stat, out);
     }
 
     fn on_drive_end(&mut self, drive: &DriveCtx, _out: &mut Out) {
