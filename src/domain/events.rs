@@ -331,10 +331,16 @@ impl RuleSet {
         Ok(self.apply_unless(self.apply_exclusive(found)))
     }
 
-    /// Whether events of rules `a` and `b` exclude each other.
-    fn excludes(&self, a: usize, b: usize) -> bool {
-        let (x, y) = (&self.rules[a].event, &self.rules[b].event);
-        a != b && self.exclusive.iter().any(|g| g.events.contains(x) && g.events.contains(y))
+    /// Whether events of rule `a` exclude events of rule `b`, for every pair of rules: both in one
+    /// exclusive group (a rule never excludes itself).
+    fn exclusions(&self) -> Vec<Vec<bool>> {
+        let n = self.rules.len();
+        let in_group = |g: &Exclusive, r: usize| g.events.contains(&self.rules[r].event);
+        (0..n)
+            .map(|a| {
+                (0..n).map(|b| a != b && self.exclusive.iter().any(|g| in_group(g, a) && in_group(g, b))).collect()
+            })
+            .collect()
     }
 
     /// Decides the exclusive groups: the events of their rules in order of score (the higher
@@ -342,9 +348,9 @@ impl RuleSet {
     /// rule declared first), each kept unless it overlaps a kept event it excludes, which then
     /// counts it as suppressed.
     fn apply_exclusive(&self, mut found: Vec<Found>) -> Vec<Found> {
-        let grouped: Vec<usize> =
-            (0..found.len()).filter(|&i| (0..self.rules.len()).any(|r| self.excludes(found[i].rule, r))).collect();
-        let mut order = grouped;
+        let excludes = self.exclusions();
+        let grouped = |f: &Found| excludes[f.rule].iter().any(|&x| x);
+        let mut order: Vec<usize> = (0..found.len()).filter(|&i| grouped(&found[i])).collect();
         order.sort_by(|&i, &j| {
             let (a, b) = (&found[i], &found[j]);
             let score = |f: &Found| f.score.filter(|s| !s.is_nan());
@@ -359,8 +365,12 @@ impl RuleSet {
         let mut kept: Vec<usize> = Vec::new();
         let mut dropped = vec![false; found.len()];
         for i in order {
-            let (f, overlaps) = (&found[i], |g: &Found| g.start < found[i].end && found[i].start < g.end);
-            match kept.iter().copied().find(|&k| self.excludes(found[k].rule, f.rule) && overlaps(&found[k])) {
+            let f = &found[i];
+            let winner = kept.iter().copied().find(|&k| {
+                let g = &found[k];
+                excludes[g.rule][f.rule] && g.start < f.end && f.start < g.end
+            });
+            match winner {
                 Some(k) => {
                     let lost = (f.rule, f.score);
                     found[k].suppressed.push(lost);
@@ -797,5 +807,15 @@ mod tests {
         assert_eq!((found[0].start, found[0].end), (1_000_000_000, 3_000_000_000));
         // The event's instants run to its end instant (the first where `exit` holds): 21 of them.
         assert_eq!(found[0].score, Some(20.0));
+        // A dropout inside the lobe leaves its integral unknown: the event is kept, unscored.
+        let mut s = Samples::new(1);
+        for (i, y) in yaw.iter().enumerate().filter(|(i, _)| !(15..25).contains(i)) {
+            s.t.push(i as i64 * 100_000_000);
+            s.values[0].push(Some(*y));
+        }
+        let signals = [Signal { name: "yaw".into(), ty: Ty::Number, only_while: None }];
+        let r = Resampler { period_ns: 100_000_000, gap_periods: 5.0, max_gap_ns: None, segment_gap_ns: 2_000_000_000 };
+        let found = set.detect(&r.segments(&s, &signals)).unwrap();
+        assert_eq!(found.iter().map(|f| (f.start, f.score)).collect::<Vec<_>>(), [(1_000_000_000, None)]);
     }
 }
