@@ -43,21 +43,6 @@ def ints(table):
     return table.cast(pa.schema([pa.field(f.name, pa.int64() if pa.types.is_timestamp(f.type) else f.type) for f in table.schema]))
 
 
-def can_times(drive: Path) -> np.ndarray:
-    """Times (s) of the bus-0 frames of a generated drive's CAN log, CSV or candump."""
-    out = []
-    for name in ["can.csv", "can.log"]:
-        p = drive / name
-        if not p.exists():
-            continue
-        for line in p.read_text().splitlines():
-            m = re.match(r"^\(?(\d+\.\d+)\)?[ ,](?:can)?(\d+)[ ,#]", line)
-            if m and m.group(2) == "0":
-                out.append(float(m.group(1)))
-        break
-    return np.array(sorted(out))
-
-
 def visible(times: np.ndarray, t: float) -> bool:
     """Whether the log shows instant t: inside the log, no silence longer than SILENCE_S
     within 0.3 s of it."""
@@ -138,8 +123,8 @@ def main() -> None:
     problems = []
     negatives, on_negatives, overlaps = 0, 0, 0
     for d in sorted(p for p in drives.iterdir() if (p / "events.parquet").exists()):
-        times = can_times(d) + 0.0
         by_id = can_times_by_id(d)
+        times = np.sort(np.concatenate(list(by_id.values()))) if by_id else np.array([])
         script = [r for r in ints(pq.read_table(d / "events.parquet")).to_pylist() if r["event"] in TYPES]
         mine = [r for r in found if r["drive"] == d.name and r["event"] in TYPES]
         unobserved = {
