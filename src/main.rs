@@ -722,13 +722,13 @@ fn stats(args: StatsArgs) -> anyhow::Result<ExitCode> {
 fn inspect(args: InspectArgs) -> anyhow::Result<ExitCode> {
     let InspectArgs { path, dbc, pipeline, gap_s, json } = args;
     let dbc = match (dbc, pipeline) {
-        (Some(d), _) => Some(d),
-        (None, Some(p)) => Some(dashflow::plan::dbc_of(&p).map_err(anyhow::Error::msg)?),
+        (Some(d), _) => Some(Arc::new(Database::load(&d).with_context(|| format!("loading {}", d.display()))?)),
+        (None, Some(p)) => {
+            let Some(pipeline) = load_or_report(&p) else { return Ok(ExitCode::from(engine::EXIT_INVALID)) };
+            let db = pipeline.stages.iter().find_map(|s| s.stage.can_database().cloned());
+            Some(db.with_context(|| format!("{}: no stage decodes CAN with a DBC", p.display()))?)
+        }
         (None, None) => None,
-    };
-    let dbc = match dbc {
-        Some(d) => Some(Arc::new(Database::load(&d).with_context(|| format!("loading {}", d.display()))?)),
-        None => None,
     };
     let opts = dashflow::cli::inspect::Options { dbc, gap_s, ..Default::default() };
     let report = dashflow::cli::inspect::inspect(&path, &opts).map_err(anyhow::Error::msg)?;

@@ -23,33 +23,6 @@ struct OutputSpec {
     path: PathBuf,
 }
 
-/// The DBC file of the first `can_decode` stage of the pipeline at `path` (environment
-/// variables expanded, resolved against the file's folder), without validating the rest.
-pub fn dbc_of(path: &Path) -> Result<PathBuf, String> {
-    let stages = stage_nodes(path)?;
-    let dbc = stages
-        .iter()
-        .filter(|s| s.get("type").and_then(|(_, t)| t.as_str()) == Some("can_decode"))
-        .find_map(|s| s.get("dbc").and_then(|(_, d)| d.as_str().map(String::from)))
-        .ok_or_else(|| format!("{}: no `can_decode` stage with a `dbc`", path.display()))?;
-    let dir = path.parent().unwrap_or(Path::new("."));
-    Ok(crate::config::normalize(&dir.join(dbc)))
-}
-
-/// The stages of the pipeline file at `path` as YAML nodes (environment variables expanded),
-/// without validating them.
-pub fn stage_nodes(path: &Path) -> Result<Vec<Node>, String> {
-    let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
-    let mut node = yaml::parse(&text)
-        .map_err(|e| format!("{}:{}:{}: {}", path.display(), e.pos.line, e.pos.col, e.message))?
-        .ok_or_else(|| format!("{}: empty pipeline file", path.display()))?;
-    yaml::expand_env(&mut node, &|k| std::env::var(k).ok(), &mut Vec::new());
-    Ok(match node.get("stages").map(|(_, v)| v.kind.clone()) {
-        Some(NodeKind::Seq(items)) => items,
-        _ => Vec::new(),
-    })
-}
-
 /// The JSON Schema (draft 07) of a pipeline file, from the configuration types themselves:
 /// the top-level keys, the `drives` and `output` sections, and per stage kind (selected by
 /// `type`) its keys with their types, defaults and allowed values. What `dashflow
@@ -173,6 +146,8 @@ pub struct InputRef {
 pub struct StageDecl {
     /// Unique id.
     pub id: String,
+    /// Its kind.
+    pub kind: &'static StageKind,
     /// Where it is declared.
     pub pos: Pos,
     /// Its inputs, in the order of its kind's input slots (empty for a source).
@@ -508,7 +483,7 @@ fn validate_stage(
     };
     let built = (kind.parse)(node, ctx, &ports);
     let decl = match (built, inputs) {
-        (Some(stage), Some(inputs)) => Some(StageDecl { id: id.clone(), pos: node.pos, inputs, stage }),
+        (Some(stage), Some(inputs)) => Some(StageDecl { id: id.clone(), kind, pos: node.pos, inputs, stage }),
         _ => None,
     };
     (id, decl)

@@ -206,6 +206,39 @@ impl Issue {
     }
 }
 
+/// A counter of the run summary, declared by the stage kinds that count it
+/// (`crate::stages::StageKind::counters`). Every stage of a pipeline keeps its own counts (the
+/// key is the stage id, the counter and a part such as a drive or an event type), and a
+/// counter's name means one thing across kinds: kinds that count the same thing share one
+/// `static`, and the registry refuses two counters of one name
+/// (`crate::stages::check_counters`).
+#[derive(Debug)]
+pub struct Counter {
+    /// Its name (unique over the counters of every stage kind).
+    pub name: &'static str,
+    /// What it counts.
+    pub about: &'static str,
+}
+
+impl Counter {
+    /// Whether `self` and `other` are the one declaration.
+    pub fn is(&self, other: &Counter) -> bool {
+        std::ptr::eq(self, other)
+    }
+}
+
+/// A stage's count: which stage, which counter, and which part of it (empty for the whole;
+/// `[drive]`, `[event type]`, `[what, drive]`, as the counter's stage kind keeps it).
+#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord, Hash, serde::Serialize, serde::Deserialize)]
+pub struct CountKey {
+    /// The stage id.
+    pub stage: String,
+    /// The counter's name.
+    pub counter: String,
+    /// The part.
+    pub part: Vec<String>,
+}
+
 /// A statistic of the run summary. Tables and stage counters are kinds of their own, so a table
 /// named like a counter (`videos`, `frames`) cannot add into it.
 #[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord, Hash, serde::Serialize, serde::Deserialize)]
@@ -214,8 +247,132 @@ pub enum StatKey {
     Rows(String),
     /// Part files a table committed.
     Files(String),
-    /// A stage's counter (`frames`, `video_files`, `coverage_ms/both/<drive>`, ...).
-    Count(String),
+    /// A stage's counter.
+    Count(CountKey),
+}
+
+/// The run's counts, of every stage.
+#[derive(Debug, Clone, Default)]
+pub struct Counts(pub std::collections::BTreeMap<CountKey, i64>);
+
+impl Counts {
+    /// The counts of stage `stage`.
+    pub fn of<'a>(&'a self, stage: &'a str) -> StageCounts<'a> {
+        StageCounts { all: self, stage }
+    }
+}
+
+/// One stage's counts, as [`Stage::report`] reads them.
+#[derive(Debug, Clone, Copy)]
+pub struct StageCounts<'a> {
+    all: &'a Counts,
+    stage: &'a str,
+}
+
+impl<'a> StageCounts<'a> {
+    /// The stage's id.
+    pub fn stage(&self) -> &'a str {
+        self.stage
+    }
+
+    /// The stage's total of `counter` without a part (0 where nothing counted it).
+    pub fn get(&self, counter: &Counter) -> i64 {
+        self.parts(counter).filter(|(p, _)| p.is_empty()).map(|(_, n)| n).sum()
+    }
+
+    /// The stage's counts of `counter`, each with its part (the whole, with an empty part,
+    /// included), in part order.
+    pub fn parts(&self, counter: &'a Counter) -> impl Iterator<Item = (&'a [String], i64)> + 'a {
+        let stage = self.stage;
+        self.all
+            .0
+            .iter()
+            .filter(move |(k, _)| k.stage == stage && k.counter == counter.name)
+            .map(|(k, n)| (k.part.as_slice(), *n))
+    }
+
+    /// The stage's counts of `counter` with a part of one name (`[drive]`, `[event type]`).
+    pub fn by(&self, counter: &'a Counter) -> impl Iterator<Item = (&'a str, i64)> + 'a {
+        self.parts(counter).filter_map(|(p, n)| match p {
+            [one] => Some((one.as_str(), n)),
+            _ => None,
+        })
+    }
+}
+
+/// What `dashflow plan` knows of a drive before it runs, for [`Stage::forecast`].
+#[derive(Debug, Clone, Copy)]
+pub struct DriveOutline<'a> {
+    /// Seconds of video.
+    pub video_s: f64,
+    /// Seconds of CAN.
+    pub can_s: f64,
+    /// The spans where both exist, on the CAN clock, ns.
+    pub both: &'a [(i64, i64)],
+}
+
+/// What a stage will make of a drive, as [`Stage::forecast`] estimates it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Yield {
+    /// Video frames out.
+    Frames(u64),
+    /// Clips, at most.
+    Clips(u64),
+}
+
+/// A variant of a stage that a command asks for ([`Stage::variant`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum Variant {
+    /// `dashflow align`: the stage estimates each drive's camera offset and writes it, without
+    /// labelling frames (`align`).
+    EstimateOffsets,
+}
+
+/// What a stage says in the run summary ([`Stage::report`]).
+#[derive(Debug, Clone, Default)]
+pub struct Report {
+    /// Lines of the text summary, each `label:  text`.
+    pub lines: Vec<String>,
+    /// Fields of the JSON summary. Where several stages give one field, numbers are added and
+    /// objects merged ([`merge_json`]).
+    pub json: serde_json::Map<String, serde_json::Value>,
+}
+
+impl Report {
+    /// Adds a line of the text summary.
+    pub fn line(&mut self, line: impl Into<String>) {
+        self.lines.push(line.into());
+    }
+
+    /// Sets a field of the JSON summary.
+    pub fn field(&mut self, name: &str, value: impl Into<serde_json::Value>) {
+        self.json.insert(name.into(), value.into());
+    }
+}
+
+/// Merges `from` into `into`: numbers are added, objects merged key by key, anything else
+/// replaced.
+pub fn merge_json(
+    into: &mut serde_json::Map<String, serde_json::Value>,
+    from: serde_json::Map<String, serde_json::Value>,
+) {
+    use serde_json::Value;
+    for (k, v) in from {
+        match (into.get_mut(&k), v) {
+            (Some(Value::Object(a)), Value::Object(b)) => merge_json(a, b),
+            (Some(Value::Number(a)), Value::Number(b)) => {
+                let sum = match (a.as_i64(), b.as_i64()) {
+                    (Some(x), Some(y)) => Value::from(x + y),
+                    _ => Value::from(a.as_f64().unwrap_or(0.0) + b.as_f64().unwrap_or(0.0)),
+                };
+                into.insert(k, sum);
+            }
+            (_, v) => {
+                into.insert(k, v);
+            }
+        }
+    }
 }
 
 /// What a hook emits: batches on output ports, issues, file faults and statistics.
@@ -269,9 +426,16 @@ impl Out {
         self.faults.push(fault.clone());
     }
 
-    /// Adds to a counter of the run summary.
-    pub fn stat(&mut self, key: impl Into<String>, amount: i64) {
-        self.stats.push((StatKey::Count(key.into()), amount));
+    /// Adds `amount` to this stage's `counter` (its whole, without a part).
+    pub fn count(&mut self, counter: &'static Counter, amount: i64) {
+        self.count_in(counter, &[], amount);
+    }
+
+    /// Adds `amount` to one part of this stage's `counter` (a drive, an event type, ...).
+    pub fn count_in(&mut self, counter: &'static Counter, part: &[&str], amount: i64) {
+        let part = part.iter().map(|p| p.to_string()).collect();
+        let key = CountKey { stage: self.stage.to_string(), counter: counter.name.into(), part };
+        self.stats.push((StatKey::Count(key), amount));
     }
 
     /// The drive's part of the dataset statistics, of a table that committed it (gathered as
@@ -420,9 +584,25 @@ pub trait Stage: Send + Sync + fmt::Debug {
         false
     }
 
-    /// A variant of the stage for a command (`dashflow align` asks `align` for
-    /// `estimate_offsets`); `None` when it has none.
-    fn variant(&self, _name: &str) -> Option<Arc<dyn Stage>> {
+    /// What the stage says in the run summary, from its counts: the text lines and JSON fields
+    /// of what it counted (the engine adds the rows of the tables). Default: nothing.
+    fn report(&self, _counts: &StageCounts<'_>) -> Report {
+        Report::default()
+    }
+
+    /// What the stage will make of a drive, for `dashflow plan`. Default: nothing it forecasts.
+    fn forecast(&self, _drive: &DriveOutline<'_>) -> Vec<Yield> {
+        Vec::new()
+    }
+
+    /// The CAN database the stage decodes with, for the commands that decode CAN as a
+    /// pipeline does (`dashflow inspect --pipeline`). Default: none.
+    fn can_database(&self) -> Option<&Arc<crate::can::dbc::Database>> {
+        None
+    }
+
+    /// A variant of the stage for a command; `None` when it has none.
+    fn variant(&self, _variant: Variant) -> Option<Arc<dyn Stage>> {
         None
     }
 }
@@ -516,9 +696,19 @@ pub mod harness {
         a.stats.extend(b.stats);
     }
 
-    /// The sum of a statistic.
-    pub fn stat(out: &Out, key: &str) -> i64 {
-        out.stats.iter().filter(|(k, _)| matches!(k, StatKey::Count(c) if c == key)).map(|(_, v)| v).sum()
+    /// The sum of a counter over its parts.
+    pub fn stat(out: &Out, counter: &Counter) -> i64 {
+        out.stats
+            .iter()
+            .filter(|(k, _)| matches!(k, StatKey::Count(c) if c.counter == counter.name))
+            .map(|(_, v)| v)
+            .sum()
+    }
+
+    /// The sum of one part of a counter.
+    pub fn stat_in(out: &Out, counter: &Counter, part: &[&str]) -> i64 {
+        let is = |c: &CountKey| c.counter == counter.name && c.part.iter().map(String::as_str).eq(part.iter().copied());
+        out.stats.iter().filter(|(k, _)| matches!(k, StatKey::Count(c) if is(c))).map(|(_, v)| v).sum()
     }
 
     /// The rows and part files a table committed, as its statistics say.

@@ -96,8 +96,12 @@ impl std::fmt::Display for Report {
 /// Estimates the offsets of the pipeline's drives; `None` when it has no `align` stage with
 /// `offset: auto`.
 pub fn estimate(p: &Pipeline, opts: &RunOptions) -> Result<Option<Report>, EngineError> {
-    let targets: Vec<(usize, Arc<dyn crate::stage::Stage>)> =
-        p.stages.iter().enumerate().filter_map(|(i, d)| d.stage.variant("estimate_offsets").map(|v| (i, v))).collect();
+    let targets: Vec<(usize, Arc<dyn crate::stage::Stage>)> = p
+        .stages
+        .iter()
+        .enumerate()
+        .filter_map(|(i, d)| d.stage.variant(crate::stage::Variant::EstimateOffsets).map(|v| (i, v)))
+        .collect();
     if targets.is_empty() {
         return Ok(None);
     }
@@ -141,6 +145,7 @@ pub fn estimate(p: &Pipeline, opts: &RunOptions) -> Result<Option<Report>, Engin
         };
         stages.push(StageDecl {
             id: format!("{id}_alignment"),
+            kind: &crate::stages::parquet_sink::KIND,
             pos: p.stages[*i].pos,
             inputs: vec![InputRef { stage: index[*i], port, mode: InputMode::Streamed }],
             stage: Arc::new(ParquetSink::new(spec, &out, crate::domain::schema::TableKind::Alignment)),

@@ -14,6 +14,7 @@ use serde::Serialize;
 use crate::cli::inspect;
 use crate::domain::schema::TableKind;
 use crate::engine::{self, RunOptions};
+use crate::stage::{DriveOutline, Yield};
 
 /// One drive as the plan sees it.
 #[derive(Debug, Clone, Serialize)]
@@ -83,28 +84,9 @@ pub struct Forecast {
     pub estimated_output_bytes: Option<u64>,
 }
 
-/// A number key of the first stage of `kind` in the pipeline's YAML, if given.
-fn stage_number(stages: &[crate::config::yaml::Node], kind: &str, key: &str) -> Option<Option<f64>> {
-    let s = stages.iter().find(|s| s.get("type").and_then(|(_, t)| t.as_str()) == Some(kind))?;
-    Some(s.get(key).and_then(|(_, v)| v.as_str().and_then(|t| t.parse().ok())))
-}
-
 /// Plans the run of `file` on `workers` workers; with `sample`, runs its smallest drive.
 pub fn forecast(file: &Path, workers: usize, sample: bool) -> Result<Forecast, String> {
     let p = crate::plan::load(file).map_err(|d| d.to_string())?;
-    let nodes = crate::plan::stage_nodes(file)?;
-    let kind_of = |id: &str| {
-        nodes
-            .iter()
-            .find(|n| n.get("id").and_then(|(_, v)| v.as_str()) == Some(id))
-            .and_then(|n| n.get("type").and_then(|(_, t)| t.as_str().map(String::from)))
-    };
-    let fps = stage_number(&nodes, "video_decode", "fps").map(|f| f.unwrap_or(5.0));
-    let clip = stage_number(&nodes, "clip", "seconds").map(|s| {
-        let len = s.unwrap_or(40.0);
-        let stride = stage_number(&nodes, "clip", "stride_s").flatten().unwrap_or(len);
-        (len, stride)
-    });
     let (tasks, warnings) = crate::run::drive::discover_spec(&p.drives).map_err(|e| e.to_string())?;
     let globs: Vec<String> = p.drives.video.iter().chain(&p.drives.can).cloned().collect();
     let set = crate::run::drive::globset(&globs).map_err(|e| e.to_string())?;
@@ -128,10 +110,10 @@ pub fn forecast(file: &Path, workers: usize, sample: bool) -> Result<Forecast, S
             .filter(|c| c.bad_lines > 0)
             .map(|c| format!("{}: {} malformed lines", c.path.display(), c.bad_lines))
             .collect();
-        let windows = |len: f64, stride: f64| {
-            let full = |s: f64| if s >= len { ((s - len) / stride + 1e-9).floor() as u64 + 1 } else { 0 };
-            r.both.iter().map(|(a, b)| full((b - a) as f64 / 1e9)).sum::<u64>()
-        };
+        // What the stages say they will make of the drive: the first that makes frames, the
+        // first that makes clips.
+        let outline = DriveOutline { video_s: r.video_s, can_s: r.can_s, both: &r.both };
+        let yields: Vec<Yield> = p.stages.iter().flat_map(|s| s.stage.forecast(&outline)).collect();
         drives.push(DrivePlan {
             drive: t.id.clone(),
             dir: t.dir.clone(),
@@ -139,15 +121,15 @@ pub fn forecast(file: &Path, workers: usize, sample: bool) -> Result<Forecast, S
             video_s: r.video_s,
             can_s: r.can_s,
             both_s: r.overlap_s,
-            frames: fps.map(|f| (r.video_s * f).floor() as u64),
-            clips: clip.map(|(len, stride)| windows(len, stride)),
+            frames: yields.iter().find_map(|y| if let Yield::Frames(n) = y { Some(*n) } else { None }),
+            clips: yields.iter().find_map(|y| if let Yield::Clips(n) = y { Some(*n) } else { None }),
             severe: faults.len(),
             faults: faults.into_iter().chain(minor).collect(),
         });
     }
     let mut f = Forecast {
         pipeline: file.to_path_buf(),
-        stages: p.stages.iter().map(|s| format!("{} ({})", s.id, kind_of(&s.id).unwrap_or_default())).collect(),
+        stages: p.stages.iter().map(|s| format!("{} ({})", s.id, s.kind.name)).collect(),
         output: p.output.clone(),
         drives,
         warnings,

@@ -272,11 +272,41 @@ impl MeanPredictor {
     }
 }
 
+/// What a row of the metrics table scores.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub enum Level {
+    /// One clip.
+    Clip,
+    /// A model over one split.
+    Split,
+    /// A model over everything.
+    Model,
+}
+
+impl Level {
+    /// Every level.
+    pub const ALL: [Level; 3] = [Level::Clip, Level::Split, Level::Model];
+
+    /// Its name in the table's `level` column.
+    pub fn name(self) -> &'static str {
+        match self {
+            Level::Clip => "clip",
+            Level::Split => "split",
+            Level::Model => "model",
+        }
+    }
+
+    /// The level of a name in the `level` column.
+    pub fn named(name: &str) -> Option<Level> {
+        Level::ALL.into_iter().find(|l| l.name() == name)
+    }
+}
+
 /// A row of the metrics table: what it scores, and the scores.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Row {
-    /// `clip`, `split` or `model`.
-    pub level: &'static str,
+    /// What it scores.
+    pub level: Level,
     /// The model.
     pub model: String,
     /// The split (none for a model row, or a table without splits).
@@ -321,7 +351,7 @@ const TRUTH_COUNTS: [&str; 4] = ["n_lead_present_true", "n_class_closing", "n_cl
 pub fn to_batch(rows: &[Row]) -> RecordBatch {
     let text = |f: &dyn Fn(&Row) -> Option<&str>| Arc::new(rows.iter().map(f).collect::<StringArray>()) as ArrayRef;
     let mut cols: Vec<ArrayRef> = vec![
-        text(&|r| Some(r.level)),
+        text(&|r| Some(r.level.name())),
         text(&|r| Some(&r.model)),
         text(&|r| r.split.as_deref()),
         text(&|r| r.drive.as_deref()),
@@ -394,12 +424,7 @@ pub fn from_batch(b: &RecordBatch) -> Result<Vec<Row>, String> {
             for (k, c) in counts.iter().enumerate() {
                 scores.classes[k] = c.as_ref().map_or(0, |c| c.value(i));
             }
-            let level = match level.value(i) {
-                "clip" => "clip",
-                "split" => "split",
-                "model" => "model",
-                other => return Err(format!("unknown level `{other}`")),
-            };
+            let level = Level::named(level.value(i)).ok_or_else(|| format!("unknown level `{}`", level.value(i)))?;
             Ok(Row {
                 level,
                 model: model.value(i).to_string(),
@@ -512,7 +537,7 @@ mod tests {
             2.0,
         );
         let rows = vec![Row {
-            level: "clip",
+            level: Level::Clip,
             model: "m".into(),
             split: Some("train".into()),
             drive: Some("d".into()),

@@ -29,7 +29,7 @@ use timely::dataflow::operators::{Concatenate, Exchange, Inspect, Probe};
 use crate::plan::Pipeline;
 use crate::run::drive::{self, DriveTask};
 use crate::run::manifest;
-use crate::stage::{CoreBudget, InputMode, Instance, Issue, StatKey, StopFlag, WorkerCtx};
+use crate::stage::{CoreBudget, Counts, InputMode, Instance, Issue, Report, StatKey, StopFlag, WorkerCtx};
 use operators::{DriveDone, Gate, Msg, Outcome};
 
 /// Drives a worker holds at once, by default. A worker is one thread, so a second drive adds
@@ -104,8 +104,10 @@ impl Default for RunOptions {
 pub struct Summary {
     /// Drives found.
     pub drives: u64,
-    /// Aggregated counters of the stages by key (`frames`, `bad_lines`, `video_files`, ...).
-    pub stats: BTreeMap<String, i64>,
+    /// The stages' counts.
+    pub counts: Counts,
+    /// What each stage said of its counts ([`crate::stage::Stage::report`]), in pipeline order.
+    pub reports: Vec<Report>,
     /// Rows and part files committed per table.
     pub tables: BTreeMap<String, (i64, i64)>,
     /// Every quarantined problem, sorted by drive.
@@ -198,96 +200,40 @@ pub const EXIT_BUSY: u8 = 3;
 pub const EXIT_STOPPED: u8 = 130;
 
 impl Summary {
-    /// Per-drive coverage seconds (`video`, `can`, `both`), from the `coverage_ms/<k>/<drive>`
-    /// statistics of `align` and `label_grid`.
-    pub fn coverage(&self) -> BTreeMap<&str, BTreeMap<&str, f64>> {
-        let mut out: BTreeMap<&str, BTreeMap<&str, f64>> = BTreeMap::new();
-        for (k, v) in &self.stats {
-            let Some(rest) = k.strip_prefix("coverage_ms/") else { continue };
-            if let Some((what, drive)) = rest.split_once('/') {
-                let c = out.entry(drive).or_default();
-                if what != "seen" {
-                    c.insert(what, *v as f64 / 1000.0);
-                }
-            }
-        }
-        // A statistic that adds up to zero is no record of the collection.
-        for c in out.values_mut() {
-            for k in ["video", "can", "both"] {
-                c.entry(k).or_insert(0.0);
-            }
-        }
-        out
-    }
-
-    /// Per model (`infer` stage): frames run and seconds spent in the model, summed over
-    /// workers, from the `infer/<model>/frames` and `infer/<model>/run_us` statistics.
-    pub fn inference(&self) -> BTreeMap<&str, (i64, f64)> {
-        let mut out: BTreeMap<&str, (i64, f64)> = BTreeMap::new();
-        for (k, v) in &self.stats {
-            let Some((model, what)) = k.strip_prefix("infer/").and_then(|r| r.rsplit_once('/')) else { continue };
-            let e = out.entry(model).or_default();
-            match what {
-                "frames" => e.0 += v,
-                "run_us" => e.1 += *v as f64 / 1e6,
-                _ => {}
-            }
-        }
-        out
-    }
-
-    /// Events found, per `events` stage and event type (statistics `events/<stage>/<event>`).
-    fn events(&self) -> BTreeMap<&str, BTreeMap<&str, i64>> {
-        let mut out: BTreeMap<&str, BTreeMap<&str, i64>> = BTreeMap::new();
-        for (k, v) in &self.stats {
-            if let Some((stage, event)) = k.strip_prefix("events/").and_then(|r| r.split_once('/')) {
-                *out.entry(stage).or_default().entry(event).or_default() += v;
-            }
-        }
-        out
-    }
-
     /// The summary as JSON (written to `OUT/_dashflow_summary.json`).
     pub fn to_json(&self) -> serde_json::Value {
         let rows: BTreeMap<&str, i64> = self.tables.iter().map(|(k, v)| (k.as_str(), v.0)).collect();
         let files: BTreeMap<&str, i64> = self.tables.iter().map(|(k, v)| (k.as_str(), v.1)).collect();
-        serde_json::json!({
+        let mut json = serde_json::Map::new();
+        for r in &self.reports {
+            crate::stage::merge_json(&mut json, r.json.clone());
+        }
+        let own = serde_json::json!({
             "drives": self.drives,
             "incremental": self.incremental.to_json(),
             "rows": rows,
             "files": files,
-            "can_logs": self.stats.get("can_logs").copied().unwrap_or(0),
-            "video_files": self.stats.get("video_files").copied().unwrap_or(0),
-            "frames": self.stats.get("frames").copied().unwrap_or(0),
-            "video_frames": self.stats.get("video_frames").copied().unwrap_or(0),
-            "bad_lines": self.stats.get("bad_lines").copied().unwrap_or(0),
-            "repaired_lines": self.stats.get("repaired_lines").copied().unwrap_or(0),
-            "coverage": self.coverage().into_iter().map(|(d, c)| {
-                let c: BTreeMap<String, f64> = c.into_iter().map(|(k, v)| (format!("{k}_s"), v)).collect();
-                (d, c)
-            }).collect::<BTreeMap<_, _>>(),
-            "clips": self.stats.get("clips").copied().unwrap_or(0),
-            "augmented_clips": self.stats.iter().filter_map(|(k, v)| Some((k.strip_prefix("clips/")?, *v))).collect::<BTreeMap<_, _>>(),
-            "inference": self.inference().into_iter().map(|(m, (frames, secs))| {
-                (m, serde_json::json!({"frames": frames, "model_s": secs}))
-            }).collect::<BTreeMap<_, _>>(),
-            "events": self.events(),
-            "filtered": self.stats.iter().filter_map(|(k, v)| Some((k.strip_prefix("filtered/")?, *v))).collect::<BTreeMap<_, _>>(),
-            "drives_per_split": self.stats.iter().filter_map(|(k, v)| Some((k.strip_prefix("drives/")?, *v))).collect::<BTreeMap<_, _>>(),
             "issues": self.issues,
             "warnings": self.warnings,
             "notes": self.notes,
             "wall_s": self.wall.as_secs_f64(),
             "rows_per_s": if self.wall.as_secs_f64() > 0.0 { self.rows_written() as f64 / self.wall.as_secs_f64() } else { 0.0 },
-        })
+        });
+        let serde_json::Value::Object(own) = own else { unreachable!("an object") };
+        json.extend(own);
+        serde_json::Value::Object(json)
     }
 }
 
 impl std::fmt::Display for Summary {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         self.write_drives(f)?;
-        self.write_rows(f)?;
-        self.write_dataset(f)?;
+        for (t, (rows, files)) in &self.tables {
+            writeln!(f, "rows:        {t}: {rows} ({files} files)")?;
+        }
+        for line in self.reports.iter().flat_map(|r| &r.lines) {
+            writeln!(f, "{line}")?;
+        }
         self.write_problems(f)?;
         let secs = self.wall.as_secs_f64();
         let rate = if secs > 0.0 { self.rows_written() as f64 / secs } else { 0.0 };
@@ -338,83 +284,6 @@ impl Summary {
         Ok(())
     }
 
-    /// Rows per table, CAN frames, video frames, coverage.
-    fn write_rows(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        for (t, (rows, files)) in &self.tables {
-            writeln!(f, "rows:        {t}: {rows} ({files} files)")?;
-        }
-        let stat = |k: &str| self.stat(k);
-        if stat("can_logs") > 0 {
-            writeln!(f, "CAN frames:  {} from {} logs", stat("frames"), stat("can_logs"))?;
-            writeln!(f, "bad lines:   {}", stat("bad_lines"))?;
-            if stat("repaired_lines") > 0 {
-                writeln!(f, "repaired:    {} lines (short payloads padded)", stat("repaired_lines"))?;
-            }
-        }
-        if stat("video_files") > 0 {
-            writeln!(f, "video:       {} frames out from {} files", stat("video_frames"), stat("video_files"))?;
-        }
-        let cov = self.coverage();
-        if !cov.is_empty() {
-            let h = |k: &str| stat(&format!("coverage_ms/{k}")) as f64 / 3.6e6;
-            writeln!(
-                f,
-                "coverage:    {:.2} h of video, {:.2} h of CAN, {:.2} h of both in {} blocks",
-                h("video"),
-                h("can"),
-                h("both"),
-                stat("blocks")
-            )?;
-            for (drive, c) in cov.iter().take(20) {
-                let g = |k: &str| c.get(k).copied().unwrap_or(0.0);
-                writeln!(
-                    f,
-                    "  drive {drive}: video {:.1} s, CAN {:.1} s, both {:.1} s",
-                    g("video"),
-                    g("can"),
-                    g("both")
-                )?;
-            }
-            if cov.len() > 20 {
-                writeln!(f, "  ... {} more drives in the coverage table", cov.len() - 20)?;
-            }
-        }
-        Ok(())
-    }
-
-    /// Splits, clips, rows filtered, events, inference.
-    fn write_dataset(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        let stat = |k: &str| self.stat(k);
-        let splits: Vec<String> =
-            self.stats.iter().filter_map(|(k, v)| Some(format!("{} {v}", k.strip_prefix("drives/")?))).collect();
-        if !splits.is_empty() {
-            writeln!(f, "splits:      drives in {}", splits.join(", "))?;
-        }
-        if stat("clips") > 0 {
-            let aug: Vec<String> =
-                self.stats.iter().filter_map(|(k, v)| Some(format!("{v} {}", k.strip_prefix("clips/")?))).collect();
-            let aug = if aug.is_empty() { String::new() } else { format!(" (and {} augmented)", aug.join(", ")) };
-            writeln!(f, "clips:       {}{aug}", stat("clips"))?;
-        }
-        for (k, v) in &self.stats {
-            if let Some(stage) = k.strip_prefix("filtered/") {
-                writeln!(f, "filtered:    {stage}: {v} rows left out")?;
-            }
-        }
-        for (stage, counts) in self.events() {
-            let counts: Vec<String> = counts.iter().map(|(e, n)| format!("{e} {n}")).collect();
-            writeln!(f, "events:      {stage}: {}", counts.join(", "))?;
-        }
-        for (model, (frames, secs)) in self.inference() {
-            let rate = if secs > 0.0 { frames as f64 / secs } else { 0.0 };
-            writeln!(
-                f,
-                "inference:   {model}: {frames} frames, {secs:.2} s in the model ({rate:.0} frames/s of model time)"
-            )?;
-        }
-        Ok(())
-    }
-
     /// What was quarantined, notes and warnings.
     fn write_problems(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         writeln!(f, "quarantined: {}", self.issues.len())?;
@@ -432,11 +301,6 @@ impl Summary {
             writeln!(f, "warning: {w}")?;
         }
         Ok(())
-    }
-
-    /// A statistic's sum over the run (0 where nothing counted it).
-    fn stat(&self, key: &str) -> i64 {
-        self.stats.get(key).copied().unwrap_or(0)
     }
 }
 
@@ -559,13 +423,15 @@ pub fn run(pipeline: Arc<Pipeline>, opts: &RunOptions) -> Result<Summary, Engine
         if *net > 0 {
             match k {
                 StatKey::Count(k) => {
-                    summary.stats.insert(k.clone(), *total);
+                    summary.counts.0.insert(k.clone(), *total);
                 }
                 StatKey::Rows(t) => summary.tables.entry(t.clone()).or_default().0 = *total,
                 StatKey::Files(t) => summary.tables.entry(t.clone()).or_default().1 = *total,
             }
         }
     }
+    summary.warnings.extend(undeclared_counts(&pipeline, &summary.counts));
+    summary.reports = pipeline.stages.iter().map(|d| d.stage.report(&summary.counts.of(&d.id))).collect();
     let mut issues = std::mem::take(&mut *issues.lock().expect("issues"));
     issues.sort_by(|a, b| (&a.drive, &a.file, &a.stage).cmp(&(&b.drive, &b.file, &b.stage)));
     summary.issues = issues;
@@ -593,6 +459,23 @@ pub fn run(pipeline: Arc<Pipeline>, opts: &RunOptions) -> Result<Summary, Engine
         std::fs::write(&path, json + "\n").map_err(|source| EngineError::Output { path, source })?;
     }
     Ok(summary)
+}
+
+/// A warning for each counter a stage counted that its kind does not declare (a bug of the
+/// stage's: its kind's `counters` must list it, so that the registry checks its name).
+fn undeclared_counts(pipeline: &Pipeline, counts: &Counts) -> Vec<String> {
+    let mut out: Vec<String> = Vec::new();
+    for k in counts.0.keys() {
+        let kind = pipeline.stages.iter().find(|d| d.id == k.stage).map(|d| d.kind);
+        if kind.is_some_and(|kind| kind.counters.iter().any(|c| c.name == k.counter)) {
+            continue;
+        }
+        let w = format!("stage `{}` counted `{}`, which its kind does not declare", k.stage, k.counter);
+        if !out.contains(&w) {
+            out.push(w);
+        }
+    }
+    out
 }
 
 /// The drives this run hands out, against the manifest: new and changed ones (all of them with

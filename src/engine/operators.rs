@@ -19,7 +19,7 @@ use timely::dataflow::operators::generic::Operator as _;
 use timely::dataflow::operators::vec::Map;
 use timely::scheduling::Activator;
 
-use crate::domain::schema::quarantine_schema;
+use crate::domain::schema::{TableKind, quarantine_schema};
 use crate::run::drive::DriveTask;
 use crate::sinks::parquet::{DriveWriter, Layout};
 use crate::stage::{DriveCtx, InputMode, Issue, Operator, Out, Progress, Reason, Source, StatKey, StopFlag};
@@ -394,8 +394,8 @@ pub fn quarantine_sink<'s>(
                     } else {
                         match res.and_then(|_| w.commit()) {
                             Ok((rows, files)) => {
-                                s.give(Msg::Stat(StatKey::Rows("quarantine".into()), rows as i64));
-                                s.give(Msg::Stat(StatKey::Files("quarantine".into()), files as i64));
+                                s.give(Msg::Stat(StatKey::Rows(TableKind::Quarantine.name().into()), rows as i64));
+                                s.give(Msg::Stat(StatKey::Files(TableKind::Quarantine.name().into()), files as i64));
                             }
                             // Reported, not re-quarantined: the summary still lists every issue.
                             Err(e) => {

@@ -13,7 +13,11 @@ use arrow::record_batch::RecordBatch;
 use super::{RunOptions, run};
 use crate::config::{DriveLayout, DrivesSpec};
 use crate::plan::{InputRef, Pipeline, StageDecl};
-use crate::stage::{DriveCtx, InputMode, Instance, Operator, Out, Port, Progress, Source, Stage, WorkerCtx};
+use crate::stage::{
+    Counter, DriveCtx, InputMode, Instance, Operator, Out, Port, Progress, Report, Source, Stage, StageCounts,
+    WorkerCtx,
+};
+use crate::stages::StageKind;
 use crate::stages::parquet_sink::{ParquetSink, SinkSpec};
 
 type Log = Arc<Mutex<Vec<String>>>;
@@ -35,7 +39,20 @@ fn batch(drive: &str, side: &str, n: u64) -> RecordBatch {
     RecordBatch::try_new(schema(), cols).unwrap()
 }
 
-/// Emits `batches` one-row batches per drive, one per poll, logging each.
+/// Batches a test source emitted.
+static EMITTED: Counter = Counter { name: "emitted", about: "batches a test source emitted" };
+/// A counter no kind declares.
+static UNDECLARED: Counter = Counter { name: "undeclared", about: "a counter no kind declares" };
+/// The kind of every test stage.
+static TEST_KIND: StageKind = StageKind {
+    name: "test",
+    inputs: &[],
+    parse: |_, _, _| None,
+    keys: crate::stages::keys_of::<()>,
+    counters: &[&EMITTED],
+};
+
+/// Emits `batches` one-row batches per drive, one per poll, logging and counting each.
 #[derive(Debug)]
 struct TestSource {
     side: &'static str,
@@ -44,16 +61,20 @@ struct TestSource {
     ports: [Port; 1],
     /// Time each batch takes.
     pace: std::time::Duration,
+    /// Counts [`UNDECLARED`] once per drive.
+    undeclared: bool,
 }
 
 impl TestSource {
     fn new(side: &'static str, batches: u64, log: &Log) -> Self {
         let pace = std::time::Duration::ZERO;
-        Self { side, batches, log: log.clone(), ports: [Port::new("out", TableKind::Selected, schema())], pace }
+        let ports = [Port::new("out", TableKind::Selected, schema())];
+        Self { side, batches, log: log.clone(), ports, pace, undeclared: false }
     }
 }
 
 struct SourceRun {
+    undeclared: bool,
     pace: std::time::Duration,
     side: &'static str,
     batches: u64,
@@ -67,13 +88,30 @@ impl Stage for TestSource {
         &self.ports
     }
     fn instantiate(&self, w: &WorkerCtx) -> Instance {
-        let (side, batches, log) = (self.side, self.batches, self.log.clone());
-        Instance::Source(Box::new(SourceRun { pace: self.pace, side, batches, next: 0, worker: w.index, log }))
+        let (side, batches, log, undeclared) = (self.side, self.batches, self.log.clone(), self.undeclared);
+        Instance::Source(Box::new(SourceRun {
+            undeclared,
+            pace: self.pace,
+            side,
+            batches,
+            next: 0,
+            worker: w.index,
+            log,
+        }))
+    }
+    fn report(&self, c: &StageCounts<'_>) -> Report {
+        let mut r = Report::default();
+        r.line(format!("emitted:     {}: {}", c.stage(), c.get(&EMITTED)));
+        r.field("emitted", c.get(&EMITTED));
+        r
     }
 }
 
 impl Source for SourceRun {
-    fn start_drive(&mut self, drive: &DriveCtx, _out: &mut Out) {
+    fn start_drive(&mut self, drive: &DriveCtx, out: &mut Out) {
+        if self.undeclared {
+            out.count(&UNDECLARED, 1);
+        }
         self.next = 0;
         self.log.lock().unwrap().push(format!("{} start {} w{}", self.side, drive.id, self.worker));
     }
@@ -84,6 +122,7 @@ impl Source for SourceRun {
         std::thread::sleep(self.pace);
         self.log.lock().unwrap().push(format!("{} emit {} {}", self.side, drive.id, self.next));
         out.batch(0, batch(&drive.id, self.side, self.next));
+        out.count(&EMITTED, 1);
         self.next += 1;
         Progress::More
     }
@@ -163,7 +202,7 @@ impl Operator for RecorderRun {
 }
 
 fn decl(id: &str, inputs: Vec<InputRef>, stage: Arc<dyn Stage>) -> StageDecl {
-    StageDecl { id: id.into(), pos: Default::default(), inputs, stage }
+    StageDecl { id: id.into(), kind: &TEST_KIND, pos: Default::default(), inputs, stage }
 }
 
 fn input(stage: usize, mode: InputMode) -> InputRef {
@@ -396,4 +435,24 @@ fn held_rows_are_drained_a_few_at_a_time_before_the_drive_ends() {
         assert!(sunk.iter().all(|&i| i < end), "{d}: {log:#?}");
         assert!(sunk[0] < position(&log, &format!("drain {d} 0")), "{d}: drained all at once: {log:#?}");
     }
+}
+
+#[test]
+fn each_stage_keeps_and_reports_its_own_counts() {
+    let tmp = tempfile::tempdir().unwrap();
+    let log: Log = Arc::default();
+    let mut p = join_pipeline(tmp.path(), &[300, 200, 100], &log, Arc::new(Recorder { log: log.clone() }));
+    // Two stages of one kind count one counter: each keeps its own.
+    let summary = run(Arc::new(p.clone()), &RunOptions { workers: 2, ..Default::default() }).unwrap();
+    assert_eq!(summary.counts.of("small").get(&EMITTED), 3 * 3);
+    assert_eq!(summary.counts.of("large").get(&EMITTED), 3 * 5);
+    let text = summary.to_string();
+    assert!(text.contains("emitted:     small: 9\nemitted:     large: 15\n"), "in pipeline order: {text}");
+    assert_eq!(summary.to_json()["emitted"], 9 + 15, "a field several stages give adds up");
+    assert!(summary.warnings.is_empty(), "{:?}", summary.warnings);
+    // A counter the stage's kind does not declare is a warning of the run, not lost.
+    p.stages[0].stage = Arc::new(TestSource { undeclared: true, ..TestSource::new("small", 3, &log) });
+    let opts = RunOptions { manifest: None, ..Default::default() };
+    let summary = run(Arc::new(p), &opts).unwrap();
+    assert_eq!(summary.warnings, ["stage `small` counted `undeclared`, which its kind does not declare"]);
 }

@@ -19,7 +19,8 @@ use parquet::arrow::ArrowWriter;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use serde_json::{Value, json};
 
-use crate::domain::metrics::{CLASSES, METRICS, MeanPredictor, REGRESSIONS, Row, Scores};
+use crate::domain::metrics::{CLASSES, Level, METRICS, MeanPredictor, REGRESSIONS, Row, Scores};
+use crate::domain::schema::TableKind;
 
 /// The report's numbers: per model, per split (`None`: every split) the summed scores and the
 /// clips in them.
@@ -32,7 +33,7 @@ pub struct Report {
 impl Report {
     /// Adds the clip rows of a metrics table.
     pub fn add(&mut self, rows: &[Row]) {
-        for r in rows.iter().filter(|r| r.level == "clip") {
+        for r in rows.iter().filter(|r| r.level == Level::Clip) {
             for split in [r.split.clone(), None] {
                 let cell = self.cells.entry((r.model.clone(), split)).or_default();
                 cell.0 += 1;
@@ -78,7 +79,7 @@ impl Report {
             .cells
             .iter()
             .map(|((model, split), (_, scores))| Row {
-                level: if split.is_some() { "split" } else { "model" },
+                level: if split.is_some() { Level::Split } else { Level::Model },
                 model: model.clone(),
                 split: split.clone(),
                 drive: None,
@@ -229,13 +230,21 @@ pub fn runs(specs: &[String]) -> Result<Report, String> {
             Some((n, f)) => (n.to_string(), Path::new(f).to_path_buf()),
             None => {
                 let f = Path::new(spec).to_path_buf();
-                let table = if f.join("metrics").is_dir() { f.join("metrics") } else { f.clone() };
+                let table = if f.join(TableKind::Metrics.name()).is_dir() {
+                    f.join(TableKind::Metrics.name())
+                } else {
+                    f.clone()
+                };
                 let named = if table == f { f.parent().unwrap_or(&f) } else { &f };
                 let n = named.file_name().map_or(spec.clone(), |n| n.to_string_lossy().into_owned());
                 (n, f)
             }
         };
-        let table = if folder.join("metrics").is_dir() { folder.join("metrics") } else { folder };
+        let table = if folder.join(TableKind::Metrics.name()).is_dir() {
+            folder.join(TableKind::Metrics.name())
+        } else {
+            folder
+        };
         if !table.is_dir() {
             return Err(format!(
                 "{}: no metrics table (a benchmark run's output folder, or its metrics table)",
@@ -305,7 +314,7 @@ mod tests {
         let mut scores = Scores { frames: n, ..Default::default() };
         scores.sums[0] = Sum { total: sse, n };
         Row {
-            level: "clip",
+            level: Level::Clip,
             model: model.into(),
             split: Some(split.into()),
             drive: Some("d".into()),
@@ -332,7 +341,7 @@ mod tests {
         assert!(md.contains("## Split `validation` (0 clips"), "baseline has no validation clips: {md}");
         assert_eq!(r.json()["splits"]["all"]["gru"]["mse_speed_kmh"], json!(1.25));
         let rows = r.rows();
-        assert_eq!(rows.last().unwrap().level, "model");
+        assert_eq!(rows.last().unwrap().level, Level::Model);
     }
 
     #[test]

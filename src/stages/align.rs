@@ -31,7 +31,7 @@
 //! columns of [`crate::domain::labels::label_fields`]) and `coverage` (one row per drive).
 
 use crate::domain::schema::TableKind;
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 
 #[cfg(test)]
 use std::path::Path;
@@ -50,7 +50,8 @@ use crate::config::{Ctx, stage_config};
 use crate::domain::labels::{self, DriveLabels, FrameLabels};
 pub use crate::domain::schema::coverage_schema;
 use crate::stage::{
-    DriveCtx, InputMode, InputSlot, Instance, Issue, Operator, Out, Port, Progress, Reason, Stage, WorkerCtx,
+    Counter, DriveCtx, InputMode, InputSlot, Instance, Issue, Operator, Out, Port, Progress, Reason, Report, Stage,
+    StageCounts, Variant, WorkerCtx,
 };
 
 /// The registry entry.
@@ -62,7 +63,63 @@ pub const KIND: StageKind = StageKind {
     ],
     parse,
     keys: super::keys_of::<AlignSpec>,
+    counters: &[&COVERAGE_MS, &COVERAGE_SEEN, &BLOCKS, &OFFSETS_ESTIMATED],
 };
+
+/// Milliseconds of video, CAN and both: parts `[what]` over the run and `[what, drive]`.
+pub static COVERAGE_MS: Counter =
+    Counter { name: "coverage_ms", about: "milliseconds of video, of CAN and of both, per drive and in all" };
+/// Drives whose coverage was computed (part `[drive]`), so that one with none at all is listed.
+pub static COVERAGE_SEEN: Counter = Counter { name: "coverage_seen", about: "drives whose coverage was computed" };
+/// Usable blocks (spans with both video and CAN).
+pub static BLOCKS: Counter = Counter { name: "blocks", about: "usable blocks (video and CAN without a gap)" };
+/// Drives whose camera offset was estimated from their data (`offset: auto`).
+pub static OFFSETS_ESTIMATED: Counter =
+    Counter { name: "offsets_estimated", about: "drives whose camera offset was estimated from their data" };
+
+/// Drives listed one by one in the summary's coverage lines.
+const COVERAGE_DRIVES_LISTED: usize = 20;
+
+/// The run summary's coverage, of `align` and `label_grid`: the hours of video, of CAN and of
+/// both, each drive's seconds (the first [`COVERAGE_DRIVES_LISTED`]), and the `coverage` field.
+pub fn coverage_report(c: &StageCounts<'_>, r: &mut Report) {
+    let mut per_drive: BTreeMap<&str, BTreeMap<&str, f64>> = BTreeMap::new();
+    for (drive, _) in c.by(&COVERAGE_SEEN) {
+        per_drive.insert(drive, ["video", "can", "both"].into_iter().map(|k| (k, 0.0)).collect());
+    }
+    for (part, ms) in c.parts(&COVERAGE_MS) {
+        if let [what, drive] = part {
+            *per_drive.entry(drive).or_default().entry(what.as_str()).or_default() += ms as f64 / 1000.0;
+        }
+    }
+    let json: serde_json::Map<String, serde_json::Value> = per_drive
+        .iter()
+        .map(|(d, cov)| {
+            let cov: serde_json::Map<String, serde_json::Value> =
+                cov.iter().map(|(k, v)| (format!("{k}_s"), (*v).into())).collect();
+            (d.to_string(), cov.into())
+        })
+        .collect();
+    r.field("coverage", json);
+    if per_drive.is_empty() {
+        return;
+    }
+    let h = |k: &str| c.by(&COVERAGE_MS).filter(|(w, _)| *w == k).map(|(_, ms)| ms).sum::<i64>() as f64 / 3.6e6;
+    r.line(format!(
+        "coverage:    {:.2} h of video, {:.2} h of CAN, {:.2} h of both in {} blocks",
+        h("video"),
+        h("can"),
+        h("both"),
+        c.get(&BLOCKS)
+    ));
+    for (drive, cov) in per_drive.iter().take(COVERAGE_DRIVES_LISTED) {
+        let g = |k: &str| cov.get(k).copied().unwrap_or(0.0);
+        r.line(format!("  drive {drive}: video {:.1} s, CAN {:.1} s, both {:.1} s", g("video"), g("can"), g("both")));
+    }
+    if per_drive.len() > COVERAGE_DRIVES_LISTED {
+        r.line(format!("  ... {} more drives in the coverage table", per_drive.len() - COVERAGE_DRIVES_LISTED));
+    }
+}
 
 /// Label options shared with `label_grid`.
 #[derive(Debug, Clone)]
@@ -320,14 +377,24 @@ impl Stage for Align {
         &self.ports
     }
 
+    fn report(&self, c: &StageCounts<'_>) -> Report {
+        let mut r = Report::default();
+        coverage_report(c, &mut r);
+        let estimated = c.get(&OFFSETS_ESTIMATED);
+        if estimated > 0 {
+            r.field(OFFSETS_ESTIMATED.name, estimated);
+            r.line(format!("offsets:     {estimated} drives' camera offsets estimated from their data"));
+        }
+        r
+    }
+
     fn instantiate(&self, _worker: &WorkerCtx) -> Instance {
         Instance::Operator(Box::new(AlignOp { cfg: self.clone(), drives: HashMap::new() }))
     }
 
-    fn variant(&self, name: &str) -> Option<Arc<dyn Stage>> {
-        match name {
-            "estimate_offsets" => self.estimating().map(|a| Arc::new(a) as Arc<dyn Stage>),
-            _ => None,
+    fn variant(&self, variant: Variant) -> Option<Arc<dyn Stage>> {
+        match variant {
+            Variant::EstimateOffsets => self.estimating().map(|a| Arc::new(a) as Arc<dyn Stage>),
         }
     }
 }
@@ -503,12 +570,12 @@ impl Coverage {
         out.batch(port, self.batch());
         let ms = |s: f64| (s * 1000.0).round() as i64;
         for (k, v) in [("video", self.video_s), ("can", self.can_s), ("both", self.both_s)] {
-            out.stat(format!("coverage_ms/{k}"), ms(v));
-            out.stat(format!("coverage_ms/{k}/{}", drive.id), ms(v));
+            out.count_in(&COVERAGE_MS, &[k], ms(v));
+            out.count_in(&COVERAGE_MS, &[k, &drive.id], ms(v));
         }
-        out.stat("blocks", self.blocks as i64);
+        out.count(&BLOCKS, self.blocks as i64);
         // Counts the drive in the summary's coverage even where all its figures are zero.
-        out.stat(format!("coverage_ms/seen/{}", drive.id), 1);
+        out.count_in(&COVERAGE_SEEN, &[&drive.id], 1);
         if self.both_s == 0.0 {
             let side = match (self.frames, self.can_s > 0.0) {
                 (0, _) if what == "frames" => "the drive has no video frames".to_string(),
@@ -693,7 +760,7 @@ impl AlignOp {
             ));
             (auto.fallback == Fallback::Configured).then_some((configured, OffsetSource::Pipeline))
         };
-        out.stat("offsets_estimated", i64::from(applied.as_ref().is_some_and(|a| a.1 == OffsetSource::Estimate)));
+        out.count(&OFFSETS_ESTIMATED, i64::from(applied.as_ref().is_some_and(|a| a.1 == OffsetSource::Estimate)));
         out.batch(2, alignment_row(Some(&e), configured, applied.as_ref()));
         d.offset = Some(applied);
         d.alignment_out = true;

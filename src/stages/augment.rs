@@ -29,7 +29,10 @@ use super::StageKind;
 use crate::config::yaml::Node;
 use crate::config::{Ctx, stage_config};
 use crate::domain::schema::TableKind;
-use crate::stage::{DriveCtx, InputMode, InputSlot, Instance, Issue, Operator, Out, Port, Reason, Stage, WorkerCtx};
+use crate::stage::{
+    Counter, DriveCtx, InputMode, InputSlot, Instance, Issue, Operator, Out, Port, Reason, Report, Stage, StageCounts,
+    WorkerCtx,
+};
 
 /// The registry entry.
 pub const KIND: StageKind = StageKind {
@@ -40,7 +43,11 @@ pub const KIND: StageKind = StageKind {
     ],
     parse,
     keys: super::keys_of::<AugmentSpec>,
+    counters: &[&AUGMENTED_CLIPS],
 };
+
+/// Augmented clips made, per kind (part `[flip]`, `[reverse]`).
+pub static AUGMENTED_CLIPS: Counter = Counter { name: "augmented_clips", about: "augmented copies of clips, per kind" };
 
 #[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
@@ -134,6 +141,18 @@ pub struct Augment {
 impl Stage for Augment {
     fn outputs(&self) -> &[Port] {
         &self.ports
+    }
+
+    fn report(&self, c: &StageCounts<'_>) -> Report {
+        let mut r = Report::default();
+        let per: serde_json::Map<String, serde_json::Value> =
+            c.by(&AUGMENTED_CLIPS).map(|(k, n)| (k.to_string(), n.into())).collect();
+        if !per.is_empty() {
+            let list: Vec<String> = per.iter().map(|(k, n)| format!("{n} {k}")).collect();
+            r.line(format!("augmented:   {} clips", list.join(", ")));
+        }
+        r.field("augmented_clips", per);
+        r
     }
 
     fn instantiate(&self, _worker: &WorkerCtx) -> Instance {
@@ -293,7 +312,7 @@ impl Operator for AugmentOp {
         }
         let mut emit = |r: Result<RecordBatch, arrow::error::ArrowError>, kind: &str| match r {
             Ok(b) => {
-                out.stat(format!("clips/{kind}"), b.num_rows() as i64);
+                out.count_in(&AUGMENTED_CLIPS, &[kind], b.num_rows() as i64);
                 out.batch(input, b)
             }
             Err(e) => out.issue(Issue::new(drive, Reason::StageFailed, format!("{kind} failed: {e}"))),

@@ -25,6 +25,7 @@ pub const KIND: StageKind = StageKind {
     inputs: &[InputSlot { name: "input", tables: Some(&[TableKind::CanFrames]), mode: InputMode::Streamed }],
     parse,
     keys: super::keys_of::<RawSpec>,
+    counters: &[],
 };
 
 #[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
@@ -252,6 +253,10 @@ impl CanDecode {
 impl Stage for CanDecode {
     fn outputs(&self) -> &[Port] {
         &self.ports
+    }
+
+    fn can_database(&self) -> Option<&Arc<Database>> {
+        Some(&self.spec.db)
     }
 
     fn instantiate(&self, _worker: &WorkerCtx) -> Instance {

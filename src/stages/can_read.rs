@@ -11,10 +11,28 @@ use crate::can::reader::{LogFormat, LogReader, ReadError};
 use crate::config::yaml::Node;
 use crate::config::{Ctx, stage_config};
 use crate::domain::schema::TableKind;
-use crate::stage::{DriveCtx, Instance, Issue, Out, Port, Progress, Reason, Source, Stage, WorkerCtx};
+use crate::stage::{
+    Counter, DriveCtx, Instance, Issue, Out, Port, Progress, Reason, Report, Source, Stage, StageCounts, WorkerCtx,
+};
 
 /// The registry entry.
-pub const KIND: StageKind = StageKind { name: "can_read", inputs: &[], parse, keys: super::keys_of::<CanReadSpec> };
+pub const KIND: StageKind = StageKind {
+    name: "can_read",
+    inputs: &[],
+    parse,
+    keys: super::keys_of::<CanReadSpec>,
+    counters: &[&FRAMES, &CAN_LOGS, &BAD_LINES, &REPAIRED_LINES],
+};
+
+/// CAN frames read.
+pub static FRAMES: Counter = Counter { name: "frames", about: "CAN frames read" };
+/// CAN logs read (to their end or to an error).
+pub static CAN_LOGS: Counter = Counter { name: "can_logs", about: "CAN logs read" };
+/// Lines of CAN logs skipped.
+pub static BAD_LINES: Counter = Counter { name: "bad_lines", about: "lines of CAN logs skipped" };
+/// Lines of CAN logs repaired.
+pub static REPAIRED_LINES: Counter =
+    Counter { name: "repaired_lines", about: "lines of CAN logs repaired (short payloads padded)" };
 
 /// `can_read` configuration.
 #[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
@@ -95,6 +113,23 @@ impl Stage for CanRead {
         &self.ports
     }
 
+    fn report(&self, c: &StageCounts<'_>) -> Report {
+        let mut r = Report::default();
+        let (frames, logs, bad, repaired) =
+            (c.get(&FRAMES), c.get(&CAN_LOGS), c.get(&BAD_LINES), c.get(&REPAIRED_LINES));
+        for (counter, n) in [(&FRAMES, frames), (&CAN_LOGS, logs), (&BAD_LINES, bad), (&REPAIRED_LINES, repaired)] {
+            r.field(counter.name, n);
+        }
+        if logs > 0 {
+            r.line(format!("CAN frames:  {frames} from {logs} logs"));
+            r.line(format!("bad lines:   {bad}"));
+            if repaired > 0 {
+                r.line(format!("repaired:    {repaired} lines (short payloads padded)"));
+            }
+        }
+        r
+    }
+
     fn instantiate(&self, _worker: &WorkerCtx) -> Instance {
         Instance::Source(Box::new(CanSource {
             globs: crate::run::drive::globset(&self.globs).expect("validated globs"),
@@ -151,14 +186,14 @@ impl Source for CanSource {
 fn finish(drive: &DriveCtx, reader: LogReader, error: Option<ReadError>, out: &mut Out) {
     let rep = reader.report();
     let path = reader.path();
-    out.stat("frames", rep.frames as i64);
-    out.stat("can_logs", 1);
+    out.count(&FRAMES, rep.frames as i64);
+    out.count(&CAN_LOGS, 1);
     if rep.bad_lines > 0 {
-        out.stat("bad_lines", rep.bad_lines as i64);
+        out.count(&BAD_LINES, rep.bad_lines as i64);
         out.issue(Issue::new(drive, Reason::MalformedLines, rep.bad_summary()).file(path).bad_lines(rep.bad_lines));
     }
     if rep.repaired_lines > 0 {
-        out.stat("repaired_lines", rep.repaired_lines as i64);
+        out.count(&REPAIRED_LINES, rep.repaired_lines as i64);
         let msg = format!(
             "{} lines had a payload shorter than their length field; left-padded with zero bytes (short_payloads: pad_leading_zeros)",
             rep.repaired_lines
@@ -199,8 +234,8 @@ mod tests {
         let out = run_source(&stage(), &DriveCtx::new(0, "d", tmp.path()), 1);
         let rows: Vec<usize> = out.batches.iter().map(|(_, b)| b.num_rows()).collect();
         assert_eq!(rows, vec![100, 100, 50, 2]);
-        assert_eq!(stat(&out, "frames"), 252);
-        assert_eq!(stat(&out, "can_logs"), 2);
+        assert_eq!(stat(&out, &FRAMES), 252);
+        assert_eq!(stat(&out, &CAN_LOGS), 2);
         assert_eq!(out.issues.len(), 1, "{:?}", out.issues);
         assert_eq!(out.issues[0].reason, Reason::MalformedLines);
         assert_eq!(out.issues[0].bad_lines, Some(1));
@@ -225,7 +260,7 @@ mod tests {
         std::fs::create_dir(d.join("folder.csv")).unwrap();
         assert!(std::process::Command::new("mkfifo").arg(d.join("pipe.csv")).status().unwrap().success());
         let out = run_source(&stage(), &DriveCtx::new(0, "d", d), 4);
-        assert_eq!(stat(&out, "frames"), 1);
+        assert_eq!(stat(&out, &FRAMES), 1);
         let mut said: Vec<(String, String)> = out
             .issues
             .iter()

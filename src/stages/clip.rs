@@ -34,11 +34,17 @@ use crate::config::yaml::Node;
 use crate::config::{Ctx, stage_config};
 use crate::domain::schema::TableKind;
 pub use crate::domain::schema::{clip_fields, clips_schema};
-use crate::stage::{DriveCtx, InputSlot, Instance, Issue, Operator, Out, Port, Reason, Stage, WorkerCtx};
+use crate::stage::{
+    Counter, DriveCtx, DriveOutline, InputSlot, Instance, Issue, Operator, Out, Port, Reason, Report, Stage,
+    StageCounts, WorkerCtx, Yield,
+};
 
 /// The registry entry.
 pub const KIND: StageKind =
-    StageKind { name: "clip", inputs: &[InputSlot::ANY], parse, keys: super::keys_of::<ClipSpec> };
+    StageKind { name: "clip", inputs: &[InputSlot::ANY], parse, keys: super::keys_of::<ClipSpec>, counters: &[&CLIPS] };
+
+/// Clips cut.
+pub static CLIPS: Counter = Counter { name: "clips", about: "clips cut" };
 
 #[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
@@ -118,6 +124,23 @@ pub struct Clip {
 impl Stage for Clip {
     fn outputs(&self) -> &[Port] {
         &self.ports
+    }
+
+    fn report(&self, c: &StageCounts<'_>) -> Report {
+        let mut r = Report::default();
+        let clips = c.get(&CLIPS);
+        r.field(CLIPS.name, clips);
+        if clips > 0 {
+            r.line(format!("clips:       {clips}"));
+        }
+        r
+    }
+
+    fn forecast(&self, drive: &DriveOutline<'_>) -> Vec<Yield> {
+        let seconds = |frames: usize| (frames as i64 * self.period_ns) as f64 / 1e9;
+        let (len, stride) = (seconds(self.frames), seconds(self.stride));
+        let full = |s: f64| if s >= len { ((s - len) / stride + 1e-9).floor() as u64 + 1 } else { 0 };
+        vec![Yield::Clips(drive.both.iter().map(|(a, b)| full((b - a) as f64 / 1e9)).sum())]
     }
 
     fn instantiate(&self, _worker: &WorkerCtx) -> Instance {
@@ -224,7 +247,7 @@ impl ClipOp {
                 (n as u32, labelled, lead_frames),
             )?,
         );
-        out.stat("clips", 1);
+        out.count(&CLIPS, 1);
         Ok(())
     }
 }
@@ -408,7 +431,7 @@ mod tests {
             clip_ids(&out),
             vec![("d_0".into(), 10), ("d_2000".into(), 10), ("d_5000".into(), 10), ("d_8000".into(), 10)]
         );
-        assert_eq!(crate::stage::harness::stat(&out, "clips"), 4);
+        assert_eq!(crate::stage::harness::stat(&out, &CLIPS), 4);
         let clips: Vec<&RecordBatch> = out.batches.iter().filter(|b| b.0 == 1).map(|b| &b.1).collect();
         let end = clips[0].column_by_name("end_can_time").unwrap().as_primitive::<TimestampNanosecondType>().value(0);
         assert_eq!(end, 10 * P);

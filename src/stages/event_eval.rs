@@ -50,8 +50,13 @@ use crate::stage::{
 };
 
 /// The registry entry of the reference reader.
-pub const REFERENCE: StageKind =
-    StageKind { name: "event_reference", inputs: &[], parse: parse_reference, keys: super::keys_of::<ReferenceSpec> };
+pub const REFERENCE: StageKind = StageKind {
+    name: "event_reference",
+    inputs: &[],
+    parse: parse_reference,
+    keys: super::keys_of::<ReferenceSpec>,
+    counters: &[],
+};
 
 /// The registry entry of the evaluation.
 pub const EVAL: StageKind = StageKind {
@@ -63,6 +68,7 @@ pub const EVAL: StageKind = StageKind {
     ],
     parse: parse_eval,
     keys: super::keys_of::<EvalSpec>,
+    counters: &[],
 };
 
 #[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]

@@ -44,7 +44,7 @@
 //!
 //! Outputs: `events` (the events table) and `observed` (per source, the spans of the CAN clock
 //! where every signal the rules read was known: where an event could be seen at all; the
-//! evaluation does not score reference events outside them). Statistics: `events/<stage>/<event>` (the summary's
+//! evaluation does not score reference events outside them). The counter [`EVENTS`] per event type (the summary's
 //! `events:` lines).
 
 use std::collections::{BTreeMap, HashMap};
@@ -65,11 +65,21 @@ use crate::domain::events::{Exclusive, Found, PeakBy, Resampler, Rule, RuleSet, 
 use crate::domain::expr::{self, Ty};
 use crate::domain::schema::TableKind;
 pub use crate::domain::schema::{event_spans_schema, events_schema};
-use crate::stage::{DriveCtx, InputSlot, Instance, Issue, Operator, Out, Port, Reason, Stage, WorkerCtx};
+use crate::stage::{
+    Counter, DriveCtx, InputSlot, Instance, Issue, Operator, Out, Port, Reason, Report, Stage, StageCounts, WorkerCtx,
+};
 
 /// The registry entry.
-pub const KIND: StageKind =
-    StageKind { name: "events", inputs: &[InputSlot::ANY], parse, keys: super::keys_of::<EventsSpec> };
+pub const KIND: StageKind = StageKind {
+    name: "events",
+    inputs: &[InputSlot::ANY],
+    parse,
+    keys: super::keys_of::<EventsSpec>,
+    counters: &[&EVENTS, &super::FILTERED],
+};
+
+/// Events found, per event type (part `[event]`).
+pub static EVENTS: Counter = Counter { name: "events", about: "events found, per event type" };
 
 #[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
@@ -450,7 +460,6 @@ fn parse(node: &Node, ctx: &mut Ctx<'_>, inputs: &[&Port]) -> Option<Arc<dyn Sta
     let hash = digest(
         &serde_json::to_string(&(&set_spec, spec.gap_periods, spec.max_gap_s, spec.segment_gap_s)).expect("json"),
     );
-    let id = node.get("id").and_then(|(_, v)| v.as_str()).unwrap_or("events").to_string();
     Some(Arc::new(Events {
         ports: [
             Port::new("events", TableKind::Events, events_schema()),
@@ -465,7 +474,6 @@ fn parse(node: &Node, ctx: &mut Ctx<'_>, inputs: &[&Port]) -> Option<Arc<dyn Sta
         rules: Arc::new(set),
         layout,
         hash: hash.into(),
-        stat: format!("events/{id}"),
     }))
 }
 
@@ -546,12 +554,27 @@ pub struct Events {
     rules: Arc<RuleSet>,
     layout: Layout,
     hash: Arc<str>,
-    stat: String,
 }
 
 impl Stage for Events {
     fn outputs(&self) -> &[Port] {
         &self.ports
+    }
+
+    fn report(&self, c: &StageCounts<'_>) -> Report {
+        let mut r = super::filtered_report(c);
+        let per: serde_json::Map<String, serde_json::Value> =
+            c.by(&EVENTS).map(|(e, n)| (e.to_string(), n.into())).collect();
+        if !per.is_empty() {
+            let list: Vec<String> = per.iter().map(|(e, n)| format!("{e} {n}")).collect();
+            r.line(format!("events:      {}: {}", c.stage(), list.join(", ")));
+        }
+        let mut by_stage = serde_json::Map::new();
+        if !per.is_empty() {
+            by_stage.insert(c.stage().to_string(), per.into());
+        }
+        r.field("events", by_stage);
+        r
     }
 
     fn instantiate(&self, _worker: &WorkerCtx) -> Instance {
@@ -560,7 +583,6 @@ impl Stage for Events {
             rules: self.rules.clone(),
             layout: self.layout.clone(),
             hash: self.hash.clone(),
-            stat: self.stat.clone(),
             drives: HashMap::new(),
         }))
     }
@@ -580,7 +602,6 @@ struct EventsOp {
     rules: Arc<RuleSet>,
     layout: Layout,
     hash: Arc<str>,
-    stat: String,
     drives: HashMap<u64, DriveRows>,
 }
 
@@ -654,7 +675,7 @@ impl EventsOp {
             Err(e) => out.issue(Issue::new(drive, Reason::StageFailed, format!("events table: {e}"))),
         }
         for f in found {
-            out.stat(format!("{}/{}", self.stat, rules[f.rule].event), 1);
+            out.count_in(&EVENTS, &[&rules[f.rule].event], 1);
         }
     }
 }
@@ -726,7 +747,7 @@ impl Operator for EventsOp {
         let Some(mut d) = self.drives.remove(&drive.seq) else { return };
         if d.augmented > 0 {
             // Augmented copies are not drives' events: left out, and counted in `filtered:`.
-            out.stat(self.stat.replacen("events/", "filtered/", 1), d.augmented);
+            out.count(&super::FILTERED, d.augmented);
         }
         for (source, samples) in &mut d.sources {
             samples.sort();
@@ -890,6 +911,6 @@ mod tests {
         let clips = b.column(10).as_list::<i32>().value(0);
         let clips: Vec<&str> = clips.as_string::<i32>().iter().flatten().collect();
         assert_eq!(clips, ["a", "b"]);
-        assert_eq!(crate::stage::harness::stat(&out, "filtered/ev"), 100, "the flipped copies' rows");
+        assert_eq!(crate::stage::harness::stat(&out, &crate::stages::FILTERED), 100, "the flipped copies' rows");
     }
 }

@@ -21,11 +21,16 @@ use serde::Deserialize;
 use super::StageKind;
 use crate::config::yaml::Node;
 use crate::config::{Ctx, stage_config};
-use crate::stage::{DriveCtx, InputSlot, Instance, Operator, Out, Port, Stage, WorkerCtx};
+use crate::stage::{DriveCtx, InputSlot, Instance, Operator, Out, Port, Report, Stage, StageCounts, WorkerCtx};
 
 /// The registry entry.
-pub const KIND: StageKind =
-    StageKind { name: "filter", inputs: &[InputSlot::ANY], parse, keys: super::keys_of::<FilterSpec> };
+pub const KIND: StageKind = StageKind {
+    name: "filter",
+    inputs: &[InputSlot::ANY],
+    parse,
+    keys: super::keys_of::<FilterSpec>,
+    counters: &[&super::FILTERED],
+};
 
 #[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
@@ -62,21 +67,23 @@ fn parse(node: &Node, ctx: &mut Ctx<'_>, inputs: &[&Port]) -> Option<Arc<dyn Sta
         ctx.problems.at(super::pos_of(node, "values"), "`values` lists nothing to keep");
         return None;
     }
-    let stat = super::filtered_stat(node, "filter");
-    Some(Arc::new(Filter { spec, stat, ports: [Port::new("frames", input.table, input.schema.clone())] }))
+    Some(Arc::new(Filter { spec, ports: [Port::new("frames", input.table, input.schema.clone())] }))
 }
 
 /// The validated stage.
 #[derive(Debug, Clone)]
 pub struct Filter {
     spec: FilterSpec,
-    stat: String,
     ports: [Port; 1],
 }
 
 impl Stage for Filter {
     fn outputs(&self) -> &[Port] {
         &self.ports
+    }
+
+    fn report(&self, c: &StageCounts<'_>) -> Report {
+        super::filtered_report(c)
     }
 
     fn instantiate(&self, _worker: &WorkerCtx) -> Instance {
@@ -93,7 +100,7 @@ impl Operator for Filter {
         let keep: BooleanArray = (0..col.len())
             .map(|i| Some(col.is_valid(i) && self.spec.values.iter().any(|v| v == col.value(i))))
             .collect();
-        super::pass_kept(drive, batch, &keep, &self.stat, out);
+        super::pass_kept(drive, batch, &keep, out);
     }
 }
 
@@ -113,7 +120,6 @@ mod tests {
         ]));
         let f = Filter {
             spec: FilterSpec { column: "split".into(), values: vec!["validation".into()] },
-            stat: "filtered/f".into(),
             ports: [Port::new("frames", TableKind::Selected, schema.clone())],
         };
         let b = RecordBatch::try_new(
@@ -128,6 +134,6 @@ mod tests {
         assert_eq!(out.batches.len(), 1, "a batch with nothing kept is not sent");
         let n: Vec<u32> = out.batches[0].1.column(1).as_primitive::<arrow::datatypes::UInt32Type>().values().to_vec();
         assert_eq!(n, [1, 3]);
-        assert_eq!(stat(&out, "filtered/f"), 3);
+        assert_eq!(stat(&out, &crate::stages::FILTERED), 3);
     }
 }

@@ -54,11 +54,23 @@ use crate::config::yaml::Node;
 use crate::config::{Ctx, stage_config};
 use crate::infer::prep::{Color, Layout, Normalize};
 use crate::infer::{self, Model, Provider, Runtime, TensorInfo};
-use crate::stage::{DriveCtx, InputSlot, Instance, Issue, Operator, Out, Port, Reason, Stage, WorkerCtx};
+use crate::stage::{
+    Counter, DriveCtx, InputSlot, Instance, Issue, Operator, Out, Port, Reason, Report, Stage, StageCounts, WorkerCtx,
+};
 
 /// The registry entry.
-pub const KIND: StageKind =
-    StageKind { name: "infer", inputs: &[InputSlot::ANY], parse, keys: super::keys_of::<InferSpec> };
+pub const KIND: StageKind = StageKind {
+    name: "infer",
+    inputs: &[InputSlot::ANY],
+    parse,
+    keys: super::keys_of::<InferSpec>,
+    counters: &[&MODEL_FRAMES, &MODEL_US],
+};
+
+/// Frames run through the model (part `[model name]`).
+pub static MODEL_FRAMES: Counter = Counter { name: "model_frames", about: "frames run through the model" };
+/// Microseconds spent in the model, summed over workers (part `[model name]`).
+pub static MODEL_US: Counter = Counter { name: "model_us", about: "microseconds spent in the model" };
 
 #[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
@@ -487,6 +499,21 @@ impl Stage for Infer {
         &self.ports
     }
 
+    fn report(&self, c: &StageCounts<'_>) -> Report {
+        let mut r = Report::default();
+        let mut models = serde_json::Map::new();
+        for (model, frames) in c.by(&MODEL_FRAMES) {
+            let secs = c.by(&MODEL_US).filter(|(m, _)| *m == model).map(|(_, us)| us).sum::<i64>() as f64 / 1e6;
+            let rate = if secs > 0.0 { frames as f64 / secs } else { 0.0 };
+            r.line(format!(
+                "inference:   {model}: {frames} frames, {secs:.2} s in the model ({rate:.0} frames/s of model time)"
+            ));
+            models.insert(model.to_string(), serde_json::json!({"frames": frames, "model_s": secs}));
+        }
+        r.field("inference", models);
+        r
+    }
+
     fn instantiate(&self, worker: &WorkerCtx) -> Instance {
         let threads = self.threads.unwrap_or_else(|| worker.core_share());
         let model = Model::open(self.runtime, &self.model, threads, self.provider);
@@ -564,8 +591,8 @@ impl InferOp {
             Ok(m) => m.run(&self.stage.input, &shape, values, &self.wanted),
             Err(e) => Err(e.clone()),
         };
-        out.stat(format!("infer/{}/run_us", self.stage.name), started.elapsed().as_micros() as i64);
-        out.stat(format!("infer/{}/frames", self.stage.name), frames as i64);
+        out.count_in(&MODEL_US, &[&self.stage.name], started.elapsed().as_micros() as i64);
+        out.count_in(&MODEL_FRAMES, &[&self.stage.name], frames as i64);
         st.done.resize(self.stage.outputs.len(), Vec::new());
         for (k, plan) in self.stage.outputs.iter().enumerate() {
             let want = frames * plan.per_row;
@@ -725,7 +752,7 @@ impl InferOp {
 mod tests {
     use super::*;
     use crate::domain::schema::TableKind;
-    use crate::stage::harness::{Harness, stat};
+    use crate::stage::harness::{Harness, stat_in};
     use arrow::array::{FixedSizeBinaryArray, StringArray};
     use std::path::Path;
 
@@ -794,7 +821,7 @@ mod tests {
         assert!(out.issues.is_empty(), "{:?}", out.issues);
         let sizes: Vec<usize> = out.batches.iter().map(|(_, b)| b.num_rows()).collect();
         assert_eq!(sizes, [5, 7, 3], "every input batch whole, in order");
-        assert_eq!(stat(&out, "infer/tiny_mean/frames"), 15);
+        assert_eq!(stat_in(&out, &MODEL_FRAMES, &["tiny_mean"]), 15);
         let mut n = 0u32;
         for (_, b) in &out.batches {
             assert!(b.column_by_name("pixels").is_none(), "dropped");
@@ -864,7 +891,7 @@ mod tests {
         assert_eq!(&total[3..6], &[3., 7., 12.], "clip b, rows 3 to 5, across two batches");
         assert_eq!(ids.iter().filter(|i| *i == "d").count(), 2);
         // a and b share a run, c runs alone (d's length differs), d alone, e alone at the end.
-        assert_eq!(stat(&out, "infer/tiny_cumsum/frames"), 14);
+        assert_eq!(stat_in(&out, &MODEL_FRAMES, &["tiny_cumsum"]), 14);
     }
 
     #[test]

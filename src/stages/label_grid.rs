@@ -22,14 +22,16 @@ use serde::Deserialize;
 
 use super::StageKind;
 use super::align::{
-    CoverageAcc, LabelSpec, coverage_schema, default_can_gap_s, default_class_kmh, default_gap_periods,
+    self, CoverageAcc, LabelSpec, coverage_schema, default_can_gap_s, default_class_kmh, default_gap_periods,
 };
 use crate::config::yaml::Node;
 use crate::config::{Ctx, stage_config};
 use crate::domain::labels;
 use crate::domain::schema::TableKind;
 pub use crate::domain::schema::grid_schema;
-use crate::stage::{DriveCtx, InputMode, InputSlot, Instance, Operator, Out, Port, Stage, WorkerCtx};
+use crate::stage::{
+    DriveCtx, InputMode, InputSlot, Instance, Operator, Out, Port, Report, Stage, StageCounts, WorkerCtx,
+};
 
 /// The registry entry.
 pub const KIND: StageKind = StageKind {
@@ -37,6 +39,7 @@ pub const KIND: StageKind = StageKind {
     inputs: &[InputSlot { name: "input", tables: Some(&[TableKind::Kinematics]), mode: InputMode::Streamed }],
     parse,
     keys: super::keys_of::<GridSpec>,
+    counters: &[&align::COVERAGE_MS, &align::COVERAGE_SEEN, &align::BLOCKS],
 };
 
 /// Rows per output batch.
@@ -103,6 +106,12 @@ pub struct LabelGrid {
 impl Stage for LabelGrid {
     fn outputs(&self) -> &[Port] {
         &self.ports
+    }
+
+    fn report(&self, c: &StageCounts<'_>) -> Report {
+        let mut r = Report::default();
+        align::coverage_report(c, &mut r);
+        r
     }
 
     fn instantiate(&self, _worker: &WorkerCtx) -> Instance {

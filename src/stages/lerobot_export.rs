@@ -30,12 +30,22 @@ use crate::config::yaml::Node;
 use crate::config::{Ctx, stage_config};
 use crate::run::drive::partition_value;
 use crate::sinks::lerobot::{ClipMeta, ImageStats, StagedRow};
-use crate::stage::{DriveCtx, InputSlot, Instance, Issue, Operator, Out, Port, Reason, Stage, WorkerCtx};
+use crate::stage::{
+    Counter, DriveCtx, InputSlot, Instance, Issue, Operator, Out, Port, Reason, Report, Stage, StageCounts, WorkerCtx,
+};
 use crate::video::encode::{Mp4Spec, Mp4Writer};
 
 /// The registry entry.
-pub const KIND: StageKind =
-    StageKind { name: "lerobot_export", inputs: &[InputSlot::ANY], parse, keys: super::keys_of::<ExportSpec> };
+pub const KIND: StageKind = StageKind {
+    name: "lerobot_export",
+    inputs: &[InputSlot::ANY],
+    parse,
+    keys: super::keys_of::<ExportSpec>,
+    counters: &[&EPISODES],
+};
+
+/// Episodes written.
+pub static EPISODES: Counter = Counter { name: "lerobot_episodes", about: "episodes written to the LeRobot dataset" };
 
 #[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
@@ -137,6 +147,14 @@ pub struct LerobotExport {
 impl Stage for LerobotExport {
     fn outputs(&self) -> &[Port] {
         &self.ports
+    }
+
+    fn report(&self, c: &StageCounts<'_>) -> Report {
+        let mut r = Report::default();
+        let n = c.get(&EPISODES);
+        r.field(EPISODES.name, n);
+        r.line(format!("episodes:    {n} in the LeRobot dataset"));
+        r
     }
 
     fn instantiate(&self, worker: &WorkerCtx) -> Instance {
@@ -304,7 +322,7 @@ impl Operator for ExportOp {
             out.issue(Issue::new(drive, Reason::StageFailed, why));
         }
         match result {
-            Ok(()) => out.stat("lerobot_episodes", s.clips as i64),
+            Ok(()) => out.count(&EPISODES, s.clips as i64),
             Err(e) => {
                 let _ = std::fs::remove_dir_all(&s.tmp);
                 if !e.is_empty() {

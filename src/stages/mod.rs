@@ -24,13 +24,14 @@ use std::sync::Arc;
 
 use crate::config::Ctx;
 use crate::config::yaml::Node;
-use crate::stage::{InputSlot, Port, Stage};
+use crate::stage::{Counter, InputSlot, Port, Report, Stage, StageCounts};
 
 /// Parses and validates a stage's keys against its resolved input ports (in slot order);
 /// records problems and returns `None` on failure.
 pub type ParseFn = fn(&Node, &mut Ctx<'_>, &[&Port]) -> Option<Arc<dyn Stage>>;
 
 /// How a stage kind is read from a pipeline file.
+#[derive(Debug, Clone, Copy)]
 pub struct StageKind {
     /// The `type:` name.
     pub name: &'static str,
@@ -41,6 +42,8 @@ pub struct StageKind {
     /// The JSON Schema of its own keys (those besides `id`, `type`, `input` / `inputs`), for
     /// `dashflow pipeline-schema`.
     pub keys: KeysFn,
+    /// The counters of the run summary it counts (checked by [`check_counters`]).
+    pub counters: &'static [&'static Counter],
 }
 
 /// Writes the JSON Schema of a stage kind's keys (nested types go to the generator's
@@ -75,6 +78,28 @@ pub fn registry() -> &'static [StageKind] {
         parquet_sink::KIND,    // any table -> Parquet
     ];
     KINDS
+}
+
+/// Checks that no two counters of `kinds` share a name, so that no stage counts into what
+/// another kind means by it: kinds that count the same thing share one `static`
+/// ([`FILTERED`]). The error names both kinds.
+pub fn check_counters(kinds: &[StageKind]) -> Result<(), String> {
+    let mut seen: Vec<(&'static Counter, &str)> = Vec::new();
+    for k in kinds {
+        for &c in k.counters {
+            match seen.iter().find(|(d, _)| d.name == c.name) {
+                Some((d, other)) if !d.is(c) => {
+                    return Err(format!(
+                        "stage kinds `{other}` and `{}` both declare a counter `{}` (\"{}\", \"{}\"): share one or rename one",
+                        k.name, c.name, d.about, c.about
+                    ));
+                }
+                Some(_) => {}
+                None => seen.push((c, k.name)),
+            }
+        }
+    }
+    Ok(())
 }
 
 /// Names of all stage kinds.
@@ -122,24 +147,35 @@ pub fn pos_of(node: &Node, key: &str) -> crate::config::yaml::Pos {
     node.get(key).map_or(node.pos, |(_, v)| v.pos)
 }
 
-/// The statistic a stage counts the rows it leaves out under (the summary's `filtered:` line):
-/// `filtered/<stage id>`.
-fn filtered_stat(node: &Node, default_id: &str) -> String {
-    format!("filtered/{}", node.get("id").and_then(|(_, v)| v.as_str()).unwrap_or(default_id))
+/// Rows a stage left out (`filter`, `sample`, `events`' augmented copies).
+pub static FILTERED: Counter = Counter { name: "filtered", about: "rows left out" };
+
+/// The summary's `filtered:` line of a stage, and its part of the `filtered` field.
+fn filtered_report(c: &StageCounts<'_>) -> Report {
+    let mut r = Report::default();
+    let n = c.get(&FILTERED);
+    if n > 0 {
+        r.line(format!("filtered:    {}: {n} rows left out", c.stage()));
+    }
+    let mut per = serde_json::Map::new();
+    if n > 0 {
+        per.insert(c.stage().to_string(), n.into());
+    }
+    r.field("filtered", per);
+    r
 }
 
-/// Passes on the rows of `batch` where `keep` holds (on output 0) and counts the others under
-/// `stat`, so that nothing a stage leaves out is silent.
+/// Passes on the rows of `batch` where `keep` holds (on output 0) and counts the others as
+/// [`FILTERED`], so that nothing a stage leaves out is silent.
 fn pass_kept(
     drive: &crate::stage::DriveCtx,
     batch: &arrow::array::RecordBatch,
     keep: &arrow::array::BooleanArray,
-    stat: &str,
     out: &mut crate::stage::Out,
 ) {
     let kept = keep.true_count();
     if kept < batch.num_rows() {
-        out.stat(stat, (batch.num_rows() - kept) as i64);
+        out.count(&FILTERED, (batch.num_rows() - kept) as i64);
     }
     match arrow::compute::filter_record_batch(batch, keep) {
         Ok(b) if b.num_rows() > 0 => out.batch(0, b),
@@ -155,4 +191,30 @@ fn pass_kept(
 /// Whether a number from a pipeline file is finite and above zero (NaN is not).
 pub fn positive(x: f64) -> bool {
     x > 0.0 && x.is_finite()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn kind(name: &'static str, counters: &'static [&'static Counter]) -> StageKind {
+        StageKind { name, inputs: &[], parse: |_, _, _| None, keys: keys_of::<()>, counters }
+    }
+
+    #[test]
+    fn no_two_stage_kinds_declare_one_counter() {
+        check_counters(registry()).unwrap();
+        // A second `frames` of another meaning, in a kind of its own: refused, naming both.
+        static VIDEO_FRAMES_TOO: Counter = Counter { name: "frames", about: "video frames" };
+        static DECODER: &[&Counter] = &[&VIDEO_FRAMES_TOO];
+        static THINNER: &[&Counter] = &[&FILTERED];
+        let err = check_counters(&[can_read::KIND, kind("decoder", DECODER)]).unwrap_err();
+        assert!(err.contains("`can_read` and `decoder` both declare a counter `frames`"), "{err}");
+        // Or in the registry's own list.
+        let mut kinds = registry().to_vec();
+        kinds.push(kind("decoder", DECODER));
+        assert!(check_counters(&kinds).is_err());
+        // Kinds that count the same thing share the one declaration.
+        check_counters(&[filter::KIND, sample::KIND, kind("thinner", THINNER)]).unwrap();
+    }
 }

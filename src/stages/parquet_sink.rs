@@ -17,8 +17,13 @@ use crate::sinks::parquet::{DriveWriter, Layout};
 use crate::stage::{DriveCtx, InputSlot, Instance, Issue, Operator, Out, Port, Reason, Stage, WorkerCtx};
 
 /// The registry entry.
-pub const KIND: StageKind =
-    StageKind { name: "parquet_sink", inputs: &[InputSlot::ANY], parse, keys: super::keys_of::<SinkSpec> };
+pub const KIND: StageKind = StageKind {
+    name: "parquet_sink",
+    inputs: &[InputSlot::ANY],
+    parse,
+    keys: super::keys_of::<SinkSpec>,
+    counters: &[],
+};
 
 /// `parquet_sink` configuration.
 #[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]

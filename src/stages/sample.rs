@@ -22,11 +22,16 @@ use serde::Deserialize;
 use super::StageKind;
 use crate::config::yaml::Node;
 use crate::config::{Ctx, stage_config};
-use crate::stage::{DriveCtx, InputSlot, Instance, Operator, Out, Port, Stage, WorkerCtx};
+use crate::stage::{DriveCtx, InputSlot, Instance, Operator, Out, Port, Report, Stage, StageCounts, WorkerCtx};
 
 /// The registry entry.
-pub const KIND: StageKind =
-    StageKind { name: "sample", inputs: &[InputSlot::ANY], parse, keys: super::keys_of::<SampleSpec> };
+pub const KIND: StageKind = StageKind {
+    name: "sample",
+    inputs: &[InputSlot::ANY],
+    parse,
+    keys: super::keys_of::<SampleSpec>,
+    counters: &[&super::FILTERED],
+};
 
 #[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
@@ -50,21 +55,23 @@ fn parse(node: &Node, ctx: &mut Ctx<'_>, inputs: &[&Port]) -> Option<Arc<dyn Sta
         ctx.problems.at(at, format!("`offset` {} must be below `every` {}", spec.offset, spec.every));
         return None;
     }
-    let stat = super::filtered_stat(node, "sample");
-    Some(Arc::new(Sample { spec, stat, ports: [Port::new("frames", input.table, input.schema.clone())] }))
+    Some(Arc::new(Sample { spec, ports: [Port::new("frames", input.table, input.schema.clone())] }))
 }
 
 /// The validated stage.
 #[derive(Debug, Clone)]
 pub struct Sample {
     spec: SampleSpec,
-    stat: String,
     ports: [Port; 1],
 }
 
 impl Stage for Sample {
     fn outputs(&self) -> &[Port] {
         &self.ports
+    }
+
+    fn report(&self, c: &StageCounts<'_>) -> Report {
+        super::filtered_report(c)
     }
 
     fn instantiate(&self, _worker: &WorkerCtx) -> Instance {
@@ -85,7 +92,7 @@ impl Operator for SampleOp {
         let (every, offset) = (self.stage.spec.every, self.stage.spec.offset);
         let keep: BooleanArray = (*seen..*seen + n).map(|i| Some(i % every == offset)).collect();
         *seen += n;
-        super::pass_kept(drive, batch, &keep, &self.stage.stat, out);
+        super::pass_kept(drive, batch, &keep, out);
     }
 
     fn on_drive_end(&mut self, drive: &DriveCtx, _out: &mut Out) {
@@ -109,7 +116,6 @@ mod tests {
     fn sample(every: u64, offset: u64) -> Sample {
         Sample {
             spec: SampleSpec { every, offset },
-            stat: "filtered/s".into(),
             ports: [Port::new("frames", TableKind::VideoFrames, rows(0, 0).schema())],
         }
     }
@@ -128,13 +134,13 @@ mod tests {
         let split = [(0, rows(0, 5)), (0, rows(5, 9)), (0, rows(9, 12))];
         let out = Harness::new(&sample(5, 1)).drive(&drive, &split);
         assert_eq!(kept(&out), [1, 6, 11]);
-        assert_eq!(stat(&out, "filtered/s"), 9);
+        assert_eq!(stat(&out, &crate::stages::FILTERED), 9);
         let whole = Harness::new(&sample(5, 1)).drive(&drive, &[(0, rows(0, 12))]);
         assert_eq!(kept(&whole), kept(&out));
         // Every row with `every: 1`, nothing counted.
         let all = Harness::new(&sample(1, 0)).drive(&drive, &[(0, rows(0, 4))]);
         assert_eq!(kept(&all), [0, 1, 2, 3]);
-        assert_eq!(stat(&all, "filtered/s"), 0);
+        assert_eq!(stat(&all, &crate::stages::FILTERED), 0);
     }
 
     #[test]

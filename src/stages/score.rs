@@ -27,11 +27,21 @@ use crate::config::yaml::Node;
 use crate::config::{Ctx, stage_config};
 use crate::domain::metrics::{PREDICTED, Prediction, Row, Scores, Truth};
 use crate::domain::schema::TableKind;
-use crate::stage::{DriveCtx, InputSlot, Instance, Issue, Operator, Out, Port, Reason, Stage, WorkerCtx};
+use crate::stage::{
+    Counter, DriveCtx, InputSlot, Instance, Issue, Operator, Out, Port, Reason, Report, Stage, StageCounts, WorkerCtx,
+};
 
 /// The registry entry.
-pub const KIND: StageKind =
-    StageKind { name: "score", inputs: &[InputSlot::ANY], parse, keys: super::keys_of::<ScoreSpec> };
+pub const KIND: StageKind = StageKind {
+    name: "score",
+    inputs: &[InputSlot::ANY],
+    parse,
+    keys: super::keys_of::<ScoreSpec>,
+    counters: &[&SCORED_CLIPS],
+};
+
+/// Clips scored against their labels.
+pub static SCORED_CLIPS: Counter = Counter { name: "scored_clips", about: "clips scored against their labels" };
 
 #[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
@@ -111,6 +121,14 @@ pub struct Score {
 impl Stage for Score {
     fn outputs(&self) -> &[Port] {
         &self.ports
+    }
+
+    fn report(&self, c: &StageCounts<'_>) -> Report {
+        let mut r = Report::default();
+        let n = c.get(&SCORED_CLIPS);
+        r.field(SCORED_CLIPS.name, n);
+        r.line(format!("scored:      {n} clips against their labels"));
+        r
     }
 
     fn instantiate(&self, _worker: &WorkerCtx) -> Instance {
@@ -259,7 +277,7 @@ impl Operator for ScoreOp {
         let rows: Vec<Row> = scores
             .into_iter()
             .map(|((k, clip), (split, scores))| Row {
-                level: "clip",
+                level: crate::domain::metrics::Level::Clip,
                 model: self.stage.models[k].clone(),
                 split,
                 drive: Some(drive.id.to_string()),
@@ -267,7 +285,7 @@ impl Operator for ScoreOp {
                 scores,
             })
             .collect();
-        out.stat("scored_clips", rows.len() as i64);
+        out.count(&SCORED_CLIPS, rows.len() as i64);
         out.batch(1, crate::domain::metrics::to_batch(&rows));
     }
 }

@@ -24,7 +24,7 @@ use crate::stage::{DriveCtx, InputSlot, Instance, Issue, Operator, Out, Port, Re
 
 /// The registry entry.
 pub const KIND: StageKind =
-    StageKind { name: "select", inputs: &[InputSlot::ANY], parse, keys: super::keys_of::<SelectSpec> };
+    StageKind { name: "select", inputs: &[InputSlot::ANY], parse, keys: super::keys_of::<SelectSpec>, counters: &[] };
 
 #[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]

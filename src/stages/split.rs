@@ -30,11 +30,21 @@ use serde::Deserialize;
 use super::StageKind;
 use crate::config::yaml::Node;
 use crate::config::{Ctx, stage_config};
-use crate::stage::{DriveCtx, InputSlot, Instance, Issue, Operator, Out, Port, Reason, Stage, WorkerCtx};
+use crate::stage::{
+    Counter, DriveCtx, InputSlot, Instance, Issue, Operator, Out, Port, Reason, Report, Stage, StageCounts, WorkerCtx,
+};
 
 /// The registry entry.
-pub const KIND: StageKind =
-    StageKind { name: "split", inputs: &[InputSlot::ANY], parse, keys: super::keys_of::<SplitSpec> };
+pub const KIND: StageKind = StageKind {
+    name: "split",
+    inputs: &[InputSlot::ANY],
+    parse,
+    keys: super::keys_of::<SplitSpec>,
+    counters: &[&DRIVES],
+};
+
+/// Drives per split (part `[split]`).
+pub static DRIVES: Counter = Counter { name: "drives", about: "drives in each split" };
 
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
@@ -244,6 +254,18 @@ impl Stage for Split {
         &self.ports
     }
 
+    fn report(&self, c: &StageCounts<'_>) -> Report {
+        let mut r = Report::default();
+        let per: serde_json::Map<String, serde_json::Value> =
+            c.by(&DRIVES).map(|(s, n)| (s.to_string(), n.into())).collect();
+        if !per.is_empty() {
+            let list: Vec<String> = per.iter().map(|(s, n)| format!("{s} {n}")).collect();
+            r.line(format!("splits:      drives in {}", list.join(", ")));
+        }
+        r.field("drives_per_split", per);
+        r
+    }
+
     fn instantiate(&self, _worker: &WorkerCtx) -> Instance {
         Instance::Operator(Box::new(SplitOp { schema: self.ports[0].schema.clone(), stage: self.clone() }))
     }
@@ -284,7 +306,7 @@ impl Operator for SplitOp {
                 ),
             ));
         }
-        out.stat(format!("drives/{split}"), 1);
+        out.count_in(&DRIVES, &[split], 1);
     }
 }
 

@@ -19,12 +19,25 @@ use crate::config::yaml::Node;
 use crate::config::{Ctx, stage_config};
 use crate::domain::schema::TableKind;
 use crate::domain::schema::{encoded_frames_schema, frames_schema};
-use crate::stage::{CoreBudget, DriveCtx, Instance, Issue, Out, Port, Progress, Reason, Source, Stage, WorkerCtx};
+use crate::stage::{
+    CoreBudget, Counter, DriveCtx, DriveOutline, Instance, Issue, Out, Port, Progress, Reason, Report, Source, Stage,
+    StageCounts, WorkerCtx, Yield,
+};
 use crate::video::{Encoding, Resize, VideoError, VideoOptions, VideoReader};
 
 /// The registry entry.
-pub const KIND: StageKind =
-    StageKind { name: "video_decode", inputs: &[], parse, keys: super::keys_of::<VideoDecodeSpec> };
+pub const KIND: StageKind = StageKind {
+    name: "video_decode",
+    inputs: &[],
+    parse,
+    keys: super::keys_of::<VideoDecodeSpec>,
+    counters: &[&VIDEO_FRAMES, &VIDEO_FILES],
+};
+
+/// Frames out of the video files.
+pub static VIDEO_FRAMES: Counter = Counter { name: "video_frames", about: "video frames out" };
+/// Video files read.
+pub static VIDEO_FILES: Counter = Counter { name: "video_files", about: "video files read" };
 
 /// `video_decode` configuration.
 #[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
@@ -211,6 +224,21 @@ impl VideoDecode {
 impl Stage for VideoDecode {
     fn outputs(&self) -> &[Port] {
         &self.ports
+    }
+
+    fn report(&self, c: &StageCounts<'_>) -> Report {
+        let mut r = Report::default();
+        let (frames, files) = (c.get(&VIDEO_FRAMES), c.get(&VIDEO_FILES));
+        r.field(VIDEO_FRAMES.name, frames);
+        r.field(VIDEO_FILES.name, files);
+        if files > 0 {
+            r.line(format!("video:       {frames} frames out from {files} files"));
+        }
+        r
+    }
+
+    fn forecast(&self, drive: &DriveOutline<'_>) -> Vec<Yield> {
+        vec![Yield::Frames((drive.video_s * f64::from(self.spec.fps)).floor() as u64)]
     }
 
     fn instantiate(&self, worker: &WorkerCtx) -> Instance {
@@ -406,8 +434,8 @@ impl VideoSource {
             split_at = ?f.reader.split_at(),
             "video file done"
         );
-        out.stat("video_frames", f.frames as i64);
-        out.stat("video_files", 1);
+        out.count(&VIDEO_FRAMES, f.frames as i64);
+        out.count(&VIDEO_FILES, 1);
         // Timestamp jumps inside the file: no frames were filled in across them.
         for (before, after) in f.reader.take_jumps() {
             let msg = if after < before {
@@ -583,9 +611,9 @@ mod source_tests {
         let rows: Vec<usize> = out.batches.iter().map(|(_, b)| b.num_rows()).collect();
         // 2 s at 5 fps from the whole file, then what the cut one gives before its fault.
         assert_eq!(&rows[..3], &[4, 4, 2], "{rows:?}");
-        let cut = stat(&out, "video_frames") - 10;
+        let cut = stat(&out, &VIDEO_FRAMES) - 10;
         assert!(cut > 0 && cut < 10, "{cut}");
-        assert_eq!(stat(&out, "video_files"), 2);
+        assert_eq!(stat(&out, &VIDEO_FILES), 2);
         assert_eq!(out.faults.len(), 1, "{:?}", out.issues);
         assert!(out.faults[0].file.as_deref().unwrap().ends_with("15-00-02.mkv"));
         assert_eq!(out.batches[0].1.schema(), stage().outputs()[0].schema);

@@ -336,7 +336,7 @@ fn a_table_named_like_a_counter_does_not_add_into_it() {
     let shown = ok(dashflow().arg("run").arg(&p).env("DASHFLOW_OUT", &out));
     assert!(!shown.contains("\nvideo: "), "{shown}");
     let s = summary(&out);
-    assert_eq!(s["video_files"], 0, "{s:#}");
+    assert!(s.get("video_files").is_none(), "no video stage, no video count: {s:#}");
     assert_eq!(s["rows"]["videos"], 11700, "{s:#}");
     assert_eq!(s["files"]["videos"], 3, "{s:#}");
 }
