@@ -10,6 +10,7 @@ use arrow::array::{Array, AsArray};
 use arrow::datatypes::{Float64Type, Int64Type};
 use serde_json::json;
 
+use crate::domain::schema::TableKind;
 use crate::engine::{self, EngineError, RunOptions};
 use crate::plan::{InputRef, Pipeline, StageDecl};
 use crate::stage::{InputMode, Issue, Reason};
@@ -132,7 +133,12 @@ pub fn estimate(p: &Pipeline, opts: &RunOptions) -> Result<Option<Report>, Engin
     let mut tables = Vec::new();
     for (i, _) in &targets {
         let id = &p.stages[*i].id;
-        let port = p.stages[*i].stage.outputs().iter().position(|q| q.name == "alignment").expect("an alignment port");
+        let port = p.stages[*i]
+            .stage
+            .outputs()
+            .iter()
+            .position(|q| q.table == TableKind::Alignment)
+            .expect("an alignment port");
         let table = format!("alignment_{id}");
         let spec = SinkSpec {
             table: table.clone(),
@@ -148,7 +154,7 @@ pub fn estimate(p: &Pipeline, opts: &RunOptions) -> Result<Option<Report>, Engin
             kind: &crate::stages::parquet_sink::KIND,
             pos: p.stages[*i].pos,
             inputs: vec![InputRef { stage: index[*i], port, mode: InputMode::Streamed }],
-            stage: Arc::new(ParquetSink::new(spec, &out, crate::domain::schema::TableKind::Alignment)),
+            stage: Arc::new(ParquetSink::new(spec, &out, TableKind::Alignment)),
         });
         tables.push(table);
     }

@@ -857,7 +857,7 @@ fn build_stages<'s>(
     }
     let layout = crate::sinks::parquet::Layout {
         root: pipeline.output.clone(),
-        table: "quarantine".into(),
+        table: crate::domain::schema::TableKind::Quarantine.name().into(),
         max_rows_per_file: 1 << 20,
         row_group_rows: 1 << 16,
         row_group_bytes: 16 << 20,

@@ -77,6 +77,25 @@ pub static BLOCKS: Counter = Counter { name: "blocks", about: "usable blocks (vi
 pub static OFFSETS_ESTIMATED: Counter =
     Counter { name: "offsets_estimated", about: "drives whose camera offset was estimated from their data" };
 
+/// What a coverage row's drive had labelled.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Labelled {
+    /// Video frames (`align`).
+    Frames,
+    /// Instants of a regular grid (`label_grid`).
+    GridInstants,
+}
+
+impl Labelled {
+    /// Its name in messages.
+    pub fn name(self) -> &'static str {
+        match self {
+            Labelled::Frames => "frames",
+            Labelled::GridInstants => "grid instant",
+        }
+    }
+}
+
 /// Drives listed one by one in the summary's coverage lines.
 const COVERAGE_DRIVES_LISTED: usize = 20;
 
@@ -566,7 +585,8 @@ impl Coverage {
 
     /// Emits the row on `port`, the run summary's coverage statistics, and a `no_overlap`
     /// issue when no frame (or grid instant) could be labelled.
-    pub fn emit(&self, drive: &DriveCtx, port: usize, what: &str, out: &mut Out) {
+    pub fn emit(&self, drive: &DriveCtx, port: usize, unit: Labelled, out: &mut Out) {
+        let what = unit.name();
         out.batch(port, self.batch());
         let ms = |s: f64| (s * 1000.0).round() as i64;
         for (k, v) in [("video", self.video_s), ("can", self.can_s), ("both", self.both_s)] {
@@ -578,7 +598,7 @@ impl Coverage {
         out.count_in(&COVERAGE_SEEN, &[&drive.id], 1);
         if self.both_s == 0.0 {
             let side = match (self.frames, self.can_s > 0.0) {
-                (0, _) if what == "frames" => "the drive has no video frames".to_string(),
+                (0, _) if unit == Labelled::Frames => "the drive has no video frames".to_string(),
                 (_, false) => "the drive has no usable CAN kinematics".to_string(),
                 _ => format!(
                     "video ({:.1} s) and CAN ({:.1} s) do not overlap on the CAN clock with camera offset {}",
@@ -808,7 +828,7 @@ impl AlignOp {
         }
         let labels = d.labels.unwrap_or_default();
         let row = d.coverage.row(d.offset.flatten(), &labels, self.cfg.period_ns, true);
-        row.emit(drive, 1, "frames", out);
+        row.emit(drive, 1, Labelled::Frames, out);
     }
 }
 

@@ -210,7 +210,7 @@ fn rule_set_node(node: &Node, spec: &EventsSpec, ctx: &mut Ctx<'_>) -> Option<Op
     });
     let found = stages.unwrap_or_default().into_iter().find(|s| {
         let field = |k: &str| s.get(k).and_then(|(_, v)| v.as_str().map(String::from));
-        field("type").as_deref() == Some("events") && id.is_none_or(|id| field("id").as_deref() == Some(id))
+        field("type").as_deref() == Some(KIND.name) && id.is_none_or(|id| field("id").as_deref() == Some(id))
     });
     match found {
         Some(s) => Some(Some((s, path))),

@@ -157,7 +157,7 @@ impl Operator for GridOp {
                 out.batch(0, RecordBatch::try_new(self.schema.clone(), cols).expect("grid schema"));
             }
         }
-        cov.row(None, &labels, self.period_ns, false).emit(drive, 1, "grid instant", out);
+        cov.row(None, &labels, self.period_ns, false).emit(drive, 1, align::Labelled::GridInstants, out);
     }
 }
 
