@@ -106,30 +106,11 @@ pub fn estimate(p: &Pipeline, opts: &RunOptions) -> Result<Option<Report>, Engin
     if targets.is_empty() {
         return Ok(None);
     }
-    // The align stages and what they read, transitively.
-    let n = p.stages.len();
-    let mut keep = vec![false; n];
-    let mut stack: Vec<usize> = targets.iter().map(|t| t.0).collect();
-    while let Some(i) = stack.pop() {
-        if !std::mem::replace(&mut keep[i], true) {
-            stack.extend(p.stages[i].inputs.iter().map(|r| r.stage));
-        }
-    }
     // Its scratch output is a temporary name inside the pipeline's output, which it holds
     // meanwhile: a run on the output waits or refuses, and removes it if this is killed.
     let _lock = crate::run::commit::lock_output(&p.output, opts.wait_for_lock)?;
     let out = crate::run::commit::tmp_path(&p.output, "align");
-    let mut index = vec![usize::MAX; n];
-    let mut stages: Vec<StageDecl> = Vec::new();
-    for i in (0..n).filter(|&i| keep[i]) {
-        let mut d = p.stages[i].clone();
-        if let Some((_, v)) = targets.iter().find(|t| t.0 == i) {
-            d.stage = v.clone();
-        }
-        d.inputs = d.inputs.iter().map(|r| InputRef { stage: index[r.stage], ..r.clone() }).collect();
-        index[i] = stages.len();
-        stages.push(d);
-    }
+    let (mut stages, index) = reduce(p, &targets);
     let mut tables = Vec::new();
     for (i, _) in &targets {
         let id = &p.stages[*i].id;
@@ -181,6 +162,32 @@ pub fn estimate(p: &Pipeline, opts: &RunOptions) -> Result<Option<Report>, Engin
     });
     let _ = std::fs::remove_dir_all(&out);
     report.map(Some)
+}
+
+/// The stages that the estimating variants (`targets`, by index) read, transitively, in
+/// pipeline order, with the variants in place of their stages; and each stage's index in
+/// that list (`usize::MAX` for one left out).
+fn reduce(p: &Pipeline, targets: &[(usize, Arc<dyn crate::stage::Stage>)]) -> (Vec<StageDecl>, Vec<usize>) {
+    let n = p.stages.len();
+    let mut keep = vec![false; n];
+    let mut stack: Vec<usize> = targets.iter().map(|t| t.0).collect();
+    while let Some(i) = stack.pop() {
+        if !std::mem::replace(&mut keep[i], true) {
+            stack.extend(p.stages[i].inputs.iter().map(|r| r.stage));
+        }
+    }
+    let mut index = vec![usize::MAX; n];
+    let mut stages: Vec<StageDecl> = Vec::new();
+    for i in (0..n).filter(|&i| keep[i]) {
+        let mut d = p.stages[i].clone();
+        if let Some((_, v)) = targets.iter().find(|t| t.0 == i) {
+            d.stage = v.clone();
+        }
+        d.inputs = d.inputs.iter().map(|r| InputRef { stage: index[r.stage], ..r.clone() }).collect();
+        index[i] = stages.len();
+        stages.push(d);
+    }
+    (stages, index)
 }
 
 /// The alignment rows of a table folder (`drive=D/part-*.parquet`).

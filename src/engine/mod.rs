@@ -419,19 +419,7 @@ pub fn run(pipeline: Arc<Pipeline>, opts: &RunOptions) -> Result<Summary, Engine
         incremental.stopped = opts.stop.is_set();
     }
     let mut summary = Summary { drives: n_found, wall: Duration::ZERO, warnings, incremental, ..Default::default() };
-    for ((k, total), net) in stats.lock().expect("stats").iter() {
-        if *net > 0 {
-            match k {
-                StatKey::Count(k) => {
-                    summary.counts.0.insert(k.clone(), *total);
-                }
-                StatKey::Rows(t) => summary.tables.entry(t.clone()).or_default().0 = *total,
-                StatKey::Files(t) => summary.tables.entry(t.clone()).or_default().1 = *total,
-            }
-        }
-    }
-    summary.warnings.extend(undeclared_counts(&pipeline, &summary.counts));
-    summary.reports = pipeline.stages.iter().map(|d| d.stage.report(&summary.counts.of(&d.id))).collect();
+    summary.add_counts(&pipeline, &stats.lock().expect("stats"));
     let mut issues = std::mem::take(&mut *issues.lock().expect("issues"));
     issues.sort_by(|a, b| (&a.drive, &a.file, &a.stage).cmp(&(&b.drive, &b.file, &b.stage)));
     summary.issues = issues;
@@ -459,6 +447,26 @@ pub fn run(pipeline: Arc<Pipeline>, opts: &RunOptions) -> Result<Summary, Engine
         std::fs::write(&path, json + "\n").map_err(|source| EngineError::Output { path, source })?;
     }
     Ok(summary)
+}
+
+impl Summary {
+    /// The run's statistics (each key's total, with its net count in the collection): the
+    /// tables' rows and files, the stages' counts and each stage's report of its own.
+    fn add_counts(&mut self, pipeline: &Pipeline, stats: &BTreeMap<(StatKey, i64), i64>) {
+        for ((k, total), net) in stats {
+            if *net > 0 {
+                match k {
+                    StatKey::Count(k) => {
+                        self.counts.0.insert(k.clone(), *total);
+                    }
+                    StatKey::Rows(t) => self.tables.entry(t.clone()).or_default().0 = *total,
+                    StatKey::Files(t) => self.tables.entry(t.clone()).or_default().1 = *total,
+                }
+            }
+        }
+        self.warnings.extend(undeclared_counts(pipeline, &self.counts));
+        self.reports = pipeline.stages.iter().map(|d| d.stage.report(&self.counts.of(&d.id))).collect();
+    }
 }
 
 /// A warning for each counter a stage counted that its kind does not declare (a bug of the
