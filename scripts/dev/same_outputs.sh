@@ -41,7 +41,9 @@ done
 cd "$work"
 list() { (cd "out-$1" && find . -type f ! -path '*/_manifest/*' ! -name '.dashflow.lock' | sort); }
 # A summary without what differs from run to run: wall time, rates, the temporary folder's name.
-timeless() { python3 -c 'import json,sys; d=json.load(open(sys.argv[1])); [d.pop(k,None) for k in ("wall_s","rows_per_s","notes")]; print(json.dumps(d,sort_keys=True))' "$1"; }
+# A top-level field that is zero or empty counts as absent: since the stages report their own
+# fields, a pipeline without a stage of a kind has none of its fields, where it had zeros.
+timeless() { python3 -c 'import json,sys; d=json.load(open(sys.argv[1])); [d.pop(k,None) for k in ("wall_s","rows_per_s","notes")]; d={k:v for k,v in d.items() if v not in (0,{},[])}; print(json.dumps(d,sort_keys=True))' "$1"; }
 if ! diff <(list before) <(list after); then
   echo "the two revisions wrote different files"; exit 1
 fi
