@@ -100,7 +100,7 @@ impl Labelled {
 const COVERAGE_DRIVES_LISTED: usize = 20;
 
 /// The run summary's coverage, of `align` and `label_grid`: the hours of video, of CAN and of
-/// both, each drive's seconds (the first [`COVERAGE_DRIVES_LISTED`]), and the `coverage` field.
+/// both, each drive's seconds (the first 20), and the `coverage` field.
 pub fn coverage_report(c: &StageCounts<'_>, r: &mut Report) {
     let mut per_drive: BTreeMap<&str, BTreeMap<&str, f64>> = BTreeMap::new();
     for (drive, _) in c.by(&COVERAGE_SEEN) {
