@@ -362,9 +362,19 @@ fn top_level<'n>(root: &'n Node, dir: &Path, problems: &mut Problems) -> Option<
                 match from_node::<DrivesSpec>(v) {
                     Ok(mut d) => {
                         let pos = v.get("path").map_or(v.pos, |(_, p)| p.pos);
-                        d.path =
-                            crate::config::normalize(&if d.path.is_absolute() { d.path } else { dir.join(&d.path) });
-                        problems.require_path(pos, "drives folder", &d.path, true);
+                        if crate::run::store::is_url(&d.path) {
+                            // A fleet in object storage: listed when the run starts.
+                            if let Err(e) = crate::run::store::client(&d.path.display().to_string()) {
+                                problems.at(pos, format!("drives: {e}"));
+                            }
+                        } else {
+                            d.path = crate::config::normalize(&if d.path.is_absolute() {
+                                d.path
+                            } else {
+                                dir.join(&d.path)
+                            });
+                            problems.require_path(pos, "drives folder", &d.path, true);
+                        }
                         for g in d.can.iter().chain(&d.video).chain(&d.include) {
                             if let Err(e) = globset::Glob::new(g) {
                                 problems.at(pos, format!("bad glob `{g}`: {e}"));

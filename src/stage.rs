@@ -14,7 +14,7 @@
 //!   worker.
 
 use std::fmt;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use crate::domain::schema::TableKind;
@@ -24,6 +24,17 @@ pub use crate::run::worker::{CoreBudget, StopFlag, WorkerCtx};
 use arrow::datatypes::SchemaRef;
 use arrow::record_batch::RecordBatch;
 use serde::{Deserialize, Serialize};
+
+/// Where a drive read from object storage was copied for its stages (`run::store`).
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub struct Origin {
+    /// The spool folder that holds the drive's copies.
+    pub spool: PathBuf,
+    /// The drive's URL, which the spool folder stands for.
+    pub url: String,
+    /// Objects that could not be read: URL and why.
+    pub failed: Vec<(String, String)>,
+}
 
 /// The drive a hook is called for.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -36,12 +47,27 @@ pub struct DriveCtx {
     pub dir: PathBuf,
     /// In the `files` layout, the files with the drive's stem; empty for a drive folder.
     pub files: Vec<PathBuf>,
+    /// For a drive in object storage, where its files were copied from.
+    pub origin: Option<Arc<Origin>>,
 }
 
 impl DriveCtx {
     /// A drive folder.
     pub fn new(seq: u64, id: &str, dir: impl Into<PathBuf>) -> Self {
-        Self { seq, id: id.into(), dir: dir.into(), files: Vec::new() }
+        Self { seq, id: id.into(), dir: dir.into(), files: Vec::new(), origin: None }
+    }
+
+    /// A file of the drive as messages name it: its URL for a drive in object storage (`file`
+    /// under the spool folder), else the path itself.
+    pub fn shown(&self, file: &str) -> String {
+        match &self.origin {
+            Some(o) => match Path::new(file).strip_prefix(&o.spool) {
+                Ok(rest) if rest.as_os_str().is_empty() => o.url.clone(),
+                Ok(rest) => format!("{}/{}", o.url.trim_end_matches('/'), rest.display()),
+                Err(_) => file.to_string(),
+            },
+            None => file.to_string(),
+        }
     }
 }
 

@@ -110,7 +110,7 @@ mod tests {
         let tmp = tempfile::tempdir().unwrap();
         let dir = tmp.path().join("d");
         std::fs::create_dir_all(&dir).unwrap();
-        let task = DriveTask { seq: 0, id: "d".into(), dir: dir.clone(), files: Vec::new(), bytes: 0 };
+        let task = DriveTask::local("d", dir.clone(), Vec::new(), 0);
         let marker = Readiness { marker: Some("DONE".into()), quiet: Duration::ZERO };
         let quiet = Readiness { marker: None, quiet: Duration::from_secs(10) };
         let now = SystemTime::now();

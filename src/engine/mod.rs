@@ -667,6 +667,7 @@ fn run_worker(worker: &mut timely::worker::Worker, shared: &Shared) {
             if record {
                 crate::run::commit::end_reads(&task.dir, &task.files);
             }
+            task.unstage();
             // What the drive's stages freed goes back to the kernel, so that memory stays flat
             // over a fleet (see `memory`).
             crate::run::memory::release_free_memory();
@@ -701,10 +702,12 @@ fn run_worker(worker: &mut timely::worker::Worker, shared: &Shared) {
                     p.taken(t.seq, t.bytes);
                 }
                 in_flight.set(in_flight.get() + 1);
-                if shared.manifest {
+                // A drive in object storage is read from its copies in a spool folder.
+                let t = t.staged().unwrap_or(t);
+                held.borrow_mut().insert(t.seq, t.clone());
+                if shared.manifest && t.origin.is_none() {
                     crate::run::commit::begin_reads(&t.dir, &t.files);
                 }
-                held.borrow_mut().insert(t.seq, t.clone());
                 inp.advance_to(t.seq);
                 inp.send(t);
             }
@@ -822,7 +825,15 @@ fn build_stages<'s>(
     for (si, decl) in pipeline.stages.iter().enumerate() {
         let out = match decl.stage.instantiate(wctx) {
             Instance::Source(src) => {
-                let out = operators::source(drives.clone(), &decl.id, src, source_gates[si].clone(), wctx.stop.clone());
+                let first = !pipeline.stages[..si].iter().any(|d| d.inputs.is_empty());
+                let out = operators::source(
+                    drives.clone(),
+                    &decl.id,
+                    src,
+                    source_gates[si].clone(),
+                    wctx.stop.clone(),
+                    first,
+                );
                 match &progress {
                     Some(p) => count_rows(out, p.clone(), decl.stage.outputs()),
                     None => out,

@@ -70,7 +70,20 @@ impl Msg {
 
 /// Turns a hook's output into messages of drive `seq`, in emission order per kind: issues and
 /// statistics, then batches, then faults (a fault flags the rows of its file emitted before it).
-fn messages(seq: u64, out: Out) -> impl Iterator<Item = Msg> {
+fn messages(ctx: &DriveCtx, mut out: Out) -> impl Iterator<Item = Msg> {
+    let seq = ctx.seq;
+    if ctx.origin.is_some() {
+        // A drive read from object storage: its files are named by their URLs, not their copies.
+        for i in &mut out.issues {
+            i.file = i.file.take().map(|f| ctx.shown(&f));
+        }
+        for f in &mut out.faults {
+            if let Some(file) = &f.file {
+                let file = Some(ctx.shown(file));
+                *f = Arc::new(Issue { file, ..(**f).clone() });
+            }
+        }
+    }
     let issues = out.issues.into_iter().map(move |i| Msg::Issue(seq, Arc::new(i)));
     let stats = out.stats.into_iter().map(|(k, n)| Msg::Stat(k, n));
     let parts = (!out.parts.is_empty()).then(|| Msg::Parts(seq, Arc::new(out.parts)));
@@ -131,6 +144,7 @@ pub fn source<'s>(
     mut src: Box<dyn Source>,
     gates: Vec<Gate>,
     stop: StopFlag,
+    first: bool,
 ) -> StreamVec<'s, u64, Msg> {
     let stage = id.to_string();
     let scope = drives.scope();
@@ -155,18 +169,24 @@ pub fn source<'s>(
                 let mut out = Out::new(&stage);
                 if !cur.started {
                     cur.started = true;
+                    // The first source reports the objects of the drive that could not be read.
+                    for (url, why) in cur.ctx.origin.iter().filter(|_| first).flat_map(|o| &o.failed) {
+                        let mut i = Issue::new(&cur.ctx, Reason::IoError, format!("cannot read: {why}"));
+                        i.file = Some(url.clone());
+                        out.issue(i);
+                    }
                     src.start_drive(&cur.ctx, &mut out);
                 }
                 // Asked to stop: the drive ends here (its sinks abandon it).
                 let stopping = stop.is_set();
                 if !stopping && gates.iter().any(|g| !g.is_open(cur.ctx.seq)) {
-                    output.session(&cur.cap).give_iterator(messages(cur.ctx.seq, out));
+                    output.session(&cur.cap).give_iterator(messages(&cur.ctx, out));
                     // Woken by the gate.
                     return;
                 }
                 let progress = if stopping { Progress::Done } else { src.poll(&cur.ctx, budget, &mut out) };
                 budget = budget.saturating_sub(out.batches.len().max(1));
-                output.session(&cur.cap).give_iterator(messages(cur.ctx.seq, out));
+                output.session(&cur.cap).give_iterator(messages(&cur.ctx, out));
                 if progress == Progress::Done {
                     let done = pending.pop_front().expect("front");
                     output.session(&done.cap).give(Msg::End(done.ctx.seq));
@@ -230,7 +250,7 @@ pub fn operator<'s>(
                         {
                             let mut s = output.session(&cap);
                             s.give(Msg::Start(ctx.clone()));
-                            s.give_iterator(messages(seq, out));
+                            s.give_iterator(messages(ctx, out));
                         }
                         let gate_open = !buffered.iter().any(|b| *b);
                         if gate_open && let Some(g) = &gate {
@@ -253,7 +273,7 @@ pub fn operator<'s>(
                         let d = drives.remove(&seq).expect("present");
                         let mut out = Out::new(&stage);
                         op.on_drive_end(&d.ctx, &mut out);
-                        output.session(&d.cap).give_iterator(messages(seq, out));
+                        output.session(&d.cap).give_iterator(messages(&d.ctx, out));
                         draining.push_back((d.cap, d.ctx));
                     }
                 }
@@ -266,7 +286,7 @@ pub fn operator<'s>(
                 let mut out = Out::new(&stage);
                 let progress = op.drain_drive(ctx, budget, &mut out);
                 budget = budget.saturating_sub(out.batches.len().max(1));
-                output.session(cap).give_iterator(messages(ctx.seq, out));
+                output.session(cap).give_iterator(messages(ctx, out));
                 if progress == Progress::Done {
                     let (cap, ctx) = draining.pop_front().expect("front");
                     output.session(&cap).give(Msg::End(ctx.seq));
@@ -308,7 +328,7 @@ fn deliver(
         Msg::End(_) => d.ended[i] = true,
         Msg::Start(_) | Msg::Issue(..) | Msg::Stat(..) | Msg::Parts(..) | Msg::Ended(..) => {}
     }
-    output.session(&d.cap).give_iterator(messages(d.ctx.seq, out));
+    output.session(&d.cap).give_iterator(messages(&d.ctx, out));
     let all_buffered = buffered.iter().zip(&d.ended).all(|(b, e)| !b || *e);
     if !d.gate_open && all_buffered {
         d.gate_open = true;

@@ -8,7 +8,9 @@ use globset::{Glob, GlobSet, GlobSetBuilder};
 use serde::{Deserialize, Serialize};
 
 use crate::config::{DriveLayout, DrivesSpec};
-use crate::stage::DriveCtx;
+use crate::run::store;
+use crate::stage::{DriveCtx, Origin};
+use std::sync::Arc;
 
 /// A drive to process, as handed to the worker that takes it.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Eq)]
@@ -23,12 +25,63 @@ pub struct DriveTask {
     pub files: Vec<PathBuf>,
     /// Bytes of its files: drives are handed out largest first.
     pub bytes: u64,
+    /// A drive in object storage: its objects (`dir` and `files` are then their URLs, until the
+    /// worker that takes it stages it, see [`DriveTask::staged`]).
+    pub remote: Option<store::RemoteDrive>,
+    /// Set by [`DriveTask::staged`] on the copy its stages read (which keeps `remote`).
+    #[serde(skip)]
+    pub origin: Option<Arc<Origin>>,
 }
 
 impl DriveTask {
+    /// A drive on the local disk.
+    pub fn local(id: impl Into<String>, dir: impl Into<PathBuf>, files: Vec<PathBuf>, bytes: u64) -> Self {
+        Self { seq: 0, id: id.into(), dir: dir.into(), files, bytes, remote: None, origin: None }
+    }
+
     /// The context stages see.
     pub fn ctx(&self) -> DriveCtx {
-        DriveCtx { seq: self.seq, id: self.id.as_str().into(), dir: self.dir.clone(), files: self.files.clone() }
+        DriveCtx {
+            seq: self.seq,
+            id: self.id.as_str().into(),
+            dir: self.dir.clone(),
+            files: self.files.clone(),
+            origin: self.origin.clone(),
+        }
+    }
+
+    /// The name of the drive's spool folder (object storage).
+    fn spool_name(&self) -> String {
+        format!("{}-{}", self.seq, partition_value(&self.id))
+    }
+
+    /// A drive in object storage copied into its spool folder ([`store::stage`]): the task
+    /// its stages read, with its folder (and files) in the spool and its [`Origin`] (the
+    /// drive's URL, to name its files in messages, and the objects that could not be read).
+    /// `None` for a local drive.
+    pub fn staged(&self) -> Option<DriveTask> {
+        let remote = self.remote.as_ref()?;
+        let s = store::stage(&self.spool_name(), remote);
+        tracing::debug!(drive = %self.id, bytes = s.bytes, failed = s.failed.len(), "staged");
+        let files = if self.files.is_empty() {
+            Vec::new()
+        } else {
+            remote.objects.iter().filter(|o| !s.failed.iter().any(|f| f.0 == **o)).map(|o| s.dir.join(&o.rel)).collect()
+        };
+        // In the `files` layout the spool folder stands for the fleet's prefix.
+        let origin = Origin {
+            spool: s.dir.clone(),
+            url: self.dir.display().to_string(),
+            failed: s.failed.into_iter().map(|(o, why)| (o.url, why)).collect(),
+        };
+        Some(DriveTask { dir: s.dir, files, origin: Some(Arc::new(origin)), ..self.clone() })
+    }
+
+    /// Removes the spool folder of a drive in object storage.
+    pub fn unstage(&self) {
+        if self.remote.is_some() {
+            store::unstage(&self.spool_name());
+        }
     }
 }
 
@@ -87,6 +140,7 @@ pub fn globset(globs: &[String]) -> Result<GlobSet, globset::Error> {
 pub fn discover_spec(spec: &DrivesSpec) -> Result<(Vec<DriveTask>, Vec<String>), DiscoverError> {
     let io = |source| DiscoverError::Io { path: spec.path.clone(), source };
     let (mut tasks, warnings) = match spec.layout {
+        _ if store::is_url(&spec.path) => discover_remote(spec).map_err(io)?,
         DriveLayout::Folders => discover(&spec.path, &spec.include, &spec.metadata).map_err(io)?,
         DriveLayout::Files => (discover_files(spec).map_err(io)?, Vec::new()),
     };
@@ -132,9 +186,70 @@ fn discover_files(spec: &DrivesSpec) -> std::io::Result<Vec<DriveTask>> {
         .into_iter()
         .map(|(id, files)| {
             let bytes = files.iter().filter_map(|f| f.metadata().ok()).map(|m| m.len()).sum();
-            DriveTask { seq: 0, id, dir: spec.path.clone(), files, bytes }
+            DriveTask::local(id, spec.path.clone(), files, bytes)
         })
         .collect())
+}
+
+/// The drives of a fleet in object storage, grouped as the local layouts group files: in
+/// `folders`, the objects below each first path component (hidden ones aside); in `files`, the
+/// CAN logs and videos directly under the prefix, by stem.
+fn discover_remote(spec: &DrivesSpec) -> std::io::Result<(Vec<DriveTask>, Vec<String>)> {
+    let fleet = spec.path.display().to_string();
+    let listed = store::list(&fleet).map_err(std::io::Error::other)?;
+    let include = globset(&spec.include).map_err(std::io::Error::other)?;
+    let hidden = |c: &str| c.starts_with('.');
+    let mut groups: std::collections::BTreeMap<String, Vec<store::Object>> = Default::default();
+    match spec.layout {
+        DriveLayout::Folders => {
+            for (mut o, parts) in listed {
+                if parts.len() < 2 || parts.iter().any(|c| hidden(c)) {
+                    continue;
+                }
+                o.rel = parts[1..].join("/");
+                groups.entry(parts[0].clone()).or_default().push(o);
+            }
+        }
+        DriveLayout::Files => {
+            let all: Vec<String> = spec.can.iter().chain(&spec.video).cloned().collect();
+            let globs = globset(&all).map_err(std::io::Error::other)?;
+            for (o, parts) in listed {
+                if parts.len() != 1 || hidden(&parts[0]) || !globs.is_match(&parts[0]) {
+                    continue;
+                }
+                let stem =
+                    Path::new(&parts[0]).file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+                groups.entry(stem).or_default().push(o);
+            }
+        }
+    }
+    let mut warnings = Vec::new();
+    let mut tasks = Vec::new();
+    let root = fleet.trim_end_matches('/');
+    for (name, objects) in groups {
+        let matched = |n: &str| include.is_empty() || include.is_match(n);
+        let files: Vec<PathBuf> = match spec.layout {
+            DriveLayout::Folders if !matched(&name) => continue,
+            DriveLayout::Folders => Vec::new(),
+            DriveLayout::Files if !objects.iter().any(|o| matched(&o.rel)) => continue,
+            DriveLayout::Files => objects.iter().map(|o| PathBuf::from(&o.url)).collect(),
+        };
+        let dir = if files.is_empty() { format!("{root}/{name}") } else { root.to_string() };
+        let mut id = name;
+        if spec.layout == DriveLayout::Folders
+            && let Some(meta) = objects.iter().find(|o| o.rel == spec.metadata)
+        {
+            match store::read_small(&fleet, meta).map(|b| serde_json::from_slice::<DriveMeta>(&b)) {
+                Ok(Ok(m)) => id = m.id.filter(|i| !i.is_empty()).unwrap_or(id),
+                Ok(Err(e)) => warnings.push(format!("{}: bad drive metadata ({e}); using the folder name", meta.url)),
+                Err(e) => warnings.push(format!("{e}; using the folder name")),
+            }
+        }
+        let bytes = objects.iter().map(|o| o.bytes).sum();
+        let remote = Some(store::RemoteDrive { fleet: fleet.clone(), objects });
+        tasks.push(DriveTask { remote, ..DriveTask::local(id, dir, files, bytes) });
+    }
+    Ok((tasks, warnings))
 }
 
 /// Lists the drive folders under `root` in name order.
@@ -177,7 +292,7 @@ pub fn discover(root: &Path, include: &[String], metadata: &str) -> std::io::Res
         let bytes = std::fs::read_dir(&dir)
             .map(|rd| rd.filter_map(|e| e.ok()?.metadata().ok()).filter(|m| m.is_file()).map(|m| m.len()).sum())
             .unwrap_or(0);
-        tasks.push(DriveTask { seq: tasks.len() as u64, id, dir, files: Vec::new(), bytes });
+        tasks.push(DriveTask::local(id, dir, Vec::new(), bytes));
     }
     Ok((tasks, warnings))
 }

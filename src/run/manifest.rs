@@ -188,10 +188,57 @@ pub fn input_files(task: &DriveTask) -> std::io::Result<Vec<(PathBuf, fs::Metada
     Ok(out)
 }
 
+/// The inputs of a drive in object storage, from its listing: each object's URL, size,
+/// modification time and ETag (as `etag:<etag>`, where a local file has its BLAKE3). An object
+/// the run could not read (`task.origin`'s failures) has no hash, so the next run redoes the
+/// drive.
+fn remote_inputs(task: &DriveTask) -> Option<Vec<InputFile>> {
+    let remote = task.remote.as_ref()?;
+    let failed = |url: &str| task.origin.as_ref().is_some_and(|o| o.failed.iter().any(|(u, _)| u == url));
+    Some(
+        remote
+            .objects
+            .iter()
+            .map(|o| InputFile {
+                path: PathBuf::from(&o.url),
+                bytes: o.bytes,
+                mtime_ns: o.modified_ns,
+                blake3: match &o.etag {
+                    Some(e) if !failed(&o.url) => format!("etag:{e}"),
+                    _ => String::new(),
+                },
+            })
+            .collect(),
+    )
+}
+
+/// The folder a drive's entry names: its URL for a drive in object storage.
+fn drive_dir(task: &DriveTask) -> PathBuf {
+    match &task.origin {
+        Some(o) => PathBuf::from(&o.url),
+        None => task.dir.clone(),
+    }
+}
+
+/// Whether an input file (or a drive folder) recorded in the manifest is still there: for an
+/// object, whether the fleet's last listing had it.
+fn still_there(path: &Path) -> bool {
+    if crate::run::store::is_url(path) {
+        let url = path.display().to_string();
+        crate::run::store::was_listed(&url) || crate::run::store::was_listed(&format!("{url}/"))
+    } else {
+        path.exists()
+    }
+}
+
 /// Compares a drive's files with its entry: `Some(inputs)` (modification times refreshed)
 /// when the content is the same, `None` when a file was added, removed or changed. Size and
 /// modification time are the fast path; a file whose time changed but not its size is hashed.
 pub fn same_inputs(entry: &Entry, task: &DriveTask) -> std::io::Result<Option<Vec<InputFile>>> {
+    if let Some(now) = remote_inputs(task) {
+        let same = now == entry.inputs && now.iter().all(|f| !f.blake3.is_empty());
+        return Ok(same.then_some(now));
+    }
     let now = input_files(task)?;
     if now.len() != entry.inputs.len() {
         return Ok(None);
@@ -258,14 +305,17 @@ pub fn remove(out: &Path, drive: &str) -> std::io::Result<()> {
 /// An entry saying the drive was handed out (written before it is): its inputs as listed, not
 /// hashed, and the partitions it had.
 pub fn started(task: &DriveTask, old: Option<&Entry>, config: &str) -> Entry {
-    let inputs = input_files(task)
-        .unwrap_or_default()
-        .into_iter()
-        .map(|(path, m)| InputFile { bytes: m.len(), mtime_ns: mtime_ns(&m), blake3: String::new(), path })
-        .collect();
+    let inputs = match remote_inputs(task) {
+        Some(remote) => remote.into_iter().map(|f| InputFile { blake3: String::new(), ..f }).collect(),
+        None => input_files(task)
+            .unwrap_or_default()
+            .into_iter()
+            .map(|(path, m)| InputFile { bytes: m.len(), mtime_ns: mtime_ns(&m), blake3: String::new(), path })
+            .collect(),
+    };
     Entry {
         drive: task.id.clone(),
-        dir: task.dir.clone(),
+        dir: drive_dir(task),
         state: State::Started,
         config: config.into(),
         inputs,
@@ -284,6 +334,10 @@ pub fn started(task: &DriveTask, old: Option<&Entry>, config: &str) -> Entry {
 /// one that changed since is recorded as it was then, with no hash, so the next run redoes
 /// the drive.
 pub fn inputs_as_read(out: &Path, task: &DriveTask) -> std::io::Result<Vec<InputFile>> {
+    if let Some(remote) = remote_inputs(task) {
+        // Read at the listed ETags (`If-Match`): what was read is what was listed.
+        return Ok(remote);
+    }
     let started: Option<Entry> = fs::read(entry_path(out, &task.id))
         .ok()
         .and_then(|b| serde_json::from_slice::<Entry>(&b).ok())
@@ -319,7 +373,7 @@ pub fn committed(
     let tables = partitions(out, &task.id);
     Ok(Entry {
         drive: task.id.clone(),
-        dir: task.dir.clone(),
+        dir: drive_dir(task),
         state: State::Committed,
         config: config.into(),
         inputs: inputs_as_read(out, task)?,
@@ -452,7 +506,8 @@ pub fn decide(
     // Entries of drives not found: gone if none of their files exists any more (a drive left
     // out by `include` is kept).
     for (_, e) in entries {
-        let gone = if e.inputs.is_empty() { !e.dir.exists() } else { !e.inputs.iter().any(|f| f.path.exists()) };
+        let gone =
+            if e.inputs.is_empty() { !still_there(&e.dir) } else { !e.inputs.iter().any(|f| still_there(&f.path)) };
         if gone {
             d.gone.push(e);
         }
@@ -516,7 +571,7 @@ mod tests {
     use super::*;
 
     fn task(dir: &Path, id: &str) -> DriveTask {
-        DriveTask { seq: 0, id: id.into(), dir: dir.join(id), files: Vec::new(), bytes: 0 }
+        DriveTask::local(id, dir.join(id), Vec::new(), 0)
     }
 
     fn drive(root: &Path, id: &str, files: &[(&str, &str)]) -> DriveTask {
@@ -591,7 +646,7 @@ mod tests {
             fs::create_dir_all(out.join(p)).unwrap();
             fs::write(out.join(p).join("part-0.parquet"), "x").unwrap();
         }
-        let t = DriveTask { seq: 0, id: "d 1".into(), dir: out.into(), files: Vec::new(), bytes: 0 };
+        let t = DriveTask::local("d 1", out, Vec::new(), 0);
         write(out, &started(&t, None, "c")).unwrap();
         let found: Vec<String> = partitions(out, "d 1").into_iter().map(|p| p.path).collect();
         assert_eq!(found, vec!["_staging/lerobot/drive=d%201", "clips/split=train/drive=d%201", "frames/drive=d%201"]);

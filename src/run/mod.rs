@@ -15,4 +15,5 @@ pub mod manifest;
 pub mod memory;
 pub mod progress;
 pub mod spill;
+pub mod store;
 pub mod worker;

@@ -13,6 +13,7 @@ mod incremental;
 mod infer;
 mod reference;
 mod run;
+mod store;
 mod synth;
 mod train;
 mod ux;

@@ -1,0 +1,231 @@
+//! Fleets in object storage: generated drives uploaded to a local S3 server (moto's standalone
+//! server behind a proxy that counts bytes and injects faults, `tests/py/s3_server.py`), read
+//! from it by `drives.path: s3://...`, against the same drives read from a local folder.
+
+use std::io::{BufRead, BufReader, Write};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+
+use crate::common::{dashflow, ok, required, root, summary, tree, write_pipeline};
+
+/// The local S3 server, stopped when dropped.
+struct S3 {
+    child: Child,
+    port: u16,
+}
+
+impl S3 {
+    /// Starts the server with `faults` (JSON, see `s3_server.py`); `None` (or a failure under
+    /// CI) without moto.
+    fn start(dir: &Path, faults: &str) -> Option<S3> {
+        let has_moto =
+            Command::new("python3").args(["-c", "import moto.server, boto3"]).status().is_ok_and(|s| s.success());
+        if !required(has_moto, "Python moto[server] (scripts/setup.sh installs it)") {
+            return None;
+        }
+        let faults_file = dir.join("faults.json");
+        std::fs::write(&faults_file, faults).unwrap();
+        let mut child = Command::new("python3")
+            .arg(root().join("tests/py/s3_server.py"))
+            .arg("--faults")
+            .arg(&faults_file)
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .spawn()
+            .expect("python3");
+        let mut line = String::new();
+        BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
+        let port =
+            line.trim().strip_prefix("ready ").unwrap_or_else(|| panic!("s3_server.py said {line:?}")).parse().unwrap();
+        Some(S3 { child, port })
+    }
+
+    /// The environment a run against this server needs, as the AWS tools read it.
+    fn env<'c>(&self, cmd: &'c mut Command) -> &'c mut Command {
+        cmd.env("AWS_ENDPOINT_URL", format!("http://127.0.0.1:{}", self.port))
+            .env("AWS_ACCESS_KEY_ID", "test")
+            .env("AWS_SECRET_ACCESS_KEY", "test")
+            .env("AWS_DEFAULT_REGION", "us-east-1")
+    }
+
+    /// Uploads every file under `dir` to `s3://bucket/prefix/...` (boto3; multipart above
+    /// 8 MiB), making the bucket.
+    fn upload(&self, dir: &Path, bucket: &str, prefix: &str) {
+        let script = r#"
+import boto3, os, sys
+from boto3.s3.transfer import TransferConfig
+endpoint, bucket, prefix, root = sys.argv[1:5]
+s3 = boto3.client("s3", endpoint_url=endpoint, aws_access_key_id="test", aws_secret_access_key="test", region_name="us-east-1")
+s3.create_bucket(Bucket=bucket)
+config = TransferConfig(multipart_threshold=8 << 20, multipart_chunksize=8 << 20)
+for d, _, files in os.walk(root):
+    for f in files:
+        p = os.path.join(d, f)
+        s3.upload_file(p, bucket, prefix + "/" + os.path.relpath(p, root), Config=config)
+"#;
+        let endpoint = format!("http://127.0.0.1:{}", self.port);
+        ok(Command::new("python3").args(["-c", script, &endpoint, bucket, prefix]).arg(dir));
+    }
+
+    /// A request to the proxy itself; the body of its answer.
+    fn ask(&self, method: &str, path: &str, body: &str) -> String {
+        let mut s = std::net::TcpStream::connect(("127.0.0.1", self.port)).unwrap();
+        let head = format!(
+            "{method} {path} HTTP/1.1\r\nHost: x\r\nConnection: close\r\nContent-Length: {}\r\n\r\n",
+            body.len()
+        );
+        s.write_all((head + body).as_bytes()).unwrap();
+        let mut text = String::new();
+        std::io::Read::read_to_string(&mut s, &mut text).unwrap();
+        text.split_once("\r\n\r\n").map(|(_, b)| b.to_string()).unwrap_or_default()
+    }
+
+    /// What the proxy served: per object key (`/bucket/key`), GETs and bytes.
+    fn served(&self) -> serde_json::Value {
+        serde_json::from_str(&self.ask("GET", "/__stats", "")).unwrap()
+    }
+
+    /// Replaces the faults the proxy injects.
+    fn faults(&self, faults: &str) {
+        self.ask("PUT", "/__faults", faults);
+    }
+}
+
+impl Drop for S3 {
+    fn drop(&mut self) {
+        drop(self.child.stdin.take());
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// Generated drives with video (an MP4 each, its index at the end of the file) and CAN logs.
+fn fleet(dir: &Path) -> PathBuf {
+    let fleet = dir.join("fleet");
+    ok(dashflow()
+        .arg("synth")
+        .arg(&fleet)
+        .args(["--drives", "3", "--minutes", "0.5", "--seed", "31"])
+        .args(["--width", "320", "--height", "180"]));
+    fleet
+}
+
+/// The shipped `synth_drives` pipeline over `drives`, into `out`.
+fn pipeline(dir: &Path, name: &str, drives: &str, dbc: &Path, out: &Path) -> PathBuf {
+    let text = std::fs::read_to_string(root().join("pipelines/synth_drives.yaml"))
+        .unwrap()
+        .replace("${DASHFLOW_SYNTH:-../out/synth}/dashflow_synth.dbc", &dbc.display().to_string())
+        .replace("${DASHFLOW_SYNTH:-../out/synth}", drives)
+        .replace("${DASHFLOW_OUT:-../out/synth_dataset}", &out.display().to_string());
+    write_pipeline(dir, name, &text)
+}
+
+#[test]
+fn a_fleet_in_object_storage_gives_what_the_same_fleet_on_disk_gives() {
+    let tmp = tempfile::tempdir().unwrap();
+    let Some(s3) = S3::start(tmp.path(), "[]") else { return };
+    let fleet = fleet(tmp.path());
+    s3.upload(&fleet, "fleet", "drives");
+    let dbc = fleet.join("dashflow_synth.dbc");
+    let (local_out, s3_out) = (tmp.path().join("local"), tmp.path().join("s3"));
+    let local = pipeline(tmp.path(), "local.yaml", &fleet.display().to_string(), &dbc, &local_out);
+    let remote = pipeline(tmp.path(), "s3.yaml", "s3://fleet/drives/", &dbc, &s3_out);
+    ok(dashflow().arg("run").arg(&local));
+    let text = ok(s3.env(dashflow().arg("run").arg(&remote)));
+    assert!(text.contains("drives:      3 found: 3 run"), "{text}");
+    // Row for row, byte for byte.
+    let (a, b) = (tree(&local_out), tree(&s3_out));
+    assert_eq!(a.iter().map(|f| &f.0).collect::<Vec<_>>(), b.iter().map(|f| &f.0).collect::<Vec<_>>());
+    for ((path, x), (_, y)) in a.iter().zip(&b) {
+        assert!(x == y, "{} differs", path.display());
+    }
+    assert!(a.iter().any(|(p, _)| p.starts_with("video_frames")), "{:?}", a.iter().map(|f| &f.0).collect::<Vec<_>>());
+    // Every byte of each MP4 (its index at the end) was read once: the drive is copied whole.
+    let served = s3.served();
+    for entry in std::fs::read_dir(&fleet).unwrap() {
+        let d = entry.unwrap().path();
+        for f in std::fs::read_dir(&d).into_iter().flatten() {
+            let f = f.unwrap().path();
+            if f.extension().is_some_and(|e| e == "mp4") {
+                let key = format!(
+                    "/fleet/drives/{}/{}",
+                    d.file_name().unwrap().to_string_lossy(),
+                    f.file_name().unwrap().to_string_lossy()
+                );
+                let size = f.metadata().unwrap().len();
+                eprintln!("{key}: {} of {size} bytes read", served[&key]["bytes"]);
+                assert_eq!(served[&key]["bytes"].as_u64(), Some(size), "{key}: {served}");
+            }
+        }
+    }
+    // A rerun compares the objects' ETags and sizes, and reads nothing.
+    let text = ok(s3.env(dashflow().arg("run").arg(&remote)));
+    assert!(text.contains("0 run, 3 unchanged (skipped)"), "{text}");
+    let objects = |v: serde_json::Value| -> Vec<(String, serde_json::Value)> {
+        v.as_object()
+            .unwrap()
+            .iter()
+            .filter(|(k, _)| k.starts_with("/fleet/drives/"))
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .collect()
+    };
+    assert_eq!(objects(s3.served()), objects(served), "the rerun only listed the fleet, and read no object");
+    let s = summary(&s3_out);
+    assert_eq!(s["incremental"]["skipped"], 3, "{s:#}");
+}
+
+#[test]
+fn objects_that_fail_are_retried_and_one_that_fails_every_try_is_named_for_its_drive_alone() {
+    let tmp = tempfile::tempdir().unwrap();
+    // drive_000's log is throttled twice, drive_001's video breaks off once in the middle, and
+    // drive_002's log answers 500 more times than the client retries.
+    let faults = r#"[
+        {"key": "drive_000/can", "kind": "throttle", "times": 2},
+        {"key": "drive_001/front", "kind": "reset", "times": 1},
+        {"key": "drive_002/can", "kind": "error", "times": -1}
+    ]"#;
+    let Some(s3) = S3::start(tmp.path(), faults) else { return };
+    let fleet = fleet(tmp.path());
+    s3.upload(&fleet, "fleet", "drives");
+    let dbc = fleet.join("dashflow_synth.dbc");
+    let (local_out, s3_out) = (tmp.path().join("local"), tmp.path().join("s3"));
+    let local = pipeline(tmp.path(), "local.yaml", &fleet.display().to_string(), &dbc, &local_out);
+    let remote = pipeline(tmp.path(), "s3.yaml", "s3://fleet/drives/", &dbc, &s3_out);
+    ok(dashflow().arg("run").arg(&local));
+    let text = ok(s3.env(dashflow().arg("run").arg(&remote)));
+    let served = s3.served();
+    let faults = |key: &str| {
+        let (k, v) =
+            served.as_object().unwrap().iter().find(|(k, _)| k.contains(key)).unwrap_or_else(|| panic!("{served}"));
+        eprintln!("{k}: {v}");
+        v["faults"].as_u64().unwrap_or(0)
+    };
+    assert_eq!(faults("drive_000/can"), 2, "throttled twice, then read");
+    assert_eq!(faults("drive_001/front"), 1, "broken off once, then resumed");
+    assert_eq!(faults("drive_002/can"), 1 + dashflow::run::store::RETRIES as u64, "tried, then retried each time");
+    let s = summary(&s3_out);
+    // The object that failed every try is named, in its drive's quarantine.
+    let issues = s["issues"].as_array().unwrap();
+    let failed: Vec<&serde_json::Value> = issues.iter().filter(|i| i["reason"] == "io_error").collect();
+    assert_eq!(failed.len(), 1, "{text}");
+    assert_eq!(failed[0]["drive"], "drive_002");
+    let file = failed[0]["file"].as_str().unwrap();
+    assert!(file.starts_with("s3://fleet/drives/drive_002/can."), "{file}");
+    // The rest of the fleet is what the local run wrote.
+    let of = |t: &[(PathBuf, Vec<u8>)], drive: &str| -> Vec<(PathBuf, Vec<u8>)> {
+        t.iter().filter(|(p, _)| !p.starts_with("quarantine") && p.to_string_lossy().contains(drive)).cloned().collect()
+    };
+    let (a, b) = (tree(&local_out), tree(&s3_out));
+    for drive in ["drive_000", "drive_001"] {
+        assert!(!of(&a, drive).is_empty() && of(&a, drive) == of(&b, drive), "{drive}: {text}");
+    }
+    // drive_002 kept its video, and has no kinematics.
+    assert!(of(&b, "drive_002").iter().any(|(p, _)| p.starts_with("video_frames")), "{text}");
+    assert!(!of(&b, "drive_002").iter().any(|(p, _)| p.starts_with("kinematics")), "{text}");
+    // The server answers again: a rerun redoes that drive alone, and it equals the local run.
+    s3.faults("[]");
+    let text = ok(s3.env(dashflow().arg("run").arg(&remote)));
+    assert!(text.contains("1 run (1 inputs changed), 2 unchanged (skipped)"), "{text}");
+    let b = tree(&s3_out);
+    assert!(of(&a, "drive_002") == of(&b, "drive_002"), "{text}");
+}

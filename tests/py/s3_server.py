@@ -1,0 +1,131 @@
+"""A local S3 server for the tests: moto's standalone server on a loopback port, behind a small
+proxy that counts the bytes it serves per object and injects faults on request.
+
+usage: s3_server.py [--faults FAULTS.json]
+
+Prints `ready <port>` (the proxy's port: the endpoint to use) and serves until its standard
+input closes. FAULTS.json is a list of {"key": substring of an object key, "kind": "throttle" |
+"error" | "reset", "times": n (-1: always)}: a GET of a matching key answers 503 SlowDown,
+answers 500 InternalError, or breaks the connection after half of the body, the first n times.
+`GET /__stats` answers {key: {"gets": n, "bytes": n, "faults": n}} of what the proxy served (a
+broken answer counts half its bytes) and the faults it injected; `PUT /__faults`
+with such a list replaces the faults.
+"""
+
+import http.client
+import http.server
+import json
+import socket
+import sys
+import threading
+
+import logging
+
+from moto.server import ThreadedMotoServer
+
+logging.getLogger("werkzeug").setLevel(logging.ERROR)
+
+
+def free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def main():
+    faults = []
+    if "--faults" in sys.argv:
+        with open(sys.argv[sys.argv.index("--faults") + 1]) as f:
+            faults = json.load(f)
+    moto_port = free_port()
+    moto = ThreadedMotoServer(ip_address="127.0.0.1", port=moto_port, verbose=False)
+    moto.start()
+    lock = threading.Lock()
+    stats = {}
+
+    def fault_for(key):
+        with lock:
+            for f in faults:
+                if f["key"] in key and f["times"] != 0:
+                    if f["times"] > 0:
+                        f["times"] -= 1
+                    return f["kind"]
+        return None
+
+    class Proxy(http.server.BaseHTTPRequestHandler):
+        protocol_version = "HTTP/1.1"
+
+        def log_message(self, *args):
+            pass
+
+        def forward(self):
+            if self.path == "/__stats":
+                body = json.dumps(stats).encode()
+                self.send_response(200)
+                self.send_header("Content-Length", str(len(body)))
+                self.end_headers()
+                self.wfile.write(body)
+                return
+            if self.path == "/__faults":
+                new = json.loads(self.rfile.read(int(self.headers.get("Content-Length") or 0)) or b"[]")
+                with lock:
+                    faults[:] = new
+                self.send_response(200)
+                self.send_header("Content-Length", "0")
+                self.end_headers()
+                return
+            key = self.path.split("?")[0]
+            kind = fault_for(key) if self.command == "GET" and "?" not in self.path.split("/")[-1] else None
+            if kind:
+                with lock:
+                    f = stats.setdefault(key, {"gets": 0, "bytes": 0})
+                    f["faults"] = f.get("faults", 0) + 1
+            if kind in ("throttle", "error"):
+                code, name = (503, "SlowDown") if kind == "throttle" else (500, "InternalError")
+                body = f"<?xml version='1.0'?><Error><Code>{name}</Code><Message>injected</Message></Error>".encode()
+                self.send_response(code)
+                self.send_header("Content-Type", "application/xml")
+                self.send_header("Content-Length", str(len(body)))
+                self.end_headers()
+                self.wfile.write(body)
+                return
+            length = int(self.headers.get("Content-Length") or 0)
+            data = self.rfile.read(length) if length else None
+            conn = http.client.HTTPConnection("127.0.0.1", moto_port, timeout=60)
+            headers = {k: v for k, v in self.headers.items() if k.lower() not in ("connection",)}
+            conn.request(self.command, self.path, body=data, headers=headers)
+            r = conn.getresponse()
+            payload = r.read()
+            self.send_response(r.status)
+            for k, v in r.getheaders():
+                if k.lower() not in ("connection", "transfer-encoding", "content-length"):
+                    self.send_header(k, v)
+            self.send_header("Content-Length", str(len(payload)))
+            self.end_headers()
+            if self.command == "GET" and r.status in (200, 206):
+                with lock:
+                    s = stats.setdefault(key, {"gets": 0, "bytes": 0})
+                    s["gets"] += 1
+                    s["bytes"] += len(payload) if kind != "reset" else len(payload) // 2
+            if kind == "reset":
+                self.wfile.write(payload[: len(payload) // 2])
+                self.wfile.flush()
+                self.connection.shutdown(socket.SHUT_RDWR)
+                self.close_connection = True
+                return
+            if self.command != "HEAD":
+                self.wfile.write(payload)
+            conn.close()
+
+        do_GET = do_PUT = do_POST = do_DELETE = do_HEAD = forward
+
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Proxy)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    print(f"ready {server.server_address[1]}", flush=True)
+    sys.stdin.read()
+    server.shutdown()
+    moto.stop()
+
+
+if __name__ == "__main__":
+    main()
