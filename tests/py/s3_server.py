@@ -3,7 +3,8 @@ proxy that counts the bytes it serves per object and injects faults on request.
 
 usage: s3_server.py [--faults FAULTS.json]
 
-Prints `ready <port>` (the proxy's port: the endpoint to use) and serves until its standard
+Prints `ready <port> <moto port>` (the proxy's port: the endpoint to use; moto's own, for
+benchmarks without the proxy) and serves until its standard
 input closes. FAULTS.json is a list of {"key": substring of an object key, "kind": "throttle" |
 "error" | "reset", "times": n (-1: always)}: a GET of a matching key answers 503 SlowDown,
 answers 500 InternalError, or breaks the connection after half of the body, the first n times.
@@ -121,7 +122,7 @@ def main():
 
     server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Proxy)
     threading.Thread(target=server.serve_forever, daemon=True).start()
-    print(f"ready {server.server_address[1]}", flush=True)
+    print(f"ready {server.server_address[1]} {moto_port}", flush=True)
     sys.stdin.read()
     server.shutdown()
     moto.stop()
