@@ -3,13 +3,15 @@
 # crates' sources already downloaded), `cargo build --release --locked --timings`, then its wall
 # time, the sum of the units' times and the biggest units from cargo's timing report.
 #
-# usage: scripts/bench/release_build.sh [REV]   (default: the working tree)
+# usage: scripts/bench/release_build.sh [REV] [TARGET]   (default: the working tree, a temporary
+#        target folder; a TARGET given is kept, for later incremental builds)
 #
 # Run it with nothing else on the machine: the units share its cores.
 set -euo pipefail
 root="$(cd "$(dirname "$0")/../.." && pwd)"
 rev="${1:-}"
 work="$(mktemp -d "${TMPDIR:-/tmp}/release_build.XXXXXX")"
+target="${2:-$work/target}"
 src="$root"
 if [ -n "$rev" ]; then
   src="$work/src"
@@ -20,11 +22,11 @@ else
 fi
 cd "$src"
 start=$(date +%s)
-CARGO_TARGET_DIR="$work/target" cargo build --release --locked --timings >"$work/build.log" 2>&1 || { tail -20 "$work/build.log"; exit 1; }
+CARGO_TARGET_DIR="$target" cargo build --release --locked --timings >"$work/build.log" 2>&1 || { tail -20 "$work/build.log"; exit 1; }
 end=$(date +%s)
 echo "revision ${rev:-working tree} ($(git -C "$src" rev-parse --short HEAD)$([ -z "$rev" ] && ! git -C "$src" diff --quiet && echo ', modified')): $(nproc) cores, wall $((end - start)) s"
 grep -E "Finished" "$work/build.log"
-python3 - "$work/target/cargo-timings/cargo-timing.html" <<'PY'
+python3 - "$target/cargo-timings/cargo-timing.html" <<'PY'
 import json, re, sys
 html = open(sys.argv[1]).read()
 units = json.loads(re.search(r"const UNIT_DATA = (\[.*?\]);\n", html, re.S).group(1))

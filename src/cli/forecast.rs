@@ -87,7 +87,10 @@ pub struct Forecast {
 /// Plans the run of `file` on `workers` workers; with `sample`, runs its smallest drive.
 pub fn forecast(file: &Path, workers: usize, sample: bool) -> Result<Forecast, String> {
     let p = crate::plan::load(file).map_err(|d| d.to_string())?;
-    let (tasks, warnings) = crate::run::drive::discover_spec(&p.drives).map_err(|e| e.to_string())?;
+    let (tasks, mut warnings) = crate::run::drive::discover_spec(&p.drives).map_err(|e| e.to_string())?;
+    if crate::run::store::is_url(&p.drives.path) {
+        warnings.push("drives in object storage are listed, not inspected: their seconds, frames and clips are unknown until a run".into());
+    }
     let globs: Vec<String> = p.drives.video.iter().chain(&p.drives.can).cloned().collect();
     let set = crate::run::drive::globset(&globs).map_err(|e| e.to_string())?;
     let opts = inspect::Options { metadata_file: p.drives.metadata.clone(), ..Default::default() };

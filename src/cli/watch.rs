@@ -69,6 +69,11 @@ pub fn watch(
     opts: &WatchOptions,
     mut each: impl FnMut(&Summary),
 ) -> Result<usize, engine::EngineError> {
+    if crate::run::store::is_url(&pipeline.drives.path) {
+        // Readiness is judged from the files on disk (a quiet period, a marker file).
+        let source = std::io::Error::other("`dashflow watch` watches a local folder; run `dashflow run` for a fleet in object storage");
+        return Err(crate::run::drive::DiscoverError::Io { path: pipeline.drives.path.clone(), source }.into());
+    }
     let mut runs = 0;
     let readiness = opts.readiness.clone();
     let filter = DriveFilter(Arc::new(move |t: &DriveTask| readiness.ready(t, SystemTime::now())));
