@@ -71,7 +71,9 @@ pub fn watch(
 ) -> Result<usize, engine::EngineError> {
     if crate::run::store::is_url(&pipeline.drives.path) {
         // Readiness is judged from the files on disk (a quiet period, a marker file).
-        let source = std::io::Error::other("`dashflow watch` watches a local folder; run `dashflow run` for a fleet in object storage");
+        let source = std::io::Error::other(
+            "`dashflow watch` watches a local folder; run `dashflow run` for a fleet in object storage",
+        );
         return Err(crate::run::drive::DiscoverError::Io { path: pipeline.drives.path.clone(), source }.into());
     }
     let mut runs = 0;

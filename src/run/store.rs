@@ -4,7 +4,7 @@
 //! `AWS_SECRET_ACCESS_KEY`, `AWS_DEFAULT_REGION`, `AWS_ENDPOINT_URL`, ...), never from the
 //! pipeline file.
 //!
-//! - [`list`] lists the fleet's prefix (every page of it) and [`discover`] groups the objects
+//! - [`list`] lists the fleet's prefix (every page of it) and `run::drive` groups the objects
 //!   into drives as the local layouts do: one folder per drive, or one drive per stem.
 //! - A drive handed to a worker is staged ([`stage`]): its objects are copied into a spool
 //!   folder of this process, each read at the version the listing saw (`If-Match` its ETag),

@@ -35,8 +35,8 @@ impl S3 {
             .expect("python3");
         let mut line = String::new();
         BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
-        let port =
-            line.trim().strip_prefix("ready ").unwrap_or_else(|| panic!("s3_server.py said {line:?}")).parse().unwrap();
+        let port = line.split_whitespace().nth(1).unwrap_or_else(|| panic!("s3_server.py said {line:?}"));
+        let port = port.parse().unwrap();
         Some(S3 { child, port })
     }
 
