@@ -265,6 +265,13 @@ pub struct CountKey {
     pub part: Vec<String>,
 }
 
+impl CountKey {
+    /// Whether this is a count of `counter`.
+    pub fn is(&self, counter: &Counter) -> bool {
+        self.counter == counter.name
+    }
+}
+
 /// A statistic of the run summary. Tables and stage counters are kinds of their own, so a table
 /// named like a counter (`videos`, `frames`) cannot add into it.
 #[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord, Hash, serde::Serialize, serde::Deserialize)]
@@ -310,11 +317,7 @@ impl<'a> StageCounts<'a> {
     /// included), in part order.
     pub fn parts(&self, counter: &'a Counter) -> impl Iterator<Item = (&'a [String], i64)> + 'a {
         let stage = self.stage;
-        self.all
-            .0
-            .iter()
-            .filter(move |(k, _)| k.stage == stage && k.counter == counter.name)
-            .map(|(k, n)| (k.part.as_slice(), *n))
+        self.all.0.iter().filter(move |(k, _)| k.stage == stage && k.is(counter)).map(|(k, n)| (k.part.as_slice(), *n))
     }
 
     /// The stage's counts of `counter` with a part of one name (`[drive]`, `[event type]`).
@@ -724,16 +727,12 @@ pub mod harness {
 
     /// The sum of a counter over its parts.
     pub fn stat(out: &Out, counter: &Counter) -> i64 {
-        out.stats
-            .iter()
-            .filter(|(k, _)| matches!(k, StatKey::Count(c) if c.counter == counter.name))
-            .map(|(_, v)| v)
-            .sum()
+        out.stats.iter().filter(|(k, _)| matches!(k, StatKey::Count(c) if c.is(counter))).map(|(_, v)| v).sum()
     }
 
     /// The sum of one part of a counter.
     pub fn stat_in(out: &Out, counter: &Counter, part: &[&str]) -> i64 {
-        let is = |c: &CountKey| c.counter == counter.name && c.part.iter().map(String::as_str).eq(part.iter().copied());
+        let is = |c: &CountKey| c.is(counter) && c.part.iter().map(String::as_str).eq(part.iter().copied());
         out.stats.iter().filter(|(k, _)| matches!(k, StatKey::Count(c) if is(c))).map(|(_, v)| v).sum()
     }
 

@@ -475,7 +475,7 @@ fn undeclared_counts(pipeline: &Pipeline, counts: &Counts) -> Vec<String> {
     let mut out: Vec<String> = Vec::new();
     for k in counts.0.keys() {
         let kind = pipeline.stages.iter().find(|d| d.id == k.stage).map(|d| d.kind);
-        if kind.is_some_and(|kind| kind.counters.iter().any(|c| c.name == k.counter)) {
+        if kind.is_some_and(|kind| kind.counters.iter().any(|c| k.is(c))) {
             continue;
         }
         let w = format!("stage `{}` counted `{}`, which its kind does not declare", k.stage, k.counter);

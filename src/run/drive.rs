@@ -214,7 +214,9 @@ fn discover_remote(spec: &DrivesSpec) -> std::io::Result<(Vec<DriveTask>, Vec<St
             let all: Vec<String> = spec.can.iter().chain(&spec.video).cloned().collect();
             let globs = globset(&all).map_err(std::io::Error::other)?;
             for (o, parts) in listed {
-                if parts.len() != 1 || hidden(&parts[0]) || !globs.is_match(&parts[0]) {
+                // As on disk: every file named by the globs, and by `include` if it has any.
+                let named = |n: &str| globs.is_match(n) && (include.is_empty() || include.is_match(n));
+                if parts.len() != 1 || hidden(&parts[0]) || !named(&parts[0]) {
                     continue;
                 }
                 let stem =
@@ -227,14 +229,11 @@ fn discover_remote(spec: &DrivesSpec) -> std::io::Result<(Vec<DriveTask>, Vec<St
     let mut tasks = Vec::new();
     let root = fleet.trim_end_matches('/');
     for (name, objects) in groups {
-        let matched = |n: &str| include.is_empty() || include.is_match(n);
-        let files: Vec<PathBuf> = match spec.layout {
-            DriveLayout::Folders if !matched(&name) => continue,
-            DriveLayout::Folders => Vec::new(),
-            DriveLayout::Files if !objects.iter().any(|o| matched(&o.rel)) => continue,
-            DriveLayout::Files => objects.iter().map(|o| PathBuf::from(&o.url)).collect(),
+        let (dir, files): (String, Vec<PathBuf>) = match spec.layout {
+            DriveLayout::Folders if !include.is_empty() && !include.is_match(&name) => continue,
+            DriveLayout::Folders => (format!("{root}/{name}"), Vec::new()),
+            DriveLayout::Files => (root.to_string(), objects.iter().map(|o| PathBuf::from(&o.url)).collect()),
         };
-        let dir = if files.is_empty() { format!("{root}/{name}") } else { root.to_string() };
         let mut id = name;
         if spec.layout == DriveLayout::Folders
             && let Some(meta) = objects.iter().find(|o| o.rel == spec.metadata)

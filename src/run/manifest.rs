@@ -224,8 +224,7 @@ fn drive_dir(task: &DriveTask) -> PathBuf {
 /// object, whether the fleet's last listing had it.
 fn still_there(path: &Path) -> bool {
     if crate::run::store::is_url(path) {
-        let url = path.display().to_string();
-        crate::run::store::was_listed(&url) || crate::run::store::was_listed(&format!("{url}/"))
+        crate::run::store::was_listed(&path.display().to_string())
     } else {
         path.exists()
     }

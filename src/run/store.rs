@@ -149,12 +149,6 @@ fn build(url: &url::Url) -> Result<Arc<dyn ObjectStore>, object_store::Error> {
     })
 }
 
-/// The URL of `key` in the fleet `fleet` (whose prefix is `prefix`).
-fn url_of(fleet: &str, prefix: &Key, key: &Key) -> String {
-    let rest = key.as_ref().strip_prefix(prefix.as_ref()).unwrap_or(key.as_ref()).trim_start_matches('/');
-    format!("{}/{rest}", fleet.trim_end_matches('/'))
-}
-
 /// Every object under the fleet's prefix (all pages of the listing), in key order; also
 /// remembered for [`was_listed`].
 pub fn list(fleet: &str) -> Result<Vec<(Object, Vec<String>)>, StoreError> {
@@ -170,10 +164,11 @@ pub fn list(fleet: &str) -> Result<Vec<(Object, Vec<String>)>, StoreError> {
                 .prefix_match(&prefix)
                 .map(|p| p.map(|c| c.as_ref().to_string()).collect())
                 .unwrap_or_default();
+            let rel = parts.join("/");
             let object = Object {
-                url: url_of(fleet, &prefix, &m.location),
+                url: format!("{}/{rel}", fleet.trim_end_matches('/')),
                 key: m.location.to_string(),
-                rel: parts.join("/"),
+                rel,
                 bytes: m.size,
                 etag: m.e_tag,
                 modified_ns: m.last_modified.timestamp_nanos_opt().unwrap_or(0),
@@ -265,7 +260,7 @@ async fn copy(store: Arc<dyn ObjectStore>, o: &Object, dest: PathBuf) -> Result<
     let mut file = tokio::fs::File::create(&dest).await.map_err(spool)?;
     let key = Key::from(o.key.as_str());
     let (mut n, mut breaks) = (0u64, 0usize);
-    while n < o.bytes || (n == 0 && breaks == 0) {
+    loop {
         let range = (n > 0).then_some(object_store::GetRange::Offset(n));
         let opts = GetOptions { if_match: o.etag.clone(), range, ..Default::default() };
         let mut stream = store.get_opts(&key, opts).await.map_err(|e| e.to_string())?.into_stream();
@@ -280,7 +275,7 @@ async fn copy(store: Arc<dyn ObjectStore>, o: &Object, dest: PathBuf) -> Result<
             }
         };
         match broke {
-            None if n == o.bytes => break,
+            _ if n == o.bytes => break,
             None => {
                 return Err(format!("{n} bytes read of {} (the object changed, or its answer ended early)", o.bytes));
             }

@@ -120,17 +120,33 @@ fn pipeline(dir: &Path, name: &str, drives: &str, dbc: &Path, out: &Path) -> Pat
     write_pipeline(dir, name, &text)
 }
 
+/// A server with `faults`, a generated fleet uploaded to it and run from its local folder, and
+/// the same pipeline over `s3://`.
+struct Setup {
+    s3: S3,
+    fleet: PathBuf,
+    local_out: PathBuf,
+    s3_out: PathBuf,
+    /// The pipeline over `s3://fleet/drives/`, into `s3_out`.
+    remote: PathBuf,
+}
+
+fn setup(dir: &Path, faults: &str) -> Option<Setup> {
+    let s3 = S3::start(dir, faults)?;
+    let fleet = fleet(dir);
+    s3.upload(&fleet, "fleet", "drives");
+    let dbc = fleet.join("dashflow_synth.dbc");
+    let (local_out, s3_out) = (dir.join("local"), dir.join("s3"));
+    let local = pipeline(dir, "local.yaml", &fleet.display().to_string(), &dbc, &local_out);
+    let remote = pipeline(dir, "s3.yaml", "s3://fleet/drives/", &dbc, &s3_out);
+    ok(dashflow().arg("run").arg(&local));
+    Some(Setup { s3, fleet, local_out, s3_out, remote })
+}
+
 #[test]
 fn a_fleet_in_object_storage_gives_what_the_same_fleet_on_disk_gives() {
     let tmp = tempfile::tempdir().unwrap();
-    let Some(s3) = S3::start(tmp.path(), "[]") else { return };
-    let fleet = fleet(tmp.path());
-    s3.upload(&fleet, "fleet", "drives");
-    let dbc = fleet.join("dashflow_synth.dbc");
-    let (local_out, s3_out) = (tmp.path().join("local"), tmp.path().join("s3"));
-    let local = pipeline(tmp.path(), "local.yaml", &fleet.display().to_string(), &dbc, &local_out);
-    let remote = pipeline(tmp.path(), "s3.yaml", "s3://fleet/drives/", &dbc, &s3_out);
-    ok(dashflow().arg("run").arg(&local));
+    let Some(Setup { s3, fleet, local_out, s3_out, remote }) = setup(tmp.path(), "[]") else { return };
     let text = ok(s3.env(dashflow().arg("run").arg(&remote)));
     assert!(text.contains("drives:      3 found: 3 run"), "{text}");
     // Row for row, byte for byte.
@@ -178,20 +194,13 @@ fn a_fleet_in_object_storage_gives_what_the_same_fleet_on_disk_gives() {
 fn objects_that_fail_are_retried_and_one_that_fails_every_try_is_named_for_its_drive_alone() {
     let tmp = tempfile::tempdir().unwrap();
     // drive_000's log is throttled twice, drive_001's video breaks off once in the middle, and
-    // drive_002's log answers 500 more times than the client retries.
+    // drive_002's log answers 500 to every try.
     let faults = r#"[
         {"key": "drive_000/can", "kind": "throttle", "times": 2},
         {"key": "drive_001/front", "kind": "reset", "times": 1},
         {"key": "drive_002/can", "kind": "error", "times": -1}
     ]"#;
-    let Some(s3) = S3::start(tmp.path(), faults) else { return };
-    let fleet = fleet(tmp.path());
-    s3.upload(&fleet, "fleet", "drives");
-    let dbc = fleet.join("dashflow_synth.dbc");
-    let (local_out, s3_out) = (tmp.path().join("local"), tmp.path().join("s3"));
-    let local = pipeline(tmp.path(), "local.yaml", &fleet.display().to_string(), &dbc, &local_out);
-    let remote = pipeline(tmp.path(), "s3.yaml", "s3://fleet/drives/", &dbc, &s3_out);
-    ok(dashflow().arg("run").arg(&local));
+    let Some(Setup { s3, local_out, s3_out, remote, .. }) = setup(tmp.path(), faults) else { return };
     let text = ok(s3.env(dashflow().arg("run").arg(&remote)));
     let served = s3.served();
     let faults = |key: &str| {
