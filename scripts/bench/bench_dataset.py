@@ -120,7 +120,7 @@ def throughput(kind, workers, work, repeat):
         rows = s["rows"]
         extra = ""
         if "clips" in rows:
-            extra = f", {s['clips']} clips (+{sum(s['augmented_clips'].values())} augmented), {rows.get('frames', 0)} frame rows"
+            extra = f", {s['clips']} clips (+{sum(s.get('augmented_clips', {}).values())} augmented), {rows.get('frames', 0)} frame rows"
         print(f"  {name:26s} wall {wall:7.1f} s  {hours / (wall / 3600):6.1f}x real time{extra}", flush=True)
     v = results["video alone"]
     print(f"  dataset / video alone: {results['dataset'] / v:.2f} (goal <= 1.10); "
