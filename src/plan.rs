@@ -19,8 +19,28 @@ use crate::stages::{self, StageKind};
 #[derive(Debug, Clone, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 struct OutputSpec {
-    /// The output folder (relative to the pipeline file).
+    /// The output folder (relative to the pipeline file): the run's own files (manifest,
+    /// quarantine, summary, statistics) and, in the `parquet` format, the tables.
     path: PathBuf,
+    /// How the tables are written: `parquet`, Hive-partitioned folders committed by renames, or
+    /// `delta`, Delta Lake tables, each drive one transaction (the format for object storage).
+    #[serde(default)]
+    format: FormatName,
+    /// With `format: delta`, where the tables go: a URL (`s3://bucket/prefix`, `gs://`, `az://`,
+    /// `file://`) or a folder (relative to the pipeline file); by default the output folder.
+    #[serde(default)]
+    tables: Option<String>,
+}
+
+/// The names of `output.format`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize, schemars::JsonSchema)]
+#[serde(rename_all = "lowercase")]
+enum FormatName {
+    /// Hive-partitioned Parquet folders.
+    #[default]
+    Parquet,
+    /// Delta Lake tables.
+    Delta,
 }
 
 /// The JSON Schema (draft 07) of a pipeline file, from the configuration types themselves:
@@ -167,6 +187,8 @@ pub struct Pipeline {
     pub drives: DrivesSpec,
     /// Output folder.
     pub output: PathBuf,
+    /// How the tables are written, and where.
+    pub tables: crate::config::TableFormat,
     /// Stages in declaration order (inputs always refer to earlier stages).
     pub stages: Vec<StageDecl>,
     /// Warnings found while validating (DBC constructs not decoded, ...), for the run summary.
@@ -217,6 +239,7 @@ struct Top<'n> {
     name: Option<String>,
     drives: Option<DrivesSpec>,
     output: Option<PathBuf>,
+    tables: crate::config::TableFormat,
     stages: Option<&'n Node>,
 }
 
@@ -280,6 +303,10 @@ pub fn load_str_with(
     let Some(mut top) = top_level(&root, &dir, &mut problems) else { return Err(fail(problems)) };
     if let Some(o) = &overrides.output {
         top.output = Some(o.clone());
+        // A dry run's tables go to its own folder too, never to the real tables.
+        if let crate::config::TableFormat::Delta { root } = &mut top.tables {
+            *root = o.to_string_lossy().into_owned();
+        }
     }
     if let (Some(inc), Some(d)) = (&overrides.include, top.drives.as_mut()) {
         d.include = inc.clone();
@@ -300,6 +327,7 @@ pub fn load_str_with(
                     dbc_cache: &mut dbc_cache,
                     drives: &drives,
                     output: &output,
+                    tables: &top.tables,
                     warnings: &mut warnings,
                 };
                 stages = validate_stages(items, &mut ctx);
@@ -324,6 +352,7 @@ pub fn load_str_with(
         name,
         drives: top.drives.expect("checked"),
         output: top.output.expect("checked"),
+        tables: top.tables,
         stages,
         warnings,
         fingerprint,
@@ -342,6 +371,39 @@ fn placeholder_drives() -> DrivesSpec {
     }
 }
 
+/// Where and how the tables are written, from `output.format` and `output.tables`.
+fn output_tables(
+    format: &FormatName,
+    tables: Option<String>,
+    output: &Path,
+    dir: &Path,
+    pos: &dyn Fn(&str) -> Pos,
+    problems: &mut Problems,
+) -> crate::config::TableFormat {
+    use crate::config::TableFormat;
+    match (format, tables) {
+        (FormatName::Parquet, None) => TableFormat::Parquet,
+        (FormatName::Parquet, Some(t)) => {
+            problems.at(pos("tables"), format!("`tables: {t}` needs `format: delta` (Parquet folders are written under `path`)"));
+            TableFormat::Parquet
+        }
+        (FormatName::Delta, None) => TableFormat::Delta { root: output.to_string_lossy().into_owned() },
+        (FormatName::Delta, Some(t)) if crate::run::store::is_url(Path::new(&t)) => {
+            let f = TableFormat::Delta { root: t.clone() };
+            let quarantine = crate::domain::schema::TableKind::Quarantine.name();
+            if let Some(Err(e)) = f.delta_table(quarantine) {
+                problems.at(pos("tables"), format!("cannot use `{t}`: {}", e.message));
+            }
+            f
+        }
+        (FormatName::Delta, Some(t)) => {
+            let p = Path::new(&t);
+            let p = crate::config::normalize(&if p.is_absolute() { p.to_path_buf() } else { dir.join(p) });
+            TableFormat::Delta { root: p.to_string_lossy().into_owned() }
+        }
+    }
+}
+
 fn top_level<'n>(root: &'n Node, dir: &Path, problems: &mut Problems) -> Option<Top<'n>> {
     let Some(entries) = root.entries() else {
         problems.at(
@@ -350,7 +412,7 @@ fn top_level<'n>(root: &'n Node, dir: &Path, problems: &mut Problems) -> Option<
         );
         return None;
     };
-    let mut top = Top { name: None, drives: None, output: None, stages: None };
+    let mut top = Top { name: None, drives: None, output: None, tables: Default::default(), stages: None };
     let (mut has_drives, mut has_output) = (false, false);
     let start = Pos { line: 1, col: 1 };
     for (k, v) in entries {
@@ -389,8 +451,21 @@ fn top_level<'n>(root: &'n Node, dir: &Path, problems: &mut Problems) -> Option<
                 has_output = true;
                 match from_node::<OutputSpec>(v) {
                     Ok(o) => {
+                        let pos = |k: &str| v.get(k).map_or(v.pos, |(_, n)| n.pos);
+                        if crate::run::store::is_url(&o.path) {
+                            problems.at(
+                                pos("path"),
+                                format!(
+                                    "`output.path` is a local folder (the run's manifest, quarantine and summary); to write the tables to `{}`, set `format: delta` and `tables: {}`",
+                                    o.path.display(),
+                                    o.path.display()
+                                ),
+                            );
+                        }
                         let p = if o.path.is_absolute() { o.path } else { dir.join(o.path) };
-                        top.output = Some(crate::config::normalize(&p))
+                        let p = crate::config::normalize(&p);
+                        top.tables = output_tables(&o.format, o.tables, &p, dir, &pos, problems);
+                        top.output = Some(p)
                     }
                     Err(e) => problems.de(e, v),
                 }

@@ -135,11 +135,12 @@ pub fn estimate(p: &Pipeline, opts: &RunOptions) -> Result<Option<Report>, Engin
             kind: &crate::stages::parquet_sink::KIND,
             pos: p.stages[*i].pos,
             inputs: vec![InputRef { stage: index[*i], port, mode: InputMode::Streamed }],
-            stage: Arc::new(ParquetSink::new(spec, &out, TableKind::Alignment)),
+            stage: Arc::new(ParquetSink::new(spec, &out, TableKind::Alignment, None)),
         });
         tables.push(table);
     }
-    let reduced = Pipeline { output: out.clone(), stages, ..p.clone() };
+    // Scratch tables, in local folders whatever the pipeline's format.
+    let reduced = Pipeline { output: out.clone(), tables: crate::config::TableFormat::Parquet, stages, ..p.clone() };
     // Estimates only: nothing is committed for good, so the manifest is not used.
     let summary = engine::run(Arc::new(reduced), &engine::RunOptions { manifest: None, ..opts.clone() });
     let report = summary.map(|s| {

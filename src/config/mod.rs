@@ -173,9 +173,43 @@ pub struct Ctx<'a> {
     pub drives: &'a DrivesSpec,
     /// The pipeline's output folder (sinks write under it).
     pub output: &'a Path,
+    /// How the tables are written (`output.format`).
+    pub tables: &'a TableFormat,
     /// Warnings that do not stop the pipeline (DBC constructs not decoded, ...), for the run
     /// summary.
     pub warnings: &'a mut Vec<String>,
+}
+
+/// How a pipeline's tables are written (`output.format`).
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub enum TableFormat {
+    /// Hive-partitioned Parquet folders under the output folder, committed by renames.
+    #[default]
+    Parquet,
+    /// Delta Lake tables (`crate::run::delta`) under `root`: a URL (`s3://bucket/prefix`) or
+    /// an absolute folder (by default the output folder).
+    Delta {
+        /// Where the tables are.
+        root: String,
+    },
+}
+
+impl TableFormat {
+    /// Where the Delta table `name` is (`None` for Parquet folders).
+    pub fn delta_location(&self, name: &str) -> Option<String> {
+        match self {
+            TableFormat::Parquet => None,
+            TableFormat::Delta { root } if crate::run::store::is_url(Path::new(root)) => {
+                Some(format!("{}/{name}", root.trim_end_matches('/')))
+            }
+            TableFormat::Delta { root } => Some(Path::new(root).join(name).to_string_lossy().into_owned()),
+        }
+    }
+
+    /// The Delta table `name` (`None` for Parquet folders).
+    pub fn delta_table(&self, name: &str) -> Option<Result<Arc<crate::run::delta::Table>, crate::run::delta::DeltaError>> {
+        self.delta_location(name).map(|l| crate::run::delta::open(&l))
+    }
 }
 
 impl Ctx<'_> {
@@ -237,6 +271,7 @@ pub(crate) fn with_test_ctx<R>(
         dbc_cache: &mut dbc_cache,
         drives: &drives,
         output,
+        tables: &TableFormat::Parquet,
         warnings: &mut warnings,
     };
     let r = f(&mut ctx);
@@ -264,6 +299,7 @@ mod tests {
             dbc_cache: &mut cache,
             drives: &drives,
             output: base,
+            tables: &TableFormat::Parquet,
             warnings: &mut warnings,
         };
         assert_eq!(ctx.resolve(Path::new("../data/./a.dbc")), base.join("data/a.dbc"));

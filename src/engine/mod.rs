@@ -399,6 +399,7 @@ pub fn run(pipeline: Arc<Pipeline>, opts: &RunOptions) -> Result<Summary, Engine
         issues: issues.clone(),
         in_flight: opts.drives_in_flight.max(1),
         workers: opts.workers.max(1),
+        processes: opts.processes.max(1),
         progress: opts.progress.clone(),
     };
     let guards = timely::execute(config, move |worker| run_worker(worker, &shared)).map_err(EngineError::Start)?;
@@ -521,7 +522,7 @@ fn select_drives(
             inc.kept_missing.push(e.drive);
             continue;
         }
-        let parts = manifest::remove_drive(out, &e.drive).map_err(werr(out.join(manifest::DIR)))?;
+        let parts = manifest::remove_drive(out, &e).map_err(werr(out.join(manifest::DIR)))?;
         tracing::info!(drive = %e.drive, partitions = parts.len(), "inputs gone: output removed");
         inc.removed.push(e.drive);
     }
@@ -592,6 +593,8 @@ struct Shared {
     in_flight: usize,
     /// Worker threads in this process.
     workers: usize,
+    /// Processes in the cluster.
+    processes: usize,
     progress: Option<Arc<crate::run::progress::RunProgress>>,
 }
 
@@ -640,30 +643,40 @@ fn run_worker(worker: &mut timely::worker::Worker, shared: &Shared) {
         let drives = scope.input_from(&mut input);
         let in_flight = in_flight.clone();
         let progress = shared.progress.clone();
-        let (held, record) = (held.clone(), shared.manifest);
+        let (held, record, to_process_0) = (held.clone(), shared.manifest, shared.processes > 1);
         let (out, pipeline) = (shared.pipeline.output.clone(), shared.pipeline.clone());
         let done = move |d: DriveDone| {
             in_flight.set(in_flight.get() - 1);
             if let Some(p) = &progress {
                 p.drive_done(d.seq);
             }
-            let Some(task) = held.borrow_mut().remove(&d.seq) else { return Outcome::Failed };
+            let Some(task) = held.borrow_mut().remove(&d.seq) else { return (Outcome::Failed, None) };
             let mut outcome = if d.committed { Outcome::Committed } else { Outcome::Failed };
+            // In a cluster, process 0 writes the entries (its output folder holds the run's
+            // state; the other processes' hosts may not share it): the entry goes to it.
+            let mut deferred = None;
             if d.committed && record {
                 // After every table committed the drive: a kill before this line redoes it.
                 let config = pipeline.drive_fingerprint(&task.id);
-                let entry = manifest::committed(&out, &task, &config, d.issues, d.stats);
-                match entry.and_then(|e| manifest::write(&out, &e).map(|_| e)) {
-                    Ok(e) if d.rejected && e.tables.iter().all(|p| p.path.starts_with("quarantine/")) => {
-                        outcome = Outcome::Quarantined;
+                match manifest::committed(&out, &task, &config, d.issues, d.stats) {
+                    Ok(e) => {
+                        if d.rejected && e.tables.iter().all(|p| p.path.starts_with("quarantine/")) {
+                            outcome = Outcome::Quarantined;
+                        }
+                        if to_process_0 {
+                            deferred = Some(serde_json::to_string(&e).expect("an entry is JSON"));
+                        } else if let Err(err) = manifest::write(&out, &e) {
+                            tracing::error!(drive = %task.id, "cannot record the drive in the manifest: {err}; a rerun redoes it");
+                            outcome = Outcome::Failed;
+                        }
                     }
-                    Ok(_) => {}
                     Err(e) => {
                         tracing::error!(drive = %task.id, "cannot record the drive in the manifest: {e}; a rerun redoes it");
                         outcome = Outcome::Failed;
                     }
                 }
             }
+            crate::run::delta::forget(&task.id);
             if record {
                 crate::run::commit::end_reads(&task.dir, &task.files);
             }
@@ -671,10 +684,11 @@ fn run_worker(worker: &mut timely::worker::Worker, shared: &Shared) {
             // What the drive's stages freed goes back to the kernel, so that memory stays flat
             // over a fleet (see `memory`).
             crate::run::memory::release_free_memory();
-            outcome
+            (outcome, deferred)
         };
         let all = build_stages(drives, &shared.pipeline, &wctx, done, shared.progress.clone());
-        collect(all, shared.issues.clone(), shared.stats.clone(), shared.ended.clone())
+        let out = shared.pipeline.output.clone();
+        collect(all, shared.issues.clone(), shared.stats.clone(), shared.ended.clone(), out)
     });
     let (mut input, mut requests) = (Some(input), Some(requests));
     let (mut asked, mut round, mut busy) = (false, 0u64, false);
@@ -816,7 +830,7 @@ fn build_stages<'s>(
     drives: timely::dataflow::StreamVec<'s, u64, DriveTask>,
     pipeline: &Pipeline,
     wctx: &WorkerCtx,
-    done: impl FnMut(DriveDone) -> Outcome + 'static,
+    done: impl FnMut(DriveDone) -> (Outcome, Option<String>) + 'static,
     progress: Option<Arc<crate::run::progress::RunProgress>>,
 ) -> timely::dataflow::StreamVec<'s, u64, Msg> {
     let scope = drives.scope();
@@ -883,6 +897,8 @@ fn build_stages<'s>(
         zstd_level: 3,
         kind: crate::domain::schema::TableKind::Quarantine,
         partition_by: None,
+        // Its location was opened when the pipeline was loaded (`plan`): it cannot fail now.
+        delta: pipeline.tables.delta_table(crate::domain::schema::TableKind::Quarantine.name()).map(|t| t.expect("opened at load")),
     };
     let quarantine = operators::quarantine_sink(side.clone(), pipeline.stages.len(), layout, wctx.stop.clone(), done);
     scope.concatenate([side, quarantine])
@@ -940,14 +956,28 @@ fn collect<'s>(
     issues: Arc<Mutex<Vec<Issue>>>,
     stats: Arc<Mutex<BTreeMap<(StatKey, i64), i64>>>,
     ended: Arc<Mutex<Vec<(String, Outcome)>>>,
+    out: PathBuf,
 ) -> timely::dataflow::operators::probe::Handle<u64> {
     all.clone()
         .flat_map(|m| match m {
-            Msg::Ended(drive, outcome) => Some((drive, outcome)),
+            Msg::Ended(drive, outcome, entry) => Some((drive, outcome, entry)),
             _ => None,
         })
         .exchange(|_| 0)
-        .inspect(move |e| ended.lock().expect("ended").push(e.clone()));
+        .inspect(move |(drive, outcome, entry)| {
+            let mut outcome = *outcome;
+            // An entry another process made (a cluster's manifest is process 0's).
+            if let Some(json) = entry {
+                let written = serde_json::from_str::<manifest::Entry>(json)
+                    .map_err(|e| e.to_string())
+                    .and_then(|e| manifest::write(&out, &e).map_err(|e| e.to_string()));
+                if let Err(e) = written {
+                    tracing::error!(drive = %drive, "cannot record the drive in the manifest: {e}; a rerun redoes it");
+                    outcome = Outcome::Failed;
+                }
+            }
+            ended.lock().expect("ended").push((drive.clone(), outcome));
+        });
     all.clone()
         .flat_map(|m| match m {
             Msg::Issue(_, i) => Some((*i).clone()),

@@ -51,8 +51,9 @@ pub enum Msg {
     /// output: read by the quarantine sink, which hands it to the manifest).
     Parts(u64, Arc<Vec<(crate::domain::stats::Key, crate::domain::stats::Part)>>),
     /// A drive ended on the worker that held it, and how (side output of the quarantine sink,
-    /// gathered on worker 0 for the summary of the whole cluster).
-    Ended(String, Outcome),
+    /// gathered on worker 0 for the summary of the whole cluster), with its manifest entry
+    /// (JSON) where process 0 writes it (in a cluster).
+    Ended(String, Outcome, Option<String>),
     /// The drive ends on this stream.
     End(u64),
 }
@@ -361,7 +362,7 @@ pub fn quarantine_sink<'s>(
     stages: usize,
     layout: Layout,
     stop: StopFlag,
-    mut done: impl FnMut(DriveDone) -> Outcome + 'static,
+    mut done: impl FnMut(DriveDone) -> (Outcome, Option<String>) + 'static,
 ) -> StreamVec<'s, u64, Msg> {
     let mut drives: HashMap<u64, QDrive> = HashMap::new();
     input.unary_frontier(Pipeline, "quarantine", move |_cap, _info| {
@@ -431,8 +432,8 @@ pub fn quarantine_sink<'s>(
                         stats.entry(k).or_insert_with(|| crate::domain::stats::Part::empty(0)).merge(&p);
                     }
                     let stats = stats.into_iter().collect();
-                    let outcome = done(DriveDone { seq, issues: d.issues.len(), rejected, committed, stats });
-                    s.give(Msg::Ended(d.ctx.id.to_string(), outcome));
+                    let (outcome, entry) = done(DriveDone { seq, issues: d.issues.len(), rejected, committed, stats });
+                    s.give(Msg::Ended(d.ctx.id.to_string(), outcome, entry));
                 }
             });
         }

@@ -56,6 +56,10 @@ pub struct Partition {
     pub path: String,
     /// Its files with their sizes.
     pub files: Vec<(String, u64)>,
+    /// The Delta table that holds it (`output.format: delta`), whose log names its files;
+    /// `None`: a folder under the output.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub delta: Option<String>,
 }
 
 /// A drive's manifest entry.
@@ -369,7 +373,13 @@ pub fn committed(
     issues: usize,
     stats: Vec<(crate::domain::stats::Key, crate::domain::stats::Part)>,
 ) -> std::io::Result<Entry> {
-    let tables = partitions(out, &task.id);
+    let mut tables = partitions(out, &task.id);
+    tables.extend(crate::run::delta::take_committed(&task.id).into_iter().map(|c| Partition {
+        path: c.partition,
+        files: c.files,
+        delta: Some(c.table),
+    }));
+    tables.sort_by(|a, b| a.path.cmp(&b.path));
     Ok(Entry {
         drive: task.id.clone(),
         dir: drive_dir(task),
@@ -386,7 +396,8 @@ pub fn committed(
 
 /// The partition folders of `drive` under every table of `out`: `T/drive=X`,
 /// `T/<column>=<v>/drive=X` and an export's `_staging/<export>/drive=X`, with their files, in
-/// path order.
+/// path order. Delta tables (folders with a `_delta_log`) are not folders of partitions: their
+/// logs say what they hold ([`output_unchanged`]).
 pub fn partitions(out: &Path, drive: &str) -> Vec<Partition> {
     let name = format!("drive={}", partition_value(drive));
     let subdirs = |d: &Path| -> Vec<PathBuf> {
@@ -404,7 +415,7 @@ pub fn partitions(out: &Path, drive: &str) -> Vec<Partition> {
             found.extend(subdirs(&table).into_iter().filter_map(|export| partition(out, &export.join(&name))));
             continue;
         }
-        if t == DIR || t == crate::domain::stats::DIR || t.starts_with('.') {
+        if t == DIR || t == crate::domain::stats::DIR || t.starts_with('.') || table.join("_delta_log").is_dir() {
             continue;
         }
         let mut candidates = vec![table.join(&name)];
@@ -434,17 +445,55 @@ fn partition(out: &Path, dir: &Path) -> Option<Partition> {
         .unwrap_or_default();
     files.sort();
     let rel = dir.strip_prefix(out).unwrap_or(dir).to_string_lossy().into_owned();
-    Some(Partition { path: rel, files })
+    Some(Partition { path: rel, files, delta: None })
 }
 
-/// Removes a drive's partitions from every table (each renamed to a hidden folder first, so a
-/// reader sees all of it or none) and its entry. Returns the partitions removed.
-pub fn remove_drive(out: &Path, drive: &str) -> std::io::Result<Vec<String>> {
+/// Whether what the tables hold of a drive is what its entry recorded: its partition folders,
+/// and its files in each Delta table (read from the table's log).
+pub fn output_unchanged(out: &Path, entry: &Entry) -> bool {
+    let (delta, local): (Vec<&Partition>, Vec<&Partition>) = entry.tables.iter().partition(|p| p.delta.is_some());
+    let found = partitions(out, &entry.drive);
+    if found.iter().collect::<Vec<_>>() != local {
+        return false;
+    }
+    let mut tables: BTreeMap<&str, Vec<(String, u64)>> = BTreeMap::new();
+    for p in &delta {
+        tables.entry(p.delta.as_deref().expect("delta")).or_default().extend(p.files.iter().cloned());
+    }
+    tables.into_iter().all(|(location, mut files)| {
+        let now = crate::run::delta::open(location).and_then(|t| t.files_of(&entry.drive));
+        files.sort();
+        now.is_ok_and(|mut now| {
+            now.sort();
+            now == files
+        })
+    })
+}
+
+/// The Delta tables an entry records the drive in.
+fn delta_tables(entry: &Entry) -> Vec<&str> {
+    let mut v: Vec<&str> = entry.tables.iter().filter_map(|p| p.delta.as_deref()).collect();
+    v.dedup();
+    v
+}
+
+/// Removes a drive's partitions from every table (each folder renamed to a hidden one first,
+/// so a reader sees all of it or none; from a Delta table, in one commit that removes its
+/// files) and its entry. Returns the partitions removed.
+pub fn remove_drive(out: &Path, entry: &Entry) -> std::io::Result<Vec<String>> {
+    let drive = &entry.drive;
     let parts = partitions(out, drive);
     let dirs: Vec<PathBuf> = parts.iter().map(|p| out.join(&p.path)).collect();
     crate::run::commit::remove_dirs(&dirs)?;
+    let mut removed: Vec<String> = parts.into_iter().map(|p| p.path).collect();
+    for location in delta_tables(entry) {
+        crate::run::delta::open(location)
+            .and_then(|t| t.commit_drive(drive, &[], None, &[]))
+            .map_err(|e| std::io::Error::other(e.to_string()))?;
+        removed.push(location.to_string());
+    }
     remove(out, drive)?;
-    Ok(parts.into_iter().map(|p| p.path).collect())
+    Ok(removed)
 }
 
 /// Sorts the drives found into those to run and those to skip, against the manifest of the
@@ -485,7 +534,7 @@ pub fn decide(
             Some(Why::InputsChanged)
         } else if entry.config != config {
             Some(Why::ConfigChanged)
-        } else if partitions(out, &task.id) != entry.tables {
+        } else if !output_unchanged(out, &entry) {
             Some(Why::OutputChanged)
         } else {
             None
@@ -646,10 +695,11 @@ mod tests {
             fs::write(out.join(p).join("part-0.parquet"), "x").unwrap();
         }
         let t = DriveTask::local("d 1", out, Vec::new(), 0);
-        write(out, &started(&t, None, "c")).unwrap();
+        let entry = started(&t, None, "c");
+        write(out, &entry).unwrap();
         let found: Vec<String> = partitions(out, "d 1").into_iter().map(|p| p.path).collect();
         assert_eq!(found, vec!["_staging/lerobot/drive=d%201", "clips/split=train/drive=d%201", "frames/drive=d%201"]);
-        assert_eq!(remove_drive(out, "d 1").unwrap().len(), 3);
+        assert_eq!(remove_drive(out, &entry).unwrap().len(), 3);
         assert!(partitions(out, "d 1").is_empty());
         assert!(out.join("frames/drive=e").is_dir());
         assert!(load(out).0.is_empty());

@@ -3,6 +3,7 @@
 //!
 //! - [`drive`]: the fleet's drives (discovery per layout, partition values, the drive tasks);
 //! - [`commit`]: the commit protocol (output lock, temporary names, atomic swaps);
+//! - [`delta`]: Delta Lake tables (the commit protocol where nothing can be renamed);
 //! - [`manifest`]: the manifest of an incremental run (what each drive was made from);
 //! - [`progress`]: the progress line and the run's summary numbers;
 //! - [`memory`]: giving freed memory back to the system (the crate's only unsafe code);
@@ -10,6 +11,7 @@
 //! - [`worker`]: what a stage instance knows of its worker: the cores, the stop flag.
 
 pub mod commit;
+pub mod delta;
 pub mod drive;
 pub mod manifest;
 pub mod memory;

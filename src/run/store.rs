@@ -94,6 +94,11 @@ fn runtime() -> &'static tokio::runtime::Runtime {
     })
 }
 
+/// Runs a store's request (a future) to its end on the process's runtime.
+pub fn block_on<F: std::future::Future>(f: F) -> F::Output {
+    runtime().block_on(f)
+}
+
 /// The client of a fleet URL for this process (one per bucket and scheme), and the URL's key
 /// prefix.
 pub fn client(url: &str) -> Result<(Arc<dyn ObjectStore>, Key), StoreError> {

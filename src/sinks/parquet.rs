@@ -37,6 +37,9 @@ pub enum SinkError {
         /// What is wrong.
         message: String,
     },
+    /// A Delta table could not take the drive.
+    #[error(transparent)]
+    Delta(#[from] crate::run::delta::DeltaError),
     /// Parquet encoding failure.
     #[error("{path}: {source}")]
     Parquet {
@@ -68,6 +71,10 @@ pub struct Layout {
     /// A column whose (per-drive) value is a partition level above the drive
     /// (`split=train/drive=X`); it is not stored in the files, as Hive does.
     pub partition_by: Option<String>,
+    /// The Delta table the drive is committed to (`output.format: delta`); `None`: the
+    /// Hive-partitioned folder under the root. The files are written under the root first, in
+    /// either case.
+    pub delta: Option<std::sync::Arc<crate::run::delta::Table>>,
 }
 
 /// The files of one drive of one table, being written.
@@ -263,7 +270,13 @@ impl DriveWriter {
 
     /// Appends a batch, starting new part files at the row limit.
     pub fn write(&mut self, batch: &RecordBatch) -> Result<(), SinkError> {
-        let batch = &self.strip_partition(batch)?;
+        let mut batch = self.strip_partition(batch)?;
+        if self.layout.delta.is_some() {
+            let bad = |m: String| SinkError::Partition { drive: self.drive.clone(), message: m };
+            let schema = crate::run::delta::conform_schema(&batch.schema()).map_err(bad)?;
+            batch = crate::run::delta::conform_batch(&batch, &schema).map_err(|e| bad(e.to_string()))?;
+        }
+        let batch = &batch;
         let mut offset = 0;
         while offset < batch.num_rows() {
             if self.writer.is_none() {
@@ -298,6 +311,9 @@ impl DriveWriter {
     /// (rows, files).
     pub fn commit(mut self) -> Result<(u64, usize), SinkError> {
         self.close_file()?;
+        if let Some(table) = self.layout.delta.clone() {
+            return self.commit_delta(&table);
+        }
         let dest = self.final_dir();
         let mut stale = self.other_partitions((self.files > 0).then_some(dest.as_path()));
         if self.files > 0 {
@@ -312,11 +328,70 @@ impl DriveWriter {
         Ok((self.rows, self.files))
     }
 
+    /// Uploads the drive's files into its Delta table and commits them there, replacing the
+    /// drive's old files in one log entry ([`crate::run::delta`]); records the commit for the
+    /// drive's manifest entry.
+    fn commit_delta(self, table: &crate::run::delta::Table) -> Result<(u64, usize), SinkError> {
+        let tag = crate::run::delta::commit_tag();
+        let mut folder = String::new();
+        let mut values = std::collections::BTreeMap::new();
+        if let (Some(col), Some(v)) = (&self.layout.partition_by, &self.partition) {
+            folder = format!("{col}={}/", plain_name(v));
+            values.insert(col.clone(), v.clone());
+        }
+        folder += &format!("drive={}", plain_name(&self.drive));
+        values.insert("drive".to_string(), self.drive.clone());
+        let mut adds = Vec::with_capacity(self.files);
+        let mut schema = None;
+        for k in 0..self.files {
+            let local = self.tmp.join(format!("part-{k:05}.parquet"));
+            let meta = parquet_meta(&local)?;
+            let rows = meta.file_metadata().num_rows() as u64;
+            if schema.is_none() {
+                let s = parquet::arrow::parquet_to_arrow_schema(meta.file_metadata().schema_descr(), None)
+                    .map_err(|source| SinkError::Parquet { path: local.clone(), source })?;
+                schema = Some(s);
+            }
+            let path = format!("{folder}/part-{tag}-{k:05}.parquet");
+            let bytes = table.upload(&local, &path)?;
+            adds.push(crate::run::delta::AddFile { path, partition_values: values.clone(), bytes, rows });
+        }
+        // The drive is a partition column, as in the Hive folders' names.
+        let columns: Vec<String> = self.layout.partition_by.iter().cloned().chain(["drive".to_string()]).collect();
+        table.commit_drive(&self.drive, &adds, schema.as_ref(), &columns)?;
+        let _ = fs::remove_dir_all(&self.tmp);
+        if !adds.is_empty() {
+            let files = adds.iter().map(|a| (a.path.clone(), a.bytes)).collect();
+            let partition = format!("{}/{folder}", self.layout.table);
+            crate::run::delta::record(
+                &self.drive,
+                crate::run::delta::Committed { table: table.location().to_string(), partition, files },
+            );
+        }
+        Ok((self.rows, self.files))
+    }
+
     /// Drops the temporary files (the drive failed).
     pub fn abort(mut self) {
         self.writer = None;
         let _ = fs::remove_dir_all(&self.tmp);
     }
+}
+
+/// A partition value as a folder name of a Delta table's file paths: characters other than
+/// ASCII letters, digits, `-`, `_` and `.` become `_`. Readers take the values from the log,
+/// not from the paths, and each commit's files have names of their own, so the paths need not
+/// be one to one.
+fn plain_name(v: &str) -> String {
+    v.chars().map(|c| if c.is_ascii_alphanumeric() || "-_.".contains(c) { c } else { '_' }).collect()
+}
+
+fn parquet_meta(path: &Path) -> Result<parquet::file::metadata::ParquetMetaData, SinkError> {
+    use parquet::file::reader::FileReader;
+    let file = File::open(path).map_err(io(path))?;
+    let reader = parquet::file::reader::SerializedFileReader::new(file)
+        .map_err(|source| SinkError::Parquet { path: path.to_path_buf(), source })?;
+    Ok(reader.metadata().clone())
 }
 
 /// zstd level of pixel and image columns.
@@ -383,6 +458,7 @@ mod tests {
             zstd_level: 3,
             kind: TableKind::Selected,
             partition_by: None,
+            delta: None,
         }
     }
 

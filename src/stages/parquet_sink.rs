@@ -115,7 +115,16 @@ fn parse(node: &Node, ctx: &mut Ctx<'_>, inputs: &[&Port]) -> Option<Arc<dyn Sta
             }
         }
     }
-    ok.then(|| Arc::new(ParquetSink::new(spec, ctx.output, input.table)) as Arc<dyn Stage>)
+    let delta = match ctx.tables.delta_table(&spec.table) {
+        Some(Ok(t)) => Some(t),
+        Some(Err(e)) => {
+            ctx.problems.at(pos("table"), e.to_string());
+            ok = false;
+            None
+        }
+        None => None,
+    };
+    ok.then(|| Arc::new(ParquetSink::new(spec, ctx.output, input.table, delta)) as Arc<dyn Stage>)
 }
 
 /// The validated stage.
@@ -126,8 +135,9 @@ pub struct ParquetSink {
 }
 
 impl ParquetSink {
-    /// A sink writing `spec.table` under `root`, of rows of table kind `kind`.
-    pub fn new(spec: SinkSpec, root: &Path, kind: TableKind) -> Self {
+    /// A sink writing `spec.table` under `root` (or committing it to the Delta table `delta`,
+    /// its files written under `root` first), of rows of table kind `kind`.
+    pub fn new(spec: SinkSpec, root: &Path, kind: TableKind, delta: Option<Arc<crate::run::delta::Table>>) -> Self {
         Self {
             describe: spec.describe,
             layout: Layout {
@@ -139,6 +149,7 @@ impl ParquetSink {
                 zstd_level: spec.zstd_level,
                 kind,
                 partition_by: spec.partition_by,
+                delta,
             },
         }
     }
@@ -155,6 +166,15 @@ impl Stage for ParquetSink {
 
     fn finish_run(&self) -> Result<Option<String>, String> {
         let table = self.layout.root.join(&self.layout.table);
+        if let Some(t) = &self.layout.delta {
+            let after = self.layout.kind.after_run() != AfterRun::Nothing;
+            return Ok((after || self.describe).then(|| {
+                format!(
+                    "{}: reports and `describe` read Hive-partitioned folders; they are not made for Delta tables yet",
+                    t.location()
+                )
+            }));
+        }
         if !table.is_dir() {
             return Ok(None);
         }
@@ -301,7 +321,7 @@ mod tests {
             partition_by: None,
             describe: false,
         };
-        ParquetSink::new(spec, root, TableKind::Selected)
+        ParquetSink::new(spec, root, TableKind::Selected, None)
     }
 
     impl ParquetSink {
@@ -347,7 +367,7 @@ mod tests {
         use arrow::array::{BooleanArray, Float64Array};
         let tmp = tempfile::tempdir().unwrap();
         let spec = SinkSpec { partition_by: Some("split".into()), ..sink(tmp.path()).spec() };
-        let mut h = Harness::new(&ParquetSink::new(spec, tmp.path(), TableKind::Selected));
+        let mut h = Harness::new(&ParquetSink::new(spec, tmp.path(), TableKind::Selected, None));
         let d = DriveCtx::new(0, "d", tmp.path());
         h.start(&d);
         for k in 0..3 {
