@@ -254,6 +254,7 @@ fn paced_join_pipeline(
         name: "test".into(),
         drives: drives(&root.join("drives"), sizes),
         output: root.join("out"),
+        tables: Default::default(),
         stages,
         warnings: Vec::new(),
         fingerprint: String::new(),
@@ -329,7 +330,7 @@ fn identical_files_for_one_and_two_workers() {
             partition_by: None,
             describe: false,
         };
-        let sink = Arc::new(ParquetSink::new(spec, &root.join("out"), TableKind::Selected));
+        let sink = Arc::new(ParquetSink::new(spec, &root.join("out"), TableKind::Selected, None));
         let p = join_pipeline(&root, &[500, 400, 300, 200, 100], &log, sink);
         let s = run(Arc::new(p), &RunOptions { workers, ..Default::default() }).unwrap();
         assert_eq!(s.tables["joined"].0, 5 * 9, "{s}");
@@ -422,6 +423,7 @@ fn held_rows_are_drained_a_few_at_a_time_before_the_drive_ends() {
         name: "test".into(),
         drives: drives(&tmp.path().join("drives"), &[200, 100]),
         output: tmp.path().join("out"),
+        tables: Default::default(),
         stages,
         warnings: Vec::new(),
         fingerprint: String::new(),
