@@ -10,7 +10,8 @@
 # comparison script and demo-data generator), onnx (writes the reference models) and
 # PyYAML and jsonschema (the pipeline files against `dashflow pipeline-schema`, as an editor
 # checks them); moto's standalone S3 server (the object-storage tests start one on a loopback
-# port, with boto3 to upload their fleets); onnxruntime 1.31.1, whose wheel ships the libonnxruntime.so.1.31.1 that the `infer` stage loads
+# port, with boto3 to upload their fleets); deltalake (delta-rs) and polars, the independent
+# Delta Lake readers the tests read `output.format: delta` tables back with; onnxruntime 1.31.1, whose wheel ships the libonnxruntime.so.1.31.1 that the `infer` stage loads
 # (ort is built with `load-dynamic`: nothing is downloaded at build time) and that the tests
 # compare dashflow's outputs against.
 #
@@ -40,8 +41,8 @@ if [ ${#need_apt[@]} -gt 0 ]; then
 fi
 
 py=python3
-pkgs=("pyarrow>=15" "numpy>=1.24" "cantools==45.1.0" "onnx>=1.16" "onnxruntime==1.31.1" "pyyaml>=6" "jsonschema>=4" "moto[server]==5.2.1")
-if ! $py -c "import pyarrow, numpy, cantools, onnx, onnxruntime, yaml, jsonschema, moto.server, boto3; assert onnxruntime.__version__ == '1.31.1'" 2>/dev/null; then
+pkgs=("pyarrow>=15" "numpy>=1.24" "cantools==45.1.0" "onnx>=1.16" "onnxruntime==1.31.1" "pyyaml>=6" "jsonschema>=4" "moto[server]==5.2.1" "deltalake==1.7.0" "polars==1.44.2")
+if ! $py -c "import pyarrow, numpy, cantools, onnx, onnxruntime, yaml, jsonschema, moto.server, boto3, deltalake, polars; assert onnxruntime.__version__ == '1.31.1'" 2>/dev/null; then
   # Debian's system Python refuses pip installs without this flag (PEP 668); a pyenv or venv
   # Python ignores it.
   $py -m pip install --quiet --disable-pip-version-check --break-system-packages "${pkgs[@]}" 2>/dev/null \

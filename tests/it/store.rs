@@ -238,3 +238,105 @@ fn objects_that_fail_are_retried_and_one_that_fails_every_try_is_named_for_its_d
     let b = tree(&s3_out);
     assert!(of(&a, "drive_002") == of(&b, "drive_002"), "{text}");
 }
+
+/// `python3 tests/py/SCRIPT ARGS` against the server; its output.
+fn python(s3: &S3, script: &str, args: &[&str]) -> String {
+    ok(s3.env(Command::new("python3").arg(root().join("tests/py").join(script)).args(args)))
+}
+
+/// The shipped dataset pipeline (`pipelines/dataset.yaml`, frames at 64 x 64) over `drives`,
+/// its run's files in `out` and its tables in Delta tables under `tables` (`None`: Parquet
+/// folders in `out`).
+fn dataset_pipeline(dir: &Path, name: &str, drives: &str, dbc: &Path, out: &Path, tables: Option<&str>) -> PathBuf {
+    let mut text = std::fs::read_to_string(root().join("pipelines/dataset.yaml"))
+        .unwrap()
+        .replace("${DASHFLOW_SYNTH:-../out/synth}/dashflow_synth.dbc", &dbc.display().to_string())
+        .replace("${DASHFLOW_SYNTH:-../out/synth}", drives)
+        .replace("${DASHFLOW_SIZE:-256}", "64")
+        .replace("${DASHFLOW_OUT:-../out/dataset}", &out.display().to_string());
+    if let Some(t) = tables {
+        let at = text.find("stages:").unwrap();
+        text.insert_str(at - 1, &format!("\n  format: delta\n  tables: {t}"));
+    }
+    write_pipeline(dir, name, &text)
+}
+
+/// The tables of the dataset pipeline whose rows do not name the drive's files (the
+/// quarantine names them by path or by URL).
+const DATASET_TABLES: [&str; 4] = ["frames", "clips", "coverage", "alignment"];
+
+#[test]
+fn the_dataset_committed_to_object_storage_as_delta_tables_equals_the_local_run_even_after_a_kill() {
+    let tmp = tempfile::tempdir().unwrap();
+    let Some(s3) = S3::start(tmp.path(), "[]") else { return };
+    let fleet = tmp.path().join("fleet");
+    // Three drives, each long enough for a 40 s clip.
+    ok(dashflow().arg("synth").arg(&fleet).args(["--drives", "3", "--minutes", "1", "--seed", "7"]));
+    s3.upload(&fleet, "fleet", "drives");
+    let empty = tmp.path().join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    s3.upload(&empty, "out", "");
+    let dbc = fleet.join("dashflow_synth.dbc");
+    let local_out = tmp.path().join("local");
+    let local = dataset_pipeline(tmp.path(), "local.yaml", &fleet.display().to_string(), &dbc, &local_out, None);
+    ok(dashflow().arg("run").arg(&local));
+    let state = tmp.path().join("state");
+    let remote =
+        dataset_pipeline(tmp.path(), "s3.yaml", "s3://fleet/drives/", &dbc, &state, Some("s3://out/dataset"));
+    let text = ok(s3.env(dashflow().arg("run").arg(&remote)));
+    assert!(text.contains("drives:      3 found: 3 run"), "{text}");
+    let mut args = vec![local_out.to_str().unwrap(), "s3://out/dataset"];
+    args.extend(DATASET_TABLES);
+    let equal = python(&s3, "delta_equal.py", &args);
+    eprintln!("{equal}");
+    assert!(equal.contains("clips: ") && !equal.contains("clips: 0 rows"), "{equal}");
+    // The run's own files stay in its folder; no table is there.
+    assert!(state.join("_manifest").is_dir() && !state.join("frames/_delta_log").exists());
+    // Each MP4 (its index at the end) was read once, whole.
+    let served = s3.served();
+    let mp4s: Vec<(&String, &serde_json::Value)> =
+        served.as_object().unwrap().iter().filter(|(k, _)| k.ends_with(".mp4")).collect();
+    assert!(!mp4s.is_empty());
+    for (key, v) in mp4s {
+        let local = fleet.join(key.trim_start_matches("/fleet/drives/"));
+        let size = local.metadata().unwrap().len();
+        eprintln!("{key}: {} of {size} bytes read in {} GETs", v["bytes"], v["gets"]);
+        assert_eq!(v["bytes"].as_u64(), Some(size), "{key}");
+    }
+    // A rerun finds the tables' logs hold what the manifest recorded: nothing to do.
+    let text = ok(s3.env(dashflow().arg("run").arg(&remote)));
+    assert!(text.contains("0 run, 3 unchanged (skipped)"), "{text}");
+
+    // Killed in the middle of a commit: the frames table's next log entry is held by the
+    // server, after the drive's files are uploaded, and the writer is killed (SIGKILL) then.
+    s3.faults(r#"[{"key": "/out/dataset/frames/_delta_log/", "kind": "hold", "method": "PUT", "times": 1}]"#);
+    let mut child = s3
+        .env(dashflow().arg("run").arg(&remote).args(["--force", "--workers", "1"]))
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let held = |s: &serde_json::Value| s.as_object().unwrap().values().any(|v| v["held"].as_u64().unwrap_or(0) > 0);
+    let start = std::time::Instant::now();
+    while !held(&s3.served()) {
+        assert!(start.elapsed().as_secs() < 300, "no commit was held: {}", s3.served());
+        assert!(child.try_wait().unwrap().is_none(), "the run ended before a commit was held");
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    s3.faults("[]");
+    // Readers see each drive whole, at its old version or its new, never both nor half: the
+    // tables still equal the local run, and the files the killed commit uploaded are named by
+    // no version.
+    let equal = python(&s3, "delta_equal.py", &args);
+    eprintln!("after the kill: {equal}");
+    let files = python(&s3, "delta_files.py", &["s3://out/dataset/frames"]);
+    eprintln!("{files}");
+    assert!(files.contains("unnamed: ") && !files.contains("unnamed: 0"), "{files}");
+    // The rerun redoes the drives the killed run had started, and the tables equal the local
+    // run again.
+    let text = ok(s3.env(dashflow().arg("run").arg(&remote)));
+    assert!(text.contains("3 run (3 unfinished)"), "{text}");
+    python(&s3, "delta_equal.py", &args);
+}

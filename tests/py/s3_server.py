@@ -1,16 +1,19 @@
 """A local S3 server for the tests: moto's standalone server on a loopback port, behind a small
 proxy that counts the bytes it serves per object and injects faults on request.
 
-usage: s3_server.py [--faults FAULTS.json]
+usage: s3_server.py [--faults FAULTS.json] [--host ADDRESS]
 
 Prints `ready <port> <moto port>` (the proxy's port: the endpoint to use; moto's own, for
 benchmarks without the proxy) and serves until its standard
 input closes. FAULTS.json is a list of {"key": substring of an object key, "kind": "throttle" |
-"error" | "reset", "times": n (-1: always)}: a GET of a matching key answers 503 SlowDown,
-answers 500 InternalError, or breaks the connection after half of the body, the first n times.
-`GET /__stats` answers {key: {"gets": n, "bytes": n, "faults": n}} of what the proxy served (a
-broken answer counts half its bytes) and the faults it injected; `PUT /__faults`
-with such a list replaces the faults.
+"error" | "reset" | "hold", "times": n (-1: always), "method": "GET" (the default) or another}: a
+request of that method for a matching key answers 503 SlowDown, answers 500 InternalError,
+breaks the connection after half of the body, or is held unanswered (never passed on) until the
+faults are next replaced, then dropped; the first n times. `GET /__stats` answers
+{key: {"gets": n, "bytes": n, "faults": n, "held": n}} of what the proxy served (a broken
+answer counts half its bytes) and the faults it injected; `PUT /__faults` with such a list
+replaces the faults (and lets go of the held requests). The proxy listens on ADDRESS (default
+127.0.0.1); moto on the loopback.
 """
 
 import http.client
@@ -41,13 +44,15 @@ def main():
     moto_port = free_port()
     moto = ThreadedMotoServer(ip_address="127.0.0.1", port=moto_port, verbose=False)
     moto.start()
+    host = sys.argv[sys.argv.index("--host") + 1] if "--host" in sys.argv else "127.0.0.1"
     lock = threading.Lock()
     stats = {}
+    release = [threading.Event()]
 
-    def fault_for(key):
+    def fault_for(key, method):
         with lock:
             for f in faults:
-                if f["key"] in key and f["times"] != 0:
+                if f["key"] in key and f["times"] != 0 and f.get("method", "GET") == method:
                     if f["times"] > 0:
                         f["times"] -= 1
                     return f["kind"]
@@ -71,16 +76,29 @@ def main():
                 new = json.loads(self.rfile.read(int(self.headers.get("Content-Length") or 0)) or b"[]")
                 with lock:
                     faults[:] = new
+                    release[0].set()
+                    release[0] = threading.Event()
                 self.send_response(200)
                 self.send_header("Content-Length", "0")
                 self.end_headers()
                 return
             key = self.path.split("?")[0]
-            kind = fault_for(key) if self.command == "GET" and "?" not in self.path.split("/")[-1] else None
+            # Listings (a GET with a query) get no faults.
+            listing = self.command == "GET" and "?" in self.path.split("/")[-1]
+            kind = None if listing else fault_for(key, self.command)
             if kind:
                 with lock:
                     f = stats.setdefault(key, {"gets": 0, "bytes": 0})
                     f["faults"] = f.get("faults", 0) + 1
+            if kind == "hold":
+                self.rfile.read(int(self.headers.get("Content-Length") or 0))
+                with lock:
+                    f["held"] = f.get("held", 0) + 1
+                    event = release[0]
+                event.wait()
+                self.close_connection = True
+                self.connection.shutdown(socket.SHUT_RDWR)
+                return
             if kind in ("throttle", "error"):
                 code, name = (503, "SlowDown") if kind == "throttle" else (500, "InternalError")
                 body = f"<?xml version='1.0'?><Error><Code>{name}</Code><Message>injected</Message></Error>".encode()
@@ -99,9 +117,11 @@ def main():
             payload = r.read()
             self.send_response(r.status)
             for k, v in r.getheaders():
-                if k.lower() not in ("connection", "transfer-encoding", "content-length"):
+                # A HEAD's length is the object's, though no body follows.
+                if k.lower() not in ("connection", "transfer-encoding") and (k.lower() != "content-length" or self.command == "HEAD"):
                     self.send_header(k, v)
-            self.send_header("Content-Length", str(len(payload)))
+            if self.command != "HEAD":
+                self.send_header("Content-Length", str(len(payload)))
             self.end_headers()
             if self.command == "GET" and r.status in (200, 206):
                 with lock:
@@ -120,7 +140,8 @@ def main():
 
         do_GET = do_PUT = do_POST = do_DELETE = do_HEAD = forward
 
-    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Proxy)
+    server = http.server.ThreadingHTTPServer((host, 0), Proxy)
+    server.daemon_threads = True
     threading.Thread(target=server.serve_forever, daemon=True).start()
     print(f"ready {server.server_address[1]} {moto_port}", flush=True)
     sys.stdin.read()
