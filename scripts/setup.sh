@@ -5,7 +5,8 @@
 # command-line tools (the tests make small videos with gst-launch-1.0); fontconfig, FreeType and
 # the DejaVu fonts (the text of `dashflow stats --plot` figures); ffmpeg, the independent
 # decoder the video tests and the comparison script measure against; procps (`kill`: the
-# incremental tests stop runs with SIGTERM and SIGINT). Python tools for the
+# incremental tests stop runs with SIGTERM and SIGINT); iproute2 (`ip netns`: a test runs one
+# pipeline as two hosts in two network namespaces). Python tools for the
 # tests: pyarrow (independent Parquet reader), numpy, cantools (independent CAN decoder for the
 # comparison script and demo-data generator), onnx (writes the reference models) and
 # PyYAML and jsonschema (the pipeline files against `dashflow pipeline-schema`, as an editor
@@ -31,7 +32,7 @@ done
 need_apt=()
 for pkg in build-essential pkg-config python3 python3-pip libfontconfig1-dev libfreetype-dev fonts-dejavu-core \
   libgstreamer1.0-dev libgstreamer-plugins-base1.0-dev gstreamer1.0-plugins-base \
-  gstreamer1.0-plugins-good gstreamer1.0-plugins-bad gstreamer1.0-libav gstreamer1.0-tools ffmpeg procps; do
+  gstreamer1.0-plugins-good gstreamer1.0-plugins-bad gstreamer1.0-libav gstreamer1.0-tools ffmpeg procps iproute2; do
   dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q "install ok installed" || need_apt+=("$pkg")
 done
 if [ ${#need_apt[@]} -gt 0 ]; then

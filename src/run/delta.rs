@@ -263,6 +263,7 @@ impl Table {
                 "operation": "WRITE",
                 "operationParameters": {"mode": "Overwrite", "drive": drive},
                 "engineInfo": format!("dashflow {}", env!("CARGO_PKG_VERSION")),
+                "dashflow.writer": writer(),
                 "isBlindAppend": false,
             }})];
             if let Some(meta) = self.metadata_change(&snap, drive, schema, partition_columns)? {
@@ -356,6 +357,12 @@ impl Table {
             "createdTime": now_ms(),
         })))
     }
+}
+
+/// Who writes a commit: the host and the process (`commitInfo`'s `dashflow.writer`).
+fn writer() -> String {
+    let host = std::fs::read_to_string("/proc/sys/kernel/hostname").unwrap_or_default();
+    format!("{}/{}", host.trim(), std::process::id())
 }
 
 fn now_ms() -> i64 {

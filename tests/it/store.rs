@@ -12,12 +12,19 @@ use crate::common::{dashflow, ok, required, root, summary, tree, write_pipeline}
 struct S3 {
     child: Child,
     port: u16,
+    /// The address it listens on.
+    host: String,
 }
 
 impl S3 {
     /// Starts the server with `faults` (JSON, see `s3_server.py`); `None` (or a failure under
     /// CI) without moto.
     fn start(dir: &Path, faults: &str) -> Option<S3> {
+        S3::start_on(dir, faults, "127.0.0.1")
+    }
+
+    /// [`S3::start`], listening on `host`.
+    fn start_on(dir: &Path, faults: &str, host: &str) -> Option<S3> {
         let has_moto =
             Command::new("python3").args(["-c", "import moto.server, boto3"]).status().is_ok_and(|s| s.success());
         if !required(has_moto, "Python moto[server] (scripts/setup.sh installs it)") {
@@ -29,6 +36,7 @@ impl S3 {
             .arg(root().join("tests/py/s3_server.py"))
             .arg("--faults")
             .arg(&faults_file)
+            .args(["--host", host])
             .stdin(Stdio::piped())
             .stdout(Stdio::piped())
             .spawn()
@@ -37,15 +45,19 @@ impl S3 {
         BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
         let port = line.split_whitespace().nth(1).unwrap_or_else(|| panic!("s3_server.py said {line:?}"));
         let port = port.parse().unwrap();
-        Some(S3 { child, port })
+        Some(S3 { child, port, host: host.to_string() })
     }
 
     /// The environment a run against this server needs, as the AWS tools read it.
     fn env<'c>(&self, cmd: &'c mut Command) -> &'c mut Command {
-        cmd.env("AWS_ENDPOINT_URL", format!("http://127.0.0.1:{}", self.port))
+        cmd.env("AWS_ENDPOINT_URL", self.endpoint())
             .env("AWS_ACCESS_KEY_ID", "test")
             .env("AWS_SECRET_ACCESS_KEY", "test")
             .env("AWS_DEFAULT_REGION", "us-east-1")
+    }
+
+    fn endpoint(&self) -> String {
+        format!("http://{}:{}", self.host, self.port)
     }
 
     /// Uploads every file under `dir` to `s3://bucket/prefix/...` (boto3; multipart above
@@ -63,13 +75,13 @@ for d, _, files in os.walk(root):
         p = os.path.join(d, f)
         s3.upload_file(p, bucket, prefix + "/" + os.path.relpath(p, root), Config=config)
 "#;
-        let endpoint = format!("http://127.0.0.1:{}", self.port);
+        let endpoint = self.endpoint();
         ok(Command::new("python3").args(["-c", script, &endpoint, bucket, prefix]).arg(dir));
     }
 
     /// A request to the proxy itself; the body of its answer.
     fn ask(&self, method: &str, path: &str, body: &str) -> String {
-        let mut s = std::net::TcpStream::connect(("127.0.0.1", self.port)).unwrap();
+        let mut s = std::net::TcpStream::connect((self.host.as_str(), self.port)).unwrap();
         let head = format!(
             "{method} {path} HTTP/1.1\r\nHost: x\r\nConnection: close\r\nContent-Length: {}\r\n\r\n",
             body.len()
@@ -339,4 +351,127 @@ fn the_dataset_committed_to_object_storage_as_delta_tables_equals_the_local_run_
     let text = ok(s3.env(dashflow().arg("run").arg(&remote)));
     assert!(text.contains("3 run (3 unfinished)"), "{text}");
     python(&s3, "delta_equal.py", &args);
+}
+
+/// Two network namespaces on a bridge of this host, as two hosts on a LAN with the S3 server
+/// on the bridge's address; removed when dropped.
+struct Lan {
+    ns: [String; 2],
+    bridge: String,
+    /// The bridge's address (the server's), then each host's.
+    addrs: [String; 3],
+}
+
+impl Lan {
+    fn make() -> Option<Lan> {
+        let root_user = Command::new("id").arg("-u").output().is_ok_and(|o| o.stdout == b"0\n");
+        let has_ip = Command::new("ip").args(["netns", "list"]).output().is_ok_and(|o| o.status.success());
+        if !required(root_user && has_ip, "root and iproute2's `ip netns` (two network namespaces as two hosts)") {
+            return None;
+        }
+        let n = std::process::id() % 10_000;
+        let net = format!("10.213.{}", n % 250);
+        let lan = Lan {
+            ns: [format!("dfa{n}"), format!("dfb{n}")],
+            bridge: format!("dfbr{n}"),
+            addrs: [format!("{net}.1"), format!("{net}.2"), format!("{net}.3")],
+        };
+        let mut script = format!(
+            "set -e\nip link add {b} type bridge\nip addr add {a}/24 dev {b}\nip link set {b} up\n",
+            b = lan.bridge,
+            a = lan.addrs[0]
+        );
+        for (i, ns) in lan.ns.iter().enumerate() {
+            script += &format!(
+                "ip netns add {ns}\nip link add {ns}h type veth peer name {ns}n\nip link set {ns}n netns {ns}\n\
+                 ip link set {ns}h master {b}\nip link set {ns}h up\nip -n {ns} addr add {a}/24 dev {ns}n\n\
+                 ip -n {ns} link set {ns}n up\nip -n {ns} link set lo up\n",
+                b = lan.bridge,
+                a = lan.addrs[i + 1]
+            );
+        }
+        ok(Command::new("sh").args(["-c", &script]));
+        Some(lan)
+    }
+
+    /// `dashflow` on host `i`.
+    fn dashflow(&self, i: usize) -> Command {
+        let mut c = Command::new("ip");
+        c.args(["netns", "exec", &self.ns[i], env!("CARGO_BIN_EXE_dashflow")]);
+        c
+    }
+}
+
+impl Drop for Lan {
+    fn drop(&mut self) {
+        for ns in &self.ns {
+            let _ = Command::new("ip").args(["netns", "del", ns]).status();
+        }
+        let _ = Command::new("ip").args(["link", "del", &self.bridge]).status();
+    }
+}
+
+#[test]
+fn two_hosts_run_one_pipeline_over_a_fleet_in_object_storage_as_one_host_does() {
+    let tmp = tempfile::tempdir().unwrap();
+    let Some(lan) = Lan::make() else { return };
+    let Some(s3) = S3::start_on(tmp.path(), "[]", &lan.addrs[0]) else { return };
+    let fleet = fleet(tmp.path());
+    s3.upload(&fleet, "fleet", "drives");
+    let empty = tmp.path().join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    s3.upload(&empty, "out", "");
+    let dbc = fleet.join("dashflow_synth.dbc");
+    let local_out = tmp.path().join("local");
+    ok(dashflow().arg("run").arg(pipeline(tmp.path(), "local.yaml", &fleet.display().to_string(), &dbc, &local_out)));
+    // The same pipeline with its tables in the server, and its run's files in `state` (each
+    // host has its own disk: the second host's is another folder).
+    let remote = |name: &str, state: &Path, tables: &str| {
+        let p = pipeline(tmp.path(), name, "s3://fleet/drives/", &dbc, state);
+        let text = std::fs::read_to_string(&p).unwrap();
+        let at = text.find("stages:").unwrap();
+        let text = format!("{}\n  format: delta\n  tables: {tables}\n{}", &text[..at - 1], &text[at..]);
+        write_pipeline(tmp.path(), name, &text)
+    };
+    let one = remote("one.yaml", &tmp.path().join("one"), "s3://out/one");
+    ok(s3.env(dashflow().arg("run").arg(&one).args(["--workers", "2"])));
+    let two = remote("two.yaml", &tmp.path().join("host0"), "s3://out/two");
+    let hosts = tmp.path().join("hosts");
+    std::fs::write(&hosts, format!("{}:2101\n{}:2101\n", lan.addrs[1], lan.addrs[2])).unwrap();
+    let spawn = |i: usize| {
+        let spool = tmp.path().join(format!("spool{i}"));
+        std::fs::create_dir_all(&spool).unwrap();
+        let text = std::fs::read_to_string(&two).unwrap().replace("host0", &format!("host{i}"));
+        let p = write_pipeline(tmp.path(), &format!("two_{i}.yaml"), &text);
+        let mut c = lan.dashflow(i);
+        s3.env(c.arg("run").arg(p).args(["--workers", "1", "--processes", "2", "--process", &i.to_string()]))
+            .arg("--hostfile")
+            .arg(&hosts)
+            .env("TMPDIR", &spool)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap()
+    };
+    let (a, b) = (spawn(0), spawn(1));
+    for c in [a, b] {
+        let o = c.wait_with_output().unwrap();
+        assert!(o.status.success(), "{}\n{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+    }
+    // One summary, on the first host, counts the drives of both.
+    let s = summary(&tmp.path().join("host0"));
+    assert_eq!(s["incremental"]["committed"], 3, "{s:#}");
+    assert_eq!(s["tables"]["kinematics"]["rows"], summary(&tmp.path().join("one"))["tables"]["kinematics"]["rows"]);
+    // The manifest is the first host's, with every drive; the second host's disk has none.
+    let entries = std::fs::read_dir(tmp.path().join("host0/_manifest")).unwrap().count();
+    assert_eq!(entries, 3);
+    assert!(!tmp.path().join("host1/_manifest").exists() || std::fs::read_dir(tmp.path().join("host1/_manifest")).unwrap().count() == 0);
+    // Both hosts committed drives, and the tables equal the one-host run's and the local run's.
+    for tables in ["s3://out/one", "s3://out/two"] {
+        let equal = python(&s3, "delta_equal.py", &[local_out.to_str().unwrap(), tables, "kinematics", "video_frames"]);
+        eprintln!("{tables}: {equal}");
+    }
+    let files = python(&s3, "delta_files.py", &["s3://out/two/kinematics"]);
+    eprintln!("{files}");
+    assert!(files.contains("writers: 2"), "{files}");
 }

@@ -3,7 +3,8 @@ the table's folder that no version names (left by a commit that never happened, 
 
 usage: delta_files.py TABLE_URL   (s3:// with the AWS_* environment, or a folder)
 
-Prints `version: V`, `named: N`, `unnamed: M`.
+Prints `version: V`, `named: N`, `unnamed: M`, and `writers: W`: the processes that committed
+(dashflow's `commitInfo` names its host and pid).
 """
 
 import os
@@ -36,6 +37,8 @@ def main():
     print(f"version: {t.version()}")
     print(f"named: {len(named)}")
     print(f"unnamed: {len(stored(url) - named)}")
+    writers = {c.get("dashflow.writer") for c in t.history() if c.get("dashflow.writer")}
+    print(f"writers: {len(writers)}")
 
 
 if __name__ == "__main__":
