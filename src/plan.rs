@@ -384,7 +384,10 @@ fn output_tables(
     match (format, tables) {
         (FormatName::Parquet, None) => TableFormat::Parquet,
         (FormatName::Parquet, Some(t)) => {
-            problems.at(pos("tables"), format!("`tables: {t}` needs `format: delta` (Parquet folders are written under `path`)"));
+            problems.at(
+                pos("tables"),
+                format!("`tables: {t}` needs `format: delta` (Parquet folders are written under `path`)"),
+            );
             TableFormat::Parquet
         }
         (FormatName::Delta, None) => TableFormat::Delta { root: output.to_string_lossy().into_owned() },

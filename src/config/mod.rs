@@ -207,7 +207,10 @@ impl TableFormat {
     }
 
     /// The Delta table `name` (`None` for Parquet folders).
-    pub fn delta_table(&self, name: &str) -> Option<Result<Arc<crate::run::delta::Table>, crate::run::delta::DeltaError>> {
+    pub fn delta_table(
+        &self,
+        name: &str,
+    ) -> Option<Result<Arc<crate::run::delta::Table>, crate::run::delta::DeltaError>> {
         self.delta_location(name).map(|l| crate::run::delta::open(&l))
     }
 }

@@ -898,7 +898,10 @@ fn build_stages<'s>(
         kind: crate::domain::schema::TableKind::Quarantine,
         partition_by: None,
         // Its location was opened when the pipeline was loaded (`plan`): it cannot fail now.
-        delta: pipeline.tables.delta_table(crate::domain::schema::TableKind::Quarantine.name()).map(|t| t.expect("opened at load")),
+        delta: pipeline
+            .tables
+            .delta_table(crate::domain::schema::TableKind::Quarantine.name())
+            .map(|t| t.expect("opened at load")),
     };
     let quarantine = operators::quarantine_sink(side.clone(), pipeline.stages.len(), layout, wctx.stop.clone(), done);
     scope.concatenate([side, quarantine])

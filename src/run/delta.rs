@@ -38,8 +38,9 @@ pub const DRIVE_TAG: &str = "dashflow.drive";
 /// missed first).
 const COMMIT_TRIES: usize = 1000;
 
-/// Files up to this size are uploaded in one request; larger ones in parts of this size.
-const PART_BYTES: usize = 16 << 20;
+/// Files up to this size are uploaded in one request; larger ones in parts of this size (S3's
+/// parts are 5 MiB at least).
+const PART_BYTES: usize = 8 << 20;
 
 /// A Delta problem: the table and what went wrong.
 #[derive(Debug, thiserror::Error)]
@@ -76,6 +77,8 @@ struct Snapshot {
     active: BTreeMap<String, Value>,
     /// Whether the log's folder was checked for a log this module cannot read.
     checked: bool,
+    /// The `dashflow.commit` of the last entry read, and its version.
+    last_commit: Option<(String, u64)>,
 }
 
 impl Snapshot {
@@ -83,7 +86,9 @@ impl Snapshot {
         for (n, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
             let action: Value =
                 serde_json::from_str(line).map_err(|e| format!("version {version}, line {}: {e}", n + 1))?;
-            if let Some(m) = action.get("metaData") {
+            if let Some(tag) = action.pointer("/commitInfo/dashflow.commit").and_then(Value::as_str) {
+                self.last_commit = Some((tag.to_string(), version));
+            } else if let Some(m) = action.get("metaData") {
                 self.metadata = Some(m.clone());
             } else if let Some(path) = action.pointer("/add/path").and_then(Value::as_str) {
                 self.active.insert(path.to_string(), action["add"].clone());
@@ -177,7 +182,11 @@ impl Table {
             // checkpoint, which this module does not read: refuse it rather than miss files.
             let log = self.key("_delta_log");
             let names: Vec<String> = super::store::block_on(async {
-                self.store.list(Some(&log)).map_ok(|m| m.location.filename().unwrap_or("").to_string()).try_collect().await
+                self.store
+                    .list(Some(&log))
+                    .map_ok(|m| m.location.filename().unwrap_or("").to_string())
+                    .try_collect()
+                    .await
             })
             .map_err(|e| self.err(e))?;
             if !names.is_empty() && !names.iter().any(|n| n == &format!("{:020}.json", 0)) {
@@ -221,21 +230,25 @@ impl Table {
         if size as usize <= PART_BYTES {
             let mut bytes = Vec::with_capacity(size as usize);
             file.read_to_end(&mut bytes).map_err(ioe)?;
-            super::store::block_on(self.store.put(&key, PutPayload::from(bytes))).map_err(|e| self.err(format!("{key}: {e}")))?;
+            super::store::block_on(self.store.put(&key, PutPayload::from(bytes)))
+                .map_err(|e| self.err(format!("{key}: {e}")))?;
             return Ok(size);
         }
-        let upload = super::store::block_on(self.store.put_multipart(&key)).map_err(|e| self.err(format!("{key}: {e}")))?;
-        let mut parts = object_store::WriteMultipart::new_with_chunk_size(upload, PART_BYTES);
-        let mut buf = vec![0u8; PART_BYTES];
-        loop {
-            let n = file.read(&mut buf).map_err(ioe)?;
-            if n == 0 {
-                break;
+        // The parts are sent from the runtime (up to 4 at once) while the next is read.
+        super::store::block_on(async {
+            let upload = self.store.put_multipart(&key).await.map_err(|e| self.err(format!("{key}: {e}")))?;
+            let mut parts = object_store::WriteMultipart::new_with_chunk_size(upload, PART_BYTES);
+            let mut buf = vec![0u8; PART_BYTES];
+            loop {
+                let n = file.read(&mut buf).map_err(ioe)?;
+                if n == 0 {
+                    break;
+                }
+                parts.wait_for_capacity(4).await.map_err(|e| self.err(format!("{key}: {e}")))?;
+                parts.write(&buf[..n]);
             }
-            super::store::block_on(parts.wait_for_capacity(4)).map_err(|e| self.err(format!("{key}: {e}")))?;
-            parts.write(&buf[..n]);
-        }
-        super::store::block_on(parts.finish()).map_err(|e| self.err(format!("{key}: {e}")))?;
+            parts.finish().await.map_err(|e| self.err(format!("{key}: {e}")))
+        })?;
         Ok(size)
     }
 
@@ -250,10 +263,17 @@ impl Table {
         schema: Option<&Schema>,
         partition_columns: &[String],
     ) -> Result<Option<u64>, DeltaError> {
-        let now = now_ms();
+        let (now, tag) = (now_ms(), commit_tag());
         let mut snap = self.log.lock().expect("log");
         for _ in 0..COMMIT_TRIES {
             self.refresh(&mut snap)?;
+            // A request that wrote the entry but whose answer was lost, retried, finds the
+            // version taken: by this very commit.
+            if let Some((t, version)) = &snap.last_commit
+                && *t == tag
+            {
+                return Ok(Some(*version));
+            }
             let old = snap.files_of(drive);
             if adds.is_empty() && old.is_empty() {
                 return Ok(None);
@@ -264,6 +284,7 @@ impl Table {
                 "operationParameters": {"mode": "Overwrite", "drive": drive},
                 "engineInfo": format!("dashflow {}", env!("CARGO_PKG_VERSION")),
                 "dashflow.writer": writer(),
+                "dashflow.commit": tag,
                 "isBlindAppend": false,
             }})];
             if let Some(meta) = self.metadata_change(&snap, drive, schema, partition_columns)? {
@@ -329,12 +350,13 @@ impl Table {
                 fields.push(Field::new(c, DataType::Utf8, true));
             }
         }
-        let schema_string = delta_schema(&Schema::new(fields)).map_err(|e| self.err(e))?.to_string();
+        let schema_value = delta_schema(&Schema::new(fields)).map_err(|e| self.err(e))?;
+        let schema_string = schema_value.to_string();
         if let Some(m) = &snap.metadata {
             let same_schema = m["schemaString"]
                 .as_str()
                 .and_then(|s| serde_json::from_str::<Value>(s).ok())
-                .is_some_and(|s| s.to_string() == schema_string);
+                .is_some_and(|s| s == schema_value);
             let same_parts = m["partitionColumns"] == json!(partition_columns);
             if same_schema && same_parts {
                 return Ok(None);
@@ -459,7 +481,11 @@ pub fn conform_batch(batch: &RecordBatch, schema: &SchemaRef) -> Result<RecordBa
         .iter()
         .zip(schema.fields())
         .map(|(c, f)| {
-            if c.data_type() == f.data_type() { Ok(c.clone()) } else { arrow::compute::cast_with_options(c, f.data_type(), &opts) }
+            if c.data_type() == f.data_type() {
+                Ok(c.clone())
+            } else {
+                arrow::compute::cast_with_options(c, f.data_type(), &opts)
+            }
         })
         .collect::<Result<Vec<ArrayRef>, _>>()?;
     RecordBatch::try_new(schema.clone(), cols)
@@ -480,8 +506,12 @@ fn delta_type(t: &DataType) -> Result<Value, String> {
         D::Float64 => json!("double"),
         D::Date32 => json!("date"),
         D::Timestamp(TimeUnit::Microsecond, Some(_)) => json!("timestamp"),
-        D::List(f) => json!({"type": "array", "elementType": delta_type(f.data_type())?, "containsNull": f.is_nullable()}),
-        D::Struct(fields) => json!({"type": "struct", "fields": fields.iter().map(|f| delta_field(f)).collect::<Result<Vec<_>, _>>()?}),
+        D::List(f) => {
+            json!({"type": "array", "elementType": delta_type(f.data_type())?, "containsNull": f.is_nullable()})
+        }
+        D::Struct(fields) => {
+            json!({"type": "struct", "fields": fields.iter().map(|f| delta_field(f)).collect::<Result<Vec<_>, _>>()?})
+        }
         other => return Err(format!("type {other} has no Delta name (conform the schema first)")),
     })
 }
@@ -540,7 +570,8 @@ mod tests {
         assert_eq!(t.files_of("b").unwrap().len(), 1);
         // A second writer (another process's view of the table) reads every entry, and takes
         // the next version.
-        let other = Table { store: t.store.clone(), root: t.root.clone(), location: "other".into(), log: Mutex::default() };
+        let other =
+            Table { store: t.store.clone(), root: t.root.clone(), location: "other".into(), log: Mutex::default() };
         assert_eq!(other.commit_drive("b", &[], None, &[]).unwrap(), Some(3));
         assert!(other.files_of("b").unwrap().is_empty());
         // The first one learns of it when it commits next.
@@ -572,9 +603,22 @@ mod tests {
     }
 
     #[test]
+    fn a_large_file_is_uploaded_in_parts_whole() {
+        let tmp = tempfile::tempdir().unwrap();
+        let t = table(&tmp.path().join("t"));
+        let local = tmp.path().join("big");
+        let bytes: Vec<u8> = (0..PART_BYTES * 2 + 12345).map(|i| (i % 251) as u8).collect();
+        std::fs::write(&local, &bytes).unwrap();
+        assert_eq!(t.upload(&local, "drive=a/big.parquet").unwrap(), bytes.len() as u64);
+        assert!(std::fs::read(tmp.path().join("t/drive=a/big.parquet")).unwrap() == bytes);
+    }
+
+    #[test]
     fn a_value_that_does_not_fit_is_an_error_not_a_null() {
         let schema = Arc::new(Schema::new(vec![Field::new("n", DataType::UInt64, false)]));
-        let b = RecordBatch::try_new(schema.clone(), vec![Arc::new(arrow::array::UInt64Array::from(vec![1, u64::MAX]))]).unwrap();
+        let b =
+            RecordBatch::try_new(schema.clone(), vec![Arc::new(arrow::array::UInt64Array::from(vec![1, u64::MAX]))])
+                .unwrap();
         assert!(conform_batch(&b, &conform_schema(&schema).unwrap()).is_err());
     }
 }

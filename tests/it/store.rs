@@ -293,8 +293,7 @@ fn the_dataset_committed_to_object_storage_as_delta_tables_equals_the_local_run_
     let local = dataset_pipeline(tmp.path(), "local.yaml", &fleet.display().to_string(), &dbc, &local_out, None);
     ok(dashflow().arg("run").arg(&local));
     let state = tmp.path().join("state");
-    let remote =
-        dataset_pipeline(tmp.path(), "s3.yaml", "s3://fleet/drives/", &dbc, &state, Some("s3://out/dataset"));
+    let remote = dataset_pipeline(tmp.path(), "s3.yaml", "s3://fleet/drives/", &dbc, &state, Some("s3://out/dataset"));
     let text = ok(s3.env(dashflow().arg("run").arg(&remote)));
     assert!(text.contains("drives:      3 found: 3 run"), "{text}");
     let mut args = vec![local_out.to_str().unwrap(), "s3://out/dataset"];
@@ -465,7 +464,10 @@ fn two_hosts_run_one_pipeline_over_a_fleet_in_object_storage_as_one_host_does() 
     // The manifest is the first host's, with every drive; the second host's disk has none.
     let entries = std::fs::read_dir(tmp.path().join("host0/_manifest")).unwrap().count();
     assert_eq!(entries, 3);
-    assert!(!tmp.path().join("host1/_manifest").exists() || std::fs::read_dir(tmp.path().join("host1/_manifest")).unwrap().count() == 0);
+    assert!(
+        !tmp.path().join("host1/_manifest").exists()
+            || std::fs::read_dir(tmp.path().join("host1/_manifest")).unwrap().count() == 0
+    );
     // Both hosts committed drives, and the tables equal the one-host run's and the local run's.
     for tables in ["s3://out/one", "s3://out/two"] {
         let equal = python(&s3, "delta_equal.py", &[local_out.to_str().unwrap(), tables, "kinematics", "video_frames"]);

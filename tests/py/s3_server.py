@@ -10,8 +10,9 @@ input closes. FAULTS.json is a list of {"key": substring of an object key, "kind
 request of that method for a matching key answers 503 SlowDown, answers 500 InternalError,
 breaks the connection after half of the body, or is held unanswered (never passed on) until the
 faults are next replaced, then dropped; the first n times. `GET /__stats` answers
-{key: {"gets": n, "bytes": n, "faults": n, "held": n}} of what the proxy served (a broken
-answer counts half its bytes) and the faults it injected; `PUT /__faults` with such a list
+{key: {"gets": n, "bytes": n, "faults": n, "held": n, "multipart": n}} of what the proxy served
+(a broken answer counts half its bytes), the faults it injected and the multipart uploads
+begun; `PUT /__faults` with such a list
 replaces the faults (and lets go of the held requests). The proxy listens on ADDRESS (default
 127.0.0.1); moto on the loopback.
 """
@@ -110,6 +111,10 @@ def main():
                 return
             length = int(self.headers.get("Content-Length") or 0)
             data = self.rfile.read(length) if length else None
+            if self.command == "POST" and self.path.endswith("?uploads"):
+                with lock:
+                    s = stats.setdefault(key, {"gets": 0, "bytes": 0})
+                    s["multipart"] = s.get("multipart", 0) + 1
             conn = http.client.HTTPConnection("127.0.0.1", moto_port, timeout=60)
             headers = {k: v for k, v in self.headers.items() if k.lower() not in ("connection",)}
             conn.request(self.command, self.path, body=data, headers=headers)
