@@ -22,8 +22,9 @@ struct OutputSpec {
     /// The output folder (relative to the pipeline file): the run's own files (manifest,
     /// quarantine, summary, statistics) and, in the `parquet` format, the tables.
     path: PathBuf,
-    /// How the tables are written: `parquet`, Hive-partitioned folders committed by renames, or
-    /// `delta`, Delta Lake tables, each drive one transaction (the format for object storage).
+    /// `parquet` (default): Hive-partitioned Parquet folders under `path`, each drive committed
+    /// by a rename; `delta`: Delta Lake tables, each drive one transaction (the format for
+    /// object storage, see `tables`).
     #[serde(default)]
     format: FormatName,
     /// With `format: delta`, where the tables go: a URL (`s3://bucket/prefix`, `gs://`, `az://`,
@@ -459,7 +460,7 @@ fn top_level<'n>(root: &'n Node, dir: &Path, problems: &mut Problems) -> Option<
                             problems.at(
                                 pos("path"),
                                 format!(
-                                    "`output.path` is a local folder (the run's manifest, quarantine and summary); to write the tables to `{}`, set `format: delta` and `tables: {}`",
+                                    "`output.path` is a local folder (the run's manifest, summary and statistics); to write the tables to `{}`, set `format: delta` and `tables: {}`",
                                     o.path.display(),
                                     o.path.display()
                                 ),

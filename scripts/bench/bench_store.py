@@ -1,15 +1,16 @@
 #!/usr/bin/env python3
 """Reading a fleet from object storage against reading it from a local folder, on one machine.
 
-usage: scripts/bench/bench_store.py [--minutes 3,1,2] [--workers 2] [--runs 3]
+usage: scripts/bench/bench_store.py [--minutes 3,1,2] [--workers 2] [--runs 3] [--delta]
 
 The fleet of bench_fleet.py's `x264` kind (drives of uneven length, one-minute files of the
 shared highway clip at 1280 x 720, x264 at 8 Mbit/s with B-frames, made once under
 target/bench-fleet) is uploaded to moto's S3 server on a loopback port (tests/py/s3_server.py;
 the server's own port, not the counting proxy). The same frames pipeline (video_decode 256 x 256
 at 5 fps into Parquet) runs over the local folder and over `s3://`, alternately, each into a
-fresh output. Prints each run's wall time and the ratio of the medians. The goal of issue 31:
-S3 within 10 % of local. DASHFLOW_EXE: the build to measure (default target/release/dashflow).
+fresh output. With --delta, a third run reads the fleet from S3 and commits the frames to a
+Delta table in S3 too (`format: delta`, `tables: s3://out/run-N`). Prints each run's wall time
+and the ratios of the medians. The goal of issue 31: S3 within 10 % of local. DASHFLOW_EXE: the build to measure (default target/release/dashflow).
 """
 import argparse, os, statistics, subprocess, sys, tempfile, time
 
@@ -24,6 +25,7 @@ def main():
     ap.add_argument("--minutes", default="3,1,2")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--delta", action="store_true")
     a = ap.parse_args()
     import boto3
 
@@ -39,16 +41,20 @@ def main():
         s3 = boto3.client("s3", endpoint_url=endpoint, aws_access_key_id="test", aws_secret_access_key="test",
                           region_name="us-east-1")
         s3.create_bucket(Bucket="fleet")
+        s3.create_bucket(Bucket="out")
         for f in bench_fleet.files_of(fleet):
             s3.upload_file(f, "fleet", "drives/" + os.path.relpath(f, fleet))
-        times = {"local": [], "s3": []}
+        sides = [("local", fleet, ""), ("s3", "s3://fleet/drives/", "")]
+        if a.delta:
+            sides.append(("delta", "s3://fleet/drives/", "  format: delta\n  tables: s3://out/run-{i}\n"))
+        times = {side: [] for side, _, _ in sides}
         try:
             for i in range(a.runs):
-                for side, drives in (("local", fleet), ("s3", "s3://fleet/drives/")):
+                for side, drives, tables in sides:
                     out = os.path.join(tmp, f"out-{side}-{i}")
                     p = os.path.join(tmp, f"{side}.yaml")
                     open(p, "w").write(
-                        f"drives:\n  path: {drives}\n  can: []\noutput:\n  path: {out}\nstages:\n"
+                        f"drives:\n  path: {drives}\n  can: []\noutput:\n  path: {out}\n{tables.format(i=i)}stages:\n"
                         "  - id: frames\n    type: video_decode\n    fps: 5\n    width: 256\n    height: 256\n"
                         "  - id: sink\n    type: parquet_sink\n    table: video_frames\n")
                     t = time.monotonic()
@@ -63,6 +69,9 @@ def main():
         print(f"{a.minutes} min of x264 720p (8 Mbit/s, {size / 2**20:.0f} MiB), {a.workers} workers, "
               f"{os.cpu_count()} cores: local {local:.2f} s, S3 {remote:.2f} s (median of {a.runs}): "
               f"S3 / local = {remote / local:.3f}")
+        if a.delta:
+            delta = statistics.median(times["delta"])
+            print(f"  S3 in, Delta table in S3 out: {delta:.2f} s: / local = {delta / local:.3f}")
 
 
 if __name__ == "__main__":

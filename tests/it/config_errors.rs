@@ -37,6 +37,7 @@ snapshots!(
     unset_variable,
     several_problems,
     wrong_dbc,
+    output_in_object_storage,
 );
 
 #[test]
