@@ -381,27 +381,43 @@ pub fn write(out: &Path, rows: &[(Key, Part)]) -> Result<PathBuf, String> {
     Ok(path)
 }
 
-/// Adds the statistics of each table to its dataset description (`<table>/_dataset.json`,
-/// where a sink wrote one) under `statistics_by_differences`: per group and label the count,
-/// mean, std, min and max. Returns the descriptions updated.
-pub fn annotate_descriptions(out: &Path, rows: &[(Key, Part)]) -> Result<Vec<PathBuf>, String> {
-    let mut by_table: std::collections::BTreeMap<&str, serde_json::Map<String, serde_json::Value>> =
+/// The statistics of each table as its dataset description holds them under
+/// `statistics_by_differences`: per group and label the count, mean, std, min and max.
+pub fn by_differences(rows: &[(Key, Part)]) -> std::collections::BTreeMap<String, serde_json::Value> {
+    let mut by_table: std::collections::BTreeMap<String, serde_json::Map<String, serde_json::Value>> =
         std::collections::BTreeMap::new();
     for (k, p) in rows {
         let (mean, std, min, max) = p.moments();
         let num = |v: f64| if v.is_nan() { serde_json::Value::Null } else { serde_json::json!(v) };
-        let group =
-            by_table.entry(&k.table).or_default().entry(k.group.clone()).or_insert_with(|| serde_json::json!({}));
+        let group = by_table
+            .entry(k.table.clone())
+            .or_default()
+            .entry(k.group.clone())
+            .or_insert_with(|| serde_json::json!({}));
         group[&k.label] =
             serde_json::json!({"count": p.count, "mean": num(mean), "std": num(std), "min": num(min), "max": num(max)});
     }
+    by_table.into_iter().map(|(t, m)| (t, serde_json::Value::Object(m))).collect()
+}
+
+/// Adds the statistics of each table to its dataset description (`<table>/_dataset.json`,
+/// where a sink wrote one) under `statistics_by_differences` ([`by_differences`]); `skip`: the
+/// tables whose descriptions are elsewhere (Delta tables). Returns the descriptions updated.
+pub fn annotate_descriptions(
+    out: &Path,
+    rows: &[(Key, Part)],
+    skip: &dyn Fn(&str) -> bool,
+) -> Result<Vec<PathBuf>, String> {
     let mut updated = Vec::new();
-    for (table, stats) in by_table {
-        let path = out.join(table).join("_dataset.json");
+    for (table, stats) in by_differences(rows) {
+        if skip(&table) {
+            continue;
+        }
+        let path = out.join(&table).join("_dataset.json");
         let Ok(text) = std::fs::read_to_string(&path) else { continue };
         let mut v: serde_json::Value = serde_json::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))?;
-        v["statistics_by_differences"] = serde_json::Value::Object(stats);
-        let tmp = out.join(table).join(format!("._dataset.json.tmp-{}", std::process::id()));
+        v["statistics_by_differences"] = stats;
+        let tmp = out.join(&table).join(format!("._dataset.json.tmp-{}", std::process::id()));
         std::fs::write(&tmp, serde_json::to_string_pretty(&v).expect("json") + "\n")
             .map_err(|e| format!("{}: {e}", tmp.display()))?;
         std::fs::rename(&tmp, &path).map_err(|e| format!("{}: {e}", path.display()))?;
@@ -495,7 +511,7 @@ mod tests {
         assert_eq!(get("events", "all", "stop").unwrap().count, 2);
         assert_eq!(get("events", "all", "left_turn").unwrap().count, 1);
         std::fs::write(out.join("frames/_dataset.json"), "{\"table\": \"frames\"}").unwrap();
-        assert_eq!(annotate_descriptions(out, &got).unwrap().len(), 1);
+        assert_eq!(annotate_descriptions(out, &got, &|_| false).unwrap().len(), 1);
         let v: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(out.join("frames/_dataset.json")).unwrap()).unwrap();
         assert_eq!(v["statistics_by_differences"]["train"]["speed_kmh"]["count"], 2);

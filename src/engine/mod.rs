@@ -436,7 +436,7 @@ pub fn run(pipeline: Arc<Pipeline>, opts: &RunOptions) -> Result<Summary, Engine
         }
     }
     if let Some(before) = before {
-        match update_stats(&pipeline.output, before) {
+        match update_stats(&pipeline.output, &pipeline.tables, before) {
             Ok(note) => summary.notes.push(note),
             Err(e) => summary.warnings.push(format!("statistics: {e}")),
         }
@@ -562,18 +562,59 @@ fn committed_stats(entries: &BTreeMap<String, manifest::Entry>) -> stats::DriveP
 
 /// The dataset statistics after the run, from the manifest's parts by differences
 /// ([`stats::maintain`]), written to `OUT/_stats/`; returns the summary's note.
-fn update_stats(out: &std::path::Path, before: stats::DriveParts) -> Result<String, String> {
+fn update_stats(
+    out: &std::path::Path,
+    tables: &crate::config::TableFormat,
+    before: stats::DriveParts,
+) -> Result<String, String> {
     let (entries, _) = manifest::load(out);
     let after = committed_stats(&entries);
     let drives = after.len();
     let (rows, changed) = stats::maintain(before, after);
     let path = crate::domain::stats::write(out, &rows)?;
-    crate::domain::stats::annotate_descriptions(out, &rows)?;
+    crate::domain::stats::annotate_descriptions(out, &rows, &|t| tables.delta_location(t).is_some())?;
+    // A Delta table's description is at its root, wherever that is.
+    for (table, by_differences) in crate::domain::stats::by_differences(&rows) {
+        let Some(t) = tables.delta_table(&table) else { continue };
+        let t = t.map_err(|e| e.to_string())?;
+        let Some(text) = t.read_file("_dataset.json").map_err(|e| e.to_string())? else { continue };
+        let mut v: serde_json::Value =
+            serde_json::from_str(&text).map_err(|e| format!("{}/_dataset.json: {e}", t.location()))?;
+        v["statistics_by_differences"] = by_differences;
+        t.put_file("_dataset.json", serde_json::to_string_pretty(&v).expect("json") + "\n")
+            .map_err(|e| e.to_string())?;
+    }
     Ok(format!(
         "statistics:  {} keys over {drives} drives in {} ({changed} changed by this run)",
         rows.len(),
         path.display()
     ))
+}
+
+/// Records a drive that every table committed in the manifest (a kill before this redoes
+/// it): written here, or in a cluster (`to_process_0`) handed back as JSON for process 0 to
+/// write (its output folder holds the run's state; the other processes' hosts may not share
+/// it). Returns how the drive ended.
+fn record_drive(pipeline: &Pipeline, task: &DriveTask, d: DriveDone, to_process_0: bool) -> (Outcome, Option<String>) {
+    let out = &pipeline.output;
+    let config = pipeline.drive_fingerprint(&task.id);
+    let failed = |e: &dyn std::fmt::Display| {
+        tracing::error!(drive = %task.id, "cannot record the drive in the manifest: {e}; a rerun redoes it");
+        (Outcome::Failed, None)
+    };
+    let e = match manifest::committed(out, task, &config, d.issues, d.stats) {
+        Ok(e) => e,
+        Err(e) => return failed(&e),
+    };
+    let quarantined = d.rejected && e.tables.iter().all(|p| p.path.starts_with("quarantine/"));
+    let outcome = if quarantined { Outcome::Quarantined } else { Outcome::Committed };
+    if to_process_0 {
+        return (outcome, Some(serde_json::to_string(&e).expect("an entry is JSON")));
+    }
+    match manifest::write(out, &e) {
+        Ok(()) => (outcome, None),
+        Err(e) => failed(&e),
+    }
 }
 
 /// What every worker of a process shares.
@@ -644,38 +685,18 @@ fn run_worker(worker: &mut timely::worker::Worker, shared: &Shared) {
         let in_flight = in_flight.clone();
         let progress = shared.progress.clone();
         let (held, record, to_process_0) = (held.clone(), shared.manifest, shared.processes > 1);
-        let (out, pipeline) = (shared.pipeline.output.clone(), shared.pipeline.clone());
+        let pipeline = shared.pipeline.clone();
         let done = move |d: DriveDone| {
             in_flight.set(in_flight.get() - 1);
             if let Some(p) = &progress {
                 p.drive_done(d.seq);
             }
             let Some(task) = held.borrow_mut().remove(&d.seq) else { return (Outcome::Failed, None) };
-            let mut outcome = if d.committed { Outcome::Committed } else { Outcome::Failed };
-            // In a cluster, process 0 writes the entries (its output folder holds the run's
-            // state; the other processes' hosts may not share it): the entry goes to it.
-            let mut deferred = None;
-            if d.committed && record {
-                // After every table committed the drive: a kill before this line redoes it.
-                let config = pipeline.drive_fingerprint(&task.id);
-                match manifest::committed(&out, &task, &config, d.issues, d.stats) {
-                    Ok(e) => {
-                        if d.rejected && e.tables.iter().all(|p| p.path.starts_with("quarantine/")) {
-                            outcome = Outcome::Quarantined;
-                        }
-                        if to_process_0 {
-                            deferred = Some(serde_json::to_string(&e).expect("an entry is JSON"));
-                        } else if let Err(err) = manifest::write(&out, &e) {
-                            tracing::error!(drive = %task.id, "cannot record the drive in the manifest: {err}; a rerun redoes it");
-                            outcome = Outcome::Failed;
-                        }
-                    }
-                    Err(e) => {
-                        tracing::error!(drive = %task.id, "cannot record the drive in the manifest: {e}; a rerun redoes it");
-                        outcome = Outcome::Failed;
-                    }
-                }
-            }
+            let (outcome, deferred) = if d.committed && record {
+                record_drive(&pipeline, &task, d, to_process_0)
+            } else {
+                (if d.committed { Outcome::Committed } else { Outcome::Failed }, None)
+            };
             crate::run::delta::forget(&task.id);
             if record {
                 crate::run::commit::end_reads(&task.dir, &task.files);

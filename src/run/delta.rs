@@ -176,41 +176,56 @@ impl Table {
 
     /// Reads the log's entries after the last one read.
     fn refresh(&self, snap: &mut Snapshot) -> Result<(), DeltaError> {
-        use futures::TryStreamExt;
         if !snap.checked {
-            // A table whose first entries are gone (cleaned after a checkpoint) is read from its
-            // checkpoint, which this module does not read: refuse it rather than miss files.
-            let log = self.key("_delta_log");
-            let names: Vec<String> = super::store::block_on(async {
-                self.store
-                    .list(Some(&log))
-                    .map_ok(|m| m.location.filename().unwrap_or("").to_string())
-                    .try_collect()
-                    .await
-            })
-            .map_err(|e| self.err(e))?;
-            if !names.is_empty() && !names.iter().any(|n| n == &format!("{:020}.json", 0)) {
-                return Err(self.err(
-                    "its log starts at a checkpoint (its first entries were cleaned up), which dashflow does not read; write a new table",
-                ));
-            }
-            snap.checked = true;
+            self.first_read(snap)?;
         }
         loop {
             let next = snap.version.map_or(0, |v| v + 1);
-            let key = self.log_key(next);
-            let got = super::store::block_on(async {
-                match self.store.get(&key).await {
-                    Ok(r) => r.bytes().await.map(Some),
-                    Err(object_store::Error::NotFound { .. }) => Ok(None),
-                    Err(e) => Err(e),
-                }
-            })
-            .map_err(|e| self.err(format!("{key}: {e}")))?;
-            let Some(bytes) = got else { return Ok(()) };
-            let text = String::from_utf8_lossy(&bytes);
+            let Some(text) = self.read_entry(next)? else { return Ok(()) };
             snap.apply(next, &text).map_err(|e| self.err(e))?;
         }
+    }
+
+    /// The entry of `version`, if it is written.
+    fn read_entry(&self, version: u64) -> Result<Option<String>, DeltaError> {
+        let key = self.log_key(version);
+        super::store::block_on(read_key(&*self.store, &key)).map_err(|e| self.err(format!("{key}: {e}")))
+    }
+
+    /// The first read of the log: every entry listed, fetched 16 at once (a table of a large
+    /// fleet has an entry per drive), applied in order.
+    fn first_read(&self, snap: &mut Snapshot) -> Result<(), DeltaError> {
+        use futures::{StreamExt, TryStreamExt};
+        let log = self.key("_delta_log");
+        let names: Vec<String> = super::store::block_on(async {
+            self.store.list(Some(&log)).map_ok(|m| m.location.filename().unwrap_or("").to_string()).try_collect().await
+        })
+        .map_err(|e| self.err(e))?;
+        let mut versions: Vec<u64> = names.iter().filter_map(|n| n.strip_suffix(".json")?.parse().ok()).collect();
+        versions.sort();
+        // A table whose first entries are gone (cleaned after a checkpoint) is read from its
+        // checkpoint, which this module does not read: refuse it rather than miss files.
+        if !names.is_empty() && versions.first() != Some(&0) {
+            return Err(self.err(
+                "its log starts at a checkpoint (its first entries were cleaned up), which dashflow does not read; write a new table",
+            ));
+        }
+        // Up to the first gap: what follows it is read one by one.
+        let upto = versions.iter().enumerate().take_while(|(i, v)| *i as u64 == **v).count();
+        let texts: Vec<Option<String>> = super::store::block_on(async {
+            let reads = versions[..upto].iter().map(|v| {
+                let key = self.log_key(*v);
+                async move { read_key(&*self.store, &key).await }
+            });
+            futures::stream::iter(reads).buffered(16).try_collect().await
+        })
+        .map_err(|e| self.err(e))?;
+        for (v, text) in versions[..upto].iter().zip(texts) {
+            let text = text.ok_or_else(|| self.err(format!("version {v} was listed, then could not be read")))?;
+            snap.apply(*v, &text).map_err(|e| self.err(e))?;
+        }
+        snap.checked = true;
+        Ok(())
     }
 
     /// The files of `drive` in the table now, with their sizes (what a manifest entry records).
@@ -218,6 +233,63 @@ impl Table {
         let mut snap = self.log.lock().expect("log");
         self.refresh(&mut snap)?;
         Ok(snap.files_of(drive))
+    }
+
+    /// Puts the table's files, as its last version names them, into `dir` laid out as a
+    /// Hive-partitioned folder (`[split=S/]drive=X/<file>`, the values as
+    /// `run::drive::partition_value` writes them), for what reads such folders (the reports,
+    /// `describe`): hard links for a table in a local folder, copies of the objects for one in
+    /// object storage. Returns the files put.
+    pub fn materialize(&self, dir: &Path) -> Result<usize, DeltaError> {
+        let active: Vec<Value> = {
+            let mut snap = self.log.lock().expect("log");
+            self.refresh(&mut snap)?;
+            snap.active.values().cloned().collect()
+        };
+        let columns: Vec<String> = {
+            let snap = self.log.lock().expect("log");
+            snap.metadata
+                .as_ref()
+                .and_then(|m| serde_json::from_value(m["partitionColumns"].clone()).ok())
+                .unwrap_or_default()
+        };
+        let local = !super::store::is_url(Path::new(&self.location));
+        for add in &active {
+            let path = decode_path(add["path"].as_str().unwrap_or(""));
+            let mut dest = dir.to_path_buf();
+            for c in &columns {
+                let v = add.pointer(&format!("/partitionValues/{c}")).and_then(Value::as_str).unwrap_or("");
+                dest.push(format!("{c}={}", super::drive::partition_value(v)));
+            }
+            dest.push(Path::new(&path).file_name().unwrap_or_default());
+            let ioe = |e: std::io::Error| self.err(format!("{}: {e}", dest.display()));
+            std::fs::create_dir_all(dest.parent().expect("a parent")).map_err(ioe)?;
+            if local {
+                let src = Path::new(&self.location).join(&path);
+                std::fs::hard_link(&src, &dest).or_else(|_| std::fs::copy(&src, &dest).map(|_| ())).map_err(ioe)?;
+            } else {
+                let key = self.key(&path);
+                let bytes = super::store::block_on(async { self.store.get(&key).await?.bytes().await })
+                    .map_err(|e| self.err(format!("{key}: {e}")))?;
+                std::fs::write(&dest, &bytes).map_err(ioe)?;
+            }
+        }
+        Ok(active.len())
+    }
+
+    /// The text of the file `rel` below the table's root (a report, `_dataset.json`), if there
+    /// is one.
+    pub fn read_file(&self, rel: &str) -> Result<Option<String>, DeltaError> {
+        let key = self.key(rel);
+        super::store::block_on(read_key(&*self.store, &key)).map_err(|e| self.err(format!("{key}: {e}")))
+    }
+
+    /// Writes the file `rel` below the table's root (one request: whole or not at all).
+    pub fn put_file(&self, rel: &str, text: String) -> Result<(), DeltaError> {
+        let key = self.key(rel);
+        super::store::block_on(self.store.put(&key, PutPayload::from(text.into_bytes())))
+            .map(|_| ())
+            .map_err(|e| self.err(format!("{key}: {e}")))
     }
 
     /// Uploads the local file `local` to `rel` below the table's root; returns its size.
@@ -387,6 +459,15 @@ fn writer() -> String {
     format!("{}/{}", host.trim(), std::process::id())
 }
 
+/// A whole object as text, `None` if there is none.
+async fn read_key(store: &dyn ObjectStore, key: &Key) -> Result<Option<String>, object_store::Error> {
+    match store.get(key).await {
+        Ok(r) => Ok(Some(String::from_utf8_lossy(&r.bytes().await?).into_owned())),
+        Err(object_store::Error::NotFound { .. }) => Ok(None),
+        Err(e) => Err(e),
+    }
+}
+
 fn now_ms() -> i64 {
     std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_millis() as i64)
 }
@@ -429,6 +510,27 @@ fn encode_path(path: &str) -> String {
         }
     }
     out
+}
+
+/// A path of the log as a path of the store (`%XX` decoded).
+fn decode_path(path: &str) -> String {
+    let b = path.as_bytes();
+    let mut out = Vec::with_capacity(b.len());
+    let mut i = 0;
+    while i < b.len() {
+        let hex = |k: usize| b.get(k).and_then(|c| (*c as char).to_digit(16));
+        match (b[i], hex(i + 1), hex(i + 2)) {
+            (b'%', Some(h), Some(l)) => {
+                out.push((h * 16 + l) as u8);
+                i += 3;
+            }
+            (c, _, _) => {
+                out.push(c);
+                i += 1;
+            }
+        }
+    }
+    String::from_utf8_lossy(&out).into_owned()
 }
 
 /// The type a column of `t` is written as in a Delta table.
@@ -600,6 +702,7 @@ mod tests {
         let l = DataType::FixedSizeList(Arc::new(Field::new("item", DataType::Float32, false)), 3);
         assert_eq!(delta_type(&conform_type(&l).unwrap()).unwrap()["elementType"], json!("float"));
         assert_eq!(encode_path("split=a b/drive=x%y/p.parquet"), "split=a%20b/drive=x%25y/p.parquet");
+        assert_eq!(decode_path("split=a%20b/drive=x%25y/p.parquet"), "split=a b/drive=x%y/p.parquet");
     }
 
     #[test]

@@ -332,32 +332,39 @@ impl DriveWriter {
     /// drive's old files in one log entry ([`crate::run::delta`]); records the commit for the
     /// drive's manifest entry.
     fn commit_delta(self, table: &crate::run::delta::Table) -> Result<(u64, usize), SinkError> {
-        let tag = crate::run::delta::commit_tag();
-        let mut folder = String::new();
+        let schema = match self.files {
+            0 => None,
+            _ => {
+                let first = self.tmp.join("part-00000.parquet");
+                let meta = parquet_meta(&first)?;
+                let s = parquet::arrow::parquet_to_arrow_schema(meta.file_metadata().schema_descr(), None)
+                    .map_err(|source| SinkError::Parquet { path: first, source })?;
+                Some(s)
+            }
+        };
+        // The drive is a partition column, as in the Hive folders' names, unless the rows have
+        // a `drive` column of their own (the metrics table's).
+        let mut columns: Vec<String> = self.layout.partition_by.iter().cloned().collect();
         let mut values = std::collections::BTreeMap::new();
+        let mut folder = String::new();
         if let (Some(col), Some(v)) = (&self.layout.partition_by, &self.partition) {
             folder = format!("{col}={}/", plain_name(v));
             values.insert(col.clone(), v.clone());
         }
         folder += &format!("drive={}", plain_name(&self.drive));
-        values.insert("drive".to_string(), self.drive.clone());
+        if schema.as_ref().is_none_or(|s| s.field_with_name("drive").is_err()) {
+            columns.push("drive".into());
+            values.insert("drive".to_string(), self.drive.clone());
+        }
+        let tag = crate::run::delta::commit_tag();
         let mut adds = Vec::with_capacity(self.files);
-        let mut schema = None;
         for k in 0..self.files {
             let local = self.tmp.join(format!("part-{k:05}.parquet"));
-            let meta = parquet_meta(&local)?;
-            let rows = meta.file_metadata().num_rows() as u64;
-            if schema.is_none() {
-                let s = parquet::arrow::parquet_to_arrow_schema(meta.file_metadata().schema_descr(), None)
-                    .map_err(|source| SinkError::Parquet { path: local.clone(), source })?;
-                schema = Some(s);
-            }
+            let rows = parquet_meta(&local)?.file_metadata().num_rows() as u64;
             let path = format!("{folder}/part-{tag}-{k:05}.parquet");
             let bytes = table.upload(&local, &path)?;
             adds.push(crate::run::delta::AddFile { path, partition_values: values.clone(), bytes, rows });
         }
-        // The drive is a partition column, as in the Hive folders' names.
-        let columns: Vec<String> = self.layout.partition_by.iter().cloned().chain(["drive".to_string()]).collect();
         table.commit_drive(&self.drive, &adds, schema.as_ref(), &columns)?;
         let _ = fs::remove_dir_all(&self.tmp);
         if !adds.is_empty() {
@@ -523,6 +530,34 @@ mod tests {
         w.write(&split_batch("train", 1)).unwrap();
         let err = w.write(&split_batch("test", 1)).unwrap_err().to_string();
         assert_eq!(err, "drive d: rows of one drive have `split` `train` and `test`");
+    }
+
+    #[test]
+    fn a_drive_committed_to_a_delta_table_moves_split_in_one_entry_and_is_recorded() {
+        let tmp = tempfile::tempdir().unwrap();
+        let table = crate::run::delta::open(tmp.path().join("delta/t").to_str().unwrap()).unwrap();
+        let l = Layout { partition_by: Some("split".into()), delta: Some(table.clone()), ..layout(tmp.path()) };
+        for split in ["train", "validation"] {
+            let mut w = DriveWriter::new(l.clone(), "d 1");
+            w.write(&split_batch(split, 3)).unwrap();
+            assert_eq!(w.commit().unwrap(), (3, 1));
+            let files = table.files_of("d 1").unwrap();
+            assert_eq!(files.len(), 1, "{files:?}");
+            assert!(files[0].0.starts_with(&format!("split={split}/drive=d_1/part-")), "{files:?}");
+            // The file holds the rows, without the partition columns.
+            let f = File::open(tmp.path().join("delta/t").join(&files[0].0)).unwrap();
+            let r = ParquetRecordBatchReaderBuilder::try_new(f).unwrap();
+            assert_eq!(r.schema().fields().len(), 1);
+            let recorded = crate::run::delta::take_committed("d 1");
+            assert_eq!(recorded.len(), 1);
+            assert_eq!(recorded[0].partition, format!("t/split={split}/drive=d_1"));
+        }
+        // The drive's partition values are its id, as given.
+        let log = fs::read_to_string(tmp.path().join("delta/t/_delta_log/00000000000000000001.json")).unwrap();
+        assert!(log.contains(r#""partitionValues":{"drive":"d 1","split":"validation"}"#), "{log}");
+        assert!(log.contains(r#""remove""#), "{log}");
+        // Nothing stays under the rows' root.
+        assert!(!tmp.path().join("t").exists() || fs::read_dir(tmp.path().join("t")).unwrap().next().is_none());
     }
 
     #[test]

@@ -155,6 +155,62 @@ impl ParquetSink {
     }
 }
 
+impl ParquetSink {
+    /// The work after the run on the table's folder `table` (the reports, `describe`); the
+    /// files it names as written are in `shown` (a Delta table's location) when given.
+    fn finish_folder(&self, table: &Path, shown: Option<&str>) -> Result<Option<String>, String> {
+        if !table.is_dir() {
+            return Ok(None);
+        }
+        let at = |name: &str| match shown {
+            Some(s) => format!("{s}/{name}"),
+            None => table.join(name).display().to_string(),
+        };
+        match self.layout.kind.after_run() {
+            AfterRun::BenchReport => {
+                let md = crate::sinks::bench::write(table)?;
+                return Ok(Some(format!("benchmark report in {}:\n{md}", at("_report.md"))));
+            }
+            AfterRun::EventReport => {
+                let md = crate::sinks::event_report::write(table)?;
+                return Ok(Some(format!("event report in {}:\n{md}", at("_report.md"))));
+            }
+            AfterRun::Nothing => {}
+        }
+        if !self.describe {
+            return Ok(None);
+        }
+        crate::sinks::describe::write(table)?;
+        Ok(Some(format!("described {}", at("_dataset.json"))))
+    }
+
+    /// [`Self::finish_folder`] for a Delta table: on its files laid out as a folder beside the
+    /// output (`run::delta::Table::materialize`), whose `_` files (the reports, `_dataset.json`)
+    /// are then put at the table's root, where Delta readers skip them.
+    fn finish_delta(&self, t: &crate::run::delta::Table) -> Result<Option<String>, String> {
+        if self.layout.kind.after_run() == AfterRun::Nothing && !self.describe {
+            return Ok(None);
+        }
+        // Named after the table, as the descriptions name it.
+        let build = crate::run::commit::build_path(&self.layout.root.join(&self.layout.table));
+        let dir = build.join(&self.layout.table);
+        let _ = std::fs::remove_dir_all(&build);
+        std::fs::create_dir_all(&dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+        let result = t.materialize(&dir).map_err(|e| e.to_string()).and_then(|_| {
+            let note = self.finish_folder(&dir, Some(t.location().trim_end_matches('/')))?;
+            for e in std::fs::read_dir(&dir).map_err(|e| e.to_string())?.filter_map(|e| e.ok()) {
+                let name = e.file_name().to_string_lossy().into_owned();
+                if name.starts_with('_') && e.path().is_file() {
+                    t.upload(&e.path(), &name).map_err(|e| e.to_string())?;
+                }
+            }
+            Ok(note)
+        });
+        let _ = std::fs::remove_dir_all(&build);
+        result
+    }
+}
+
 impl Stage for ParquetSink {
     fn outputs(&self) -> &[Port] {
         &[]
@@ -165,35 +221,10 @@ impl Stage for ParquetSink {
     }
 
     fn finish_run(&self) -> Result<Option<String>, String> {
-        let table = self.layout.root.join(&self.layout.table);
-        if let Some(t) = &self.layout.delta {
-            let after = self.layout.kind.after_run() != AfterRun::Nothing;
-            return Ok((after || self.describe).then(|| {
-                format!(
-                    "{}: reports and `describe` read Hive-partitioned folders; they are not made for Delta tables yet",
-                    t.location()
-                )
-            }));
+        match &self.layout.delta {
+            Some(t) => self.finish_delta(t),
+            None => self.finish_folder(&self.layout.root.join(&self.layout.table), None),
         }
-        if !table.is_dir() {
-            return Ok(None);
-        }
-        match self.layout.kind.after_run() {
-            AfterRun::BenchReport => {
-                let md = crate::sinks::bench::write(&table)?;
-                return Ok(Some(format!("benchmark report in {}/_report.md:\n{md}", table.display())));
-            }
-            AfterRun::EventReport => {
-                let md = crate::sinks::event_report::write(&table)?;
-                return Ok(Some(format!("event report in {}/_report.md:\n{md}", table.display())));
-            }
-            AfterRun::Nothing => {}
-        }
-        if !self.describe {
-            return Ok(None);
-        }
-        let path = crate::sinks::describe::write(&table)?;
-        Ok(Some(format!("described {}", path.display())))
     }
 
     fn instantiate(&self, worker: &WorkerCtx) -> Instance {

@@ -79,6 +79,17 @@ for d, _, files in os.walk(root):
         ok(Command::new("python3").args(["-c", script, &endpoint, bucket, prefix]).arg(dir));
     }
 
+    /// An object's bytes, as text (boto3).
+    fn get(&self, bucket: &str, key: &str) -> String {
+        let script = r#"
+import boto3, sys
+endpoint, bucket, key = sys.argv[1:4]
+s3 = boto3.client("s3", endpoint_url=endpoint, aws_access_key_id="test", aws_secret_access_key="test", region_name="us-east-1")
+sys.stdout.write(s3.get_object(Bucket=bucket, Key=key)["Body"].read().decode())
+"#;
+        ok(Command::new("python3").args(["-c", script, &self.endpoint(), bucket, key]))
+    }
+
     /// A request to the proxy itself; the body of its answer.
     fn ask(&self, method: &str, path: &str, body: &str) -> String {
         let mut s = std::net::TcpStream::connect((self.host.as_str(), self.port)).unwrap();
@@ -301,6 +312,13 @@ fn the_dataset_committed_to_object_storage_as_delta_tables_equals_the_local_run_
     let equal = python(&s3, "delta_equal.py", &args);
     eprintln!("{equal}");
     assert!(equal.contains("clips: ") && !equal.contains("clips: 0 rows"), "{equal}");
+    // `describe: true` described the Delta table as it describes the folder.
+    let described = s3.get("out", "dataset/frames/_dataset.json");
+    let local_described = std::fs::read_to_string(local_out.join("frames/_dataset.json")).unwrap();
+    assert_eq!(
+        serde_json::from_str::<serde_json::Value>(&described).unwrap_or_else(|e| panic!("{e}: {described}")),
+        serde_json::from_str::<serde_json::Value>(&local_described).unwrap()
+    );
     // The run's own files stay in its folder; no table is there.
     assert!(state.join("_manifest").is_dir() && !state.join("frames/_delta_log").exists());
     // Each MP4 (its index at the end) was read once, whole.
