@@ -706,6 +706,45 @@ mod tests {
     }
 
     #[test]
+    fn writers_racing_for_versions_each_commit_every_drive_once() {
+        let tmp = tempfile::tempdir().unwrap();
+        let t = table(&tmp.path().join("t"));
+        let schema = Schema::new(vec![Field::new("x", DataType::Int64, false)]);
+        // Two processes' views of one table, each committing its drives as fast as it can.
+        let views: Vec<Table> = (0..2)
+            .map(|i| Table {
+                store: t.store.clone(),
+                root: t.root.clone(),
+                location: format!("v{i}"),
+                log: Mutex::default(),
+            })
+            .collect();
+        std::thread::scope(|s| {
+            for (i, v) in views.iter().enumerate() {
+                let schema = &schema;
+                s.spawn(move || {
+                    for k in 0..20 {
+                        let drive = format!("w{i}-{k}");
+                        v.commit_drive(&drive, &[add(&format!("drive={drive}/a.parquet"))], Some(schema), &[]).unwrap();
+                    }
+                });
+            }
+        });
+        // 40 versions, one per drive, none lost and none doubled.
+        let log = tmp.path().join("t/_delta_log");
+        assert_eq!(std::fs::read_dir(&log).unwrap().count(), 40);
+        let fresh = table(&tmp.path().join("t"));
+        for i in 0..2 {
+            for k in 0..20 {
+                assert_eq!(fresh.files_of(&format!("w{i}-{k}")).unwrap().len(), 1);
+            }
+        }
+        let first = std::fs::read_to_string(log.join(format!("{:020}.json", 0))).unwrap();
+        let second = std::fs::read_to_string(log.join(format!("{:020}.json", 1))).unwrap();
+        assert!(first.contains("metaData") && !second.contains("metaData"), "{second}");
+    }
+
+    #[test]
     fn a_large_file_is_uploaded_in_parts_whole() {
         let tmp = tempfile::tempdir().unwrap();
         let t = table(&tmp.path().join("t"));
