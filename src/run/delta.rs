@@ -110,6 +110,9 @@ impl Snapshot {
     }
 }
 
+/// A file of a table's last version: its path below the table's root, and its partition values.
+pub type ActiveFile = (String, BTreeMap<String, String>);
+
 /// A file a commit adds.
 #[derive(Debug, Clone)]
 pub struct AddFile {
@@ -241,40 +244,50 @@ impl Table {
     /// `describe`): hard links for a table in a local folder, copies of the objects for one in
     /// object storage. Returns the files put.
     pub fn materialize(&self, dir: &Path) -> Result<usize, DeltaError> {
-        let active: Vec<Value> = {
-            let mut snap = self.log.lock().expect("log");
-            self.refresh(&mut snap)?;
-            snap.active.values().cloned().collect()
-        };
-        let columns: Vec<String> = {
-            let snap = self.log.lock().expect("log");
-            snap.metadata
-                .as_ref()
-                .and_then(|m| serde_json::from_value(m["partitionColumns"].clone()).ok())
-                .unwrap_or_default()
-        };
+        let (active, columns) = self.active()?;
         let local = !super::store::is_url(Path::new(&self.location));
-        for add in &active {
-            let path = decode_path(add["path"].as_str().unwrap_or(""));
+        for (path, values) in &active {
             let mut dest = dir.to_path_buf();
             for c in &columns {
-                let v = add.pointer(&format!("/partitionValues/{c}")).and_then(Value::as_str).unwrap_or("");
+                let v = values.get(c).map_or("", String::as_str);
                 dest.push(format!("{c}={}", super::drive::partition_value(v)));
             }
             dest.push(Path::new(&path).file_name().unwrap_or_default());
             let ioe = |e: std::io::Error| self.err(format!("{}: {e}", dest.display()));
             std::fs::create_dir_all(dest.parent().expect("a parent")).map_err(ioe)?;
             if local {
-                let src = Path::new(&self.location).join(&path);
+                let src = Path::new(&self.location).join(path);
                 std::fs::hard_link(&src, &dest).or_else(|_| std::fs::copy(&src, &dest).map(|_| ())).map_err(ioe)?;
             } else {
-                let key = self.key(&path);
+                let key = self.key(path);
                 let bytes = super::store::block_on(async { self.store.get(&key).await?.bytes().await })
                     .map_err(|e| self.err(format!("{key}: {e}")))?;
                 std::fs::write(&dest, &bytes).map_err(ioe)?;
             }
         }
         Ok(active.len())
+    }
+
+    /// The files of the table's last version: each file's path below the table's root (as a
+    /// path of the store), with its partition values; and the partition columns.
+    pub fn active(&self) -> Result<(Vec<ActiveFile>, Vec<String>), DeltaError> {
+        let mut snap = self.log.lock().expect("log");
+        self.refresh(&mut snap)?;
+        let files = snap
+            .active
+            .values()
+            .map(|add| {
+                let values =
+                    add.get("partitionValues").and_then(|v| serde_json::from_value(v.clone()).ok()).unwrap_or_default();
+                (decode_path(add["path"].as_str().unwrap_or("")), values)
+            })
+            .collect();
+        let columns = snap
+            .metadata
+            .as_ref()
+            .and_then(|m| serde_json::from_value(m["partitionColumns"].clone()).ok())
+            .unwrap_or_default();
+        Ok((files, columns))
     }
 
     /// The text of the file `rel` below the table's root (a report, `_dataset.json`), if there

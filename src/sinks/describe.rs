@@ -68,6 +68,9 @@ struct SplitStats {
 /// The part files of a table with their split and drive (`split=S/drive=D/part-*.parquet`, or
 /// `drive=D/...` with split `all`).
 pub(crate) fn parts(table: &Path) -> std::io::Result<Vec<(String, String, PathBuf)>> {
+    if table.join("_delta_log").is_dir() {
+        return delta_parts(table);
+    }
     let value = |p: &Path, key: &str| {
         let name = p.file_name()?.to_string_lossy().into_owned();
         name.strip_prefix(&format!("{key}=")).map(String::from)
@@ -90,6 +93,24 @@ pub(crate) fn parts(table: &Path) -> std::io::Result<Vec<(String, String, PathBu
             walk(&split, &s)?;
         }
     }
+    out.sort();
+    Ok(out)
+}
+
+/// [`parts`] of a Delta table in a local folder: the files its last version names (its folder
+/// also holds replaced ones).
+fn delta_parts(table: &Path) -> std::io::Result<Vec<(String, String, PathBuf)>> {
+    let (files, _) = crate::run::delta::open(&table.to_string_lossy())
+        .and_then(|t| t.active())
+        .map_err(|e| std::io::Error::other(e.to_string()))?;
+    let mut out: Vec<(String, String, PathBuf)> = files
+        .into_iter()
+        .map(|(path, values)| {
+            let split = values.get("split").cloned().unwrap_or_else(|| "all".into());
+            let drive = crate::run::drive::partition_value(values.get("drive").map_or("", String::as_str));
+            (split, drive, table.join(path))
+        })
+        .collect();
     out.sort();
     Ok(out)
 }

@@ -98,10 +98,12 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> SinkError + '_ {
 impl DriveWriter {
     /// Starts the files of `drive`.
     pub fn new(layout: Layout, drive: &str) -> Self {
-        let tmp = crate::run::commit::tmp_path(
-            &layout.root.join(&layout.table),
-            &format!("drive={}", partition_value(drive)),
-        );
+        let name = format!("drive={}", partition_value(drive));
+        let tmp = match layout.delta {
+            // Beside the tables' folders: a Delta table elsewhere leaves no folder here.
+            Some(_) => crate::run::commit::tmp_path(&layout.root, &format!("{}.{name}", layout.table)),
+            None => crate::run::commit::tmp_path(&layout.root.join(&layout.table), &name),
+        };
         Self {
             layout,
             drive: drive.into(),

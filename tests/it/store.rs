@@ -495,3 +495,38 @@ fn two_hosts_run_one_pipeline_over_a_fleet_in_object_storage_as_one_host_does() 
     eprintln!("{files}");
     assert!(files.contains("writers: 2"), "{files}");
 }
+
+#[test]
+fn delta_tables_in_a_local_folder_rerun_replace_each_drive_and_are_read_at_their_last_version() {
+    let tmp = tempfile::tempdir().unwrap();
+    let fleet = tmp.path().join("fleet");
+    ok(dashflow().arg("synth").arg(&fleet).args(["--drives", "2", "--minutes", "1", "--seed", "3"]));
+    let dbc = fleet.join("dashflow_synth.dbc");
+    let (out, tables) = (tmp.path().join("out"), tmp.path().join("tables"));
+    let drives = fleet.display().to_string();
+    let p = dataset_pipeline(tmp.path(), "d.yaml", &drives, &dbc, &out, Some(&tables.display().to_string()));
+    let stats = || ok(dashflow().arg("stats").arg(&tables));
+    ok(dashflow().arg("run").arg(&p));
+    let first = stats();
+    assert!(first.contains("| train |") || first.contains("| validation |"), "{first}");
+    ok(dashflow().arg("run").arg(&p).arg("--force"));
+    // The replaced files are still in the folders (for readers of the old version), but the
+    // statistics read the last version's alone: nothing is counted twice.
+    assert_eq!(stats(), first);
+    let parquet_files =
+        |t: &str| walk(&tables.join(t)).into_iter().filter(|p| p.extension().is_some_and(|e| e == "parquet")).count();
+    assert_eq!(parquet_files("coverage"), 4, "two versions of two drives");
+    // The run's folder holds its own files only: no table, no empty folder of one.
+    let names: Vec<String> =
+        std::fs::read_dir(&out).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    assert!(names.iter().all(|n| n.starts_with('_') || n.starts_with('.')), "{names:?}");
+}
+
+fn walk(dir: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir(dir).into_iter().flatten() {
+        let p = e.unwrap().path();
+        if p.is_dir() { out.extend(walk(&p)) } else { out.push(p) }
+    }
+    out
+}
