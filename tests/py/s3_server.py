@@ -11,7 +11,8 @@ request of that method for a matching key answers 503 SlowDown, answers 500 Inte
 breaks the connection after half of the body, or is held unanswered (never passed on) until the
 faults are next replaced, then dropped; the first n times. `GET /__stats` answers
 {key: {"gets": n, "bytes": n, "faults": n, "held": n, "multipart": n}} of what the proxy served
-(a broken answer counts half its bytes), the faults it injected and the multipart uploads
+(the bytes a client took, to the MiB where it closed early; a broken answer counts half its
+bytes), the faults it injected and the multipart uploads
 begun; `PUT /__faults` with such a list
 replaces the faults (and lets go of the held requests). The proxy listens on ADDRESS (default
 127.0.0.1); moto on the loopback.
@@ -128,19 +129,31 @@ def main():
             if self.command != "HEAD":
                 self.send_header("Content-Length", str(len(payload)))
             self.end_headers()
-            if self.command == "GET" and r.status in (200, 206):
+            counted = self.command == "GET" and r.status in (200, 206)
+            if counted:
                 with lock:
                     s = stats.setdefault(key, {"gets": 0, "bytes": 0})
                     s["gets"] += 1
-                    s["bytes"] += len(payload) if kind != "reset" else len(payload) // 2
+            body = b"" if self.command == "HEAD" else payload
             if kind == "reset":
-                self.wfile.write(payload[: len(payload) // 2])
+                body = payload[: len(payload) // 2]
+            # The bytes the client took: a client that closes early (a demuxer seeking
+            # elsewhere) is counted up to where it stopped, to the MiB.
+            for at in range(0, len(body), 1 << 20):
+                chunk = body[at : at + (1 << 20)]
+                try:
+                    self.wfile.write(chunk)
+                except (BrokenPipeError, ConnectionResetError):
+                    self.close_connection = True
+                    return
+                if counted:
+                    with lock:
+                        s["bytes"] += len(chunk)
+            if kind == "reset":
                 self.wfile.flush()
                 self.connection.shutdown(socket.SHUT_RDWR)
                 self.close_connection = True
                 return
-            if self.command != "HEAD":
-                self.wfile.write(payload)
             conn.close()
 
         do_GET = do_PUT = do_POST = do_DELETE = do_HEAD = forward
