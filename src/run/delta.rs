@@ -319,20 +319,30 @@ impl Table {
                 .map_err(|e| self.err(format!("{key}: {e}")))?;
             return Ok(size);
         }
-        // The parts are sent from the runtime (up to 4 at once) while the next is read.
+        // The parts are sent from the runtime (up to 4 at once) while the next is read; an
+        // upload that fails is aborted, so that the store keeps none of its parts.
         super::store::block_on(async {
             let upload = self.store.put_multipart(&key).await.map_err(|e| self.err(format!("{key}: {e}")))?;
             let mut parts = object_store::WriteMultipart::new_with_chunk_size(upload, PART_BYTES);
             let mut buf = vec![0u8; PART_BYTES];
-            loop {
-                let n = file.read(&mut buf).map_err(ioe)?;
-                if n == 0 {
-                    break;
+            let sent: Result<(), DeltaError> = async {
+                loop {
+                    let n = file.read(&mut buf).map_err(ioe)?;
+                    if n == 0 {
+                        return Ok(());
+                    }
+                    parts.wait_for_capacity(4).await.map_err(|e| self.err(format!("{key}: {e}")))?;
+                    parts.write(&buf[..n]);
                 }
-                parts.wait_for_capacity(4).await.map_err(|e| self.err(format!("{key}: {e}")))?;
-                parts.write(&buf[..n]);
             }
-            parts.finish().await.map_err(|e| self.err(format!("{key}: {e}")))
+            .await;
+            match sent {
+                Ok(()) => parts.finish().await.map(|_| ()).map_err(|e| self.err(format!("{key}: {e}"))),
+                Err(e) => {
+                    let _ = parts.abort().await;
+                    Err(e)
+                }
+            }
         })?;
         Ok(size)
     }
