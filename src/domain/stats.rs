@@ -400,19 +400,15 @@ pub fn by_differences(rows: &[(Key, Part)]) -> std::collections::BTreeMap<String
     by_table.into_iter().map(|(t, m)| (t, serde_json::Value::Object(m))).collect()
 }
 
-/// Adds the statistics of each table to its dataset description (`<table>/_dataset.json`,
-/// where a sink wrote one) under `statistics_by_differences` ([`by_differences`]); `skip`: the
-/// tables whose descriptions are elsewhere (Delta tables). Returns the descriptions updated.
+/// Adds the statistics of each table of `by_table` ([`by_differences`]) to its dataset
+/// description (`<table>/_dataset.json` under `out`, where a sink wrote one) under
+/// `statistics_by_differences`. Returns the descriptions updated.
 pub fn annotate_descriptions(
     out: &Path,
-    rows: &[(Key, Part)],
-    skip: &dyn Fn(&str) -> bool,
+    by_table: std::collections::BTreeMap<String, serde_json::Value>,
 ) -> Result<Vec<PathBuf>, String> {
     let mut updated = Vec::new();
-    for (table, stats) in by_differences(rows) {
-        if skip(&table) {
-            continue;
-        }
+    for (table, stats) in by_table {
         let path = out.join(&table).join("_dataset.json");
         let Ok(text) = std::fs::read_to_string(&path) else { continue };
         let mut v: serde_json::Value = serde_json::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))?;
@@ -511,7 +507,7 @@ mod tests {
         assert_eq!(get("events", "all", "stop").unwrap().count, 2);
         assert_eq!(get("events", "all", "left_turn").unwrap().count, 1);
         std::fs::write(out.join("frames/_dataset.json"), "{\"table\": \"frames\"}").unwrap();
-        assert_eq!(annotate_descriptions(out, &got, &|_| false).unwrap().len(), 1);
+        assert_eq!(annotate_descriptions(out, by_differences(&got)).unwrap().len(), 1);
         let v: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(out.join("frames/_dataset.json")).unwrap()).unwrap();
         assert_eq!(v["statistics_by_differences"]["train"]["speed_kmh"]["count"], 2);

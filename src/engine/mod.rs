@@ -572,11 +572,12 @@ fn update_stats(
     let drives = after.len();
     let (rows, changed) = stats::maintain(before, after);
     let path = crate::domain::stats::write(out, &rows)?;
-    crate::domain::stats::annotate_descriptions(out, &rows, &|t| tables.delta_location(t).is_some())?;
-    // A Delta table's description is at its root, wherever that is.
-    for (table, by_differences) in crate::domain::stats::by_differences(&rows) {
-        let Some(t) = tables.delta_table(&table) else { continue };
-        let t = t.map_err(|e| e.to_string())?;
+    // A Delta table's description is at its root, wherever that is; the others' in `out`.
+    let (delta, local): (BTreeMap<_, _>, BTreeMap<_, _>) =
+        crate::domain::stats::by_differences(&rows).into_iter().partition(|(t, _)| tables.delta_location(t).is_some());
+    crate::domain::stats::annotate_descriptions(out, local)?;
+    for (table, by_differences) in delta {
+        let t = tables.delta_table(&table).expect("a Delta table").map_err(|e| e.to_string())?;
         let Some(text) = t.read_file("_dataset.json").map_err(|e| e.to_string())? else { continue };
         let mut v: serde_json::Value =
             serde_json::from_str(&text).map_err(|e| format!("{}/_dataset.json: {e}", t.location()))?;

@@ -174,7 +174,7 @@ impl Table {
     }
 
     fn log_key(&self, version: u64) -> Key {
-        self.key(&format!("_delta_log/{version:020}.json"))
+        self.key(&log_name(version))
     }
 
     /// Reads the log's entries after the last one read.
@@ -191,8 +191,7 @@ impl Table {
 
     /// The entry of `version`, if it is written.
     fn read_entry(&self, version: u64) -> Result<Option<String>, DeltaError> {
-        let key = self.log_key(version);
-        super::store::block_on(read_key(&*self.store, &key)).map_err(|e| self.err(format!("{key}: {e}")))
+        self.read_file(&log_name(version))
     }
 
     /// The first read of the log: every entry listed, fetched 16 at once (a table of a large
@@ -480,6 +479,11 @@ impl Table {
 fn writer() -> String {
     let host = std::fs::read_to_string("/proc/sys/kernel/hostname").unwrap_or_default();
     format!("{}/{}", host.trim(), std::process::id())
+}
+
+/// The log entry of `version`, below a table's root.
+fn log_name(version: u64) -> String {
+    format!("_delta_log/{version:020}.json")
 }
 
 /// A whole object as text, `None` if there is none.

@@ -334,15 +334,16 @@ impl DriveWriter {
     /// drive's old files in one log entry ([`crate::run::delta`]); records the commit for the
     /// drive's manifest entry.
     fn commit_delta(self, table: &crate::run::delta::Table) -> Result<(u64, usize), SinkError> {
-        let schema = match self.files {
-            0 => None,
-            _ => {
-                let first = self.tmp.join("part-00000.parquet");
-                let meta = parquet_meta(&first)?;
-                let s = parquet::arrow::parquet_to_arrow_schema(meta.file_metadata().schema_descr(), None)
-                    .map_err(|source| SinkError::Parquet { path: first, source })?;
-                Some(s)
-            }
+        // Each file's footer, read once: its rows, and the first one's schema.
+        let metas = (0..self.files)
+            .map(|k| parquet_meta(&self.tmp.join(format!("part-{k:05}.parquet"))))
+            .collect::<Result<Vec<_>, _>>()?;
+        let schema = match metas.first() {
+            None => None,
+            Some(meta) => Some(
+                parquet::arrow::parquet_to_arrow_schema(meta.file_metadata().schema_descr(), None)
+                    .map_err(|source| SinkError::Parquet { path: self.tmp.join("part-00000.parquet"), source })?,
+            ),
         };
         // The drive is a partition column, as in the Hive folders' names, unless the rows have
         // a `drive` column of their own (the metrics table's).
@@ -360,9 +361,9 @@ impl DriveWriter {
         }
         let tag = crate::run::delta::commit_tag();
         let mut adds = Vec::with_capacity(self.files);
-        for k in 0..self.files {
+        for (k, meta) in metas.iter().enumerate() {
             let local = self.tmp.join(format!("part-{k:05}.parquet"));
-            let rows = parquet_meta(&local)?.file_metadata().num_rows() as u64;
+            let rows = meta.file_metadata().num_rows() as u64;
             let path = format!("{folder}/part-{tag}-{k:05}.parquet");
             let bytes = table.upload(&local, &path)?;
             adds.push(crate::run::delta::AddFile { path, partition_values: values.clone(), bytes, rows });

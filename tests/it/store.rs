@@ -79,6 +79,16 @@ for d, _, files in os.walk(root):
         ok(Command::new("python3").args(["-c", script, &endpoint, bucket, prefix]).arg(dir));
     }
 
+    /// Makes an empty bucket (boto3).
+    fn make_bucket(&self, bucket: &str) {
+        let script = r#"
+import boto3, sys
+endpoint, bucket = sys.argv[1:3]
+boto3.client("s3", endpoint_url=endpoint, aws_access_key_id="test", aws_secret_access_key="test", region_name="us-east-1").create_bucket(Bucket=bucket)
+"#;
+        ok(Command::new("python3").args(["-c", script, &self.endpoint(), bucket]));
+    }
+
     /// An object's bytes, as text (boto3).
     fn get(&self, bucket: &str, key: &str) -> String {
         let script = r#"
@@ -271,17 +281,23 @@ fn python(s3: &S3, script: &str, args: &[&str]) -> String {
 /// its run's files in `out` and its tables in Delta tables under `tables` (`None`: Parquet
 /// folders in `out`).
 fn dataset_pipeline(dir: &Path, name: &str, drives: &str, dbc: &Path, out: &Path, tables: Option<&str>) -> PathBuf {
-    let mut text = std::fs::read_to_string(root().join("pipelines/dataset.yaml"))
+    let text = std::fs::read_to_string(root().join("pipelines/dataset.yaml"))
         .unwrap()
         .replace("${DASHFLOW_SYNTH:-../out/synth}/dashflow_synth.dbc", &dbc.display().to_string())
         .replace("${DASHFLOW_SYNTH:-../out/synth}", drives)
         .replace("${DASHFLOW_SIZE:-256}", "64")
         .replace("${DASHFLOW_OUT:-../out/dataset}", &out.display().to_string());
-    if let Some(t) = tables {
-        let at = text.find("stages:").unwrap();
-        text.insert_str(at - 1, &format!("\n  format: delta\n  tables: {t}"));
-    }
+    let text = match tables {
+        Some(t) => with_delta_tables(&text, t),
+        None => text,
+    };
     write_pipeline(dir, name, &text)
+}
+
+/// A pipeline file's text with its tables as Delta tables under `tables` (`output.format`).
+fn with_delta_tables(text: &str, tables: &str) -> String {
+    let at = text.find("stages:").unwrap();
+    format!("{}\n  format: delta\n  tables: {tables}\n{}", &text[..at - 1], &text[at..])
 }
 
 /// The tables of the dataset pipeline whose rows do not name the drive's files (the
@@ -296,9 +312,7 @@ fn the_dataset_committed_to_object_storage_as_delta_tables_equals_the_local_run_
     // Three drives, each long enough for a 40 s clip.
     ok(dashflow().arg("synth").arg(&fleet).args(["--drives", "3", "--minutes", "1", "--seed", "7"]));
     s3.upload(&fleet, "fleet", "drives");
-    let empty = tmp.path().join("empty");
-    std::fs::create_dir_all(&empty).unwrap();
-    s3.upload(&empty, "out", "");
+    s3.make_bucket("out");
     let dbc = fleet.join("dashflow_synth.dbc");
     let local_out = tmp.path().join("local");
     let local = dataset_pipeline(tmp.path(), "local.yaml", &fleet.display().to_string(), &dbc, &local_out, None);
@@ -435,9 +449,7 @@ fn two_hosts_run_one_pipeline_over_a_fleet_in_object_storage_as_one_host_does() 
     let Some(s3) = S3::start_on(tmp.path(), "[]", &lan.addrs[0]) else { return };
     let fleet = fleet(tmp.path());
     s3.upload(&fleet, "fleet", "drives");
-    let empty = tmp.path().join("empty");
-    std::fs::create_dir_all(&empty).unwrap();
-    s3.upload(&empty, "out", "");
+    s3.make_bucket("out");
     let dbc = fleet.join("dashflow_synth.dbc");
     let local_out = tmp.path().join("local");
     ok(dashflow().arg("run").arg(pipeline(tmp.path(), "local.yaml", &fleet.display().to_string(), &dbc, &local_out)));
@@ -445,10 +457,7 @@ fn two_hosts_run_one_pipeline_over_a_fleet_in_object_storage_as_one_host_does() 
     // host has its own disk: the second host's is another folder).
     let remote = |name: &str, state: &Path, tables: &str| {
         let p = pipeline(tmp.path(), name, "s3://fleet/drives/", &dbc, state);
-        let text = std::fs::read_to_string(&p).unwrap();
-        let at = text.find("stages:").unwrap();
-        let text = format!("{}\n  format: delta\n  tables: {tables}\n{}", &text[..at - 1], &text[at..]);
-        write_pipeline(tmp.path(), name, &text)
+        write_pipeline(tmp.path(), name, &with_delta_tables(&std::fs::read_to_string(&p).unwrap(), tables))
     };
     let one = remote("one.yaml", &tmp.path().join("one"), "s3://out/one");
     ok(s3.env(dashflow().arg("run").arg(&one).args(["--workers", "2"])));
