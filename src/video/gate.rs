@@ -49,6 +49,10 @@ pub(super) struct Gate {
     pub(super) inputs: VecDeque<(u64, u64)>,
     /// Some frame so far did not last exactly until the next one (its stated duration).
     pub(super) irregular: bool,
+    /// The first output index after the segment's chunk (the next chunk's first), when it
+    /// decodes one: the pictures past it that the chunk's decoder still sees (its stop is half
+    /// a second further, for the reordering) fill output times the next chunk emits and judges.
+    pub(super) end: Option<u64>,
     /// Pictures left out before decoding, reference pictures marked `DECODE_ONLY`, and
     /// pictures not pushed that the output needed (0, unless [`unshown`] is wrong).
     pub(super) counts: Skipped,
@@ -98,7 +102,24 @@ pub(super) fn gate_drops(g: &mut Gate, pts: u64, duration: Option<u64>, errors: 
         // The picture after it in presentation order, which the output shows from its time on.
         let next = g.skipped.front().map_or(pts, |&(n, _)| n.min(pts));
         if !step(g, s, Some(d), errors, fps) && shows(g, s, next, fps) {
-            g.counts.misjudged += 1;
+            // Counted once, by the chunk that emits the output time (a chunk's decoder sees
+            // pictures past its end, whose output times the next chunk emits).
+            let first = g.first.unwrap_or(0);
+            let index = first_at_or_after(s.saturating_sub(first) as u128, fps);
+            if g.end.is_none_or(|end| index < end) {
+                g.counts.misjudged += 1;
+                tracing::warn!(
+                    pts_ns = s,
+                    output = index,
+                    "a picture kept from the decoder was needed by an output time"
+                );
+            } else {
+                tracing::debug!(
+                    pts_ns = s,
+                    output = index,
+                    "past the chunk's end: the next chunk emits the output time"
+                );
+            }
         }
     }
     let drops = step(g, pts, duration, errors, fps);
@@ -228,6 +249,25 @@ pub(super) fn skip_picture(g: &mut Gate, pts: u64, duration: u64, left_out: bool
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A picture kept from the decoder that an output time falls on counts as misjudged in the
+    /// chunk that emits that output time, and not in the chunk before it, whose decoder sees it
+    /// only because its stop lies past its end.
+    #[test]
+    fn a_misjudged_picture_counts_only_in_the_chunk_that_emits_it() {
+        for (end, counted) in [(None, 1), (Some(7), 1), (Some(6), 0)] {
+            let mut g = Gate { end, ..Gate::default() };
+            let d = 100 * MS / 3;
+            for i in 0..36u64 {
+                gate_drops(&mut g, i * d, Some(d), 0, (5, 1));
+            }
+            // Frame 36 (output 6, at 1.2 s) was kept from the decoder, wrongly: the gate sees
+            // frame 37 after frame 35.
+            skip_picture(&mut g, 36 * d, d, true);
+            gate_drops(&mut g, 37 * d, Some(d), 0, (5, 1));
+            assert_eq!(g.counts.misjudged, counted, "chunk end {end:?}");
+        }
+    }
 
     const MS: u64 = 1_000_000;
 

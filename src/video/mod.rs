@@ -476,7 +476,7 @@ impl VideoReader {
         }
         let tail = (left / 2).min((MAX_CHUNK_S as f64 * per_s) as u64);
         let k0 = total - tail;
-        seg.end_index = Some(k0);
+        seg.end_at(k0);
         self.split_at = Some(k0);
         tracing::debug!(file = %self.path.display(), from = k0, "a core is free: the rest of the file split off");
         let chunk = Chunk { first_pts, k0, k1: None };
@@ -593,6 +593,12 @@ impl VideoReader {
     /// How many chunks the file is decoded in, when it is decoded by parallel pipelines.
     pub fn parallel_chunks(&self) -> Option<u64> {
         self.plan.map(|p| p.chunks)
+    }
+
+    /// The chunks the file is decoded in at once (1: in one piece), by the plan made when it
+    /// was opened (a stretch split off later by [`Self::share_cores`] is not counted).
+    pub fn chunks(&self) -> u64 {
+        self.plan.map_or(1, |p| p.chunks)
     }
 
     /// The pictures no output needed that were kept from the decoder, over the finished parts

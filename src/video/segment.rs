@@ -676,6 +676,7 @@ impl Segment {
         let stop = chunk.k1.map(|k| at(k) + gst::ClockTime::from_mseconds(500));
         let start = at(chunk.k0);
         self.end_index = chunk.k1;
+        self.gate.lock().expect("gate").end = chunk.k1;
         let flags = gst::SeekFlags::FLUSH | gst::SeekFlags::ACCURATE;
         let ok = self.pipeline.seek(1.0, flags, gst::SeekType::Set, start, gst::SeekType::Set, stop).is_ok();
         // The seek is asynchronous in PAUSED: wait for the new preroll.
@@ -708,6 +709,13 @@ impl Segment {
         }
         self.play();
         true
+    }
+
+    /// Ends the segment's output before output frame `k` (a pipeline of its own decodes the
+    /// rest); its gate counts no misjudged picture from there on.
+    pub(super) fn end_at(&mut self, k: u64) {
+        self.end_index = Some(k);
+        self.gate.lock().expect("gate").end = Some(k);
     }
 
     /// Starts the segment decoding `chunk` ([`Self::restart`]) with room for `queue` output

@@ -704,13 +704,20 @@ fn ffmpeg_video(dir: &Path, name: &str, codec: &str, args: &str, rate: &str, sec
 }
 
 fn decode_opts(path: &Path, opts: &VideoOptions) -> (Vec<dashflow::video::Frame>, dashflow::video::Skipped) {
+    let (frames, skipped, _) = decode_chunked(path, opts);
+    (frames, skipped)
+}
+
+/// [`decode_opts`], and the chunks the file was decoded in.
+fn decode_chunked(path: &Path, opts: &VideoOptions) -> (Vec<dashflow::video::Frame>, dashflow::video::Skipped, u64) {
     let mut r = VideoReader::open(path, opts).unwrap();
+    let chunks = r.chunks();
     let mut frames = Vec::new();
     while let Some(f) = r.next_frame() {
         frames.push(f);
     }
     assert_eq!(r.take_error(), None, "{}", path.display());
-    (frames, r.skipped())
+    (frames, r.skipped(), chunks)
 }
 
 /// Pictures no output time falls on are kept from the decoder (B-frames left out, reference
@@ -735,16 +742,21 @@ fn skipping_unshown_pictures_changes_no_frame() {
         ("h265_b_30.mp4", "libx265", b265, "30", 6, true),
         ("h265_b_2997.ts", "libx265", b265, "30000/1001", 6, true),
         ("h265_p_25.mp4", "libx265", p265, "25", 6, false),
-        // Long enough for parallel chunks on two threads.
+        // Long enough for parallel chunks on two threads: decoded in one piece on one thread,
+        // and in chunks on two (the plan depends only on the file and the thread count; the
+        // test checks that it split).
+        ("h264_b_long.mp4", "libx264", b264, "30", 24, true),
         ("h264_b_chunks.mp4", "libx264", b264, "30", 24, true),
     ];
     for (name, codec, args, rate, seconds, bframes) in cases {
         let path = ffmpeg_video(tmp.path(), name, codec, args, rate, seconds);
         let threads = if name.contains("chunks") { 2 } else { 1 };
         let opts = VideoOptions { threads, ..Default::default() };
-        let (all, none) = decode_opts(&path, &VideoOptions { skip_unshown: false, ..opts.clone() });
+        let (all, none, whole) = decode_chunked(&path, &VideoOptions { skip_unshown: false, ..opts.clone() });
         assert_eq!(none, Default::default(), "{name}: nothing is skipped when asked not to");
-        let (some, skipped) = decode_opts(&path, &opts);
+        let (some, skipped, chunks) = decode_chunked(&path, &opts);
+        let split = if threads > 1 { whole >= 2 && chunks == whole } else { whole == 1 && chunks == 1 };
+        assert!(split, "{name}: {whole} and {chunks} chunks on {threads} threads");
         assert_eq!(some.len(), all.len(), "{name}");
         assert_eq!(all.len() as u32, seconds * 5, "{name}");
         for (a, b) in all.iter().zip(&some) {
@@ -762,9 +774,10 @@ fn skipping_unshown_pictures_changes_no_frame() {
         let pictures =
             (seconds as f64 * rate.split('/').map(|x| x.parse::<f64>().unwrap()).reduce(|a, b| a / b).unwrap()) as u64;
         let kept = skipped.left_out + skipped.decode_only;
-        // Split into chunks (when the process's cores allow it, which the tests running beside
-        // this one change), fewer pictures are counted as skipped: 396 of 720 was seen once
-        // with the whole suite running, which failed a 60 % bound.
+        // In chunks, fewer pictures are kept from the decoder: where a chunk starts, and
+        // wherever the decoder's output lags behind its input (a loaded machine), the rule
+        // keeps a picture it cannot judge yet. 396 of 720 was seen once with the whole suite
+        // running, which failed a 60 % bound; half is a bound that held under a CPU hog.
         let share = if threads > 1 { 5 } else { 6 };
         assert!(kept * 10 >= pictures * share, "{name}: {skipped:?} of {pictures} pictures");
         if bframes {
