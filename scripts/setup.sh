@@ -18,8 +18,10 @@
 #
 # With --train, also the training environment `.venv-train` (a virtual environment of the
 # project's own, never the system Python): PyTorch from PyPI (with its CUDA libraries, a few GB;
-# training runs on CPU without a GPU), numpy, pyarrow, PyYAML, onnx and onnxruntime, for
-# scripts/models/train.py (docs/TRAINING.md). scripts/test.sh always asks for it.
+# training runs on CPU without a GPU), numpy, pyarrow, PyYAML, onnx and onnxruntime, and the
+# project's training package `dashflow_train` (scripts/models, installed editable), for
+# scripts/models/cpu_recipe.sh and `dashflow-train` (docs/TRAINING.md). scripts/test.sh always
+# asks for it.
 set -euo pipefail
 train=0
 for arg in "$@"; do
@@ -57,6 +59,11 @@ if [ "$train" = 1 ]; then
   if ! "$venv/bin/python" -c "import torch, numpy, pyarrow, onnx, onnxruntime, yaml; assert torch.__version__.startswith('2.5.1')" 2>/dev/null; then
     [ -x "$venv/bin/python" ] || $py -m venv "$venv"
     "$venv/bin/python" -m pip install --quiet --disable-pip-version-check "${tpkgs[@]}"
+  fi
+  # The training package itself (scripts/models/pyproject.toml), editable: `dashflow-train` and
+  # `import dashflow_train` in the environment, without touching sys.path.
+  if ! "$venv/bin/python" -c "import dashflow_train, os, sys; sys.exit(os.path.dirname(dashflow_train.__file__) != os.path.realpath(sys.argv[1]))" "$(dirname "$0")/models/dashflow_train" 2>/dev/null; then
+    "$venv/bin/python" -m pip install --quiet --disable-pip-version-check --no-deps -e "$(dirname "$0")/models"
   fi
   "$venv/bin/python" -c "import torch; print('setup ok: training environment', '$venv', '/ torch', torch.__version__, '/ cuda' if torch.cuda.is_available() else '/ cpu only')"
 fi

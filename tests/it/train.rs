@@ -1,10 +1,11 @@
 //! Training end to end: generated drives (`--script varied`) through the shipped dataset
-//! pipeline at 64 x 64, a tiny configuration of the paper's models trained by `scripts/models/train.py`
-//! in the project's training environment (`scripts/setup.sh --train`), its exported models
-//! scored by the shipped `pipelines/bench_trained.yaml`: the best head must beat the mean
-//! predictor by a margin on the validation split, and the benchmark must give the training
-//! script's own validation MSEs. Then the loss figures, a resumed run, and the report of
-//! several runs scored together.
+//! pipeline at 64 x 64, a small configuration of the CPU recipe (`dashflow_train`, installed in
+//! the project's training environment by `scripts/setup.sh --train`; both encoders on shuffled
+//! frames, then the heads on whole clips of their latents), its exported models scored by the
+//! shipped `pipelines/bench_trained.yaml`: the best model must reach the issue's figures on the
+//! validation split, and the benchmark must give the training script's own validation MSEs.
+//! Then the loss figures, a rerun that resumes from every checkpoint, and the report of several
+//! runs scored together.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -27,9 +28,11 @@ fn json(path: &Path) -> Value {
     serde_json::from_str(&std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))).unwrap()
 }
 
-const TINY: &str = r#"{"encoders": ["frame", "pair"], "batch_sizes": [16], "learning_rates": [0.002], "epochs": 26,
- "schedule": "cosine", "channels": [3, 8, 16, 16, 32, 48], "blocks": [1, 1, 1, 2, 1, 1], "hidden": 64, "window": 10,
- "seed": 3, "threads": 2}"#;
+/// The recipe of `scripts/models/cpu_recipe.yaml`, smaller: a third of the encoders' epochs, one
+/// cell of the heads' grid (about 2 minutes on 2 cores).
+const SMALL: &str = r#"{"encoders": ["frame", "pair"], "channels": [24, 48, 64, 96, 128], "extra": [0, 0, 1, 0, 0],
+ "encoder_epochs": ENCODER_EPOCHS, "batch_sizes": [1], "learning_rates": [0.001], "head_epochs": 6, "seed": 3, "threads": 2}"#;
+const ENCODER_EPOCHS: usize = 4;
 
 #[test]
 fn a_tiny_model_learns_from_generated_drives_and_the_benchmark_agrees() {
@@ -56,13 +59,15 @@ fn a_tiny_model_learns_from_generated_drives_and_the_benchmark_agrees() {
     ok(&mut cmd);
     // The PyTorch `Dataset` of docs/DATASET.md, from the training module: a clip's frames and
     // labels as the dataset holds them.
-    let item = ok(Command::new(&py).env("PYTHONPATH", root().join("scripts/models")).arg("-c").arg(
+    let item = ok(Command::new(&py).arg("-c").arg(
         "import sys; from dashflow_train.data import torch_dataset; d = torch_dataset()(sys.argv[1], 'validation', augmented=False); \
          v, l, c = d[0]; print(len(d), tuple(v.shape), str(v.dtype), tuple(l.shape), c)",
     ).arg(&dataset));
     assert!(item.contains("(200, 3, 64, 64) torch.uint8 (200, 5)"), "{item}");
-    let config = tmp.path().join("tiny.json");
-    std::fs::write(&config, TINY).unwrap();
+    // The training package's own unit checks, on this dataset.
+    ok(Command::new(&py).arg(root().join("tests/py/check_train_units.py")).arg(&dataset));
+    let config = tmp.path().join("small.json");
+    std::fs::write(&config, SMALL.replace("ENCODER_EPOCHS", &ENCODER_EPOCHS.to_string())).unwrap();
     let started = std::time::Instant::now();
     let log = ok(Command::new(&py)
         .arg(root().join("scripts/models/train.py"))
@@ -73,13 +78,14 @@ fn a_tiny_model_learns_from_generated_drives_and_the_benchmark_agrees() {
         .arg("--out")
         .arg(&train));
     eprintln!("{log}\ntrained in {:.0} s", started.elapsed().as_secs_f64());
-    assert!(log.contains("epoch 26/26"), "a progress line per epoch: {log}");
+    let last = format!("pair_encoder epoch {ENCODER_EPOCHS}/{ENCODER_EPOCHS}");
+    assert!(log.contains(&last) && log.contains("pair_b1_lr1e-3 epoch 6/6"), "a progress line per epoch: {log}");
     let runs = train.join("runs");
     let mut cmd = dashflow();
     cmd.arg("run")
         .arg(root().join("pipelines/bench_trained.yaml"))
-        .env("DASHFLOW_FRAME_MODELS", runs.join("frame_b16_lr2e-3/onnx"))
-        .env("DASHFLOW_MODELS", runs.join("pair_b16_lr2e-3/onnx"));
+        .env("DASHFLOW_FRAME_MODELS", runs.join("frame_b1_lr1e-3/onnx"))
+        .env("DASHFLOW_MODELS", runs.join("pair_b1_lr1e-3/onnx"));
     env(&mut cmd, &bench);
     let text = ok(&mut cmd);
     let report = json(&bench.join("metrics/_report.json"));
@@ -93,17 +99,10 @@ fn a_tiny_model_learns_from_generated_drives_and_the_benchmark_agrees() {
     eprintln!(
         "best on validation: lead present accuracy {present:.3}, yaw rate skill {yaw:.3}, lead distance skill {distance:.3}"
     );
-    // The best head beats the mean predictor by a margin: yaw rate and lead distance skill at
-    // least 0.5; lead present at least 0.1 above the majority class (the issue asks for 0.95,
-    // which this configuration does not reach yet: 0.925 on the development machine).
-    let majority = val
-        .as_object()
-        .unwrap()
-        .values()
-        .filter_map(|m| m["mean_predictor"]["accuracy_lead_present"].as_f64())
-        .fold(0.0, f64::max);
-    assert!(present >= majority + 0.1, "lead present accuracy {present}, the majority class's {majority}\n{text}");
-    assert!(yaw >= 0.5 && distance >= 0.5, "yaw rate skill {yaw}, lead distance skill {distance}\n{text}");
+    // The training issue's figures for this test: lead present at least 0.97, yaw rate and lead
+    // distance skill at least 0.7 for the best model.
+    assert!(present >= 0.97, "lead present accuracy {present}\n{text}");
+    assert!(yaw >= 0.7 && distance >= 0.7, "yaw rate skill {yaw}, lead distance skill {distance}\n{text}");
     // The benchmark's validation MSEs are the training script's own, within 1 %.
     for (run, models) in json(&train.join("validation.json")).as_object().unwrap() {
         for (model, scores) in models["models"].as_object().unwrap() {
@@ -124,8 +123,8 @@ fn a_tiny_model_learns_from_generated_drives_and_the_benchmark_agrees() {
     for attribute in ["speed_kmh", "yaw_rate_dps", "lead_present", "lead_distance_m", "lead_rel_speed_kmh"] {
         assert!(figures.join(format!("loss_{attribute}.png")).is_file(), "{attribute}");
     }
-    // Run again with more epochs: it resumes from the last checkpoint instead of starting over.
-    let more = ok(Command::new(&py)
+    // The same command again: every step resumes from its checkpoint, none trains again.
+    let again = ok(Command::new(&py)
         .arg(root().join("scripts/models/train.py"))
         .arg("--config")
         .arg(&config)
@@ -133,15 +132,32 @@ fn a_tiny_model_learns_from_generated_drives_and_the_benchmark_agrees() {
         .arg(&dataset)
         .arg("--out")
         .arg(&train)
-        .args(["--epochs", "27", "--encoders", "frame", "--no-export"]));
+        .args(["--encoders", "frame", "--no-export"]));
+    let resumed = format!("frame encoder: resumed after epoch {ENCODER_EPOCHS}");
     assert!(
-        more.contains("resumed after epoch 26") && more.contains("epoch 27/27") && !more.contains("epoch 1/27"),
-        "{more}"
+        again.contains(&resumed)
+            && again.contains("frame_b1_lr1e-3: resumed after epoch 6")
+            && !again.contains(" epoch 1/"),
+        "{again}"
     );
+    // A checkpoint of another configuration is refused, not trained over.
+    let other = Command::new(&py)
+        .arg(root().join("scripts/models/train.py"))
+        .arg("--config")
+        .arg(&config)
+        .arg("--dataset")
+        .arg(&dataset)
+        .arg("--out")
+        .arg(&train)
+        .args(["--encoders", "frame", "--encoder-lr", "0.01", "--no-export"])
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&other.stderr);
+    assert!(!other.status.success() && text.contains("a checkpoint of another configuration"), "{text}");
     // Two runs scored together: the paper's layout, a row per run.
     let text = ok(dashflow()
         .arg("bench-report")
-        .arg(format!("b16_lr2e-3={}", bench.display()))
+        .arg(format!("b1_lr1e-3={}", bench.display()))
         .arg(format!("again={}", bench.display())));
     assert!(text.contains("## speed_kmh skill\n\n| Run | baseline | gru |"), "{text}");
 }

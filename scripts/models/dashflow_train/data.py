@@ -13,17 +13,19 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.dataset as ds
 
-from . import LABELS
+from .labels import Labels
 
-COLUMNS = ["clip_id", "clip_frame", "pixels", "augmentation", "origin_clip", "lead_rel_speed_class"] + LABELS
+COLUMNS = ["clip_id", "clip_frame", "pixels", "augmentation", "origin_clip", "lead_rel_speed_class"]
 
 
 class Clips:
     """The clips of one split in memory: `pixels` uint8 `[frames, H, W, 3]`, `labels` float32
-    `[frames, 5]` (NaN where null; lead present as 0 or 1), `classes` (the relative-speed class),
-    and per clip its id, origin, augmentation and row range."""
+    `[frames, labels]` (NaN where null; a binary label as 0 or 1, in the order of `labels`, the
+    dataset's `Labels`), `classes` (the relative-speed class), and per clip its id, origin,
+    augmentation and row range."""
 
     def __init__(self, out, split, augmented=True):
+        self.names = Labels.of_dataset(out)
         frames_dir = os.path.join(out, "frames")
         if not os.path.isdir(frames_dir):
             raise FileNotFoundError(f"{out}: no `frames` table (run pipelines/dataset.yaml into it)")
@@ -33,7 +35,7 @@ class Clips:
         keep = pc.field("split") == split
         if not augmented:
             keep = keep & pc.field("augmentation").is_null()
-        t = frames.to_table(columns=COLUMNS, filter=keep)
+        t = frames.to_table(columns=COLUMNS + list(self.names.names), filter=keep)
         t = t.sort_by([("clip_id", "ascending"), ("clip_frame", "ascending")])
         h, w, c = self.shape
         col = t.column("pixels").combine_chunks()
@@ -41,7 +43,7 @@ class Clips:
             col = pa.concat_arrays([col])
         n = len(col)
         self.pixels = np.frombuffer(col.buffers()[1], np.uint8, count=n * h * w * c).reshape(n, h, w, c)
-        self.labels = np.stack([t[k].cast(pa.float32()).fill_null(float("nan")).to_numpy(zero_copy_only=False) for k in LABELS], axis=1).astype(np.float32)
+        self.labels = np.stack([t[k].cast(pa.float32()).fill_null(float("nan")).to_numpy(zero_copy_only=False) for k in self.names.names], axis=1).astype(np.float32)
         self.classes = np.array(t["lead_rel_speed_class"].to_pylist(), dtype=object)
         ids = t["clip_id"].to_numpy(zero_copy_only=False)
         starts = np.flatnonzero(np.r_[True, ids[1:] != ids[:-1]]) if n else np.array([], dtype=np.int64)
@@ -77,9 +79,72 @@ class Clips:
     def label_moments(self):
         """Per label, mean and standard deviation over the original frames where it is known."""
         rows = np.concatenate([self.labels[c["start"] : c["end"]] for c in self.clips if c["augmentation"] is None]) if self.clips else self.labels[:0]
-        mean = np.nanmean(rows, axis=0) if len(rows) else np.zeros(5)
-        std = np.nanstd(rows, axis=0) if len(rows) else np.ones(5)
+        k = len(self.names)
+        mean = np.nanmean(rows, axis=0) if len(rows) else np.zeros(k)
+        std = np.nanstd(rows, axis=0) if len(rows) else np.ones(k)
         return np.nan_to_num(mean).astype(np.float64), np.where(np.nan_to_num(std) > 1e-6, np.nan_to_num(std), 1.0)
+
+
+def previous(clips):
+    """Per frame of `clips` (a `Clips`), the row of the frame before it in its clip (the first
+    frame's own row): the pair encoder's other frame."""
+    prev = np.arange(clips.frames()) - 1
+    for c in clips.clips:
+        prev[c["start"]] = c["start"]
+    return prev
+
+
+def rows_of(clips, kept):
+    """The rows of the clips whose augmentation is in `kept` (None: an original)."""
+    spans = [np.arange(c["start"], c["end"]) for c in clips.clips if c["augmentation"] in kept]
+    return np.concatenate(spans) if spans else np.zeros(0, dtype=np.int64)
+
+
+def frame_dataset(clips, frames):
+    """A PyTorch `Dataset` of every frame of `clips` (augmented copies included) with its labels,
+    for training an encoder on frames shuffled across the whole split. `frames` 2 stacks each
+    frame after the one before it. A batch is fetched at once (`__getitems__`): uint8
+    `[B, 3 * frames, H, W]` and float32 labels `[B, labels]`; give the `DataLoader`
+    `collate_fn=lambda b: b`."""
+    import torch
+    from torch.utils.data import Dataset
+
+    prev = previous(clips) if frames == 2 else None
+
+    class Frames(Dataset):
+        def __len__(self):
+            return clips.frames()
+
+        def __getitems__(self, rows):
+            rows = np.asarray(rows)
+            x = clips.pixels[rows]
+            if prev is not None:
+                x = np.concatenate([clips.pixels[prev[rows]], x], axis=-1)
+            return torch.from_numpy(x).permute(0, 3, 1, 2), torch.from_numpy(clips.labels[rows])
+
+        def __getitem__(self, row):
+            x, y = self.__getitems__([row])
+            return x[0], y[0]
+
+    return Frames()
+
+
+def clip_batches(clips, batch_size, rng, kept=None):
+    """One epoch's batches of whole clips (lists of clip indices), clips of one length to a
+    batch: for every original clip one of it and its augmented copies whose augmentation is in
+    `kept` (all with None), drawn from `rng`."""
+    picks = []
+    for g in clips.variants():
+        g = [i for i in g if kept is None or clips.clips[i]["augmentation"] in kept]
+        if g:
+            picks.append(g[rng.integers(len(g))])
+    picks = [picks[j] for j in rng.permutation(len(picks))]
+    by_len = {}
+    for i in picks:
+        c = clips.clips[i]
+        by_len.setdefault(c["end"] - c["start"], []).append(i)
+    batches = [v[j : j + batch_size] for v in by_len.values() for j in range(0, len(v), batch_size)]
+    return [batches[j] for j in rng.permutation(len(batches))]
 
 
 def torch_dataset():
