@@ -27,10 +27,10 @@ echo "benchmark: $(pwd)/out/bench (predictions, metrics; metrics/_report.md is t
 ./target/release/dashflow run pipelines/events.yaml "$@"
 echo "events: $(pwd)/out/events (events; event_matches/_report.md scores them against the generator's script)"
 # Models that learned: the CPU recipe (scripts/models/cpu_recipe.sh, docs/TRAINING.md) on 12
-# generated drives of 1.5 minutes with varied speed, at 64 x 64 and with a third of its encoder
-# epochs so that the demo stays short (about 3 minutes on 2 cores): both encoders on shuffled
+# generated drives of 1.5 minutes with varied speed, at 64 x 64 with narrower encoders so that
+# the demo stays short (about 2 minutes on 2 cores): both encoders on shuffled
 # frames, the heads on whole clips of their latents, every model exported and benchmarked.
 ./target/release/dashflow synth out/synth_train --drives 12 --minutes 1.5 --seed 26 --script varied --width 320 --height 180
 DASHFLOW_SIZE=64 scripts/models/cpu_recipe.sh out/synth_train out/recipe \
-  --channels 24 48 64 96 128 --extra 0 0 1 0 0 --encoder-epochs 4 --batch-sizes 1 --learning-rates 1e-3 --head-epochs 6
+  --channels 24 48 64 96 128 --extra 0 0 1 0 0 --encoder-epochs 10 --batch-sizes 1 --learning-rates 1e-3 --head-epochs 8 --seed 3
 echo "trained: $(pwd)/out/recipe/train (losses.parquet, runs/*/onnx); figures: $(pwd)/out/recipe/figures; benchmark: $(pwd)/out/recipe/bench/metrics/_report.md (skill against the mean predictor)"

@@ -28,11 +28,11 @@ fn json(path: &Path) -> Value {
     serde_json::from_str(&std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))).unwrap()
 }
 
-/// The recipe of `scripts/models/cpu_recipe.yaml`, smaller: a third of the encoders' epochs, one
-/// cell of the heads' grid (about 2 minutes on 2 cores).
+/// The recipe of `scripts/models/cpu_recipe.yaml` at 64 x 64 on fewer frames: narrower
+/// encoders, one cell of the heads' grid (110 s of training on 2 cores).
 const SMALL: &str = r#"{"encoders": ["frame", "pair"], "channels": [24, 48, 64, 96, 128], "extra": [0, 0, 1, 0, 0],
- "encoder_epochs": ENCODER_EPOCHS, "batch_sizes": [1], "learning_rates": [0.001], "head_epochs": 6, "seed": 3, "threads": 2}"#;
-const ENCODER_EPOCHS: usize = 4;
+ "encoder_epochs": ENCODER_EPOCHS, "batch_sizes": [1], "learning_rates": [0.001], "head_epochs": 8, "seed": 3, "threads": 2}"#;
+const ENCODER_EPOCHS: usize = 10;
 
 #[test]
 fn a_tiny_model_learns_from_generated_drives_and_the_benchmark_agrees() {
@@ -79,7 +79,7 @@ fn a_tiny_model_learns_from_generated_drives_and_the_benchmark_agrees() {
         .arg(&train));
     eprintln!("{log}\ntrained in {:.0} s", started.elapsed().as_secs_f64());
     let last = format!("pair_encoder epoch {ENCODER_EPOCHS}/{ENCODER_EPOCHS}");
-    assert!(log.contains(&last) && log.contains("pair_b1_lr1e-3 epoch 6/6"), "a progress line per epoch: {log}");
+    assert!(log.contains(&last) && log.contains("pair_b1_lr1e-3 epoch 8/8"), "a progress line per epoch: {log}");
     let runs = train.join("runs");
     let mut cmd = dashflow();
     cmd.arg("run")
@@ -136,7 +136,7 @@ fn a_tiny_model_learns_from_generated_drives_and_the_benchmark_agrees() {
     let resumed = format!("frame encoder: resumed after epoch {ENCODER_EPOCHS}");
     assert!(
         again.contains(&resumed)
-            && again.contains("frame_b1_lr1e-3: resumed after epoch 6")
+            && again.contains("frame_b1_lr1e-3: resumed after epoch 8")
             && !again.contains(" epoch 1/"),
         "{again}"
     );

@@ -2,10 +2,11 @@
 
 1. **Encoders on shuffled frames.** Each encoder (`frame`: one frame; `pair`: a frame stacked
    after the one before it) is trained with a per-frame head on batches of frames drawn from
-   across the whole training split (augmented copies included), with a one-cycle learning rate,
-   AdamW and a colour jitter per sample (the same for both frames of a pair, so that it never
-   looks like motion). One model learns four labels at once from one batch of many drives, where
-   windows of a few clips give a batch of near-identical frames.
+   across the whole training split (the originals and their flipped copies), with a one-cycle
+   learning rate and Adam(W). One model learns four labels at once from one batch of many
+   drives, where windows of a few clips give a batch of near-identical frames. A colour jitter
+   and sideways moves (the same for both frames of a pair, so that they never look like motion)
+   are options, off in the recipe.
 2. **Latents, once.** The frozen encoder (evaluation mode) turns every frame of both splits into
    its 512 latents.
 3. **Heads on whole clips of latents.** Over the latents of whole 200-frame clips, every head
@@ -64,21 +65,21 @@ class Config:
     channels: list = None
     extra: list = dataclasses.field(default_factory=lambda: [0, 0, 0, 1, 0])
     blocks: list = dataclasses.field(default_factory=lambda: [1, 1, 2, 2, 4, 4])
-    dropout: float = 0.3
+    dropout: float = 0.0
     # Step 1: the encoders.
     encoder_epochs: int = 5
     encoder_batch: int = 32
     encoder_lr: float = 2e-3
-    weight_decay: float = 0.01
-    jitter: float = 0.2
+    weight_decay: float = 0.0
+    jitter: float = 0.0
     # Each training sample moved sideways by up to this many pixels.
-    shift: int = 4
+    shift: int = 0
     # Step 3: the heads' grid.
     batch_sizes: list = dataclasses.field(default_factory=lambda: [1, 2])
     learning_rates: list = dataclasses.field(default_factory=lambda: [1e-3, 1e-5])
     head_epochs: int = 8
     # Dropout on the latents while the heads train.
-    head_dropout: float = 0.3
+    head_dropout: float = 0.0
     hidden: int = 128
     width: int = 128
     clip: float = 1.0
