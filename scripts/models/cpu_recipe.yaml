@@ -6,8 +6,8 @@ heads: [baseline, gru, lstm, transformer]
 architecture: plain
 channels: [32, 64, 96, 128, 160]
 extra: [0, 0, 0, 1, 0]
-# No colour jitter, sideways shift, dropout or weight decay: each cost skill on new drives
-# (docs/TRAINING.md, "Figures").
+# No colour jitter, sideways shift, dropout or weight decay: together they cost skill on new
+# drives (docs/TRAINING.md, "Figures").
 dropout: 0.0
 encoder_epochs: 5
 encoder_batch: 32
