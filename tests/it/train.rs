@@ -68,15 +68,15 @@ fn a_tiny_model_learns_from_generated_drives_and_the_benchmark_agrees() {
     ok(Command::new(&py).arg(root().join("tests/py/check_train_units.py")).arg(&dataset));
     let config = tmp.path().join("small.json");
     std::fs::write(&config, SMALL.replace("ENCODER_EPOCHS", &ENCODER_EPOCHS.to_string())).unwrap();
+    // The training command on this dataset, configuration and output, before its options.
+    let trainer = || {
+        let mut cmd = Command::new(&py);
+        cmd.arg(root().join("scripts/models/train.py")).arg("--config").arg(&config);
+        cmd.arg("--dataset").arg(&dataset).arg("--out").arg(&train);
+        cmd
+    };
     let started = std::time::Instant::now();
-    let log = ok(Command::new(&py)
-        .arg(root().join("scripts/models/train.py"))
-        .arg("--config")
-        .arg(&config)
-        .arg("--dataset")
-        .arg(&dataset)
-        .arg("--out")
-        .arg(&train));
+    let log = ok(&mut trainer());
     eprintln!("{log}\ntrained in {:.0} s", started.elapsed().as_secs_f64());
     let last = format!("pair_encoder epoch {ENCODER_EPOCHS}/{ENCODER_EPOCHS}");
     assert!(log.contains(&last) && log.contains("pair_b1_lr1e-3 epoch 8/8"), "a progress line per epoch: {log}");
@@ -91,7 +91,7 @@ fn a_tiny_model_learns_from_generated_drives_and_the_benchmark_agrees() {
     let report = json(&bench.join("metrics/_report.json"));
     let val = &report["splits"]["validation"];
     assert!(val.is_object(), "no validation split scored: {text}");
-    // The best head beats the mean predictor by a margin.
+    // The best of every model, per score.
     let best =
         |key: &str| val.as_object().unwrap().values().filter_map(|m| m[key].as_f64()).fold(f64::NEG_INFINITY, f64::max);
     let (present, yaw, distance) =
@@ -124,15 +124,7 @@ fn a_tiny_model_learns_from_generated_drives_and_the_benchmark_agrees() {
         assert!(figures.join(format!("loss_{attribute}.png")).is_file(), "{attribute}");
     }
     // The same command again: every step resumes from its checkpoint, none trains again.
-    let again = ok(Command::new(&py)
-        .arg(root().join("scripts/models/train.py"))
-        .arg("--config")
-        .arg(&config)
-        .args(["--dataset"])
-        .arg(&dataset)
-        .arg("--out")
-        .arg(&train)
-        .args(["--encoders", "frame", "--no-export"]));
+    let again = ok(trainer().args(["--encoders", "frame", "--no-export"]));
     let resumed = format!("frame encoder: resumed after epoch {ENCODER_EPOCHS}");
     assert!(
         again.contains(&resumed)
@@ -141,17 +133,7 @@ fn a_tiny_model_learns_from_generated_drives_and_the_benchmark_agrees() {
         "{again}"
     );
     // A checkpoint of another configuration is refused, not trained over.
-    let other = Command::new(&py)
-        .arg(root().join("scripts/models/train.py"))
-        .arg("--config")
-        .arg(&config)
-        .arg("--dataset")
-        .arg(&dataset)
-        .arg("--out")
-        .arg(&train)
-        .args(["--encoders", "frame", "--encoder-lr", "0.01", "--no-export"])
-        .output()
-        .unwrap();
+    let other = trainer().args(["--encoders", "frame", "--encoder-lr", "0.01", "--no-export"]).output().unwrap();
     let text = String::from_utf8_lossy(&other.stderr);
     assert!(!other.status.success() && text.contains("a checkpoint of another configuration"), "{text}");
     // Two runs scored together: the paper's layout, a row per run.

@@ -221,7 +221,7 @@ class Totals:
             self.sse[model][k] += float(np.dot(d, d))
             self.base[model][k] += float(np.sum((labels[m, k] - self.mean[k]) ** 2))
             self.n[model][k] += int(m.sum())
-        for j, k in enumerate(names.binary[:1]):
+        for k in names.binary[:1]:
             m = self.loss_of.mask(labels, k)
             z, y = pred[m, k].astype(np.float64), labels[m, k]
             self.sse[model][k] += float(np.sum(np.maximum(z, 0) - z * y + np.log1p(np.exp(-np.abs(z)))))
@@ -561,12 +561,13 @@ def run_encoder(cfg, encoder, data, log=print):
     return rows, summary
 
 
-def _job(cfg, encoder, threads):
-    """`run_encoder` in a process of its own (`parallel`)."""
+def _job(cfg, encoder, threads, first):
+    """`run_encoder` in a process of its own (`parallel`), which reads the dataset itself (the
+    `first` job says what it read)."""
     torch.use_deterministic_algorithms(True, warn_only=True)
     torch.set_num_threads(threads)
     log = lambda line: print(line, flush=True)  # noqa: E731
-    return run_encoder(cfg, encoder, prepare(cfg, log=lambda _: None), log)
+    return run_encoder(cfg, encoder, prepare(cfg, log=log if first else lambda _: None), log)
 
 
 def main(cfg, log=print):
@@ -583,11 +584,10 @@ def main(cfg, log=print):
         import concurrent.futures
         import multiprocessing
 
-        prepare(cfg, log)
         threads = max(1, cores // len(cfg.encoders))
         log(f"{len(cfg.encoders)} encoders in parallel, {threads} thread(s) each")
         with concurrent.futures.ProcessPoolExecutor(len(cfg.encoders), mp_context=multiprocessing.get_context("spawn")) as pool:
-            futures = [pool.submit(_job, cfg, e, threads) for e in cfg.encoders]
+            futures = [pool.submit(_job, cfg, e, threads, i == 0) for i, e in enumerate(cfg.encoders)]
             results = [f.result() for f in futures]
     else:
         torch.set_num_threads(cores)
