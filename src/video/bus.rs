@@ -57,26 +57,25 @@ pub(super) enum Preroll {
     TimedOut,
 }
 
-/// Waits up to `timeout` for the pipeline to preroll, reading its bus meanwhile: an error
-/// ends the wait at once.
+/// Waits for the pipeline to preroll until it has made no progress for `timeout` (see
+/// [`Activity`]), reading its bus meanwhile: an error ends the wait at once.
 pub(super) fn wait_preroll(
     pipeline: &gst::Pipeline,
     timeout: Duration,
     created_ns: &mut Option<i64>,
-    errors: &AtomicU64,
-    hidden: &ErrorSlot,
+    watch: Watch,
 ) -> Preroll {
     let Some(bus) = pipeline.bus() else { return Preroll::Failed(None) };
-    let deadline = Instant::now() + timeout;
+    let since = Instant::now();
     let mut types = BUS_TYPES.to_vec();
     types.push(gst::MessageType::AsyncDone);
     loop {
         // An error that parsebin dropped (see [`count_decoder_errors`]) is looked for every
         // 50 ms.
-        if let Some(fault) = hidden.lock().expect("error slot").take() {
+        if let Some(fault) = watch.hidden.lock().expect("error slot").take() {
             return Preroll::Failed(Some(fault));
         }
-        let left = deadline.saturating_duration_since(Instant::now());
+        let left = timeout.saturating_sub(watch.activity.idle_since(since));
         if left.is_zero() {
             return match pipeline.state(gst::ClockTime::ZERO).0 {
                 Ok(gst::StateChangeSuccess::Success | gst::StateChangeSuccess::NoPreroll) => Preroll::Done,
@@ -93,7 +92,7 @@ pub(super) fn wait_preroll(
             }
             continue;
         }
-        if let Some(fault) = read_message(&msg, created_ns, errors) {
+        if let Some(fault) = read_message(&msg, created_ns, watch.errors) {
             return Preroll::Failed(Some(fault));
         }
     }

@@ -53,6 +53,9 @@ pub(super) struct Gate {
     /// decodes one: the pictures past it that the chunk's decoder still sees (its stop is half
     /// a second further, for the reordering) fill output times the next chunk emits and judges.
     pub(super) end: Option<u64>,
+    /// The output starts at `next`, set before the first frame, on a pipeline that decodes the
+    /// file from its start ([`super::segment::Segment::resume_at`]).
+    pub(super) resumed: bool,
     /// Pictures left out before decoding, reference pictures marked `DECODE_ONLY`, and
     /// pictures not pushed that the output needed (0, unless [`unshown`] is wrong).
     pub(super) counts: Skipped,
@@ -154,7 +157,9 @@ fn step(g: &mut Gate, pts: u64, duration: Option<u64>, errors: u64, (fps_num, fp
     let first = *g.first.get_or_insert(pts);
     if let Some(d) = duration.filter(|_| !g.untrusted_durations) {
         let end = (pts.saturating_sub(first) + d) as u128;
-        if out_time(g.next, (fps_num, fps_den)) >= end && pts != first {
+        // The file's first frame is kept (met again after a seek to the first chunk), unless
+        // the output resumes further on.
+        if out_time(g.next, (fps_num, fps_den)) >= end && (pts != first || g.resumed) {
             return true;
         }
         while out_time(g.next, (fps_num, fps_den)) < end {

@@ -186,14 +186,6 @@ pub struct Damage {
     pub frozen_rows: u64,
 }
 
-impl Damage {
-    fn add(&mut self, o: Damage) {
-        self.decoder_errors += o.decoder_errors;
-        self.decode_error_rows += o.decode_error_rows;
-        self.frozen_rows += o.frozen_rows;
-    }
-}
-
 /// A row showing a frame more than this many source frame periods older than its time is
 /// flagged [`Reason::Frozen`].
 pub const FROZEN_PERIODS: i64 = 3;
@@ -254,6 +246,10 @@ pub struct VideoReader {
     split_at: Option<u64>,
     /// Output frames handed out.
     handed: u64,
+    /// The progress of the file's pipelines, shared by its segments.
+    activity: Activity,
+    /// The file is decoded again from its start by one pipeline ([`Self::redecode`]).
+    redecoded: bool,
 }
 
 /// How a file is cut into chunks. Every pipeline computes it from its own preroll of the file,
@@ -342,31 +338,42 @@ impl Plan {
 
 impl VideoReader {
     /// Starts decoding `path`. Opening runs on a thread of its own: a file whose reads do not
-    /// return (a hung network mount) is abandoned after twice `stall_timeout` and a second, and
-    /// reported `stalled`, while its thread is left to finish on its own.
+    /// return (a hung network mount) is abandoned once nothing was read and no frame decoded
+    /// for twice `stall_timeout` and a second, and reported `stalled`, while its thread is left
+    /// to finish on its own. (The pipelines themselves give up after `stall_timeout` without
+    /// progress; this is for a read that blocks before them, in the file's own checks.)
     pub fn open(path: &Path, opts: &VideoOptions) -> Result<Self, VideoError> {
         let (tx, rx) = std::sync::mpsc::channel();
-        let (p, o) = (path.to_path_buf(), opts.clone());
+        let (p, o, activity) = (path.to_path_buf(), opts.clone(), Activity::new());
+        let watched = activity.clone();
         std::thread::Builder::new()
             .name("video-open".into())
             .spawn(move || {
-                let _ = tx.send(Self::open_here(&p, &o));
+                let _ = tx.send(Self::open_here(&p, &o, watched));
             })
             .map_err(|_| thread_failed(path))?;
         let limit = opts.stall_timeout * 2 + Duration::from_secs(1);
-        match rx.recv_timeout(limit) {
-            Ok(r) => r,
-            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => Err(VideoError {
-                path: path.into(),
-                code: Reason::Stalled,
-                message: format!("opening the file took more than {limit:?}: abandoned (do its reads block?)"),
-            }),
-            Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => Err(thread_failed(path)),
+        let since = Instant::now();
+        loop {
+            match rx.recv_timeout(Duration::from_millis(100)) {
+                Ok(r) => return r,
+                Err(std::sync::mpsc::RecvTimeoutError::Timeout) if activity.idle_since(since) > limit => {
+                    return Err(VideoError {
+                        path: path.into(),
+                        code: Reason::Stalled,
+                        message: format!(
+                            "nothing read and no frame for {limit:?} while opening the file: abandoned (do its reads block?)"
+                        ),
+                    });
+                }
+                Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}
+                Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => return Err(thread_failed(path)),
+            }
         }
     }
 
     /// [`Self::open`], on this thread.
-    fn open_here(path: &Path, opts: &VideoOptions) -> Result<Self, VideoError> {
+    fn open_here(path: &Path, opts: &VideoOptions, activity: Activity) -> Result<Self, VideoError> {
         // Worth cutting into chunks: MP4/MOV (exact seeks) long enough by its header.
         // Not a file whose timestamps jump (its chunks would be cut over the jump's empty time).
         let parallel = opts.threads >= 2
@@ -379,9 +386,10 @@ impl VideoReader {
         let mut helpers = Vec::new();
         if parallel {
             for c in 1..opts.threads as u64 {
-                let (path, opts, single) = (path.to_path_buf(), opts.clone(), single.clone());
+                let (path, opts, single, activity) =
+                    (path.to_path_buf(), opts.clone(), single.clone(), activity.clone());
                 helpers.push(std::thread::spawn(move || -> Option<Result<Segment, VideoError>> {
-                    let seg = match Segment::open(&path, &single) {
+                    let seg = match Segment::open(&path, &single, &activity) {
                         Ok(s) => s,
                         Err(e) => return Some(Err(e)),
                     };
@@ -390,7 +398,7 @@ impl VideoReader {
                 }));
             }
         }
-        let mut first = Segment::open(path, &single)?;
+        let mut first = Segment::open(path, &single, &activity)?;
         let mut reader = Self {
             path: path.into(),
             opts: opts.clone(),
@@ -407,9 +415,15 @@ impl VideoReader {
             split: false,
             split_at: None,
             handed: 0,
+            activity: activity.clone(),
+            redecoded: false,
         };
         let plan = if parallel { Plan::new(&first, opts) } else { None };
         if let Some(plan) = plan {
+            // The gate starts again as on a fresh pipeline: the chunk's pictures then go to the
+            // decoder as they do when one pipeline decodes the whole file (which a damaged
+            // stretch's concealment depends on).
+            first.reset_gate(None, 0);
             if first.seek_chunk(plan.chunk(0), plan.offset) {
                 reader.plan = Some(plan);
                 reader.next_chunk = opts.threads as u64;
@@ -417,7 +431,7 @@ impl VideoReader {
                 // Fall back to decoding the file in one piece.
                 drop(first);
                 helpers.clear();
-                first = Segment::open(path, opts)?;
+                first = Segment::open(path, opts, &activity)?;
             }
         }
         first.play();
@@ -481,9 +495,10 @@ impl VideoReader {
         tracing::debug!(file = %self.path.display(), from = k0, "a core is free: the rest of the file split off");
         let chunk = Chunk { first_pts, k0, k1: None };
         let (path, opts) = (self.path.clone(), VideoOptions { threads: 1, ..self.opts.clone() });
+        let activity = self.activity.clone();
         // It decodes its whole stretch ahead while the pipeline before it finishes.
         self.segments.push_back(Slot::Opening(std::thread::spawn(move || {
-            Segment::open(&path, &opts)?.start_chunk(chunk, offset, tail as u32 + 2)
+            Segment::open(&path, &opts, &activity)?.start_chunk(chunk, offset, tail as u32 + 2)
         })));
     }
 
@@ -498,6 +513,7 @@ impl VideoReader {
         self.next_chunk += 1;
         tracing::trace!(file = %self.path.display(), chunk = c, reused = reuse.is_some(), "opening a chunk");
         let (path, opts) = (self.path.clone(), VideoOptions { threads: 1, ..self.opts.clone() });
+        let activity = self.activity.clone();
         // Opened (or re-seeked) on a thread of its own: a pipeline takes tens of milliseconds
         // to preroll and seek, time the consumer spends reading the chunk before.
         self.segments.push_back(Slot::Opening(std::thread::spawn(move || {
@@ -506,7 +522,7 @@ impl VideoReader {
             {
                 return Ok(s);
             }
-            plan.start(Segment::open(&path, &opts)?, c)
+            plan.start(Segment::open(&path, &opts, &activity)?, c)
         })));
         true
     }
@@ -524,8 +540,17 @@ impl VideoReader {
                     return None;
                 }
             };
+            if !segment.from_start && segment.errors() > 0 && !self.redecoded {
+                self.redecode();
+                continue;
+            }
             if let Some(f) = segment.next_frame() {
                 self.handed += 1;
+                match f.fault {
+                    Some(Reason::DecodeErrors) => self.damage.decode_error_rows += 1,
+                    Some(Reason::Frozen) => self.damage.frozen_rows += 1,
+                    _ => {}
+                }
                 if self.handed.is_multiple_of(25) {
                     self.split_off_the_rest();
                 }
@@ -535,7 +560,7 @@ impl VideoReader {
             self.decoded += segment.decoded;
             self.skipped.add(segment.take_skipped());
             self.jumps.append(&mut segment.jumps);
-            self.damage.add(std::mem::take(&mut segment.damage));
+            self.damage.decoder_errors += std::mem::take(&mut segment.damage).decoder_errors;
             let error = segment.error.take();
             let done = match self.segments.pop_front() {
                 Some(Slot::Ready(Ok(s))) if s.chunk_done => Some(s),
@@ -556,6 +581,49 @@ impl VideoReader {
             }
             self.open_next_chunk(done);
         }
+    }
+
+    /// A pipeline that did not start at the file's first picture (a chunk, or the rest of the
+    /// file split off) met decoder errors: its frames may differ from those of one decode of
+    /// the file (concealing damage at or after the key frame it started from, it has no earlier
+    /// picture to draw on), and so would depend on the cores free when the file was cut. The
+    /// file is decoded again from its start by one single-threaded pipeline, whose frames
+    /// from the next one to hand out on replace the others'; its decoder errors are the file's
+    /// (every earlier count overlaps it). Clean files never come here: their chunks' frames
+    /// equal one decode's (a test compares them), and the check is one counter per frame.
+    fn redecode(&mut self) {
+        self.redecoded = true;
+        self.split = true;
+        self.plan = None;
+        let first_pts = self.segments.iter().find_map(|s| match s {
+            Slot::Ready(Ok(s)) => s.first_pts,
+            _ => None,
+        });
+        // Those still opening are waited for, so that their pipelines stop here.
+        for mut slot in self.segments.drain(..) {
+            if let Ok(s) = slot.get(&self.path) {
+                self.decoded += s.decoded;
+                self.skipped.add(s.take_skipped());
+            }
+        }
+        self.damage.decoder_errors = 0;
+        tracing::debug!(file = %self.path.display(), from = self.handed, "decoder errors in a chunk: decoded again from the start");
+        let opts = VideoOptions { threads: 1, ..self.opts.clone() };
+        let handed = self.handed;
+        let seg = Segment::open(&self.path, &opts, &self.activity).and_then(|mut s| {
+            if let Some(first) = first_pts
+                && !s.resume_at(handed, first)
+            {
+                return Err(VideoError {
+                    path: self.path.clone(),
+                    code: Reason::DecodeError,
+                    message: format!("could not decode the file again from its start for output frame {handed}"),
+                });
+            }
+            s.play();
+            Ok(s)
+        });
+        self.segments.push_back(Slot::Ready(seg));
     }
 
     /// The container's creation time (ns since the epoch), once the file's tags have been read:

@@ -50,6 +50,59 @@ pub(super) struct Segment {
     /// Jumps of the timestamps: (last frame before, first after), relative ns; `after` is the
     /// smaller for a backward jump.
     pub jumps: Vec<(i64, i64)>,
+    /// When the file's pipelines last read bytes or decoded a frame: what the stall timeout
+    /// is measured against.
+    pub(super) activity: Activity,
+    /// The decoder started at the file's first picture (the whole file, or its first chunk),
+    /// not at a key frame it was seeked to: its frames are those of one decode of the file,
+    /// damaged or not.
+    pub(super) from_start: bool,
+}
+
+/// When the pipelines of one file last made progress: bytes read from the file, or a frame
+/// decoded. A stall is `stall_timeout` without either, not without a frame: a decoder slowed
+/// by a loaded machine, or a slow read of a large key frame, still reads or decodes, while a
+/// read that does not return (a hung network mount) stops both. Shared by the segments of one
+/// file (its chunks), so that progress in any of them counts while it opens.
+#[derive(Clone, Debug)]
+pub(super) struct Activity(Arc<AtomicU64>);
+
+/// The origin of [`Activity`]'s times.
+static EPOCH: std::sync::LazyLock<Instant> = std::sync::LazyLock::new(Instant::now);
+
+impl Activity {
+    /// Activity now.
+    pub(super) fn new() -> Self {
+        let a = Self(Arc::new(AtomicU64::new(0)));
+        a.touch();
+        a
+    }
+
+    /// Progress, now.
+    pub(super) fn touch(&self) {
+        self.0.fetch_max(EPOCH.elapsed().as_nanos() as u64, Ordering::Relaxed);
+    }
+
+    /// How long since the latest progress, or since `since` if that is later (a wait that
+    /// began after the pipeline was idle on purpose, its sink full, is counted from the wait).
+    pub(super) fn idle_since(&self, since: Instant) -> Duration {
+        let last = *EPOCH + Duration::from_nanos(self.0.load(Ordering::Relaxed));
+        Instant::now().saturating_duration_since(last.max(since))
+    }
+
+    /// Counts each buffer that leaves `src` (the file's source) as progress.
+    fn watch(&self, src: &gst::Element) {
+        let Some(pad) = src.static_pad("src") else { return };
+        let a = self.clone();
+        let kinds = gst::PadProbeType::BUFFER
+            | gst::PadProbeType::BUFFER_LIST
+            | gst::PadProbeType::PUSH
+            | gst::PadProbeType::PULL;
+        pad.add_probe(kinds, move |_, _| {
+            a.touch();
+            gst::PadProbeReturn::Ok
+        });
+    }
 }
 
 /// Hashes the bytes `filesrc` gives as they pass, pulled in any order or pushed
@@ -174,13 +227,15 @@ impl Plug {
         }
         for factory in decoders_for(caps) {
             let Ok(dec) = factory.create().build() else { continue };
-            // Decoder threads: libav decoders call it max-threads, others n-threads.
-            if self.threads > 0 {
-                if dec.find_property("max-threads").is_some() {
-                    dec.set_property_from_str("max-threads", &self.threads.to_string());
-                } else if dec.find_property("n-threads").is_some() {
-                    dec.set_property_from_str("n-threads", &self.threads.to_string());
-                }
+            // Decoder threads. A libav decoder (`max-threads`) gets one whatever the budget: with
+            // frame threads, how it conceals damage and which of its threads logs the errors
+            // (what flags a row damaged) depend on scheduling, and its output lags its input by
+            // a varying amount (what the gate can judge). Cores go to chunks of the file instead
+            // ([`super::VideoReader`]). Other decoders (`n-threads`) get the budget.
+            if dec.find_property("max-threads").is_some() {
+                dec.set_property_from_str("max-threads", "1");
+            } else if self.threads > 0 && dec.find_property("n-threads").is_some() {
+                dec.set_property_from_str("n-threads", &self.threads.to_string());
             }
             if pipeline.add(&dec).is_err() {
                 continue;
@@ -406,12 +461,14 @@ pub(super) fn add_gate_probe(
     gate: &Arc<Mutex<Gate>>,
     errors: &Arc<AtomicU64>,
     opts: &VideoOptions,
+    activity: &Activity,
 ) {
     let (fps_num, fps_den) = (opts.fps_num.max(1), opts.fps_den.max(1));
-    let (probe_gate, probe_errors) = (gate.clone(), errors.clone());
+    let (probe_gate, probe_errors, decoded) = (gate.clone(), errors.clone(), activity.clone());
     head.static_pad("sink").expect("the first element has a sink pad").add_probe(
         gst::PadProbeType::BUFFER,
         move |_, info| {
+            decoded.touch();
             let mut g = probe_gate.lock().expect("gate");
             if let Some(period) = g.retime
                 && let Some(buf) = info.buffer_mut()
@@ -503,20 +560,25 @@ pub(super) fn link_on_pad_added(pipeline: &gst::Pipeline, chain: &Chain, opts: &
 /// played fail here, with the bus's reason; returns the container's creation time where the bus
 /// said it. The bus is watched while waiting, so a file GStreamer rejects fails as soon as it
 /// says why, however long the pipeline's state change would take to give up.
+/// What a preroll watches besides the bus: the decoder's error count, an error parsebin
+/// dropped, and the file's progress.
+pub(super) struct Watch<'a> {
+    pub(super) errors: &'a AtomicU64,
+    pub(super) hidden: &'a ErrorSlot,
+    pub(super) activity: &'a Activity,
+}
+
 pub(super) fn preroll(
     path: &Path,
     opts: &VideoOptions,
     pipeline: &gst::Pipeline,
     complete: bool,
     streams: &Streams,
-    errors: &Arc<AtomicU64>,
-    hidden: &ErrorSlot,
+    watch: Watch,
 ) -> Result<Option<i64>, VideoError> {
     let mut created_ns = None;
     let preroll = match pipeline.set_state(gst::State::Paused) {
-        Ok(gst::StateChangeSuccess::Async) => {
-            wait_preroll(pipeline, opts.stall_timeout, &mut created_ns, errors, hidden)
-        }
+        Ok(gst::StateChangeSuccess::Async) => wait_preroll(pipeline, opts.stall_timeout, &mut created_ns, watch),
         Ok(_) => Preroll::Done,
         Err(_) => Preroll::Failed(bus_error_wait(pipeline, Duration::from_secs(1))),
     };
@@ -532,7 +594,10 @@ pub(super) fn preroll(
             Preroll::Failed(Some(why)) => why,
             Preroll::TimedOut => (
                 Reason::Stalled,
-                format!("no frame within {:?}: the file was abandoned (do its reads block?)", opts.stall_timeout),
+                format!(
+                    "nothing read and no frame for {:?} before the first frame: the file was abandoned (do its reads block?)",
+                    opts.stall_timeout
+                ),
             ),
             _ => (Reason::DecodeError, "the pipeline could not start decoding".into()),
         };
@@ -587,7 +652,8 @@ impl Segment {
     /// the source, the chain from parsebin to the sink ([`build_chain`]), the frame gate on the
     /// chain's first element ([`add_gate_probe`]), the decoder linked when parsebin exposes the
     /// stream ([`link_on_pad_added`]), and the preroll ([`preroll`]).
-    pub(super) fn open(path: &Path, opts: &VideoOptions) -> Result<Self, VideoError> {
+    /// `activity` is the file's ([`Activity`]): a new one for a file's first segment.
+    pub(super) fn open(path: &Path, opts: &VideoOptions, activity: &Activity) -> Result<Self, VideoError> {
         let (complete, salvage) = check_file(path, opts)?;
         let pipeline = gst::Pipeline::new();
         let src = match &salvage {
@@ -599,6 +665,7 @@ impl Segment {
                 src
             }
         };
+        activity.watch(&src);
         let chain = build_chain(path, opts, &pipeline, &src)?;
         let retime = salvage.as_ref().map(|p| 1_000_000_000u64 * p.fps.1.max(1) as u64 / p.fps.0.max(1) as u64);
         let (gate, errors) = (Arc::new(Mutex::new(Gate { retime, ..Gate::default() })), Arc::new(AtomicU64::new(0)));
@@ -609,12 +676,13 @@ impl Segment {
             watch_element_errors(&el, &watched);
             None
         });
-        add_gate_probe(&chain.head, &gate, &errors, opts);
+        add_gate_probe(&chain.head, &gate, &errors, opts, activity);
         let skip = opts.skip_unshown.then_some((opts.fps_num.max(1), opts.fps_den.max(1)));
         let plug =
             Plug { threads: opts.threads, skip, gate: gate.clone(), errors: errors.clone(), hidden: hidden.clone() };
         let streams = link_on_pad_added(&pipeline, &chain, opts, plug);
-        let created_ns = preroll(path, opts, &pipeline, complete, &streams, &errors, &hidden)?;
+        let watch = Watch { errors: &errors, hidden: &hidden, activity };
+        let created_ns = preroll(path, opts, &pipeline, complete, &streams, watch)?;
         let duration_ns = pipeline.query_duration::<gst::ClockTime>().map(|d| d.nseconds() as i64);
         Ok(Self {
             path: path.into(),
@@ -641,6 +709,8 @@ impl Segment {
             salvaged: salvage.map(|p| (p.seconds(), p.config_from)),
             src_period: None,
             jumps: Vec::new(),
+            activity: activity.clone(),
+            from_start: true,
         })
     }
 
@@ -687,15 +757,7 @@ impl Segment {
     /// Reuses a segment that finished its chunk for another chunk of the same file (cheaper
     /// than a new pipeline, and memory stays put).
     pub(super) fn restart(&mut self, chunk: Chunk, stream_offset: i64) -> bool {
-        let mut gate = self.gate.lock().expect("gate");
-        *gate = Gate {
-            retime: gate.retime,
-            first: Some(chunk.first_pts as u64),
-            next: chunk.k0,
-            seen_errors: self.errors.load(Ordering::Relaxed),
-            ..Gate::default()
-        };
-        drop(gate);
+        self.reset_gate(Some(chunk.first_pts), chunk.k0);
         self.first_pts = Some(chunk.first_pts);
         self.next_index = chunk.k0;
         self.last = None;
@@ -704,11 +766,42 @@ impl Segment {
         self.chunk_done = false;
         self.error = None;
         self.decoded = 0;
+        self.from_start = chunk.k0 == 0;
         if !self.seek_chunk(chunk, stream_offset) {
             return false;
         }
         self.play();
         true
+    }
+
+    /// Makes a segment just opened (prerolled, not yet playing) decode the file again from
+    /// its start, with a fresh gate as on a new pipeline, and put out frames from output frame
+    /// `k` on (the gate drops those before), on the grid of a file whose first frame is at
+    /// `first_pts`. The pictures go to the decoder as they do when one pipeline decodes the
+    /// whole file. False if the seek back to the start failed.
+    pub(super) fn resume_at(&mut self, k: u64, first_pts: i64) -> bool {
+        self.reset_gate(None, k);
+        self.gate.lock().expect("gate").resumed = true;
+        self.first_pts = Some(first_pts);
+        self.next_index = k;
+        let flags = gst::SeekFlags::FLUSH | gst::SeekFlags::ACCURATE;
+        let wait = gst::ClockTime::from_nseconds(self.opts.stall_timeout.as_nanos() as u64);
+        self.pipeline.seek_simple(flags, gst::ClockTime::ZERO).is_ok()
+            && matches!(self.pipeline.state(wait).0, Ok(gst::StateChangeSuccess::Success))
+    }
+
+    /// Decoder errors so far.
+    pub(super) fn errors(&self) -> u64 {
+        self.errors.load(Ordering::Relaxed)
+    }
+
+    /// Resets the gate and the decoder error count, before a seek: output from frame `next`
+    /// on, on the grid of a file whose first frame is at `first` (`None`: the first frame
+    /// decoded, as on a fresh pipeline).
+    pub(super) fn reset_gate(&mut self, first: Option<i64>, next: u64) {
+        self.errors.store(0, Ordering::Relaxed);
+        let mut gate = self.gate.lock().expect("gate");
+        *gate = Gate { retime: gate.retime, first: first.map(|f| f as u64), next, ..Gate::default() };
     }
 
     /// Ends the segment's output before output frame `k` (a pipeline of its own decodes the
@@ -773,10 +866,8 @@ impl Segment {
             if t < until || (inclusive && t == until) {
                 let frozen = self.src_period.is_some_and(|p| t - src_pts > FROZEN_PERIODS * p);
                 let fault = if *damaged {
-                    self.damage.decode_error_rows += 1;
                     Some(Reason::DecodeErrors)
                 } else if frozen {
-                    self.damage.frozen_rows += 1;
                     Some(Reason::Frozen)
                 } else {
                     None
@@ -797,7 +888,8 @@ impl Segment {
 
     /// The next output frame; `None` at the end of the segment or at a fault.
     pub(super) fn next_frame(&mut self) -> Option<Frame> {
-        let mut waited = Instant::now();
+        // Idle time before this call is the consumer's, not a stall (the sink was full).
+        let waited = Instant::now();
         loop {
             if let Some(f) = self.ready.pop_front() {
                 return Some(f);
@@ -811,7 +903,7 @@ impl Segment {
             }
             match self.sink.try_pull_sample(gst::ClockTime::from_mseconds(100)) {
                 Some(sample) => {
-                    waited = Instant::now();
+                    self.activity.touch();
                     let Some(buffer) = sample.buffer() else { continue };
                     let Some(pts) = buffer.pts() else { continue };
                     if self.shift.is_none() {
@@ -848,11 +940,11 @@ impl Segment {
                     }
                 }
                 None if self.sink.is_eos() => self.finish(None),
-                None if waited.elapsed() > self.opts.stall_timeout => {
+                None if self.activity.idle_since(waited) > self.opts.stall_timeout => {
                     // The pipeline may be blocked in a read that does not return: left to stop
                     // on its own, so the drive goes on to its other files.
                     let why = format!(
-                        "no frame for {:?}: the file was abandoned there (do its reads block?)",
+                        "nothing read and no frame for {:?}: the file was abandoned there (do its reads block?)",
                         self.opts.stall_timeout
                     );
                     self.stopped = true;

@@ -238,17 +238,33 @@ fn every_copy_of_a_rejected_file_gets_the_same_reason() {
     );
 }
 
-/// Writes `head` into a new FIFO at `path` from a thread, then holds the pipe open without
-/// writing for `hold` (a read that blocks, as on a network mount that stopped answering).
-fn blocking_file(path: &Path, head: Vec<u8>, hold: Duration) {
+/// Makes a FIFO at `path` and runs `write` into it from a thread. GStreamer opens a file twice
+/// (`filesrc` is started once to answer a scheduling query, stopped, and started again), so
+/// a write that finds the first reader gone (broken pipe) closes the FIFO and starts again
+/// for the second: nothing written before is left in it.
+fn fifo(path: &Path, write: impl Fn(&mut std::fs::File) -> std::io::Result<()> + Send + 'static) {
     let st = Command::new("mkfifo").arg(path).status().expect("mkfifo (coreutils)");
     assert!(st.success());
     let path = path.to_path_buf();
     std::thread::spawn(move || {
+        loop {
+            let mut f = std::fs::OpenOptions::new().write(true).open(&path).unwrap();
+            match write(&mut f) {
+                Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => continue,
+                r => return r.unwrap(),
+            }
+        }
+    });
+}
+
+/// Writes `head` into a new FIFO at `path`, then holds the pipe open without writing for
+/// `hold` (a read that blocks, as on a network mount that stopped answering).
+fn blocking_file(path: &Path, head: Vec<u8>, hold: Duration) {
+    fifo(path, move |f| {
         use std::io::Write;
-        let mut f = std::fs::OpenOptions::new().write(true).open(&path).unwrap();
-        let _ = f.write_all(&head);
+        f.write_all(&head)?;
         std::thread::sleep(hold);
+        Ok(())
     });
 }
 
@@ -261,6 +277,10 @@ fn a_file_whose_reads_block_is_abandoned_at_the_stall_timeout() {
     let mkv = x264(tmp.path(), "a.mkv", "320x240", 25, 20, "-bf 0 -g 25 -b:v 500k");
     let bytes = std::fs::read(&mkv).unwrap();
     let hold = Duration::from_secs(120);
+    // The stall is measured against reads and decoded frames, not the clock alone: a loaded
+    // machine slows the decoder, but the bytes of the first half are read at once, so the
+    // timeout runs only once the read blocks. (CI failed here once with no frame at all: the
+    // writer had lost its pipe to GStreamer's first open of the file; see [`fifo`].)
     let opts = VideoOptions { stall_timeout: Duration::from_secs(3), ..Default::default() };
     let half = tmp.path().join("half.mkv");
     blocking_file(&half, bytes[..bytes.len() / 2].to_vec(), hold);
@@ -269,9 +289,8 @@ fn a_file_whose_reads_block_is_abandoned_at_the_stall_timeout() {
     let took = t.elapsed();
     assert!(took < hold / 4, "returned after {took:?}: it waited for the blocked read");
     assert_eq!(err.as_ref().map(|e| e.code.as_str()), Some("stalled"), "{err:?}");
-    // The frames decoded before the block are kept (how many depends on how far the decoder
-    // got before a 3 s pause under the load of the other tests).
-    assert!(!frames.is_empty(), "no frame before the block");
+    // The frames decoded before the block are kept.
+    assert!(!frames.is_empty(), "no frame before the block: {err:?} after {took:?}");
     let nothing = tmp.path().join("nothing.mkv");
     blocking_file(&nothing, Vec::new(), hold);
     let t = Instant::now();
@@ -280,6 +299,48 @@ fn a_file_whose_reads_block_is_abandoned_at_the_stall_timeout() {
     assert!(took < hold / 4, "returned after {took:?}");
     assert!(frames.is_empty());
     assert_eq!(err.as_ref().map(|e| e.code.as_str()), Some("stalled"), "{err:?}");
+}
+
+/// A read that is slow but goes on (a network mount at 40 kB/s) is not a stall, even where a
+/// key frame takes twice the stall timeout to arrive: the file decodes whole, to the frames of
+/// the file on disk. The pauses between pieces (0.1 s) are far below the timeout (1.5 s), so a
+/// loaded machine cannot make them one.
+#[test]
+fn a_slow_read_that_goes_on_is_waited_for() {
+    let tmp = tempfile::tempdir().unwrap();
+    // Noise, lossless and every frame a key frame: about 115 kB a frame.
+    let mkv = tmp.path().join("intra.mkv");
+    ffmpeg(&format!(
+        "-f lavfi -i testsrc2=size=320x240:rate=5 -t 0.6 -vf noise=alls=80:allf=t -c:v libx264 -pix_fmt yuv420p -g 1 -qp 0 {}",
+        mkv.display()
+    ));
+    let bytes = std::fs::read(&mkv).unwrap();
+    assert!(bytes.len() > 300_000, "{} bytes", bytes.len());
+    let slow = tmp.path().join("slow.mkv");
+    let pieces = bytes.clone();
+    fifo(&slow, move |f| {
+        use std::io::Write;
+        for piece in pieces.chunks(4096) {
+            f.write_all(piece)?;
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        Ok(())
+    });
+    let opts =
+        VideoOptions { stall_timeout: Duration::from_millis(1500), width: 160, height: 120, ..Default::default() };
+    let t = Instant::now();
+    let (frames, err, _) = decode(&slow, &opts);
+    let took = t.elapsed();
+    assert!(err.is_none(), "after {took:?}: {err:?}");
+    assert!(took > opts.stall_timeout * 4, "{took:?}: the reads were not slow");
+    let (whole, err, _) = decode(&mkv, &opts);
+    assert!(err.is_none(), "{err:?}");
+    assert_eq!(frames.len(), 3);
+    assert_eq!(frames.len(), whole.len());
+    for (a, b) in whole.iter().zip(&frames) {
+        assert_eq!((a.index, a.pts_ns), (b.index, b.pts_ns));
+        assert!(a.pixels == b.pixels, "frame {}", a.index);
+    }
 }
 
 /// A recording cut before its `moov` index (the power went off), with B-frames, in H.264 and
@@ -313,5 +374,145 @@ fn cut_recordings_with_b_frames_in_h264_and_h265_are_salvaged_frame_for_frame() 
             let diff: u64 = a.pixels.iter().zip(&b.pixels).map(|(x, y)| x.abs_diff(*y) as u64).sum();
             assert!(diff < a.pixels.len() as u64, "{codec}: frame {} differs ({diff})", a.index);
         }
+    }
+}
+
+/// Damaged recordings (bytes flipped in the H.264 data, a zeroed stretch as a bad sector
+/// leaves, a file cut before its index) give the same bytes in every output table however
+/// they are decoded: one worker with two cores (parallel chunks), two workers (one core
+/// each, and the rest of a file split off when a core frees up), one core, two processes on
+/// one host, and each drive in a run of its own. A damaged frame's pixels and its
+/// `frame_fault` do not depend on the decoder's threads or on where a file was cut.
+#[test]
+fn damaged_files_give_the_same_tables_for_any_workers_processes_and_chunks() {
+    let tmp = tempfile::tempdir().unwrap();
+    // 24 s: long enough for two chunks; B-frames, as dashcams record.
+    let base = x264(tmp.path(), "base.mp4", "320x240", 30, 24, "-bf 3 -g 60 -b:v 1500k");
+    let bytes = std::fs::read(&base).unwrap();
+    let n = bytes.len();
+    let mut x = 0x9e37_79b9_7f4a_7c15u64;
+    let mut flipped = |count: usize| {
+        let mut b = bytes.clone();
+        for _ in 0..count {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            // In the middle 80 %: the media data, clear of the header and the index at the end.
+            let at = n / 10 + (x % (n as u64 * 8 / 10)) as usize;
+            b[at] ^= 1 << (x >> 61);
+        }
+        b
+    };
+    let mut zeroed = bytes.clone();
+    zeroed[n * 4 / 10..n * 4 / 10 + n / 8].fill(0);
+    // A cut file is salvaged with the codec configuration of the drive's file before it.
+    let files: Vec<(&str, Vec<u8>)> = vec![
+        ("clean", bytes.clone()),
+        ("cut", bytes[..n * 6 / 10].to_vec()),
+        ("flip100", flipped(100)),
+        ("flip3000", flipped(3000)),
+        ("zeroed", zeroed),
+    ];
+    // Every file of an output but the lock (it names the process that held it).
+    let tables = |out: &Path| -> Vec<(PathBuf, Vec<u8>)> {
+        crate::common::tree(out).into_iter().filter(|(p, _)| p != Path::new(".dashflow.lock")).collect()
+    };
+    // The drives, once: each output's tables are compared byte for byte.
+    let fleet = |root: &Path, names: &[&str]| {
+        for (name, b) in files.iter().filter(|(name, _)| names.contains(name)) {
+            let d = root.join(name);
+            std::fs::create_dir_all(&d).unwrap();
+            if *name == "cut" {
+                std::fs::write(d.join("cam_2020-02-03_14-31-11.mp4"), &bytes).unwrap();
+                std::fs::write(d.join("cam_2020-02-03_14-31-35.mp4"), b).unwrap();
+            } else {
+                std::fs::write(d.join("cam_2020-02-03_14-31-11.mp4"), b).unwrap();
+            }
+        }
+    };
+    let pipeline = |drives: &Path, out: &Path| {
+        crate::common::write_pipeline(
+            out.parent().unwrap(),
+            &format!("{}.yaml", out.file_name().unwrap().to_string_lossy()),
+            &format!(
+                "drives:\n  path: {}\n  layout: folders\n  can: []\noutput:\n  path: {}\nstages:\n  - id: frames\n    type: video_decode\n    width: 64\n    height: 48\n  - id: sink\n    type: parquet_sink\n    table: video_frames\n",
+                drives.display(),
+                out.display()
+            ),
+        )
+    };
+    let all: Vec<&str> = files.iter().map(|(name, _)| *name).collect();
+    let drives = tmp.path().join("drives");
+    fleet(&drives, &all);
+    let run = |name: &str, args: &[&str]| {
+        let out = tmp.path().join(name);
+        let p = pipeline(&drives, &out);
+        // The damaged drives are committed, with quarantine rows.
+        crate::common::ok(crate::common::dashflow().arg("--quiet").arg("run").arg(&p).args(args));
+        tables(&out)
+    };
+    let reference = run("w1", &["--workers", "1", "--cores", "2"]);
+    let listed = || reference.iter().map(|f| f.0.display().to_string()).collect::<Vec<_>>();
+    let frames = reference.iter().filter(|(p, _)| p.starts_with("video_frames")).count();
+    let quarantined = reference.iter().filter(|(p, _)| p.starts_with("quarantine")).count();
+    assert!(frames == all.len() && quarantined == all.len() - 1, "{:?}", listed());
+    let differ = |other: &[(PathBuf, Vec<u8>)]| -> Vec<String> {
+        let mut d: Vec<String> = reference
+            .iter()
+            .filter(|f| !other.contains(f))
+            .chain(other.iter().filter(|f| !reference.contains(f)))
+            .map(|(p, _)| p.display().to_string())
+            .collect();
+        d.sort();
+        d.dedup();
+        d
+    };
+    for (name, args) in [
+        ("w2", &["--workers", "2", "--cores", "2"][..]),
+        ("c1", &["--workers", "1", "--cores", "1"][..]),
+        ("w2c4", &["--workers", "2", "--cores", "4"][..]),
+    ] {
+        let tree = run(name, args);
+        assert_eq!(differ(&tree), Vec::<String>::new(), "{name} ({args:?}) against one worker on two cores");
+    }
+    // Two processes of one worker each, on one host.
+    let out = tmp.path().join("p2");
+    let p = pipeline(&drives, &out);
+    let hosts = tmp.path().join("hosts");
+    let port = || std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    std::fs::write(&hosts, format!("127.0.0.1:{}\n127.0.0.1:{}\n", port(), port())).unwrap();
+    let procs: Vec<_> = ["0", "1"]
+        .into_iter()
+        .map(|i| {
+            crate::common::dashflow()
+                .arg("run")
+                .arg(&p)
+                .args(["--workers", "1", "--processes", "2", "--process", i, "--hostfile"])
+                .arg(&hosts)
+                .stdout(std::process::Stdio::null())
+                .stderr(std::process::Stdio::piped())
+                .spawn()
+                .unwrap()
+        })
+        .collect();
+    for c in procs {
+        let o = c.wait_with_output().unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    }
+    assert_eq!(differ(&tables(&out)), Vec::<String>::new(), "two processes");
+    // Each drive alone (the drives folder holding it only, at the same path: the quarantine
+    // names files by their path): its own files are those of the fleet's run.
+    for name in &all {
+        std::fs::remove_dir_all(&drives).unwrap();
+        fleet(&drives, &[name]);
+        let out = tmp.path().join(format!("alone-{name}"));
+        let _ = crate::common::dashflow().arg("--quiet").arg("run").arg(pipeline(&drives, &out)).output().unwrap();
+        let part = format!("drive={name}");
+        let own = |t: &[(PathBuf, Vec<u8>)]| -> Vec<(PathBuf, Vec<u8>)> {
+            t.iter().filter(|(p, _)| p.components().any(|c| c.as_os_str() == part.as_str())).cloned().collect()
+        };
+        let alone = own(&tables(&out));
+        assert!(!alone.is_empty(), "{name}: no files");
+        assert!(alone == own(&reference), "{name} alone differs from the fleet's run");
     }
 }

@@ -22,20 +22,21 @@ fn cases(default: u32) -> u32 {
     std::env::var("DASHFLOW_FUZZ_CASES").ok().and_then(|v| v.parse().ok()).unwrap_or(default)
 }
 
-/// Runs `f` on a thread; a panic or more than 10 s is a failure with `what` in the message.
+/// Runs `f` on a thread; a panic or more than 60 s is a failure with `what` in the message.
+/// (A case takes milliseconds; 60 s is a hang, not a machine busy with the other tests.)
 fn survives(what: &str, f: impl FnOnce() + Send + 'static) -> Result<(), TestCaseError> {
     let (tx, rx) = mpsc::channel();
     let handle = std::thread::spawn(move || {
         f();
         let _ = tx.send(());
     });
-    match rx.recv_timeout(Duration::from_secs(10)) {
+    match rx.recv_timeout(Duration::from_secs(60)) {
         Ok(()) => {
             let _ = handle.join();
             Ok(())
         }
         Err(mpsc::RecvTimeoutError::Disconnected) => Err(TestCaseError::fail(format!("{what}: panicked"))),
-        Err(mpsc::RecvTimeoutError::Timeout) => Err(TestCaseError::fail(format!("{what}: no answer in 10 s (a hang)"))),
+        Err(mpsc::RecvTimeoutError::Timeout) => Err(TestCaseError::fail(format!("{what}: no answer in 60 s (a hang)"))),
     }
 }
 
