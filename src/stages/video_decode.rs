@@ -57,7 +57,8 @@ pub struct VideoDecodeSpec {
     pub height: u32,
     /// Decoder threads per file: `auto` (default) shares the run's cores among the busy
     /// workers (single-threaded when every core has a drive, parallel chunks when some are
-    /// idle); a number fixes it (0: the decoder's default; 2 or more: parallel chunks).
+    /// idle); a number fixes it (2 or more: parallel chunks). Each libav decoder runs on one
+    /// thread whatever the number, so that damaged frames do not depend on it.
     #[serde(default)]
     pub threads: Threads,
     /// Decoded frames queued ahead of the dataflow (the per-file memory bound).
@@ -66,7 +67,9 @@ pub struct VideoDecodeSpec {
     /// Output frames per record batch.
     #[serde(default = "default_batch")]
     pub batch_frames: usize,
-    /// Seconds without a decoded frame after which a stuck decoder is stopped.
+    /// Seconds with no byte read from the file and no frame decoded after which the file is
+    /// abandoned as `stalled` (a read that does not return); a slow read or a slow decoder
+    /// that goes on is waited for.
     #[serde(default = "default_stall")]
     pub stall_timeout_s: u64,
     /// `stretch` (default, like the paper), `letterbox` or `center_crop`.
@@ -85,8 +88,10 @@ pub struct VideoDecodeSpec {
     pub rotation: crate::video::Rotation,
     /// `true` (default): pictures that no output time falls on are not decoded when no other
     /// picture references them (most B-frames), and marked decode-only when one does (which
-    /// GStreamer 1.22 ignores). The frames out are byte for byte those of `false`, which
-    /// decodes every picture.
+    /// GStreamer 1.22 ignores). On a clean stream the frames out are byte for byte those of
+    /// `false`, which decodes every picture; in a damaged stretch (rows flagged
+    /// `decode_errors`) the decoder's concealment draws on the pictures it decoded, so they
+    /// may differ from `false`'s, though never with the workers or the cores.
     #[serde(default = "super::yes")]
     pub skip_unshown: bool,
 }
@@ -97,7 +102,7 @@ pub enum Threads {
     /// From the run's core budget, per file.
     #[default]
     Auto,
-    /// Fixed.
+    /// Fixed: parallel chunks from 2 (0 and 1: one pipeline).
     Fixed(u32),
 }
 

@@ -276,6 +276,22 @@ mod tests {
 
     const MS: u64 = 1_000_000;
 
+    /// A gate whose output resumes at output 3 (a file decoded again from its start) drops
+    /// the file's first frame with the others before output 3; met again after a seek to the
+    /// first chunk (the gate's output past it), the first frame is kept.
+    #[test]
+    fn the_first_frame_is_dropped_only_where_the_output_resumes_later() {
+        let d = 100 * MS / 3;
+        let mut g = Gate { next: 3, resumed: true, ..Gate::default() };
+        let kept: Vec<u64> = (0..30u64).filter(|&i| !gate_drops(&mut g, i * d, Some(d), 0, (5, 1))).collect();
+        assert_eq!(kept, vec![18, 24]);
+        let mut g = Gate::default();
+        gate_drops(&mut g, 0, Some(d), 0, (5, 1));
+        assert_eq!(g.next, 1);
+        g.prev = None;
+        assert!(!gate_drops(&mut g, 0, Some(d), 0, (5, 1)), "the first frame again, after a seek");
+    }
+
     /// Frames of 30 fps at 5 fps out: one in six kept, by their stated durations.
     #[test]
     fn the_gate_keeps_the_frame_each_output_time_falls_on() {

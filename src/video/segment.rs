@@ -67,6 +67,28 @@ pub(super) struct Segment {
 #[derive(Clone, Debug)]
 pub(super) struct Activity(Arc<AtomicU64>);
 
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Idle time runs from the latest progress, or from the start of a wait begun later; a
+    /// touch starts it again. (Bounds only, that no scheduling delay can cross.)
+    #[test]
+    fn activity_counts_idle_time_from_the_latest_progress_or_the_wait() {
+        let early = Instant::now();
+        let a = Activity::new();
+        std::thread::sleep(Duration::from_millis(30));
+        assert!(a.idle_since(early) >= Duration::from_millis(30));
+        let late = Instant::now();
+        let idle = a.idle_since(late);
+        assert!(idle <= late.elapsed(), "counted from the wait, begun after the progress");
+        let t = Instant::now();
+        a.clone().touch();
+        let idle = a.idle_since(early);
+        assert!(idle <= t.elapsed(), "a touch through a clone counts");
+    }
+}
+
 /// The origin of [`Activity`]'s times.
 static EPOCH: std::sync::LazyLock<Instant> = std::sync::LazyLock::new(Instant::now);
 
