@@ -28,6 +28,12 @@ pub(super) struct Gate {
     pub(super) damaged: bool,
     /// The pts of damaged frames passed on, in order.
     pub(super) damaged_pts: VecDeque<u64>,
+    /// The shortest time between two decoded pictures so far (ns): the source frame period.
+    pub(super) period: Option<u64>,
+    /// (pts, the source frame period as of that frame) of the frames passed on, in order: what
+    /// a row showing the frame is measured against to be `frozen` (the same wherever the
+    /// pipeline started, and however far ahead of the reader it decodes).
+    pub(super) periods: VecDeque<(u64, u64)>,
     /// The pts of the key frames going into the decoder.
     pub(super) keys: VecDeque<u64>,
     /// A salvaged file's frame period (ns): its frames are fed in decode order, and decoders
@@ -53,9 +59,6 @@ pub(super) struct Gate {
     /// decodes one: the pictures past it that the chunk's decoder still sees (its stop is half
     /// a second further, for the reordering) fill output times the next chunk emits and judges.
     pub(super) end: Option<u64>,
-    /// The output starts at `next`, set before the first frame, on a pipeline that decodes the
-    /// file from its start ([`super::segment::Segment::resume_at`]).
-    pub(super) resumed: bool,
     /// Pictures left out before decoding, reference pictures marked `DECODE_ONLY`, and
     /// pictures not pushed that the output needed (0, unless [`unshown`] is wrong).
     pub(super) counts: Skipped,
@@ -129,6 +132,9 @@ pub(super) fn gate_drops(g: &mut Gate, pts: u64, duration: Option<u64>, errors: 
     if !drops && g.damaged {
         g.damaged_pts.push_back(pts);
     }
+    if !drops && let Some(p) = g.period {
+        g.periods.push_back((pts, p));
+    }
     drops
 }
 
@@ -153,13 +159,16 @@ fn step(g: &mut Gate, pts: u64, duration: Option<u64>, errors: u64, (fps_num, fp
         }
         g.irregular |= delta.abs_diff(d) > TOLERANCE;
     }
+    if let Some(prev) = g.prev
+        && pts > prev
+    {
+        g.period = Some(g.period.map_or(pts - prev, |p| p.min(pts - prev)));
+    }
     g.prev = Some(pts);
     let first = *g.first.get_or_insert(pts);
     if let Some(d) = duration.filter(|_| !g.untrusted_durations) {
         let end = (pts.saturating_sub(first) + d) as u128;
-        // The file's first frame is kept (met again after a seek to the first chunk), unless
-        // the output resumes further on.
-        if out_time(g.next, (fps_num, fps_den)) >= end && (pts != first || g.resumed) {
+        if out_time(g.next, (fps_num, fps_den)) >= end && pts != first {
             return true;
         }
         while out_time(g.next, (fps_num, fps_den)) < end {
@@ -275,22 +284,6 @@ mod tests {
     }
 
     const MS: u64 = 1_000_000;
-
-    /// A gate whose output resumes at output 3 (a file decoded again from its start) drops
-    /// the file's first frame with the others before output 3; met again after a seek to the
-    /// first chunk (the gate's output past it), the first frame is kept.
-    #[test]
-    fn the_first_frame_is_dropped_only_where_the_output_resumes_later() {
-        let d = 100 * MS / 3;
-        let mut g = Gate { next: 3, resumed: true, ..Gate::default() };
-        let kept: Vec<u64> = (0..30u64).filter(|&i| !gate_drops(&mut g, i * d, Some(d), 0, (5, 1))).collect();
-        assert_eq!(kept, vec![18, 24]);
-        let mut g = Gate::default();
-        gate_drops(&mut g, 0, Some(d), 0, (5, 1));
-        assert_eq!(g.next, 1);
-        g.prev = None;
-        assert!(!gate_drops(&mut g, 0, Some(d), 0, (5, 1)), "the first frame again, after a seek");
-    }
 
     /// Frames of 30 fps at 5 fps out: one in six kept, by their stated durations.
     #[test]

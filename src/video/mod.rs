@@ -250,6 +250,8 @@ pub struct VideoReader {
     activity: Activity,
     /// The file is decoded again from its start by one pipeline ([`Self::redecode`]).
     redecoded: bool,
+    /// The output index after the last frame handed out (indices skip a timestamp jump).
+    next_out: u64,
 }
 
 /// How a file is cut into chunks. Every pipeline computes it from its own preroll of the file,
@@ -417,6 +419,7 @@ impl VideoReader {
             handed: 0,
             activity: activity.clone(),
             redecoded: false,
+            next_out: 0,
         };
         let plan = if parallel { Plan::new(&first, opts) } else { None };
         if let Some(plan) = plan {
@@ -546,6 +549,7 @@ impl VideoReader {
             }
             if let Some(f) = segment.next_frame() {
                 self.handed += 1;
+                self.next_out = f.index + 1;
                 match f.fault {
                     Some(Reason::DecodeErrors) => self.damage.decode_error_rows += 1,
                     Some(Reason::Frozen) => self.damage.frozen_rows += 1,
@@ -587,18 +591,14 @@ impl VideoReader {
     /// file split off) met decoder errors: its frames may differ from those of one decode of
     /// the file (concealing damage at or after the key frame it started from, it has no earlier
     /// picture to draw on), and so would depend on the cores free when the file was cut. The
-    /// file is decoded again from its start by one single-threaded pipeline, whose frames
-    /// from the next one to hand out on replace the others'; its decoder errors are the file's
-    /// (every earlier count overlaps it). Clean files never come here: their chunks' frames
+    /// file is decoded again from its start by one single-threaded pipeline, whose rows from
+    /// the next one to hand out on replace the others'; its decoder errors and timestamp jumps
+    /// are the file's (every earlier count overlaps it). Clean files never come here: their chunks' frames
     /// equal one decode's (a test compares them), and the check is one counter per frame.
     fn redecode(&mut self) {
         self.redecoded = true;
         self.split = true;
         self.plan = None;
-        let first_pts = self.segments.iter().find_map(|s| match s {
-            Slot::Ready(Ok(s)) => s.first_pts,
-            _ => None,
-        });
         // Those still opening are waited for, so that their pipelines stop here.
         for mut slot in self.segments.drain(..) {
             if let Ok(s) = slot.get(&self.path) {
@@ -607,17 +607,16 @@ impl VideoReader {
             }
         }
         self.damage.decoder_errors = 0;
-        tracing::debug!(file = %self.path.display(), from = self.handed, "decoder errors in a chunk: decoded again from the start");
+        self.jumps.clear();
+        tracing::debug!(file = %self.path.display(), from = self.next_out, "decoder errors in a chunk: decoded again from the start");
         let opts = VideoOptions { threads: 1, ..self.opts.clone() };
-        let handed = self.handed;
+        let from = self.next_out;
         let seg = Segment::open(&self.path, &opts, &self.activity).and_then(|mut s| {
-            if let Some(first) = first_pts
-                && !s.resume_at(handed, first)
-            {
+            if !s.resume_at(from) {
                 return Err(VideoError {
                     path: self.path.clone(),
                     code: Reason::DecodeError,
-                    message: format!("could not decode the file again from its start for output frame {handed}"),
+                    message: format!("could not decode the file again from its start for output frame {from}"),
                 });
             }
             s.play();

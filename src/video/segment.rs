@@ -47,6 +47,10 @@ pub(super) struct Segment {
     pub(super) salvaged: Option<(f64, String)>,
     /// The shortest interval between two source frames seen (ns).
     pub(super) src_period: Option<i64>,
+    /// The source frame period as of the latest frame, from the gate ([`Gate::periods`]).
+    pub(super) frozen_period: Option<i64>,
+    /// Rows before this output index are not put out ([`Self::resume_at`]).
+    pub(super) keep_from: u64,
     /// Jumps of the timestamps: (last frame before, first after), relative ns; `after` is the
     /// smaller for a backward jump.
     pub jumps: Vec<(i64, i64)>,
@@ -730,6 +734,8 @@ impl Segment {
             decoded: 0,
             salvaged: salvage.map(|p| (p.seconds(), p.config_from)),
             src_period: None,
+            frozen_period: None,
+            keep_from: 0,
             jumps: Vec::new(),
             activity: activity.clone(),
             from_start: true,
@@ -797,15 +803,12 @@ impl Segment {
     }
 
     /// Makes a segment just opened (prerolled, not yet playing) decode the file again from
-    /// its start, with a fresh gate as on a new pipeline, and put out frames from output frame
-    /// `k` on (the gate drops those before), on the grid of a file whose first frame is at
-    /// `first_pts`. The pictures go to the decoder as they do when one pipeline decodes the
-    /// whole file. False if the seek back to the start failed.
-    pub(super) fn resume_at(&mut self, k: u64, first_pts: i64) -> bool {
-        self.reset_gate(None, k);
-        self.gate.lock().expect("gate").resumed = true;
-        self.first_pts = Some(first_pts);
-        self.next_index = k;
+    /// its start, as a fresh pipeline decoding the whole file does (the same pictures to the
+    /// decoder, the same frames through the gate, the same rows), and keep the rows from
+    /// output frame `k` on. False if the seek back to the start failed.
+    pub(super) fn resume_at(&mut self, k: u64) -> bool {
+        self.reset_gate(None, 0);
+        self.keep_from = k;
         let flags = gst::SeekFlags::FLUSH | gst::SeekFlags::ACCURATE;
         let wait = gst::ClockTime::from_nseconds(self.opts.stall_timeout.as_nanos() as u64);
         self.pipeline.seek_simple(flags, gst::ClockTime::ZERO).is_ok()
@@ -822,6 +825,7 @@ impl Segment {
     /// decoded, as on a fresh pipeline).
     pub(super) fn reset_gate(&mut self, first: Option<i64>, next: u64) {
         self.errors.store(0, Ordering::Relaxed);
+        self.frozen_period = None;
         let mut gate = self.gate.lock().expect("gate");
         *gate = Gate { retime: gate.retime, first: first.map(|f| f as u64), next, ..Gate::default() };
     }
@@ -886,7 +890,7 @@ impl Segment {
         while self.end_index.is_none_or(|end| self.next_index < end) {
             let t = self.out_time(self.next_index);
             if t < until || (inclusive && t == until) {
-                let frozen = self.src_period.is_some_and(|p| t - src_pts > FROZEN_PERIODS * p);
+                let frozen = self.frozen_period.or(self.src_period).is_some_and(|p| t - src_pts > FROZEN_PERIODS * p);
                 let fault = if *damaged {
                     Some(Reason::DecodeErrors)
                 } else if frozen {
@@ -894,13 +898,15 @@ impl Segment {
                 } else {
                     None
                 };
-                self.ready.push_back(Frame {
-                    index: self.next_index,
-                    pts_ns: first + t,
-                    source_pts_ns: first + *src_pts,
-                    pixels: pixels.clone(),
-                    fault,
-                });
+                if self.next_index >= self.keep_from {
+                    self.ready.push_back(Frame {
+                        index: self.next_index,
+                        pts_ns: first + t,
+                        source_pts_ns: first + *src_pts,
+                        pixels: pixels.clone(),
+                        fault,
+                    });
+                }
                 self.next_index += 1;
             } else {
                 break;
@@ -938,6 +944,14 @@ impl Segment {
                         let mut g = self.gate.lock().expect("gate");
                         while g.damaged_pts.front().is_some_and(|&d| d < pts as u64) {
                             g.damaged_pts.pop_front();
+                        }
+                        while g.periods.front().is_some_and(|&(p, _)| p < pts as u64) {
+                            g.periods.pop_front();
+                        }
+                        if let Some(&(p, period)) = g.periods.front()
+                            && p == pts as u64
+                        {
+                            self.frozen_period = Some(period as i64);
                         }
                         g.damaged_pts.front() == Some(&(pts as u64))
                     };

@@ -774,10 +774,16 @@ fn skipping_unshown_pictures_changes_no_frame() {
         let pictures =
             (seconds as f64 * rate.split('/').map(|x| x.parse::<f64>().unwrap()).reduce(|a, b| a / b).unwrap()) as u64;
         let kept = skipped.left_out + skipped.decode_only;
-        // In chunks, fewer pictures are kept from the decoder: where a chunk starts, and
-        // wherever the decoder's output lags behind its input (a loaded machine), the rule
-        // keeps a picture it cannot judge yet. 396 of 720 was seen once with the whole suite
-        // running, which failed a 60 % bound; half is a bound that held under a CPU hog.
+        // One pipeline keeps the same pictures from the decoder every time (its decoder is
+        // single-threaded: its output lags its input by the same pictures, whatever the load).
+        // In chunks, fewer are kept: where a chunk starts the rule keeps pictures it cannot
+        // judge yet, and a chunk's pipeline decodes on past its end until it pauses, which
+        // depends on scheduling (598 to 624 of 720 in 20 runs beside `stress-ng --cpu 2`).
+        // Half is far below either.
+        if threads == 1 {
+            let (_, again, _) = decode_chunked(&path, &opts);
+            assert_eq!(again, skipped, "{name}: the same pictures kept every time");
+        }
         let share = if threads > 1 { 5 } else { 6 };
         assert!(kept * 10 >= pictures * share, "{name}: {skipped:?} of {pictures} pictures");
         if bframes {
