@@ -73,6 +73,15 @@ pub(super) fn wait_preroll(
         // An error that parsebin dropped (see [`count_decoder_errors`]) is looked for every
         // 50 ms.
         if let Some(fault) = watch.hidden.lock().expect("error slot").take() {
+            // A missing plugin said on the bus is the cause of the stream errors after it
+            // (which one is seen first depends on scheduling): it wins.
+            while let Some(msg) = bus.pop_filtered(&types) {
+                if let Some(why) = read_message(&msg, created_ns, watch.errors)
+                    && why.0 == Reason::MissingPlugin
+                {
+                    return Preroll::Failed(Some(why));
+                }
+            }
             return Preroll::Failed(Some(fault));
         }
         let left = timeout.saturating_sub(watch.activity.idle_since(since));

@@ -543,11 +543,14 @@ impl VideoReader {
                     return None;
                 }
             };
+            let frame = segment.next_frame();
+            // Checked after the frame is taken: an error logged while it was waited for may
+            // be one the frame was decoded after (it is then not handed out).
             if !segment.from_start && segment.errors() > 0 && !self.redecoded {
                 self.redecode();
                 continue;
             }
-            if let Some(f) = segment.next_frame() {
+            if let Some(f) = frame {
                 self.handed += 1;
                 self.next_out = f.index + 1;
                 match f.fault {
