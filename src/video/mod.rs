@@ -567,7 +567,7 @@ impl VideoReader {
             self.decoded += segment.decoded;
             self.skipped.add(segment.take_skipped());
             self.jumps.append(&mut segment.jumps);
-            self.damage.decoder_errors += std::mem::take(&mut segment.damage).decoder_errors;
+            self.damage.decoder_errors += std::mem::take(&mut segment.decoder_errors);
             let error = segment.error.take();
             let done = match self.segments.pop_front() {
                 Some(Slot::Ready(Ok(s))) if s.chunk_done => Some(s),
@@ -596,8 +596,9 @@ impl VideoReader {
     /// picture to draw on), and so would depend on the cores free when the file was cut. The
     /// file is decoded again from its start by one single-threaded pipeline, whose rows from
     /// the next one to hand out on replace the others'; its decoder errors and timestamp jumps
-    /// are the file's (every earlier count overlaps it). Clean files never come here: their chunks' frames
-    /// equal one decode's (a test compares them), and the check is one counter per frame.
+    /// are the file's (every earlier count overlaps it). Clean files never come here: their
+    /// chunks' frames equal one decode's (a test compares them), and the check is one counter
+    /// read per frame.
     fn redecode(&mut self) {
         self.redecoded = true;
         self.split = true;

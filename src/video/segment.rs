@@ -27,8 +27,9 @@ pub(super) struct Segment {
     /// list that starts the media after B-frame reordering delay puts the first frame at 0,
     /// as players (and ffmpeg) do.
     pub(super) shift: Option<i64>,
-    /// Damaged rows so far.
-    pub(super) damage: Damage,
+    /// The decoder's errors when the segment finished (its rows are counted by the reader
+    /// as they are handed out).
+    pub(super) decoder_errors: u64,
     /// The pipeline was stopped, or left to stop on its own (a read that does not return).
     pub(super) stopped: bool,
     /// An MP4/MOV whose boxes tile the file to its last byte: whatever it lacks is not cut off.
@@ -70,28 +71,6 @@ pub(super) struct Segment {
 /// file (its chunks), so that progress in any of them counts while it opens.
 #[derive(Clone, Debug)]
 pub(super) struct Activity(Arc<AtomicU64>);
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    /// Idle time runs from the latest progress, or from the start of a wait begun later; a
-    /// touch starts it again. (Bounds only, that no scheduling delay can cross.)
-    #[test]
-    fn activity_counts_idle_time_from_the_latest_progress_or_the_wait() {
-        let early = Instant::now();
-        let a = Activity::new();
-        std::thread::sleep(Duration::from_millis(30));
-        assert!(a.idle_since(early) >= Duration::from_millis(30));
-        let late = Instant::now();
-        let idle = a.idle_since(late);
-        assert!(idle <= late.elapsed(), "counted from the wait, begun after the progress");
-        let t = Instant::now();
-        a.clone().touch();
-        let idle = a.idle_since(early);
-        assert!(idle <= t.elapsed(), "a touch through a clone counts");
-    }
-}
 
 /// The origin of [`Activity`]'s times.
 static EPOCH: std::sync::LazyLock<Instant> = std::sync::LazyLock::new(Instant::now);
@@ -582,10 +561,6 @@ pub(super) fn link_on_pad_added(pipeline: &gst::Pipeline, chain: &Chain, opts: &
     streams
 }
 
-/// Waits for preroll (the first frame at the sink, or a failure) so that files that cannot be
-/// played fail here, with the bus's reason; returns the container's creation time where the bus
-/// said it. The bus is watched while waiting, so a file GStreamer rejects fails as soon as it
-/// says why, however long the pipeline's state change would take to give up.
 /// What a preroll watches besides the bus: the decoder's error count, an error parsebin
 /// dropped, and the file's progress.
 pub(super) struct Watch<'a> {
@@ -594,6 +569,10 @@ pub(super) struct Watch<'a> {
     pub(super) activity: &'a Activity,
 }
 
+/// Waits for preroll (the first frame at the sink, or a failure) so that files that cannot be
+/// played fail here, with the bus's reason; returns the container's creation time where the bus
+/// said it. The bus is watched while waiting, so a file GStreamer rejects fails as soon as it
+/// says why, however long the pipeline's state change would take to give up.
 pub(super) fn preroll(
     path: &Path,
     opts: &VideoOptions,
@@ -722,7 +701,7 @@ impl Segment {
             gate,
             errors,
             shift: None,
-            damage: Damage::default(),
+            decoder_errors: 0,
             stopped: false,
             complete,
             chunk_done: false,
@@ -998,7 +977,7 @@ impl Segment {
             let rel = *rel;
             self.emit_until(rel, true);
         }
-        self.damage.decoder_errors = self.errors.load(Ordering::Relaxed);
+        self.decoder_errors = self.errors.load(Ordering::Relaxed);
         // Backward jumps, relative to the first frame: (before, after) with after < before.
         let first = self.first_pts.unwrap_or(0);
         let back = std::mem::take(&mut self.gate.lock().expect("gate").back_jumps);
@@ -1129,4 +1108,26 @@ pub(super) fn salvage_source(path: &Path, plan: &salvage::Salvage) -> gst::Eleme
         let _ = feeder.end_of_stream();
     });
     app.upcast()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Idle time runs from the latest progress, or from the start of a wait begun later; a
+    /// touch starts it again. (Bounds only, that no scheduling delay can cross.)
+    #[test]
+    fn activity_counts_idle_time_from_the_latest_progress_or_the_wait() {
+        let early = Instant::now();
+        let a = Activity::new();
+        std::thread::sleep(Duration::from_millis(30));
+        assert!(a.idle_since(early) >= Duration::from_millis(30));
+        let late = Instant::now();
+        let idle = a.idle_since(late);
+        assert!(idle <= late.elapsed(), "counted from the wait, begun after the progress");
+        let t = Instant::now();
+        a.clone().touch();
+        let idle = a.idle_since(early);
+        assert!(idle <= t.elapsed(), "a touch through a clone counts");
+    }
 }

@@ -71,6 +71,11 @@ pub fn tree(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
     out
 }
 
+/// A local TCP port free now (for a host file of processes on this host).
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
 /// Writes a pipeline file into `dir` and returns its path.
 pub fn write_pipeline(dir: &Path, name: &str, text: &str) -> PathBuf {
     let p = dir.join(name);

@@ -479,7 +479,7 @@ fn damaged_files_give_the_same_tables_for_any_workers_processes_and_chunks() {
     let out = tmp.path().join("p2");
     let p = pipeline(&drives, &out);
     let hosts = tmp.path().join("hosts");
-    let port = || std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let port = crate::common::free_port;
     std::fs::write(&hosts, format!("127.0.0.1:{}\n127.0.0.1:{}\n", port(), port())).unwrap();
     let procs: Vec<_> = ["0", "1"]
         .into_iter()

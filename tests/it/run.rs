@@ -68,10 +68,6 @@ fn bad_input_is_quarantined_and_the_rest_committed() {
     assert!(leftovers.is_empty(), "{leftovers:?}");
 }
 
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
-}
-
 #[test]
 fn output_does_not_depend_on_workers_or_processes() {
     let tmp = tempfile::tempdir().unwrap();
@@ -86,7 +82,11 @@ fn output_does_not_depend_on_workers_or_processes() {
     // Two processes of one worker each, talking over loopback.
     let out = tmp.path().join("p2");
     let hosts = tmp.path().join("hosts");
-    std::fs::write(&hosts, format!("127.0.0.1:{}\n127.0.0.1:{}\n", free_port(), free_port())).unwrap();
+    std::fs::write(
+        &hosts,
+        format!("127.0.0.1:{}\n127.0.0.1:{}\n", crate::common::free_port(), crate::common::free_port()),
+    )
+    .unwrap();
     let spawn = |i: &str| {
         dashflow()
             .arg("run")
